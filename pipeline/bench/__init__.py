@@ -1,0 +1,2 @@
+"""Benchmarks behind ``relume bench NAME``: one module per benchmark, each exposing
+``register(subparsers)`` like the commands. Speed is measured here, never in tests."""

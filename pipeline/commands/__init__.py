@@ -1,0 +1,1 @@
+"""One module per ``relume`` subcommand; each exposes ``register(subparsers)``."""

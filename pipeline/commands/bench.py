@@ -1,0 +1,24 @@
+"""``relume bench NAME``: run a benchmark and print its table (medians, ratios, peak memory)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+BENCH_MODULES = ("fit", "render", "capture", "hdr")
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "bench", help="run a benchmark (fit, render, capture, ...)",
+        description="Benchmarks print speed side by side with the named baseline and the "
+                    "error of each setting; medians of several runs and peak memory.")
+    sub = parser.add_subparsers(dest="bench", metavar="NAME", required=True)
+    for name in BENCH_MODULES:
+        try:
+            module = importlib.import_module(f"pipeline.bench.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"pipeline.bench.{name}":
+                raise
+            continue
+        module.register(sub)

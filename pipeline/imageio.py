@@ -1,0 +1,179 @@
+"""Image files through OpenImageIO: every read and write of relume goes here.
+
+HDR goes to OpenEXR (half or float, zip by default); 8/16-bit files are camera or
+display formats. Writes are atomic: a temporary name in the same folder, then a
+rename, so a reader never sees half a file under the final name.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import OpenImageIO as oiio
+
+from pipeline.errors import ImageFileError
+
+HDR_SUFFIXES = (".exr", ".hdr")
+
+
+@dataclass(frozen=True)
+class ImageInfo:
+    """What a file said about itself besides its pixels.
+
+    Attributes
+    ----------
+    path : Path
+    format : str            OpenImageIO format name ("openexr", "tiff", "png", ...).
+    pixel_type : str        Stored channel type ("half", "float", "uint8", "uint16", ...).
+    channels : int          Channels in the file (before any reduction to RGB).
+    attributes : dict       Every metadata attribute OpenImageIO reports, by name.
+    """
+
+    path: Path
+    format: str
+    pixel_type: str
+    channels: int
+    attributes: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def is_float(self) -> bool:
+        """True for half/float/double pixels (HDR data)."""
+        return self.pixel_type in ("half", "float", "double")
+
+
+def read_image(path: str | os.PathLike, *, rgb: bool = True) -> tuple[np.ndarray, ImageInfo]:
+    """Read an image as float32 with its metadata.
+
+    Parameters
+    ----------
+    path : path of any format OpenImageIO reads (EXR, HDR, TIFF, PNG, JPEG, ...).
+    rgb : bool
+        If True, return exactly 3 channels: grey is repeated, alpha and extra
+        channels are dropped.
+
+    Returns
+    -------
+    pixels : (H, W, 3) float32 (or (H, W, C) when ``rgb`` is False). Float files are
+        returned as stored (linear radiance); integer files are scaled to [0, 1].
+    info : ImageInfo
+
+    Raises
+    ------
+    ImageFileError
+        If the file is missing, truncated or not an image, naming the file.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ImageFileError(f"{p}: no such file")
+    inp = oiio.ImageInput.open(str(p))
+    if inp is None:
+        raise ImageFileError(f"{p}: cannot open as an image ({_one_line(oiio.geterror()) or 'unknown format'})")
+    try:
+        spec = inp.spec()
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
+        if pixels is None or inp.has_error:
+            raise ImageFileError(f"{p}: unreadable pixel data ({_one_line(inp.geterror()) or 'truncated?'})")
+        attributes = {a.name: a.value for a in spec.extra_attribs}
+        info = ImageInfo(path=p, format=inp.format_name(), pixel_type=str(spec.format),
+                         channels=spec.nchannels, attributes=attributes)
+    finally:
+        inp.close()
+    arr = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
+    if rgb:
+        arr = _to_rgb(arr, p)
+    return np.ascontiguousarray(arr), info
+
+
+def _one_line(message: str) -> str:
+    """OpenImageIO errors come as repeated lines; keep the last distinct one."""
+    lines = [ln.strip() for ln in message.splitlines() if ln.strip()]
+    return lines[-1] if lines else ""
+
+
+def _to_rgb(arr: np.ndarray, path: Path) -> np.ndarray:
+    c = arr.shape[2]
+    if c == 1 or c == 2:
+        return np.repeat(arr[:, :, :1], 3, axis=2)
+    if c >= 3:
+        return arr[:, :, :3]
+    raise ImageFileError(f"{path}: image has no channels")
+
+
+def write_image(path: str | os.PathLike, pixels: np.ndarray, *,
+                attributes: dict[str, Any] | None = None, pixel_type: str | None = None,
+                compression: str | None = None) -> Path:
+    """Write an image atomically (temporary name in the same folder, then rename).
+
+    Parameters
+    ----------
+    path : destination; the suffix picks the format (".exr", ".png", ".tif", ...).
+    pixels : (H, W) or (H, W, C) array. Float data for EXR; uint8/uint16 for display
+        formats (floats in [0, 1] are quantised by OpenImageIO).
+    attributes : metadata to store (OpenEXR standard names where they exist:
+        ``capDate``, ``utcOffset``, ``expTime``, ``envmap``, ...).
+    pixel_type : "half", "float", "uint8", "uint16"; default float for EXR and the
+        array's own type otherwise.
+    compression : e.g. "zip", "piz" for EXR (default "zip").
+
+    Returns
+    -------
+    Path of the written file.
+    """
+    dest = Path(path)
+    arr = np.ascontiguousarray(pixels)
+    if arr.ndim == 2:
+        arr = arr[:, :, None]
+    if arr.ndim != 3:
+        raise ImageFileError(f"{dest}: expected (H, W) or (H, W, C) pixels, got shape {pixels.shape}")
+    suffix = dest.suffix.lower()
+    if pixel_type is None:
+        pixel_type = "float" if suffix in HDR_SUFFIXES else {
+            np.dtype(np.uint8): "uint8", np.dtype(np.uint16): "uint16"}.get(arr.dtype, "uint8")
+    if suffix == ".exr" and arr.dtype != np.float32:
+        arr = arr.astype(np.float32)
+    h, w, c = arr.shape
+    spec = oiio.ImageSpec(w, h, c, pixel_type)
+    if suffix == ".exr":
+        spec.attribute("compression", compression or "zip")
+    for name, value in (attributes or {}).items():
+        if isinstance(value, np.uint8):  # OpenEXR enums such as envmap are stored as uint8
+            spec.attribute(name, oiio.TypeDesc("uint8"), int(value))
+        else:
+            spec.attribute(name, value)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.stem}.tmp{os.getpid()}{dest.suffix}")
+    out = oiio.ImageOutput.create(str(tmp))
+    if out is None:
+        raise ImageFileError(f"{dest}: no writer for '{suffix}' ({_one_line(oiio.geterror())})")
+    try:
+        if not out.open(str(tmp), spec):
+            raise ImageFileError(f"{dest}: cannot open for writing ({_one_line(out.geterror())})")
+        ok = out.write_image(arr)
+        out.close()
+        if not ok:
+            raise ImageFileError(f"{dest}: write failed ({_one_line(out.geterror())})")
+        os.replace(tmp, dest)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return dest
+
+
+def write_latlong_exr(path: str | os.PathLike, latlong: np.ndarray, *,
+                      attributes: dict[str, Any] | None = None, pixel_type: str = "float") -> Path:
+    """Write a lat-long map as EXR with the ``envmap`` attribute set to latlong.
+
+    Parameters
+    ----------
+    latlong : (H, 2H, 3) float32, linear radiance, DESIGN.md orientation.
+    """
+    h, w = latlong.shape[:2]
+    if w != 2 * h:
+        raise ImageFileError(f"{path}: lat-long map must be 2:1, got {w}x{h}")
+    attrs: dict[str, Any] = {"envmap": np.uint8(0)}  # OpenEXR Envmap enum: 0 = ENVMAP_LATLONG
+    attrs.update(attributes or {})
+    return write_image(path, latlong, attributes=attrs, pixel_type=pixel_type)

@@ -1,0 +1,49 @@
+"""The project's exception hierarchy (root: :class:`RelumeError`).
+
+Stages raise :class:`InputError` for bad arrays or arguments; :mod:`pipeline.errors`
+adds the I/O, configuration and catalog errors under the same root.
+"""
+
+
+class RelumeError(Exception):
+    """Base of every error relume raises on purpose.
+
+    The CLI prints these as one line (no traceback) and exits non-zero.
+    """
+
+
+class InputError(RelumeError, ValueError):
+    """An array or argument handed to a stage has the wrong shape, dtype or value.
+
+    The message names the argument, shows what arrived and says what was expected.
+    """
+
+
+def check_array(name: str, array, *, ndim: int | None = None, last: int | None = None,
+                finite: bool = False):
+    """Validate an array argument and raise :class:`InputError` naming it.
+
+    Parameters
+    ----------
+    name : str
+        The argument's name, used in the message.
+    array : array_like
+        The value to check (returned unchanged as ``numpy.ndarray``).
+    ndim : int, optional
+        Required number of dimensions.
+    last : int, optional
+        Required size of the last axis (e.g. 3 for RGB).
+    finite : bool
+        If True, NaN or inf values are an error.
+    """
+    import numpy as np
+
+    arr = np.asarray(array)
+    if ndim is not None and arr.ndim != ndim:
+        raise InputError(f"{name}: expected a {ndim}-D array, got shape {arr.shape}")
+    if last is not None and (arr.ndim == 0 or arr.shape[-1] != last):
+        raise InputError(f"{name}: expected last axis of size {last}, got shape {arr.shape}")
+    if finite and arr.size and not np.isfinite(arr).all():
+        bad = int(arr.size - np.count_nonzero(np.isfinite(arr)))
+        raise InputError(f"{name}: {bad} NaN/inf values; mask or repair them first")
+    return arr
