@@ -74,3 +74,102 @@ class KernelField:
     def nbytes(self) -> int:
         """Bytes of the arrays (the storage the field needs)."""
         return int(self.offsets.nbytes + self.rects.nbytes + self.weights.nbytes)
+
+
+def empty_field(height: int, width: int, map_height: int, map_width: int) -> KernelField:
+    """A field of ``(height, width)`` pixels that own no kernels (all masked).
+
+    Returns
+    -------
+    KernelField with ``offsets`` all zero and empty ``rects`` / ``weights``.
+    """
+    return KernelField(height=height, width=width, map_height=map_height, map_width=map_width,
+                       offsets=np.zeros(height * width + 1, dtype=np.int64),
+                       rects=np.zeros((0, 4), dtype=np.int32),
+                       weights=np.zeros((0, 3), dtype=np.float32))
+
+
+def _check_window(field: KernelField, r0: int, r1: int, c0: int, c1: int) -> None:
+    if not (0 <= r0 < r1 <= field.height and 0 <= c0 < c1 <= field.width):
+        raise InputError(
+            f"window rows {r0}:{r1}, cols {c0}:{c1}: expected a non-empty window inside the "
+            f"{field.height}x{field.width} (rows x cols) field"
+        )
+
+
+def crop_field(field: KernelField, r0: int, r1: int, c0: int, c1: int) -> KernelField:
+    """The kernels of the pixels in rows ``r0:r1`` and columns ``c0:c1`` (half-open).
+
+    Parameters
+    ----------
+    field : KernelField
+    r0, r1, c0, c1 : int
+        Window of city pixels, ``0 <= r0 < r1 <= height``, ``0 <= c0 < c1 <= width``.
+
+    Returns
+    -------
+    KernelField of ``(r1 - r0, c1 - c0)`` pixels over the same lat-long map; the
+    arrays are copies.
+    """
+    _check_window(field, r0, r1, c0, c1)
+    pix = (np.arange(r0, r1)[:, None] * field.width + np.arange(c0, c1)[None, :]).ravel()
+    starts = field.offsets[pix]
+    counts = field.offsets[pix + 1] - starts
+    offsets = np.zeros(pix.size + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    # source index of output kernel j: starts[pixel of j] + (j - offsets[pixel of j])
+    src = np.repeat(starts - offsets[:-1], counts) + np.arange(offsets[-1], dtype=np.int64)
+    return KernelField(height=r1 - r0, width=c1 - c0, map_height=field.map_height,
+                       map_width=field.map_width, offsets=offsets,
+                       rects=field.rects[src], weights=field.weights[src])
+
+
+def assemble_tiles(height: int, width: int, map_height: int, map_width: int,
+                   tiles) -> KernelField:
+    """Join tile fields that cover an image exactly once into one field.
+
+    Parameters
+    ----------
+    height, width : int
+        Size of the whole image in pixels.
+    map_height, map_width : int
+        Lat-long map size every tile must share.
+    tiles : iterable of ``((row0, col0), KernelField)``
+        Each tile's top-left pixel in the image and its field; together the tiles
+        must cover every pixel once (no gaps, no overlap).
+
+    Returns
+    -------
+    KernelField of ``(height, width)`` pixels.
+    """
+    tiles = list(tiles)
+    counts = np.zeros((height, width), dtype=np.int64)
+    covered = np.zeros((height, width), dtype=np.int32)
+    for (r0, c0), tf in tiles:
+        if (tf.map_height, tf.map_width) != (map_height, map_width):
+            raise InputError(
+                f"tile at ({r0}, {c0}): map {tf.map_width}x{tf.map_height}, expected "
+                f"{map_width}x{map_height}")
+        if not (0 <= r0 and r0 + tf.height <= height and 0 <= c0 and c0 + tf.width <= width):
+            raise InputError(
+                f"tile at ({r0}, {c0}) of {tf.height}x{tf.width} pixels lies outside the "
+                f"{height}x{width} image")
+        counts[r0:r0 + tf.height, c0:c0 + tf.width] = tf.kernels_per_pixel()
+        covered[r0:r0 + tf.height, c0:c0 + tf.width] += 1
+    if (covered != 1).any():
+        gaps, overlaps = int((covered == 0).sum()), int((covered > 1).sum())
+        raise InputError(f"tiles: {gaps} pixels not covered and {overlaps} covered more than once; "
+                         "expected every pixel exactly once")
+    offsets = np.zeros(height * width + 1, dtype=np.int64)
+    np.cumsum(counts.ravel(), out=offsets[1:])
+    rects = np.empty((offsets[-1], 4), dtype=np.int32)
+    weights = np.empty((offsets[-1], 3), dtype=np.float32)
+    for (r0, c0), tf in tiles:
+        # one tile row's kernels are contiguous both in the tile and in the image
+        for i in range(tf.height):
+            s0, s1 = tf.offsets[i * tf.width], tf.offsets[(i + 1) * tf.width]
+            d0 = offsets[(r0 + i) * width + c0]
+            rects[d0:d0 + s1 - s0] = tf.rects[s0:s1]
+            weights[d0:d0 + s1 - s0] = tf.weights[s0:s1]
+    return KernelField(height=height, width=width, map_height=map_height, map_width=map_width,
+                       offsets=offsets, rects=rects, weights=weights)

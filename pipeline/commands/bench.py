@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-BENCH_MODULES = ("fit", "render", "capture", "hdr")
+BENCH_MODULES = ("fit", "render", "capture", "hdr", "unwrap")
 
 
 def register(subparsers) -> None:

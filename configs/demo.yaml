@@ -1,0 +1,66 @@
+# The built-in synthetic site: `relume run configs/demo.yaml`.
+#
+# Relative paths are resolved against the folder of this file (configs/), not the
+# current directory. On the first run the inbox is empty, so relume writes the
+# synthetic site into it (section `demo`), then runs every stage.
+site:
+  name: demo-rooftop
+  latitude_deg: 47.3769      # Zurich
+  longitude_deg: 8.5417
+  north_heading_deg: 0.0     # world +z points north
+
+paths:
+  inbox: ../work/demo/inbox  # <inbox>/sky and <inbox>/city
+  work: ../work/demo
+
+cameras:
+  sky:
+    timezone: UTC
+    patterns: ["*.bracket.json", "*.exr"]
+  city:
+    timezone: UTC
+    patterns: ["*.bracket.json", "*.exr"]
+
+probe:
+  sphere: detect
+  camera: perspective
+  fov_deg: 16.0
+  heading_deg: 0.0
+  tilt_deg: 0.0
+  grazing_cutoff_deg: 80.0
+  latlong_height: 32         # sky maps 64 x 32
+  fill_method: telea
+
+classify:
+  check_sun: true
+
+pairing:
+  tolerance_s: 30
+  offset_search_s: [-600, 600]
+
+fit:
+  kernels: 25
+  tile_size: 40
+  workers: 2
+  holdout_pairs: 4
+  refine_min_new_pairs: 10
+
+render:
+  batch_size: 16
+  sequences:
+    - {kind: bars, name: bars, positions: 24}
+    - {kind: rotation, name: courtyard, map: courtyard, steps: 12}
+    - {kind: heldout, name: heldout}
+
+export:
+  fps: 12
+  quality: 23
+  tonemap: filmic
+
+ingest:
+  settle: 0s                 # the demo writer finishes before ingest looks
+  lock_timeout: 60s
+  watch_interval: 60s
+
+demo:
+  seed: 2004

@@ -1,0 +1,114 @@
+# A real site: copy this file, edit it, then `relume run my-site.yaml` once and put
+# `relume ingest my-site.yaml` into cron (see README). Every key is checked: an
+# unknown key or an impossible value stops relume before any work, naming the key.
+#
+# Relative paths are resolved against the folder of THIS file (not the current
+# directory), so cron can start relume from anywhere.
+#
+# include: base.yaml        # optional: a base config (or a list); keys here override it
+
+site:
+  name: zurich-rooftop
+  latitude_deg: 47.3769          # degrees north (solar position for the sun cross-check)
+  longitude_deg: 8.5417          # degrees east
+  north_heading_deg: 0.0         # compass bearing of world +z (the lat-long map's centre column)
+
+paths:
+  inbox: /data/relume/inbox      # captures arrive in <inbox>/<camera folder>/ (any depth)
+  work: /data/relume/work        # catalog, outputs, logs, locks (see README: work directory)
+
+cameras:
+  sky:                           # the camera filming the chrome sphere
+    folder: sky                  # under paths.inbox (or an absolute path); default: the camera name
+    patterns: ["*.bracket.json", "*.exr", "*.hdr"]   # brackets are found by their sidecar
+    timezone: Europe/Zurich      # IANA zone of the camera's clock (EXIF DateTime is local time)
+    filename_time_pattern: "sky_%Y%m%d_%H%M%S"       # used when the file has no time metadata
+    bracket:                     # stages.hdr.merge_brackets
+      low: 0.01                  # raw values at or below: under the noise floor
+      high: 0.95                 # raw values at or above: clipped
+      read_noise: 0.002          # full-scale units
+      shot_noise: 0.002
+      fit: origin                # origin | line (fit a black offset too)
+    response: linear             # linear | path to a .npy/.csv inverse response curve (K,) or (K, 3)
+    # capture:                   # OAK camera settings for `relume capture` (pipeline.capture.settings)
+    #   exposures: {base_s: 0.0005, count: 4, ratio: 4.0}
+    #   every: 2min
+  city:                          # the camera filming the scene
+    folder: city
+    patterns: ["*.bracket.json", "*.exr", "*.hdr"]
+    timezone: Europe/Zurich
+    filename_time_pattern: "city_%Y%m%d_%H%M%S"
+    response: linear
+
+probe:                           # stages.unwrap.ProbeGeometry + output settings
+  sphere: detect                 # detect | {centre_x: 640.5, centre_y: 480.2, radius: 311.0} (pixels)
+  camera: perspective            # perspective | orthographic
+  fov_deg: 16.0                  # probe camera's horizontal field of view (perspective)
+  # focal_px: 1800.0             # or the focal length in pixels (overrides fov_deg)
+  heading_deg: 0.0               # longitude of the probe camera's view direction (camera -> sphere)
+  tilt_deg: 0.0                  # elevation of the view direction (negative: looking down)
+  grazing_cutoff_deg: 80.0       # directions seen at a larger angle of incidence are invalid
+  latlong_height: 128            # sky maps 256 x 128
+  supersample: 4
+  reflectance: 1.0
+  occlusion_mask: null           # lat-long mask image of the camera's reflection; null: detect
+  fill_method: telea             # telea | ns | pushpull
+
+classify:                        # stages.classify.ClassifyThresholds (+ measure settings)
+  check_sun: true                # compare the brightest spot with the solar position
+  cone_deg: 3.0                  # half-angle of the sun cone
+  min_energy: 0.02               # below: too_dark
+  max_sun_fraction: 0.3          # sun cone holds more of the energy: sun_only (unless clouds)
+  min_cloud_fraction: 0.03
+  max_sun_angle_deg: 10.0        # brightest spot further from the predicted sun: broken
+  max_nonfinite: 0
+  max_saturated_fraction: 0.002
+  min_valid_fraction: 0.5
+
+pairing:                         # stages.pair
+  tolerance_s: 30                # largest time difference of a pair after the offset correction
+  offset_search_s: [-900, 900]   # city clock minus sky clock, searched range
+  offset_override_s: null        # a known offset skips the estimate
+  step_s: 1.0
+  trend_window_s: 1800
+  refine: pairs                  # pairs (cameras shoot together) | peak (independent schedules)
+  seed: 0
+
+fit:                             # stages.fit.FitParams + distribution
+  kernels: 25                    # kernels per pixel (paper: 25)
+  split: energy
+  tolerance: 0.0
+  validation_fraction: 0.0
+  frame_weighting: energy
+  spatial_correction: true       # paper §5.3
+  correction_threshold: 0.05
+  correction_iterations: 4
+  refine_positions: true
+  seed: 0
+  tile_size: 64                  # city pixels per tile edge (unit of work and checkpoint)
+  workers: 2                     # LocalCluster worker processes
+  threads_per_worker: 1
+  scheduler: null                # tcp://host:8786 to use an existing Dask cluster
+  holdout_pairs: 8               # kept out of the fit, used for validation
+  refine_min_new_pairs: 10       # ingest refits when this many new usable pairs arrived
+
+render:
+  batch_size: 16                 # frames per read of the field
+  sequences:
+    - {kind: bars, name: bars, orientation: vertical, positions: 64}   # the paper's bar sweep
+    - {kind: rotation, name: sunset-turn, map: sunset, steps: 36}      # shipped map or EXR path
+    - {kind: heldout, name: heldout}                                   # predicted vs actual
+
+export:
+  fps: 24
+  quality: 18                    # H.264 CRF, lower = better
+  tonemap: filmic                # linear | reinhard | reinhard2004 | filmic
+  exposure: null                 # null: from each sequence's statistics
+  report: true
+
+ingest:
+  settle: 30s                    # a file unmodified this long is complete
+  temp_suffixes: [".tmp", ".part", ".partial", ".crdownload", ".swp"]   # and dot-files: ignored
+  lock_timeout: 60s              # wait this long for an overlapping run, then skip this pass
+  watch_interval: 2min           # relume watch polling interval
+  origin: inbox

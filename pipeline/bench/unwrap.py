@@ -1,0 +1,229 @@
+"""``relume bench unwrap``: chrome sphere -> lat-long, ours vs skylibs vs the exact-inverse floor.
+
+Captures like a real rooftop probe: a perspective camera at about 8 sphere radii
+with a 16-degree field of view, 256 x 256 pixels, sphere radius 115 px. Each scene
+is one of the shipped HDR maps (its own sun clipped) plus an analytic sun of known
+direction and energy (a narrow Gaussian lobe), photographed by the forward mirror-ball
+model of :mod:`stages.synthetic.probe` without the camera body. The truth is the
+same continuous environment averaged over every lat-long pixel (8 x 8 samples).
+
+Rows: ``ours`` (precomputed map, 4 x 4 anti-aliased sub-samples), ``exact-inverse``
+(the probe's resolution floor: the exact inverse map sampled densely, 12 x 12 or
+8 x 8 with ``--quick``), ``ours-noaa`` (one sample per pixel) and ``skylibs``
+(``envmap`` sphere -> latlong, which assumes an orthographic camera). Error:
+solid-angle-weighted relative RMS over our valid directions with cones of 4 degrees
+around the true and the method's own sun excluded; sun-direction error (degrees);
+relative total-energy error over the same valid directions, sun included; time per
+probe (the map build is reported separately, the runner reuses it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.imageio import read_image
+from stages.latlong import directions, solid_angles
+from stages.synthetic.probe import render_probe, sample_latlong_bilinear
+from stages.unwrap import ProbeGeometry, apply_unwrap_map, direction_to_sphere_pixel, make_unwrap_map
+
+HDRI_DIR = Path(__file__).resolve().parents[2] / "stages" / "data" / "hdri"
+PROBE_SIZE = 256
+OUT_HEIGHT = 128
+SUN_SIGMA_DEG = 0.35
+SUN_CONE_DEG = 4.0
+SUN_ENERGY_SHARE = 0.6  # the sun's share of the sky's total irradiance
+SCENES = ("city", "courtyard", "forest", "sunset")
+SUN_DIRECTIONS_DEG = ((40.0, 35.0), (-70.0, 20.0))  # (longitude, elevation)
+
+
+def _unit(lon_deg: float, elev_deg: float) -> np.ndarray:
+    lo, el = math.radians(lon_deg), math.radians(elev_deg)
+    return np.array([math.cos(el) * math.sin(lo), math.sin(el), math.cos(el) * math.cos(lo)])
+
+
+def _environment(sky: np.ndarray, sun_dir: np.ndarray, sun_energy: float):
+    """Continuous environment: bilinear sky + Gaussian sun lobe (integral ``sun_energy``)."""
+    sigma = math.radians(SUN_SIGMA_DEG)
+    peak = sun_energy / (2 * math.pi * sigma ** 2)
+
+    def radiance(d: np.ndarray) -> np.ndarray:
+        gamma = np.arccos(np.clip(d @ sun_dir, -1, 1))
+        sun = peak * np.exp(-0.5 * (gamma / sigma) ** 2)
+        return sample_latlong_bilinear(sky, d) + sun[:, None]
+    return radiance
+
+
+def _pixel_average(env, height: int, s: int) -> np.ndarray:
+    """Truth lat-long: the environment averaged over s x s samples per pixel."""
+    out = np.zeros((height, 2 * height, 3))
+    w = 2 * height
+    lon = np.pi - 2 * np.pi * (np.arange(w * s) + 0.5) / (w * s)
+    for row in range(height):
+        elev = np.pi / 2 - np.pi * (row + (np.arange(s) + 0.5) / s) / height
+        d = np.stack(np.broadcast_arrays(np.cos(elev)[:, None] * np.sin(lon)[None, :],
+                                         np.sin(elev)[:, None],
+                                         np.cos(elev)[:, None] * np.cos(lon)[None, :]), axis=-1)
+        vals = env(d.reshape(-1, 3)).reshape(s, w, s, 3)
+        out[row] = vals.mean(axis=(0, 2))
+    return out
+
+
+def _exact_inverse(image: np.ndarray, geometry: ProbeGeometry, height: int, s: int) -> np.ndarray:
+    """Densely supersampled exact inverse (bilinear lookups of scipy), the resolution floor."""
+    from scipy.ndimage import map_coordinates
+
+    w = 2 * height
+    out = np.zeros((height, w, 3))
+    lon = np.pi - 2 * np.pi * (np.arange(w * s) + 0.5) / (w * s)
+    for row in range(height):
+        elev = np.pi / 2 - np.pi * (row + (np.arange(s) + 0.5) / s) / height
+        d = np.stack(np.broadcast_arrays(np.cos(elev)[:, None] * np.sin(lon)[None, :],
+                                         np.sin(elev)[:, None],
+                                         np.cos(elev)[:, None] * np.cos(lon)[None, :]), axis=-1)
+        x, y, valid = direction_to_sphere_pixel(d, geometry, image.shape[:2])
+        for c in range(3):
+            vals = map_coordinates(image[..., c].astype(np.float64), [y.ravel(), x.ravel()],
+                                   order=1, mode="constant").reshape(s, w * s)
+            vals = np.where(valid, vals, 0.0)
+            out[row, :, c] = vals.reshape(s, w, s).mean(axis=(0, 2))
+    return out
+
+
+def _skylibs(image: np.ndarray, geometry: ProbeGeometry, height: int) -> np.ndarray:
+    """skylibs' orthographic sphere -> latlong, turned into our orientation.
+
+    skylibs' lat-long column c shows the direction our column ``W/2 - 1 - c`` shows
+    (checked with single bright directions), for a camera with heading 0 and tilt 0.
+    """
+    from envmap import EnvironmentMap
+
+    x0 = int(round(geometry.centre_x - geometry.radius + 0.5))
+    y0 = int(round(geometry.centre_y - geometry.radius + 0.5))
+    side = int(round(2 * geometry.radius))
+    crop = image[y0:y0 + side, x0:x0 + side].astype(np.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = EnvironmentMap(crop, "sphere")
+        env.convertTo("latlong", height)
+    data = np.asarray(env.data)[..., :3]
+    w = 2 * height
+    return data[:, (w // 2 - 1 - np.arange(w)) % w]
+
+
+def _sun_direction(latlong: np.ndarray) -> np.ndarray:
+    """Energy centroid of the brightest spot (background of its ring removed)."""
+    h = latlong.shape[0]
+    lum = latlong.mean(axis=-1)
+    dirs = directions(h)
+    peak = dirs[np.unravel_index(np.argmax(lum), lum.shape)]
+    ang = np.degrees(np.arccos(np.clip(dirs @ peak, -1, 1)))
+    ring = (ang >= SUN_CONE_DEG) & (ang < 2 * SUN_CONE_DEG)
+    weight = np.maximum(lum - np.median(lum[ring]), 0) * (ang < SUN_CONE_DEG)
+    weight = weight * solid_angles(h)[:, None]
+    c = (weight[..., None] * dirs).sum(axis=(0, 1))
+    return c / np.linalg.norm(c)
+
+
+def _metrics(latlong, truth, valid, sun_dir) -> dict:
+    h = truth.shape[0]
+    dirs = directions(h)
+    est_sun = _sun_direction(np.where(valid[..., None], latlong, 0))
+    near = lambda d: np.degrees(np.arccos(np.clip(dirs @ d, -1, 1))) < SUN_CONE_DEG  # noqa: E731
+    mask = valid & ~near(sun_dir) & ~near(est_sun)
+    om = solid_angles(h)[:, None, None]
+    rms = math.sqrt(float(((om * (latlong - truth) ** 2)[mask]).sum() / ((om * truth ** 2)[mask]).sum()))
+    energy = float((om * latlong)[valid].sum() / (om * truth)[valid].sum() - 1)
+    sun_err = math.degrees(math.acos(min(1.0, float(est_sun @ sun_dir))))
+    return {"rel_rms": rms, "sun_err_deg": sun_err, "energy_err": energy}
+
+
+def _median_ms(fn, reps: int) -> float:
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        times.append(1000 * (time.perf_counter() - t0))
+    return statistics.median(times)
+
+
+def run(quick: bool) -> list[dict]:
+    """Run the benchmark; one row per (scene, method) plus ``median`` rows per method."""
+    geometry = ProbeGeometry(127.5, 127.5, 115.0, camera="perspective", fov_deg=16.0)
+    scenes = SCENES[:2] if quick else SCENES
+    suns = SUN_DIRECTIONS_DEG[:1] if quick else SUN_DIRECTIONS_DEG
+    floor_s = 8 if quick else 12
+    t0 = time.perf_counter()
+    umap = make_unwrap_map(geometry, (PROBE_SIZE, PROBE_SIZE), OUT_HEIGHT)
+    build_ms = 1000 * (time.perf_counter() - t0)
+    umap_noaa = make_unwrap_map(geometry, (PROBE_SIZE, PROBE_SIZE), OUT_HEIGHT, supersample=1)
+    rows = []
+    for name in scenes:
+        sky, _ = read_image(HDRI_DIR / f"{name}.exr")
+        lum = sky @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+        cap = 20 * float(np.percentile(lum, 99))
+        sky = (sky * np.minimum(1, cap / np.maximum(lum, 1e-12))[..., None]).astype(np.float64)
+        sky_energy = float((solid_angles(sky.shape[0])[:, None, None] * sky).sum() / 3)
+        for lon, elev in suns:
+            sun_dir = _unit(lon, elev)
+            sun_energy = sky_energy * SUN_ENERGY_SHARE / (1 - SUN_ENERGY_SHARE)
+            env = _environment(sky, sun_dir, sun_energy)
+            image, _ = render_probe(env, geometry, PROBE_SIZE, camera_blob=False, seed=1)
+            truth = _pixel_average(env, OUT_HEIGHT, 8)
+            ours, valid = apply_unwrap_map(image, umap)
+            methods = {
+                "ours": (ours, _median_ms(lambda: apply_unwrap_map(image, umap), 10 if quick else 30)),
+                "exact-inverse": (_exact_inverse(image, geometry, OUT_HEIGHT, floor_s), math.nan),
+                "ours-noaa": (apply_unwrap_map(image, umap_noaa)[0],
+                              _median_ms(lambda: apply_unwrap_map(image, umap_noaa), 10)),
+                "skylibs": (_skylibs(image, geometry, OUT_HEIGHT),
+                            _median_ms(lambda: _skylibs(image, geometry, OUT_HEIGHT), 3)),
+            }
+            for method, (latlong, ms) in methods.items():
+                row = {"scene": f"{name}@{lon:+.0f},{elev:.0f}", "method": method}
+                row.update(_metrics(latlong, truth, valid, sun_dir))
+                row["time_ms"] = ms
+                rows.append(row)
+    for method in ("ours", "exact-inverse", "ours-noaa", "skylibs"):
+        mine = [r for r in rows if r["method"] == method]
+        med = {"scene": "MEDIAN", "method": method}
+        for key in ("rel_rms", "sun_err_deg", "energy_err", "time_ms"):
+            med[key] = statistics.median(abs(r[key]) if key == "energy_err" else r[key] for r in mine)
+        rows.append(med)
+    rows.append({"scene": "map build", "method": "ours", "rel_rms": math.nan, "sun_err_deg": math.nan,
+                 "energy_err": math.nan, "time_ms": build_ms})
+    return rows
+
+
+def _format(rows: list[dict]) -> str:
+    lines = [f"{'scene':<22}{'method':<15}{'rel_rms':>9}{'sun_err_deg':>13}{'energy_err':>12}"
+             f"{'time_ms':>10}"]
+    for r in rows:
+        lines.append(f"{r['scene']:<22}{r['method']:<15}{r['rel_rms']:>9.4f}{r['sun_err_deg']:>13.3f}"
+                     f"{r['energy_err']:>+12.4f}{r['time_ms']:>10.2f}")
+    med = {r["method"]: r for r in rows if r["scene"] == "MEDIAN"}
+    if "ours" in med and "exact-inverse" in med and "skylibs" in med:
+        lines.append(f"ours / exact-inverse error: {med['ours']['rel_rms'] / med['exact-inverse']['rel_rms']:.3f}"
+                     f"  (target <= 1.2);  skylibs / ours error: "
+                     f"{med['skylibs']['rel_rms'] / med['ours']['rel_rms']:.2f}  (target >= 3)")
+    return "\n".join(lines)
+
+
+def _handler(args: argparse.Namespace) -> int:
+    print(_format(run(args.quick)))
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add ``relume bench unwrap [--quick]``."""
+    parser = subparsers.add_parser(
+        "unwrap", help="chrome sphere -> lat-long: ours vs skylibs vs the exact-inverse floor",
+        description=__doc__.split("\n\n")[1])
+    parser.add_argument("--quick", action="store_true", help="two scenes, one sun position")
+    parser.set_defaults(func=_handler)

@@ -1,0 +1,166 @@
+"""``relume export``: relit sequences as EXR frames, a tone-mapped H.264 MP4 and a contact sheet.
+
+Sources of a sequence (one of):
+
+- ``--bars``: a bar of light sliding across the sky (paper Figures 6 and 9), rendered from FIELD;
+- ``--paper-bars``: the paper's preset (a vertical bar 100/1024 of the map wide);
+- ``--rotate MAP``: a shipped map (city, courtyard, forest, sunset) or an EXR turned in azimuth;
+- ``--lights FILE_OR_DIR``: lat-long maps from files, in name order (e.g. the captured skies);
+- ``--frames DIR``: already-rendered EXR frames (no field needed), in name order.
+
+Frames are rendered in batches (the field is read once per batch) and streamed to disk.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import ImageFileError
+from pipeline.export import export_sequence, load_light
+from pipeline.imageio import HDR_SUFFIXES, read_image
+from stages.errors import InputError
+from stages.tonemap import OPERATORS
+
+log = logging.getLogger(__name__)
+
+#: The HDR maps shipped with the package, usable by name with ``--rotate``.
+SHIPPED_MAPS_DIR = Path(__file__).resolve().parents[2] / "stages" / "data" / "hdri"
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"WIDTHxHEIGHT"`` -> (width, height)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 1280x720, got {text!r}") from exc
+    return w, h
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "export", help="relit sequences as EXR frames, MP4 video and a contact sheet",
+        description=__doc__.split("\n\n")[0] + " Sources: --bars, --paper-bars, --rotate, --lights "
+                    "(need --field) or --frames.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--field", type=Path, metavar="FIELD", help="field store written by relume fit")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--bars", action="store_true", help="a sliding bar (see --orientation ...)")
+    src.add_argument("--paper-bars", action="store_true", help="the paper's vertical bar sweep")
+    src.add_argument("--rotate", metavar="MAP", help="shipped map name or EXR path, turned in azimuth")
+    src.add_argument("--lights", type=Path, metavar="FILE_OR_DIR", help="lat-long maps from files")
+    src.add_argument("--frames", type=Path, metavar="DIR", help="already-rendered EXR frames")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--name", help="sequence name (file names); default from the source")
+    bars = p.add_argument_group("bars")
+    bars.add_argument("--orientation", choices=("vertical", "horizontal"), default="vertical")
+    bars.add_argument("--positions", type=int, default=64, help="bar positions (frames)")
+    bars.add_argument("--width-deg", type=float, help="bar width in degrees (default: the paper's)")
+    bars.add_argument("--value", type=float, default=1.0, help="radiance inside the bar")
+    bars.add_argument("--soft-edge", type=float, default=0.0, metavar="PX", help="edge ramp width")
+    p.add_argument("--steps", type=int, default=32, help="rotation steps for --rotate")
+    p.add_argument("--scale", type=float, default=1.0, help="radiance multiplier for --rotate/--lights")
+    video = p.add_argument_group("video")
+    video.add_argument("--fps", type=float, default=12.0)
+    video.add_argument("--crf", type=int, default=20, help="H.264 quality, 0 (lossless)..51")
+    video.add_argument("--size", type=parse_size, metavar="WxH", help="scale frames to this size")
+    video.add_argument("--operator", choices=sorted(OPERATORS), default="reinhard",
+                       help="tone-mapping operator")
+    video.add_argument("--exposure", type=float, help="fixed exposure (default: from the sequence)")
+    p.add_argument("--no-exr", action="store_true", help="no EXR frames")
+    p.add_argument("--no-mp4", action="store_true", help="no MP4")
+    p.add_argument("--no-contact", action="store_true", help="no contact sheet")
+    p.add_argument("--half", action="store_true", help="half-float EXR frames (default float)")
+    p.add_argument("--batch", type=int, default=16, metavar="N", help="frames rendered per pass")
+    p.set_defaults(func=run)
+
+
+def _hdr_files(path: Path, option: str) -> list[Path]:
+    if path.is_dir():
+        files = sorted(f for f in path.iterdir() if f.suffix.lower() in HDR_SUFFIXES
+                       and not f.name.startswith("."))
+        if not files:
+            raise ImageFileError(f"{option} {path}: no EXR/HDR files in this folder")
+        return files
+    if not path.is_file():
+        raise ImageFileError(f"{option} {path}: no such file or directory")
+    return [path]
+
+
+def _map_path(name: str) -> Path:
+    shipped = SHIPPED_MAPS_DIR / f"{name}.exr"
+    if shipped.is_file():
+        return shipped
+    path = Path(name)
+    if not path.is_file():
+        names = sorted(f.stem for f in SHIPPED_MAPS_DIR.glob("*.exr"))
+        raise ImageFileError(f"--rotate {name}: neither a shipped map ({', '.join(names)}) nor a file")
+    return path
+
+
+def _light_source(args: argparse.Namespace, map_height: int):
+    """(name, n_frames, lights(indices) -> (B, h, 2h, 3)) of the chosen source."""
+    from stages import lights as L
+
+    if args.bars or args.paper_bars:
+        if args.paper_bars:
+            def make(idx):
+                return L.paper_bar_sweep(map_height, positions=args.positions, frames=idx)
+            L.paper_bar_sweep(map_height, positions=args.positions, frames=[0])  # validate now
+        else:
+            def make(idx):
+                return L.sliding_bars(map_height, orientation=args.orientation,
+                                      width_deg=args.width_deg, positions=args.positions,
+                                      value=args.value, soft_edge_px=args.soft_edge, frames=idx)
+            make([0])
+        return "bars", args.positions, make
+    if args.rotate is not None:
+        if args.steps < 1:
+            raise InputError(f"--steps: expected >= 1, got {args.steps}")
+        path = _map_path(args.rotate)
+        base = args.scale * load_light(path, map_height)
+
+        def make(idx):
+            return np.stack([L.rotate_azimuth(base, 360.0 * k / args.steps) for k in idx])
+        return f"{path.stem}_rotation", args.steps, make
+    files = _hdr_files(args.lights, "--lights")
+
+    def make(idx):
+        return np.stack([args.scale * load_light(files[k], map_height) for k in idx])
+    return (args.lights.stem if args.lights.is_dir() else files[0].stem), len(files), make
+
+
+def run(args: argparse.Namespace) -> int:
+    """Handler of ``relume export``."""
+    if args.frames is not None:
+        files = _hdr_files(args.frames, "--frames")
+        name = args.name or args.frames.name
+
+        def render(idx):
+            return np.stack([read_image(files[k])[0] for k in idx])
+        n = len(files)
+    else:
+        if args.field is None:
+            raise InputError("--field: required to render --bars, --paper-bars, --rotate or --lights")
+        from pipeline.fieldstore import load_field
+        from stages.relight import render_batch
+
+        field, _ = load_field(args.field)
+        source, n, make = _light_source(args, field.map_height)
+        name = args.name or source
+
+        def render(idx):
+            return render_batch(field, make(idx))
+    result = export_sequence(render, args.out, name=name, n_frames=n, batch_size=args.batch,
+                             fps=args.fps, crf=args.crf, size=args.size, operator=args.operator,
+                             exposure=args.exposure, exr=not args.no_exr, mp4=not args.no_mp4,
+                             contact=not args.no_contact,
+                             exr_pixel_type="half" if args.half else "float")
+    written = [str(result[k]) for k in ("mp4", "contact") if k in result]
+    if "exr" in result:
+        written.append(f"{len(result['exr'])} EXR frames in {result['exr'][0].parent}")
+    print(f"exported {name}: {n} frames, exposure {result['exposure']:.4g}; " + "; ".join(written))
+    return 0

@@ -1,0 +1,212 @@
+"""``relume fit``: fit a reflectance field from folders of paired lights and images (issue 2 item 10).
+
+For users who already have paired, unwrapped data (the paper's indoor setup with
+lights shown on a monitor, or a 360-degree sky camera): a light and an image with
+the same file stem in the two folders are one training pair. Files are HDR (EXR
+or Radiance HDR); lights are lat-long maps (width = 2 x height, DESIGN.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import ImageFileError
+from pipeline.imageio import HDR_SUFFIXES, read_image
+
+log = logging.getLogger(__name__)
+
+#: Image files that cannot hold HDR radiance (8/16-bit camera or display formats).
+LDR_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
+#: Bad files listed by name in one error message before "... and N more".
+_MAX_LISTED = 10
+
+
+def hdr_files(folder: Path, role: str) -> dict[str, Path]:
+    """HDR files of a folder by stem; LDR images and duplicate stems are errors.
+
+    Parameters
+    ----------
+    folder : directory to list (not recursive).
+    role : "lights" or "images", for messages.
+    """
+    if not folder.is_dir():
+        raise ImageFileError(f"--{role} {folder}: not a directory")
+    found: dict[str, Path] = {}
+    ldr, dupes = [], []
+    for p in sorted(folder.iterdir()):
+        if p.name.startswith(".") or not p.is_file():
+            continue
+        suffix = p.suffix.lower()
+        if suffix in LDR_SUFFIXES:
+            ldr.append(p.name)
+        elif suffix in HDR_SUFFIXES:
+            if p.stem in found:
+                dupes.append(f"{found[p.stem].name} / {p.name}")
+            found[p.stem] = p
+    if ldr:
+        raise ImageFileError(f"--{role} {folder}: LDR files where HDR (EXR/HDR) is expected: "
+                             f"{_listed(ldr)}")
+    if dupes:
+        raise ImageFileError(f"--{role} {folder}: several files with the same stem: {_listed(dupes)}")
+    return found
+
+
+def _listed(items: list[str], sep: str = ", ") -> str:
+    head = sep.join(items[:_MAX_LISTED])
+    return head + (f" ... and {len(items) - _MAX_LISTED} more" if len(items) > _MAX_LISTED else "")
+
+
+def read_hdr_stack(paths: list[Path], role: str, *, latlong: bool) -> np.ndarray:
+    """Read HDR files of one size into an ``(N, H, W, 3)`` float32 stack.
+
+    Every file is checked (float pixels, finite, lat-long 2:1 when ``latlong``, the
+    first good file's size) and all problems are reported together, by file name.
+    """
+    stack, first, problems = None, None, []
+    for i, p in enumerate(paths):
+        try:
+            pixels, info = read_image(p)
+        except ImageFileError as exc:
+            problems.append(str(exc))
+            continue
+        problem = hdr_problem(p, pixels, info, latlong=latlong)
+        if problem is None and first is not None and pixels.shape != stack.shape[1:]:
+            problem = (f"{p}: {pixels.shape[1]}x{pixels.shape[0]}, but {first.name} is "
+                       f"{stack.shape[2]}x{stack.shape[1]}")
+        if problem is not None:
+            problems.append(problem)
+            continue
+        if stack is None:
+            stack, first = np.empty((len(paths),) + pixels.shape, dtype=np.float32), p
+        stack[i] = pixels
+    if problems:
+        raise ImageFileError(f"{role}: {len(problems)} bad file(s): {_listed(problems, '; ')}")
+    return stack
+
+
+def hdr_problem(path: Path, pixels: np.ndarray, info, *, latlong: bool) -> str | None:
+    """Why an image read from ``path`` is no usable HDR (lat-long) image, or None."""
+    h, w = pixels.shape[:2]
+    if not info.is_float:
+        return f"{path}: {info.pixel_type} pixels ({info.format}), expected HDR float data"
+    if latlong and w != 2 * h:
+        return f"{path}: {w}x{h} is not a lat-long map (width must be 2 x height)"
+    bad = int((~np.isfinite(pixels)).any(axis=2).sum())
+    if bad:
+        return f"{path}: {bad} NaN/inf pixels"
+    return None
+
+
+def pair_stems(lights: dict[str, Path], images: dict[str, Path]) -> list[str]:
+    """Stems present in both folders (sorted); the others are logged by name."""
+    stems = sorted(lights.keys() & images.keys())
+    only_lights = sorted(lights.keys() - images.keys())
+    only_images = sorted(images.keys() - lights.keys())
+    if only_lights:
+        log.warning("%d light(s) without an image, skipped: %s", len(only_lights), _listed(only_lights))
+    if only_images:
+        log.warning("%d image(s) without a light, skipped: %s", len(only_images), _listed(only_images))
+    if not stems:
+        raise ImageFileError("no light and image share a file stem; pairs need the same name in "
+                             "--lights and --images (e.g. lights/f001.exr and images/f001.exr)")
+    return stems
+
+
+def read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    """A mask image as (H, W) bool: True where any channel is > 0.5 (fit this pixel)."""
+    pixels, _ = read_image(path)
+    if pixels.shape[:2] != shape:
+        raise ImageFileError(f"--mask {path}: {pixels.shape[1]}x{pixels.shape[0]}, expected the "
+                             f"images' {shape[1]}x{shape[0]}")
+    return (pixels > 0.5).any(axis=2)
+
+
+def register(subparsers) -> None:
+    from stages.fit import FitParams
+    from stages.fit.params import FRAME_WEIGHTINGS, SPLIT_METHODS
+
+    d = FitParams()
+    p = subparsers.add_parser(
+        "fit", help="fit a reflectance field from paired light/image folders",
+        description="Fit per-pixel kernels (Matusik et al. 2004, §5) from HDR lights (lat-long "
+                    "maps) and HDR images with the same file stems, tile by tile on Dask, and "
+                    "write a field store. A killed fit continues with --resume.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--lights", type=Path, required=True, metavar="DIR",
+                   help="folder of lat-long HDR maps (EXR/HDR)")
+    p.add_argument("--images", type=Path, required=True, metavar="DIR",
+                   help="folder of HDR images, one per light, same file stems")
+    p.add_argument("--out", type=Path, required=True, metavar="FIELD",
+                   help="field store to write (a directory, e.g. scene.relume)")
+    p.add_argument("--mask", type=Path, metavar="FILE",
+                   help="image of the images' size: pixels > 0.5 are fitted, the rest get no kernels")
+    p.add_argument("--kernels", type=int, default=d.kernels, help="most kernels per pixel (K)")
+    p.add_argument("--tolerance", type=float, default=d.tolerance,
+                   help="stop splitting a pixel at this relative residual")
+    p.add_argument("--split", choices=SPLIT_METHODS, default=d.split, help="split selection (§5.2)")
+    p.add_argument("--no-spatial-correction", action="store_true",
+                   help="skip the neighbour-layout and position refinement step (§5.3)")
+    p.add_argument("--frame-weighting", choices=FRAME_WEIGHTINGS, default=d.frame_weighting,
+                   help="energy: each frame pair normalised by its illumination energy")
+    p.add_argument("--tile", type=int, default=32, metavar="N", help="tile edge in pixels")
+    p.add_argument("--halo", type=int, default=None, metavar="N",
+                   help="pixels fitted around each tile and cropped (default 2 with spatial "
+                        "correction, else 0)")
+    p.add_argument("--weights", choices=("float32", "float16"), default="float32",
+                   help="storage type of the weights")
+    p.add_argument("--workers", type=int, default=2, metavar="N", help="LocalCluster worker processes")
+    p.add_argument("--scheduler", metavar="ADDR", help="existing Dask scheduler (tcp://host:8786)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the fit in an existing FIELD (same inputs and parameters)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Handler of ``relume fit``."""
+    from pipeline.distributed import fit_tiled
+    from pipeline.fieldstore import FieldStore, file_digest
+    from stages.fit import FitParams
+
+    if args.out.exists() and not args.resume:
+        raise ImageFileError(f"--out {args.out}: already exists; pass --resume to continue that fit "
+                             "or choose another path")
+    for name in ("tile", "workers"):
+        if getattr(args, name) < 1:
+            raise ImageFileError(f"--{name}: expected >= 1, got {getattr(args, name)}")
+    params = FitParams(kernels=args.kernels, tolerance=args.tolerance, split=args.split,
+                       spatial_correction=not args.no_spatial_correction,
+                       frame_weighting=args.frame_weighting)
+    light_files = hdr_files(args.lights, "lights")
+    image_files = hdr_files(args.images, "images")
+    stems = pair_stems(light_files, image_files)
+    lights = read_hdr_stack([light_files[s] for s in stems], "lights", latlong=True)
+    images = read_hdr_stack([image_files[s] for s in stems], "images", latlong=False)
+    mask = read_mask(args.mask, images.shape[1:3]) if args.mask else None
+    log.info("%d pairs: lights %dx%d, images %dx%d", len(stems), lights.shape[2], lights.shape[1],
+             images.shape[2], images.shape[1])
+    provenance = {"lights_dir": str(args.lights.resolve()), "images_dir": str(args.images.resolve()),
+                  "files": {s: {"light": file_digest(light_files[s]),
+                                "image": file_digest(image_files[s])} for s in stems}}
+    if args.mask:
+        provenance["mask_file"] = {"path": str(args.mask.resolve()), "hash": file_digest(args.mask)}
+    field = fit_tiled(lights, images, params, args.out, mask=mask, tile=(args.tile, args.tile),
+                      halo=args.halo, scheduler=args.scheduler, workers=args.workers,
+                      progress=not args.quiet, weights_dtype=args.weights, provenance=provenance)
+    store = FieldStore.open(args.out)
+    error = store.assemble_error()
+    counts = field.kernels_per_pixel()
+    fitted = counts > 0
+    mean_err = float(error[fitted].mean()) if fitted.any() else float("nan")
+    print(f"field: {args.out} ({field.width}x{field.height} pixels, {len(stems)} pairs, "
+          f"map {field.map_width}x{field.map_height})")
+    print(f"kernels: {field.n_kernels} total, {counts[fitted].mean() if fitted.any() else 0:.2f} "
+          f"per fitted pixel (max {counts.max()}), {int(fitted.sum())} of {counts.size} pixels fitted")
+    print(f"storage: {store.bytes_per_pixel():.1f} bytes/pixel on disk "
+          f"({field.nbytes() / counts.size:.1f} in memory)")
+    print(f"error: mean relative residual {mean_err:.4g} over fitted pixels "
+          f"(max {float(error.max()) if error.size else 0:.4g})")
+    return 0

@@ -1,0 +1,75 @@
+"""``relume report``: build the HTML + JSON validation report from numbers in a JSON file.
+
+NUMBERS is a ``report.json`` written before (its ``sections`` are used) or a plain
+object whose keys are report sections (held_out, training_curve, speed_error,
+kernel_stats, stage_timings, classification, pairing, clock_offset). With ``--field``
+the kernel statistics of the paper's Table 1 and a kernels-per-pixel map are added.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from pipeline.errors import ConfigError
+from pipeline.export import to_display
+from pipeline.report import SECTIONS, build_report
+
+#: Sections that can come from a numbers file (figures are images, given with --figure).
+NUMBER_SECTIONS = tuple(k for k in SECTIONS if k != "figures")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "report", help="build the HTML + JSON validation report",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("numbers", type=Path, nargs="?", metavar="NUMBERS",
+                   help="report.json or a JSON object of report sections")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder for report.html/json")
+    p.add_argument("--field", type=Path, metavar="FIELD", help="add Table-1 statistics of this field")
+    p.add_argument("--figure", action="append", default=[], metavar="CAPTION=PNG",
+                   help="embed a picture (repeatable)")
+    p.add_argument("--title", default="relume validation report")
+    p.set_defaults(func=run)
+
+
+def read_numbers(path: Path) -> dict:
+    """The report sections held by a JSON file (a report.json or a plain sections object)."""
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise ConfigError(f"{path}: no such file") from exc
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{path}: not a JSON file ({exc})") from exc
+    if not isinstance(doc, dict):
+        raise ConfigError(f"{path}: expected a JSON object of report sections")
+    sections = doc.get("sections", doc)
+    unknown = sorted(set(sections) - set(SECTIONS))
+    if unknown:
+        raise ConfigError(f"{path}: unknown report section(s) {unknown}; expected some of "
+                          f"{list(NUMBER_SECTIONS)}")
+    sections.pop("figures", None)  # captions only: the pictures are not in the JSON
+    return sections
+
+
+def run(args: argparse.Namespace) -> int:
+    """Handler of ``relume report``."""
+    sections = read_numbers(args.numbers) if args.numbers is not None else {}
+    figures = {}
+    for item in args.figure:
+        caption, sep, path = item.partition("=")
+        if not sep or not caption or not path:
+            raise ConfigError(f"--figure {item!r}: expected CAPTION=PATH")
+        figures[caption] = Path(path)
+    if args.field is not None:
+        from pipeline.fieldstore import load_field
+        from stages.kernelviz import kernel_count_image, kernel_statistics
+
+        field, _ = load_field(args.field)
+        sections["kernel_stats"] = kernel_statistics(field)
+        figures["kernels per pixel"] = to_display(kernel_count_image(field))
+    path = build_report(args.out, title=args.title, figures=figures or None, **sections)
+    print(f"wrote {path} and {path.with_name('report.json')}")
+    return 0

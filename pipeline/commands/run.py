@@ -1,0 +1,150 @@
+"""``relume run CONFIG``: take every capture through the stage graph (or a part of it).
+
+:func:`run_pipeline` is the one way a command executes stages (``run``, ``ingest`` and
+``watch`` use it): it takes the work directory's pipeline lock, records the run with
+its resolved config in the catalog, adds a per-run log file, runs the selected stages
+and records how the run ended.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from pipeline.catalog import Catalog
+from pipeline.config import Config, load_config
+from pipeline.graph import STAGE_NAMES, Stage, run_stages, select
+from pipeline.locks import exclusive_lock
+from pipeline.runners import RunContext, StageSummary
+from pipeline.workdir import WorkDir
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """What a finished run did."""
+
+    run_id: int
+    log_path: Path
+    summaries: list[StageSummary]
+    workdir: WorkDir
+
+    @property
+    def n_failed(self) -> int:
+        return sum(s.failed for s in self.summaries)
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "run", help="run the stage graph on a site config",
+        description="Take every capture of the site through "
+                    f"{' -> '.join(STAGE_NAMES)}. Each stage skips items whose inputs and "
+                    "parameters are unchanged, so a rerun (also after kill -9) only does what is "
+                    "missing or changed.")
+    parser.add_argument("config", help="site config (YAML)")
+    parser.add_argument("--from", dest="start", metavar="STAGE", choices=STAGE_NAMES,
+                        help="first stage to run")
+    parser.add_argument("--to", dest="stop", metavar="STAGE", choices=STAGE_NAMES,
+                        help="last stage to run")
+    parser.add_argument("--only", metavar="STAGE", choices=STAGE_NAMES, help="run this stage only")
+    parser.add_argument("--force", action="store_true",
+                        help="redo every item of the selected stages, changed or not")
+    parser.add_argument("--retry-failed", action="store_true",
+                        help="try items that failed before again (otherwise their failure stands)")
+    parser.add_argument("--scheduler", metavar="ADDR",
+                        help="Dask scheduler address for the fit (overrides fit.scheduler)")
+    add_progress_flag(parser)
+    parser.set_defaults(func=handle)
+
+
+def add_progress_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def handle(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    stages = select(args.start, args.stop, args.only)
+    outcome = run_pipeline(config, stages, command=_command_line(args), force=args.force,
+                           retry_failed=args.retry_failed, scheduler=args.scheduler,
+                           progress=not args.no_progress)
+    print_outcome(outcome)
+    return 0
+
+
+def _command_line(args: argparse.Namespace) -> str:
+    parts = ["run", str(args.config)]
+    for flag, value in (("--from", args.start), ("--to", args.stop), ("--only", args.only),
+                        ("--scheduler", args.scheduler)):
+        if value:
+            parts += [flag, value]
+    parts += [f for f, on in (("--force", args.force), ("--retry-failed", args.retry_failed)) if on]
+    return " ".join(parts)
+
+
+def run_pipeline(config: Config, stages: list[Stage], *, command: str, force: bool = False,
+                 retry_failed: bool = False, scheduler: str | None = None,
+                 progress: bool = True, refine_only: bool = False) -> RunOutcome:
+    """Run ``stages`` under the pipeline lock, recorded as one run in the catalog.
+
+    Raises
+    ------
+    LockBusy
+        If another run holds the lock longer than ``ingest.lock_timeout``.
+    CatalogError, ConfigError, ...
+        Whatever stops the run as a whole (item failures are recorded, not raised).
+    """
+    workdir = WorkDir(config.paths.work)
+    workdir.ensure()
+    with exclusive_lock(workdir.lock, config.ingest.lock_timeout.total_seconds()), \
+            Catalog.open(workdir.catalog) as catalog:
+        catalog.mark_interrupted_runs()
+        run_id = catalog.start_run(command, config.resolved())
+        log_path = workdir.log(run_id)
+        catalog.set_run_log(run_id, str(log_path))
+        ctx = RunContext(config=config, workdir=workdir, catalog=catalog, run_id=run_id,
+                         force=force, retry_failed=retry_failed,
+                         scheduler=scheduler or config.fit.scheduler, progress=progress,
+                         refine_only=refine_only)
+        with run_log(log_path):
+            log.info("run %d: %s (site %s, work %s)", run_id, command, config.site.name,
+                     workdir.root)
+            try:
+                summaries = run_stages(ctx, stages)
+            except BaseException as exc:
+                catalog.finish_run(run_id, "failed", f"{type(exc).__name__}: {exc}")
+                raise
+            failed = sum(s.failed for s in summaries)
+            catalog.finish_run(run_id, "done", f"{failed} item(s) failed" if failed else None)
+    return RunOutcome(run_id=run_id, log_path=log_path, summaries=summaries, workdir=workdir)
+
+
+@contextlib.contextmanager
+def run_log(path: Path) -> Iterator[None]:
+    """Copy every log record of the block into ``path`` (the run's log file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(path, encoding="utf-8")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.addHandler(handler)
+    try:
+        yield
+    finally:
+        root.removeHandler(handler)
+        handler.close()
+
+
+def print_outcome(outcome: RunOutcome) -> None:
+    """The CLI's report of a run: one line per stage, failures, where the outputs are."""
+    for s in outcome.summaries:
+        print(s.line())
+    if outcome.n_failed:
+        print(f"{outcome.n_failed} item(s) failed; `relume status CONFIG` lists them with reasons")
+    for s in outcome.summaries:
+        for label, path in s.outputs.items():
+            print(f"{label}: {path}")
+    print(f"log: {outcome.log_path}")

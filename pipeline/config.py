@@ -1,0 +1,497 @@
+"""The site config: YAML validated by pydantic v2 models (unknown keys are errors).
+
+:func:`load_config` reads a YAML file, follows its ``include:`` (a file or a list,
+relative to the including file; the included files are deep-merged first, the
+including file's keys override: mappings merge key by key, lists and scalars are
+replaced), validates the result against :class:`Config` and resolves every relative
+path against **the folder of the config file named on the command line** (not the
+CWD), so a crontab entry works from any directory.
+
+Every error is a :class:`~pipeline.errors.ConfigError` whose lines name the key path
+(``cameras.sky.timezone``), the value that arrived and what was expected, raised
+before any work starts.
+
+Sections that configure a pure stage are built from that stage's own dataclass
+(``classify`` from :class:`stages.classify.ClassifyThresholds`, ``fit`` from
+:class:`stages.fit.FitParams`), so the config never drifts from the code; the
+dataclass's own checks run during validation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from datetime import timedelta
+from pathlib import Path
+from typing import Annotated, Any, Literal
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+import yaml
+from pydantic import (BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator,
+                      model_validator)
+
+from pipeline.capture.settings import CaptureSettings, Duration
+from pipeline.errors import ConfigError
+from stages.classify import ClassifyThresholds
+from stages.errors import RelumeError
+from stages.fit import FitParams
+from stages.tonemap import OPERATORS
+from stages.unwrap import ProbeGeometry
+
+__all__ = ["Config", "load_config", "deep_merge", "CameraConfig", "ProbeConfig", "PairingConfig",
+           "FitConfig", "RenderConfig", "ExportConfig", "IngestConfig", "DemoConfig"]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SiteConfig(_Strict):
+    """Where the site is; used for the solar position and the lat-long map's orientation."""
+
+    name: str = Field(min_length=1, description="site name (reports, logs)")
+    latitude_deg: float = Field(ge=-90, le=90, description="degrees north")
+    longitude_deg: float = Field(ge=-180, le=180, description="degrees east")
+    north_heading_deg: float = Field(0.0, ge=-360, le=360, description=(
+        "compass bearing of the world +z axis (the lat-long map's centre column): 0 = +z points "
+        "north, 90 = +z points east"))
+
+
+class PathsConfig(_Strict):
+    """Where captures arrive and where relume writes (see :mod:`pipeline.workdir`)."""
+
+    inbox: Path = Field(description="root of the inbox; each camera's captures under <inbox>/<folder>")
+    work: Path = Field(description="work directory: catalog, outputs, logs, locks")
+
+
+class BracketConfig(_Strict):
+    """Settings of :func:`stages.hdr.merge_brackets` for this camera."""
+
+    low: float = Field(0.01, ge=0, lt=1, description="raw values <= low are below the noise floor")
+    high: float = Field(0.95, gt=0, le=1, description="raw values >= high are clipped")
+    read_noise: float = Field(0.002, ge=0, description="read-noise std, full-scale units")
+    shot_noise: float = Field(0.002, ge=0, description="photon-noise variance per unit value")
+    fit: Literal["origin", "line"] = "origin"
+
+    @model_validator(mode="after")
+    def _ordered(self) -> BracketConfig:
+        if self.low >= self.high:
+            raise ValueError(f"need low < high, got low={self.low}, high={self.high}")
+        return self
+
+
+class CameraConfig(_Strict):
+    """One camera's captures: where they are, how to read their time, how to merge brackets."""
+
+    folder: Path | None = Field(None, description="capture folder; default <paths.inbox>/<camera name>; "
+                                                  "relative paths are under paths.inbox")
+    patterns: tuple[str, ...] = Field(
+        ("*.exr", "*.hdr", "*.bracket.json"), min_length=1,
+        description="glob patterns (any depth) of captures; brackets are found by their sidecar")
+    timezone: str = Field("UTC", description="IANA zone of the camera clock, e.g. 'Europe/Zurich'")
+    filename_time_pattern: str | None = Field(
+        None, description="strptime pattern matched against the file stem, e.g. 'sky_%Y%m%d_%H%M%S'")
+    bracket: BracketConfig = BracketConfig()
+    response: Literal["linear"] | Path = Field(
+        "linear", description="'linear' or a .npy/.csv inverse response curve, (K,) or (K, 3)")
+    capture: CaptureSettings | None = Field(None, description="OAK capture settings (relume capture)")
+
+    @field_validator("timezone")
+    @classmethod
+    def _known_zone(cls, value: str) -> str:
+        try:
+            ZoneInfo(value)
+        except (ZoneInfoNotFoundError, ValueError):
+            raise ValueError(f"unknown IANA time zone {value!r} (e.g. 'UTC', 'Europe/Zurich')") from None
+        return value
+
+
+class CamerasConfig(_Strict):
+    sky: CameraConfig = Field(description="the camera filming the chrome sphere")
+    city: CameraConfig = Field(description="the camera filming the scene")
+
+
+def _dataclass_fields(cls: type) -> dict[str, tuple[Any, Any]]:
+    """pydantic field definitions mirroring a stage dataclass (types and defaults)."""
+    hints = typing.get_type_hints(cls)
+    out: dict[str, tuple[Any, Any]] = {}
+    for f in dataclasses.fields(cls):
+        if f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = Field(default_factory=f.default_factory)
+        else:
+            default = ...
+        out[f.name] = (hints[f.name], default)
+    return out
+
+
+class SphereConfig(_Strict):
+    """The chrome sphere's image position, in pixels of the sky capture."""
+
+    centre_x: float
+    centre_y: float
+    radius: float = Field(gt=0)
+
+
+class _ProbeExtra(_Strict):
+    sphere: Literal["detect"] | SphereConfig = Field(
+        "detect", description="'detect' (Hough + sub-pixel rim fit per frame) or fixed centre/radius")
+    latlong_height: int = Field(64, ge=4, le=4096, description="output map height (width = 2x)")
+    supersample: int = Field(4, ge=1, le=16, description="sub-samples per output pixel per axis")
+    reflectance: float = Field(1.0, gt=0, le=1, description="mirror reflectance of the sphere")
+    occlusion_mask: Path | None = Field(None, description="lat-long mask image of the camera's "
+                                                          "reflection (non-zero = occluded)")
+    fill_method: Literal["telea", "ns", "pushpull"] = Field(
+        "telea", description="hole filling: OpenCV inpainting (telea, ns) or push-pull")
+
+    def geometry(self, centre_x: float, centre_y: float, radius: float) -> ProbeGeometry:
+        """The section as :class:`stages.unwrap.ProbeGeometry` for a sphere at (cx, cy, r) px."""
+        own = {k: getattr(self, k) for k in type(self).model_fields if k not in _ProbeExtra.model_fields}
+        return ProbeGeometry(centre_x=centre_x, centre_y=centre_y, radius=radius, **own)
+
+    @model_validator(mode="after")
+    def _camera_ok(self):
+        # A detected sphere is only known per frame; a nominal one lets the dataclass check
+        # the camera fields now, before any work starts.
+        sphere = self.sphere if isinstance(self.sphere, SphereConfig) else SphereConfig(
+            centre_x=0.0, centre_y=0.0, radius=100.0)
+        try:
+            self.geometry(sphere.centre_x, sphere.centre_y, sphere.radius)
+        except RelumeError as exc:
+            raise ValueError(str(exc)) from None
+        return self
+
+
+ProbeConfig = create_model(
+    "ProbeConfig", __base__=_ProbeExtra,
+    __doc__="The light probe: sphere geometry, probe camera model (stages.unwrap.ProbeGeometry), "
+            "lat-long output and occlusion fill.",
+    **{k: v for k, v in _dataclass_fields(ProbeGeometry).items()
+       if k not in ("centre_x", "centre_y", "radius")})
+
+
+class PairingConfig(_Strict):
+    """Sky <-> city pairing by timestamp (stages.pair)."""
+
+    tolerance_s: float = Field(30.0, gt=0, description="largest time difference after correction")
+    offset_search_s: tuple[float, float] = Field(
+        (-900.0, 900.0), description="range of clock offsets (city clock minus sky clock) "
+                                     "searched, seconds")
+    offset_override_s: float | None = Field(None, description="known offset; skips the estimate")
+    step_s: float = Field(1.0, gt=0, description="offset search grid step, seconds")
+    trend_window_s: float = Field(1800.0, gt=0, description="slow trend removed before correlating")
+    refine: Literal["pairs", "peak"] = Field(
+        "pairs", description="'pairs': cameras shoot together, refine from matched stamps; "
+                             "'peak': independent schedules, keep the correlation peak")
+    seed: int = Field(0, description="seed of the bootstrap of the offset's uncertainty")
+
+    @field_validator("offset_search_s")
+    @classmethod
+    def _ordered(cls, value: tuple[float, float]) -> tuple[float, float]:
+        if value[0] >= value[1]:
+            raise ValueError(f"expected [low, high] with low < high, got {list(value)}")
+        return value
+
+
+def _stage_section(cls: type, base: type[_Strict], doc: str) -> type[_Strict]:
+    """A strict model with ``cls``'s fields plus ``base``'s, checked by ``cls`` itself."""
+    own = set(base.model_fields)
+
+    def _check(self):
+        try:
+            cls(**{k: getattr(self, k) for k in type(self).model_fields if k not in own})
+        except (RelumeError, ValueError, TypeError) as exc:
+            raise ValueError(str(exc)) from None
+        return self
+
+    return create_model(f"{cls.__name__}Config", __base__=base, __doc__=doc,
+                        __validators__={"_stage_check": model_validator(mode="after")(_check)},
+                        **_dataclass_fields(cls))
+
+
+def _params(section: BaseModel, cls: type, base: type[BaseModel]):
+    own = set(base.model_fields)
+    return cls(**{k: getattr(section, k) for k in type(section).model_fields if k not in own})
+
+
+class _ClassifyExtra(_Strict):
+    check_sun: bool = Field(True, description="cross-check the brightest spot with the solar "
+                                              "position for the frame's time and the site")
+    cone_deg: float = Field(3.0, gt=0, lt=45, description="half-angle of the sun cone, degrees")
+    def thresholds(self) -> ClassifyThresholds:
+        """The section as the stage's :class:`~stages.classify.ClassifyThresholds`."""
+        return _params(self, ClassifyThresholds, _ClassifyExtra)
+
+
+class _FitExtra(_Strict):
+    tile_size: int = Field(32, ge=1, description="tile edge in city pixels (unit of work and checkpoint)")
+    workers: int = Field(2, ge=1, description="LocalCluster worker processes")
+    threads_per_worker: int = Field(1, ge=1)
+    scheduler: str | None = Field(None, description="address of an existing Dask scheduler "
+                                                    "(tcp://host:8786); None: a LocalCluster")
+    holdout_pairs: int = Field(4, ge=0, description="pairs kept out of the fit for validation "
+                                                    "(evenly spaced in time)")
+    refine_min_new_pairs: int = Field(10, ge=1, description="ingest refines the field when at least "
+                                                            "this many new usable pairs arrived")
+
+    def params(self) -> FitParams:
+        """The section as the stage's :class:`~stages.fit.FitParams`."""
+        return _params(self, FitParams, _FitExtra)
+
+
+ClassifyConfig = _stage_section(ClassifyThresholds, _ClassifyExtra,
+                                "Frame classification thresholds (stages.classify).")
+FitConfig = _stage_section(FitParams, _FitExtra,
+                           "Kernel fit (stages.fit.FitParams) and how it is distributed.")
+
+
+class BarsSequence(_Strict):
+    """A bar of light sliding across the sky (paper Figures 6 and 9; stages.lights.sliding_bars)."""
+
+    kind: Literal["bars"]
+    name: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
+    orientation: Literal["vertical", "horizontal"] = "vertical"
+    width_deg: float | None = Field(None, gt=0, le=360, description="default: the paper's 100/1024 turn")
+    positions: int = Field(32, ge=1)
+    value: float = Field(1.0, gt=0)
+    soft_edge_px: float = Field(0.0, ge=0)
+
+
+#: HDR maps shipped in stages/data/hdri, usable by name in rotation sequences.
+SHIPPED_MAPS = ("city", "courtyard", "forest", "sunset")
+
+
+class RotationSequence(_Strict):
+    """An HDR map turned through a full circle in azimuth (stages.lights.azimuth_sweep)."""
+
+    kind: Literal["rotation"]
+    name: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
+    map: str = Field(description="a shipped map (city, courtyard, forest, sunset) or an EXR path")
+    steps: int = Field(16, ge=1)
+    scale: float = Field(1.0, gt=0, description="radiance multiplier")
+
+
+class HeldoutSequence(_Strict):
+    """The held-out captured skies (fit.holdout_pairs): predicted vs actual city frames."""
+
+    kind: Literal["heldout"]
+    name: str = Field("heldout", pattern=r"^[A-Za-z0-9_-]+$")
+
+
+Sequence = Annotated[BarsSequence | RotationSequence | HeldoutSequence, Field(discriminator="kind")]
+
+
+class RenderConfig(_Strict):
+    batch_size: int = Field(16, ge=1, description="frames rendered per read of the field")
+    sequences: tuple[Sequence, ...] = Field(
+        (BarsSequence(kind="bars", name="bars"), HeldoutSequence(kind="heldout")))
+
+    @field_validator("sequences")
+    @classmethod
+    def _unique_names(cls, value: tuple) -> tuple:
+        names = [s.name for s in value]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"sequence names must be unique, repeated: {dup}")
+        return value
+
+
+class ExportConfig(_Strict):
+    fps: float = Field(12.0, gt=0, le=120)
+    quality: int = Field(20, ge=0, le=51, description="H.264 CRF (lower = better)")
+    tonemap: str = Field("filmic", description="tone-map operator (stages.tonemap.OPERATORS)")
+    exposure: float | None = Field(None, gt=0, description="fixed exposure; None: from the sequence")
+    report: bool = True
+
+    @field_validator("tonemap")
+    @classmethod
+    def _known_operator(cls, value: str) -> str:
+        if value not in OPERATORS:
+            raise ValueError(f"unknown tone-map operator {value!r}; expected one of {sorted(OPERATORS)}")
+        return value
+
+
+class IngestConfig(_Strict):
+    settle: Duration = Field(timedelta(seconds=10),
+                             description="a file counts as complete when unmodified this long")
+    temp_suffixes: tuple[str, ...] = (".tmp", ".part", ".partial", ".crdownload", ".swp")
+    lock_timeout: Duration = Field(timedelta(seconds=60), description="longest wait for another run's lock")
+    watch_interval: Duration = Field(timedelta(seconds=60), description="polling interval of relume watch")
+    origin: str = Field("inbox", description="recorded as each capture's origin")
+
+
+class DemoConfig(_Strict):
+    """The built-in synthetic site (pipeline.demo_site), written into an empty inbox."""
+
+    seed: int = 2004
+    options: dict[str, Any] = Field(default_factory=dict,
+                                    description="keyword arguments of pipeline.demo_site.write_demo_site")
+
+
+class Config(_Strict):
+    """A whole site config (see configs/site-example.yaml for every key, documented)."""
+
+    site: SiteConfig
+    paths: PathsConfig
+    cameras: CamerasConfig
+    probe: ProbeConfig
+    classify: ClassifyConfig = Field(default_factory=ClassifyConfig)
+    pairing: PairingConfig = PairingConfig()
+    fit: FitConfig = Field(default_factory=FitConfig)
+    render: RenderConfig = RenderConfig()
+    export: ExportConfig = ExportConfig()
+    ingest: IngestConfig = IngestConfig()
+    demo: DemoConfig | None = None
+
+    def camera_folder(self, camera: str) -> Path:
+        """Absolute capture folder of ``camera`` ("sky" or "city")."""
+        cam = getattr(self.cameras, camera)
+        folder = cam.folder if cam.folder is not None else Path(camera)
+        return folder if folder.is_absolute() else self.paths.inbox / folder
+
+    def resolved(self) -> dict[str, Any]:
+        """The config as plain JSON data (written into each run's record)."""
+        return self.model_dump(mode="json")
+
+
+def load_config(path: str | Path) -> Config:
+    """Read, merge (``include:``), validate and resolve a config file.
+
+    Raises
+    ------
+    ConfigError
+        Missing/unreadable file, YAML syntax error, include cycle, or validation errors
+        (one line per problem: key path, value, what was expected).
+    """
+    top = Path(path).resolve()
+    data = _read_with_includes(top, ())
+    try:
+        config = Config.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format_errors(top, exc)) from None
+    return _resolve_paths(config, top.parent)
+
+
+def deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """``override`` on top of ``base``: mappings merge recursively, anything else replaces."""
+    out = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _read_with_includes(path: Path, chain: tuple[Path, ...]) -> dict[str, Any]:
+    if path in chain:
+        raise ConfigError(f"{chain[-1]}: include cycle: {' -> '.join(map(str, chain + (path,)))}")
+    data = _read_yaml(path, chain[-1] if chain else None)
+    includes = data.pop("include", None)
+    if includes is None:
+        return data
+    if isinstance(includes, str):
+        includes = [includes]
+    if not isinstance(includes, list) or not all(isinstance(i, str) for i in includes):
+        raise ConfigError(f"{path}: include: expected a file name or a list of file names, "
+                          f"got {includes!r}")
+    merged: dict[str, Any] = {}
+    for inc in includes:
+        merged = deep_merge(merged, _read_with_includes((path.parent / inc).resolve(), chain + (path,)))
+    return deep_merge(merged, data)
+
+
+def _read_yaml(path: Path, included_from: Path | None) -> dict[str, Any]:
+    where = f" (included from {included_from})" if included_from else ""
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config file{where}: {exc.strerror}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML{where}: {exc}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of sections at the top level, "
+                          f"got {type(data).__name__}")
+    return data
+
+
+def _format_errors(path: Path, exc: ValidationError) -> str:
+    lines = [f"{path}: {exc.error_count()} problem(s) in the config:"]
+    for err in exc.errors(include_url=False):
+        loc = ".".join(str(p) for p in err["loc"] if not _is_union_tag(p))
+        if err["type"] == "extra_forbidden":
+            allowed = _allowed_keys(err["loc"][:-1])
+            hint = f"; expected one of: {', '.join(allowed)}" if allowed else ""
+            lines.append(f"  {loc}: unknown key (value {_short(err['input'])}){hint}")
+        elif err["type"] == "missing":
+            lines.append(f"  {loc}: required key is missing")
+        else:
+            msg = err["msg"].removeprefix("Value error, ")
+            lines.append(f"  {loc or '(top level)'}: {msg} (got {_short(err['input'])})")
+    return "\n".join(lines)
+
+
+def _is_union_tag(part: Any) -> bool:
+    """pydantic puts union member names (e.g. 'SphereConfig', 'literal[...]', 'bars') in locations."""
+    return isinstance(part, str) and (part[:1].isupper() or part.startswith(("literal[", "function-")))
+
+
+def _allowed_keys(loc: tuple) -> list[str]:
+    model: Any = Config
+    for part in loc:
+        if _is_union_tag(part) or isinstance(part, int):
+            continue
+        field = getattr(model, "model_fields", {}).get(part)
+        if field is None:
+            return []
+        model = _model_in(field.annotation)
+        if model is None:
+            return []
+    return sorted(getattr(model, "model_fields", {}))
+
+
+def _model_in(annotation: Any) -> type[BaseModel] | None:
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    for arg in typing.get_args(annotation):
+        found = _model_in(arg)
+        if found is not None:
+            return found
+    return None
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _resolve_paths(config: Config, base: Path) -> Config:
+    def absolute(p: Path) -> Path:
+        return p if p.is_absolute() else (base / p).resolve()
+
+    paths = config.paths.model_copy(update={"inbox": absolute(config.paths.inbox),
+                                            "work": absolute(config.paths.work)})
+    cams = {}
+    for name in ("sky", "city"):
+        cam = getattr(config.cameras, name)
+        update: dict[str, Any] = {}
+        if isinstance(cam.response, Path):
+            update["response"] = absolute(cam.response)
+        if cam.capture is not None and cam.capture.output is not None:
+            update["capture"] = cam.capture.model_copy(update={"output": absolute(cam.capture.output)})
+        cams[name] = cam.model_copy(update=update)
+    probe = config.probe
+    if probe.occlusion_mask is not None:
+        probe = probe.model_copy(update={"occlusion_mask": absolute(probe.occlusion_mask)})
+    sequences = tuple(
+        s.model_copy(update={"map": str(absolute(Path(s.map)))})
+        if isinstance(s, RotationSequence) and s.map not in SHIPPED_MAPS else s
+        for s in config.render.sequences)
+    return config.model_copy(update={
+        "paths": paths, "cameras": config.cameras.model_copy(update=cams), "probe": probe,
+        "render": config.render.model_copy(update={"sequences": sequences})})

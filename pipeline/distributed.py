@@ -1,0 +1,267 @@
+"""Tiled, checkpointed, resumable kernel fit on Dask (issue 4 item 5; paper §5).
+
+The city image is cut into tiles of pixels; each tile is one Dask task that calls
+:func:`stages.fit.fit_tile` and its result is written to the field store
+(:mod:`pipeline.fieldstore`) as soon as it arrives, so a killed fit resumes with
+the tiles it has not finished. The lights' corner-major summed-area table, which
+every tile needs, is sent to the workers once (``scatter(broadcast=True)``); each
+task carries only its own tile's observations.
+
+Dask is a wrapper here, not a rewrite: the same stage function runs per tile, and
+the caller may own the cluster (``client=`` or ``scheduler=``); otherwise relume
+starts a :class:`distributed.LocalCluster` on loopback and closes it afterwards.
+Workers must import the same ``relume`` (``stages`` package) as the client.
+
+Spatial correction (§5.3) borrows layouts from neighbouring pixels, so at a tile
+border it sees only one side. Each tile is therefore fitted with a ``halo`` of
+extra pixels on every side, which is cropped away before the tile is stored; with
+spatial correction off every pixel is independent and the tiled field equals the
+single-process :func:`stages.fit.fit_field`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import dask
+import numpy as np
+from tqdm import tqdm
+
+from pipeline.errors import FieldFormatError
+from pipeline.fieldstore import FieldStore, TileKey, array_digest, load_field, new_meta
+from stages.errors import InputError, RelumeError, check_array
+from stages.field import KernelField, crop_field
+from stages.latlong import check_latlong_shape
+from stages.sat import corner_major, summed_area_table
+
+log = logging.getLogger(__name__)
+
+#: Halo (pixels) used when spatial correction is on and no halo is given.
+DEFAULT_HALO = 2
+#: Tasks kept queued per worker thread, so memory stays bounded while no worker idles.
+_IN_FLIGHT_PER_THREAD = 2
+#: Dask's default graph-size warning (10 MB); a tile's observations may exceed it on purpose.
+_GRAPH_WARNING_FLOOR = 10_000_000
+
+
+def _fit_tile_task(sat_cm: np.ndarray, observations: np.ndarray, mask: np.ndarray | None,
+                   params: Any, init: KernelField | None, frame_weights: np.ndarray | None,
+                   crop: tuple[int, int, int, int]) -> tuple[KernelField, np.ndarray]:
+    """One Dask task: fit a (haloed) tile and crop it to the stored window.
+
+    ``crop`` is the stored window inside the fitted one, ``(row0, row1, col0, col1)``.
+    """
+    from stages.fit import fit_tile
+
+    fit = fit_tile(sat_cm, observations, mask, params, init=init, frame_weights=frame_weights)
+    r0, r1, c0, c1 = crop
+    if (r0, c0) == (0, 0) and (r1, c1) == (fit.field.height, fit.field.width):
+        return fit.field, np.asarray(fit.error, dtype=np.float32)
+    return crop_field(fit.field, r0, r1, c0, c1), np.asarray(fit.error[r0:r1, c0:c1], dtype=np.float32)
+
+
+@contextlib.contextmanager
+def _client(client, scheduler: str | None, workers: int, threads_per_worker: int) -> Iterator[Any]:
+    """The caller's client, a client of ``scheduler``, or a LocalCluster relume owns."""
+    from distributed import Client, LocalCluster
+
+    if client is not None:
+        yield client
+        return
+    if scheduler is not None:
+        try:
+            with Client(scheduler, timeout="20s") as c:
+                yield c
+        except OSError as exc:
+            raise RelumeError(f"scheduler {scheduler!r}: cannot connect ({exc})") from None
+        return
+    # numba threads per worker = Dask threads per worker, or the processes oversubscribe
+    env = {"NUMBA_NUM_THREADS": str(threads_per_worker)}
+    with LocalCluster(n_workers=workers, threads_per_worker=threads_per_worker, processes=True,
+                      host="127.0.0.1", dashboard_address=None, env=env) as cluster, \
+            Client(cluster) as c:
+        yield c
+
+
+def _check_inputs(lights, images, mask) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    lights = check_array("lights", lights, ndim=4, last=3, finite=True)
+    check_latlong_shape("lights", lights.shape)
+    images = check_array("images", images, ndim=4, last=3, finite=True)
+    if images.shape[0] != lights.shape[0]:
+        raise InputError(f"images: {images.shape[0]} frames, lights: {lights.shape[0]}; "
+                         "expected one image per light")
+    if mask is not None:
+        mask = check_array("mask", mask, ndim=2)
+        if mask.shape != images.shape[1:3] or mask.dtype != bool:
+            raise InputError(f"mask: expected {images.shape[1:3]} bool, got {mask.shape} {mask.dtype}")
+    return lights, images, mask
+
+
+def _window(bounds: tuple[int, int, int, int], halo: int, height: int, width: int):
+    """Fitted window (bounds grown by the halo, clipped) and the stored window inside it."""
+    r0, r1, c0, c1 = bounds
+    f0, f1 = max(r0 - halo, 0), min(r1 + halo, height)
+    g0, g1 = max(c0 - halo, 0), min(c1 + halo, width)
+    return (f0, f1, g0, g1), (r0 - f0, r1 - f0, c0 - g0, c1 - g0)
+
+
+def _load_init(init_store: str | os.PathLike, height: int, width: int, map_height: int) -> KernelField:
+    init, _ = load_field(init_store)
+    if (init.height, init.width, init.map_height) != (height, width, map_height):
+        raise FieldFormatError(
+            f"{init_store}: field of {init.height}x{init.width} pixels over a {init.map_width}x"
+            f"{init.map_height} map; this fit needs {height}x{width} over {2 * map_height}x{map_height}")
+    return init
+
+
+def fit_tiled(lights: np.ndarray, images: np.ndarray, params: Any, store_path: str | os.PathLike, *,
+              mask: np.ndarray | None = None, tile: tuple[int, int] = (64, 64),
+              halo: int | None = None, client=None, scheduler: str | None = None,
+              workers: int = 2, threads_per_worker: int = 1,
+              init_store: str | os.PathLike | None = None, progress: bool = True,
+              weights_dtype: str = "float32", provenance: dict[str, Any] | None = None,
+              resubmits: int = 3) -> KernelField:
+    """Fit a reflectance field tile by tile on Dask, checkpointing every tile (paper §5).
+
+    Parameters
+    ----------
+    lights : (N, h, 2h, 3) float32, finite
+        Training illuminations, lat-long (DESIGN.md convention), linear radiance.
+    images : (N, H, W, 3) float32, finite
+        The city photographed under each light.
+    params : stages.fit.FitParams
+    store_path : path of the field store; created, or resumed when it holds tiles of
+        this same fit (same inputs, parameters and tiling; else FieldFormatError).
+    mask : (H, W) bool, optional
+        True = fit this pixel; False pixels get no kernels.
+    tile : (tile_height, tile_width)
+        Pixels per tile (the unit of work and of checkpointing).
+    halo : int, optional
+        Pixels fitted around each tile and cropped away, so that spatial correction
+        sees across tile borders; default :data:`DEFAULT_HALO` when
+        ``params.spatial_correction`` is on, else 0.
+    client : distributed.Client, optional
+        Use this client (the caller owns it and its cluster).
+    scheduler : str, optional
+        Address of an existing scheduler (``tcp://host:8786``) when no client is given.
+    workers, threads_per_worker : int
+        Size of the LocalCluster relume starts when neither is given (processes,
+        on 127.0.0.1, no dashboard); closed on return.
+    init_store : path, optional
+        A previous field of the same image and map size: each tile starts from its
+        kernels (progressive refinement).
+    progress : bool
+        Show a tqdm bar over tiles.
+    weights_dtype : "float32" or "float16"
+        Storage of the weights on disk.
+    provenance : dict, optional
+        Facts recorded in the store's header (e.g. input file hashes).
+    resubmits : int
+        Times a tile is sent again after it was lost with its worker (beyond Dask's
+        own ``allowed-failures`` rescheduling); errors raised by the fit itself are
+        never retried.
+
+    Returns
+    -------
+    KernelField of ``(H, W)`` pixels, assembled from the store. Per-pixel errors:
+    ``FieldStore.open(store_path).assemble_error()``.
+    """
+    lights, images, mask = _check_inputs(lights, images, mask)
+    n, height, width = images.shape[:3]
+    map_height = lights.shape[1]
+    if halo is None:
+        halo = DEFAULT_HALO if getattr(params, "spatial_correction", False) else 0
+    th, tw = (int(tile[0]), int(tile[1]))
+    hashes = {"lights": array_digest(lights), "images": array_digest(images),
+              "mask": array_digest(mask)}
+    if init_store is not None:
+        hashes["init"] = FieldStore.open(init_store).meta.fingerprint()
+    meta = new_meta(height, width, map_height, 2 * map_height, tile=(th, tw), halo=int(halo),
+                    weights_dtype=weights_dtype, fit_params=params, input_hashes=hashes,
+                    provenance=dict(provenance or {}, frames=n))
+    store = FieldStore.create(store_path, meta, exist_ok=True)
+    todo = store.missing_tiles()
+    n_tiles = len(store.keys())
+    log.info("%s: %d of %d tiles to fit (%dx%d px each, halo %d)", store.path, len(todo), n_tiles,
+             th, tw, halo)
+    if todo:
+        init = _load_init(init_store, height, width, map_height) if init_store is not None else None
+        _run_tiles(store, todo, lights, images, mask, params, init, halo,
+                   client=client, scheduler=scheduler, workers=workers,
+                   threads_per_worker=threads_per_worker, progress=progress, resubmits=resubmits)
+    return store.assemble()
+
+
+def _run_tiles(store: FieldStore, todo: list[TileKey], lights, images, mask, params, init, halo, *,
+               client, scheduler, workers, threads_per_worker, progress, resubmits) -> None:
+    from distributed import as_completed
+
+    from stages.fit import frame_weights
+
+    height, width = store.meta.height, store.meta.width
+    # the whole training set's weights, exactly as the single-process fit_field computes them
+    fweights = frame_weights(lights, params.frame_weighting)
+    sat_cm = corner_major(summed_area_table(lights))
+    windows = {k: _window(store.bounds(k), halo, height, width) for k in todo}
+
+    def task_args(key):
+        (f0, f1, g0, g1), crop = windows[key]
+        obs = np.ascontiguousarray(images[:, f0:f1, g0:g1])
+        tmask = None if mask is None else np.ascontiguousarray(mask[f0:f1, g0:g1])
+        tinit = None if init is None else crop_field(init, f0, f1, g0, g1)
+        return obs, tmask, tinit, crop
+
+    biggest = max((w[0][1] - w[0][0]) * (w[0][3] - w[0][2]) for w in windows.values())
+    payload = biggest * images.shape[0] * images.shape[3] * images.itemsize
+    # the observations travel inside the task on purpose: the scheduler can then rerun a
+    # task whose worker died, which scattered data lost with that worker would not allow
+    threshold = max(_GRAPH_WARNING_FLOOR, 2 * payload)
+    bar = tqdm(total=len(store.keys()), initial=len(store.keys()) - len(todo), desc="fit tiles",
+               unit="tile", disable=not progress, dynamic_ncols=True)
+    with _client(client, scheduler, workers, threads_per_worker) as c, bar, \
+            dask.config.set({"distributed.admin.large-graph-warning-threshold": threshold}):
+        sat_future = c.scatter(sat_cm, broadcast=True, hash=False)
+        max_in_flight = _IN_FLIGHT_PER_THREAD * max(sum(c.nthreads().values()), 1)
+        queue = list(todo)
+        attempts = {k: 0 for k in todo}
+        pending = as_completed()
+        keys_of = {}
+
+        def submit(key):
+            nonlocal sat_future
+            if sat_future.status != "finished":  # every replica of the SAT died with its workers
+                sat_future = c.scatter(sat_cm, broadcast=True, hash=False)
+            obs, tmask, tinit, crop = task_args(key)
+            fut = c.submit(_fit_tile_task, sat_future, obs, tmask, params, tinit, fweights, crop,
+                           pure=False)
+            keys_of[fut.key] = key
+            pending.add(fut)
+
+        for key in queue[:max_in_flight]:
+            submit(key)
+        queue = queue[max_in_flight:]
+        for fut in pending:
+            key = keys_of.pop(fut.key)
+            try:
+                tile_field, error = fut.result()
+            except RelumeError:
+                raise
+            except Exception as exc:  # worker lost (KilledWorker, cancelled with lost data, ...)
+                attempts[key] += 1
+                if attempts[key] > resubmits:
+                    raise RelumeError(f"tile {key}: failed {attempts[key]} times, last: "
+                                      f"{type(exc).__name__}: {exc}") from exc
+                log.warning("tile %s: %s: %s; sending it again", key, type(exc).__name__, exc)
+                submit(key)
+                continue
+            finally:
+                fut.release()
+            store.write_tile(key, tile_field, error)
+            bar.update(1)
+            if queue:
+                submit(queue.pop(0))

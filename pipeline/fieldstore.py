@@ -1,0 +1,599 @@
+"""The reflectance field on disk: a versioned, self-describing, tile-by-tile store.
+
+A store is a directory (by convention ``NAME.relume``)::
+
+    NAME.relume/
+      header.json            format name + version, image and lat-long sizes, the
+                             lat-long convention, tile grid, fit parameters,
+                             provenance (input hashes, code version, created time)
+      tiles/t0000_0000.npz   one file per tile of city pixels (numpy ``.npz``,
+      tiles/t0000_0001.npz   loadable with ``allow_pickle=False``)
+      ...
+
+Each tile file holds the tile's kernels as compressed sparse rows (DESIGN.md,
+:class:`stages.field.KernelField`): ``offsets`` (th*tw+1,) int64 relative to the
+tile, ``rects`` (M, 4) int32 half-open ``(row0, row1, col0, col1)`` on the
+lat-long map, ``weights`` (M, 3) non-negative float32 (or float16 scaled by the
+float32 ``weight_scale``), ``error`` (th, tw) float32 per-pixel fit error, plus
+``bounds`` (its pixel window), ``format_version`` and the header's
+``fingerprint``. Every write is atomic (temporary name, then rename), so a tile is
+done exactly when its file exists and matches the header; tiles of one store can
+be written by several processes at once.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import zipfile
+from dataclasses import dataclass, field as dc_field
+from datetime import datetime, timezone
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import FieldFormatError
+from stages.errors import InputError
+from stages.field import KernelField, assemble_tiles, crop_field
+
+log = logging.getLogger(__name__)
+
+FORMAT_NAME = "relume-field"
+FORMAT_VERSION = 1
+HEADER_NAME = "header.json"
+TILE_DIR = "tiles"
+LATLONG_CONVENTION = (
+    "openexr-latlong: width = 2 x height; top row +y (zenith), bottom row -y; image centre +z; "
+    "longitude atan2(x, z) decreases left to right; pixel (col, row) centre at "
+    "((col + 0.5) / W, (row + 0.5) / H); rects (row0, row1, col0, col1) half-open map pixels"
+)
+WEIGHT_DTYPES = ("float32", "float16")
+
+TileKey = tuple[int, int]
+
+
+@dataclass(frozen=True)
+class FieldMeta:
+    """Everything ``header.json`` says about a stored field.
+
+    Attributes
+    ----------
+    height, width : int          City image size in pixels.
+    map_height, map_width : int  Lat-long map size the kernels index.
+    tile_height, tile_width : int
+        Tile grid: tile ``(i, j)`` covers rows ``i*tile_height`` .. and columns
+        ``j*tile_width`` .. (the last row/column of tiles may be smaller).
+    halo : int                   Pixels fitted around each tile and cropped away.
+    weights_dtype : str          "float32" or "float16" (scaled per tile) on disk.
+    fit_params : dict            The fit parameters (JSON values).
+    provenance : dict            ``input_hashes``, ``code_version``, ``created_utc``, ...
+    convention : str             The lat-long convention the rectangles use.
+    format_version : int         Store format version.
+    """
+
+    height: int
+    width: int
+    map_height: int
+    map_width: int
+    tile_height: int
+    tile_width: int
+    halo: int = 0
+    weights_dtype: str = "float32"
+    fit_params: dict[str, Any] = dc_field(default_factory=dict)
+    provenance: dict[str, Any] = dc_field(default_factory=dict)
+    convention: str = LATLONG_CONVENTION
+    format_version: int = FORMAT_VERSION
+
+    def __post_init__(self) -> None:
+        for name in ("height", "width", "map_height", "tile_height", "tile_width"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"FieldMeta.{name}: expected a positive size, got {getattr(self, name)}")
+        if self.map_width != 2 * self.map_height:
+            raise InputError(f"FieldMeta: map {self.map_width}x{self.map_height} is not 2:1")
+        if self.halo < 0:
+            raise InputError(f"FieldMeta.halo: expected >= 0, got {self.halo}")
+        if self.weights_dtype not in WEIGHT_DTYPES:
+            raise InputError(f"FieldMeta.weights_dtype: expected one of {WEIGHT_DTYPES}, "
+                             f"got {self.weights_dtype!r}")
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        """(rows, cols) of tiles."""
+        return (-(-self.height // self.tile_height), -(-self.width // self.tile_width))
+
+    def fingerprint(self) -> str:
+        """Digest of what decides the tiles' content (not the creation time or code version).
+
+        Two headers with the same fingerprint describe the same fit, so the tiles of
+        one are valid for the other (a resumed fit).
+        """
+        key = {
+            "format_version": self.format_version,
+            "sizes": [self.height, self.width, self.map_height, self.map_width],
+            "tile": [self.tile_height, self.tile_width, self.halo],
+            "weights_dtype": self.weights_dtype,
+            "fit_params": self.fit_params,
+            "input_hashes": self.provenance.get("input_hashes", {}),
+            "convention": self.convention,
+        }
+        text = json.dumps(_jsonable(key), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()
+
+
+def new_meta(height: int, width: int, map_height: int, map_width: int, *,
+             tile: tuple[int, int] | None = None, halo: int = 0, weights_dtype: str = "float32",
+             fit_params: Any = None, input_hashes: dict[str, str] | None = None,
+             provenance: dict[str, Any] | None = None) -> FieldMeta:
+    """A :class:`FieldMeta` with provenance filled in (code version, creation time).
+
+    Parameters
+    ----------
+    height, width, map_height, map_width : int
+        City image and lat-long map sizes.
+    tile : (tile_height, tile_width), optional
+        Tile grid; default one tile for the whole image.
+    halo : int
+        Halo of the tiled fit in pixels (recorded; it changes the result).
+    weights_dtype : "float32" or "float16"
+    fit_params : dataclass or dict, optional
+        The fit parameters (a ``stages.fit.FitParams`` is converted field by field).
+    input_hashes : dict, optional
+        Digest of every input (files or arrays), by name.
+    provenance : dict, optional
+        Further facts to record (e.g. the input folders).
+    """
+    th, tw = tile if tile is not None else (height, width)
+    prov = {"input_hashes": dict(input_hashes or {}), "code_version": code_version(),
+            "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+    prov.update(provenance or {})
+    return FieldMeta(height=height, width=width, map_height=map_height, map_width=map_width,
+                     tile_height=th, tile_width=tw, halo=halo, weights_dtype=weights_dtype,
+                     fit_params=_jsonable(params_dict(fit_params)), provenance=_jsonable(prov))
+
+
+def params_dict(params: Any) -> dict[str, Any]:
+    """Fit parameters as a plain dict (from a dataclass, a mapping or None)."""
+    import dataclasses
+
+    if params is None:
+        return {}
+    if dataclasses.is_dataclass(params) and not isinstance(params, type):
+        return dataclasses.asdict(params)
+    return dict(params)
+
+
+def code_version() -> str:
+    """The installed relume version string."""
+    try:
+        return f"relume {metadata.version('relume')}"
+    except metadata.PackageNotFoundError:
+        return "relume (not installed)"
+
+
+def array_digest(*arrays: np.ndarray | None) -> str:
+    """BLAKE2b digest of arrays' shapes, dtypes and bytes (``None`` hashes as absent)."""
+    h = hashlib.blake2b(digest_size=16)
+    for a in arrays:
+        if a is None:
+            h.update(b"none;")
+            continue
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape};".encode())
+        h.update(memoryview(a).cast("B"))
+    return h.hexdigest()
+
+
+def file_digest(path: str | os.PathLike) -> str:
+    """BLAKE2b digest of a file's bytes."""
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _jsonable(value: Any) -> Any:
+    """The value as JSON would give it back (tuples -> lists, numpy scalars -> Python)."""
+    return json.loads(json.dumps(value, default=_json_default))
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
+# --------------------------------------------------------------------------- header
+
+def _header_json(meta: FieldMeta) -> dict[str, Any]:
+    rows, cols = meta.grid
+    return {
+        "format": FORMAT_NAME,
+        "version": meta.format_version,
+        "image": {"height": meta.height, "width": meta.width},
+        "latlong": {"height": meta.map_height, "width": meta.map_width,
+                    "convention": meta.convention},
+        "tiles": {"height": meta.tile_height, "width": meta.tile_width, "rows": rows,
+                  "cols": cols, "halo": meta.halo, "directory": TILE_DIR,
+                  "file": "t{row:04d}_{col:04d}.npz"},
+        "weights_dtype": meta.weights_dtype,
+        "fit_params": meta.fit_params,
+        "provenance": meta.provenance,
+        "fingerprint": meta.fingerprint(),
+    }
+
+
+def _read_header(path: Path) -> FieldMeta:
+    hpath = path / HEADER_NAME
+    if not path.is_dir():
+        raise FieldFormatError(f"{path}: no field store here (expected a directory with {HEADER_NAME})")
+    try:
+        doc = json.loads(hpath.read_text())
+    except FileNotFoundError:
+        raise FieldFormatError(f"{hpath}: missing; {path} is not a complete field store") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise FieldFormatError(f"{hpath}: unreadable or not JSON ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT_NAME:
+        found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
+        raise FieldFormatError(f"{hpath}: format {found!r}, expected {FORMAT_NAME!r}")
+    version = doc.get("version")
+    if not isinstance(version, int) or version < 1:
+        raise FieldFormatError(f"{hpath}: format version {version!r} is not a positive integer")
+    if version > FORMAT_VERSION:
+        raise FieldFormatError(
+            f"{hpath}: format version {version} is newer than this relume supports "
+            f"(up to {FORMAT_VERSION}); upgrade relume to read it")
+    try:
+        meta = FieldMeta(
+            height=int(doc["image"]["height"]), width=int(doc["image"]["width"]),
+            map_height=int(doc["latlong"]["height"]), map_width=int(doc["latlong"]["width"]),
+            tile_height=int(doc["tiles"]["height"]), tile_width=int(doc["tiles"]["width"]),
+            halo=int(doc["tiles"]["halo"]), weights_dtype=str(doc["weights_dtype"]),
+            fit_params=dict(doc["fit_params"]), provenance=dict(doc["provenance"]),
+            convention=str(doc["latlong"]["convention"]), format_version=version)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FieldFormatError(f"{hpath}: missing or invalid entry ({type(exc).__name__}: {exc})") from None
+    except InputError as exc:
+        raise FieldFormatError(f"{hpath}: {exc}") from None
+    if doc.get("fingerprint") != meta.fingerprint():
+        raise FieldFormatError(f"{hpath}: fingerprint does not match its content (edited by hand?)")
+    return meta
+
+
+def _write_json_atomic(dest: Path, doc: dict[str, Any]) -> None:
+    tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "w") as f:
+            json.dump(doc, f, indent=2, sort_keys=False)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, dest)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _diff_meta(a: FieldMeta, b: FieldMeta) -> list[str]:
+    names = ["height", "width", "map_height", "map_width", "tile_height", "tile_width", "halo",
+             "weights_dtype", "fit_params", "convention", "format_version"]
+    out = [f"{n}: {getattr(a, n)!r} vs {getattr(b, n)!r}" for n in names
+           if getattr(a, n) != getattr(b, n)]
+    ha, hb = a.provenance.get("input_hashes", {}), b.provenance.get("input_hashes", {})
+    if ha != hb:
+        out.append("input_hashes differ (other inputs)")
+    return out
+
+
+# --------------------------------------------------------------------------- store
+
+_NPZ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError)
+
+
+def _load_npz(path: Path, names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+    """Arrays of an ``.npz`` file (all, or only ``names``), never unpickling."""
+    with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
+        return {name: z[name] for name in (z.files if names is None else names)}
+
+
+class FieldStore:
+    """A field store on disk, written and read tile by tile.
+
+    Use :meth:`create` or :meth:`open`; the constructor does no I/O.
+    """
+
+    def __init__(self, path: Path, meta: FieldMeta) -> None:
+        self.path = Path(path)
+        self.meta = meta
+        self._fingerprint = meta.fingerprint()
+
+    # ---- opening
+    @classmethod
+    def create(cls, path: str | os.PathLike, meta: FieldMeta, *, exist_ok: bool = False) -> "FieldStore":
+        """Create a store (directory + ``header.json``).
+
+        Parameters
+        ----------
+        path : the store directory (created; its parent must exist or is created).
+        meta : FieldMeta
+        exist_ok : bool
+            If the store exists: with True it is opened when its header describes
+            the same fit (same :meth:`FieldMeta.fingerprint`: resume), else
+            :class:`FieldFormatError`; with False an existing path is an error.
+        """
+        path = Path(path)
+        if path.exists():
+            if not exist_ok:
+                raise FieldFormatError(f"{path}: already exists; remove it or choose another path")
+            old = _read_header(path)
+            if old.fingerprint() != meta.fingerprint():
+                raise FieldFormatError(
+                    f"{path}: existing store describes another fit ({'; '.join(_diff_meta(old, meta))}); "
+                    "remove it or choose another path")
+            (path / TILE_DIR).mkdir(exist_ok=True)
+            return cls(path, old)
+        path.mkdir(parents=True)
+        (path / TILE_DIR).mkdir()
+        _write_json_atomic(path / HEADER_NAME, _header_json(meta))
+        return cls(path, meta)
+
+    @classmethod
+    def open(cls, path: str | os.PathLike) -> "FieldStore":
+        """Open an existing store (reads and checks ``header.json`` only)."""
+        path = Path(path)
+        return cls(path, _read_header(path))
+
+    # ---- grid
+    def keys(self) -> list[TileKey]:
+        """All tile keys ``(i, j)`` in row-major order."""
+        rows, cols = self.meta.grid
+        return [(i, j) for i in range(rows) for j in range(cols)]
+
+    def bounds(self, key: TileKey) -> tuple[int, int, int, int]:
+        """Pixel window ``(row0, row1, col0, col1)`` (half-open) of tile ``key``."""
+        i, j = key
+        rows, cols = self.meta.grid
+        if not (0 <= i < rows and 0 <= j < cols):
+            raise InputError(f"tile key {key}: expected 0 <= i < {rows} and 0 <= j < {cols}")
+        th, tw = self.meta.tile_height, self.meta.tile_width
+        return (i * th, min((i + 1) * th, self.meta.height), j * tw, min((j + 1) * tw, self.meta.width))
+
+    def tile_path(self, key: TileKey) -> Path:
+        """File of tile ``key``."""
+        return self.path / TILE_DIR / f"t{key[0]:04d}_{key[1]:04d}.npz"
+
+    # ---- tiles
+    def write_tile(self, key: TileKey, tile_field: KernelField, error: np.ndarray) -> Path:
+        """Write one tile atomically.
+
+        Parameters
+        ----------
+        key : (i, j) tile key.
+        tile_field : KernelField of exactly the tile's pixels, on the store's map size.
+        error : (th, tw) per-pixel fit error (stored float32).
+        """
+        r0, r1, c0, c1 = self.bounds(key)
+        th, tw = r1 - r0, c1 - c0
+        if (tile_field.height, tile_field.width) != (th, tw):
+            raise InputError(f"tile {key}: field of {tile_field.height}x{tile_field.width} pixels, "
+                             f"expected {th}x{tw}")
+        if (tile_field.map_height, tile_field.map_width) != (self.meta.map_height, self.meta.map_width):
+            raise InputError(f"tile {key}: map {tile_field.map_width}x{tile_field.map_height}, expected "
+                             f"{self.meta.map_width}x{self.meta.map_height}")
+        err = np.asarray(error, dtype=np.float32)
+        if err.shape != (th, tw):
+            raise InputError(f"tile {key}: error of shape {err.shape}, expected {(th, tw)}")
+        w = tile_field.weights
+        if w.size and not (np.isfinite(w).all() and (w >= 0).all()):
+            raise InputError(f"tile {key}: weights must be finite and non-negative")
+        arrays = {
+            "format_version": np.int64(FORMAT_VERSION),
+            "fingerprint": np.array(self._fingerprint),
+            "bounds": np.array([r0, r1, c0, c1], dtype=np.int64),
+            "offsets": tile_field.offsets,
+            "rects": tile_field.rects,
+            "error": err,
+        }
+        if self.meta.weights_dtype == "float16":
+            scale = np.float32(w.max()) if w.size and w.max() > 0 else np.float32(1)
+            arrays["weights"] = (w / scale).astype(np.float16)
+            arrays["weight_scale"] = scale
+        else:
+            arrays["weights"] = w
+        dest = self.tile_path(key)
+        tmp = dest.with_name(f".{dest.stem}.tmp{os.getpid()}.npz")
+        try:
+            with open(tmp, "wb") as f:
+                np.savez(f, **arrays)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, dest)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        return dest
+
+    def read_tile(self, key: TileKey) -> tuple[KernelField, np.ndarray]:
+        """Read and check one tile: ``(KernelField of the tile, (th, tw) float32 error)``.
+
+        Raises
+        ------
+        FieldFormatError
+            If the file is missing, truncated, holds other data than the header
+            announces, or needs pickle.
+        """
+        path = self.tile_path(key)
+        r0, r1, c0, c1 = self.bounds(key)
+        th, tw = r1 - r0, c1 - c0
+        if not path.is_file():
+            raise FieldFormatError(f"{path}: tile {key} missing (fit not finished? resume it)")
+        try:
+            data = _load_npz(path)
+        except _NPZ_ERRORS as exc:
+            raise FieldFormatError(f"{path}: unreadable tile ({type(exc).__name__}: {exc})") from None
+        need = ("format_version", "fingerprint", "bounds", "offsets", "rects", "weights", "error")
+        missing = [n for n in need if n not in data]
+        if missing:
+            raise FieldFormatError(f"{path}: tile lacks {missing}")
+        version = int(data["format_version"])
+        if version > FORMAT_VERSION:
+            raise FieldFormatError(f"{path}: tile format version {version} is newer than supported "
+                                   f"({FORMAT_VERSION}); upgrade relume")
+        if str(data["fingerprint"]) != self._fingerprint:
+            raise FieldFormatError(f"{path}: tile belongs to another fit (fingerprint differs from "
+                                   f"{self.path / HEADER_NAME})")
+        if data["bounds"].tolist() != [r0, r1, c0, c1]:
+            raise FieldFormatError(f"{path}: tile bounds {data['bounds'].tolist()}, header expects "
+                                   f"{[r0, r1, c0, c1]}")
+        weights = data["weights"]
+        if self.meta.weights_dtype == "float16":
+            if weights.dtype != np.float16 or "weight_scale" not in data:
+                raise FieldFormatError(f"{path}: expected float16 weights with a weight_scale")
+            weights = weights.astype(np.float32) * np.float32(data["weight_scale"])
+        elif weights.dtype != np.float32:
+            raise FieldFormatError(f"{path}: weights are {weights.dtype}, header says float32")
+        try:
+            tf = KernelField(height=th, width=tw, map_height=self.meta.map_height,
+                             map_width=self.meta.map_width, offsets=data["offsets"],
+                             rects=data["rects"], weights=weights)
+        except InputError as exc:
+            raise FieldFormatError(f"{path}: {exc}") from None
+        rects = tf.rects
+        if rects.size and ((rects[:, 0] < 0).any() or (rects[:, 1] > tf.map_height).any()
+                           or (rects[:, 2] < 0).any() or (rects[:, 3] > tf.map_width).any()
+                           or (rects[:, 1] <= rects[:, 0]).any() or (rects[:, 3] <= rects[:, 2]).any()):
+            raise FieldFormatError(f"{path}: rectangles outside the {tf.map_width}x{tf.map_height} map "
+                                   "or empty")
+        if weights.size and not (np.isfinite(weights).all() and (weights >= 0).all()):
+            raise FieldFormatError(f"{path}: weights must be finite and non-negative")
+        error = data["error"]
+        if error.shape != (th, tw) or error.dtype != np.float32:
+            raise FieldFormatError(f"{path}: error is {error.shape} {error.dtype}, expected "
+                                   f"{(th, tw)} float32")
+        return tf, error
+
+    def done_tiles(self) -> set[TileKey]:
+        """Keys of the tiles whose file exists and matches the header.
+
+        A tile file that cannot be read or belongs to another fit counts as not
+        done (logged as a warning) so that a resumed fit writes it again.
+        """
+        done = set()
+        for key in self.keys():
+            path = self.tile_path(key)
+            if not path.is_file():
+                continue
+            try:
+                data = _load_npz(path, ("fingerprint", "bounds"))
+                ok = (str(data["fingerprint"]) == self._fingerprint
+                      and data["bounds"].tolist() == list(self.bounds(key)))
+            except _NPZ_ERRORS as exc:
+                log.warning("%s: unreadable tile, it will be fitted again (%s)", path, exc)
+                continue
+            if ok:
+                done.add(key)
+            else:
+                log.warning("%s: tile does not match %s, it will be fitted again", path, HEADER_NAME)
+        return done
+
+    def missing_tiles(self) -> list[TileKey]:
+        """Keys of tiles not yet done, row-major."""
+        done = self.done_tiles()
+        return [k for k in self.keys() if k not in done]
+
+    def assemble(self) -> KernelField:
+        """The whole field from every tile (each read and checked).
+
+        Raises
+        ------
+        FieldFormatError
+            If a tile is missing or corrupt (naming the file).
+        """
+        tiles = []
+        for key in self.keys():
+            r0, _, c0, _ = self.bounds(key)
+            tiles.append(((r0, c0), self.read_tile(key)[0]))
+        return assemble_tiles(self.meta.height, self.meta.width, self.meta.map_height,
+                              self.meta.map_width, tiles)
+
+    def assemble_error(self) -> np.ndarray:
+        """(height, width) float32 per-pixel fit error from every tile."""
+        out = np.empty((self.meta.height, self.meta.width), dtype=np.float32)
+        for key in self.keys():
+            r0, r1, c0, c1 = self.bounds(key)
+            out[r0:r1, c0:c1] = self.read_tile(key)[1]
+        return out
+
+    def nbytes_on_disk(self) -> int:
+        """Bytes of the header and all tile files."""
+        files = [self.path / HEADER_NAME] + [self.tile_path(k) for k in self.keys()]
+        return sum(f.stat().st_size for f in files if f.is_file())
+
+    def bytes_per_pixel(self) -> float:
+        """Stored bytes per city pixel (header and tiles)."""
+        return self.nbytes_on_disk() / (self.meta.height * self.meta.width)
+
+
+def save_field(path: str | os.PathLike, field: KernelField, meta: FieldMeta, *,
+               error: np.ndarray | None = None, overwrite: bool = False) -> FieldStore:
+    """Write a whole field as a store, atomically (built under a temporary name, then renamed).
+
+    Parameters
+    ----------
+    path : store directory.
+    field : KernelField whose sizes match ``meta``.
+    meta : FieldMeta (its tile grid splits the field into tile files).
+    error : (height, width) per-pixel fit error, optional (stored as NaN if absent).
+    overwrite : replace an existing store at ``path``.
+    """
+    path = Path(path)
+    if (field.height, field.width, field.map_height, field.map_width) != (
+            meta.height, meta.width, meta.map_height, meta.map_width):
+        raise InputError(f"field {field.height}x{field.width} over map {field.map_width}x"
+                         f"{field.map_height} does not match meta {meta.height}x{meta.width} over "
+                         f"{meta.map_width}x{meta.map_height}")
+    if error is None:
+        error = np.full((field.height, field.width), np.nan, dtype=np.float32)
+    if np.shape(error) != (field.height, field.width):
+        raise InputError(f"error: shape {np.shape(error)}, expected {(field.height, field.width)}")
+    if path.exists() and not overwrite:
+        raise FieldFormatError(f"{path}: already exists; pass overwrite=True or choose another path")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        store = FieldStore.create(tmp, meta)
+        for key in store.keys():
+            r0, r1, c0, c1 = store.bounds(key)
+            store.write_tile(key, crop_field(field, r0, r1, c0, c1), error[r0:r1, c0:c1])
+        old = path.with_name(f".{path.name}.old{os.getpid()}")
+        if path.exists():
+            os.replace(path, old)
+        os.replace(tmp, path)
+        shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return FieldStore(path, meta)
+
+
+def load_field(path: str | os.PathLike) -> tuple[KernelField, FieldMeta]:
+    """Read a complete store: ``(KernelField, FieldMeta)``; no pickle involved.
+
+    Raises
+    ------
+    FieldFormatError
+        Missing or corrupt header or tile, a tile of another fit, or a format
+        version newer than :data:`FORMAT_VERSION`.
+    """
+    store = FieldStore.open(path)
+    return store.assemble(), store.meta

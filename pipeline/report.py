@@ -1,0 +1,385 @@
+"""The validation report: one self-contained HTML page plus the numbers as JSON (paper §7).
+
+:func:`build_report` takes every number from its caller as plain dicts and arrays (it
+never runs a fit) and writes ``report.html`` (plots and pictures embedded as base64
+PNG) and ``report.json`` (the same numbers, machine-readable) atomically.
+
+Sections, in order (:data:`SECTIONS`): held-out frames (relative RMS and PSNR per
+frame, summaries per label such as sun / overcast, comparison sheets of the worst
+frames); error against the number of training frames with and without spatial
+correction (the paper's Figure 7); speed against error; kernel statistics (Table 1);
+stage timings; classification and pairing summaries; the estimated clock offset;
+extra figures (kernel pictures, relit frames).
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as dt
+import html
+import json
+import math
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from pipeline.errors import ImageFileError
+from pipeline.export import comparison_figure, figure_to_rgb, frame_metrics, png_bytes, prepare_destination
+from pipeline.imageio import read_image
+from stages.errors import InputError
+
+REPORT_FORMAT = "relume-report/1"
+#: Section keys and their headings, in page order.
+SECTIONS = {
+    "held_out": "Held-out frames",
+    "training_curve": "Error against number of training frames (Figure 7)",
+    "speed_error": "Speed against error",
+    "kernel_stats": "Kernel statistics (Table 1)",
+    "stage_timings": "Stage timings",
+    "classification": "Sky classification",
+    "pairing": "Sky / city pairing",
+    "clock_offset": "Clock offset",
+    "figures": "Figures",
+}
+
+
+# --------------------------------------------------------------------------- numbers
+
+def _summary(values: Sequence[float]) -> dict[str, float]:
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=np.float64)
+    if v.size == 0:
+        return {"count": 0}
+    return {"count": int(v.size), "mean": float(v.mean()), "median": float(np.median(v)),
+            "min": float(v.min()), "max": float(v.max())}
+
+
+def held_out_numbers(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Per-frame errors and their summaries.
+
+    Parameters
+    ----------
+    frames : sequence of dicts, each with ``name`` and either ``actual`` and
+        ``predicted`` (H, W, 3) arrays (optionally ``mask`` (H, W) bool), from which
+        :func:`pipeline.export.frame_metrics` computes the errors, or the numbers
+        ``relative_rms`` and ``psnr_db`` themselves (None = not finite, as report.json
+        stores an infinite PSNR). Optional ``label`` (e.g. "sun", "overcast") groups the
+        summaries. A ``{"frames": [...]}`` mapping (a report.json section) is accepted.
+
+    Returns
+    -------
+    dict: ``frames`` (list of ``{name, label, relative_rms, psnr_db}``) and ``summary``
+    (``{"all": {...}, <label>: {...}}``, each ``{"relative_rms": stats, "psnr_db": stats}``
+    with count/mean/median/min/max).
+    """
+    if isinstance(frames, Mapping):  # the "held_out" section of a report.json
+        frames = frames.get("frames", [])
+    rows = []
+    for i, f in enumerate(frames):
+        if "name" not in f:
+            raise InputError(f"held_out[{i}]: missing 'name'")
+        if "actual" in f and "predicted" in f:
+            m = frame_metrics(f["actual"], f["predicted"], mask=f.get("mask"))
+        elif "relative_rms" in f and "psnr_db" in f:
+            m = {k: None if f[k] is None else float(f[k]) for k in ("relative_rms", "psnr_db")}
+        else:
+            raise InputError(f"held_out[{i}] ({f['name']}): expected 'actual' and 'predicted' arrays "
+                             "or 'relative_rms' and 'psnr_db' numbers")
+        rows.append({"name": str(f["name"]), "label": f.get("label"),
+                     "relative_rms": m["relative_rms"], "psnr_db": m["psnr_db"]})
+    groups: dict[str, list[dict]] = {"all": rows}
+    for r in rows:
+        if r["label"] is not None:
+            groups.setdefault(str(r["label"]), []).append(r)
+    summary = {g: {k: _summary([r[k] for r in rs]) for k in ("relative_rms", "psnr_db")}
+               for g, rs in groups.items()}
+    return {"frames": rows, "summary": summary}
+
+
+def _jsonable(value: Any) -> Any:
+    """Plain JSON types; numpy scalars/arrays converted, non-finite floats -> None."""
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, Path):
+        return str(value)
+    if value is None or isinstance(value, str):
+        return value
+    raise InputError(f"report: cannot store a value of type {type(value).__name__} as JSON")
+
+
+def _check_curve(curve: Mapping[str, Any]) -> dict[str, Any]:
+    if "frames" not in curve:
+        raise InputError("training_curve: expected a 'frames' list (numbers of training frames)")
+    n = len(curve["frames"])
+    for key, values in curve.items():
+        if key != "frames" and len(values) != n:
+            raise InputError(f"training_curve[{key!r}]: {len(values)} values for {n} frame counts")
+    return dict(curve)
+
+
+# --------------------------------------------------------------------------- plots
+
+def _figure_png(fig: Figure) -> bytes:
+    return png_bytes(figure_to_rgb(fig))
+
+
+def _plot_training_curve(curve: Mapping[str, Any]) -> bytes:
+    fig = Figure(figsize=(5.5, 3.6), dpi=100, layout="constrained")
+    ax = fig.subplots()
+    for key, values in curve.items():
+        if key == "frames":
+            continue
+        y = [np.nan if v is None else v for v in values]
+        ax.plot(curve["frames"], y, marker="o", label=key.replace("_", " "))
+    ax.set_xlabel("training frames")
+    ax.set_ylabel("relative RMS error (held out)")
+    ax.set_yscale("log")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    return _figure_png(fig)
+
+
+def _plot_speed_error(points: Sequence[Mapping[str, Any]]) -> bytes:
+    fig = Figure(figsize=(5.5, 3.6), dpi=100, layout="constrained")
+    ax = fig.subplots()
+    for p in points:
+        ax.scatter([p["fit_s"]], [p["relative_rms"]])
+        ax.annotate(str(p.get("label", "")), (p["fit_s"], p["relative_rms"]), fontsize=7,
+                    xytext=(4, 3), textcoords="offset points")
+    ax.set_xlabel("fit time (s)")
+    ax.set_ylabel("relative RMS error (held out)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.grid(True, alpha=0.3)
+    return _figure_png(fig)
+
+
+def _plot_timings(timings: Mapping[str, float]) -> bytes:
+    fig = Figure(figsize=(5.5, 0.4 * len(timings) + 1.0), dpi=100, layout="constrained")
+    ax = fig.subplots()
+    names = list(timings)
+    ax.barh(names, [timings[n] for n in names])
+    ax.invert_yaxis()
+    ax.set_xlabel("seconds")
+    return _figure_png(fig)
+
+
+def _plot_held_out(rows: Sequence[Mapping[str, Any]]) -> bytes:
+    fig = Figure(figsize=(max(5.5, 0.18 * len(rows) + 2), 3.4), dpi=100, layout="constrained")
+    ax = fig.subplots()
+    labels = sorted({str(r["label"]) for r in rows})
+    for lab in labels:
+        idx = [i for i, r in enumerate(rows) if str(r["label"]) == lab]
+        ax.bar(idx, [rows[i]["relative_rms"] for i in idx], label=lab if lab != "None" else "frames")
+    ax.set_xticks(range(len(rows)), [r["name"] for r in rows], rotation=90, fontsize=6)
+    ax.set_ylabel("relative RMS error")
+    ax.legend(fontsize=8)
+    return _figure_png(fig)
+
+
+def _figure_image_png(value: Any, caption: str) -> bytes:
+    if isinstance(value, (str, os.PathLike)):
+        pixels, info = read_image(value)
+        value = pixels if info.is_float else np.round(pixels * 255)
+        value = np.clip(value, 0, 255).astype(np.uint8)
+    arr = np.asarray(value)
+    if arr.dtype != np.uint8 or arr.ndim != 3 or arr.shape[-1] != 3:
+        raise InputError(f"figures[{caption!r}]: expected an (H, W, 3) uint8 image or a PNG path, "
+                         f"got {arr.dtype} {arr.shape}")
+    return png_bytes(arr)
+
+
+# --------------------------------------------------------------------------- HTML
+
+_CSS = """body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
+table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:.2em .6em;text-align:right}
+th{background:#f3f3f3}td:first-child,th:first-child{text-align:left}img{max-width:100%}
+.none{color:#888;font-style:italic}figure{margin:1em 0}figcaption{font-size:.9em;color:#555}"""
+
+
+def _img_tag(png: bytes, alt: str) -> str:
+    return (f'<img alt="{html.escape(alt)}" src="data:image/png;base64,'
+            f'{base64.b64encode(png).decode("ascii")}">')
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return "—" if not math.isfinite(v) else f"{v:.4g}"
+    if v is None:
+        return "—"
+    return html.escape(str(v))
+
+
+def _table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str] | None = None) -> str:
+    if not rows:
+        return '<p class="none">no rows</p>'
+    cols = list(columns or dict.fromkeys(k for r in rows for k in r))
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in cols)
+    body = "".join("<tr>" + "".join(f"<td>{_fmt(r.get(c))}</td>" for c in cols) + "</tr>"
+                   for r in rows)
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def _kv_table(d: Mapping[str, Any]) -> str:
+    rows = []
+    for k, v in d.items():
+        rows.append({"": k, "value": json.dumps(_jsonable(v)) if isinstance(v, (Mapping, list, tuple))
+                     else v})
+    return _table(rows, ["", "value"])
+
+
+def _section(key: str, body: str) -> str:
+    return f'<section id="{key}"><h2>{html.escape(SECTIONS[key])}</h2>{body}</section>'
+
+
+def _atomic_write_text(dest: Path, text: str) -> Path:
+    prepare_destination(dest)
+    tmp = dest.with_name(f".{dest.stem}.tmp{os.getpid()}{dest.suffix}")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, dest)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise ImageFileError(f"{dest}: cannot write ({exc.strerror or exc})") from exc
+    return dest
+
+
+def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation report",
+                 held_out: Sequence[Mapping[str, Any]] | None = None,
+                 training_curve: Mapping[str, Sequence[float]] | None = None,
+                 speed_error: Sequence[Mapping[str, Any]] | None = None,
+                 kernel_stats: Mapping[str, Any] | None = None,
+                 stage_timings: Mapping[str, float] | None = None,
+                 classification: Mapping[str, Any] | None = None,
+                 pairing: Mapping[str, Any] | None = None,
+                 clock_offset: Mapping[str, Any] | None = None,
+                 figures: Mapping[str, Any] | None = None,
+                 comparisons: int = 3, operator: str = "filmic",
+                 meta: Mapping[str, Any] | None = None) -> Path:
+    """Write ``report.html`` (self-contained) and ``report.json`` into ``out_dir``.
+
+    Parameters
+    ----------
+    held_out : per held-out frame, see :func:`held_out_numbers`; the ``comparisons``
+        worst frames given with arrays get an actual | predicted | error sheet.
+    training_curve : ``{"frames": [25, 50, ...], "with_correction": [...],
+        "without_correction": [...]}`` held-out relative RMS per training-set size
+        (any further series keys are plotted too; None = not measured).
+    speed_error : list of ``{"label", "fit_s", "relative_rms", ...}`` (any extra keys,
+        e.g. kernels, tolerance, strategy, bytes_per_pixel, appear in the table).
+    kernel_stats : one :func:`stages.kernelviz.kernel_statistics` dict, or
+        ``{scene: stats}`` for several rows.
+    stage_timings : ``{stage: seconds}``.
+    classification : e.g. ``{"ok": 97, "sun_only": 40, ...}`` (any JSON-able values).
+    pairing : e.g. ``{"pairs": 120, "unpaired_sky": 3, "unpaired_city": 1, "tolerance_s": 30}``.
+    clock_offset : e.g. ``{"offset_s": 12.5, "uncertainty_s": 0.4}``.
+    figures : ``{caption: (H, W, 3) uint8 image or path of a PNG}`` (kernel pictures,
+        relit frames, contact sheets), embedded.
+    comparisons : number of worst held-out frames that get a comparison sheet.
+    operator : tone-mapping operator of the comparison sheets.
+    meta : extra facts for the JSON's ``meta`` (config name, code version, ...).
+
+    Returns
+    -------
+    Path of ``report.html``; ``report.json`` lies beside it.
+    """
+    out = Path(out_dir)
+    numbers: dict[str, Any] = {}
+    html_parts: dict[str, str] = {}
+
+    if held_out is not None:
+        ho = held_out_numbers(held_out)
+        numbers["held_out"] = ho
+        body = [_table([{"name": r["name"], "label": r["label"], "relative RMS": r["relative_rms"],
+                         "PSNR (dB)": r["psnr_db"]} for r in ho["frames"]]),
+                "<h3>Summary</h3>",
+                _table([{"group": g, "frames": s["relative_rms"].get("count", 0),
+                         "mean rel. RMS": s["relative_rms"].get("mean"),
+                         "median rel. RMS": s["relative_rms"].get("median"),
+                         "max rel. RMS": s["relative_rms"].get("max"),
+                         "mean PSNR (dB)": s["psnr_db"].get("mean")}
+                        for g, s in ho["summary"].items()])]
+        if ho["frames"]:
+            body.append(_img_tag(_plot_held_out(ho["frames"]), "held-out errors"))
+        with_arrays = [(i, f) for i, f in enumerate(held_out) if "actual" in f and "predicted" in f]
+        with_arrays.sort(key=lambda t: -(ho["frames"][t[0]]["relative_rms"]))
+        for i, f in with_arrays[:comparisons]:
+            fig, _ = comparison_figure(f["actual"], f["predicted"], mask=f.get("mask"),
+                                       operator=operator, title=str(f["name"]))
+            body.append(f"<figure>{_img_tag(_figure_png(fig), str(f['name']))}"
+                        f"<figcaption>{html.escape(str(f['name']))}</figcaption></figure>")
+        html_parts["held_out"] = "".join(body)
+
+    if training_curve is not None:
+        curve = _check_curve(training_curve)
+        numbers["training_curve"] = curve
+        keys = [k for k in curve if k != "frames"]
+        rows = [{"training frames": n, **{k: curve[k][j] for k in keys}}
+                for j, n in enumerate(curve["frames"])]
+        html_parts["training_curve"] = _table(rows) + _img_tag(_plot_training_curve(curve),
+                                                               "error vs training frames")
+
+    if speed_error is not None:
+        for i, p in enumerate(speed_error):
+            if "fit_s" not in p or "relative_rms" not in p:
+                raise InputError(f"speed_error[{i}]: expected 'fit_s' and 'relative_rms'")
+        numbers["speed_error"] = [dict(p) for p in speed_error]
+        html_parts["speed_error"] = _table(speed_error) + (
+            _img_tag(_plot_speed_error(speed_error), "speed vs error") if speed_error else "")
+
+    if kernel_stats is not None:
+        many = bool(kernel_stats) and all(isinstance(v, Mapping) for v in kernel_stats.values())
+        table = kernel_stats if many else {"field": kernel_stats}
+        numbers["kernel_stats"] = dict(kernel_stats)
+        html_parts["kernel_stats"] = _table([{"scene": k, **v} for k, v in table.items()]) + (
+            "<p>nonzero: share of kernels with a non-zero weight; energy_99 / energy_95: share of "
+            "kernels needed per pixel to hold 99% / 95% of its energy (weight x area).</p>")
+
+    if stage_timings is not None:
+        numbers["stage_timings"] = {str(k): float(v) for k, v in stage_timings.items()}
+        html_parts["stage_timings"] = _table([{"stage": k, "seconds": v} for k, v in
+                                              numbers["stage_timings"].items()]) + (
+            _img_tag(_plot_timings(numbers["stage_timings"]), "stage timings")
+            if stage_timings else "")
+
+    for key, value in (("classification", classification), ("pairing", pairing),
+                       ("clock_offset", clock_offset)):
+        if value is not None:
+            numbers[key] = dict(value)
+            html_parts[key] = _kv_table(value)
+
+    if figures is not None:
+        numbers["figures"] = list(figures)
+        html_parts["figures"] = "".join(
+            f"<figure>{_img_tag(_figure_image_png(v, k), k)}<figcaption>{html.escape(k)}"
+            f"</figcaption></figure>" for k, v in figures.items())
+
+    created = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+    doc = {"format": REPORT_FORMAT, "title": title, "created_utc": created,
+           "meta": dict(meta or {}), "sections": numbers}
+    json_text = json.dumps(_jsonable(doc), indent=2, allow_nan=False)
+    embedded = json_text.replace("</", "<\\/")  # keep the JSON from closing the script tag
+    toc = "".join(f'<li><a href="#{k}">{html.escape(v)}</a></li>' for k, v in SECTIONS.items())
+    sections = "".join(_section(k, html_parts.get(k, '<p class="none">not provided</p>'))
+                       for k in SECTIONS)
+    page = (f"<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>{html.escape(title)}</title>"
+            f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>"
+            f"<p>created {created}</p><ul>{toc}</ul>{sections}"
+            f"<section id=\"numbers\"><h2>Numbers (JSON)</h2>"
+            f"<script type=\"application/json\" id=\"report-data\">{embedded}"
+            f"</script><p>The same numbers are in report.json.</p></section></body></html>")
+    _atomic_write_text(out / "report.json", json_text + "\n")
+    return _atomic_write_text(out / "report.html", page)

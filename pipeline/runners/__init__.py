@@ -1,0 +1,189 @@
+"""Stage runners: the I/O around each pure stage function, one module per stage.
+
+The contract every runner module follows: it exposes ``run(ctx: RunContext) -> StageSummary``
+and usually does its work through :func:`run_items`, which for each
+:class:`WorkItem` compares the item's input hash and the stage's parameter hash with
+the catalog's record and
+
+- skips the item when both are unchanged and its output still exists (or it failed
+  before and ``--retry-failed`` was not given: the failure stays recorded);
+- otherwise calls ``process(item)``, which reads the inputs, calls the stage function
+  and writes the outputs atomically, and returns an :class:`ItemResult`; the result
+  (status, hashes, output path and hash, values, and the runner's own catalog rows via
+  ``ItemResult.commit``) is recorded in ONE catalog transaction, so a kill between
+  writing the output and recording it only means the item is redone, identically.
+
+A failing item (any exception but an interrupt) is recorded as ``failed`` with its
+reason and the batch goes on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from pipeline.catalog import Catalog
+from pipeline.config import Config
+from pipeline.workdir import WorkDir
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RunContext:
+    """What every runner gets: settings, where to write, the catalog, the run's flags."""
+
+    config: Config
+    workdir: WorkDir
+    catalog: Catalog
+    run_id: int | None
+    force: bool = False
+    retry_failed: bool = False
+    scheduler: str | None = None
+    progress: bool = True
+    refine_only: bool = False  # ingest/watch: refit only when fit.refine_min_new_pairs new pairs arrived
+
+
+@dataclass(frozen=True)
+class WorkItem:
+    """One unit of a stage's work: a catalog key, the hash of its inputs, runner data."""
+
+    key: str
+    input_hash: str
+    payload: Any = None
+
+
+@dataclass(frozen=True)
+class ItemResult:
+    """What ``process`` produced for one item."""
+
+    output_path: Path | None = None
+    values: dict[str, Any] = field(default_factory=dict)
+    status: str = "done"
+    reason: str | None = None
+    commit: Callable[[], None] | None = None
+
+
+@dataclass
+class StageSummary:
+    """Counts of one stage's pass over its items."""
+
+    stage: str
+    done: int = 0
+    unchanged: int = 0
+    skipped: int = 0
+    failed: int = 0
+    failures: list[tuple[str, str]] = field(default_factory=list)
+    note: str = ""
+    outputs: dict[str, Path] = field(default_factory=dict)  # what a user looks at, by label
+
+    def line(self) -> str:
+        text = (f"{self.stage}: {self.done} done, {self.unchanged} unchanged, "
+                f"{self.skipped} skipped, {self.failed} failed")
+        return f"{text} ({self.note})" if self.note else text
+
+
+def hash_json(obj: Any) -> str:
+    """sha256 of a JSON-able object (dataclasses and pydantic models included), key order fixed."""
+    return hashlib.sha256(json.dumps(_plain(obj), sort_keys=True, default=str).encode()).hexdigest()
+
+
+def file_hash(path: str | Path) -> str:
+    """sha256 of a file's bytes."""
+    with open(path, "rb") as fh:
+        return hashlib.file_digest(fh, "sha256").hexdigest()
+
+
+def _plain(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if hasattr(obj, "model_dump"):
+        return obj.model_dump(mode="json")
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def is_unchanged(ctx: RunContext, stage: str, item: WorkItem, params_hash: str) -> bool:
+    """True when ``item`` needs no work: same inputs and parameters as the recorded outcome."""
+    if ctx.force:
+        return False
+    prev = ctx.catalog.stage_record(stage, item.key)
+    if prev is None or prev.input_hash != item.input_hash or prev.params_hash != params_hash:
+        return False
+    if prev.status == "failed":
+        return not ctx.retry_failed
+    return prev.output_path is None or Path(prev.output_path).exists()
+
+
+def run_items(ctx: RunContext, stage: str, items: Iterable[WorkItem], params: Any,
+              process: Callable[[WorkItem], ItemResult]) -> StageSummary:
+    """Process every changed item of ``stage``, record each outcome, go on after failures.
+
+    Parameters
+    ----------
+    ctx : the run's context.
+    stage : stage name (catalog key).
+    items : the stage's current work items (all of them; unchanged ones are skipped).
+    params : the stage's parameters (hashed; a change redoes every item).
+    process : reads, computes, writes atomically; raises on a failed item.
+    """
+    params_hash = hash_json(params)
+    items = list(items)
+    summary = StageSummary(stage)
+    todo = [it for it in items if not is_unchanged(ctx, stage, it, params_hash)]
+    summary.unchanged = len(items) - len(todo)
+    for item in tqdm(todo, desc=stage, unit="item", disable=not ctx.progress or not todo,
+                     leave=False):
+        try:
+            result = process(item)
+        except Exception as exc:  # noqa: BLE001 - a failing item is recorded and the batch goes on
+            reason = f"{type(exc).__name__}: {exc}" if not _is_ours(exc) else str(exc)
+            log.warning("%s: %s failed: %s", stage, item.key, reason)
+            log.debug("traceback of %s %s", stage, item.key, exc_info=True)
+            ctx.catalog.record_stage(stage, item.key, "failed", input_hash=item.input_hash,
+                                     params_hash=params_hash, reason=reason, run_id=ctx.run_id)
+            summary.failed += 1
+            summary.failures.append((item.key, reason))
+            continue
+        record(ctx, stage, item, params_hash, result)
+        if result.status == "skipped":
+            summary.skipped += 1
+        else:
+            summary.done += 1
+    return summary
+
+
+def record(ctx: RunContext, stage: str, item: WorkItem, params_hash: str, result: ItemResult) -> None:
+    """Record one item's outcome and the runner's own rows in one transaction."""
+    out_hash = file_hash(result.output_path) if result.output_path is not None else None
+    with ctx.catalog.transaction():
+        if result.commit is not None:
+            result.commit()
+        ctx.catalog.record_stage(
+            stage, item.key, result.status, input_hash=item.input_hash, params_hash=params_hash,
+            output_path=None if result.output_path is None else str(result.output_path),
+            output_hash=out_hash, reason=result.reason, values=result.values, run_id=ctx.run_id)
+
+
+def _is_ours(exc: Exception) -> bool:
+    from stages.errors import RelumeError
+
+    return isinstance(exc, RelumeError)
+
+
+def upstream(ctx: RunContext, stage: str) -> dict[str, Any]:
+    """``{item: StageRecord}`` of the ``done`` items of an earlier stage."""
+    return {k: r for k, r in ctx.catalog.stage_records(stage).items() if r.status == "done"}

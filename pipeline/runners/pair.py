@@ -1,0 +1,82 @@
+"""Runner of the ``pair`` stage: clock offset and one-to-one sky <-> city pairs (:mod:`stages.pair`).
+
+One item, ``pairing``, whose inputs are every classified sky frame that is not
+``broken`` (camera time, upper-hemisphere irradiance) and every city frame with an
+HDR image (camera time, mean luminance). The offset (city clock minus sky clock) is
+estimated by correlating the two brightness series over ``pairing.offset_search_s``,
+unless ``pairing.offset_override_s`` gives it; frames are then paired within
+``pairing.tolerance_s``. Pairs, unpaired frames and the estimate are stored as a new
+pairing in the catalog; the fit uses the pairs whose sky frame is ``ok``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
+                              upstream)
+from stages.pair import estimate_clock_offset, pair_by_time
+
+STAGE = "pair"
+ITEM = "pairing"
+
+
+def series(ctx: RunContext) -> tuple[list[tuple[str, float, float]], list[tuple[str, float, float]]]:
+    """``(sky, city)`` lists of ``(key, camera time, brightness)``, sorted by time."""
+    classes = ctx.catalog.classifications()
+    sky, city = [], []
+    for key, (label, _, measures) in classes.items():
+        cap = ctx.catalog.capture(key)
+        if label != "broken" and cap.timestamp_utc is not None:
+            sky.append((key, cap.timestamp_utc, float(measures["irradiance_up"])))
+    for key, rec in upstream(ctx, "hdr").items():
+        cap = ctx.catalog.capture(key)
+        if cap.camera == "city" and cap.timestamp_utc is not None:
+            city.append((key, cap.timestamp_utc, float(rec.values["mean_luminance"])))
+    return sorted(sky, key=lambda r: (r[1], r[0])), sorted(city, key=lambda r: (r[1], r[0]))
+
+
+def run(ctx: RunContext) -> StageSummary:
+    sky, city = series(ctx)
+    params = ctx.config.pairing.model_dump(mode="json")
+    item = WorkItem(key=ITEM, input_hash=hash_json([sky, city]), payload=(sky, city))
+    summary = run_items(ctx, STAGE, [item] if sky and city else [], params,
+                        lambda it: _pair(ctx, it, params))
+    latest = ctx.catalog.latest_pairing()
+    if latest is not None:
+        summary.note = f"offset {latest.offset_s:+.1f} s ({latest.source}), {len(latest.pairs)} pairs"
+    elif not (sky and city):
+        summary.note = "nothing to pair yet"
+    return summary
+
+
+def _pair(ctx: RunContext, item: WorkItem, params: dict) -> ItemResult:
+    cfg = ctx.config.pairing
+    sky, city = item.payload
+    st = np.array([t for _, t, _ in sky])
+    ct = np.array([t for _, t, _ in city])
+    details: dict = {}
+    if cfg.offset_override_s is not None:
+        offset, uncertainty, source = cfg.offset_override_s, None, "override"
+    else:
+        est = estimate_clock_offset(st, [v for *_, v in sky], ct, [v for *_, v in city],
+                                    search_s=cfg.offset_search_s, step_s=cfg.step_s,
+                                    trend_window_s=cfg.trend_window_s, refine=cfg.refine,
+                                    seed=cfg.seed)
+        offset, uncertainty, source = est.offset_s, est.uncertainty_s, "estimated"
+        details = {"method": est.method, "peak_offset_s": est.peak_offset_s,
+                   "peak_correlation": est.peak_correlation,
+                   "second_correlation": est.second_correlation, "n_overlap": est.n_overlap}
+    pairing = pair_by_time(st, ct, offset, cfg.tolerance_s)
+    pairs = [(sky[i][0], city[j][0], float(r)) for (i, j), r in zip(pairing.pairs, pairing.residual_s)]
+    unpaired = {"sky": [sky[i][0] for i in pairing.unpaired_sky],
+                "city": [city[j][0] for j in pairing.unpaired_city]}
+
+    def commit() -> None:
+        ctx.catalog.save_pairing(offset_s=offset, uncertainty_s=uncertainty, source=source,
+                                 pairs=pairs, unpaired=unpaired, input_hash=item.input_hash,
+                                 params_hash=hash_json(params), details=details, run_id=ctx.run_id)
+
+    return ItemResult(values={"offset_s": offset, "uncertainty_s": uncertainty, "pairs": len(pairs),
+                              "unpaired_sky": len(unpaired["sky"]),
+                              "unpaired_city": len(unpaired["city"])}, commit=commit)

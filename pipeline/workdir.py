@@ -1,0 +1,86 @@
+"""The work-directory layout: where every stage writes its outputs.
+
+One work directory per site (``paths.work`` in the config)::
+
+    <work>/
+      catalog.sqlite            the site's catalog (captures, stage status, pairs, runs, field)
+      locks/pipeline.lock       flock held by run / ingest / watch (one writer at a time)
+      logs/run-<id>.log         one log file per run
+      hdr/<camera>/<key>.exr    HDR radiance of each capture (bracket merge or checked pass-through)
+      unwrap/<key>.exr          sky lat-long map, RGBA: A = 1 where the sphere shows the direction
+      fill/<key>.exr            filled sky lat-long map, RGBA: A = 1 where a pixel was filled
+      field/field.npz ...       the reflectance field (pipeline.fieldstore) and its tile checkpoints
+      render/<sequence>/        float EXR frames of each rendered sequence
+      export/                   MP4s, contact sheets, report (HTML + JSON)
+
+``<key>`` is a capture's catalog key, ``<camera>-<first 16 hex digits of its content
+hash>``: stable across reruns and independent of arrival order. Raw captures stay in
+the inbox and are never moved, deleted or rewritten. Every file is written
+atomically (temporary name in the same folder, then rename).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class WorkDir:
+    """Paths inside one site's work directory (pure path arithmetic, no I/O)."""
+
+    root: Path
+
+    @property
+    def catalog(self) -> Path:
+        return self.root / "catalog.sqlite"
+
+    @property
+    def lock(self) -> Path:
+        return self.root / "locks" / "pipeline.lock"
+
+    def log(self, run_id: int) -> Path:
+        return self.root / "logs" / f"run-{run_id:05d}.log"
+
+    def hdr(self, camera: str, key: str) -> Path:
+        return self.root / "hdr" / camera / f"{key}.exr"
+
+    def unwrap(self, key: str) -> Path:
+        return self.root / "unwrap" / f"{key}.exr"
+
+    def fill(self, key: str) -> Path:
+        return self.root / "fill" / f"{key}.exr"
+
+    @property
+    def field_dir(self) -> Path:
+        return self.root / "field"
+
+    def render(self, sequence: str) -> Path:
+        return self.root / "render" / sequence
+
+    @property
+    def export(self) -> Path:
+        return self.root / "export"
+
+    def ensure(self) -> None:
+        """Create the top-level folders (idempotent)."""
+        for sub in ("locks", "logs", "hdr", "unwrap", "fill", "field", "render", "export"):
+            (self.root / sub).mkdir(parents=True, exist_ok=True)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary name and a rename (fsynced)."""
+    dest = Path(path)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, dest)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return dest

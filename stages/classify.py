@@ -1,0 +1,227 @@
+"""Sky-frame measures and classification: ok / sun_only / too_dark / broken (issue 3, item 4).
+
+The paper (§6-§7) discarded "all of the sky images where only the sun was visible":
+a clear sky is a near point source and gives the fit nothing to learn from. For each
+lat-long sky map :func:`sky_measures` computes what the decision needs, and
+:func:`classify_sky` applies thresholds and says which measured value crossed which
+threshold, so a user can see why a frame was dropped and tune the config.
+
+Measures (radiance weighted by solid angle, :func:`stages.latlong.solid_angles`; the
+luminance is Rec. 709 Y of the linear RGB; non-finite and invalid pixels are left out):
+
+- ``total_energy``: integral of luminance over the sphere (sr x radiance).
+- ``irradiance_up``: cosine-weighted integral over the upper hemisphere (what lights
+  a horizontal surface; a good brightness signal for clock pairing).
+- ``sun_fraction``: share of ``total_energy`` within ``cone_deg`` (at least 1.5 pixels)
+  of the brightest pixel.
+- ``brightest_elevation_deg``: elevation of the brightest spot (the energy centroid
+  of that cone).
+- ``sun_angle_deg``: angle between the brightest spot and the predicted sun (NaN
+  without a prediction), a cross-check of timestamp and probe orientation.
+- ``cloud_fraction``: share of the sky (above ``structure_min_elevation_deg``, more
+  than ``structure_exclusion_deg`` from the brightest spot and the predicted sun) whose
+  local standard deviation of log luminance, over a window ``structure_window_deg``
+  wide, exceeds ``structure_contrast``: clear sky is a smooth gradient, cloud edges
+  are not. Overcast skies are uniform but then ``sun_fraction`` is small.
+- ``saturated_fraction``: solid-angle share of valid pixels flagged saturated.
+- ``nonfinite_count``: valid pixels with a NaN/inf channel.
+- ``valid_fraction``: solid-angle share of the sphere that is valid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from stages import latlong
+from stages.errors import InputError, check_array
+
+LABELS = ("ok", "sun_only", "too_dark", "broken")
+_LUMA = np.array([0.2126, 0.7152, 0.0722])
+
+
+@dataclass(frozen=True)
+class ClassifyThresholds:
+    """Thresholds of :func:`classify_sky` (the config's ``classify`` section).
+
+    Attributes
+    ----------
+    min_energy : float
+        ``total_energy`` below this is ``too_dark`` (same radiance units as the maps).
+    max_sun_fraction : float
+        ``sun_fraction`` at or above this ...
+    min_cloud_fraction : float
+        ... together with ``cloud_fraction`` below this is ``sun_only``.
+    max_sun_angle_deg : float
+        A dominant point source (``sun_fraction >= max_sun_fraction``) further than
+        this from the predicted sun is ``broken`` (wrong timestamp or orientation).
+    max_nonfinite : int
+        More non-finite valid pixels than this is ``broken``.
+    max_saturated_fraction : float
+        More saturated sky (solid-angle share) than this is ``broken`` (the sun
+        alone is ~5e-6 of the sphere).
+    min_valid_fraction : float
+        Less valid sphere than this is ``broken``.
+    """
+
+    min_energy: float = 0.02
+    max_sun_fraction: float = 0.3
+    min_cloud_fraction: float = 0.03
+    max_sun_angle_deg: float = 10.0
+    max_nonfinite: int = 0
+    max_saturated_fraction: float = 0.002
+    min_valid_fraction: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("max_sun_fraction", "min_cloud_fraction", "max_saturated_fraction",
+                     "min_valid_fraction"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise InputError(f"{name}: expected a fraction in [0, 1], got {value}")
+        if self.min_energy < 0 or self.max_nonfinite < 0 or not 0 < self.max_sun_angle_deg <= 180:
+            raise InputError(
+                f"min_energy/max_nonfinite/max_sun_angle_deg: expected >= 0, >= 0 and (0, 180], got "
+                f"{self.min_energy}, {self.max_nonfinite}, {self.max_sun_angle_deg}")
+
+
+def _local_std(values: np.ndarray, mask: np.ndarray, size: int) -> np.ndarray:
+    """Standard deviation of ``values`` over mask pixels in a size x size window (longitude wraps)."""
+    m = mask.astype(np.float64)
+    v = np.where(mask, values, 0.0)
+    pad = size // 2
+    wrap = lambda a: np.pad(a, ((0, 0), (pad, pad)), mode="wrap")  # noqa: E731
+    mode = dict(size=size, mode="nearest")
+    n = ndimage.uniform_filter(wrap(m), **mode)[:, pad:-pad or None]
+    s1 = ndimage.uniform_filter(wrap(m * v), **mode)[:, pad:-pad or None]
+    s2 = ndimage.uniform_filter(wrap(m * v * v), **mode)[:, pad:-pad or None]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = s1 / n
+        var = np.maximum(s2 / n - mean * mean, 0.0)
+    return np.where(n > 0.5 / (size * size), np.sqrt(var), 0.0)
+
+
+def sky_measures(latlong_map: np.ndarray, valid: np.ndarray | None = None, *,
+                 saturated: np.ndarray | None = None, sun_direction: np.ndarray | None = None,
+                 cone_deg: float = 3.0, structure_window_deg: float = 8.0,
+                 structure_contrast: float = 0.15, structure_min_elevation_deg: float = 5.0,
+                 structure_exclusion_deg: float = 12.0) -> dict[str, float]:
+    """Measure a lat-long sky map for classification (see the module docstring).
+
+    Parameters
+    ----------
+    latlong_map : (h, 2h, 3) float, linear radiance.
+    valid : (h, 2h) bool, optional; True = measured (default: all).
+    saturated : (h, 2h) bool, optional; True = clipped in every exposure.
+    sun_direction : (3,) float, optional; predicted world direction of the sun
+        (:func:`stages.solar.sun_direction`).
+    cone_deg : half-angle of the sun cone, degrees.
+    structure_window_deg, structure_contrast, structure_min_elevation_deg,
+    structure_exclusion_deg : the cloud-structure measure's window (degrees), threshold
+        (std of natural-log luminance), lowest elevation and exclusion around the sun.
+
+    Returns
+    -------
+    dict of str -> float (keys in the module docstring).
+    """
+    sky = check_array("latlong_map", latlong_map, ndim=3, last=3)
+    h, w = latlong.check_latlong_shape("latlong_map", sky.shape)
+    mask = np.ones((h, w), bool) if valid is None else check_array("valid", valid, ndim=2).astype(bool)
+    if mask.shape != (h, w):
+        raise InputError(f"valid: expected shape {(h, w)}, got {mask.shape}")
+    sat = np.zeros((h, w), bool) if saturated is None else np.asarray(saturated, dtype=bool)
+    if sat.shape != (h, w):
+        raise InputError(f"saturated: expected shape {(h, w)}, got {sat.shape}")
+
+    omega = np.broadcast_to(latlong.solid_angles(h)[:, None], (h, w))
+    finite = np.isfinite(sky).all(axis=-1)
+    good = mask & finite
+    lum = np.where(good, np.nan_to_num(sky.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0) @ _LUMA, 0.0)
+    lum = np.maximum(lum, 0.0)
+    dirs = latlong.directions(h)
+    energy = lum * omega
+    total = float(energy.sum())
+    valid_omega = float(omega[mask].sum())
+
+    out = {
+        "total_energy": total,
+        "irradiance_up": float((energy * np.maximum(dirs[..., 1], 0.0)).sum()),
+        "nonfinite_count": float(np.count_nonzero(mask & ~finite)),
+        "valid_fraction": valid_omega / (4 * np.pi),
+        "saturated_fraction": float(omega[sat & mask].sum() / valid_omega) if valid_omega > 0 else 0.0,
+        "sun_fraction": float("nan"), "brightest_elevation_deg": float("nan"),
+        "sun_angle_deg": float("nan"), "cloud_fraction": float("nan"),
+    }
+    if not good.any() or total <= 0:
+        return out
+    r, c = np.unravel_index(int(np.argmax(lum)), lum.shape)
+    # A sub-pixel sun spreads over up to four pixels: the cone spans at least 1.5 pixels.
+    cone = np.cos(np.deg2rad(max(cone_deg, 1.5 * 180.0 / h)))
+    in_cone = dirs @ dirs[r, c] >= cone
+    out["sun_fraction"] = float(energy[in_cone].sum() / total)
+    peak = (lum[in_cone] - lum[in_cone].min()) * omega[in_cone]  # background-free sun weights
+    centroid = (peak[:, None] * dirs[in_cone]).sum(axis=0)
+    norm = np.linalg.norm(centroid)
+    bright = centroid / norm if norm > 0 else dirs[r, c]
+    cos_b = dirs @ bright
+    out["brightest_elevation_deg"] = float(np.rad2deg(np.arcsin(np.clip(bright[1], -1, 1))))
+    away = cos_b < np.cos(np.deg2rad(structure_exclusion_deg))
+    if sun_direction is not None:
+        sun = check_array("sun_direction", sun_direction, ndim=1, last=3, finite=True).astype(np.float64)
+        sun = sun / np.linalg.norm(sun)
+        out["sun_angle_deg"] = float(np.rad2deg(np.arccos(np.clip(bright @ sun, -1, 1))))
+        away &= dirs @ sun < np.cos(np.deg2rad(structure_exclusion_deg))
+
+    floor = 1e-9 * lum.max()
+    logl = np.log(np.maximum(lum, floor))
+    size = max(3, 2 * int(round(structure_window_deg / (180.0 / h) / 2)) + 1)
+    spread = _local_std(logl, good & (lum > floor), size)
+    region = good & away & (dirs[..., 1] > np.sin(np.deg2rad(structure_min_elevation_deg)))
+    region_omega = float(omega[region].sum())
+    if region_omega > 0:
+        out["cloud_fraction"] = float(omega[region & (spread > structure_contrast)].sum() / region_omega)
+    return out
+
+
+def classify_sky(measures: dict[str, float], thresholds: ClassifyThresholds) -> tuple[str, str]:
+    """Label a sky frame from its :func:`sky_measures`.
+
+    Checks in order: broken (non-finite pixels, too little valid sphere, too much
+    saturation, no energy, or a dominant point source far from the predicted sun),
+    too_dark, sun_only, else ok.
+
+    Returns
+    -------
+    (label, reason) : label in :data:`LABELS`; reason names the measured value and
+    the threshold it crossed (or why the frame is ok).
+    """
+    m, t = measures, thresholds
+    missing = [k for k in ("total_energy", "sun_fraction", "cloud_fraction", "nonfinite_count",
+                           "saturated_fraction", "valid_fraction", "sun_angle_deg") if k not in m]
+    if missing:
+        raise InputError(f"measures: missing {missing}; pass the dict sky_measures returned")
+    if m["nonfinite_count"] > t.max_nonfinite:
+        return "broken", f"nonfinite_count {m['nonfinite_count']:.0f} > max_nonfinite {t.max_nonfinite}"
+    if m["valid_fraction"] < t.min_valid_fraction:
+        return "broken", (f"valid_fraction {m['valid_fraction']:.3f} < min_valid_fraction "
+                          f"{t.min_valid_fraction}")
+    if m["saturated_fraction"] > t.max_saturated_fraction:
+        return "broken", (f"saturated_fraction {m['saturated_fraction']:.4g} > max_saturated_fraction "
+                          f"{t.max_saturated_fraction}")
+    if not np.isfinite(m["total_energy"]) or m["total_energy"] <= 0:
+        return "broken", f"total_energy {m['total_energy']:.4g} is not a positive number"
+    if m["total_energy"] < t.min_energy:
+        return "too_dark", f"total_energy {m['total_energy']:.4g} < min_energy {t.min_energy}"
+    point_source = m["sun_fraction"] >= t.max_sun_fraction
+    if point_source and m["sun_angle_deg"] > t.max_sun_angle_deg:
+        return "broken", (f"brightest spot {m['sun_angle_deg']:.1f} deg from the predicted sun > "
+                          f"max_sun_angle_deg {t.max_sun_angle_deg} (timestamp or orientation wrong?)")
+    cloud = m["cloud_fraction"]
+    if point_source and not cloud >= t.min_cloud_fraction:
+        return "sun_only", (f"sun_fraction {m['sun_fraction']:.3f} >= max_sun_fraction {t.max_sun_fraction} "
+                            f"and cloud_fraction {cloud:.3f} < min_cloud_fraction {t.min_cloud_fraction}")
+    if point_source:
+        return "ok", (f"sun_fraction {m['sun_fraction']:.3f} >= {t.max_sun_fraction} but cloud_fraction "
+                      f"{cloud:.3f} >= min_cloud_fraction {t.min_cloud_fraction}")
+    return "ok", f"sun_fraction {m['sun_fraction']:.3f} < max_sun_fraction {t.max_sun_fraction}"

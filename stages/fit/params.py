@@ -1,0 +1,104 @@
+"""Settings and result of the kernel fit (paper §5)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stages.errors import InputError
+from stages.field import KernelField
+
+#: Split-selection strategies of §5.2, by name.
+SPLIT_METHODS = ("energy", "exhaustive")
+#: Frame weightings, by name (see :func:`stages.fit.frame_weights`).
+FRAME_WEIGHTINGS = ("none", "energy")
+
+
+def validate_method(name: str, value: str, allowed: tuple[str, ...]) -> str:
+    """Return ``value`` if it is one of ``allowed``, else raise :class:`InputError`."""
+    if value not in allowed:
+        raise InputError(f"{name}: unknown method {value!r}; expected one of {', '.join(allowed)}")
+    return value
+
+
+@dataclass(frozen=True)
+class FitParams:
+    """Parameters of the per-pixel kernel fit (paper §5.2-5.3).
+
+    Attributes
+    ----------
+    kernels : int
+        K, the most kernels per pixel (paper: 25).
+    split : {"energy", "exhaustive"}
+        ``energy``: split the kernel of highest area x weight, trying both
+        directions (O(K) NNLS solves per pixel, the paper's fast rule);
+        ``exhaustive``: try every kernel in both directions (O(K^2)).
+    tolerance : float
+        A pixel stops splitting once its relative residual
+        ``||A w - b|| / ||b||`` (weighted frames, all channels) is <= this.
+    validation_fraction : float in [0, 1)
+        If > 0, this fraction of the frames (chosen with ``seed``) is held out and
+        a pixel stops splitting as soon as a split does not lower the held-out
+        error (that split is undone); the final weights use every frame.
+    frame_weighting : {"none", "energy"}
+        ``energy`` divides each frame pair (row of A and b) by its illumination
+        energy, so a sunny frame does not outweigh an overcast one by 1e4.
+    spatial_correction : bool
+        Run §5.3 (neighbour layouts, then kernel position refinement).
+    correction_threshold : float
+        Relative error above which a pixel is corrected.
+    correction_iterations : int
+        Most passes of the neighbour-layout step.
+    refine_positions : bool
+        After the neighbour step, move kernels of still-bad pixels by one map
+        pixel while the error decreases.
+    seed : int
+        Seed of the validation split.
+    """
+
+    kernels: int = 25
+    split: str = "energy"
+    tolerance: float = 0.0
+    validation_fraction: float = 0.0
+    frame_weighting: str = "energy"
+    spatial_correction: bool = True
+    correction_threshold: float = 0.05
+    correction_iterations: int = 4
+    refine_positions: bool = True
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if int(self.kernels) != self.kernels or self.kernels < 1:
+            raise InputError(f"kernels: expected an integer >= 1, got {self.kernels!r}")
+        validate_method("split", self.split, SPLIT_METHODS)
+        validate_method("frame_weighting", self.frame_weighting, FRAME_WEIGHTINGS)
+        if not (self.tolerance >= 0.0):
+            raise InputError(f"tolerance: expected >= 0, got {self.tolerance!r}")
+        if not (0.0 <= self.validation_fraction < 1.0):
+            raise InputError(
+                f"validation_fraction: expected 0 <= value < 1, got {self.validation_fraction!r}")
+        if not (self.correction_threshold >= 0.0):
+            raise InputError(
+                f"correction_threshold: expected >= 0, got {self.correction_threshold!r}")
+        if int(self.correction_iterations) != self.correction_iterations or \
+                self.correction_iterations < 0:
+            raise InputError(
+                f"correction_iterations: expected an integer >= 0, got {self.correction_iterations!r}")
+
+
+@dataclass(frozen=True)
+class TileFit:
+    """Result of fitting one tile.
+
+    Attributes
+    ----------
+    field : KernelField
+        Kernels of the tile's pixels (``th x tw``).
+    error : (th, tw) float32
+        Relative residual ``||A w - b|| / ||b||`` over the (weighted) frames and
+        the three channels; 0 for masked or black pixels.
+    """
+
+    field: KernelField
+    error: np.ndarray

@@ -1,0 +1,272 @@
+"""Exposure brackets to HDR radiance (paper §6: "a least-squares linear fit to
+determine the response line ... the slope of the response line" is the radiance).
+
+Model, per pixel and channel: a linearised camera value ``x_e`` of exposure ``e``
+with time ``t_e`` is ``x_e = L t_e + noise`` with variance
+``read_noise**2 + shot_noise * L t_e`` (read noise plus photon noise, both in units
+of full scale). The radiance ``L`` is the weighted least-squares slope over the
+*usable* exposures (raw value strictly inside ``(low, high)``), with weights
+``1 / variance`` evaluated at a first estimate ``L0 = sum(x) / sum(t)`` (the
+photon-noise maximum-likelihood estimate), so that noisy low samples do not pull
+the weights. ``fit="origin"`` fits the line through the origin (the sensor's black
+level is already subtracted); ``fit="line"`` also fits an intercept (a residual
+black offset) where at least two exposures are usable.
+
+Pixels without a usable exposure:
+- clipped high in every exposure (the sun): flagged in ``saturated`` and given the
+  best lower bound, shortest exposure's value / its time;
+- otherwise (too dark everywhere, or a gap between clipped and dark): the
+  photon-noise estimate ``sum(x) / sum(t)`` over the exposures not clipped high.
+
+Radiance is in "full scale per second": a value of 1 means a pixel that reaches full
+scale in one second of exposure.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numba
+import numpy as np
+
+from stages.errors import InputError, check_array
+
+FitKind = Literal["origin", "line"]
+
+
+@dataclass(frozen=True)
+class HdrMerge:
+    """Result of :func:`merge_brackets`.
+
+    Attributes
+    ----------
+    radiance : (H, W, 3) float32
+        Linear radiance (full scale per second); NaN only where a channel had no
+        finite sample at all.
+    saturated : (H, W) bool
+        True where some channel was clipped high in every exposure (value is a lower bound).
+    n_saturated : int
+        Number of saturated pixels.
+    n_nonfinite : int
+        Number of pixels whose radiance is not finite (no finite input sample).
+    n_nonfinite_samples : int
+        Number of input samples (exposure, pixel, channel) that were NaN/inf and ignored.
+    usable_count : (H, W, 3) uint8
+        Number of exposures used for each channel's fit.
+    """
+
+    radiance: np.ndarray
+    saturated: np.ndarray
+    n_saturated: int
+    n_nonfinite: int
+    n_nonfinite_samples: int
+    usable_count: np.ndarray
+
+
+def linearise(values: np.ndarray, response: np.ndarray) -> np.ndarray:
+    """Apply an inverse camera response curve to normalised camera values.
+
+    Parameters
+    ----------
+    values : (..., 3) float array, camera values in [0, 1].
+    response : (K,) or (K, 3) float array
+        Inverse response sampled at ``linspace(0, 1, K)`` (colour-hdri's
+        ``camera_response_functions`` convention): camera value -> relative exposure.
+
+    Returns
+    -------
+    (..., 3) float32 linear values (same scale as ``response``).
+    """
+    curve = np.asarray(response, dtype=np.float64)
+    if curve.ndim == 1:
+        curve = np.repeat(curve[:, None], 3, axis=1)
+    if curve.ndim != 2 or curve.shape[1] != 3 or curve.shape[0] < 2:
+        raise InputError(f"response: expected shape (K,) or (K, 3) with K >= 2, got {np.shape(response)}")
+    if not np.isfinite(curve).all() or np.any(np.diff(curve, axis=0) < 0):
+        raise InputError("response: the inverse response must be finite and non-decreasing")
+    grid = np.linspace(0.0, 1.0, curve.shape[0])
+    out = np.empty(values.shape, dtype=np.float32)
+    for c in range(3):
+        out[..., c] = np.interp(values[..., c], grid, curve[:, c])
+    return out
+
+
+def merge_brackets(images: np.ndarray, exposure_times, *, response: np.ndarray | None = None,
+                   low: float = 0.01, high: float = 0.95, read_noise: float = 0.002,
+                   shot_noise: float = 0.002, fit: FitKind = "origin") -> HdrMerge:
+    """Merge an exposure bracket into linear radiance (weighted least-squares slope).
+
+    Parameters
+    ----------
+    images : (E, H, W, 3) float array
+        Normalised camera values in [0, 1] (16-bit / 65535, 8-bit / 255, ...), any order.
+    exposure_times : (E,) float, seconds, all > 0.
+    response : (K,) or (K, 3) array, optional
+        Inverse camera response (see :func:`linearise`); None = linear sensor (paper's case).
+    low, high : float
+        Usable raw values lie strictly between ``low`` (noise floor) and ``high``
+        (clipping); compared before the response is applied.
+    read_noise : float
+        Read-noise standard deviation, in full-scale units (quantisation included).
+    shot_noise : float
+        Photon-noise variance per unit linear value (``var = shot_noise * x``).
+    fit : "origin" or "line"
+        Line through the origin, or with an intercept (black offset) where >= 2
+        exposures are usable.
+
+    Returns
+    -------
+    HdrMerge
+    """
+    stack = check_array("images", images, ndim=4, last=3)
+    times = np.asarray(exposure_times, dtype=np.float64)
+    if times.shape != (stack.shape[0],):
+        raise InputError(f"exposure_times: expected shape ({stack.shape[0]},) to match images, "
+                         f"got {times.shape}")
+    if not np.all(np.isfinite(times) & (times > 0)):
+        raise InputError(f"exposure_times: must be finite and > 0 seconds, got {times.tolist()}")
+    if not 0.0 <= low < high <= 1.0:
+        raise InputError(f"low/high: expected 0 <= low < high <= 1, got low={low}, high={high}")
+    if fit not in ("origin", "line"):
+        raise InputError(f"fit: expected 'origin' or 'line', got {fit!r}")
+    if stack.dtype.kind != "f":
+        raise InputError(f"images: expected normalised float values in [0, 1], got dtype {stack.dtype}")
+
+    raw = np.ascontiguousarray(stack, dtype=np.float32)
+    x = raw if response is None else linearise(raw, response)
+    e, h, w, _ = raw.shape
+    radiance, clipped_all, usable, nonfinite_samples = _merge(
+        raw.reshape(e, h * w * 3), np.ascontiguousarray(x, dtype=np.float32).reshape(e, h * w * 3),
+        times, float(low), float(high), float(read_noise) ** 2, float(shot_noise), fit == "line")
+    radiance = radiance.reshape(h, w, 3)
+    saturated = clipped_all.reshape(h, w, 3).any(axis=-1)
+    nonfinite = ~np.isfinite(radiance).all(axis=-1)
+    return HdrMerge(radiance=radiance, saturated=saturated, n_saturated=int(saturated.sum()),
+                    n_nonfinite=int(nonfinite.sum()), n_nonfinite_samples=int(nonfinite_samples),
+                    usable_count=usable.reshape(h, w, 3))
+
+
+@numba.njit(cache=True)
+def _merge(raw, x, times, low, high, read_var, shot_noise, with_intercept):
+    """Kernel of :func:`merge_brackets` on (E, N) samples; see the module docstring."""
+    n_exp, n = raw.shape
+    radiance = np.empty(n, dtype=np.float32)
+    clipped_all = np.zeros(n, dtype=np.bool_)
+    usable_count = np.zeros(n, dtype=np.uint8)
+    use = np.empty(n_exp, dtype=np.bool_)
+    bad = 0
+    for i in range(n):
+        n_finite = 0
+        n_usable = 0
+        n_unclipped = 0
+        bound = 0.0
+        for k in range(n_exp):
+            v = raw[k, i]
+            if not (np.isfinite(v) and np.isfinite(x[k, i])):
+                bad += 1
+                continue
+            n_finite += 1
+            bound = max(bound, x[k, i] / times[k])
+            if v < high:
+                n_unclipped += 1
+                if v > low:
+                    n_usable += 1
+        usable_count[i] = min(n_usable, 255)
+        if n_finite == 0:
+            radiance[i] = np.nan
+            continue
+        if n_unclipped == 0:
+            clipped_all[i] = True
+            radiance[i] = bound
+            continue
+        sum_t = 0.0
+        sum_x = 0.0
+        for k in range(n_exp):
+            v = raw[k, i]
+            use[k] = np.isfinite(v) and np.isfinite(x[k, i]) and v < high and (n_usable == 0 or v > low)
+            if use[k]:
+                sum_t += times[k]
+                sum_x += x[k, i]
+        first = max(sum_x / sum_t, 0.0)
+        sw = 0.0
+        swt = 0.0
+        swx = 0.0
+        swtt = 0.0
+        swtx = 0.0
+        m = 0
+        for k in range(n_exp):
+            if use[k]:
+                t = times[k]
+                wk = 1.0 / max(read_var + shot_noise * first * t, 1e-12)
+                xv = float(x[k, i])
+                sw += wk
+                swt += wk * t
+                swx += wk * xv
+                swtt += wk * t * t
+                swtx += wk * t * xv
+                m += 1
+        slope = swtx / swtt
+        if with_intercept and m >= 2:
+            det = sw * swtt - swt * swt
+            if det > 1e-12 * sw * swtt:
+                slope = (sw * swtx - swt * swx) / det
+        radiance[i] = slope
+    return radiance, clipped_all, usable_count, bad
+
+
+def recover_response(images: np.ndarray, exposure_times, *, method: str = "opencv",
+                     samples: int = 70, smoothing: float = 10.0) -> np.ndarray:
+    """Recover an inverse camera response with Debevec & Malik (1997) calibration.
+
+    Parameters
+    ----------
+    images : (E, H, W, 3) float array of normalised camera values in [0, 1] (8-bit data
+        is the method's domain; other data are quantised to 256 levels).
+    exposure_times : (E,) seconds.
+    method : "opencv" (``cv2.createCalibrateDebevec``) or "colour"
+        (``colour_hdri.camera_response_functions_Debevec1997``).
+    samples : number of pixel samples (OpenCV only).
+    smoothing : lambda of the smoothness term.
+
+    Returns
+    -------
+    (256, 3) float64 inverse response for :func:`merge_brackets` (``response=``),
+    made non-decreasing. A Debevec calibration fixes each channel's curve only up
+    to a scale; the channels are tied at mid-grey (Debevec's ``g(Z_mid) = 0``,
+    the best-constrained part of the curve) and the overall scale maps full scale
+    to 1 on average over the channels.
+    """
+    stack = check_array("images", images, ndim=4, last=3)
+    times = np.asarray(exposure_times, dtype=np.float64)
+    if times.shape != (stack.shape[0],) or not np.all(times > 0):
+        raise InputError(f"exposure_times: expected {stack.shape[0]} positive seconds, got {times.tolist()}")
+    codes = np.clip(np.rint(np.nan_to_num(stack, nan=0.0) * 255), 0, 255).astype(np.uint8)
+    if method == "opencv":
+        import cv2
+
+        calib = cv2.createCalibrateDebevec(samples=samples, lambda_=smoothing, random=False)
+        curve = calib.process([np.ascontiguousarray(c) for c in codes], times.astype(np.float32))
+        curve = np.asarray(curve, dtype=np.float64).reshape(256, 3)
+    elif method == "colour":
+        curve = _colour_response(codes, times, smoothing)
+    else:
+        raise InputError(f"method: expected 'opencv' or 'colour', got {method!r}")
+    curve = np.maximum.accumulate(np.maximum(curve, 0.0), axis=0)
+    mid = curve[128]
+    if not np.all(np.isfinite(curve)) or np.any(mid <= 0):
+        raise InputError("images: Debevec calibration failed (bracket without enough variation?)")
+    curve = curve / mid
+    return curve / curve[-1].mean()
+
+
+def _colour_response(codes: np.ndarray, times: np.ndarray, smoothing: float) -> np.ndarray:
+    from colour_hdri import ImageStack, camera_response_functions_Debevec1997
+    from colour_hdri.utilities import Image, Metadata
+
+    stack = ImageStack()
+    for frame, t in zip(codes, times):
+        # N = 1, ISO = 12.5 makes colour-hdri's photometric scale exactly 1 / t.
+        stack.append(Image(data=frame.astype(np.float64) / 255.0,
+                           metadata=Metadata(f_number=1.0, exposure_time=float(t), iso=12.5)))
+    return np.asarray(camera_response_functions_Debevec1997(stack, l_s=smoothing), dtype=np.float64)

@@ -1,0 +1,138 @@
+"""The SQLite catalog: schema, dedupe, stage records, transactions, locks, damage."""
+
+import sqlite3
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from pipeline.catalog import MIGRATIONS, Catalog, CaptureRecord
+from pipeline.errors import CatalogError
+
+
+def _capture(key="sky-00", h="h0", path="/in/sky/a.exr", t=1.0e9):
+    return CaptureRecord(key=key, camera="sky", path=path, content_hash=h, kind="hdr",
+                         timestamp_utc=t, time_source="metadata", origin="inbox", size=10)
+
+
+@pytest.fixture
+def catalog(tmp_path):
+    with Catalog.open(tmp_path / "catalog.sqlite") as cat:
+        yield cat
+
+
+def test_new_catalog_is_wal_and_at_latest_schema(catalog):
+    assert catalog.schema_version == len(MIGRATIONS)
+    mode = sqlite3.connect(catalog.path).execute("PRAGMA journal_mode").fetchone()[0]
+    assert mode == "wal"
+
+
+def test_reopen_keeps_data_and_version(tmp_path):
+    path = tmp_path / "c.sqlite"
+    with Catalog.open(path) as cat:
+        assert cat.add_capture(_capture())
+    with Catalog.open(path) as cat:
+        assert cat.schema_version == len(MIGRATIONS)
+        assert [c.key for c in cat.captures()] == ["sky-00"]
+
+
+def test_duplicate_content_hash_is_not_added(catalog):
+    assert catalog.add_capture(_capture())
+    assert not catalog.add_capture(_capture(key="sky-01", path="/in/sky/copy.exr"))
+    assert len(catalog.captures()) == 1
+    assert catalog.capture_by_hash("h0").path == "/in/sky/a.exr"
+
+
+def test_stage_record_round_trip_and_replace(catalog):
+    catalog.record_stage("hdr", "sky-00", "failed", input_hash="i", params_hash="p",
+                         reason="truncated file")
+    catalog.record_stage("hdr", "sky-00", "done", input_hash="i2", params_hash="p",
+                         output_path="/w/x.exr", output_hash="o", values={"n_saturated": 3})
+    rec = catalog.stage_record("hdr", "sky-00")
+    assert (rec.status, rec.input_hash, rec.output_hash, rec.values) == ("done", "i2", "o",
+                                                                         {"n_saturated": 3})
+    assert catalog.stage_counts() == {"hdr": {"done": 1}}
+    assert catalog.failures() == []
+
+
+def test_transaction_rolls_back_everything_on_error(catalog):
+    with pytest.raises(RuntimeError), catalog.transaction():
+        catalog.add_capture(_capture())
+        catalog.record_stage("hdr", "sky-00", "done", input_hash="i", params_hash="p")
+        raise RuntimeError("boom")
+    assert catalog.captures() == []
+    assert catalog.stage_record("hdr", "sky-00") is None
+
+
+def test_pairing_and_field_state_round_trip(catalog):
+    pid = catalog.save_pairing(offset_s=12.5, uncertainty_s=0.8, source="estimated",
+                               pairs=[("sky-a", "city-a", 1.5), ("sky-b", "city-b", -0.5)],
+                               unpaired={"sky": ["sky-c"], "city": []}, input_hash="i",
+                               params_hash="p", details={"peak": 0.9})
+    rec = catalog.latest_pairing()
+    assert rec.id == pid and rec.offset_s == 12.5 and rec.pairs[0] == ("sky-a", "city-a", 1.5)
+    assert rec.unpaired == {"sky": ["sky-c"]}
+    catalog.save_field_state(path="/w/field", mode="fit", pair_keys=[("sky-a", "city-a")],
+                             input_hash="i", params_hash="p", values={"kernels": 100})
+    field = catalog.latest_field()
+    assert field.pair_keys == [("sky-a", "city-a")] and field.values == {"kernels": 100}
+
+
+def test_runs_record_config_and_interrupted_runs(catalog):
+    rid = catalog.start_run("run x.yaml", {"site": {"name": "x"}})
+    assert catalog.run_config(rid) == {"site": {"name": "x"}}
+    assert catalog.mark_interrupted_runs() == 1
+    assert catalog.runs()[0]["status"] == "interrupted"
+
+
+def test_locked_catalog_raises_catalog_error(tmp_path):
+    path = tmp_path / "c.sqlite"
+    Catalog.open(path).close()
+    holder = sqlite3.connect(path, isolation_level=None)
+    holder.execute("BEGIN IMMEDIATE")
+    try:
+        with pytest.raises(CatalogError, match="locked by another process"), \
+                Catalog.open(path, busy_timeout_s=0.2) as cat:
+            cat.add_capture(_capture())
+    finally:
+        holder.execute("ROLLBACK")
+        holder.close()
+
+
+def test_not_a_database_raises_catalog_error(tmp_path):
+    path = tmp_path / "c.sqlite"
+    path.write_bytes(b"this is not sqlite" * 100)
+    with pytest.raises(CatalogError, match="c.sqlite"):
+        Catalog.open(path)
+
+
+def test_newer_schema_raises_catalog_error(tmp_path):
+    path = tmp_path / "c.sqlite"
+    Catalog.open(path).close()
+    con = sqlite3.connect(path)
+    con.execute("UPDATE schema_version SET version = 99")
+    con.commit()
+    con.close()
+    with pytest.raises(CatalogError, match="newer"):
+        Catalog.open(path)
+
+
+def test_kill_inside_a_transaction_leaves_no_partial_item(tmp_path):
+    path = tmp_path / "c.sqlite"
+    Catalog.open(path).close()
+    script = textwrap.dedent(f"""
+        import os, signal
+        from pipeline.catalog import Catalog, CaptureRecord
+        cat = Catalog.open({str(path)!r})
+        with cat.transaction():
+            cat.add_capture(CaptureRecord("sky-k", "sky", "/p", "hk", "hdr", 1.0, "metadata",
+                                          "inbox", 1))
+            cat.record_stage("ingest", "sky-k", "done", input_hash="i", params_hash="p")
+            os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True)
+    assert proc.returncode == -9
+    with Catalog.open(path) as cat:
+        assert cat.captures() == [] and cat.stage_record("ingest", "sky-k") is None
+        assert cat.add_capture(_capture(key="sky-k", h="hk"))

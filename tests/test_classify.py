@@ -1,0 +1,108 @@
+"""Sky measures and frame classification (stages.classify) on frames of known class."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from stages import latlong
+from stages.classify import LABELS, ClassifyThresholds, classify_sky, sky_measures
+from stages.errors import InputError
+from stages.synthetic.sky import sky_sequence, sun_solid_angle
+
+ENERGY_RTOL = 1e-6
+SITE = (47.37, 8.54)
+NOON = 1.78e9 + 11.5 * 3600  # ~ local noon at the site (UTC+0 sun at 8.5 E), sun ~ 60 deg up
+H = 48
+
+
+@pytest.fixture(scope="module")
+def skies():
+    """Clear, partly cloudy, overcast and night skies from the procedural generator."""
+    times = np.array([NOON, NOON, NOON, NOON - 12 * 3600.0])
+    seq = sky_sequence(times, *SITE, H, seed=11, cover=np.array([0.0, 0.3, 1.0, 0.3]))
+    return seq
+
+
+def _label(seq, i, **kw):
+    m = sky_measures(seq.maps[i], sun_direction=seq.sun_direction[i], **kw)
+    return classify_sky(m, ClassifyThresholds()), m
+
+
+def test_known_classes(skies):
+    (clear, why), m_clear = _label(skies, 0)
+    assert clear == "sun_only", why
+    assert "sun_fraction" in why and "cloud_fraction" in why
+    (label, why), m_cloud = _label(skies, 1)
+    assert label == "ok", why
+    (label, why), m_over = _label(skies, 2)
+    assert label == "ok", why
+    (label, why), _ = _label(skies, 3)
+    assert label == "too_dark" and "min_energy" in why
+    assert m_cloud["cloud_fraction"] > 5 * m_clear["cloud_fraction"]
+    assert m_over["sun_fraction"] < 0.1 < m_clear["sun_fraction"]
+    assert m_clear["sun_angle_deg"] < 0.5 * 180.0 / H  # half a pixel
+
+
+def test_energy_against_an_independent_integral():
+    """A uniform map integrates to 4 pi L; a single pixel to its own solid angle."""
+    sky = np.full((H, 2 * H, 3), 2.0, np.float32)
+    m = sky_measures(sky)
+    np.testing.assert_allclose(m["total_energy"], 8 * np.pi, rtol=ENERGY_RTOL)
+    np.testing.assert_allclose(m["irradiance_up"], 2 * np.pi, rtol=1e-3)  # pi L over the upper hemisphere
+    spot = np.zeros_like(sky)
+    spot[10, 30] = 5.0
+    m = sky_measures(spot)
+    np.testing.assert_allclose(m["total_energy"], 5.0 * latlong.solid_angles(H)[10], rtol=ENERGY_RTOL)
+    assert m["sun_fraction"] == pytest.approx(1.0)
+
+
+def test_sun_fraction_matches_the_generator_truth(skies):
+    m = sky_measures(skies.maps[0])
+    sun_energy = float(skies.sun_disk_radiance[0] @ [0.2126, 0.7152, 0.0722]) * sun_solid_angle(0.533)
+    assert m["sun_fraction"] >= sun_energy / m["total_energy"] * 0.999
+
+
+def test_misplaced_sun_is_broken(skies):
+    wrong = -np.asarray(skies.sun_direction[0])
+    m = sky_measures(skies.maps[0], sun_direction=wrong)
+    label, why = classify_sky(m, ClassifyThresholds())
+    assert label == "broken" and "predicted sun" in why
+
+
+def test_nan_and_saturation_and_invalid_are_broken(skies):
+    sky = skies.maps[1].copy()
+    sky[5, 7, 1] = np.nan
+    m = sky_measures(sky)
+    assert m["nonfinite_count"] == 1 and np.isfinite(m["total_energy"])
+    assert classify_sky(m, ClassifyThresholds())[0] == "broken"
+    sat = np.zeros((H, 2 * H), bool)
+    sat[:10] = True
+    m = sky_measures(skies.maps[1], saturated=sat)
+    label, why = classify_sky(m, ClassifyThresholds())
+    assert label == "broken" and "saturated_fraction" in why
+    valid = np.zeros((H, 2 * H), bool)
+    valid[: H // 4] = True
+    m = sky_measures(skies.maps[1], valid=valid)
+    assert m["valid_fraction"] < 0.5
+    assert classify_sky(m, ClassifyThresholds())[0] == "broken"
+
+
+def test_thresholds_drive_the_decision(skies):
+    m = sky_measures(skies.maps[0], sun_direction=skies.sun_direction[0])
+    lenient = dataclasses.replace(ClassifyThresholds(), max_sun_fraction=0.99)
+    assert classify_sky(m, lenient)[0] == "ok"
+    dark = dataclasses.replace(ClassifyThresholds(), min_energy=1e6)
+    assert classify_sky(m, dark)[0] == "too_dark"
+    assert set(LABELS) == {"ok", "sun_only", "too_dark", "broken"}
+
+
+def test_bad_inputs():
+    with pytest.raises(InputError, match="twice as wide"):
+        sky_measures(np.zeros((10, 10, 3)))
+    with pytest.raises(InputError, match="valid"):
+        sky_measures(np.zeros((4, 8, 3)), valid=np.ones((4, 4), bool))
+    with pytest.raises(InputError, match="max_sun_fraction"):
+        ClassifyThresholds(max_sun_fraction=2.0)
+    with pytest.raises(InputError, match="missing"):
+        classify_sky({"total_energy": 1.0}, ClassifyThresholds())

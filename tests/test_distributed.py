@@ -1,0 +1,161 @@
+"""Tiled fit on a real Dask LocalCluster (2 worker processes on loopback).
+
+The tiled field must equal the single-process ``fit_field`` (spatial correction off:
+every pixel is independent), also with a halo, a mask and progressive refinement;
+a fit resumes with only the missing tiles; and a worker killed mid-fit does not
+change the result.
+"""
+
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+from distributed import Client, LocalCluster
+
+from pipeline.distributed import fit_tiled
+from pipeline.errors import FieldFormatError
+from pipeline.fieldstore import FieldStore, save_field, new_meta
+from stages.fit import FitParams, fit_field
+
+#: Tiled and single-process fits run the same compiled code on the same numbers.
+FIELD_WEIGHT_RTOL = 0.0
+#: Sentinel error written into tiles that a resumed fit must not recompute.
+UNTOUCHED = 7.0
+
+
+@pytest.fixture(scope="module")
+def client():
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster, Client(cluster) as c:
+        yield c
+
+
+def make_problem(seed, n=12, map_height=8, height=11, width=13):
+    rng = np.random.default_rng(seed)
+    lights = rng.random((n, map_height, 2 * map_height, 3)).astype(np.float32)
+    lights[:, :2] *= 30  # a bright band: frame energies differ
+    images = rng.random((n, height, width, 3)).astype(np.float32)
+    return lights, images
+
+
+@pytest.fixture(scope="module")
+def problem():
+    lights, images = make_problem(1)
+    params = FitParams(kernels=4, spatial_correction=False)
+    return lights, images, params, fit_field(lights, images, params)
+
+
+def assert_fields_equal(a, b):
+    np.testing.assert_array_equal(a.offsets, b.offsets)
+    np.testing.assert_array_equal(a.rects, b.rects)
+    np.testing.assert_allclose(a.weights, b.weights, rtol=FIELD_WEIGHT_RTOL, atol=0)
+
+
+def test_tiled_equals_single_process(client, problem, tmp_path):
+    lights, images, params, ref = problem
+    field = fit_tiled(lights, images, params, tmp_path / "f.relume", tile=(4, 4), client=client,
+                      progress=False)
+    assert_fields_equal(field, ref.field)
+    store = FieldStore.open(tmp_path / "f.relume")
+    np.testing.assert_array_equal(store.assemble_error(), ref.error)
+    assert store.meta.fit_params["kernels"] == 4 and store.meta.provenance["frames"] == 12
+    assert client.status == "running"  # the caller's client is left open
+
+
+def test_halo_and_mask_equal_single_process(client, problem, tmp_path):
+    lights, images, params, _ = problem
+    mask = np.random.default_rng(2).random(images.shape[1:3]) > 0.3
+    ref = fit_field(lights, images, params, mask=mask)
+    field = fit_tiled(lights, images, params, tmp_path / "h.relume", mask=mask, tile=(5, 3),
+                      halo=2, client=client, progress=False)
+    assert_fields_equal(field, ref.field)
+    assert (field.kernels_per_pixel()[~mask] == 0).all()
+
+
+def test_progressive_refinement_from_init_store(client, problem, tmp_path):
+    lights, images, params, ref = problem
+    save_field(tmp_path / "init.relume", ref.field,
+               new_meta(*images.shape[1:3], *lights.shape[1:3], tile=(4, 4)), error=ref.error)
+    more = FitParams(kernels=6, spatial_correction=False)
+    expect = fit_field(lights, images, more, init=ref.field)
+    field = fit_tiled(lights, images, more, tmp_path / "r.relume", tile=(4, 5), client=client,
+                      init_store=tmp_path / "init.relume", progress=False)
+    assert_fields_equal(field, expect.field)
+    assert FieldStore.open(tmp_path / "r.relume").meta.provenance["input_hashes"]["init"]
+
+
+def test_resume_fits_only_missing_tiles(client, problem, tmp_path):
+    lights, images, params, ref = problem
+    path = tmp_path / "f.relume"
+    fit_tiled(lights, images, params, path, tile=(4, 4), client=client, progress=False)
+    store = FieldStore.open(path)
+    keys = store.keys()
+    kept, dropped = keys[::2], keys[1::2]
+    for key in kept:  # mark the finished tiles: a recomputed tile would lose the mark
+        tf, err = store.read_tile(key)
+        store.write_tile(key, tf, np.full_like(err, UNTOUCHED))
+    for key in dropped:
+        store.tile_path(key).unlink()
+    truncated = kept[0]
+    data = store.tile_path(truncated).read_bytes()
+    store.tile_path(truncated).write_bytes(data[:100])
+    field = fit_tiled(lights, images, params, path, tile=(4, 4), client=client, progress=False)
+    assert_fields_equal(field, ref.field)
+    for key in keys:
+        r0, r1, c0, c1 = store.bounds(key)
+        err = store.read_tile(key)[1]
+        if key in kept and key != truncated:
+            assert (err == UNTOUCHED).all(), key
+        else:
+            np.testing.assert_array_equal(err, ref.error[r0:r1, c0:c1])
+
+
+def test_resume_refuses_other_inputs(client, problem, tmp_path):
+    lights, images, params, _ = problem
+    path = tmp_path / "f.relume"
+    fit_tiled(lights, images, params, path, tile=(6, 6), client=client, progress=False)
+    with pytest.raises(FieldFormatError, match="input_hashes"):
+        fit_tiled(lights, images * 2, params, path, tile=(6, 6), client=client, progress=False)
+    with pytest.raises(FieldFormatError, match="fit_params"):
+        fit_tiled(lights, images, FitParams(kernels=5, spatial_correction=False), path,
+                  tile=(6, 6), client=client, progress=False)
+
+
+def test_worker_killed_mid_fit(client, tmp_path):
+    # tiles slow enough (exhaustive split) that the kill lands while tasks run
+    lights, images = make_problem(3, n=40, map_height=16, height=40, width=40)
+    params = FitParams(kernels=16, split="exhaustive", spatial_correction=False)
+    ref = fit_field(lights, images, params)
+    path = tmp_path / "k.relume"
+    result, failure = {}, []
+
+    def run():
+        try:
+            result["field"] = fit_tiled(lights, images, params, path, tile=(8, 8), client=client,
+                                        progress=False)
+        except BaseException as exc:  # surfaced by the main thread
+            failure.append(exc)
+
+    pids_before = client.run(os.getpid)
+    thread = threading.Thread(target=run)
+    thread.start()
+    victim, deadline = None, time.monotonic() + 60
+    while victim is None and thread.is_alive() and time.monotonic() < deadline:
+        busy = [w for w, keys in client.processing().items() if keys]
+        tiles = path / "tiles"
+        if busy and tiles.is_dir() and any(tiles.glob("t*.npz")):
+            victim = busy[0]
+        else:
+            time.sleep(0.005)
+    assert victim is not None, "the fit ended before a worker could be killed"
+    done_at_kill = len(list((path / "tiles").glob("t*.npz")))
+    os.kill(pids_before[victim], signal.SIGKILL)
+    thread.join(120)
+    assert not thread.is_alive() and not failure, failure
+    assert done_at_kill < 25
+    assert_fields_equal(result["field"], ref.field)
+    client.wait_for_workers(2, timeout=60)
+    assert pids_before[victim] not in client.run(os.getpid).values()

@@ -1,0 +1,206 @@
+"""Export (pipeline.export): MP4 read back with PyAV, EXR sequences, sheets, atomic writes."""
+
+import math
+from fractions import Fraction
+
+import av
+import numpy as np
+import pytest
+
+from pipeline import export
+from pipeline.errors import ImageFileError
+from pipeline.imageio import read_image, write_image, write_latlong_exr
+from stages import lights, tonemap
+from stages.errors import InputError
+from stages.field import KernelField
+from stages.latlong import solid_angles
+from stages.sat import rect_sums, summed_area_table
+
+#: Relit sums of float32 renders compared in float64.
+LINEARITY_RTOL = 1e-5
+#: Metrics recomputed in float64 from the same arrays.
+METRIC_RTOL = 1e-12
+#: Energy of a resampled light map.
+ENERGY_RTOL = 1e-6
+
+
+def reference_render(field, light):
+    """Plainly correct relighting: per pixel sum of weight x rectangle sum of the light."""
+    sums = rect_sums(summed_area_table(light), field.rects.astype(np.int64))
+    out = np.zeros((field.height * field.width, 3))
+    for p in range(field.height * field.width):
+        s0, s1 = field.offsets[p], field.offsets[p + 1]
+        out[p] = (field.weights[s0:s1].astype(np.float64) * sums[s0:s1]).sum(axis=0)
+    return out.reshape(field.height, field.width, 3).astype(np.float32)
+
+
+def random_field(rng, height=6, width=8, map_height=16, k=5):
+    offsets = np.arange(0, height * width * k + 1, k, dtype=np.int64)
+    m = int(offsets[-1])
+    r0 = rng.integers(0, map_height - 1, m)
+    r1 = np.minimum(r0 + 1 + rng.integers(0, map_height, m), map_height)
+    c0 = rng.integers(0, 2 * map_height - 1, m)
+    c1 = np.minimum(c0 + 1 + rng.integers(0, 2 * map_height, m), 2 * map_height)
+    rects = np.stack([r0, r1, c0, c1], 1).astype(np.int32)
+    return KernelField(height, width, map_height, 2 * map_height, offsets, rects,
+                       rng.random((m, 3)).astype(np.float32))
+
+
+def power(latlong):
+    """Radiant power per channel, sum of radiance x solid angle."""
+    return (latlong.astype(np.float64) * solid_angles(latlong.shape[0])[:, None, None]).sum(axis=(0, 1))
+
+
+def decode(path):
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        info = dict(codec=stream.codec_context.name, pix_fmt=stream.codec_context.pix_fmt,
+                    rate=stream.average_rate, width=stream.width, height=stream.height)
+        frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    return info, frames
+
+
+def test_mp4_decodes_with_expected_count_size_and_rate(tmp_path, rng):
+    frames = [np.full((37, 51, 3), 20 * i, dtype=np.uint8) for i in range(9)]
+    path = export.write_mp4(tmp_path / "seq.mp4", frames, fps=12.5, crf=10)
+    info, decoded = decode(path)
+    assert info["codec"] == "h264" and info["pix_fmt"] == "yuv420p"
+    assert (info["width"], info["height"]) == (52, 38)  # odd sides padded to even
+    assert info["rate"] == Fraction(25, 2)
+    assert len(decoded) == 9
+    # flat grey frames survive the encode closely, in order
+    assert [int(round(f.mean())) for f in decoded] == pytest.approx([20 * i for i in range(9)], abs=3)
+    assert not list(tmp_path.glob(".*"))  # no temporary left behind
+
+
+def test_mp4_size_option_scales_frames(tmp_path, rng):
+    frames = ((rng.random((5, 30, 40, 3)) * 255).astype(np.uint8))
+    info, decoded = decode(export.write_mp4(tmp_path / "s.mp4", iter(frames), fps=30, size=(64, 48)))
+    assert (info["width"], info["height"]) == (64, 48) and len(decoded) == 5
+    assert info["rate"] == 30
+
+
+def test_mp4_missing_codec_and_unwritable_path_leave_nothing(tmp_path):
+    frames = [np.zeros((8, 8, 3), np.uint8)] * 2
+    with pytest.raises(ImageFileError, match="codec 'nope'"):
+        export.write_mp4(tmp_path / "a.mp4", frames, codec="nope")
+    (tmp_path / "blocker").write_text("a file, not a folder")
+    with pytest.raises(ImageFileError, match="blocker"):
+        export.write_mp4(tmp_path / "blocker" / "a.mp4", frames)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["blocker"]
+
+
+def test_mp4_failing_midway_leaves_no_file(tmp_path):
+    def frames():
+        yield np.zeros((8, 8, 3), np.uint8)
+        yield np.zeros((8, 8, 3), np.uint8)
+        yield np.zeros((8, 8, 3), np.float32)  # not display pixels
+
+    with pytest.raises(InputError, match="frame 2"):
+        export.write_mp4(tmp_path / "a.mp4", frames())
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("kwargs", [dict(fps=0), dict(crf=60), dict(size=(63, 48))])
+def test_mp4_bad_settings(tmp_path, kwargs):
+    with pytest.raises(InputError):
+        export.write_mp4(tmp_path / "a.mp4", [np.zeros((8, 8, 3), np.uint8)], **kwargs)
+
+
+def test_exr_frames_read_back_equal_the_render(tmp_path, rng):
+    field = random_field(rng)
+    bars = lights.sliding_bars(field.map_height, positions=4, width_px=8, value=3.0)
+    relit = np.stack([reference_render(field, b) for b in bars])
+    paths = export.write_exr_sequence(tmp_path / "exr", relit, stem="bars")
+    assert [p.name for p in paths] == [f"bars_{i:04d}.exr" for i in range(4)]
+    for p, frame in zip(paths, relit):
+        back, info = read_image(p)
+        assert info.pixel_type == "float"
+        np.testing.assert_array_equal(back, frame)
+
+
+def test_bar_sequence_is_linear(rng):
+    """The sum of the relit bar frames is the render of the sum of the bars (a uniform map)."""
+    field = random_field(rng)
+    bars = lights.sliding_bars(field.map_height, positions=8, width_px=4)
+    frames = np.stack([reference_render(field, b) for b in bars])
+    np.testing.assert_allclose(frames.sum(axis=0, dtype=np.float64),
+                               reference_render(field, bars.sum(axis=0)), rtol=LINEARITY_RTOL)
+
+
+def test_frame_metrics_match_their_definitions(rng):
+    a = rng.lognormal(size=(10, 12, 3))
+    p = a * (1 + 0.1 * rng.standard_normal(a.shape))
+    m = export.frame_metrics(a, p)
+    assert m["relative_rms"] == pytest.approx(np.linalg.norm(p - a) / np.linalg.norm(a), rel=METRIC_RTOL)
+    assert m["psnr_db"] == pytest.approx(10 * np.log10(a.max() ** 2 / np.mean((p - a) ** 2)),
+                                         rel=METRIC_RTOL)
+    mask = np.zeros((10, 12), bool)
+    mask[2:5, 3:9] = True
+    mm = export.frame_metrics(a, p, mask=mask)
+    sub_a, sub_p = a[2:5, 3:9], p[2:5, 3:9]
+    assert mm["relative_rms"] == pytest.approx(np.linalg.norm(sub_p - sub_a) / np.linalg.norm(sub_a),
+                                               rel=METRIC_RTOL)
+    assert mm["pixels"] == 18
+    assert math.isinf(export.frame_metrics(a, a)["psnr_db"])
+    # the heat-map's mean square is the relative RMS squared
+    assert np.mean(export.error_map(a, p) ** 2) == pytest.approx(m["relative_rms"] ** 2, rel=1e-9)
+
+
+def test_comparison_sheet_is_written_with_its_metrics(tmp_path, rng):
+    a = rng.lognormal(size=(24, 32, 3)).astype(np.float32)
+    p = a * 1.1
+    path, metrics = export.write_comparison_sheet(tmp_path / "cmp.png", a, p, title="frame 7")
+    assert metrics == export.frame_metrics(a, p)
+    sheet, info = read_image(path)
+    assert info.format == "png" and sheet.shape[1] > 3 * 32 and sheet.std() > 0
+
+
+def test_contact_sheet_and_sequence_export(tmp_path, rng):
+    frames = (rng.random((5, 20, 30, 3)) * 4).astype(np.float32)
+    out = export.export_sequence(frames, tmp_path / "out", name="bars", fps=8, crf=23,
+                                 operator="reinhard")
+    assert set(out) == {"exposure", "frames", "exr", "mp4", "contact"}
+    info, decoded = decode(out["mp4"])
+    assert len(decoded) == 5 and (info["width"], info["height"]) == (30, 20)
+    assert len(out["exr"]) == 5
+    sheet, _ = read_image(out["contact"])
+    assert sheet.ndim == 3 and sheet.shape[0] > 20
+    assert export.contact_indices(100, 16)[0] == 0 and export.contact_indices(100, 16)[-1] == 99
+
+
+def test_load_light_resamples_with_energy_and_names_bad_files(tmp_path, rng):
+    m = rng.lognormal(size=(32, 64, 3)).astype(np.float32)
+    write_latlong_exr(tmp_path / "sky.exr", m)
+    light = export.load_light(tmp_path / "sky.exr", 16, azimuth_deg=90)
+    assert light.shape == (16, 32, 3)
+    np.testing.assert_allclose(power(light), power(m), rtol=ENERGY_RTOL)
+    write_image(tmp_path / "square.exr", np.ones((8, 8, 3), np.float32))
+    with pytest.raises(InputError, match="square.exr.*twice as wide"):
+        export.load_light(tmp_path / "square.exr", 8)
+    bad = m.copy()
+    bad[3, 3, 0] = np.nan
+    write_latlong_exr(tmp_path / "nan.exr", bad)
+    with pytest.raises(InputError, match="nan.exr.*NaN"):
+        export.load_light(tmp_path / "nan.exr", 8)
+
+
+def test_sequence_from_a_render_callable_streams_in_batches(tmp_path, rng):
+    field = random_field(rng)
+    h = field.map_height
+    asked = []
+
+    def render(idx):
+        asked.append(list(idx))
+        return np.stack([reference_render(field, b)
+                         for b in lights.sliding_bars(h, positions=20, width_px=3, frames=idx)])
+
+    out = export.export_sequence(render, tmp_path, name="bars", n_frames=20, batch_size=8,
+                                 contact=False, fps=10)
+    assert asked[1:] == [list(range(0, 8)), list(range(8, 16)), list(range(16, 20))]
+    assert out["exposure"] == pytest.approx(
+        tonemap.exposure_from_statistics(render(np.asarray(export.contact_indices(20)))))
+    _, decoded = decode(out["mp4"])
+    assert len(decoded) == 20 and len(out["exr"]) == 20
+    back, _ = read_image(out["exr"][13])
+    np.testing.assert_array_equal(back, render(np.array([13]))[0])

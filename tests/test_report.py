@@ -1,0 +1,104 @@
+"""The validation report (pipeline.report): JSON numbers recomputed, every HTML section present."""
+
+import base64
+import json
+import re
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.errors import ImageFileError
+from pipeline.report import SECTIONS, build_report, held_out_numbers
+from stages.errors import InputError
+
+#: Metrics recomputed in float64 from the same arrays.
+METRIC_RTOL = 1e-12
+
+
+def frames(rng, n=4):
+    a = rng.lognormal(size=(12, 16, 3)).astype(np.float32)
+    out = []
+    for i in range(n):
+        p = (a * (1 + 0.05 * (i + 1) * rng.standard_normal(a.shape))).astype(np.float32)
+        out.append({"name": f"held_{i}", "actual": a, "predicted": p,
+                    "label": "sun" if i % 2 else "overcast"})
+    return out
+
+
+def all_sections(rng):
+    return dict(
+        held_out=frames(rng),
+        training_curve={"frames": [25, 50, 75, 100], "with_correction": [0.2, 0.1, 0.07, 0.05],
+                        "without_correction": [0.3, 0.15, 0.1, None]},
+        speed_error=[{"label": "energy K=25", "fit_s": 70.0, "relative_rms": 0.05, "kernels": 25},
+                     {"label": "grid 5x5", "fit_s": 9.0, "relative_rms": 0.12, "kernels": 25}],
+        kernel_stats={"nonzero": 0.9, "energy_99": 0.8, "energy_95": 0.7, "kernels": 1000},
+        stage_timings={"ingest": 1.5, "fit": 70.2, "render": 3.1},
+        classification={"ok": 97, "sun_only": 40, "too_dark": 12, "broken": 1},
+        pairing={"pairs": 120, "unpaired_sky": 3, "unpaired_city": 1, "tolerance_s": 30.0},
+        clock_offset={"offset_s": 12.5, "uncertainty_s": 0.4},
+        figures={"kernel pictures": (rng.random((20, 40, 3)) * 255).astype(np.uint8)},
+    )
+
+
+def test_json_numbers_match_a_direct_recomputation(tmp_path, rng):
+    sections = all_sections(rng)
+    build_report(tmp_path, **sections)
+    doc = json.loads((tmp_path / "report.json").read_text())
+    assert doc["format"] == "relume-report/1"
+    got = doc["sections"]
+    for row, f in zip(got["held_out"]["frames"], sections["held_out"]):
+        a, p = f["actual"].astype(np.float64), f["predicted"].astype(np.float64)
+        assert row["name"] == f["name"] and row["label"] == f["label"]
+        assert row["relative_rms"] == pytest.approx(np.linalg.norm(p - a) / np.linalg.norm(a),
+                                                    rel=METRIC_RTOL)
+        assert row["psnr_db"] == pytest.approx(10 * np.log10(a.max() ** 2 / np.mean((p - a) ** 2)),
+                                               rel=METRIC_RTOL)
+    rms = {lab: [r["relative_rms"] for r in got["held_out"]["frames"] if r["label"] == lab]
+           for lab in ("sun", "overcast")}
+    summary = got["held_out"]["summary"]
+    assert summary["sun"]["relative_rms"]["mean"] == pytest.approx(np.mean(rms["sun"]))
+    assert summary["all"]["relative_rms"]["count"] == 4
+    assert summary["all"]["relative_rms"]["max"] == max(rms["sun"] + rms["overcast"])
+    assert got["training_curve"] == sections["training_curve"]
+    assert got["speed_error"] == sections["speed_error"]
+    assert got["kernel_stats"] == sections["kernel_stats"]
+    assert got["stage_timings"] == sections["stage_timings"]
+    assert got["clock_offset"] == sections["clock_offset"]
+    assert got["figures"] == ["kernel pictures"]
+
+
+def test_html_holds_every_section_and_embedded_images(tmp_path, rng):
+    page = build_report(tmp_path, title="demo site", **all_sections(rng)).read_text()
+    for key, heading in SECTIONS.items():
+        assert f'id="{key}"' in page and heading in page
+    assert "not provided" not in page
+    images = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)
+    # held-out bars + 3 comparison sheets + curve + speed + timings + 1 figure
+    assert len(images) == 8
+    for b64 in images:
+        img = cv2.imdecode(np.frombuffer(base64.b64decode(b64), np.uint8), cv2.IMREAD_COLOR)
+        assert img is not None and img.size > 0
+    assert "src=\"http" not in page and "<link" not in page  # self-contained
+    embedded = re.search(r'<script type="application/json" id="report-data">(.*?)</script>', page, re.S)
+    assert json.loads(embedded.group(1)) == json.loads((tmp_path / "report.json").read_text())
+
+
+def test_missing_sections_are_marked_and_json_is_strict(tmp_path):
+    build_report(tmp_path, held_out=[{"name": "perfect", "relative_rms": 0.0, "psnr_db": float("inf")}])
+    page = (tmp_path / "report.html").read_text()
+    assert page.count("not provided") == len(SECTIONS) - 1
+    doc = json.loads((tmp_path / "report.json").read_text(), parse_constant=pytest.fail)
+    assert doc["sections"]["held_out"]["frames"][0]["psnr_db"] is None
+
+
+def test_bad_sections_and_unwritable_folder(tmp_path):
+    with pytest.raises(InputError, match="held_out\\[0\\]"):
+        held_out_numbers([{"name": "x"}])
+    with pytest.raises(InputError, match="training_curve\\['with_correction'\\]"):
+        build_report(tmp_path / "r", training_curve={"frames": [25, 50], "with_correction": [0.1]})
+    (tmp_path / "blocker").write_text("file")
+    with pytest.raises(ImageFileError, match="blocker"):
+        build_report(tmp_path / "blocker" / "r", stage_timings={"fit": 1.0})
+    assert not (tmp_path / "r").exists() or not any((tmp_path / "r").iterdir())
