@@ -20,7 +20,9 @@ dataclass's own checks run during validation.
 from __future__ import annotations
 
 import dataclasses
+import re
 import typing
+from datetime import time as time_of_day
 from datetime import timedelta
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -351,8 +353,23 @@ class Config(_Strict):
         return folder if folder.is_absolute() else self.paths.inbox / folder
 
     def resolved(self) -> dict[str, Any]:
-        """The config as plain JSON data (written into each run's record)."""
-        return self.model_dump(mode="json")
+        """The config as plain JSON data (written into each run's record; durations in
+        seconds, so ``Config.model_validate(config.resolved())`` gives the config back)."""
+        return _jsonable(self.model_dump(mode="python"))
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, timedelta):
+        return value.total_seconds()
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, time_of_day):
+        return value.isoformat()
+    return value
 
 
 def load_config(path: str | Path) -> Config:
@@ -432,6 +449,10 @@ def _format_errors(path: Path, exc: ValidationError) -> str:
             lines.append(f"  {loc}: required key is missing")
         else:
             msg = err["msg"].removeprefix("Value error, ")
+            # A stage dataclass names its own field ("ProbeGeometry.camera: ..."): append it.
+            named = re.match(r"^[A-Z]\w*\.(\w+): (.*)$", msg, re.S)
+            if named:
+                loc, msg = f"{loc}.{named.group(1)}", named.group(2)
             lines.append(f"  {loc or '(top level)'}: {msg} (got {_short(err['input'])})")
     return "\n".join(lines)
 

@@ -49,6 +49,15 @@ _IN_FLIGHT_PER_THREAD = 2
 _GRAPH_WARNING_FLOOR = 10_000_000
 
 
+def _worker_lost_errors() -> tuple[type[BaseException], ...]:
+    """What a future raises when its task or its data died with a worker (not the fit's own errors)."""
+    from distributed import KilledWorker
+    from distributed.client import FutureCancelledError
+    from distributed.comm import CommClosedError
+
+    return (KilledWorker, FutureCancelledError, CommClosedError)
+
+
 def _fit_tile_task(sat_cm: np.ndarray, observations: np.ndarray, mask: np.ndarray | None,
                    params: Any, init: KernelField | None, frame_weights: np.ndarray | None,
                    crop: tuple[int, int, int, int]) -> tuple[KernelField, np.ndarray]:
@@ -68,7 +77,7 @@ def _fit_tile_task(sat_cm: np.ndarray, observations: np.ndarray, mask: np.ndarra
 @contextlib.contextmanager
 def _client(client, scheduler: str | None, workers: int, threads_per_worker: int) -> Iterator[Any]:
     """The caller's client, a client of ``scheduler``, or a LocalCluster relume owns."""
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     if client is not None:
         yield client
@@ -80,12 +89,23 @@ def _client(client, scheduler: str | None, workers: int, threads_per_worker: int
         except OSError as exc:
             raise RelumeError(f"scheduler {scheduler!r}: cannot connect ({exc})") from None
         return
-    # numba threads per worker = Dask threads per worker, or the processes oversubscribe
-    env = {"NUMBA_NUM_THREADS": str(threads_per_worker)}
-    with LocalCluster(n_workers=workers, threads_per_worker=threads_per_worker, processes=True,
-                      host="127.0.0.1", dashboard_address=None, env=env) as cluster, \
-            Client(cluster) as c:
+    with local_cluster(workers, threads_per_worker) as cluster, Client(cluster) as c:
         yield c
+
+
+def local_cluster(workers: int = 2, threads_per_worker: int = 1):
+    """A :class:`distributed.LocalCluster` of worker processes on 127.0.0.1, without dashboard.
+
+    Its HTTP endpoint takes a free loopback port (port 8787 may be another cluster's),
+    and numba in each worker uses ``threads_per_worker`` threads, so that workers do
+    not oversubscribe the cores. Use it as a context manager (it closes the cluster).
+    """
+    from distributed import LocalCluster
+
+    return LocalCluster(n_workers=workers, threads_per_worker=threads_per_worker, processes=True,
+                        host="127.0.0.1", dashboard_address=None,
+                        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                        env={"NUMBA_NUM_THREADS": str(threads_per_worker)})
 
 
 def _check_inputs(lights, images, mask) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -125,7 +145,7 @@ def fit_tiled(lights: np.ndarray, images: np.ndarray, params: Any, store_path: s
               workers: int = 2, threads_per_worker: int = 1,
               init_store: str | os.PathLike | None = None, progress: bool = True,
               weights_dtype: str = "float32", provenance: dict[str, Any] | None = None,
-              resubmits: int = 3) -> KernelField:
+              input_hashes: dict[str, str] | None = None, resubmits: int = 3) -> KernelField:
     """Fit a reflectance field tile by tile on Dask, checkpointing every tile (paper §5).
 
     Parameters
@@ -160,7 +180,11 @@ def fit_tiled(lights: np.ndarray, images: np.ndarray, params: Any, store_path: s
     weights_dtype : "float32" or "float16"
         Storage of the weights on disk.
     provenance : dict, optional
-        Facts recorded in the store's header (e.g. input file hashes).
+        Facts recorded in the store's header (e.g. the input folders).
+    input_hashes : dict, optional
+        Digests that identify the lights, images and mask (e.g. the catalog's
+        content hashes); a resumed fit must present the same. Default: SHA-256 of
+        the arrays (about 0.7 GB/s here).
     resubmits : int
         Times a tile is sent again after it was lost with its worker (beyond Dask's
         own ``allowed-failures`` rescheduling); errors raised by the fit itself are
@@ -177,8 +201,11 @@ def fit_tiled(lights: np.ndarray, images: np.ndarray, params: Any, store_path: s
     if halo is None:
         halo = DEFAULT_HALO if getattr(params, "spatial_correction", False) else 0
     th, tw = (int(tile[0]), int(tile[1]))
-    hashes = {"lights": array_digest(lights), "images": array_digest(images),
-              "mask": array_digest(mask)}
+    if input_hashes is None:
+        hashes = {"lights": array_digest(lights), "images": array_digest(images),
+                  "mask": array_digest(mask)}
+    else:
+        hashes = dict(input_hashes)
     if init_store is not None:
         hashes["init"] = FieldStore.open(init_store).meta.fingerprint()
     meta = new_meta(height, width, map_height, 2 * map_height, tile=(th, tw), halo=int(halo),
@@ -203,6 +230,7 @@ def _run_tiles(store: FieldStore, todo: list[TileKey], lights, images, mask, par
 
     from stages.fit import frame_weights
 
+    worker_lost = _worker_lost_errors()
     height, width = store.meta.height, store.meta.width
     # the whole training set's weights, exactly as the single-process fit_field computes them
     fweights = frame_weights(lights, params.frame_weighting)
@@ -221,10 +249,10 @@ def _run_tiles(store: FieldStore, todo: list[TileKey], lights, images, mask, par
     # the observations travel inside the task on purpose: the scheduler can then rerun a
     # task whose worker died, which scattered data lost with that worker would not allow
     threshold = max(_GRAPH_WARNING_FLOOR, 2 * payload)
-    bar = tqdm(total=len(store.keys()), initial=len(store.keys()) - len(todo), desc="fit tiles",
-               unit="tile", disable=not progress, dynamic_ncols=True)
-    with _client(client, scheduler, workers, threads_per_worker) as c, bar, \
-            dask.config.set({"distributed.admin.large-graph-warning-threshold": threshold}):
+    with _client(client, scheduler, workers, threads_per_worker) as c, \
+            dask.config.set({"distributed.admin.large-graph-warning-threshold": threshold}), \
+            tqdm(total=len(store.keys()), initial=len(store.keys()) - len(todo), desc="fit tiles",
+                 unit="tile", disable=not progress, dynamic_ncols=True) as bar:
         sat_future = c.scatter(sat_cm, broadcast=True, hash=False)
         max_in_flight = _IN_FLIGHT_PER_THREAD * max(sum(c.nthreads().values()), 1)
         queue = list(todo)
@@ -249,9 +277,7 @@ def _run_tiles(store: FieldStore, todo: list[TileKey], lights, images, mask, par
             key = keys_of.pop(fut.key)
             try:
                 tile_field, error = fut.result()
-            except RelumeError:
-                raise
-            except Exception as exc:  # worker lost (KilledWorker, cancelled with lost data, ...)
+            except worker_lost as exc:  # KilledWorker, cancelled with lost data, ...
                 attempts[key] += 1
                 if attempts[key] > resubmits:
                     raise RelumeError(f"tile {key}: failed {attempts[key]} times, last: "

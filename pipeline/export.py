@@ -20,11 +20,16 @@ import av
 import cv2
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 
 from pipeline.errors import ImageFileError
 from pipeline.imageio import read_image, write_image
 from stages.errors import InputError, check_array
+from stages.field import KernelField
+from stages.kernelviz import (OUTLINE_RGB, PAPER_SUBDIVISIONS, faint_background, kernel_count_image,
+                              layout_image, subdivision_history)
 from stages.lights import check_latlong, resample_latlong, rotate_azimuth
 from stages.tonemap import check_operator, exposure_from_statistics, tonemap
 
@@ -36,6 +41,8 @@ ERROR_COLORMAP = "magma"
 #: enlarged so the labels fit).
 PANEL_MAX_WIDTH = 640
 PANEL_MIN_WIDTH = 320
+#: Kernel layouts of small maps are enlarged to about this width before outlining.
+KERNEL_PANEL_WIDTH = 256
 
 
 # --------------------------------------------------------------------------- metrics
@@ -201,7 +208,7 @@ def write_mp4(path: str | os.PathLike, frames: Iterable[np.ndarray], *, fps: flo
     path : destination ``.mp4``.
     frames : iterable of (H, W, 3) uint8 sRGB frames (e.g. :func:`stages.tonemap.tonemap`),
         streamed: the sequence need not be in memory.
-    fps : frame rate, > 0 (stored as a rational, e.g. 29.97 -> 30000/1001).
+    fps : frame rate, > 0 (stored as the nearest rational with denominator <= 1001).
     crf : x264 constant rate factor, 0 (lossless) .. 51; 18 is visually lossless.
     size : (width, height) to scale every frame to, optional; must be even. Odd source
         sizes are padded by one repeated row/column (yuv420p needs even sides).
@@ -447,6 +454,83 @@ def write_kernel_figure(path: str | os.PathLike, rows: Sequence[tuple[str, Seque
                         **kwargs) -> Path:
     """Write :func:`kernel_figure` as PNG."""
     return write_figure(path, kernel_figure(rows, **kwargs))
+
+
+def kernel_pictures_figure(lights: np.ndarray, images: np.ndarray,
+                           pixels: Sequence[tuple[int, int]], params, *,
+                           steps: Sequence[int] = PAPER_SUBDIVISIONS, background_index: int = 0,
+                           labels: Sequence[str] | None = None, city: np.ndarray | None = None,
+                           fit: Callable | None = None) -> Figure:
+    """The paper's Figure 8 for chosen city pixels: layouts after each number of subdivisions.
+
+    Parameters
+    ----------
+    lights : (n, h, 2h, 3) training maps; ``lights[background_index]`` is drawn faintly
+        under every layout.
+    images : (n, H, W, 3) training photographs.
+    pixels : (row, col) city pixels.
+    params : the fit's parameters (``stages.fit.FitParams``); refitted per step by
+        :func:`stages.kernelviz.subdivision_history`.
+    labels : one row label per pixel (default "row, col").
+    city : (H, W, 3) HDR city image; if given, each row starts with it, the pixel marked.
+    fit : the fit function (default ``stages.fit.fit_field``).
+    """
+    imgs = check_array("images", images, ndim=4, last=3)
+    lts = check_array("lights", lights, ndim=4, last=3)
+    if not 0 <= background_index < len(lts):
+        raise InputError(f"background_index: expected 0..{len(lts) - 1}, got {background_index}")
+    h = lts.shape[1]
+    scale = max(1, KERNEL_PANEL_WIDTH // (2 * h))
+    rows = []
+    for i, (r, c) in enumerate(pixels):
+        if not (0 <= r < imgs.shape[1] and 0 <= c < imgs.shape[2]):
+            raise InputError(f"pixels[{i}] = ({r}, {c}): outside the {imgs.shape[1]}x{imgs.shape[2]} image")
+        history = subdivision_history(lts, imgs[:, r, c, :], params, steps=steps, fit=fit)
+        panels = [layout_image(rects, weights, h, background=lts[background_index], scale=scale)
+                  for rects, weights in history]
+        if city is not None:
+            panels.insert(0, _marked_city(city, r, c))
+        rows.append((labels[i] if labels else f"pixel {r}, {c}", panels))
+    titles = [str(s) for s in steps]
+    return kernel_figure(rows, column_titles=(["pixel"] + titles) if city is not None else titles)
+
+
+def _marked_city(city: np.ndarray, row: int, col: int) -> np.ndarray:
+    img = faint_background(check_array("city", city, ndim=3, last=3, finite=True)).copy()
+    radius = max(2, round(0.03 * max(img.shape[:2])))
+    yy, xx = np.ogrid[:img.shape[0], :img.shape[1]]
+    ring = np.abs(np.hypot(yy - row, xx - col) - radius) < max(1.0, radius / 4)
+    img[ring] = OUTLINE_RGB
+    return img
+
+
+def write_kernel_pictures(path: str | os.PathLike, lights: np.ndarray, images: np.ndarray,
+                          pixels: Sequence[tuple[int, int]], params, **kwargs) -> Path:
+    """Write :func:`kernel_pictures_figure` as PNG."""
+    return write_figure(path, kernel_pictures_figure(lights, images, pixels, params, **kwargs))
+
+
+def kernel_count_figure(field: KernelField, city: np.ndarray | None = None, *,
+                        title: str = "kernels per pixel", colormap: str = "viridis") -> Figure:
+    """Where the model spent its kernels: kernels per pixel over the city, with a colour bar."""
+    top = max(int(field.kernels_per_pixel().max(initial=0)), 1)
+    img = kernel_count_image(field, city, colormap=colormap, max_kernels=top)
+    w = min(max(field.width, PANEL_MIN_WIDTH), PANEL_MAX_WIDTH) / 100
+    fig = Figure(figsize=(w + 1.0, w * field.height / field.width + 0.6), dpi=100,
+                 layout="constrained")
+    ax = fig.subplots()
+    ax.imshow(img, interpolation="nearest")
+    ax.set_axis_off()
+    ax.set_title(f"{title} (mean {field.n_kernels / max(field.height * field.width, 1):.1f})",
+                 fontsize=10)
+    fig.colorbar(ScalarMappable(Normalize(0, top), colormap), ax=ax, fraction=0.046, pad=0.02)
+    return fig
+
+
+def write_kernel_count_map(path: str | os.PathLike, field: KernelField,
+                           city: np.ndarray | None = None, **kwargs) -> Path:
+    """Write :func:`kernel_count_figure` as PNG."""
+    return write_figure(path, kernel_count_figure(field, city, **kwargs))
 
 
 # --------------------------------------------------------------------------- sequences

@@ -176,8 +176,8 @@ def code_version() -> str:
 
 
 def array_digest(*arrays: np.ndarray | None) -> str:
-    """BLAKE2b digest of arrays' shapes, dtypes and bytes (``None`` hashes as absent)."""
-    h = hashlib.blake2b(digest_size=16)
+    """SHA-256 of arrays' shapes, dtypes and bytes (``None`` hashes as absent)."""
+    h = hashlib.sha256()
     for a in arrays:
         if a is None:
             h.update(b"none;")
@@ -189,8 +189,8 @@ def array_digest(*arrays: np.ndarray | None) -> str:
 
 
 def file_digest(path: str | os.PathLike) -> str:
-    """BLAKE2b digest of a file's bytes."""
-    h = hashlib.blake2b(digest_size=16)
+    """SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
@@ -539,8 +539,9 @@ class FieldStore:
         return sum(f.stat().st_size for f in files if f.is_file())
 
     def bytes_per_pixel(self) -> float:
-        """Stored bytes per city pixel (header and tiles)."""
-        return self.nbytes_on_disk() / (self.meta.height * self.meta.width)
+        """Bytes of the tile files per city pixel (the header's fixed size left out)."""
+        tiles = sum(f.stat().st_size for f in map(self.tile_path, self.keys()) if f.is_file())
+        return tiles / (self.meta.height * self.meta.width)
 
 
 def save_field(path: str | os.PathLike, field: KernelField, meta: FieldMeta, *,

@@ -67,7 +67,7 @@ def held_out_numbers(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         :func:`pipeline.export.frame_metrics` computes the errors, or the numbers
         ``relative_rms`` and ``psnr_db`` themselves (None = not finite, as report.json
         stores an infinite PSNR). Optional ``label`` (e.g. "sun", "overcast") groups the
-        summaries. A ``{"frames": [...]}`` mapping (a report.json section) is accepted.
+        summaries.
 
     Returns
     -------
@@ -75,8 +75,6 @@ def held_out_numbers(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     (``{"all": {...}, <label>: {...}}``, each ``{"relative_rms": stats, "psnr_db": stats}``
     with count/mean/median/min/max).
     """
-    if isinstance(frames, Mapping):  # the "held_out" section of a report.json
-        frames = frames.get("frames", [])
     rows = []
     for i, f in enumerate(frames):
         if "name" not in f:
@@ -258,7 +256,7 @@ def _atomic_write_text(dest: Path, text: str) -> Path:
 
 
 def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation report",
-                 held_out: Sequence[Mapping[str, Any]] | None = None,
+                 held_out: Sequence[Mapping[str, Any]] | Mapping[str, Any] | None = None,
                  training_curve: Mapping[str, Sequence[float]] | None = None,
                  speed_error: Sequence[Mapping[str, Any]] | None = None,
                  kernel_stats: Mapping[str, Any] | None = None,
@@ -273,8 +271,9 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
 
     Parameters
     ----------
-    held_out : per held-out frame, see :func:`held_out_numbers`; the ``comparisons``
-        worst frames given with arrays get an actual | predicted | error sheet.
+    held_out : per held-out frame, see :func:`held_out_numbers` (or the ``held_out``
+        section of a report.json, ``{"frames": [...]}``); the ``comparisons`` worst
+        frames given with arrays get an actual | predicted | error sheet.
     training_curve : ``{"frames": [25, 50, ...], "with_correction": [...],
         "without_correction": [...]}`` held-out relative RMS per training-set size
         (any further series keys are plotted too; None = not measured).
@@ -301,6 +300,8 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
     html_parts: dict[str, str] = {}
 
     if held_out is not None:
+        if isinstance(held_out, Mapping):  # the "held_out" section of a report.json
+            held_out = held_out.get("frames", [])
         ho = held_out_numbers(held_out)
         numbers["held_out"] = ho
         body = [_table([{"name": r["name"], "label": r["label"], "relative RMS": r["relative_rms"],

@@ -44,10 +44,19 @@ _LUMA = np.array([0.2126, 0.7152, 0.0722])
 
 @dataclass(frozen=True)
 class ClassifyThresholds:
-    """Thresholds of :func:`classify_sky` (the config's ``classify`` section).
+    """Settings of :func:`sky_measures` and thresholds of :func:`classify_sky` (the
+    config's ``classify`` section).
 
     Attributes
     ----------
+    check_sun : bool
+        Compare the brightest spot with the predicted solar position.
+    cone_deg : float
+        Half-angle of the sun cone, degrees (at least 1.5 map pixels are used).
+    structure_window_deg, structure_contrast, structure_min_elevation_deg, structure_exclusion_deg
+        The cloud-structure measure: window width (degrees), threshold on the local
+        std of natural-log luminance, lowest elevation (degrees) and the exclusion
+        around the sun (degrees).
     min_energy : float
         ``total_energy`` below this is ``too_dark`` (same radiance units as the maps).
     max_sun_fraction : float
@@ -55,8 +64,8 @@ class ClassifyThresholds:
     min_cloud_fraction : float
         ... together with ``cloud_fraction`` below this is ``sun_only``.
     max_sun_angle_deg : float
-        A dominant point source (``sun_fraction >= max_sun_fraction``) further than
-        this from the predicted sun is ``broken`` (wrong timestamp or orientation).
+        With ``check_sun``, a dominant point source (``sun_fraction >= max_sun_fraction``)
+        further than this from the predicted sun is ``broken`` (wrong time or orientation).
     max_nonfinite : int
         More non-finite valid pixels than this is ``broken``.
     max_saturated_fraction : float
@@ -66,6 +75,12 @@ class ClassifyThresholds:
         Less valid sphere than this is ``broken``.
     """
 
+    check_sun: bool = True
+    cone_deg: float = 3.0
+    structure_window_deg: float = 8.0
+    structure_contrast: float = 0.15
+    structure_min_elevation_deg: float = 5.0
+    structure_exclusion_deg: float = 12.0
     min_energy: float = 0.02
     max_sun_fraction: float = 0.3
     min_cloud_fraction: float = 0.03
@@ -80,10 +95,17 @@ class ClassifyThresholds:
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise InputError(f"{name}: expected a fraction in [0, 1], got {value}")
-        if self.min_energy < 0 or self.max_nonfinite < 0 or not 0 < self.max_sun_angle_deg <= 180:
+        for name in ("cone_deg", "structure_window_deg", "structure_exclusion_deg", "max_sun_angle_deg"):
+            value = getattr(self, name)
+            if not 0.0 < value <= 180.0:
+                raise InputError(f"{name}: expected an angle in (0, 180] degrees, got {value}")
+        if not -90.0 <= self.structure_min_elevation_deg < 90.0:
+            raise InputError(f"structure_min_elevation_deg: expected [-90, 90), "
+                             f"got {self.structure_min_elevation_deg}")
+        if self.min_energy < 0 or self.max_nonfinite < 0 or self.structure_contrast <= 0:
             raise InputError(
-                f"min_energy/max_nonfinite/max_sun_angle_deg: expected >= 0, >= 0 and (0, 180], got "
-                f"{self.min_energy}, {self.max_nonfinite}, {self.max_sun_angle_deg}")
+                f"min_energy/max_nonfinite/structure_contrast: expected >= 0, >= 0 and > 0, got "
+                f"{self.min_energy}, {self.max_nonfinite}, {self.structure_contrast}")
 
 
 def _local_std(values: np.ndarray, mask: np.ndarray, size: int) -> np.ndarray:
@@ -104,9 +126,7 @@ def _local_std(values: np.ndarray, mask: np.ndarray, size: int) -> np.ndarray:
 
 def sky_measures(latlong_map: np.ndarray, valid: np.ndarray | None = None, *,
                  saturated: np.ndarray | None = None, sun_direction: np.ndarray | None = None,
-                 cone_deg: float = 3.0, structure_window_deg: float = 8.0,
-                 structure_contrast: float = 0.15, structure_min_elevation_deg: float = 5.0,
-                 structure_exclusion_deg: float = 12.0) -> dict[str, float]:
+                 params: ClassifyThresholds | None = None) -> dict[str, float]:
     """Measure a lat-long sky map for classification (see the module docstring).
 
     Parameters
@@ -116,15 +136,14 @@ def sky_measures(latlong_map: np.ndarray, valid: np.ndarray | None = None, *,
     saturated : (h, 2h) bool, optional; True = clipped in every exposure.
     sun_direction : (3,) float, optional; predicted world direction of the sun
         (:func:`stages.solar.sun_direction`).
-    cone_deg : half-angle of the sun cone, degrees.
-    structure_window_deg, structure_contrast, structure_min_elevation_deg,
-    structure_exclusion_deg : the cloud-structure measure's window (degrees), threshold
-        (std of natural-log luminance), lowest elevation and exclusion around the sun.
+    params : ClassifyThresholds, optional; its cone and structure settings are used
+        (defaults if None).
 
     Returns
     -------
     dict of str -> float (keys in the module docstring).
     """
+    p = params or ClassifyThresholds()
     sky = check_array("latlong_map", latlong_map, ndim=3, last=3)
     h, w = latlong.check_latlong_shape("latlong_map", sky.shape)
     mask = np.ones((h, w), bool) if valid is None else check_array("valid", valid, ndim=2).astype(bool)
@@ -157,7 +176,7 @@ def sky_measures(latlong_map: np.ndarray, valid: np.ndarray | None = None, *,
         return out
     r, c = np.unravel_index(int(np.argmax(lum)), lum.shape)
     # A sub-pixel sun spreads over up to four pixels: the cone spans at least 1.5 pixels.
-    cone = np.cos(np.deg2rad(max(cone_deg, 1.5 * 180.0 / h)))
+    cone = np.cos(np.deg2rad(max(p.cone_deg, 1.5 * 180.0 / h)))
     in_cone = dirs @ dirs[r, c] >= cone
     out["sun_fraction"] = float(energy[in_cone].sum() / total)
     peak = (lum[in_cone] - lum[in_cone].min()) * omega[in_cone]  # background-free sun weights
@@ -166,21 +185,21 @@ def sky_measures(latlong_map: np.ndarray, valid: np.ndarray | None = None, *,
     bright = centroid / norm if norm > 0 else dirs[r, c]
     cos_b = dirs @ bright
     out["brightest_elevation_deg"] = float(np.rad2deg(np.arcsin(np.clip(bright[1], -1, 1))))
-    away = cos_b < np.cos(np.deg2rad(structure_exclusion_deg))
+    away = cos_b < np.cos(np.deg2rad(p.structure_exclusion_deg))
     if sun_direction is not None:
         sun = check_array("sun_direction", sun_direction, ndim=1, last=3, finite=True).astype(np.float64)
         sun = sun / np.linalg.norm(sun)
         out["sun_angle_deg"] = float(np.rad2deg(np.arccos(np.clip(bright @ sun, -1, 1))))
-        away &= dirs @ sun < np.cos(np.deg2rad(structure_exclusion_deg))
+        away &= dirs @ sun < np.cos(np.deg2rad(p.structure_exclusion_deg))
 
     floor = 1e-9 * lum.max()
     logl = np.log(np.maximum(lum, floor))
-    size = max(3, 2 * int(round(structure_window_deg / (180.0 / h) / 2)) + 1)
+    size = max(3, 2 * int(round(p.structure_window_deg / (180.0 / h) / 2)) + 1)
     spread = _local_std(logl, good & (lum > floor), size)
-    region = good & away & (dirs[..., 1] > np.sin(np.deg2rad(structure_min_elevation_deg)))
+    region = good & away & (dirs[..., 1] > np.sin(np.deg2rad(p.structure_min_elevation_deg)))
     region_omega = float(omega[region].sum())
     if region_omega > 0:
-        out["cloud_fraction"] = float(omega[region & (spread > structure_contrast)].sum() / region_omega)
+        out["cloud_fraction"] = float(omega[region & (spread > p.structure_contrast)].sum() / region_omega)
     return out
 
 
@@ -188,8 +207,8 @@ def classify_sky(measures: dict[str, float], thresholds: ClassifyThresholds) -> 
     """Label a sky frame from its :func:`sky_measures`.
 
     Checks in order: broken (non-finite pixels, too little valid sphere, too much
-    saturation, no energy, or a dominant point source far from the predicted sun),
-    too_dark, sun_only, else ok.
+    saturation, no energy, or, with ``check_sun``, a dominant point source far from
+    the predicted sun), too_dark, sun_only, else ok.
 
     Returns
     -------
@@ -214,7 +233,7 @@ def classify_sky(measures: dict[str, float], thresholds: ClassifyThresholds) -> 
     if m["total_energy"] < t.min_energy:
         return "too_dark", f"total_energy {m['total_energy']:.4g} < min_energy {t.min_energy}"
     point_source = m["sun_fraction"] >= t.max_sun_fraction
-    if point_source and m["sun_angle_deg"] > t.max_sun_angle_deg:
+    if t.check_sun and point_source and m["sun_angle_deg"] > t.max_sun_angle_deg:
         return "broken", (f"brightest spot {m['sun_angle_deg']:.1f} deg from the predicted sun > "
                           f"max_sun_angle_deg {t.max_sun_angle_deg} (timestamp or orientation wrong?)")
     cloud = m["cloud_fraction"]

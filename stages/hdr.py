@@ -64,20 +64,8 @@ class HdrMerge:
     usable_count: np.ndarray
 
 
-def linearise(values: np.ndarray, response: np.ndarray) -> np.ndarray:
-    """Apply an inverse camera response curve to normalised camera values.
-
-    Parameters
-    ----------
-    values : (..., 3) float array, camera values in [0, 1].
-    response : (K,) or (K, 3) float array
-        Inverse response sampled at ``linspace(0, 1, K)`` (colour-hdri's
-        ``camera_response_functions`` convention): camera value -> relative exposure.
-
-    Returns
-    -------
-    (..., 3) float32 linear values (same scale as ``response``).
-    """
+def _check_response(response) -> np.ndarray:
+    """The inverse response as a (K, 3) float64 non-decreasing curve."""
     curve = np.asarray(response, dtype=np.float64)
     if curve.ndim == 1:
         curve = np.repeat(curve[:, None], 3, axis=1)
@@ -85,8 +73,26 @@ def linearise(values: np.ndarray, response: np.ndarray) -> np.ndarray:
         raise InputError(f"response: expected shape (K,) or (K, 3) with K >= 2, got {np.shape(response)}")
     if not np.isfinite(curve).all() or np.any(np.diff(curve, axis=0) < 0):
         raise InputError("response: the inverse response must be finite and non-decreasing")
+    return np.ascontiguousarray(curve)
+
+
+def linearise(values: np.ndarray, response: np.ndarray) -> np.ndarray:
+    """Apply an inverse camera response curve to normalised camera values.
+
+    Parameters
+    ----------
+    values : (..., 3) float array, camera values in [0, 1] (clamped).
+    response : (K,) or (K, 3) float array
+        Inverse response sampled at ``linspace(0, 1, K)`` (colour-hdri's
+        ``camera_response_functions`` convention): camera value -> relative exposure.
+
+    Returns
+    -------
+    (..., 3) float32 linear values (same scale as ``response``), linear interpolation.
+    """
+    curve = _check_response(response)
     grid = np.linspace(0.0, 1.0, curve.shape[0])
-    out = np.empty(values.shape, dtype=np.float32)
+    out = np.empty(np.shape(values), dtype=np.float32)
     for c in range(3):
         out[..., c] = np.interp(values[..., c], grid, curve[:, c])
     return out
@@ -134,11 +140,11 @@ def merge_brackets(images: np.ndarray, exposure_times, *, response: np.ndarray |
         raise InputError(f"images: expected normalised float values in [0, 1], got dtype {stack.dtype}")
 
     raw = np.ascontiguousarray(stack, dtype=np.float32)
-    x = raw if response is None else linearise(raw, response)
+    curve = np.zeros((2, 3)) if response is None else _check_response(response)
     e, h, w, _ = raw.shape
     radiance, clipped_all, usable, nonfinite_samples = _merge(
-        raw.reshape(e, h * w * 3), np.ascontiguousarray(x, dtype=np.float32).reshape(e, h * w * 3),
-        times, float(low), float(high), float(read_noise) ** 2, float(shot_noise), fit == "line")
+        raw.reshape(e, h * w * 3), times, curve, response is not None, float(low), float(high),
+        float(read_noise) ** 2, float(shot_noise), fit == "line")
     radiance = radiance.reshape(h, w, 3)
     saturated = clipped_all.reshape(h, w, 3).any(axis=-1)
     nonfinite = ~np.isfinite(radiance).all(axis=-1)
@@ -148,46 +154,60 @@ def merge_brackets(images: np.ndarray, exposure_times, *, response: np.ndarray |
 
 
 @numba.njit(cache=True)
-def _merge(raw, x, times, low, high, read_var, shot_noise, with_intercept):
-    """Kernel of :func:`merge_brackets` on (E, N) samples; see the module docstring."""
+def _merge(raw, times, curve, use_curve, low, high, read_var, shot_noise, with_intercept):
+    """Kernel of :func:`merge_brackets` on (E, N) samples, N = pixels x 3 channels."""
     n_exp, n = raw.shape
     radiance = np.empty(n, dtype=np.float32)
     clipped_all = np.zeros(n, dtype=np.bool_)
     usable_count = np.zeros(n, dtype=np.uint8)
-    use = np.empty(n_exp, dtype=np.bool_)
+    xs = np.empty(n_exp)
+    state = np.empty(n_exp, dtype=np.int8)  # 0 unusable (NaN), 1 clipped, 2 dark, 3 usable
+    last = curve.shape[0] - 1
     bad = 0
     for i in range(n):
-        n_finite = 0
+        c = i % 3
         n_usable = 0
-        n_unclipped = 0
+        n_dark = 0
+        n_clipped = 0
         bound = 0.0
         for k in range(n_exp):
             v = raw[k, i]
-            if not (np.isfinite(v) and np.isfinite(x[k, i])):
+            if not np.isfinite(v):
+                state[k] = 0
                 bad += 1
                 continue
-            n_finite += 1
-            bound = max(bound, x[k, i] / times[k])
-            if v < high:
-                n_unclipped += 1
-                if v > low:
-                    n_usable += 1
+            x = float(v)
+            if use_curve:
+                pos = min(max(x, 0.0), 1.0) * last
+                j = min(int(pos), last - 1)
+                f = pos - j
+                x = curve[j, c] * (1.0 - f) + curve[j + 1, c] * f
+            xs[k] = x
+            if v >= high:
+                state[k] = 1
+                n_clipped += 1
+                bound = max(bound, x / times[k])
+            elif v > low:
+                state[k] = 3
+                n_usable += 1
+            else:
+                state[k] = 2
+                n_dark += 1
         usable_count[i] = min(n_usable, 255)
-        if n_finite == 0:
-            radiance[i] = np.nan
+        if n_usable + n_dark == 0:
+            if n_clipped == 0:
+                radiance[i] = np.nan
+            else:
+                clipped_all[i] = True
+                radiance[i] = bound
             continue
-        if n_unclipped == 0:
-            clipped_all[i] = True
-            radiance[i] = bound
-            continue
+        need = 3 if n_usable > 0 else 2  # no usable exposure: fall back to the dark ones
         sum_t = 0.0
         sum_x = 0.0
         for k in range(n_exp):
-            v = raw[k, i]
-            use[k] = np.isfinite(v) and np.isfinite(x[k, i]) and v < high and (n_usable == 0 or v > low)
-            if use[k]:
+            if state[k] >= need:
                 sum_t += times[k]
-                sum_x += x[k, i]
+                sum_x += xs[k]
         first = max(sum_x / sum_t, 0.0)
         sw = 0.0
         swt = 0.0
@@ -196,15 +216,14 @@ def _merge(raw, x, times, low, high, read_var, shot_noise, with_intercept):
         swtx = 0.0
         m = 0
         for k in range(n_exp):
-            if use[k]:
+            if state[k] >= need:
                 t = times[k]
                 wk = 1.0 / max(read_var + shot_noise * first * t, 1e-12)
-                xv = float(x[k, i])
                 sw += wk
                 swt += wk * t
-                swx += wk * xv
+                swx += wk * xs[k]
                 swtt += wk * t * t
-                swtx += wk * t * xv
+                swtx += wk * t * xs[k]
                 m += 1
         slope = swtx / swtt
         if with_intercept and m >= 2:

@@ -52,7 +52,7 @@ def faint_background(latlong: np.ndarray) -> np.ndarray:
 
 def layout_image(rects: np.ndarray, weights: np.ndarray, map_height: int, *,
                  background: np.ndarray | None = None, background_strength: float = 0.3,
-                 outline: bool = True) -> np.ndarray:
+                 outline: bool = True, scale: int = 1) -> np.ndarray:
     """Draw one pixel's kernel layout on the lat-long map, grey level = weight.
 
     Parameters
@@ -67,11 +67,14 @@ def layout_image(rects: np.ndarray, weights: np.ndarray, map_height: int, *,
     background_strength : float in [0, 1]
         Share of the background in the mix ``(1 - s) grey + s sky``.
     outline : bool
-        Draw each kernel's border in :data:`OUTLINE_RGB`.
+        Draw each kernel's border in :data:`OUTLINE_RGB`, one display pixel wide.
+    scale : int
+        Integer enlargement (nearest) before the outlines are drawn, so that small
+        kernels of a small map stay visible.
 
     Returns
     -------
-    (H, 2H, 3) float32 display-linear RGB in [0, 1].
+    (scale H, scale 2H, 3) float32 display-linear RGB in [0, 1].
     """
     rects, weights = _check_layout(rects, weights, map_height)
     h, w = map_height, 2 * map_height
@@ -90,9 +93,13 @@ def layout_image(rects: np.ndarray, weights: np.ndarray, map_height: int, *,
         if bg.shape != img.shape:
             raise InputError(f"background: expected shape {img.shape}, got {bg.shape}")
         img = (1 - background_strength) * img + background_strength * bg
+    if isinstance(scale, bool) or int(scale) != scale or scale < 1:
+        raise InputError(f"scale: expected a positive integer, got {scale!r}")
+    if scale > 1:
+        img = np.repeat(np.repeat(img, scale, axis=0), scale, axis=1)
     if outline:
         colour = np.asarray(OUTLINE_RGB)
-        for r0, r1, c0, c1 in rects:
+        for r0, r1, c0, c1 in rects * int(scale):
             img[r0, c0:c1] = colour
             img[r1 - 1, c0:c1] = colour
             img[r0:r1, c0] = colour
@@ -102,7 +109,7 @@ def layout_image(rects: np.ndarray, weights: np.ndarray, map_height: int, *,
 
 def subdivision_strip(layouts: Sequence[tuple[np.ndarray, np.ndarray]], map_height: int, *,
                       background: np.ndarray | None = None, gap_px: int = 4,
-                      background_strength: float = 0.3) -> np.ndarray:
+                      background_strength: float = 0.3, scale: int = 1) -> np.ndarray:
     """One row of Figure 8: the layouts of successive subdivision steps side by side.
 
     Parameters
@@ -113,16 +120,19 @@ def subdivision_strip(layouts: Sequence[tuple[np.ndarray, np.ndarray]], map_heig
     background : (H, 2H, 3) HDR map drawn faintly under every panel, optional.
     gap_px : int
         White gap between panels.
+    scale : int
+        Enlargement of every panel (:func:`layout_image`).
 
     Returns
     -------
-    (H, n * 2H + (n - 1) * gap_px, 3) float32 in [0, 1].
+    (s H, n * s 2H + (n - 1) * gap_px, 3) float32 in [0, 1], s = ``scale``.
     """
     if not layouts:
         raise InputError("layouts: expected at least one (rects, weights) layout")
     panels = [layout_image(r, w, map_height, background=background,
-                           background_strength=background_strength) for r, w in layouts]
-    gap = np.ones((map_height, gap_px, 3), dtype=np.float32)
+                           background_strength=background_strength, scale=scale)
+              for r, w in layouts]
+    gap = np.ones((panels[0].shape[0], gap_px, 3), dtype=np.float32)
     parts = [panels[0]]
     for p in panels[1:]:
         parts += [gap, p]

@@ -353,9 +353,15 @@ class UnwrapMap:
     image_shape : (H, W) of the probe images it applies to.
     out_height : int, lat-long height h (width 2h).
     supersample : int, sub-samples per output pixel along each axis (S).
-    maps : tuple of (map_x, map_y) float32 (S h, 2 S h) per pyramid level, in that
-        level's pixel coordinates; invalid sub-samples point outside the image.
-    level_weights : (L, h, 2h) float32, blend weight of each pyramid level per pixel.
+    maps : tuple, per pyramid level, of OpenCV fixed-point remap maps (1/32 px):
+        level 0 covers the whole (S h, 2 S h) sub-sample grid, level k >= 1 only
+        the pixels listed in ``pixels[k]``, as an (n_k S, S) grid. Invalid
+        sub-samples point outside the image (they read 0).
+    pixels : tuple, per level, of flat output-pixel indices (n_k,) int64
+        (``pixels[0]`` is None: every pixel; None for an unused level k >= 1,
+        whose map and weights are None too).
+    weights : tuple, per level, of blend weights divided by the coverage:
+        (h, 2h) float32 for level 0, (n_k, 1) float32 for the others.
     coverage : (h, 2h) float32, fraction of each pixel's sub-samples that are valid.
     valid : (h, 2h) bool, every sub-sample valid.
     """
@@ -363,8 +369,9 @@ class UnwrapMap:
     image_shape: tuple[int, int]
     out_height: int
     supersample: int
-    maps: tuple[tuple[np.ndarray, np.ndarray], ...]
-    level_weights: np.ndarray
+    maps: tuple[tuple[np.ndarray, np.ndarray] | None, ...]
+    pixels: tuple[np.ndarray | None, ...]
+    weights: tuple[np.ndarray | None, ...]
     coverage: np.ndarray
     valid: np.ndarray
 
@@ -384,16 +391,22 @@ def _box_reduce(a: np.ndarray, s: int, how=np.mean) -> np.ndarray:
     return how(a.reshape(h, s, w, s, *a.shape[2:]), axis=(1, 3))
 
 
+def _fixed_point(mx: np.ndarray, my: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Float maps -> OpenCV's fixed-point maps (3x faster remap, 1/32 px steps)."""
+    return cv2.convertMaps(mx.astype(np.float32), my.astype(np.float32), cv2.CV_16SC2)
+
+
 def make_unwrap_map(geometry: ProbeGeometry, image_shape: tuple[int, ...], out_height: int, *,
                     supersample: int = 4) -> UnwrapMap:
     """Precompute the anti-aliased sampling from a probe image to a lat-long map.
 
     Each output pixel averages an S x S grid of sub-samples, each a bilinear lookup
     at the exact inverse-mapped position. Where the sub-samples of a pixel lie more
-    than one probe pixel apart (output much coarser than the probe), they read a
-    box-filtered pyramid level instead, blended between the two nearest levels by
-    the footprint estimated from the map's Jacobian, so every output pixel
-    integrates the probe pixels it covers.
+    than one probe pixel apart (output coarser than the probe: near the blind spot
+    the rim's long circumference is squeezed into small circles of directions),
+    they read a box-filtered pyramid level instead, blended between the two nearest
+    levels by the footprint estimated from the map's Jacobian, so every output
+    pixel integrates the probe pixels it covers.
 
     Parameters
     ----------
@@ -417,39 +430,52 @@ def make_unwrap_map(geometry: ProbeGeometry, image_shape: tuple[int, ...], out_h
         raise InputError(f"geometry: the sphere (centre {g.centre_x:.1f},{g.centre_y:.1f}, radius "
                          f"{g.radius:.1f} px) does not fit in the {w_img}x{h_img} probe image")
     s = int(supersample)
-    dirs = _subsample_directions(out_height, s)
-    x, y, valid = direction_to_sphere_pixel(dirs, geometry, (h_img, w_img))
+    h, w = out_height, 2 * out_height
+    x, y, valid = direction_to_sphere_pixel(_subsample_directions(out_height, s), geometry,
+                                            (h_img, w_img))
     # Footprint: spacing of neighbouring sub-samples in probe pixels (max per output pixel).
     step_c = np.hypot(np.gradient(x, axis=1), np.gradient(y, axis=1))
     step_r = np.hypot(np.gradient(x, axis=0), np.gradient(y, axis=0))
     step = _box_reduce(np.where(valid, np.maximum(step_c, step_r), 0.0), s, np.max)
     level = np.log2(np.maximum(step, 1.0))
-    n_levels = int(math.floor(level.max())) + 2 if level.max() > 0 else 1
-    weights = np.zeros((n_levels, out_height, 2 * out_height), np.float32)
     lo = np.floor(level).astype(int)
-    frac = (level - lo).astype(np.float32)
-    for k in range(n_levels):
-        weights[k] = np.where(lo == k, 1 - frac, 0) + np.where(lo == k - 1, frac, 0)
-    maps = []
-    for k in range(n_levels):
-        scale = 2.0 ** -k
-        mx = np.where(valid, (x + 0.5) * scale - 0.5, -10.0).astype(np.float32)
-        my = np.where(valid, (y + 0.5) * scale - 0.5, -10.0).astype(np.float32)
-        maps.append((mx, my))
+    frac = level - lo
     coverage = _box_reduce(valid.astype(np.float32), s)
-    return UnwrapMap((h_img, w_img), out_height, s, tuple(maps), weights, coverage,
-                     coverage >= 1.0 - 1e-6)
+    inv_cov = np.where(coverage > 0, 1 / np.maximum(coverage, 1e-12), 0.0)
+    n_levels = int(lo.max()) + 2 if level.max() > 0 else 1
+    maps, pixels, weights = [], [], []
+    for k in range(n_levels):
+        weight = (np.where(lo == k, 1 - frac, 0) + np.where(lo == k - 1, frac, 0)) * inv_cov
+        scale = 2.0 ** -k
+        mx = np.where(valid, (x + 0.5) * scale - 0.5, -10.0)
+        my = np.where(valid, (y + 0.5) * scale - 0.5, -10.0)
+        if k == 0:
+            maps.append(_fixed_point(mx, my))
+            pixels.append(None)
+            weights.append(weight.astype(np.float32))
+            continue
+        idx = np.flatnonzero(weight > 0)
+        if idx.size == 0:  # a level between used ones: keep the indexing by level
+            maps.append(None)
+            pixels.append(None)
+            weights.append(None)
+            continue
+        rows, cols = np.divmod(idx, w)
+        sub_r = (rows[:, None] * s + np.arange(s)[None, :])[:, :, None]  # (n, S, 1)
+        sub_c = (cols[:, None] * s + np.arange(s)[None, :])[:, None, :]  # (n, 1, S)
+        maps.append(_fixed_point(mx[sub_r, sub_c].reshape(-1, s), my[sub_r, sub_c].reshape(-1, s)))
+        pixels.append(idx)
+        weights.append(weight.ravel()[idx, None].astype(np.float32))
+    return UnwrapMap((h_img, w_img), out_height, s, tuple(maps), tuple(pixels), tuple(weights),
+                     coverage, coverage >= 1.0 - 1e-6)
 
 
-def _pyramid(image: np.ndarray, n_levels: int) -> list[np.ndarray]:
-    """Box-filtered halvings of the probe (level k is 2^-k the size, exact 2x2 means)."""
-    levels = [image]
-    for _ in range(1, n_levels):
-        prev = levels[-1]
-        h, w = (prev.shape[0] + 1) // 2 * 2, (prev.shape[1] + 1) // 2 * 2
-        padded = np.pad(prev, ((0, h - prev.shape[0]), (0, w - prev.shape[1]), (0, 0)), mode="edge")
-        levels.append(padded.reshape(h // 2, 2, w // 2, 2, 3).mean(axis=(1, 3)))
-    return levels
+def _halve(image: np.ndarray) -> np.ndarray:
+    """Exact 2 x 2 box means (odd sizes padded by edge replication)."""
+    h, w = (image.shape[0] + 1) // 2 * 2, (image.shape[1] + 1) // 2 * 2
+    if (h, w) != image.shape[:2]:
+        image = np.pad(image, ((0, h - image.shape[0]), (0, w - image.shape[1]), (0, 0)), mode="edge")
+    return cv2.resize(image, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
 
 
 def apply_unwrap_map(image: np.ndarray, umap: UnwrapMap, *, reflectance: float = 1.0,
@@ -475,19 +501,20 @@ def apply_unwrap_map(image: np.ndarray, umap: UnwrapMap, *, reflectance: float =
                          f"unwrap map was made for {umap.image_shape[1]}x{umap.image_shape[0]}")
     if not reflectance > 0:
         raise InputError(f"reflectance: expected > 0, got {reflectance}")
-    image = np.ascontiguousarray(image, dtype=np.float32)
+    level = np.ascontiguousarray(image, dtype=np.float32)
     h, s = umap.out_height, umap.supersample
-    out = np.zeros((h, 2 * h, 3), np.float32)
-    for k, level in enumerate(_pyramid(image, len(umap.maps))):
-        weight = umap.level_weights[k]
-        if not weight.any():
+    fine = cv2.remap(level, umap.maps[0][0], umap.maps[0][1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+    reduced = cv2.resize(fine, (2 * h, h), interpolation=cv2.INTER_AREA) if s > 1 else fine
+    out = reduced * umap.weights[0][..., None]
+    flat = out.reshape(-1, 3)
+    for k in range(1, len(umap.maps)):
+        level = _halve(level)
+        if umap.pixels[k] is None:
             continue
-        fine = cv2.remap(level, umap.maps[k][0], umap.maps[k][1], cv2.INTER_LINEAR,
+        vals = cv2.remap(level, umap.maps[k][0], umap.maps[k][1], cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
-        reduced = cv2.resize(fine, (2 * h, h), interpolation=cv2.INTER_AREA) if s > 1 else fine
-        out += weight[..., None] * reduced
-    cov = umap.coverage[..., None]
-    out = np.where(cov > 0, out / np.maximum(cov, 1e-12), 0).astype(np.float32)
+        flat[umap.pixels[k]] += umap.weights[k] * vals.reshape(-1, s * s, 3).mean(axis=1)
     if reflectance != 1.0:
         out /= np.float32(reflectance)
     return out, umap.valid.copy()

@@ -64,3 +64,30 @@ def test_files_dry_run_writes_a_bracket_into_the_cameras_inbox(tmp_path, rng):
     for entry, pixels in zip(doc["frames"], frames):
         back, _ = read_image(sidecar.parent / entry["file"])
         np.testing.assert_array_equal(np.round(back * 65535).astype(np.uint16), pixels)
+
+
+def test_loop_runs_at_the_cadence_and_stops_cleanly_on_sigterm(tmp_path, rng):
+    """The unattended loop (as under systemd): brackets keep coming until SIGTERM, which exits 130."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    replay = tmp_path / "replay"
+    write_image(replay / "f0.tif", rng.integers(0, 65536, size=(4, 4, 3), dtype=np.uint16))
+    cfg = _config(tmp_path, {"every": "1s", "exposures": {"times_s": [0.001, 0.004]}})
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "capture", str(cfg), "--camera", "sky",
+                             "--source", "files", "--files", str(replay)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    inbox = tmp_path / "inbox" / "sky"
+    try:
+        deadline = time.monotonic() + 60
+        while len(list(inbox.rglob("*.bracket.json"))) < 2 and time.monotonic() < deadline:
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.2)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert "relume: interrupted" in err and err.count("heartbeat camera=sky status=ok") >= 2
+    assert not [p for p in inbox.rglob(".*")]

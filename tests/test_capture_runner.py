@@ -117,3 +117,14 @@ def test_once_inside_the_window_takes_one_bracket(tmp_path):
     assert len(list(tmp_path.rglob("*.bracket.json"))) == 1 and sources[0].closed
     runner, _ = _runner(tmp_path, FakeClock(START), ["drop"], [True])
     assert runner.once() is False
+
+
+def test_device_is_released_over_a_long_wait(tmp_path):
+    clock = FakeClock(datetime(2026, 6, 1, 20, 57, 30, tzinfo=timezone.utc))
+    runner, sources = _runner(tmp_path, clock, ["ok", "ok"], [True, True],
+                              window={"start": "06:00", "stop": "21:00"})
+    stats = runner.run(brackets=2)  # 20:58, then 21:00 is outside: 06:00 next morning
+    assert (stats.ok, stats.failed) == (2, 0)
+    assert len(sources) == 2 and sources[0].closed
+    times = sorted(p.name for p in tmp_path.rglob("*.bracket.json"))
+    assert times == ["sky_20260601_205800.bracket.json", "sky_20260602_060000.bracket.json"]

@@ -140,3 +140,19 @@ def test_datetime_is_written_in_the_cameras_zone(tmp_path, rng, file_format):
         assert info.attributes["utcOffset"] == -7200.0  # OpenEXR: UTC = local + utcOffset
     else:
         assert info.attributes["Exif:OffsetTime"] == "+02:00"
+
+
+def test_clear_partials_removes_only_this_cameras_temporaries(tmp_path, rng):
+    from pipeline.capture.writer import clear_partials
+
+    kept = write_bracket(tmp_path, "sky", _frames(rng, n=1))
+    day = kept.parent
+    stale = [day / ".sky_20260601_120200_e0.partial.tif", day / "..sky_20260601_120200_e1.partial.tmp9.tif",
+             day / ".sky_20260601_120200.bracket.json.partial"]
+    others = [day / ".city_20260601_120200_e0.partial.tif", day / ".sky_notes.txt"]
+    for p in stale + others:
+        p.write_bytes(b"x")
+    assert clear_partials(tmp_path, "sky") == 3
+    assert not any(p.exists() for p in stale) and all(p.exists() for p in others)
+    assert kept.exists() and (day / "sky_20260601_120000_e0.tif").exists()
+    assert clear_partials(tmp_path / "missing", "sky") == 0

@@ -24,8 +24,8 @@ def skies():
     return seq
 
 
-def _label(seq, i, **kw):
-    m = sky_measures(seq.maps[i], sun_direction=seq.sun_direction[i], **kw)
+def _label(seq, i):
+    m = sky_measures(seq.maps[i], sun_direction=seq.sun_direction[i])
     return classify_sky(m, ClassifyThresholds()), m
 
 
@@ -68,6 +68,7 @@ def test_misplaced_sun_is_broken(skies):
     m = sky_measures(skies.maps[0], sun_direction=wrong)
     label, why = classify_sky(m, ClassifyThresholds())
     assert label == "broken" and "predicted sun" in why
+    assert classify_sky(m, ClassifyThresholds(check_sun=False))[0] == "sun_only"
 
 
 def test_nan_and_saturation_and_invalid_are_broken(skies):

@@ -13,9 +13,9 @@ import time
 
 import numpy as np
 import pytest
-from distributed import Client, LocalCluster
+from distributed import Client
 
-from pipeline.distributed import fit_tiled
+from pipeline.distributed import fit_tiled, local_cluster
 from pipeline.errors import FieldFormatError
 from pipeline.fieldstore import FieldStore, save_field, new_meta
 from stages.fit import FitParams, fit_field
@@ -28,8 +28,7 @@ UNTOUCHED = 7.0
 
 @pytest.fixture(scope="module")
 def client():
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None) as cluster, Client(cluster) as c:
+    with local_cluster(workers=2, threads_per_worker=1) as cluster, Client(cluster) as c:
         yield c
 
 

@@ -8,13 +8,14 @@ import numpy as np
 import pytest
 
 from pipeline import export
+from pipeline.cli import main
 from pipeline.errors import ImageFileError
 from pipeline.imageio import read_image, write_image, write_latlong_exr
 from stages import lights, tonemap
 from stages.errors import InputError
 from stages.field import KernelField
 from stages.latlong import solid_angles
-from stages.sat import rect_sums, summed_area_table
+from stages.relight import render, render_batch
 
 #: Relit sums of float32 renders compared in float64.
 LINEARITY_RTOL = 1e-5
@@ -22,16 +23,6 @@ LINEARITY_RTOL = 1e-5
 METRIC_RTOL = 1e-12
 #: Energy of a resampled light map.
 ENERGY_RTOL = 1e-6
-
-
-def reference_render(field, light):
-    """Plainly correct relighting: per pixel sum of weight x rectangle sum of the light."""
-    sums = rect_sums(summed_area_table(light), field.rects.astype(np.int64))
-    out = np.zeros((field.height * field.width, 3))
-    for p in range(field.height * field.width):
-        s0, s1 = field.offsets[p], field.offsets[p + 1]
-        out[p] = (field.weights[s0:s1].astype(np.float64) * sums[s0:s1]).sum(axis=0)
-    return out.reshape(field.height, field.width, 3).astype(np.float32)
 
 
 def random_field(rng, height=6, width=8, map_height=16, k=5):
@@ -110,7 +101,7 @@ def test_mp4_bad_settings(tmp_path, kwargs):
 def test_exr_frames_read_back_equal_the_render(tmp_path, rng):
     field = random_field(rng)
     bars = lights.sliding_bars(field.map_height, positions=4, width_px=8, value=3.0)
-    relit = np.stack([reference_render(field, b) for b in bars])
+    relit = render_batch(field, bars)
     paths = export.write_exr_sequence(tmp_path / "exr", relit, stem="bars")
     assert [p.name for p in paths] == [f"bars_{i:04d}.exr" for i in range(4)]
     for p, frame in zip(paths, relit):
@@ -123,9 +114,10 @@ def test_bar_sequence_is_linear(rng):
     """The sum of the relit bar frames is the render of the sum of the bars (a uniform map)."""
     field = random_field(rng)
     bars = lights.sliding_bars(field.map_height, positions=8, width_px=4)
-    frames = np.stack([reference_render(field, b) for b in bars])
+    frames = render_batch(field, bars)
     np.testing.assert_allclose(frames.sum(axis=0, dtype=np.float64),
-                               reference_render(field, bars.sum(axis=0)), rtol=LINEARITY_RTOL)
+                               render(field, bars.sum(axis=0)), rtol=LINEARITY_RTOL)
+    np.testing.assert_allclose(frames[3], render(field, bars[3]), rtol=LINEARITY_RTOL)
 
 
 def test_frame_metrics_match_their_definitions(rng):
@@ -192,8 +184,7 @@ def test_sequence_from_a_render_callable_streams_in_batches(tmp_path, rng):
 
     def render(idx):
         asked.append(list(idx))
-        return np.stack([reference_render(field, b)
-                         for b in lights.sliding_bars(h, positions=20, width_px=3, frames=idx)])
+        return render_batch(field, lights.sliding_bars(h, positions=20, width_px=3, frames=idx))
 
     out = export.export_sequence(render, tmp_path, name="bars", n_frames=20, batch_size=8,
                                  contact=False, fps=10)
@@ -204,3 +195,56 @@ def test_sequence_from_a_render_callable_streams_in_batches(tmp_path, rng):
     assert len(decoded) == 20 and len(out["exr"]) == 20
     back, _ = read_image(out["exr"][13])
     np.testing.assert_array_equal(back, render(np.array([13]))[0])
+
+
+def test_cli_exports_a_folder_of_frames(tmp_path, rng):
+    frames = rng.random((6, 10, 14, 3)).astype(np.float32)
+    export.write_exr_sequence(tmp_path / "in", frames, stem="f")
+    code = main(["-q", "export", "--frames", str(tmp_path / "in"), "--out", str(tmp_path / "out"),
+                 "--name", "seq", "--fps", "6", "--no-exr", "--size", "28x20"])
+    assert code == 0
+    info, decoded = decode(tmp_path / "out" / "seq.mp4")
+    assert len(decoded) == 6 and (info["width"], info["height"]) == (28, 20) and info["rate"] == 6
+    assert (tmp_path / "out" / "seq_contact.png").is_file()
+    assert not (tmp_path / "out" / "seq_exr").exists()
+    assert main(["-q", "export", "--frames", str(tmp_path / "nowhere"), "--out", str(tmp_path)]) == 1
+
+
+def test_cli_renders_and_exports_a_bar_sweep_from_a_field(tmp_path, rng):
+    from pipeline.fieldstore import new_meta, save_field
+
+    field = random_field(rng)
+    save_field(tmp_path / "field", field, new_meta(field.height, field.width, field.map_height,
+                                                   field.map_width))
+    code = main(["-q", "export", "--field", str(tmp_path / "field"), "--paper-bars", "--positions",
+                 "10", "--out", str(tmp_path / "out"), "--batch", "4", "--fps", "5"])
+    assert code == 0
+    _, decoded = decode(tmp_path / "out" / "bars.mp4")
+    assert len(decoded) == 10
+    back, _ = read_image(tmp_path / "out" / "bars_exr" / "bars_0007.exr")
+    expected = render(field, lights.paper_bar_sweep(field.map_height, positions=10)[7])
+    np.testing.assert_array_equal(back, expected)
+    code = main(["-q", "export", "--field", str(tmp_path / "field"), "--rotate", "forest", "--steps",
+                 "3", "--out", str(tmp_path / "out"), "--no-mp4", "--no-contact"])
+    assert code == 0 and len(list((tmp_path / "out" / "forest_rotation_exr").glob("*.exr"))) == 3
+
+
+def test_kernel_pictures_and_kernel_count_map(tmp_path, rng):
+    from stages.fit import FitParams, fit_field
+
+    h = 8
+    maps = rng.lognormal(size=(40, h, 2 * h, 3)).astype(np.float32)
+    transport = np.zeros((3, 4, h, 2 * h))
+    transport[:, :2, 2:4, 3:9] = 1.0
+    transport[:, 2:, 5:, :] = 0.1
+    images = np.einsum("nrcx,ijrc->nijx", maps.astype(np.float64), transport).astype(np.float32)
+    params = FitParams(spatial_correction=False)
+    path = export.write_kernel_pictures(tmp_path / "k.png", maps, images, [(0, 0), (2, 3)], params,
+                                        steps=(1, 2, 4), city=images[0])
+    sheet, info = read_image(path)
+    assert info.format == "png" and sheet.shape[1] > sheet.shape[0]
+    with pytest.raises(InputError, match="pixels\\[1\\]"):
+        export.kernel_pictures_figure(maps, images, [(0, 0), (3, 0)], params)
+    field = fit_field(maps, images, FitParams(kernels=4, spatial_correction=False)).field
+    count_map, _ = read_image(export.write_kernel_count_map(tmp_path / "kc.png", field, images[0]))
+    assert count_map.ndim == 3 and count_map.std() > 0

@@ -236,6 +236,6 @@ def test_bytes_per_pixel_reports_storage(tmp_path, rng):
     store = save_field(tmp_path / "f.relume", f, meta_for(f))
     # kernels dominate: 16 bytes rect + 12 bytes weight each, 8 offset + 4 error per pixel
     expect = (f.n_kernels * 28 + 400 * 12) / 400
-    assert expect < store.bytes_per_pixel() < expect + 20
+    assert expect < store.bytes_per_pixel() < expect + 10
     assert isinstance(pickle.dumps(store.meta), bytes)  # metadata travels to Dask workers
     assert zipfile.is_zipfile(store.tile_path((0, 0)))

@@ -155,3 +155,36 @@ def test_kernel_count_image_maps_counts_through_the_colormap(rng):
     assert kernelviz.kernel_count_image(field, city).shape == (3, 4, 3)
     with pytest.raises(InputError, match="colormap"):
         kernelviz.kernel_count_image(field, colormap="no-such-map")
+
+
+def test_subdivision_history_of_the_real_fit_is_one_nested_split_path(rng):
+    """With the greedy energy split, each step's layout refines the previous one."""
+    from stages.fit import FitParams
+
+    h = 16
+    lights = rng.lognormal(size=(60, h, 2 * h, 3)).astype(np.float32)
+    transport = np.zeros((h, 2 * h))
+    transport[3:6, 20:26] = 1.0  # a glossy lobe
+    transport[10:, :8] = 0.2     # and a broad diffuse part
+    obs = np.einsum("nrcx,rc->nx", lights.astype(np.float64), transport)
+    params = FitParams(spatial_correction=False)
+    history = kernelviz.subdivision_history(lights, obs, params, steps=(1, 2, 3, 5, 10))
+    assert [len(r) for r, _ in history] == [2, 3, 4, 6, 11]
+
+    def inside(a, b):
+        return a[0] >= b[0] and a[1] <= b[1] and a[2] >= b[2] and a[3] <= b[3]
+
+    for (coarse, _), (fine, _) in zip(history, history[1:]):
+        assert all(any(inside(a, b) for b in coarse) for a in fine)
+    for rects, weights in history:
+        area = (rects[:, 1] - rects[:, 0]) * (rects[:, 3] - rects[:, 2])
+        assert area.sum() == h * 2 * h and (weights >= 0).all()  # a partition of the map
+
+
+def test_layout_scale_enlarges_before_outlining():
+    rects = np.array([[0, 2, 0, 2], [0, 2, 2, 4], [2, 4, 0, 8], [0, 2, 4, 8]], dtype=np.int32)
+    weights = np.ones((4, 3), dtype=np.float32)
+    img = kernelviz.layout_image(rects, weights, 4, scale=4)
+    assert img.shape == (16, 32, 3)
+    np.testing.assert_allclose(img[0, 1], kernelviz.OUTLINE_RGB, atol=DISPLAY_ATOL)
+    np.testing.assert_allclose(img[2, 2], 1.0)  # inside the 8x8 display block of kernel 0

@@ -8,7 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
+from pipeline.cli import main
 from pipeline.errors import ImageFileError
+from pipeline.imageio import write_image
 from pipeline.report import SECTIONS, build_report, held_out_numbers
 from stages.errors import InputError
 
@@ -102,3 +104,19 @@ def test_bad_sections_and_unwritable_folder(tmp_path):
     with pytest.raises(ImageFileError, match="blocker"):
         build_report(tmp_path / "blocker" / "r", stage_timings={"fit": 1.0})
     assert not (tmp_path / "r").exists() or not any((tmp_path / "r").iterdir())
+
+
+def test_cli_rebuilds_the_report_from_its_json(tmp_path, rng):
+    sections = all_sections(rng)
+    build_report(tmp_path / "a", **sections)
+    png = tmp_path / "pic.png"
+    write_image(png, (rng.random((8, 8, 3)) * 255).astype(np.uint8))
+    assert main(["-q", "report", str(tmp_path / "a" / "report.json"), "--out", str(tmp_path / "b"),
+                 "--figure", f"a picture={png}"]) == 0
+    a = json.loads((tmp_path / "a" / "report.json").read_text())["sections"]
+    b = json.loads((tmp_path / "b" / "report.json").read_text())["sections"]
+    assert b.pop("figures") == ["a picture"]
+    a.pop("figures")
+    assert a == b
+    (tmp_path / "bad.json").write_text('{"no_such_section": 1}')
+    assert main(["-q", "report", str(tmp_path / "bad.json"), "--out", str(tmp_path / "c")]) == 1

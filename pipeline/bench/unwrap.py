@@ -9,7 +9,8 @@ same continuous environment averaged over every lat-long pixel (8 x 8 samples).
 
 Rows: ``ours`` (precomputed map, 4 x 4 anti-aliased sub-samples), ``exact-inverse``
 (the probe's resolution floor: the exact inverse map sampled densely, 12 x 12 or
-8 x 8 with ``--quick``), ``ours-noaa`` (one sample per pixel) and ``skylibs``
+8 x 8 with ``--quick``), ``naive`` (the exact map,
+one bilinear sample per pixel, no anti-aliasing) and ``skylibs``
 (``envmap`` sphere -> latlong, which assumes an orthographic camera). Error:
 solid-angle-weighted relative RMS over our valid directions with cones of 4 degrees
 around the true and the method's own sun excluded; sun-direction error (degrees);
@@ -26,6 +27,7 @@ import time
 import warnings
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from pipeline.imageio import read_image
@@ -162,7 +164,9 @@ def run(quick: bool) -> list[dict]:
     t0 = time.perf_counter()
     umap = make_unwrap_map(geometry, (PROBE_SIZE, PROBE_SIZE), OUT_HEIGHT)
     build_ms = 1000 * (time.perf_counter() - t0)
-    umap_noaa = make_unwrap_map(geometry, (PROBE_SIZE, PROBE_SIZE), OUT_HEIGHT, supersample=1)
+    naive_x, naive_y, _ = direction_to_sphere_pixel(directions(OUT_HEIGHT), geometry,
+                                                    (PROBE_SIZE, PROBE_SIZE))
+    naive_x, naive_y = naive_x.astype(np.float32), naive_y.astype(np.float32)
     rows = []
     for name in scenes:
         sky, _ = read_image(HDRI_DIR / f"{name}.exr")
@@ -180,8 +184,8 @@ def run(quick: bool) -> list[dict]:
             methods = {
                 "ours": (ours, _median_ms(lambda: apply_unwrap_map(image, umap), 10 if quick else 30)),
                 "exact-inverse": (_exact_inverse(image, geometry, OUT_HEIGHT, floor_s), math.nan),
-                "ours-noaa": (apply_unwrap_map(image, umap_noaa)[0],
-                              _median_ms(lambda: apply_unwrap_map(image, umap_noaa), 10)),
+                "naive": (cv2.remap(image, naive_x, naive_y, cv2.INTER_LINEAR),
+                          _median_ms(lambda: cv2.remap(image, naive_x, naive_y, cv2.INTER_LINEAR), 10)),
                 "skylibs": (_skylibs(image, geometry, OUT_HEIGHT),
                             _median_ms(lambda: _skylibs(image, geometry, OUT_HEIGHT), 3)),
             }
@@ -190,7 +194,7 @@ def run(quick: bool) -> list[dict]:
                 row.update(_metrics(latlong, truth, valid, sun_dir))
                 row["time_ms"] = ms
                 rows.append(row)
-    for method in ("ours", "exact-inverse", "ours-noaa", "skylibs"):
+    for method in ("ours", "exact-inverse", "naive", "skylibs"):
         mine = [r for r in rows if r["method"] == method]
         med = {"scene": "MEDIAN", "method": method}
         for key in ("rel_rms", "sun_err_deg", "energy_err", "time_ms"):

@@ -4,6 +4,7 @@
 - A bracket that fails is logged and skipped; a device error also closes the source,
   which is reopened with exponential backoff (``capture.reconnect``) before the next bracket.
 - No single error stops the loop (only KeyboardInterrupt/SystemExit do).
+- The device is released while the next slot is more than :data:`IDLE_CLOSE` away.
 - One heartbeat line per bracket at INFO: ``heartbeat camera=... status=ok|failed ...``.
 """
 
@@ -20,13 +21,16 @@ from pipeline.capture.planning import plan_bracket
 from pipeline.capture.schedule import Site, in_window, next_capture_time
 from pipeline.capture.settings import CaptureSettings
 from pipeline.capture.sources import BracketSource, utc_now
-from pipeline.capture.writer import write_bracket
+from pipeline.capture.writer import clear_partials, write_bracket
 from pipeline.errors import DeviceError
 from stages.errors import RelumeError
 
 __all__ = ["CaptureStats", "CaptureRunner"]
 
 log = logging.getLogger(__name__)
+
+IDLE_CLOSE = timedelta(minutes=10)
+"""A wait longer than this releases the device; it is reopened before the next bracket."""
 
 
 @dataclass
@@ -72,8 +76,12 @@ class CaptureRunner:
         self._last_slot: datetime | None = None
 
     def start(self) -> None:
-        """Open the device; a failure here propagates (DeviceError), it is not retried."""
+        """Open the device; a failure here propagates (DeviceError), it is not retried.
+
+        Also removes temporaries an earlier, killed capture of this camera left behind.
+        """
         self._source = self._open_source()
+        clear_partials(self.output, self.camera)
 
     def close(self) -> None:
         """Release the device."""
@@ -99,6 +107,8 @@ class CaptureRunner:
                                 "again in an hour", self.camera)
                     self._sleep(3600.0)
                     continue
+                if when - self._clock() > IDLE_CLOSE:  # e.g. the night: no streaming for hours
+                    self.close()
                 self._wait_until(when)
                 self._last_slot = when
                 self.take_bracket()

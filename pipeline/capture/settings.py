@@ -14,6 +14,8 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 
+from pipeline.capture.planning import exposure_times
+
 __all__ = [
     "parse_duration", "Duration", "ExposureSettings", "WindowSettings", "ReconnectSettings",
     "CaptureSettings",
@@ -156,8 +158,6 @@ class CaptureSettings(_Strict):
 
     @model_validator(mode="after")
     def _exposures_fit_frame_rate(self) -> "CaptureSettings":
-        from pipeline.capture.planning import exposure_times
-
         times = exposure_times(self.exposures)
         longest = times[-1]
         if longest > 1.0 / self.fps:

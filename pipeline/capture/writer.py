@@ -32,7 +32,7 @@ from pipeline.imageio import write_image
 from stages.errors import InputError
 
 __all__ = ["BRACKET_FORMAT", "SIDECAR_SUFFIX", "FRAME_SUFFIX", "bracket_stem", "frame_attributes",
-           "write_bracket"]
+           "write_bracket", "clear_partials"]
 
 log = logging.getLogger(__name__)
 
@@ -107,7 +107,8 @@ def write_bracket(folder: str | os.PathLike, camera: str, frames: Sequence[Frame
     folder : the camera's inbox folder (a ``YYYY-MM-DD`` subfolder is made per UTC day).
     camera : "sky" or "city".
     frames : ``(pixels, metadata)`` pairs from a :class:`~pipeline.capture.sources.BracketSource`,
-        shortest exposure first; pixels (H, W, 3) uint16 or float.
+        shortest exposure first; pixels (H, W, 3) uint16, or float (clipped to [0, 1] for
+        16-bit TIFF).
     file_format : "tiff16" (16-bit TIFF) or "exr" (float EXR).
     zone : IANA time zone of the frames' ``DateTime`` (the camera's configured zone);
         folder and file names are always UTC.
@@ -164,3 +165,20 @@ def _write_sidecar(path: Path, camera: str, frames: Sequence[Frame], names: list
         tmp.unlink(missing_ok=True)
         raise ImageFileError(f"{path}: cannot write bracket sidecar ({exc})") from exc
     return path
+
+
+def clear_partials(folder: str | os.PathLike, camera: str) -> int:
+    """Delete temporaries a killed capture of ``camera`` left under ``folder``; return how many.
+
+    Only this module's hidden ``.<camera>_*.partial*`` names (and OpenImageIO
+    temporaries of them) are touched; frames and sidecars under final names never are.
+    """
+    root = Path(folder)
+    if not root.is_dir():
+        return 0
+    stale = [p for p in root.rglob(f".*{camera}_*.partial*")
+             if p.is_file() and p.name.lstrip(".").startswith(f"{camera}_")]
+    for path in stale:
+        path.unlink(missing_ok=True)
+        log.warning("removed %s, left by an interrupted capture", path)
+    return len(stale)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import functools
 import logging
+import signal
 from pathlib import Path
 
 from pipeline.errors import ConfigError
@@ -32,7 +33,8 @@ def register(subparsers) -> None:
                         help="take one bracket now (if inside the window) and exit; for cron")
     parser.add_argument("--source", choices=("oak", "files"), default="oak",
                         help="oak: the camera (default); files: replay images from --files")
-    parser.add_argument("--files", type=Path, help="folder of images replayed by --source files")
+    parser.add_argument("--files", type=Path, metavar="DIR",
+                        help="folder of images replayed by --source files")
     parser.add_argument("--brackets", type=int, metavar="N",
                         help="stop after N brackets (default: run until interrupted)")
     parser.set_defaults(func=run_capture)
@@ -55,15 +57,27 @@ def run_capture(args: argparse.Namespace) -> int:
     if settings is None:
         raise ConfigError(f"{args.config}: cameras.{args.camera}.capture: missing; relume capture needs "
                           f"this camera's OAK capture settings")
-    output = settings.output if settings.output is not None else config.camera_folder(args.camera)
+    inbox = config.camera_folder(args.camera)
+    output = settings.output if settings.output is not None else inbox
+    if not output.is_relative_to(inbox):
+        log.warning("capture %s: output %s is outside the camera's inbox folder %s; relume ingest "
+                    "will not see these brackets", args.camera, output, inbox)
     runner = CaptureRunner(settings, args.camera, output, functools.partial(_open_source, args, settings),
                            site=(config.site.latitude_deg, config.site.longitude_deg), zone=camera.timezone)
     if args.once:
         return 0 if runner.once() else 1
-    stats = runner.run(brackets=args.brackets)
+    previous = signal.signal(signal.SIGTERM, _stop)  # systemd stops with SIGTERM: close the device
+    try:
+        stats = runner.run(brackets=args.brackets)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     log.info("capture %s: %d brackets written, %d failed, %d reconnects", args.camera, stats.ok,
              stats.failed, stats.reconnects)
     return 0 if stats.ok or not stats.failed else 1
+
+
+def _stop(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def _open_source(args: argparse.Namespace, settings):

@@ -171,6 +171,10 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.fieldstore import FieldStore, file_digest
     from stages.fit import FitParams
 
+    if not args.verbose:  # Dask's cluster start/stop chatter is not news to the user
+        import distributed  # noqa: F401  (importing it sets its loggers' levels, so set ours after)
+
+        logging.getLogger("distributed").setLevel(logging.WARNING)
     if args.out.exists() and not args.resume:
         raise ImageFileError(f"--out {args.out}: already exists; pass --resume to continue that fit "
                              "or choose another path")

@@ -71,26 +71,18 @@ def run(ctx: RunContext) -> StageSummary:
 
 
 def find_candidates(ctx: RunContext, camera: str) -> Iterator[Candidate]:
-    """Complete-looking captures of ``camera``, sorted by path (settledness not checked)."""
+    """Captures of ``camera`` in the inbox (:func:`pipeline.captures.find_captures`), sorted,
+    without temporary files; whether they have settled is checked by :func:`discover`."""
     cam = getattr(ctx.config.cameras, camera)
     folder = ctx.config.camera_folder(camera)
     if not folder.is_dir():
         log.warning("ingest: %s folder %s does not exist (yet)", camera, folder)
         return
     temp = tuple(s.lower() for s in ctx.config.ingest.temp_suffixes)
-    seen: set[Path] = set()
-    for pattern in cam.patterns:
-        for path in sorted(folder.rglob(pattern)):
-            if path in seen or not path.is_file() or _is_temporary(path, folder, temp):
-                continue
-            seen.add(path)
+    for path in captures.find_captures(folder, cam.patterns):
+        if not path.name.lower().endswith(temp):
             yield Candidate(camera=camera, path=path, files=tuple(captures.capture_files(path)),
                             kind=captures.capture_kind(path))
-
-
-def _is_temporary(path: Path, root: Path, temp_suffixes: tuple[str, ...]) -> bool:
-    rel = path.relative_to(root)
-    return any(part.startswith(".") for part in rel.parts) or path.name.lower().endswith(temp_suffixes)
 
 
 def discover(ctx: RunContext, cand: Candidate) -> str:

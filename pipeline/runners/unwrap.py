@@ -13,9 +13,11 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.imageio import read_image, write_latlong_exr
-from pipeline.runners import ItemResult, RunContext, StageSummary, WorkItem, run_items, upstream
 from pipeline.config import SphereConfig
+from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, run_items, same_time,
+                              upstream)
 from stages.unwrap import apply_unwrap_map, detect_sphere, make_unwrap_map
+
 
 STAGE = "unwrap"
 PREVIOUS = "hdr"
@@ -32,7 +34,7 @@ def run(ctx: RunContext) -> StageSummary:
 
 def _unwrap(ctx: RunContext, item: WorkItem, maps: dict) -> ItemResult:
     probe = ctx.config.probe
-    pixels, _ = read_image(item.payload, rgb=False)
+    pixels, info = read_image(item.payload, rgb=False)
     image, saturated = pixels[..., :3], pixels[..., 3]
     if isinstance(probe.sphere, SphereConfig):
         cx, cy, r = probe.sphere.centre_x, probe.sphere.centre_y, probe.sphere.radius
@@ -48,7 +50,7 @@ def _unwrap(ctx: RunContext, item: WorkItem, maps: dict) -> ItemResult:
     sat_map, _ = apply_unwrap_map(np.repeat(saturated[..., None], 3, axis=2), umap, name=item.payload)
     out = np.concatenate([latlong, valid[..., None].astype(np.float32),
                           (sat_map[..., :1] > 0).astype(np.float32)], axis=2)
-    path = write_latlong_exr(ctx.workdir.unwrap(item.key), out)
+    path = write_latlong_exr(ctx.workdir.unwrap(item.key), out, attributes=same_time(info))
     return ItemResult(output_path=path, values={
         "centre_x": float(cx), "centre_y": float(cy), "radius": float(r),
         "valid_fraction": float(valid.mean())})

@@ -69,12 +69,12 @@ class TransportScene:
         Lat-long size of the lights (map_width = 2 map_height).
     kind : (H, W) int8, index into ``KIND_NAMES``.
     albedo : (H, W, 3) float32, RGB factor of each pixel's function.
-    source : (H, W) int64, row of the per-frame value table: ``< n_prototypes`` a dense
-        prototype; else ``n_prototypes + g * h * 2h + r * 2h + c`` = grid kernel g at map
-        pixel (r, c).
+    source : (H, W) int64, what each pixel's function is: ``s < n_prototypes``: dense
+        prototype s; else ``s = n_prototypes + g * h * 2h + r * 2h + c``: grid kernel g
+        (0 mirror delta, 1 refraction Gaussian) centred on map pixel (r, c).
     prototypes : (n_prototypes, h, 2h) float32 dense transport functions.
-    grid_kernels : tuple of (2k+1,) float64 separable 1-D kernels; grid kernel g is the
-        outer product of ``grid_kernels[g]`` with itself (0: mirror delta, 1: refraction).
+    refraction_kernel : (2k+1,) float64, separable 1-D kernel; the refraction lobe is its
+        outer product with itself (sums to 1). The mirror kernel is a single pixel.
     skyline_deg : (2h,) float64, elevation (degrees) of the skyline above each map column.
     """
 
@@ -86,7 +86,7 @@ class TransportScene:
     albedo: np.ndarray
     source: np.ndarray
     prototypes: np.ndarray
-    grid_kernels: tuple[np.ndarray, ...]
+    refraction_kernel: np.ndarray
     skyline_deg: np.ndarray
 
     @property
@@ -129,10 +129,11 @@ class TransportScene:
             # pixel-major (h, w, m, 3): one map pixel's values under every frame are contiguous
             lt = np.ascontiguousarray(np.moveaxis(block, 0, 2), dtype=np.float32)
             dense = (flat_proto @ lt.reshape(h * w, m * 3)).reshape(-1, m, 3)
-            grids = np.empty((len(self.grid_kernels),) + lt.shape, dtype=np.float32)
-            for g, kernel in enumerate(self.grid_kernels):
-                _correlate_wrap(lt, kernel, grids[g])
-            _gather(dense, grids.reshape(len(self.grid_kernels), h * w, m, 3), source, albedo, out, f0)
+            refracted = np.empty_like(lt)
+            _correlate_wrap(lt.reshape(h, w, m * 3), self.refraction_kernel,
+                            refracted.reshape(h, w, m * 3))
+            _gather(dense, lt.reshape(h * w, m, 3), refracted.reshape(h * w, m, 3),
+                    source, albedo, out, f0)
         images = out.reshape(n, self.height, self.width, 3)
         return images[0] if single else images
 
@@ -153,7 +154,7 @@ class TransportScene:
         h, w = self.map_height, self.map_width
         g, q = divmod(src - self.n_prototypes, h * w)
         r, c = divmod(q, w)
-        kernel = self.grid_kernels[g]
+        kernel = np.ones(1) if g == 0 else self.refraction_kernel
         k = len(kernel) // 2
         t = np.zeros((h, w))
         for dr in range(-k, k + 1):
@@ -166,45 +167,48 @@ class TransportScene:
 @numba.njit(cache=True, parallel=True)
 def _correlate_wrap(lt, kernel, out):
     """``out[r, c] = sum G[dr, dc] lt[r + dr, c + dc]`` for separable G = kernel x kernel;
-    rows outside the map are zero, columns wrap. lt, out: (h, w, m, 3)."""
-    h, w, m = lt.shape[0], lt.shape[1], lt.shape[2]
+    rows outside the map are zero, columns wrap. lt, out: (h, w, v) with v values per pixel."""
+    h, w, nv = lt.shape
     k = kernel.shape[0] // 2
     for r in numba.prange(h):
-        tmp = np.zeros((w, m, 3))
+        tmp = np.zeros((w, nv))
         for dr in range(-k, k + 1):
             rr = r + dr
             if 0 <= rr < h:
                 g = kernel[dr + k]
                 for c in range(w):
-                    for f in range(m):
-                        for ch in range(3):
-                            tmp[c, f, ch] += g * lt[rr, c, f, ch]
+                    for j in range(nv):
+                        tmp[c, j] += g * lt[rr, c, j]
         for c in range(w):
-            for f in range(m):
-                for ch in range(3):
-                    acc = 0.0
-                    for dc in range(-k, k + 1):
-                        acc += kernel[dc + k] * tmp[(c + dc) % w, f, ch]
-                    out[r, c, f, ch] = acc
+            for j in range(nv):
+                out[r, c, j] = 0.0
+            for dc in range(-k, k + 1):
+                g = kernel[dc + k]
+                cc = (c + dc) % w
+                for j in range(nv):
+                    out[r, c, j] += g * tmp[cc, j]
 
 
 @numba.njit(cache=True, parallel=True)
-def _gather(dense, grids, source, albedo, out, f0):
-    """out[f0 + f, p] = albedo[p] * (dense or grid-kernel value of p's source under frame f)."""
+def _gather(dense, mirror, refraction, source, albedo, out, f0):
+    """out[f0 + f, p] = albedo[p] * (value of p's source under frame f).
+
+    dense (n_proto, m, 3); mirror, refraction (h w, m, 3); see TransportScene.source."""
     n_pix = source.shape[0]
     n_proto = dense.shape[0]
-    hw = grids.shape[1]
+    hw = mirror.shape[0]
     m = dense.shape[1]
     for p in numba.prange(n_pix):
         s = source[p]
+        if s < n_proto:
+            values = dense[s]
+        elif s < n_proto + hw:
+            values = mirror[s - n_proto]
+        else:
+            values = refraction[s - n_proto - hw]
         for f in range(m):
             for k in range(3):
-                if s < n_proto:
-                    v = dense[s, f, k]
-                else:
-                    g, q = divmod(s - n_proto, hw)
-                    v = grids[g, q, f, k]
-                out[f0 + f, p, k] = albedo[p, k] * v
+                out[f0 + f, p, k] = albedo[p, k] * values[f, k]
 
 
 def _skyline(width: int, rng: np.random.Generator) -> np.ndarray:
@@ -358,7 +362,7 @@ def make_scene(height: int, width: int, map_height: int, *, seed: int,
 
     x = np.arange(-_REFRACTION_RADIUS_PX, _REFRACTION_RADIUS_PX + 1)
     gauss = np.exp(-0.5 * (x / _REFRACTION_SIGMA_PX) ** 2)
-    kernels = (np.ones(1), gauss / gauss.sum())
     return TransportScene(height=height, width=width, map_height=map_height, map_width=map_width,
                           kind=kind, albedo=albedo.astype(np.float32), source=source,
-                          prototypes=prototypes, grid_kernels=kernels, skyline_deg=skyline)
+                          prototypes=prototypes, refraction_kernel=gauss / gauss.sum(),
+                          skyline_deg=skyline)

@@ -1,0 +1,164 @@
+"""``relume bench render``: relighting speed (single frame, batched sliding bars) with its error.
+
+A random K-kernel field (even-split kd-tree layouts over the lat-long map, one of 64
+layouts per 8 x 8 pixel tile, random non-negative RGB weights) at 1024 x 768 over
+512 x 256 maps (``--quick``: 256 x 192 over 128 x 64). Rows: ``field read`` (one pass
+over the field's arrays: the memory floor of any renderer), ``single`` (one procedural
+sky per call, SAT included), ``batched`` (the paper's 64-position sliding bar through
+``render_batch``). Times are medians of ``--repeats`` runs after a warm-up (numba's
+cached compile); error is relative to a float64 per-pixel reference (rectangle sums
+straight from the map) on a random subset of pixels: max |err| / max |ref| per frame.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import statistics
+import time
+
+import numba
+import numpy as np
+
+from stages.field import KernelField
+from stages.lights import paper_bar_sweep
+from stages.relight import render, render_batch
+from stages.synthetic.sky import sky_sequence
+
+FULL = (768, 1024, 256)
+QUICK = (192, 256, 64)
+N_LAYOUTS = 64
+TILE = 8
+N_CHECK_PIXELS = 300
+BOSTON = (42.36, -71.06)
+NOON_UTC = 1717257600.0  # 2024-06-01 16:00 UTC
+
+
+def _kd_layout(h: int, w: int, kernels: int, rng: np.random.Generator) -> np.ndarray:
+    """One even-split kd-tree partition of the map into ``kernels`` rectangles (K, 4)."""
+    rects = [(0, h, 0, w)]
+    while len(rects) < kernels:
+        areas = np.array([(r1 - r0) * (c1 - c0) for r0, r1, c0, c1 in rects], dtype=float)
+        splittable = areas > 1
+        i = rng.choice(len(rects), p=splittable * areas / (splittable * areas).sum())
+        r0, r1, c0, c1 = rects.pop(i)
+        if (c1 - c0 > 1 and rng.uniform() < 0.5) or r1 - r0 == 1:
+            mid = (c0 + c1) // 2
+            rects += [(r0, r1, c0, mid), (r0, r1, mid, c1)]
+        else:
+            mid = (r0 + r1) // 2
+            rects += [(r0, mid, c0, c1), (mid, r1, c0, c1)]
+    return np.array(rects, dtype=np.int32)
+
+
+def random_field(height: int, width: int, map_height: int, kernels: int, seed: int) -> KernelField:
+    """A random field with ``kernels`` kernels per pixel, spatially coherent layouts."""
+    rng = np.random.default_rng(seed)
+    h, w = map_height, 2 * map_height
+    layouts = np.stack([_kd_layout(h, w, kernels, rng) for _ in range(N_LAYOUTS)])
+    tiles = rng.integers(0, N_LAYOUTS, (-(-height // TILE), -(-width // TILE)))
+    which = np.repeat(np.repeat(tiles, TILE, 0), TILE, 1)[:height, :width].ravel()
+    rects = layouts[which].reshape(-1, 4)
+    weights = rng.uniform(0.0, 1.0 / kernels, (len(rects), 3)).astype(np.float32)
+    offsets = np.arange(height * width + 1, dtype=np.int64) * kernels
+    return KernelField(height, width, h, w, offsets, rects, weights)
+
+
+@numba.njit(cache=True, parallel=True)
+def _touch(rects, weights):
+    """Read every kernel once (the renderer's memory floor)."""
+    total = 0.0
+    for k in numba.prange(rects.shape[0]):
+        total += rects[k, 1] - rects[k, 0] + rects[k, 3] - rects[k, 2] + weights[k, 0] + weights[k, 1] + weights[k, 2]
+    return total
+
+
+def _reference(field: KernelField, light: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """float64 relit values of the given flat pixels, straight from the map (no SAT)."""
+    light = light.astype(np.float64)
+    out = np.zeros((len(pixels), 3))
+    for i, p in enumerate(pixels):
+        for k in range(field.offsets[p], field.offsets[p + 1]):
+            r0, r1, c0, c1 = field.rects[k]
+            out[i] += field.weights[k] * light[r0:r1, c0:c1].sum(axis=(0, 1))
+    return out
+
+
+def _rel_error(images: np.ndarray, field: KernelField, lights: np.ndarray, pixels: np.ndarray) -> float:
+    worst = 0.0
+    for f in range(len(lights)):
+        ref = _reference(field, lights[f], pixels)
+        got = images[f].reshape(-1, 3)[pixels].astype(np.float64)
+        worst = max(worst, float(np.abs(got - ref).max() / max(np.abs(ref).max(), 1e-300)))
+    return worst
+
+
+def _median_s(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def run(quick: bool, repeats: int, frames: int, batch: int, kernels: int, seed: int) -> list[str]:
+    height, width, map_height = QUICK if quick else FULL
+    t = time.perf_counter()
+    field = random_field(height, width, map_height, kernels, seed)
+    build_s = time.perf_counter() - t
+    sky = sky_sequence([NOON_UTC], *BOSTON, map_height, seed=seed, cover=0.3).maps[0]
+    bars = paper_bar_sweep(map_height, positions=frames)
+    rng = np.random.default_rng(seed)
+    pixels = rng.choice(height * width, min(N_CHECK_PIXELS, height * width), replace=False)
+    n_pix = height * width
+
+    t = time.perf_counter()
+    render_batch(field, bars[:2], batch=batch)
+    single = render(field, sky)
+    _touch(field.rects, field.weights)
+    warm_s = time.perf_counter() - t
+    read_s = _median_s(lambda: _touch(field.rects, field.weights), repeats)
+    single_s = _median_s(lambda: render(field, sky), repeats)
+    batch_s = _median_s(lambda: render_batch(field, bars, batch=batch), repeats)
+    err_single = _rel_error(single[None], field, sky[None], pixels)
+    relit = render_batch(field, bars, batch=batch)
+    check = np.linspace(0, frames - 1, min(frames, 4)).astype(int)
+    err_batch = _rel_error(relit[check], field, bars[check], pixels[:100])
+    peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+
+    lines = [
+        f"relume bench render: field {width}x{height} over {2 * map_height}x{map_height} maps, "
+        f"K={kernels} ({field.n_kernels:,} kernels, {field.nbytes() / n_pix:.1f} bytes/pixel, "
+        f"{field.nbytes() / 2 ** 20:.0f} MiB), {numba.get_num_threads()} threads, median of {repeats}",
+        f"{'setting':<34}{'ms/call':>10}{'ms/frame':>10}{'frames/s':>10}{'rel.err':>11}",
+        f"{'field read (floor)':<34}{read_s * 1e3:>10.1f}{read_s * 1e3:>10.1f}{1 / read_s:>10.1f}{'-':>11}",
+        f"{'single frame (sky, SAT incl.)':<34}{single_s * 1e3:>10.1f}{single_s * 1e3:>10.1f}"
+        f"{1 / single_s:>10.1f}{err_single:>11.1e}",
+        f"{f'batched {frames} bars (batch {batch})':<34}{batch_s * 1e3:>10.1f}{batch_s / frames * 1e3:>10.1f}"
+        f"{frames / batch_s:>10.1f}{err_batch:>11.1e}",
+        f"targets (full size): single <= 65 ms, batched >= 30 frames/s; "
+        f"field build {build_s:.1f} s, first calls (compile/cache load) {warm_s:.1f} s, "
+        f"peak memory {peak_gb:.2f} GiB",
+    ]
+    return lines
+
+
+def _handler(args: argparse.Namespace) -> int:
+    for line in run(args.quick, args.repeats, args.frames, args.batch, args.kernels, args.seed):
+        print(line)
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add ``relume bench render [--quick] [--repeats N] [--frames F] [--batch B]``."""
+    parser = subparsers.add_parser(
+        "render", help="relighting speed: single frame and batched sliding bars, with error",
+        description=__doc__.split("\n\n")[1])
+    parser.add_argument("--quick", action="store_true", help="256x192 field over 128x64 maps")
+    parser.add_argument("--repeats", type=int, default=5, help="timed runs per setting (median)")
+    parser.add_argument("--frames", type=int, default=64, help="sliding-bar positions")
+    parser.add_argument("--batch", type=int, default=16, help="frames per pass over the field")
+    parser.add_argument("--kernels", type=int, default=25, help="kernels per pixel")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.set_defaults(func=_handler)

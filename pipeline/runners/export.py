@@ -1,0 +1,154 @@
+"""Runner of the ``export`` stage: MP4s, contact sheets, comparison sheets, kernel pictures, report.
+
+One item per rendered sequence: its EXR frames (``render/<name>/frames.json``) are
+tone-mapped (``export.tonemap``, one exposure per sequence unless ``export.exposure``)
+into ``export/<name>.mp4`` and ``export/<name>_contact.png``
+(:func:`pipeline.export.export_sequence`); held-out frames also get an
+actual | predicted | error sheet each. Then one item ``report``: kernel pictures
+(paper Figure 8) and the kernels-per-pixel map, and ``export/report/report.html`` +
+``report.json`` (:func:`pipeline.report.build_report`) with the held-out errors,
+Table 1's kernel statistics, the classification, pairing and clock offset.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.export import (export_sequence, write_comparison_sheet, write_kernel_count_map,
+                             write_kernel_pictures)
+from pipeline.fieldstore import load_field
+from pipeline.imageio import read_image
+from pipeline.report import build_report
+from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
+                              upstream)
+from pipeline.workdir import atomic_write_bytes
+from stages.kernelviz import kernel_statistics
+
+STAGE = "export"
+REPORT = "report"
+#: City pixels shown in the kernel pictures: the ones with the most kernels, at most this many.
+KERNEL_PICTURE_PIXELS = 3
+
+
+def run(ctx: RunContext) -> StageSummary:
+    renders = upstream(ctx, "render")
+    wanted = [s.name for s in ctx.config.render.sequences if s.name in renders]
+    params = ctx.config.export.model_dump(mode="json")
+    items = [WorkItem(key=name, input_hash=renders[name].output_hash, payload=renders[name].output_path)
+             for name in wanted]
+    summary = run_items(ctx, STAGE, items, params, lambda item: _export(ctx, item))
+    exports = {k: r for k, r in upstream(ctx, STAGE).items() if k in wanted}
+    if ctx.config.export.report and exports:
+        report_in = hash_json([[k, r.output_hash] for k, r in sorted(exports.items())]
+                              + [_catalog_facts(ctx)])
+        rep = run_items(ctx, STAGE, [WorkItem(key=REPORT, input_hash=report_in)], params,
+                        lambda item: _report(ctx, exports))
+        summary.done += rep.done
+        summary.unchanged += rep.unchanged
+        summary.failed += rep.failed
+        summary.failures += rep.failures
+    for name in wanted:
+        summary.outputs[f"video {name}"] = ctx.workdir.export / f"{name}.mp4"
+    if ctx.config.export.report:
+        summary.outputs["report"] = ctx.workdir.export / REPORT / "report.html"
+    return summary
+
+
+def _frames(manifest_path: str) -> tuple[dict, np.ndarray]:
+    manifest = json.loads(Path(manifest_path).read_text())
+    folder = Path(manifest_path).parent
+    return manifest, np.stack([read_image(folder / f)[0] for f in manifest["frames"]])
+
+
+def _export(ctx: RunContext, item: WorkItem) -> ItemResult:
+    cfg = ctx.config.export
+    manifest, frames = _frames(item.payload)
+    out = export_sequence(frames, ctx.workdir.export, name=item.key, fps=cfg.fps, crf=cfg.quality,
+                          operator=cfg.tonemap, exposure=cfg.exposure, exr=False, mp4=True,
+                          contact=True)
+    record = {"sequence": item.key, "frames": int(out["frames"]), "exposure": float(out["exposure"]),
+              "mp4": str(out["mp4"]), "contact": str(out["contact"])}
+    if manifest["kind"] == "heldout":
+        record["held_out"] = _comparisons(ctx, item.key, manifest, frames)
+    path = atomic_write_bytes(ctx.workdir.export / f"{item.key}.json",
+                              json.dumps(record, indent=1).encode())
+    return ItemResult(output_path=path, values={k: v for k, v in record.items() if k != "held_out"})
+
+
+def _comparisons(ctx: RunContext, name: str, manifest: dict, predicted: np.ndarray) -> list[dict]:
+    hdrs = upstream(ctx, "hdr")
+    rows = []
+    for i, ((sky, city), pred) in enumerate(zip(manifest["pairs"], predicted)):
+        actual = read_image(hdrs[city].output_path, rgb=False)[0][..., :3]
+        sheet, metrics = write_comparison_sheet(ctx.workdir.export / f"{name}_compare_{i:02d}.png",
+                                                actual, pred, operator=ctx.config.export.tonemap,
+                                                title=sky)
+        rows.append({"name": sky, "city": city, "sheet": str(sheet),
+                     "relative_rms": metrics["relative_rms"], "psnr_db": _finite(metrics["psnr_db"])})
+    return rows
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def _catalog_facts(ctx: RunContext) -> dict:
+    """What the report states about the catalog (part of the report's input)."""
+    pairing = ctx.catalog.latest_pairing()
+    field = ctx.catalog.latest_field()
+    return {
+        "classification": ctx.catalog.class_counts(),
+        "pairing": None if pairing is None else {
+            "pairs": len(pairing.pairs), "tolerance_s": ctx.config.pairing.tolerance_s,
+            **{f"unpaired_{k}": len(v) for k, v in sorted(pairing.unpaired.items())}},
+        "clock_offset": None if pairing is None else {
+            "offset_s": pairing.offset_s, "uncertainty_s": pairing.uncertainty_s,
+            "source": pairing.source},
+        "field": None if field is None else {"path": field.path, "mode": field.mode,
+                                             "training_pairs": len(field.pair_keys)},
+    }
+
+
+def _report(ctx: RunContext, exports: dict) -> ItemResult:
+    facts = _catalog_facts(ctx)
+    latest = ctx.catalog.latest_field()
+    field, _ = load_field(latest.path)
+    out_dir = ctx.workdir.export / REPORT
+    figures = _kernel_figures(ctx, field, latest, out_dir)
+    held_out, timings = [], {}
+    for name, rec in sorted(exports.items()):
+        record = json.loads(Path(rec.output_path).read_text())
+        figures[f"{name}: contact sheet"] = record["contact"]
+        held_out += [{"name": r["name"], "label": "held out", "relative_rms": r["relative_rms"],
+                      "psnr_db": r["psnr_db"]} for r in record.get("held_out", [])]
+    fit = ctx.catalog.stage_record("fit", "field")
+    if fit is not None and "fit_seconds" in fit.values:
+        timings["fit"] = fit.values["fit_seconds"]
+    path = build_report(out_dir, title=f"relume report: {ctx.config.site.name}",
+                        held_out=held_out or None, kernel_stats=kernel_statistics(field),
+                        stage_timings=timings or None, classification=facts["classification"],
+                        pairing=facts["pairing"], clock_offset=facts["clock_offset"],
+                        figures=figures, operator=ctx.config.export.tonemap,
+                        meta={"site": ctx.config.site.name, "run_id": ctx.run_id,
+                              "field": facts["field"]})
+    return ItemResult(output_path=path, values={"held_out_frames": len(held_out)})
+
+
+def _kernel_figures(ctx: RunContext, field, latest, out_dir: Path) -> dict[str, str]:
+    """Kernel pictures (Figure 8) for the pixels with the most kernels, and the kernel-count map."""
+    fills, hdrs = upstream(ctx, "fill"), upstream(ctx, "hdr")
+    pairs = [(s, c) for s, c in latest.pair_keys if s in fills and c in hdrs]
+    lights = np.stack([read_image(fills[s].output_path, rgb=False)[0][..., :3] for s, _ in pairs])
+    images = np.stack([read_image(hdrs[c].output_path, rgb=False)[0][..., :3] for _, c in pairs])
+    counts = field.kernels_per_pixel()
+    order = np.argsort(counts, axis=None, kind="stable")[::-1][:KERNEL_PICTURE_PIXELS]
+    pixels = [tuple(int(v) for v in np.unravel_index(i, counts.shape)) for i in order]
+    city = images.mean(axis=0)
+    pictures = write_kernel_pictures(out_dir / "kernel_pictures.png", lights, images, pixels,
+                                     ctx.config.fit.params(), city=city)
+    count_map = write_kernel_count_map(out_dir / "kernels_per_pixel.png", field, city)
+    return {"kernel layouts after 1..24 subdivisions (Figure 8)": str(pictures),
+            "kernels per pixel": str(count_map)}

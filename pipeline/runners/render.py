@@ -1,0 +1,101 @@
+"""Runner of the ``render`` stage: relight the field under each configured sequence (paper §7).
+
+One item per ``render.sequences`` entry:
+
+- ``bars``: a bar of light sliding across the sky (:func:`stages.lights.sliding_bars`);
+- ``rotation``: a shipped or given HDR map turned through a full circle
+  (:func:`pipeline.export.load_light` + :func:`stages.lights.azimuth_sweep`);
+- ``heldout``: the filled sky maps of the pairs the fit held out.
+
+Frames are rendered ``render.batch_size`` at a time (:func:`stages.relight.render_batch`
+reads the field once per batch) and written as float EXR into ``render/<name>/``;
+``frames.json`` (written last) lists them with digests of their pixels and, for
+``heldout``, the pairs. A sequence is redone when the field or its settings change.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.config import SHIPPED_MAPS, BarsSequence, HeldoutSequence, RotationSequence
+from pipeline.export import load_light, write_exr_sequence
+from pipeline.fieldstore import FieldStore, array_digest, load_field
+from pipeline.imageio import read_image
+from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, file_hash, hash_json,
+                              run_items, upstream)
+from pipeline.workdir import atomic_write_bytes
+from stages.lights import azimuth_sweep, sliding_bars
+from stages.relight import render_batch
+
+STAGE = "render"
+MANIFEST = "frames.json"
+HDRI_DIR = Path(__file__).resolve().parents[2] / "stages" / "data" / "hdri"
+
+
+def run(ctx: RunContext) -> StageSummary:
+    latest = ctx.catalog.latest_field()
+    fit = ctx.catalog.stage_record("fit", "field")
+    if latest is None or fit is None or fit.status != "done":
+        summary = StageSummary(STAGE)
+        summary.note = "no field yet"
+        return summary
+    fingerprint = FieldStore.open(latest.path).meta.fingerprint()
+    held_out = [tuple(p) for p in fit.values.get("held_out", [])]
+    fills = upstream(ctx, "fill")
+    items = []
+    for seq in ctx.config.render.sequences:
+        inputs = [fingerprint, seq.model_dump(mode="json")]
+        if isinstance(seq, HeldoutSequence):
+            inputs.append([[s, fills[s].output_hash] for s, _ in held_out if s in fills])
+        elif isinstance(seq, RotationSequence) and seq.map not in SHIPPED_MAPS:
+            inputs.append(file_hash(seq.map))
+        items.append(WorkItem(key=seq.name, input_hash=hash_json(inputs), payload=seq))
+    cache: dict = {}  # the field, loaded once per run when some sequence needs rendering
+
+    def field():
+        if "field" not in cache:
+            cache["field"] = load_field(latest.path)[0]
+        return cache["field"]
+
+    summary = run_items(ctx, STAGE, items, {"batch_size": ctx.config.render.batch_size},
+                        lambda item: _render(ctx, item, field, held_out, fills))
+    for seq in ctx.config.render.sequences:
+        summary.outputs[f"render {seq.name}"] = ctx.workdir.render(seq.name)
+    return summary
+
+
+def _lights(seq, height: int, held_out, fills) -> np.ndarray:
+    """The sequence's lat-long maps, (F, h, 2h, 3) float32."""
+    if isinstance(seq, BarsSequence):
+        return sliding_bars(height, orientation=seq.orientation, width_deg=seq.width_deg,
+                            positions=seq.positions, value=seq.value, soft_edge_px=seq.soft_edge_px)
+    if isinstance(seq, RotationSequence):
+        path = HDRI_DIR / f"{seq.map}.exr" if seq.map in SHIPPED_MAPS else Path(seq.map)
+        return azimuth_sweep(seq.scale * load_light(path, height), seq.steps)
+    maps = [read_image(fills[s].output_path, rgb=False)[0][..., :3] for s, _ in held_out if s in fills]
+    if not maps:
+        raise ValueError("no held-out pairs (fit.holdout_pairs is 0 or too few usable pairs)")
+    return np.stack(maps)
+
+
+def _render(ctx: RunContext, item: WorkItem, field, held_out, fills) -> ItemResult:
+    seq = item.payload
+    kf = field()
+    lights = _lights(seq, kf.map_height, held_out, fills)
+    folder = ctx.workdir.render(seq.name)
+    batch = ctx.config.render.batch_size
+    frames, digests = [], []
+    for start in range(0, len(lights), batch):
+        chunk = render_batch(kf, lights[start:start + batch], batch=batch)
+        frames += write_exr_sequence(folder, chunk, stem=seq.name, start=start,
+                                     attributes={"DateTime": ""})
+        digests += [array_digest(f) for f in chunk]
+    manifest = {"sequence": seq.name, "kind": seq.kind, "field": str(ctx.catalog.latest_field().path),
+                "frames": [p.name for p in frames], "digests": digests}
+    if isinstance(seq, HeldoutSequence):
+        manifest["pairs"] = [list(p) for p in held_out if p[0] in fills]
+    path = atomic_write_bytes(folder / MANIFEST, json.dumps(manifest, indent=1).encode())
+    return ItemResult(output_path=path, values={"frames": len(frames)})
