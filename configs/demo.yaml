@@ -22,7 +22,7 @@ cameras:
     patterns: ["*.bracket.json", "*.exr"]
 
 probe:
-  sphere: detect
+  sphere: {centre_x: 63.5, centre_y: 63.5, radius: 57.6}   # where the demo writer puts it
   camera: perspective
   fov_deg: 16.0
   heading_deg: 0.0
@@ -30,9 +30,6 @@ probe:
   grazing_cutoff_deg: 80.0
   latlong_height: 32         # sky maps 64 x 32
   fill_method: telea
-
-classify:
-  check_sun: true
 
 pairing:
   tolerance_s: 30

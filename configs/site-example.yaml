@@ -57,6 +57,10 @@ probe:                           # stages.unwrap.ProbeGeometry + output settings
 classify:                        # stages.classify.ClassifyThresholds (+ measure settings)
   check_sun: true                # compare the brightest spot with the solar position
   cone_deg: 3.0                  # half-angle of the sun cone
+  structure_window_deg: 8.0      # cloud-structure measure: window, contrast, lowest elevation,
+  structure_contrast: 0.15       #   exclusion around the sun
+  structure_min_elevation_deg: 5.0
+  structure_exclusion_deg: 12.0
   min_energy: 0.02               # below: too_dark
   max_sun_fraction: 0.3          # sun cone holds more of the energy: sun_only (unless clouds)
   min_cloud_fraction: 0.03

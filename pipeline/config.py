@@ -218,9 +218,6 @@ def _params(section: BaseModel, cls: type, base: type[BaseModel]):
 
 
 class _ClassifyExtra(_Strict):
-    check_sun: bool = Field(True, description="cross-check the brightest spot with the solar "
-                                              "position for the frame's time and the site")
-    cone_deg: float = Field(3.0, gt=0, lt=45, description="half-angle of the sun cone, degrees")
     def thresholds(self) -> ClassifyThresholds:
         """The section as the stage's :class:`~stages.classify.ClassifyThresholds`."""
         return _params(self, ClassifyThresholds, _ClassifyExtra)

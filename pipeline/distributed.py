@@ -25,7 +25,6 @@ import contextlib
 import logging
 import os
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import dask
@@ -84,10 +83,11 @@ def _client(client, scheduler: str | None, workers: int, threads_per_worker: int
         return
     if scheduler is not None:
         try:
-            with Client(scheduler, timeout="20s") as c:
-                yield c
+            c = Client(scheduler, timeout="20s")
         except OSError as exc:
             raise RelumeError(f"scheduler {scheduler!r}: cannot connect ({exc})") from None
+        with c:
+            yield c
         return
     with local_cluster(workers, threads_per_worker) as cluster, Client(cluster) as c:
         yield c

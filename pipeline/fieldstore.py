@@ -188,6 +188,11 @@ def array_digest(*arrays: np.ndarray | None) -> str:
     return h.hexdigest()
 
 
+def text_digest(text: str) -> str:
+    """SHA-256 of a text (UTF-8)."""
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def file_digest(path: str | os.PathLike) -> str:
     """SHA-256 of a file's bytes."""
     h = hashlib.sha256()
@@ -283,6 +288,14 @@ def _write_json_atomic(dest: Path, doc: dict[str, Any]) -> None:
         raise
 
 
+def _unfinished_create(path: Path) -> bool:
+    """True for a store directory left by a create killed before its header was written."""
+    if not path.is_dir() or (path / HEADER_NAME).exists():
+        return False
+    return ({p.name for p in path.iterdir()} <= {TILE_DIR}
+            and not any((path / TILE_DIR).glob("*.npz")))
+
+
 def _diff_meta(a: FieldMeta, b: FieldMeta) -> list[str]:
     names = ["height", "width", "map_height", "map_width", "tile_height", "tile_width", "halo",
              "weights_dtype", "fit_params", "convention", "format_version"]
@@ -331,6 +344,10 @@ class FieldStore:
             :class:`FieldFormatError`; with False an existing path is an error.
         """
         path = Path(path)
+        if exist_ok and _unfinished_create(path):
+            (path / TILE_DIR).mkdir(exist_ok=True)
+            _write_json_atomic(path / HEADER_NAME, _header_json(meta))
+            return cls(path, meta)
         if path.exists():
             if not exist_ok:
                 raise FieldFormatError(f"{path}: already exists; remove it or choose another path")

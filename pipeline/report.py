@@ -31,6 +31,7 @@ from pipeline.errors import ImageFileError
 from pipeline.export import comparison_figure, figure_to_rgb, frame_metrics, png_bytes, prepare_destination
 from pipeline.imageio import read_image
 from stages.errors import InputError
+from stages.tonemap import tonemap
 
 REPORT_FORMAT = "relume-report/1"
 #: Section keys and their headings, in page order.
@@ -188,11 +189,11 @@ def _plot_held_out(rows: Sequence[Mapping[str, Any]]) -> bytes:
     return _figure_png(fig)
 
 
-def _figure_image_png(value: Any, caption: str) -> bytes:
+def _figure_image_png(value: Any, caption: str, operator: str) -> bytes:
     if isinstance(value, (str, os.PathLike)):
         pixels, info = read_image(value)
-        value = pixels if info.is_float else np.round(pixels * 255)
-        value = np.clip(value, 0, 255).astype(np.uint8)
+        value = (tonemap(pixels, operator) if info.is_float
+                 else np.round(np.clip(pixels, 0, 1) * 255).astype(np.uint8))
     arr = np.asarray(value)
     if arr.dtype != np.uint8 or arr.ndim != 3 or arr.shape[-1] != 3:
         raise InputError(f"figures[{caption!r}]: expected an (H, W, 3) uint8 image or a PNG path, "
@@ -285,10 +286,10 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
     classification : e.g. ``{"ok": 97, "sun_only": 40, ...}`` (any JSON-able values).
     pairing : e.g. ``{"pairs": 120, "unpaired_sky": 3, "unpaired_city": 1, "tolerance_s": 30}``.
     clock_offset : e.g. ``{"offset_s": 12.5, "uncertainty_s": 0.4}``.
-    figures : ``{caption: (H, W, 3) uint8 image or path of a PNG}`` (kernel pictures,
-        relit frames, contact sheets), embedded.
+    figures : ``{caption: (H, W, 3) uint8 image or path of an image file}`` (kernel
+        pictures, relit frames, contact sheets), embedded; HDR files are tone-mapped.
     comparisons : number of worst held-out frames that get a comparison sheet.
-    operator : tone-mapping operator of the comparison sheets.
+    operator : tone-mapping operator of the comparison sheets and HDR figures.
     meta : extra facts for the JSON's ``meta`` (config name, code version, ...).
 
     Returns
@@ -365,7 +366,7 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
     if figures is not None:
         numbers["figures"] = list(figures)
         html_parts["figures"] = "".join(
-            f"<figure>{_img_tag(_figure_image_png(v, k), k)}<figcaption>{html.escape(k)}"
+            f"<figure>{_img_tag(_figure_image_png(v, k, operator), k)}<figcaption>{html.escape(k)}"
             f"</figcaption></figure>" for k, v in figures.items())
 
     created = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")

@@ -19,10 +19,13 @@ luminance is Rec. 709 Y of the linear RGB; non-finite and invalid pixels are lef
 - ``sun_angle_deg``: angle between the brightest spot and the predicted sun (NaN
   without a prediction), a cross-check of timestamp and probe orientation.
 - ``cloud_fraction``: share of the sky (above ``structure_min_elevation_deg``, more
-  than ``structure_exclusion_deg`` from the brightest spot and the predicted sun) whose
-  local standard deviation of log luminance, over a window ``structure_window_deg``
-  wide, exceeds ``structure_contrast``: clear sky is a smooth gradient, cloud edges
-  are not. Overcast skies are uniform but then ``sun_fraction`` is small.
+  than ``structure_exclusion_deg`` plus half a window from the brightest spot and the
+  predicted sun) whose
+  local detail of log luminance (RMS, over a window ``structure_window_deg`` wide and
+  at least 3 pixels, of log luminance minus its local mean, sky pixels only) exceeds
+  ``structure_contrast``: clear sky is a smooth gradient, which the local mean
+  follows, cloud edges are not. Overcast skies are uniform but then
+  ``sun_fraction`` is small.
 - ``saturated_fraction``: solid-angle share of valid pixels flagged saturated.
 - ``nonfinite_count``: valid pixels with a NaN/inf channel.
 - ``valid_fraction``: solid-angle share of the sphere that is valid.
@@ -55,7 +58,7 @@ class ClassifyThresholds:
         Half-angle of the sun cone, degrees (at least 1.5 map pixels are used).
     structure_window_deg, structure_contrast, structure_min_elevation_deg, structure_exclusion_deg
         The cloud-structure measure: window width (degrees), threshold on the local
-        std of natural-log luminance, lowest elevation (degrees) and the exclusion
+        detail of natural-log luminance, lowest elevation (degrees) and the exclusion
         around the sun (degrees).
     min_energy : float
         ``total_energy`` below this is ``too_dark`` (same radiance units as the maps).
@@ -78,7 +81,7 @@ class ClassifyThresholds:
     check_sun: bool = True
     cone_deg: float = 3.0
     structure_window_deg: float = 8.0
-    structure_contrast: float = 0.15
+    structure_contrast: float = 0.08
     structure_min_elevation_deg: float = 5.0
     structure_exclusion_deg: float = 12.0
     min_energy: float = 0.02
@@ -108,20 +111,24 @@ class ClassifyThresholds:
                 f"{self.min_energy}, {self.max_nonfinite}, {self.structure_contrast}")
 
 
-def _local_std(values: np.ndarray, mask: np.ndarray, size: int) -> np.ndarray:
-    """Standard deviation of ``values`` over mask pixels in a size x size window (longitude wraps)."""
+def _local_mean(values: np.ndarray, mask: np.ndarray, size: int) -> np.ndarray:
+    """Mean of ``values`` over mask pixels in a size x size window (longitude wraps; 0 if none)."""
     m = mask.astype(np.float64)
-    v = np.where(mask, values, 0.0)
     pad = size // 2
-    wrap = lambda a: np.pad(a, ((0, 0), (pad, pad)), mode="wrap")  # noqa: E731
-    mode = dict(size=size, mode="nearest")
-    n = ndimage.uniform_filter(wrap(m), **mode)[:, pad:-pad or None]
-    s1 = ndimage.uniform_filter(wrap(m * v), **mode)[:, pad:-pad or None]
-    s2 = ndimage.uniform_filter(wrap(m * v * v), **mode)[:, pad:-pad or None]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = s1 / n
-        var = np.maximum(s2 / n - mean * mean, 0.0)
-    return np.where(n > 0.5 / (size * size), np.sqrt(var), 0.0)
+
+    def box(a: np.ndarray) -> np.ndarray:
+        wrapped = np.pad(a, ((0, 0), (pad, pad)), mode="wrap")
+        return ndimage.uniform_filter(wrapped, size=size, mode="nearest")[:, pad:wrapped.shape[1] - pad]
+
+    n = box(m)
+    s = box(np.where(mask, values, 0.0) * m)
+    return np.divide(s, n, out=np.zeros_like(s), where=n > 0.5 / (size * size))
+
+
+def _detail(values: np.ndarray, mask: np.ndarray, size: int) -> np.ndarray:
+    """Local RMS of ``values`` minus their local mean: ~0 on smooth gradients, large on edges."""
+    residual = np.where(mask, values - _local_mean(values, mask, size), 0.0)
+    return np.sqrt(_local_mean(residual * residual, mask, size))
 
 
 def sky_measures(latlong_map: np.ndarray, valid: np.ndarray | None = None, *,
@@ -185,18 +192,22 @@ def sky_measures(latlong_map: np.ndarray, valid: np.ndarray | None = None, *,
     bright = centroid / norm if norm > 0 else dirs[r, c]
     cos_b = dirs @ bright
     out["brightest_elevation_deg"] = float(np.rad2deg(np.arcsin(np.clip(bright[1], -1, 1))))
-    away = cos_b < np.cos(np.deg2rad(p.structure_exclusion_deg))
+    size = max(3, 2 * int(round(p.structure_window_deg / (180.0 / h) / 2)) + 1)
+    # The sun's own edge reaches half a window beyond the excluded cone.
+    exclusion = np.cos(np.deg2rad(min(p.structure_exclusion_deg + (size / 2) * 180.0 / h, 180.0)))
+    away = cos_b < exclusion
     if sun_direction is not None:
         sun = check_array("sun_direction", sun_direction, ndim=1, last=3, finite=True).astype(np.float64)
         sun = sun / np.linalg.norm(sun)
         out["sun_angle_deg"] = float(np.rad2deg(np.arccos(np.clip(bright @ sun, -1, 1))))
-        away &= dirs @ sun < np.cos(np.deg2rad(p.structure_exclusion_deg))
+        away &= dirs @ sun < exclusion
 
     floor = 1e-9 * lum.max()
     logl = np.log(np.maximum(lum, floor))
-    size = max(3, 2 * int(round(p.structure_window_deg / (180.0 / h) / 2)) + 1)
-    spread = _local_std(logl, good & (lum > floor), size)
-    region = good & away & (dirs[..., 1] > np.sin(np.deg2rad(p.structure_min_elevation_deg)))
+    # Only sky pixels enter the windows: the horizon's edge against the ground is no cloud.
+    sky_part = good & (lum > floor) & (dirs[..., 1] > np.sin(np.deg2rad(p.structure_min_elevation_deg)))
+    spread = _detail(logl, sky_part, size)
+    region = sky_part & away
     region_omega = float(omega[region].sum())
     if region_omega > 0:
         out["cloud_fraction"] = float(omega[region & (spread > p.structure_contrast)].sum() / region_omega)

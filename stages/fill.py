@@ -10,9 +10,12 @@ wraps around and rows continue across the poles (the row above the zenith is the
 top row turned by 180 degrees of longitude), wherever the camera's heading and tilt
 put the holes.
 
-HDR maps are filled in log radiance by default (``domain="log"``): a sun next to a
-hole cannot smear a bright halo across it, and a dark camera blob cannot leave a
-dark hole; the cost is a mild pull towards the neighbours' geometric mean.
+HDR maps are filled in linear radiance by default, with the fill's source highlights
+capped at the 99th percentile of the valid luminance (colour kept), so a sun next to a
+hole cannot smear a bright halo across it and the filled mean stays close to its
+neighbours' (measured on the shipped HDR maps: 0.7-1.3 of the surrounding ring's
+mean). ``domain="log"`` fills log radiance instead; it pulls the fill towards the
+neighbours' geometric mean, i.e. darker (0.5-1.0 of the ring's mean).
 """
 
 from __future__ import annotations
@@ -27,10 +30,12 @@ from stages.errors import InputError, check_array
 from stages.latlong import check_latlong_shape, direction_to_pixel, directions, solid_angles
 
 FILL_METHODS = ("telea", "ns", "pushpull")
-FILL_DOMAINS = ("log", "linear")
+FILL_DOMAINS = ("linear", "log")
 _LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 # Log-domain floor relative to the median valid luminance (zeros become this).
 _LOG_FLOOR = 1e-6
+# Linear domain: source highlights above this percentile of valid luminance are capped.
+_HIGHLIGHT_PERCENTILE = 99.0
 
 
 @dataclass(frozen=True)
@@ -142,8 +147,40 @@ def _push_pull(values: np.ndarray, known: np.ndarray) -> np.ndarray:
     return estimate
 
 
+def _inpaint_channel(values: np.ndarray, holes: np.ndarray, method: str,
+                     radius_px: float) -> np.ndarray:
+    """OpenCV inpainting of one float channel.
+
+    OpenCV's float path behaves like its 8-bit one (its thresholds assume a 0-255
+    range: on values near 1, Telea is off by more than 100%), so the known values
+    are stretched to [0, 255] first and mapped back after.
+    """
+    known = values[~holes]
+    lo, hi = float(known.min()), float(known.max())
+    span = hi - lo if hi > lo else 1.0
+    scaled = np.where(holes, 0.0, (values - lo) * (255.0 / span)).astype(np.float32)
+    flag = cv2.INPAINT_TELEA if method == "telea" else cv2.INPAINT_NS
+    out = cv2.inpaint(scaled, holes.astype(np.uint8), radius_px, flag)
+    # Telea extrapolates gradients and can overshoot: keep within the known range.
+    return np.clip(out.astype(np.float64), 0.0, 255.0) * (span / 255.0) + lo
+
+
+def _fill_padded(work: np.ndarray, holes: np.ndarray, method: str, radius_px: float) -> np.ndarray:
+    """Fill holes of (h, 2h, 3) values on the sphere-padded lat-long grid."""
+    h, w = holes.shape
+    pad_r, pad_c = max(1, h // 4), w // 4
+    work_p = _pad_sphere(work, pad_r, pad_c)
+    holes_p = _pad_sphere(holes, pad_r, pad_c)
+    if method == "pushpull":
+        filled_p = _push_pull(work_p, ~holes_p)
+    else:
+        filled_p = np.stack([_inpaint_channel(work_p[..., c], holes_p, method, radius_px)
+                             for c in range(3)], axis=-1)
+    return filled_p[pad_r:pad_r + h, pad_c:pad_c + w].astype(np.float64)
+
+
 def fill_latlong(latlong: np.ndarray, valid: np.ndarray, *, camera_mask: np.ndarray | None = None,
-                 method: str = "telea", domain: str = "log", radius_px: float = 3.0) -> FillResult:
+                 method: str = "telea", domain: str = "linear", radius_px: float = 3.0) -> FillResult:
     """Fill invalid pixels (blind spot, grazing band) and the camera's reflection.
 
     Parameters
@@ -154,7 +191,8 @@ def fill_latlong(latlong: np.ndarray, valid: np.ndarray, *, camera_mask: np.ndar
         :func:`detect_camera_reflection` or the config).
     method : {"telea", "ns", "pushpull"}, OpenCV inpainting (Telea 2004,
         Navier-Stokes) or push-pull pyramid filling.
-    domain : {"log", "linear"}, radiance domain in which to fill.
+    domain : {"linear", "log"}, radiance domain in which to fill (linear: with the
+        source's highlights capped, see the module notes).
     radius_px : float, inpainting neighbourhood radius (OpenCV methods).
 
     Returns
@@ -184,18 +222,13 @@ def fill_latlong(latlong: np.ndarray, valid: np.ndarray, *, camera_mask: np.ndar
         floor = max(float(np.median(lum)) * _LOG_FLOOR, 1e-30)
         work = np.log(np.maximum(latlong, floor))
     else:
-        work = latlong.astype(np.float64)
-    pad_r, pad_c = max(1, h // 4), w // 4
-    work_p = _pad_sphere(work, pad_r, pad_c)
-    holes_p = _pad_sphere(holes, pad_r, pad_c)
-    if method == "pushpull":
-        filled_p = _push_pull(work_p, ~holes_p)
-    else:
-        flag = cv2.INPAINT_TELEA if method == "telea" else cv2.INPAINT_NS
-        mask8 = holes_p.astype(np.uint8)
-        filled_p = np.stack([cv2.inpaint(np.ascontiguousarray(work_p[..., c], np.float32), mask8,
-                                         radius_px, flag) for c in range(3)], axis=-1)
-    filled = filled_p[pad_r:pad_r + h, pad_c:pad_c + w].astype(np.float64)
+        # A sun next to a hole must not bleed into it: highlights are capped (colour
+        # kept) at a high percentile of the valid luminance for the fill's source.
+        lum = latlong @ _LUMINANCE
+        cap = float(np.percentile(lum[~holes], _HIGHLIGHT_PERCENTILE))
+        scale = np.where(lum > cap, cap / np.maximum(lum, 1e-30), 1.0)
+        work = latlong.astype(np.float64) * scale[..., None]
+    filled = _fill_padded(work, holes, method, radius_px)
     if domain == "log":
         filled = np.exp(filled)
     out[holes] = filled[holes].astype(np.float32)

@@ -156,7 +156,7 @@ def fitted(folders, tmp_path, scheduler):
     ld, im = folders
     out = tmp_path / "scene.relume"
     assert main(["-q", "fit", "--lights", str(ld), "--images", str(im), "--out", str(out),
-                 "--kernels", "4", "--scheduler", scheduler]) == 0
+                 "--kernels", "4", "--scheduler", scheduler, "--no-spatial-correction"]) == 0
     return out
 
 

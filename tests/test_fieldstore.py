@@ -239,3 +239,14 @@ def test_bytes_per_pixel_reports_storage(tmp_path, rng):
     assert expect < store.bytes_per_pixel() < expect + 10
     assert isinstance(pickle.dumps(store.meta), bytes)  # metadata travels to Dask workers
     assert zipfile.is_zipfile(store.tile_path((0, 0)))
+
+
+def test_create_after_a_kill_before_the_header(tmp_path, rng):
+    f = random_field(rng)
+    (tmp_path / "t.relume" / "tiles").mkdir(parents=True)
+    store = FieldStore.create(tmp_path / "t.relume", meta_for(f), exist_ok=True)
+    assert store.missing_tiles() == [(0, 0)]
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("a user's folder")
+    with pytest.raises(FieldFormatError, match="header.json: missing"):
+        FieldStore.create(tmp_path / "other", meta_for(f), exist_ok=True)

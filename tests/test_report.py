@@ -111,12 +111,30 @@ def test_cli_rebuilds_the_report_from_its_json(tmp_path, rng):
     build_report(tmp_path / "a", **sections)
     png = tmp_path / "pic.png"
     write_image(png, (rng.random((8, 8, 3)) * 255).astype(np.uint8))
+    exr = tmp_path / "relit.exr"
+    write_image(exr, rng.lognormal(size=(8, 8, 3)).astype(np.float32))
     assert main(["-q", "report", str(tmp_path / "a" / "report.json"), "--out", str(tmp_path / "b"),
-                 "--figure", f"a picture={png}"]) == 0
+                 "--figure", f"a picture={png}", "--figure", f"relit={exr}"]) == 0
     a = json.loads((tmp_path / "a" / "report.json").read_text())["sections"]
     b = json.loads((tmp_path / "b" / "report.json").read_text())["sections"]
-    assert b.pop("figures") == ["a picture"]
+    assert b.pop("figures") == ["a picture", "relit"]
+    assert (tmp_path / "b" / "report.html").read_text().count("data:image/png;base64,") == 6  # 4 plots + 2 figures
     a.pop("figures")
     assert a == b
     (tmp_path / "bad.json").write_text('{"no_such_section": 1}')
     assert main(["-q", "report", str(tmp_path / "bad.json"), "--out", str(tmp_path / "c")]) == 1
+
+
+def test_cli_adds_the_table_1_statistics_of_a_field(tmp_path):
+    from pipeline.fieldstore import new_meta, save_field
+    from stages.field import KernelField
+    from stages.kernelviz import kernel_statistics
+
+    rects = np.array([[0, 2, 0, 4], [2, 4, 0, 8], [0, 2, 4, 8]], dtype=np.int32)
+    field = KernelField(1, 2, 4, 8, np.array([0, 2, 3], np.int64), rects,
+                        np.array([[1, 1, 1], [0, 0, 0], [2, 2, 2]], np.float32))
+    save_field(tmp_path / "field", field, new_meta(1, 2, 4, 8))
+    assert main(["-q", "report", "--field", str(tmp_path / "field"), "--out", str(tmp_path)]) == 0
+    doc = json.loads((tmp_path / "report.json").read_text())
+    assert doc["sections"]["kernel_stats"] == kernel_statistics(field)
+    assert doc["sections"]["figures"] == ["kernels per pixel"]

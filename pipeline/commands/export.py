@@ -43,8 +43,9 @@ def parse_size(text: str) -> tuple[int, int]:
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "export", help="relit sequences as EXR frames, MP4 video and a contact sheet",
-        description=__doc__.split("\n\n")[0] + " Sources: --bars, --paper-bars, --rotate, --lights "
-                    "(need --field) or --frames.",
+        description="Render a relit sequence from a field (--bars, --paper-bars, --rotate, --lights) "
+                    "or take rendered EXR frames (--frames), and write EXR frames, a tone-mapped "
+                    "H.264 MP4 and a PNG contact sheet.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--field", type=Path, metavar="FIELD", help="field store written by relume fit")
     src = p.add_mutually_exclusive_group(required=True)
@@ -67,7 +68,7 @@ def register(subparsers) -> None:
     video.add_argument("--fps", type=float, default=12.0)
     video.add_argument("--crf", type=int, default=20, help="H.264 quality, 0 (lossless)..51")
     video.add_argument("--size", type=parse_size, metavar="WxH", help="scale frames to this size")
-    video.add_argument("--operator", choices=sorted(OPERATORS), default="reinhard",
+    video.add_argument("--operator", choices=sorted(OPERATORS), default="filmic",
                        help="tone-mapping operator")
     video.add_argument("--exposure", type=float, help="fixed exposure (default: from the sequence)")
     p.add_argument("--no-exr", action="store_true", help="no EXR frames")

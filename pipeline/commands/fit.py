@@ -168,7 +168,7 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     """Handler of ``relume fit``."""
     from pipeline.distributed import fit_tiled
-    from pipeline.fieldstore import FieldStore, file_digest
+    from pipeline.fieldstore import FieldStore, file_digest, text_digest
     from stages.fit import FitParams
 
     if not args.verbose:  # Dask's cluster start/stop chatter is not news to the user
@@ -192,14 +192,18 @@ def run(args: argparse.Namespace) -> int:
     mask = read_mask(args.mask, images.shape[1:3]) if args.mask else None
     log.info("%d pairs: lights %dx%d, images %dx%d", len(stems), lights.shape[2], lights.shape[1],
              images.shape[2], images.shape[1])
+    files = {s: {"light": file_digest(light_files[s]), "image": file_digest(image_files[s])}
+             for s in stems}
     provenance = {"lights_dir": str(args.lights.resolve()), "images_dir": str(args.images.resolve()),
-                  "files": {s: {"light": file_digest(light_files[s]),
-                                "image": file_digest(image_files[s])} for s in stems}}
-    if args.mask:
-        provenance["mask_file"] = {"path": str(args.mask.resolve()), "hash": file_digest(args.mask)}
+                  "mask_file": str(args.mask.resolve()) if args.mask else None, "files": files}
+    # the files' digests identify the inputs (hashing the decoded arrays again would cost as much)
+    input_hashes = {role: text_digest("\n".join(f"{s}:{files[s][role]}" for s in stems))
+                    for role in ("light", "image")}
+    input_hashes["mask"] = file_digest(args.mask) if args.mask else "none"
     field = fit_tiled(lights, images, params, args.out, mask=mask, tile=(args.tile, args.tile),
                       halo=args.halo, scheduler=args.scheduler, workers=args.workers,
-                      progress=not args.quiet, weights_dtype=args.weights, provenance=provenance)
+                      progress=not args.quiet, weights_dtype=args.weights, provenance=provenance,
+                      input_hashes=input_hashes)
     store = FieldStore.open(args.out)
     error = store.assemble_error()
     counts = field.kernels_per_pixel()

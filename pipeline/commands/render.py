@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
                 log.info("resampling %d light(s) from %dx%d to the field's %dx%d map (energy kept)",
                          len(batch), lights.shape[2], lights.shape[1], field.map_width, field.map_height)
                 lights = resample_latlong(lights, field.map_height)
-            relit = render_batch(field, lights)
+            relit = render_batch(field, lights, batch=args.batch)
             for stem, image in zip(batch, relit):
                 write_image(args.out / f"{stem}.exr", image, pixel_type=pixel_type)
             bar.update(len(batch))

@@ -23,7 +23,9 @@ NUMBER_SECTIONS = tuple(k for k in SECTIONS if k != "figures")
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "report", help="build the HTML + JSON validation report",
-        description=__doc__.split("\n\n")[0],
+        description="Build report.html (self-contained) and report.json from the numbers in "
+                    "NUMBERS (a report.json or an object of report sections); --field adds the "
+                    "kernel statistics of the paper's Table 1 and a kernels-per-pixel map.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("numbers", type=Path, nargs="?", metavar="NUMBERS",
                    help="report.json or a JSON object of report sections")

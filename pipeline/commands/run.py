@@ -100,6 +100,7 @@ def run_pipeline(config: Config, stages: list[Stage], *, command: str, force: bo
     """
     workdir = WorkDir(config.paths.work)
     workdir.ensure()
+    _quiet_dask()
     with exclusive_lock(workdir.lock, config.ingest.lock_timeout.total_seconds()), \
             Catalog.open(workdir.catalog) as catalog:
         catalog.mark_interrupted_runs()
@@ -121,6 +122,12 @@ def run_pipeline(config: Config, stages: list[Stage], *, command: str, force: bo
             failed = sum(s.failed for s in summaries)
             catalog.finish_run(run_id, "done", f"{failed} item(s) failed" if failed else None)
     return RunOutcome(run_id=run_id, log_path=log_path, summaries=summaries, workdir=workdir)
+
+
+def _quiet_dask() -> None:
+    """Dask's INFO messages (every worker start and stop) only in verbose mode."""
+    if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
+        logging.getLogger("distributed").setLevel(logging.WARNING)
 
 
 @contextlib.contextmanager

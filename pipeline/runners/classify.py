@@ -37,12 +37,13 @@ def _classify(ctx: RunContext, item: WorkItem, params: dict) -> ItemResult:
     path, when = item.payload
     pixels, _ = read_image(path, rgb=False)
     sun = None
-    if cfg.classify.check_sun and when is not None:
+    thresholds = cfg.classify.thresholds()
+    if thresholds.check_sun and when is not None:
         elevation, azimuth = solar_position([when], cfg.site.latitude_deg, cfg.site.longitude_deg)
         sun = sun_direction(elevation, azimuth, cfg.site.north_heading_deg)[0]
     measures = sky_measures(pixels[..., :3], valid=pixels[..., 3] < 0.5, saturated=pixels[..., 4] > 0.5,
-                            sun_direction=sun, cone_deg=cfg.classify.cone_deg)
-    label, reason = classify_sky(measures, cfg.classify.thresholds())
+                            sun_direction=sun, params=thresholds)
+    label, reason = classify_sky(measures, thresholds)
 
     def commit() -> None:
         ctx.catalog.set_classification(item.key, label, reason, measures, hash_json(params))

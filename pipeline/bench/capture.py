@@ -1,0 +1,154 @@
+"""``relume bench capture``: the capture stages side by side, in one run.
+
+1. HDR merge error and time, ours vs colour-hdri vs OpenCV (:mod:`pipeline.bench.hdr`).
+2. Chrome-sphere unwrap error and time, ours vs the exact inverse and skylibs on
+   perspective captures (:mod:`pipeline.bench.unwrap`, when installed).
+3. On a synthetic site written by :func:`pipeline.demo_site.write_demo_site` and read
+   back from its files (brackets merged, sphere unwrapped with the known geometry,
+   holes filled): classification against the truth (confusion matrix, accuracy) and
+   the recovered clock offset against the truth, with the pairing it gives.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import captures
+from pipeline.bench import hdr as bench_hdr
+from pipeline.demo_site import write_demo_site
+from stages.classify import LABELS, ClassifyThresholds, classify_sky, sky_measures
+from stages.fill import fill_latlong
+from stages.pair import estimate_clock_offset, pair_by_time
+from stages.solar import solar_position, sun_direction
+from stages.unwrap import ProbeGeometry, apply_unwrap_map, make_unwrap_map
+
+LATLONG_HEIGHT = 32
+PAIR_TOLERANCE_S = 30.0
+
+
+def synthetic_sequence(root: Path, *, quick: bool, seed: int = 2004) -> dict:
+    """Write a demo site under ``root``, run merge/unwrap/fill/classify/pair on its files.
+
+    Returns
+    -------
+    dict with ``confusion`` ({truth: {predicted: count}}), ``accuracy``, ``n_sky``,
+    ``offset_truth_s``, ``offset`` (OffsetEstimate), ``pairs_correct``, ``pairs``,
+    ``unpaired_sky``, ``unpaired_city`` and ``seconds`` per step.
+    """
+    t0 = time.perf_counter()
+    truth = write_demo_site(root, days=1.0 if quick else 2.0, interval_s=1800.0 if quick else 1200.0,
+                            seed=seed, sky_size=96 if quick else 128,
+                            clear_spans_h=((4.0, 9.0),) if quick else ((28.0, 34.0),))
+    seconds = {"write_site": time.perf_counter() - t0}
+    fields = {f.name for f in dataclasses.fields(ProbeGeometry)}
+    geometry = ProbeGeometry(**{k: v for k, v in truth.probe.items() if k in fields})
+    size = truth.probe["size"]
+    umap = make_unwrap_map(geometry, (size, size), LATLONG_HEIGHT)
+    thresholds = ClassifyThresholds()
+
+    t0 = time.perf_counter()
+    sky_t, sky_signal, confusion = [], [], {a: {b: 0 for b in LABELS} for a in LABELS}
+    for frame in truth.frames:
+        if frame.sky_file is None:
+            continue
+        path = root / frame.sky_file
+        cap = captures.read_capture(path)
+        when, _ = captures.capture_time(path, timezone=truth.sky_timezone)
+        latlong, valid = apply_unwrap_map(np.nan_to_num(cap.radiance), umap)
+        sat, _ = apply_unwrap_map(np.repeat(cap.saturated[..., None], 3, axis=2).astype(np.float32), umap)
+        filled = fill_latlong(latlong, valid)
+        elevation, azimuth = solar_position(np.array([when.timestamp()]), truth.latitude_deg,
+                                            truth.longitude_deg)
+        sun = sun_direction(elevation, azimuth, truth.north_heading_deg)[0]
+        m = sky_measures(filled.latlong, saturated=sat[..., 0] > 0, sun_direction=sun, params=thresholds)
+        label, _ = classify_sky(m, thresholds)
+        confusion[frame.label][label] += 1
+        sky_t.append(when.timestamp())
+        sky_signal.append(m["total_energy"])
+    seconds["sky_stages"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    city_t, city_signal = [], []
+    for frame in truth.frames:
+        if frame.city_file is None:
+            continue
+        path = root / frame.city_file
+        city_signal.append(float(np.mean(captures.read_capture(path).radiance)))
+        city_t.append(captures.capture_time(path, timezone=truth.city_timezone)[0].timestamp())
+    offset = estimate_clock_offset(np.asarray(sky_t), np.asarray(sky_signal), np.asarray(city_t),
+                                   np.asarray(city_signal), search_s=(-600.0, 600.0))
+    pairing = pair_by_time(np.asarray(sky_t), np.asarray(city_t), offset.offset_s, PAIR_TOLERANCE_S)
+    seconds["city_and_pairing"] = time.perf_counter() - t0
+
+    sky_frames = [f.index for f in truth.frames if f.sky_file is not None]
+    city_frames = [f.index for f in truth.frames if f.city_file is not None]
+    correct = sum(sky_frames[i] == city_frames[j] for i, j in pairing.pairs)
+    n = sum(sum(row.values()) for row in confusion.values())
+    return {"confusion": confusion, "accuracy": sum(confusion[a][a] for a in LABELS) / max(n, 1),
+            "n_sky": n, "offset_truth_s": truth.offset_s, "offset": offset,
+            "pairs": len(pairing.pairs), "pairs_correct": int(correct),
+            "possible_pairs": len(set(sky_frames) & set(city_frames)),
+            "unpaired_sky": int(pairing.unpaired_sky.size), "unpaired_city": int(pairing.unpaired_city.size),
+            "seconds": seconds}
+
+
+def _unwrap_medians(quick: bool) -> list[dict] | None:
+    try:
+        module = importlib.import_module("pipeline.bench.unwrap")
+    except ModuleNotFoundError:
+        return None
+    return [r for r in module.run(quick) if r["scene"] in ("MEDIAN", "map build")]
+
+
+def format_sequence(result: dict) -> str:
+    """Confusion matrix, accuracy, offset and pairing lines."""
+    lines = ["truth \\ predicted " + "".join(f"{b:>10}" for b in LABELS)]
+    for a in LABELS:
+        lines.append(f"{a:<18}" + "".join(f"{result['confusion'][a][b]:>10d}" for b in LABELS))
+    off = result["offset"]
+    lines += [f"accuracy {result['accuracy']:.3f} over {result['n_sky']} sky frames",
+              f"clock offset (city - sky): truth {result['offset_truth_s']:+.2f} s, recovered "
+              f"{off.offset_s:+.2f} +- {off.uncertainty_s:.2f} s ({off.method}; correlation peak "
+              f"{off.peak_offset_s:+.1f} s, r={off.peak_correlation:.3f}, next best r={off.second_correlation:.3f}); "
+              f"error {off.offset_s - result['offset_truth_s']:+.2f} s",
+              f"pairing (tolerance {PAIR_TOLERANCE_S:g} s): {result['pairs']} pairs, "
+              f"{result['pairs_correct']} correct of {result['possible_pairs']} possible; unpaired "
+              f"{result['unpaired_sky']} sky, {result['unpaired_city']} city",
+              "seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in result["seconds"].items())]
+    return "\n".join(lines)
+
+
+def _handler(args: argparse.Namespace) -> int:
+    print("== HDR merge (median over images, bit depths and responses) ==")
+    rows = bench_hdr.run(args.quick)
+    print(bench_hdr.format_rows([r for r in rows if r["image"] == "MEDIAN"]))
+    print("\n== Chrome sphere unwrap, perspective probes (pipeline.bench.unwrap) ==")
+    unwrap = _unwrap_medians(args.quick)
+    if unwrap is None:
+        print("pipeline.bench.unwrap is not installed: no unwrap numbers")
+    else:
+        print(f"{'method':<15}{'rel_rms':>9}{'sun_err_deg':>13}{'energy_err':>12}{'time_ms':>10}")
+        for r in unwrap:
+            label = r["method"] if r["scene"] == "MEDIAN" else "map build"
+            print(f"{label:<15}{r['rel_rms']:>9.4f}{r['sun_err_deg']:>13.3f}{r['energy_err']:>+12.4f}"
+                  f"{r['time_ms']:>10.2f}")
+    print("\n== Synthetic site: classification and clock offset ==")
+    with tempfile.TemporaryDirectory(prefix="relume-bench-") as tmp:
+        print(format_sequence(synthetic_sequence(Path(tmp), quick=args.quick)))
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add ``relume bench capture [--quick]``."""
+    parser = subparsers.add_parser(
+        "capture", help="capture stages: HDR merge, unwrap, classification, clock offset",
+        description=__doc__.split("\n\n")[1])
+    parser.add_argument("--quick", action="store_true", help="smaller inputs, fewer repetitions")
+    parser.set_defaults(func=_handler)

@@ -1,0 +1,128 @@
+"""kill -9 at random points of `relume run`, then a rerun: the same results as an uninterrupted run.
+
+Each trial copies the same tiny demo inbox into a fresh site, starts `relume run` in
+a subprocess, kills it with SIGKILL after a random delay (seeded), reruns it to the
+end and compares the catalog and every output file with an uninterrupted run:
+captures, stage outcomes with their input/parameter/output hashes, classes, pairs
+and clock offset. Lost items (in the reference, missing after the rerun) and
+duplicated ones (extra rows or a capture cataloged twice) must both be zero.
+"""
+
+import os
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from pipeline.cli import main
+from pipeline.demo_site import write_demo_site
+from pipeline.runners import file_hash
+
+REPO = Path(__file__).resolve().parents[1]
+TRIALS = 3
+#: Through pair: every per-capture stage plus the whole-set pairing (the fit's own
+#: kill/resume is tested with fit_tiled in test_distributed.py).
+LAST_STAGE = "pair"
+#: Interpreter and import start-up of a subprocess run, seconds (kills may land in it too).
+STARTUP_S = 1.5
+DEMO = {"days": 0.5, "interval_s": 1800, "sky_size": 48, "sky_map_height": 8,
+        "city_height": 12, "city_width": 16}
+
+
+@pytest.fixture(scope="module")
+def inbox(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("demo") / "inbox"
+    write_demo_site(root, seed=11, **DEMO)
+    return root
+
+
+def _site(folder: Path, inbox: Path) -> Path:
+    shutil.copytree(inbox, folder / "inbox")
+    config = {
+        "include": str(REPO / "configs" / "demo.yaml"),
+        "paths": {"inbox": "inbox", "work": "work"},
+        "probe": {"latlong_height": 8, "sphere": {"centre_x": 23.5, "centre_y": 23.5, "radius": 21.6}},
+        "demo": None,
+    }
+    path = folder / "site.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+def _args(config: Path) -> list[str]:
+    return ["-q", "run", str(config), "--to", LAST_STAGE, "--no-progress"]
+
+
+def _run_here(config: Path) -> None:
+    """An uninterrupted run in this process (saves the interpreter start-up)."""
+    assert main(_args(config)) == 0
+
+
+def _snapshot(work: Path) -> dict:
+    """Everything a run decides, without run ids and times."""
+    con = sqlite3.connect(work / "catalog.sqlite")
+    try:
+        captures = [(k, cam, str(Path(p).relative_to(work.parent)), h, t) for k, cam, p, h, t in
+                    con.execute("SELECT key, camera, path, content_hash, timestamp_utc FROM captures "
+                                "ORDER BY key")]
+        stages = con.execute("SELECT stage, item, status, reason, input_hash, params_hash, output_hash "
+                             "FROM stage_status ORDER BY stage, item").fetchall()
+        classes = con.execute("SELECT key, label, measures FROM classification ORDER BY key").fetchall()
+        pid, offset = con.execute("SELECT id, offset_s FROM pairings ORDER BY id DESC LIMIT 1").fetchone()
+        pairs = con.execute("SELECT sky_key, city_key, dt_s FROM pairs WHERE pairing_id = ? ORDER BY sky_key",
+                            (pid,)).fetchall()
+    finally:
+        con.close()
+    files = {str(p.relative_to(work)): file_hash(p) for sub in ("hdr", "unwrap", "fill")
+             for p in sorted((work / sub).rglob("*.exr"))}
+    return {"captures": captures, "stages": stages, "classes": classes, "offset": offset,
+            "pairs": pairs, "files": files}
+
+
+def _lost_and_duplicated(ref: dict, got: dict) -> tuple[int, int]:
+    lost = dup = 0
+    for key in ("captures", "stages", "classes", "pairs"):
+        lost += len(set(ref[key]) - set(got[key]))
+        dup += len(got[key]) - len(set(got[key])) + len(set(got[key]) - set(ref[key]))
+    dup += len(got["captures"]) - len({c[2] for c in got["captures"]})  # one path, two captures
+    return lost, dup
+
+
+def test_kill_at_random_points_then_rerun_matches_uninterrupted(tmp_path, inbox):
+    ref_dir = tmp_path / "reference"
+    ref_dir.mkdir()
+    ref_cfg = _site(ref_dir, inbox)
+    start = time.monotonic()
+    _run_here(ref_cfg)
+    duration = time.monotonic() - start + STARTUP_S
+    reference = _snapshot(ref_dir / "work")
+    assert reference["pairs"] and reference["classes"]
+
+    rng = np.random.default_rng(2004)
+    totals = {"lost": 0, "duplicated": 0, "killed": 0}
+    for trial in range(TRIALS):
+        folder = tmp_path / f"trial{trial}"
+        folder.mkdir()
+        cfg = _site(folder, inbox)
+        proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", *_args(cfg)],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(rng.uniform(0.3, 0.9) * duration)
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            totals["killed"] += 1
+        proc.wait()
+        _run_here(cfg)
+        got = _snapshot(folder / "work")
+        lost, dup = _lost_and_duplicated(reference, got)
+        totals["lost"] += lost
+        totals["duplicated"] += dup
+        assert got == reference, f"trial {trial}: lost {lost}, duplicated {dup}"
+    assert totals["killed"] >= 1, "no trial was killed before it finished; the delays are too long"
+    assert (totals["lost"], totals["duplicated"]) == (0, 0)
