@@ -76,6 +76,7 @@ pairing:                         # stages.pair
   step_s: 1.0
   trend_window_s: 1800
   refine: pairs                  # pairs (cameras shoot together) | peak (independent schedules)
+  n_bootstrap: 50                # resamples for the offset's uncertainty
   seed: 0
 
 fit:                             # stages.fit.FitParams + distribution

@@ -186,6 +186,8 @@ class PairingConfig(_Strict):
     refine: Literal["pairs", "peak"] = Field(
         "pairs", description="'pairs': cameras shoot together, refine from matched stamps; "
                              "'peak': independent schedules, keep the correlation peak")
+    n_bootstrap: int = Field(50, ge=0, description="bootstrap resamples for the offset's "
+                                                   "uncertainty (0: the grid step)")
     seed: int = Field(0, description="seed of the bootstrap of the offset's uncertainty")
 
     @field_validator("offset_search_s")

@@ -73,7 +73,7 @@ class ClassifyThresholds:
         More non-finite valid pixels than this is ``broken``.
     max_saturated_fraction : float
         More saturated sky (solid-angle share) than this is ``broken`` (the sun
-        alone is ~5e-6 of the sphere).
+        alone is ~5e-6 of the sphere, but blurred over a few map pixels of a coarse map).
     min_valid_fraction : float
         Less valid sphere than this is ``broken``.
     """
@@ -86,10 +86,10 @@ class ClassifyThresholds:
     structure_exclusion_deg: float = 12.0
     min_energy: float = 0.02
     max_sun_fraction: float = 0.3
-    min_cloud_fraction: float = 0.03
+    min_cloud_fraction: float = 0.01
     max_sun_angle_deg: float = 10.0
     max_nonfinite: int = 0
-    max_saturated_fraction: float = 0.002
+    max_saturated_fraction: float = 0.01
     min_valid_fraction: float = 0.5
 
     def __post_init__(self) -> None:

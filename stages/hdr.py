@@ -14,9 +14,9 @@ black offset) where at least two exposures are usable.
 
 Pixels without a usable exposure:
 - clipped high in every exposure (the sun): flagged in ``saturated`` and given the
-  best lower bound, shortest exposure's value / its time;
-- otherwise (too dark everywhere, or a gap between clipped and dark): the
-  photon-noise estimate ``sum(x) / sum(t)`` over the exposures not clipped high.
+  best lower bound, the largest value / time (the shortest exposure's);
+- otherwise (too dark everywhere, or a gap between clipped and dark): the same
+  weighted fit over the exposures that are not clipped high.
 
 Radiance is in "full scale per second": a value of 1 means a pixel that reaches full
 scale in one second of exposure.
@@ -170,6 +170,10 @@ def _merge(raw, times, curve, use_curve, low, high, read_var, shot_noise, with_i
         n_dark = 0
         n_clipped = 0
         bound = 0.0
+        t_usable = 0.0
+        x_usable = 0.0
+        t_dark = 0.0
+        x_dark = 0.0
         for k in range(n_exp):
             v = raw[k, i]
             if not np.isfinite(v):
@@ -190,9 +194,13 @@ def _merge(raw, times, curve, use_curve, low, high, read_var, shot_noise, with_i
             elif v > low:
                 state[k] = 3
                 n_usable += 1
+                t_usable += times[k]
+                x_usable += x
             else:
                 state[k] = 2
                 n_dark += 1
+                t_dark += times[k]
+                x_dark += x
         usable_count[i] = min(n_usable, 255)
         if n_usable + n_dark == 0:
             if n_clipped == 0:
@@ -201,14 +209,12 @@ def _merge(raw, times, curve, use_curve, low, high, read_var, shot_noise, with_i
                 clipped_all[i] = True
                 radiance[i] = bound
             continue
-        need = 3 if n_usable > 0 else 2  # no usable exposure: fall back to the dark ones
-        sum_t = 0.0
-        sum_x = 0.0
-        for k in range(n_exp):
-            if state[k] >= need:
-                sum_t += times[k]
-                sum_x += xs[k]
-        first = max(sum_x / sum_t, 0.0)
+        if n_usable > 0:
+            need = 3
+            first = max(x_usable / t_usable, 0.0)
+        else:  # no usable exposure: fall back to the dark ones
+            need = 2
+            first = max(x_dark / t_dark, 0.0)
         sw = 0.0
         swt = 0.0
         swx = 0.0
@@ -245,7 +251,7 @@ def recover_response(images: np.ndarray, exposure_times, *, method: str = "openc
     exposure_times : (E,) seconds.
     method : "opencv" (``cv2.createCalibrateDebevec``) or "colour"
         (``colour_hdri.camera_response_functions_Debevec1997``).
-    samples : number of pixel samples (OpenCV only).
+    samples : number of pixel samples (OpenCV: random pixels; colour: Grossberg histogram samples).
     smoothing : lambda of the smoothness term.
 
     Returns
@@ -268,7 +274,7 @@ def recover_response(images: np.ndarray, exposure_times, *, method: str = "openc
         curve = calib.process([np.ascontiguousarray(c) for c in codes], times.astype(np.float32))
         curve = np.asarray(curve, dtype=np.float64).reshape(256, 3)
     elif method == "colour":
-        curve = _colour_response(codes, times, smoothing)
+        curve = _colour_response(codes, times, samples, smoothing)
     else:
         raise InputError(f"method: expected 'opencv' or 'colour', got {method!r}")
     curve = np.maximum.accumulate(np.maximum(curve, 0.0), axis=0)
@@ -279,7 +285,7 @@ def recover_response(images: np.ndarray, exposure_times, *, method: str = "openc
     return curve / curve[-1].mean()
 
 
-def _colour_response(codes: np.ndarray, times: np.ndarray, smoothing: float) -> np.ndarray:
+def _colour_response(codes: np.ndarray, times: np.ndarray, samples: int, smoothing: float) -> np.ndarray:
     from colour_hdri import ImageStack, camera_response_functions_Debevec1997
     from colour_hdri.utilities import Image, Metadata
 
@@ -288,4 +294,6 @@ def _colour_response(codes: np.ndarray, times: np.ndarray, smoothing: float) -> 
         # N = 1, ISO = 12.5 makes colour-hdri's photometric scale exactly 1 / t.
         stack.append(Image(data=frame.astype(np.float64) / 255.0,
                            metadata=Metadata(f_number=1.0, exposure_time=float(t), iso=12.5)))
-    return np.asarray(camera_response_functions_Debevec1997(stack, l_s=smoothing), dtype=np.float64)
+    crfs = camera_response_functions_Debevec1997(
+        stack, sampling_function_kwargs={"samples": samples}, l_s=smoothing)
+    return np.asarray(crfs, dtype=np.float64)

@@ -255,7 +255,8 @@ def _bootstrap_peak(st, sv, ct, cv, offsets, k, interval, step_s, max_gap_s, min
     if n_bootstrap <= 0:
         return float(step_s)
     rng = np.random.default_rng(seed)
-    local = offsets[np.abs(offsets - offsets[k]) <= max(interval, 5 * step_s)]
+    # The refined peak moves by seconds: +-100 steps (at most one frame interval) is ample.
+    local = offsets[np.abs(offsets - offsets[k]) <= max(min(interval, 100 * step_s), 5 * step_s)]
     peaks = []
     for _ in range(n_bootstrap):
         idx = np.sort(rng.integers(0, st.size, st.size))

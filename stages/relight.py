@@ -1,12 +1,14 @@
 """Relighting a reflectance field under new lat-long maps (paper §7, eq. 4).
 
-The new illumination is turned into a summed-area table (float64, :mod:`stages.sat`);
-each pixel's value is then ``sum_k w_k * (R_k . L)``, four table reads per kernel
-and channel, accumulated in float64 and stored as float32.
+The new illumination is turned into a summed-area table (float64, the additions of
+:func:`stages.sat.summed_area_table`); each pixel's value is then
+``sum_k w_k * (R_k . L)``, four table reads per kernel and channel, accumulated in
+float64 and stored as float32.
 
 :func:`render_batch` reads the field once per batch of frames: the batch's tables
 are laid out corner-major as ``(h+1, w+1, 3, F)`` (one corner's values for every
 frame of a channel contiguous), and the loop runs kernels outer, frames inner.
+Frame f of a batch equals :func:`render` of that frame bit for bit.
 """
 
 from __future__ import annotations
@@ -16,7 +18,6 @@ import numpy as np
 
 from stages.errors import InputError, check_array
 from stages.field import KernelField
-from stages.sat import summed_area_table
 
 _PIXEL_CHUNK = 256  # pixels per parallel work item (amortises the accumulator)
 
@@ -32,59 +33,173 @@ def _check_lights(field: KernelField, lights, ndim: int) -> np.ndarray:
     return arr
 
 
-@numba.njit(cache=True, parallel=True)
-def _render_one(offsets, rects, weights, sat, out):
-    """out (P, 3) float32 from sat (h+1, w+1, 3) float64."""
-    n_pix = offsets.shape[0] - 1
-    for p in numba.prange(n_pix):
-        a0 = 0.0
-        a1 = 0.0
-        a2 = 0.0
-        for k in range(offsets[p], offsets[p + 1]):
-            r0, r1, c0, c1 = rects[k, 0], rects[k, 1], rects[k, 2], rects[k, 3]
-            s11 = sat[r1, c1]
-            s01 = sat[r0, c1]
-            s10 = sat[r1, c0]
-            s00 = sat[r0, c0]
-            a0 += np.float64(weights[k, 0]) * (s11[0] - s01[0] - s10[0] + s00[0])
-            a1 += np.float64(weights[k, 1]) * (s11[1] - s01[1] - s10[1] + s00[1])
-            a2 += np.float64(weights[k, 2]) * (s11[2] - s01[2] - s10[2] + s00[2])
-        out[p, 0] = a0
-        out[p, 1] = a1
-        out[p, 2] = a2
+@numba.njit(cache=True)
+def _sat_stack(lights, out):
+    """Corner-major float64 SATs ``out`` (h+1, w+1, 3, F) of ``lights`` (F, h, w, 3).
+
+    Same additions in the same order as :func:`stages.sat.summed_area_table` (cumsum
+    over rows, then over columns), so the tables are bitwise equal. Frames are taken
+    eight at a time (one cache line of the output per corner and channel). Serial: it
+    is a small part of a render, and a parallel launch costs more on a busy machine.
+    """
+    n, h, w = lights.shape[0], lights.shape[1], lights.shape[2]
+    out[0, :, :, :] = 0.0
+    out[:, 0, :, :] = 0.0
+    for fb in range((n + 7) // 8):
+        f0 = fb * 8
+        m = min(n, f0 + 8) - f0
+        column = np.zeros((w, m, 3))
+        for r in range(h):
+            for c in range(w):
+                for f in range(m):
+                    for ch in range(3):
+                        column[c, f, ch] += np.float64(lights[f0 + f, r, c, ch])
+                        out[r + 1, c + 1, ch, f0 + f] = out[r + 1, c, ch, f0 + f] + column[c, f, ch]
+
+
+@numba.njit(cache=True, inline="always")
+def _inside(rects, k, h, w):
+    """Whether kernel k's rectangle is ordered and inside an (h, w) map (negatives fail)."""
+    r0, r1 = np.uint32(rects[k, 0]), np.uint32(rects[k, 1])
+    c0, c1 = np.uint32(rects[k, 2]), np.uint32(rects[k, 3])
+    return r0 <= r1 and r1 <= h and c0 <= c1 and c1 <= w
+
+
+@numba.njit(cache=True, inline="always")
+def _add_kernel(sat, rects, weights, k, w1u, a0, a1, a2):
+    """Accumulators plus kernel k's weighted rectangle sums (flat (h+1)(w+1)3 table)."""
+    three = np.uint64(3)
+    r0 = np.uint64(rects[k, 0]) * w1u
+    r1 = np.uint64(rects[k, 1]) * w1u
+    c0 = np.uint64(rects[k, 2])
+    c1 = np.uint64(rects[k, 3])
+    i11 = (r1 + c1) * three
+    i01 = (r0 + c1) * three
+    i10 = (r1 + c0) * three
+    i00 = (r0 + c0) * three
+    a0 += np.float64(weights[k, 0]) * (sat[i11] - sat[i01] - sat[i10] + sat[i00])
+    a1 += np.float64(weights[k, 1]) * (sat[i11 + 1] - sat[i01 + 1] - sat[i10 + 1] + sat[i00 + 1])
+    a2 += np.float64(weights[k, 2]) * (sat[i11 + 2] - sat[i01 + 2] - sat[i10 + 2] + sat[i00 + 2])
+    return a0, a1, a2
 
 
 @numba.njit(cache=True, parallel=True)
-def _render_many(offsets, rects, weights, sat, out, f0, chunk):
-    """out[f0:f0+F] (N, P, 3) float32 from a corner-major stack sat (h+1, w+1, 3, F) float64."""
+def _render_one(offsets, rects, weights, sat, w1, out, bad):
+    """out (P, 3) float32 from one flattened corner-major SAT ((h+1) (w+1) 3,) float64.
+
+    Two pixels are walked side by side: twice the independent table reads in flight
+    (the reads, not the arithmetic, bound this loop); each pixel's sum keeps its order.
+    A rectangle outside the map is skipped and flagged in ``bad`` (one per pixel pair).
+    """
     n_pix = offsets.shape[0] - 1
-    n_frames = sat.shape[3]
+    w1u = np.uint64(w1)
+    h = np.uint32(sat.shape[0] // (3 * w1) - 1)
+    w = np.uint32(w1 - 1)
+    for q in numba.prange((n_pix + 1) // 2):
+        pa = 2 * q
+        pb = pa + 1
+        ka = offsets[pa]
+        na = offsets[pa + 1] - ka
+        kb = offsets[pb] if pb < n_pix else 0
+        nb = offsets[pb + 1] - kb if pb < n_pix else 0
+        both = min(na, nb)
+        a0 = a1 = a2 = b0 = b1 = b2 = 0.0
+        for t in range(both):
+            if _inside(rects, ka + t, h, w) and _inside(rects, kb + t, h, w):
+                a0, a1, a2 = _add_kernel(sat, rects, weights, ka + t, w1u, a0, a1, a2)
+                b0, b1, b2 = _add_kernel(sat, rects, weights, kb + t, w1u, b0, b1, b2)
+            else:
+                bad[q] = 1
+        for t in range(both, na):
+            if _inside(rects, ka + t, h, w):
+                a0, a1, a2 = _add_kernel(sat, rects, weights, ka + t, w1u, a0, a1, a2)
+            else:
+                bad[q] = 1
+        for t in range(both, nb):
+            if _inside(rects, kb + t, h, w):
+                b0, b1, b2 = _add_kernel(sat, rects, weights, kb + t, w1u, b0, b1, b2)
+            else:
+                bad[q] = 1
+        out[pa, 0] = a0
+        out[pa, 1] = a1
+        out[pa, 2] = a2
+        if pb < n_pix:
+            out[pb, 0] = b0
+            out[pb, 1] = b1
+            out[pb, 2] = b2
+
+
+@numba.njit(cache=True, parallel=True)
+def _render_many(offsets, rects, weights, sat, w1, n_frames, out, f0, chunk, bad):
+    """out[f0:f0+F] of (N, P, 3) float32 from a flattened corner-major stack
+    ((h+1) (w+1) 3 F,) float64: kernels outer, frames inner (contiguous). A rectangle
+    outside the map is skipped and flagged in ``bad`` (one per chunk of pixels)."""
+    n_pix = offsets.shape[0] - 1
     n_chunks = (n_pix + chunk - 1) // chunk
+    w1u = np.uint64(w1)
+    stride = np.uint64(3 * n_frames)
+    h = np.uint32(sat.shape[0] // (3 * n_frames * w1) - 1)
+    w = np.uint32(w1 - 1)
     for ci in numba.prange(n_chunks):
-        acc = np.empty((3, n_frames))
+        acc = np.empty(3 * n_frames)
         for p in range(ci * chunk, min(n_pix, (ci + 1) * chunk)):
             acc[:] = 0.0
             for k in range(offsets[p], offsets[p + 1]):
-                r0, r1, c0, c1 = rects[k, 0], rects[k, 1], rects[k, 2], rects[k, 3]
+                if not _inside(rects, k, h, w):
+                    bad[ci] = 1
+                    continue
+                r0 = np.uint64(rects[k, 0]) * w1u
+                r1 = np.uint64(rects[k, 1]) * w1u
+                c0 = np.uint64(rects[k, 2])
+                c1 = np.uint64(rects[k, 3])
+                i11 = (r1 + c1) * stride
+                i01 = (r0 + c1) * stride
+                i10 = (r1 + c0) * stride
+                i00 = (r0 + c0) * stride
                 for c in range(3):
-                    w = np.float64(weights[k, c])
-                    if w == 0.0:
-                        continue
-                    s11 = sat[r1, c1, c]
-                    s01 = sat[r0, c1, c]
-                    s10 = sat[r1, c0, c]
-                    s00 = sat[r0, c0, c]
+                    wc = np.float64(weights[k, c])
+                    base = np.uint64(c * n_frames)
                     for f in range(n_frames):
-                        acc[c, f] += w * (s11[f] - s01[f] - s10[f] + s00[f])
+                        j = base + np.uint64(f)
+                        acc[j] += wc * (sat[i11 + j] - sat[i01 + j] - sat[i10 + j] + sat[i00 + j])
             for f in range(n_frames):
                 for c in range(3):
-                    out[f0 + f, p, c] = acc[c, f]
+                    out[f0 + f, p, c] = acc[c * n_frames + f]
 
 
 def _field_arrays(field: KernelField):
     return (np.ascontiguousarray(field.offsets, dtype=np.int64),
             np.ascontiguousarray(field.rects, dtype=np.int32),
             np.ascontiguousarray(field.weights, dtype=np.float32))
+
+
+def _raise_if_bad(field: KernelField, bad: np.ndarray) -> None:
+    if bad.any():
+        raise InputError(
+            f"field: rectangles outside the {field.map_width}x{field.map_height} map or with "
+            f"row0 > row1 / col0 > col1 (in {int(bad.sum())} groups of pixels); "
+            "expected 0 <= row0 <= row1 <= map_height and 0 <= col0 <= col1 <= map_width")
+
+
+def _render_corner_major(field: KernelField, table: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float32 from one float64 corner-major table, (h+1, w+1, 3[, 1])."""
+    n_pix = field.height * field.width
+    out = np.empty((n_pix, 3), dtype=np.float32)
+    bad = np.zeros((n_pix + 1) // 2, dtype=np.uint8)
+    _render_one(*_field_arrays(field), table.reshape(-1), field.map_width + 1, out, bad)
+    _raise_if_bad(field, bad)
+    return out.reshape(field.height, field.width, 3)
+
+
+def _stack_of(lights: np.ndarray) -> np.ndarray:
+    h, w = lights.shape[1], lights.shape[2]
+    stack = np.empty((h + 1, w + 1, 3, lights.shape[0]), dtype=np.float64)
+    _sat_stack(lights, stack)
+    return stack
+
+
+def _as_float(arr: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(arr if arr.dtype in (np.float32, np.float64) else arr.astype(np.float64))
 
 
 def render_sat(field: KernelField, sat: np.ndarray) -> np.ndarray:
@@ -106,9 +221,7 @@ def render_sat(field: KernelField, sat: np.ndarray) -> np.ndarray:
     if arr.shape[:2] != (field.map_height + 1, field.map_width + 1):
         raise InputError(f"sat: expected ({field.map_height + 1}, {field.map_width + 1}, 3) for the "
                          f"field's {field.map_width}x{field.map_height} maps, got {arr.shape}")
-    out = np.empty((field.height * field.width, 3), dtype=np.float32)
-    _render_one(*_field_arrays(field), np.ascontiguousarray(arr, dtype=np.float64), out)
-    return out.reshape(field.height, field.width, 3)
+    return _render_corner_major(field, np.ascontiguousarray(arr, dtype=np.float64))
 
 
 def render(field: KernelField, light: np.ndarray) -> np.ndarray:
@@ -124,10 +237,10 @@ def render(field: KernelField, light: np.ndarray) -> np.ndarray:
     (H, W, 3) float32 linear radiance.
     """
     arr = _check_lights(field, light, 3)
-    return render_sat(field, summed_area_table(arr))
+    return _render_corner_major(field, _stack_of(_as_float(arr)[None]))
 
 
-def render_batch(field: KernelField, lights: np.ndarray, *, batch: int = 16) -> np.ndarray:
+def render_batch(field: KernelField, lights: np.ndarray, *, batch: int = 32) -> np.ndarray:
     """Relight the field under a sequence of maps, reading the field once per batch.
 
     Parameters
@@ -136,20 +249,24 @@ def render_batch(field: KernelField, lights: np.ndarray, *, batch: int = 16) -> 
     lights : (F, h, 2h, 3) float linear radiance, finite, of the field's map size.
     batch : int
         Frames per pass over the field (their float64 tables take
-        ``24 (h+1)(2h+1)`` bytes each).
+        ``24 (h+1)(2h+1)`` bytes each: 3.2 MB per frame at 512 x 256).
 
     Returns
     -------
-    (F, H, W, 3) float32 linear radiance; frame f equals ``render(field, lights[f])``.
+    (F, H, W, 3) float32 linear radiance; frame f equals ``render(field, lights[f])``
+    bit for bit.
     """
     arr = _check_lights(field, lights, 4)
     if isinstance(batch, bool) or int(batch) != batch or batch < 1:
         raise InputError(f"batch: expected a positive integer, got {batch!r}")
+    arr = _as_float(arr)
     n = arr.shape[0]
     out = np.empty((n, field.height * field.width, 3), dtype=np.float32)
     arrays = _field_arrays(field)
+    bad = np.zeros(-(-field.height * field.width // _PIXEL_CHUNK), dtype=np.uint8)
     for f0 in range(0, n, int(batch)):
-        sat = summed_area_table(arr[f0:f0 + int(batch)])
-        stack = np.ascontiguousarray(sat.transpose(1, 2, 3, 0))  # (h+1, w+1, 3, F)
-        _render_many(*arrays, stack, out, f0, _PIXEL_CHUNK)
+        stack = _stack_of(arr[f0:f0 + int(batch)])
+        _render_many(*arrays, stack.reshape(-1), field.map_width + 1, stack.shape[3], out, f0,
+                     _PIXEL_CHUNK, bad)
+        _raise_if_bad(field, bad)
     return out.reshape(n, field.height, field.width, 3)

@@ -48,6 +48,9 @@ CAMERA_MODELS = ("orthographic", "perspective")
 # after 5 from the orthographic start; 8 leaves a margin for D close to 1.
 _NEWTON_ITERATIONS = 8
 _HOUGH_CANDIDATES = 5
+# make_unwrap_map works in bands of about this many sub-samples (bounded memory).
+_BAND_SUBSAMPLES = 1 << 20
+_MAX_REMAP_SIDE = 32767  # OpenCV remap maps are limited to SHRT_MAX per side
 # Fraction of radial lines whose outermost edge must lie within 1 px of the circle.
 _MIN_RIM_SUPPORT = 0.4
 
@@ -194,17 +197,20 @@ def _refine_rim(gray: np.ndarray, cx: float, cy: float, r: float, *,
     the inliers); returns the circle and its inlier fraction."""
     px, py = _rim_points(gray, cx, cy, r)
     rng = np.random.default_rng(seed)
-    best = np.zeros(len(px), bool)
-    for triple in rng.integers(0, len(px), size=(trials, 3)):
-        if len(set(triple.tolist())) < 3:
-            continue
-        try:
-            c = _fit_circle(px[triple], py[triple])
-        except np.linalg.LinAlgError:
-            continue
-        inl = np.abs(np.hypot(px - c[0], py - c[1]) - c[2]) < tolerance_px
-        if inl.sum() > best.sum():
-            best = inl
+    i, j, k = rng.integers(0, len(px), size=(3, trials))
+    ax, ay, bx, by, qx, qy = px[i], py[i], px[j], py[j], px[k], py[k]
+    # Circles through each random triple (circumcentres), all trials at once.
+    d = 2 * (ax * (by - qy) + bx * (qy - ay) + qx * (ay - by))
+    ok = np.abs(d) > 1e-9
+    d = np.where(ok, d, 1.0)
+    a2, b2, q2 = ax * ax + ay * ay, bx * bx + by * by, qx * qx + qy * qy
+    ux = (a2 * (by - qy) + b2 * (qy - ay) + q2 * (ay - by)) / d
+    uy = (a2 * (qx - bx) + b2 * (ax - qx) + q2 * (bx - ax)) / d
+    ur = np.hypot(ax - ux, ay - uy)
+    inliers = np.abs(np.hypot(px[None, :] - ux[:, None], py[None, :] - uy[:, None])
+                     - ur[:, None]) < tolerance_px
+    inliers &= ok[:, None]
+    best = inliers[np.argmax(inliers.sum(axis=1))]
     if best.sum() < 8:
         return (cx, cy, r), 0.0
     circle = _fit_circle(px[best], py[best])
@@ -376,13 +382,15 @@ class UnwrapMap:
     valid: np.ndarray
 
 
-def _subsample_directions(out_height: int, s: int) -> np.ndarray:
-    """Unit directions of an S x S regular grid of sub-samples in every lat-long pixel."""
+def _subsample_directions(out_height: int, s: int, row0: int, row1: int) -> np.ndarray:
+    """Unit directions of sub-sample rows [row0, row1) of an S x S regular grid of
+    sub-samples in every lat-long pixel."""
     hs, ws = out_height * s, 2 * out_height * s
-    elev = np.pi / 2 - np.pi * (np.arange(hs) + 0.5) / hs
+    elev = np.pi / 2 - np.pi * (np.arange(row0, row1) + 0.5) / hs
     lon = np.pi - 2 * np.pi * (np.arange(ws) + 0.5) / ws
     ce = np.cos(elev)[:, None]
-    return np.stack([ce * np.sin(lon)[None, :], np.broadcast_to(np.sin(elev)[:, None], (hs, ws)),
+    return np.stack([ce * np.sin(lon)[None, :],
+                     np.broadcast_to(np.sin(elev)[:, None], (row1 - row0, ws)),
                      ce * np.cos(lon)[None, :]], axis=-1)
 
 
@@ -431,43 +439,68 @@ def make_unwrap_map(geometry: ProbeGeometry, image_shape: tuple[int, ...], out_h
                          f"{g.radius:.1f} px) does not fit in the {w_img}x{h_img} probe image")
     s = int(supersample)
     h, w = out_height, 2 * out_height
-    x, y, valid = direction_to_sphere_pixel(_subsample_directions(out_height, s), geometry,
-                                            (h_img, w_img))
-    # Footprint: spacing of neighbouring sub-samples in probe pixels (max per output pixel).
-    step_c = np.hypot(np.gradient(x, axis=1), np.gradient(y, axis=1))
-    step_r = np.hypot(np.gradient(x, axis=0), np.gradient(y, axis=0))
-    step = _box_reduce(np.where(valid, np.maximum(step_c, step_r), 0.0), s, np.max)
-    level = np.log2(np.maximum(step, 1.0))
-    lo = np.floor(level).astype(int)
-    frac = level - lo
-    coverage = _box_reduce(valid.astype(np.float32), s)
-    inv_cov = np.where(coverage > 0, 1 / np.maximum(coverage, 1e-12), 0.0)
-    n_levels = int(lo.max()) + 2 if level.max() > 0 else 1
-    maps, pixels, weights = [], [], []
-    for k in range(n_levels):
-        weight = (np.where(lo == k, 1 - frac, 0) + np.where(lo == k - 1, frac, 0)) * inv_cov
-        scale = 2.0 ** -k
-        mx = np.where(valid, (x + 0.5) * scale - 0.5, -10.0)
-        my = np.where(valid, (y + 0.5) * scale - 0.5, -10.0)
-        if k == 0:
-            maps.append(_fixed_point(mx, my))
-            pixels.append(None)
-            weights.append(weight.astype(np.float32))
-            continue
-        idx = np.flatnonzero(weight > 0)
-        if idx.size == 0:  # a level between used ones: keep the indexing by level
+    if w * s > _MAX_REMAP_SIDE:
+        raise InputError(f"out_height x supersample: {w} x {s} sub-samples per row exceed "
+                         f"OpenCV's remap limit of {_MAX_REMAP_SIDE}; lower one of them")
+    band = max(1, _BAND_SUBSAMPLES // (w * s * s))
+    level0, coverage, parts = [], [], []
+    for r0 in range(0, h, band):
+        r1 = min(r0 + band, h)
+        x, y, valid, step = _band_samples(geometry, (h_img, w_img), out_height, s, r0, r1)
+        level = np.log2(np.maximum(step, 1.0))
+        lo = np.floor(level).astype(int)
+        frac = level - lo
+        cov = _box_reduce(valid.astype(np.float32), s)
+        inv_cov = np.where(cov > 0, 1 / np.maximum(cov, 1e-12), 0.0)
+        coverage.append(cov)
+        for k in range(int(lo.max()) + 2 if level.max() > 0 else 1):
+            weight = (np.where(lo == k, 1 - frac, 0) + np.where(lo == k - 1, frac, 0)) * inv_cov
+            scale = 2.0 ** -k
+            mx = np.where(valid, (x + 0.5) * scale - 0.5, -10.0)
+            my = np.where(valid, (y + 0.5) * scale - 0.5, -10.0)
+            if k == 0:
+                level0.append((mx.astype(np.float32), my.astype(np.float32), weight))
+                continue
+            idx = np.flatnonzero(weight > 0)
+            if idx.size == 0:
+                continue
+            rows, cols = np.divmod(idx, w)
+            sub_r = (rows[:, None] * s + np.arange(s)[None, :])[:, :, None]  # (n, S, 1)
+            sub_c = (cols[:, None] * s + np.arange(s)[None, :])[:, None, :]  # (n, 1, S)
+            parts.append((k, idx + r0 * w, mx[sub_r, sub_c].reshape(-1, s),
+                          my[sub_r, sub_c].reshape(-1, s), weight.ravel()[idx, None]))
+    maps = [_fixed_point(np.concatenate([p[0] for p in level0]),
+                         np.concatenate([p[1] for p in level0]))]
+    pixels, weights = [None], [np.concatenate([p[2] for p in level0]).astype(np.float32)]
+    for k in range(1, max((p[0] for p in parts), default=0) + 1):
+        mine = [p for p in parts if p[0] == k]
+        if not mine:  # a level between used ones: keep the indexing by level
             maps.append(None)
             pixels.append(None)
             weights.append(None)
             continue
-        rows, cols = np.divmod(idx, w)
-        sub_r = (rows[:, None] * s + np.arange(s)[None, :])[:, :, None]  # (n, S, 1)
-        sub_c = (cols[:, None] * s + np.arange(s)[None, :])[:, None, :]  # (n, 1, S)
-        maps.append(_fixed_point(mx[sub_r, sub_c].reshape(-1, s), my[sub_r, sub_c].reshape(-1, s)))
-        pixels.append(idx)
-        weights.append(weight.ravel()[idx, None].astype(np.float32))
+        maps.append(_fixed_point(np.concatenate([p[2] for p in mine]),
+                                 np.concatenate([p[3] for p in mine])))
+        pixels.append(np.concatenate([p[1] for p in mine]))
+        weights.append(np.concatenate([p[4] for p in mine]).astype(np.float32))
+    coverage = np.concatenate(coverage)
     return UnwrapMap((h_img, w_img), out_height, s, tuple(maps), tuple(pixels), tuple(weights),
                      coverage, coverage >= 1.0 - 1e-6)
+
+
+def _band_samples(geometry: ProbeGeometry, image_shape: tuple[int, int], out_height: int, s: int,
+                  r0: int, r1: int):
+    """Sub-sample positions of output rows [r0, r1) and each output pixel's footprint:
+    the largest spacing of neighbouring sub-samples, in probe pixels."""
+    hs = out_height * s
+    lo, hi = max(r0 * s - 1, 0), min(r1 * s + 1, hs)  # one halo row for the gradient
+    x, y, valid = direction_to_sphere_pixel(_subsample_directions(out_height, s, lo, hi),
+                                            geometry, image_shape)
+    step = np.maximum(np.hypot(np.gradient(x, axis=1), np.gradient(y, axis=1)),
+                      np.hypot(np.gradient(x, axis=0), np.gradient(y, axis=0)))
+    crop = slice(r0 * s - lo, r0 * s - lo + (r1 - r0) * s)
+    x, y, valid, step = x[crop], y[crop], valid[crop], step[crop]
+    return x, y, valid, _box_reduce(np.where(valid, step, 0.0), s, np.max)
 
 
 def _halve(image: np.ndarray) -> np.ndarray:

@@ -8,6 +8,8 @@ change the result.
 
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 
@@ -22,6 +24,15 @@ from stages.fit import FitParams, fit_field
 
 #: Tiled and single-process fits run the same compiled code on the same numbers.
 FIELD_WEIGHT_RTOL = 0.0
+#: A fit in its own process (the client), killed with SIGKILL by the test.
+FIT_SCRIPT = """
+import sys, numpy as np
+from pipeline.distributed import fit_tiled
+from stages.fit import FitParams
+data = np.load(sys.argv[1])
+fit_tiled(data["lights"], data["images"], FitParams(kernels=16, split="exhaustive",
+          spatial_correction=False), sys.argv[2], tile=(8, 8), scheduler=sys.argv[3], progress=False)
+"""
 #: Sentinel error written into tiles that a resumed fit must not recompute.
 UNTOUCHED = 7.0
 
@@ -123,11 +134,33 @@ def test_resume_refuses_other_inputs(client, problem, tmp_path):
                   tile=(6, 6), client=client, progress=False)
 
 
-def test_worker_killed_mid_fit(client, tmp_path):
-    # tiles slow enough (exhaustive split) that the kill lands while tasks run
-    lights, images = make_problem(3, n=40, map_height=16, height=40, width=40)
+@pytest.fixture(scope="module")
+def slow_problem():
+    """Tiles slow enough (exhaustive split) that a kill lands while they run."""
+    lights, images = make_problem(3, n=40, map_height=16, height=32, width=32)
     params = FitParams(kernels=16, split="exhaustive", spatial_correction=False)
-    ref = fit_field(lights, images, params)
+    return lights, images, params, fit_field(lights, images, params)
+
+
+def test_fit_process_killed_then_resumed(client, slow_problem, tmp_path):
+    lights, images, params, ref = slow_problem
+    np.savez(tmp_path / "inputs.npz", lights=lights, images=images)
+    path = tmp_path / "k.relume"
+    proc = subprocess.Popen([sys.executable, "-c", FIT_SCRIPT, str(tmp_path / "inputs.npz"), str(path),
+                             client.scheduler.address])
+    deadline = time.monotonic() + 60
+    while proc.poll() is None and time.monotonic() < deadline and not any(path.glob("tiles/t*.npz")):
+        time.sleep(0.005)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the fit ended before it could be killed"
+    assert 0 < len(FieldStore.open(path).done_tiles()) < 16
+    field = fit_tiled(lights, images, params, path, tile=(8, 8), client=client, progress=False)
+    assert_fields_equal(field, ref.field)
+
+
+def test_worker_killed_mid_fit(client, slow_problem, tmp_path):
+    lights, images, params, ref = slow_problem
     path = tmp_path / "k.relume"
     result, failure = {}, []
 
@@ -154,7 +187,7 @@ def test_worker_killed_mid_fit(client, tmp_path):
     os.kill(pids_before[victim], signal.SIGKILL)
     thread.join(120)
     assert not thread.is_alive() and not failure, failure
-    assert done_at_kill < 25
+    assert done_at_kill < 16
     assert_fields_equal(result["field"], ref.field)
     client.wait_for_workers(2, timeout=60)
     assert pids_before[victim] not in client.run(os.getpid).values()

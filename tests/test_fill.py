@@ -3,6 +3,7 @@ wrap-around in longitude and across the poles."""
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -62,7 +63,6 @@ def test_smooth_field_is_reconstructed(method):
 @pytest.mark.parametrize("domain", ["log", "linear"])
 def test_no_dark_hole_no_halo_on_a_real_map(hdri_dir, method, domain):
     env, _ = read_image(hdri_dir / "forest.exr")
-    import cv2
     ll = cv2.resize(env, (2 * H, H), interpolation=cv2.INTER_AREA)
     hole = cone(H, [0.6, 0.1, -0.8], 15.0)
     ring = cone(H, [0.6, 0.1, -0.8], 22.0) & ~hole

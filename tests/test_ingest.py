@@ -3,6 +3,7 @@
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -167,3 +168,23 @@ def test_two_overlapping_ingest_processes_take_each_file_exactly_once(tmp_path):
         assert len(caps) == n and len({c.path for c in caps}) == n
         assert cat.stage_counts()["ingest"] == {"done": n}
         assert len({c.content_hash for c in caps}) == n
+
+
+def test_watch_stops_cleanly_on_sigterm(tmp_path):
+    cfg = _site(tmp_path, settle="0s", watch_interval="1h")
+    _exr(tmp_path / "inbox" / "sky" / "s.exr", 1.0, "2026:06:01 12:00:00")
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "-q", "watch", str(cfg),
+                             "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    catalog = tmp_path / "work" / "catalog.sqlite"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # wait until the first pass has finished
+        if catalog.exists():
+            with Catalog.open(catalog) as cat:
+                if any(r["status"] == "done" for r in cat.runs()):
+                    break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    with Catalog.open(catalog) as cat:
+        assert len(cat.captures()) == 1 and cat.runs()[0]["status"] == "done"

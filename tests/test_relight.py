@@ -87,6 +87,13 @@ def test_batch_equals_single(field, rng, batch):
         np.testing.assert_array_equal(out[f], render(field, lights[f]))
 
 
+def test_render_sat_matches_render_bit_for_bit(field, rng):
+    light = _light(rng)
+    np.testing.assert_array_equal(render_sat(field, summed_area_table(light)), render(field, light))
+    np.testing.assert_array_equal(render_sat(field, summed_area_table(light.astype(np.float64))),
+                                  render(field, light.astype(np.float64)))
+
+
 def test_render_sat_and_the_transport_scene_kernels(rng):
     from stages.synthetic.transport import KIND_NAMES, make_scene
 
@@ -120,3 +127,15 @@ def test_bad_input(field, rng):
         render(object(), _light(rng))
     with pytest.raises(InputError, match="sat"):
         render_sat(field, np.zeros((16, 32, 3)))
+
+
+@pytest.mark.parametrize("bad_rect", [[0, 17, 0, 4], [5, 4, 0, 4], [0, 4, -1, 4], [0, 4, 0, 33]])
+def test_rectangles_outside_the_map_raise(bad_rect):
+    h = 16
+    rects = np.array([[0, h, 0, 2 * h], bad_rect, [0, 1, 0, 1]], dtype=np.int32)
+    f = KernelField(1, 3, h, 2 * h, np.array([0, 1, 2, 3], np.int64), rects, np.ones((3, 3), np.float32))
+    light = np.ones((h, 2 * h, 3), np.float32)
+    with pytest.raises(InputError, match="outside the 32x16 map"):
+        render(f, light)
+    with pytest.raises(InputError, match="outside the 32x16 map"):
+        render_batch(f, light[None])

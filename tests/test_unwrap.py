@@ -362,6 +362,8 @@ def test_bad_inputs_name_the_problem():
         detect_sphere(bad)
     with pytest.raises(InputError, match="does not fit"):
         make_unwrap_map(ProbeGeometry(31.5, 31.5, 40.0), (64, 64), 16)
+    with pytest.raises(InputError, match="remap limit"):
+        make_unwrap_map(g, (64, 64), 4096, supersample=16)
     with pytest.raises(InputError, match="camera"):
         ProbeGeometry(1, 1, 5, camera="fisheye")
     with pytest.raises(InputError, match="grazing_cutoff_deg"):
@@ -370,3 +372,19 @@ def test_bad_inputs_name_the_problem():
         ProbeGeometry(1, 1, 5, fov_deg=None)
     with pytest.raises(InputError, match="expected a 3-D array"):
         unwrap_probe(np.zeros((64, 64), np.float32), g, 16)
+
+
+def test_bench_turns_skylibs_into_our_orientation():
+    # The benchmark's baseline must be compared in our orientation: on an orthographic
+    # probe skylibs' own model is exact, so a bright direction must land where ours does.
+    from pipeline.bench.unwrap import _skylibs
+
+    g = ProbeGeometry(127.5, 127.5, 115.0, camera="orthographic")
+    d0 = np.array([0.5, 0.3, -0.8]) / np.linalg.norm([0.5, 0.3, -0.8])
+    x, y, _ = direction_to_sphere_pixel(d0[None], g, (256, 256))
+    probe = np.zeros((256, 256, 3), np.float32)
+    probe[int(round(y[0])), int(round(x[0]))] = 1.0
+    theirs = _skylibs(probe, g, 64)
+    ours, _ = unwrap_probe(probe, g, 64)
+    peak = lambda a: np.unravel_index(np.argmax(a[..., 0]), a.shape[:2])  # noqa: E731
+    assert np.abs(np.subtract(peak(theirs), peak(ours))).max() <= 1

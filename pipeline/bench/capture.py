@@ -24,13 +24,14 @@ from pipeline import captures
 from pipeline.bench import hdr as bench_hdr
 from pipeline.demo_site import write_demo_site
 from stages.classify import LABELS, ClassifyThresholds, classify_sky, sky_measures
-from stages.fill import fill_latlong
+from stages.fill import detect_camera_reflection, fill_latlong
 from stages.pair import estimate_clock_offset, pair_by_time
 from stages.solar import solar_position, sun_direction
 from stages.unwrap import ProbeGeometry, apply_unwrap_map, make_unwrap_map
 
 LATLONG_HEIGHT = 32
 PAIR_TOLERANCE_S = 30.0
+MAX_LISTED = 6  # misclassified frames printed
 
 
 def synthetic_sequence(root: Path, *, quick: bool, seed: int = 2004) -> dict:
@@ -39,13 +40,17 @@ def synthetic_sequence(root: Path, *, quick: bool, seed: int = 2004) -> dict:
     Returns
     -------
     dict with ``confusion`` ({truth: {predicted: count}}), ``accuracy``, ``n_sky``,
+    ``misclassified`` (one line per wrong frame, with the classifier's reason),
     ``offset_truth_s``, ``offset`` (OffsetEstimate), ``pairs_correct``, ``pairs``,
     ``unpaired_sky``, ``unpaired_city`` and ``seconds`` per step.
     """
     t0 = time.perf_counter()
-    truth = write_demo_site(root, days=1.0 if quick else 2.0, interval_s=1800.0 if quick else 1200.0,
-                            seed=seed, sky_size=96 if quick else 128,
-                            clear_spans_h=((4.0, 9.0),) if quick else ((28.0, 34.0),))
+    if quick:  # half a day of daylight every 10 minutes, with a clear spell
+        site = dict(days=0.5, interval_s=600.0, start_utc="2026-06-20T03:00:00+00:00", sky_size=96,
+                    clear_spans_h=((3.0, 6.0),))
+    else:
+        site = dict(days=2.0, interval_s=600.0, sky_size=128, clear_spans_h=((28.0, 34.0),))
+    truth = write_demo_site(root, seed=seed, **site)
     seconds = {"write_site": time.perf_counter() - t0}
     fields = {f.name for f in dataclasses.fields(ProbeGeometry)}
     geometry = ProbeGeometry(**{k: v for k, v in truth.probe.items() if k in fields})
@@ -54,7 +59,8 @@ def synthetic_sequence(root: Path, *, quick: bool, seed: int = 2004) -> dict:
     thresholds = ClassifyThresholds()
 
     t0 = time.perf_counter()
-    sky_t, sky_signal, confusion = [], [], {a: {b: 0 for b in LABELS} for a in LABELS}
+    sky_t, sky_signal, wrong = [], [], []
+    confusion = {a: {b: 0 for b in LABELS} for a in LABELS}
     for frame in truth.frames:
         if frame.sky_file is None:
             continue
@@ -63,13 +69,17 @@ def synthetic_sequence(root: Path, *, quick: bool, seed: int = 2004) -> dict:
         when, _ = captures.capture_time(path, timezone=truth.sky_timezone)
         latlong, valid = apply_unwrap_map(np.nan_to_num(cap.radiance), umap)
         sat, _ = apply_unwrap_map(np.repeat(cap.saturated[..., None], 3, axis=2).astype(np.float32), umap)
-        filled = fill_latlong(latlong, valid)
+        camera = detect_camera_reflection(latlong, valid, -geometry.basis()[2])
+        filled = fill_latlong(latlong, valid, camera_mask=camera)
         elevation, azimuth = solar_position(np.array([when.timestamp()]), truth.latitude_deg,
                                             truth.longitude_deg)
         sun = sun_direction(elevation, azimuth, truth.north_heading_deg)[0]
         m = sky_measures(filled.latlong, saturated=sat[..., 0] > 0, sun_direction=sun, params=thresholds)
-        label, _ = classify_sky(m, thresholds)
+        label, reason = classify_sky(m, thresholds)
         confusion[frame.label][label] += 1
+        if label != frame.label:
+            wrong.append(f"{frame.true_time_utc} truth {frame.label} (cover {frame.cover:.2f}, sun "
+                         f"{frame.sun_elevation_deg:.1f} deg) -> {label}: {reason}")
         sky_t.append(when.timestamp())
         sky_signal.append(m["total_energy"])
     seconds["sky_stages"] = time.perf_counter() - t0
@@ -92,7 +102,7 @@ def synthetic_sequence(root: Path, *, quick: bool, seed: int = 2004) -> dict:
     correct = sum(sky_frames[i] == city_frames[j] for i, j in pairing.pairs)
     n = sum(sum(row.values()) for row in confusion.values())
     return {"confusion": confusion, "accuracy": sum(confusion[a][a] for a in LABELS) / max(n, 1),
-            "n_sky": n, "offset_truth_s": truth.offset_s, "offset": offset,
+            "n_sky": n, "misclassified": wrong, "offset_truth_s": truth.offset_s, "offset": offset,
             "pairs": len(pairing.pairs), "pairs_correct": int(correct),
             "possible_pairs": len(set(sky_frames) & set(city_frames)),
             "unpaired_sky": int(pairing.unpaired_sky.size), "unpaired_city": int(pairing.unpaired_city.size),
@@ -104,7 +114,7 @@ def _unwrap_medians(quick: bool) -> list[dict] | None:
         module = importlib.import_module("pipeline.bench.unwrap")
     except ModuleNotFoundError:
         return None
-    return [r for r in module.run(quick) if r["scene"] in ("MEDIAN", "map build")]
+    return [r for r in module.run(quick) if r["scene"].startswith("MEDIAN") or r["scene"] == "map build"]
 
 
 def format_sequence(result: dict) -> str:
@@ -113,7 +123,9 @@ def format_sequence(result: dict) -> str:
     for a in LABELS:
         lines.append(f"{a:<18}" + "".join(f"{result['confusion'][a][b]:>10d}" for b in LABELS))
     off = result["offset"]
-    lines += [f"accuracy {result['accuracy']:.3f} over {result['n_sky']} sky frames",
+    lines += [f"accuracy {result['accuracy']:.3f} over {result['n_sky']} sky frames"]
+    lines += ["  " + w for w in result["misclassified"][:MAX_LISTED]]
+    lines += [
               f"clock offset (city - sky): truth {result['offset_truth_s']:+.2f} s, recovered "
               f"{off.offset_s:+.2f} +- {off.uncertainty_s:.2f} s ({off.method}; correlation peak "
               f"{off.peak_offset_s:+.1f} s, r={off.peak_correlation:.3f}, next best r={off.second_correlation:.3f}); "
@@ -134,11 +146,10 @@ def _handler(args: argparse.Namespace) -> int:
     if unwrap is None:
         print("pipeline.bench.unwrap is not installed: no unwrap numbers")
     else:
-        print(f"{'method':<15}{'rel_rms':>9}{'sun_err_deg':>13}{'energy_err':>12}{'time_ms':>10}")
+        print(f"{'scene':<22}{'method':<15}{'rel_rms':>9}{'sun_err_deg':>13}{'energy_err':>12}{'time_ms':>10}")
         for r in unwrap:
-            label = r["method"] if r["scene"] == "MEDIAN" else "map build"
-            print(f"{label:<15}{r['rel_rms']:>9.4f}{r['sun_err_deg']:>13.3f}{r['energy_err']:>+12.4f}"
-                  f"{r['time_ms']:>10.2f}")
+            print(f"{r['scene']:<22}{r['method']:<15}{r['rel_rms']:>9.4f}{r['sun_err_deg']:>13.3f}"
+                  f"{r['energy_err']:>+12.4f}{r['time_ms']:>10.2f}")
     print("\n== Synthetic site: classification and clock offset ==")
     with tempfile.TemporaryDirectory(prefix="relume-bench-") as tmp:
         print(format_sequence(synthetic_sequence(Path(tmp), quick=args.quick)))

@@ -8,11 +8,14 @@ sky per call, SAT included), ``batched`` (the paper's 64-position sliding bar th
 ``render_batch``). Times are medians of ``--repeats`` runs after a warm-up (numba's
 cached compile); error is relative to a float64 per-pixel reference (rectangle sums
 straight from the map) on a random subset of pixels: max |err| / max |ref| per frame.
+``cpu ms`` is the process's CPU time over all threads (on a shared, loaded machine
+the wall time also holds waits for the cores).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import statistics
 import time
@@ -93,13 +96,15 @@ def _rel_error(images: np.ndarray, field: KernelField, lights: np.ndarray, pixel
     return worst
 
 
-def _median_s(fn, repeats: int) -> float:
-    times = []
+def _median_s(fn, repeats: int) -> tuple[float, float]:
+    """Median wall and CPU (all threads) seconds of ``repeats`` calls."""
+    wall, cpu = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def run(quick: bool, repeats: int, frames: int, batch: int, kernels: int, seed: int) -> list[str]:
@@ -118,25 +123,32 @@ def run(quick: bool, repeats: int, frames: int, batch: int, kernels: int, seed: 
     single = render(field, sky)
     _touch(field.rects, field.weights)
     warm_s = time.perf_counter() - t
-    read_s = _median_s(lambda: _touch(field.rects, field.weights), repeats)
-    single_s = _median_s(lambda: render(field, sky), repeats)
-    batch_s = _median_s(lambda: render_batch(field, bars, batch=batch), repeats)
+    read_s, read_cpu = _median_s(lambda: _touch(field.rects, field.weights), repeats)
+    single_s, single_cpu = _median_s(lambda: render(field, sky), repeats)
+    batch_s, batch_cpu = _median_s(lambda: render_batch(field, bars, batch=batch), repeats)
     err_single = _rel_error(single[None], field, sky[None], pixels)
     relit = render_batch(field, bars, batch=batch)
     check = np.linspace(0, frames - 1, min(frames, 4)).astype(int)
     err_batch = _rel_error(relit[check], field, bars[check], pixels[:100])
     peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
 
+    head = (f"{'setting':<34}{'ms/call':>10}{'cpu ms':>10}{'ms/frame':>10}{'frames/s':>10}"
+            f"{'rel.err':>11}")
+
+    def row(name, wall, cpu, n, err):
+        err_text = "-" if err is None else f"{err:.1e}"
+        return (f"{name:<34}{wall * 1e3:>10.1f}{cpu * 1e3:>10.1f}{wall / n * 1e3:>10.1f}"
+                f"{n / wall:>10.1f}{err_text:>11}")
+
     lines = [
         f"relume bench render: field {width}x{height} over {2 * map_height}x{map_height} maps, "
         f"K={kernels} ({field.n_kernels:,} kernels, {field.nbytes() / n_pix:.1f} bytes/pixel, "
-        f"{field.nbytes() / 2 ** 20:.0f} MiB), {numba.get_num_threads()} threads, median of {repeats}",
-        f"{'setting':<34}{'ms/call':>10}{'ms/frame':>10}{'frames/s':>10}{'rel.err':>11}",
-        f"{'field read (floor)':<34}{read_s * 1e3:>10.1f}{read_s * 1e3:>10.1f}{1 / read_s:>10.1f}{'-':>11}",
-        f"{'single frame (sky, SAT incl.)':<34}{single_s * 1e3:>10.1f}{single_s * 1e3:>10.1f}"
-        f"{1 / single_s:>10.1f}{err_single:>11.1e}",
-        f"{f'batched {frames} bars (batch {batch})':<34}{batch_s * 1e3:>10.1f}{batch_s / frames * 1e3:>10.1f}"
-        f"{frames / batch_s:>10.1f}{err_batch:>11.1e}",
+        f"{field.nbytes() / 2 ** 20:.0f} MiB), {numba.get_num_threads()} threads, median of {repeats}, "
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores",
+        head,
+        row("field read (floor)", read_s, read_cpu, 1, None),
+        row("single frame (sky, SAT incl.)", single_s, single_cpu, 1, err_single),
+        row(f"batched {frames} bars (batch {batch})", batch_s, batch_cpu, frames, err_batch),
         f"targets (full size): single <= 65 ms, batched >= 30 frames/s; "
         f"field build {build_s:.1f} s, first calls (compile/cache load) {warm_s:.1f} s, "
         f"peak memory {peak_gb:.2f} GiB",
@@ -158,7 +170,7 @@ def register(subparsers) -> None:
     parser.add_argument("--quick", action="store_true", help="256x192 field over 128x64 maps")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per setting (median)")
     parser.add_argument("--frames", type=int, default=64, help="sliding-bar positions")
-    parser.add_argument("--batch", type=int, default=16, help="frames per pass over the field")
+    parser.add_argument("--batch", type=int, default=32, help="frames per pass over the field")
     parser.add_argument("--kernels", type=int, default=25, help="kernels per pixel")
     parser.add_argument("--seed", type=int, default=0)
     parser.set_defaults(func=_handler)

@@ -2,17 +2,19 @@
 
 Captures like a real rooftop probe: a perspective camera at about 8 sphere radii
 with a 16-degree field of view, 256 x 256 pixels, sphere radius 115 px. Each scene
-is one of the shipped HDR maps (its own sun clipped) plus an analytic sun of known
-direction and energy (a narrow Gaussian lobe), photographed by the forward mirror-ball
-model of :mod:`stages.synthetic.probe` without the camera body. The truth is the
+is a procedural cloudy sky (:mod:`stages.synthetic.sky`, family "sky") or one of the
+shipped HDR maps (family "hdri"), its own sun capped, plus an analytic sun of known
+direction and energy (a narrow Gaussian lobe holding 60% of the energy),
+photographed by the forward mirror-ball model of :mod:`stages.synthetic.probe`
+without the camera body. The truth is the
 same continuous environment averaged over every lat-long pixel (8 x 8 samples).
 
 Rows: ``ours`` (precomputed map, 4 x 4 anti-aliased sub-samples), ``exact-inverse``
 (the probe's resolution floor: the exact inverse map sampled densely, 12 x 12 or
-8 x 8 with ``--quick``), ``naive`` (the exact map,
-one bilinear sample per pixel, no anti-aliasing) and ``skylibs``
+8 x 8 with ``--quick``), ``naive`` (the exact
+map, one bilinear sample per pixel, no anti-aliasing) and ``skylibs``
 (``envmap`` sphere -> latlong, which assumes an orthographic camera). Error:
-solid-angle-weighted relative RMS over our valid directions with cones of 4 degrees
+solid-angle-weighted relative RMS over our valid directions with cones of 8 degrees
 around the true and the method's own sun excluded; sun-direction error (degrees);
 relative total-energy error over the same valid directions, sun included; time per
 probe (the map build is reported separately, the runner reuses it).
@@ -31,17 +33,22 @@ import cv2
 import numpy as np
 
 from pipeline.imageio import read_image
+from stages.errors import RelumeError
 from stages.latlong import directions, solid_angles
 from stages.synthetic.probe import render_probe, sample_latlong_bilinear
+from stages.synthetic.sky import procedural_sky
 from stages.unwrap import ProbeGeometry, apply_unwrap_map, direction_to_sphere_pixel, make_unwrap_map
 
 HDRI_DIR = Path(__file__).resolve().parents[2] / "stages" / "data" / "hdri"
 PROBE_SIZE = 256
 OUT_HEIGHT = 128
 SUN_SIGMA_DEG = 0.35
-SUN_CONE_DEG = 4.0
+SUN_CENTROID_DEG = 4.0  # the sun direction is the energy centroid within this cone
+# Excluded from the RMS around the true and the method's sun: the probe's footprint near
+# the sun (about 2 degrees radially there) spreads its 1e6-times-sky radiance that far.
+SUN_EXCLUDE_DEG = 8.0
 SUN_ENERGY_SHARE = 0.6  # the sun's share of the sky's total irradiance
-SCENES = ("city", "courtyard", "forest", "sunset")
+HDRI_SCENES = ("city", "courtyard", "forest", "sunset")
 SUN_DIRECTIONS_DEG = ((40.0, 35.0), (-70.0, 20.0))  # (longitude, elevation)
 
 
@@ -104,7 +111,10 @@ def _skylibs(image: np.ndarray, geometry: ProbeGeometry, height: int) -> np.ndar
     skylibs' lat-long column c shows the direction our column ``W/2 - 1 - c`` shows
     (checked with single bright directions), for a camera with heading 0 and tilt 0.
     """
-    from envmap import EnvironmentMap
+    try:
+        from envmap import EnvironmentMap
+    except ImportError as exc:
+        raise RelumeError("bench unwrap needs skylibs as its baseline: pip install skylibs") from exc
 
     x0 = int(round(geometry.centre_x - geometry.radius + 0.5))
     y0 = int(round(geometry.centre_y - geometry.radius + 0.5))
@@ -126,8 +136,8 @@ def _sun_direction(latlong: np.ndarray) -> np.ndarray:
     dirs = directions(h)
     peak = dirs[np.unravel_index(np.argmax(lum), lum.shape)]
     ang = np.degrees(np.arccos(np.clip(dirs @ peak, -1, 1)))
-    ring = (ang >= SUN_CONE_DEG) & (ang < 2 * SUN_CONE_DEG)
-    weight = np.maximum(lum - np.median(lum[ring]), 0) * (ang < SUN_CONE_DEG)
+    ring = (ang >= SUN_CENTROID_DEG) & (ang < 2 * SUN_CENTROID_DEG)
+    weight = np.maximum(lum - np.median(lum[ring]), 0) * (ang < SUN_CENTROID_DEG)
     weight = weight * solid_angles(h)[:, None]
     c = (weight[..., None] * dirs).sum(axis=(0, 1))
     return c / np.linalg.norm(c)
@@ -137,7 +147,7 @@ def _metrics(latlong, truth, valid, sun_dir) -> dict:
     h = truth.shape[0]
     dirs = directions(h)
     est_sun = _sun_direction(np.where(valid[..., None], latlong, 0))
-    near = lambda d: np.degrees(np.arccos(np.clip(dirs @ d, -1, 1))) < SUN_CONE_DEG  # noqa: E731
+    near = lambda d: np.degrees(np.arccos(np.clip(dirs @ d, -1, 1))) < SUN_EXCLUDE_DEG  # noqa: E731
     mask = valid & ~near(sun_dir) & ~near(est_sun)
     om = solid_angles(h)[:, None, None]
     rms = math.sqrt(float(((om * (latlong - truth) ** 2)[mask]).sum() / ((om * truth ** 2)[mask]).sum()))
@@ -155,10 +165,36 @@ def _median_ms(fn, reps: int) -> float:
     return statistics.median(times)
 
 
+def _capped(sky: np.ndarray) -> np.ndarray:
+    """The map with its own sun capped (colour kept): the analytic sun replaces it."""
+    lum = sky @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    cap = 20 * float(np.percentile(lum, 99))
+    return (sky * np.minimum(1, cap / np.maximum(lum, 1e-12))[..., None]).astype(np.float64)
+
+
+def _scenes(quick: bool):
+    """(label, family, sky(sun_dir) -> (512, 1024, 3) map) of every scene."""
+    covers = (0.4,) if quick else (0.2, 0.5, 0.8)
+    skies = [(f"sky{c:.1f}", "sky",
+              lambda sun, c=c: procedural_sky(512, sun, cover=c, seed=int(10 * c)))
+             for c in covers]
+    names = HDRI_SCENES[:1] if quick else HDRI_SCENES
+    hdris = [(name, "hdri", lambda sun, name=name: read_image(HDRI_DIR / f"{name}.exr")[0])
+             for name in names]
+    return skies + hdris
+
+
+def _median_row(rows: list[dict], method: str, family: str | None) -> dict:
+    mine = [r for r in rows if r["method"] == method and family in (None, r["family"])]
+    med = {"scene": f"MEDIAN {family or 'all'}", "family": family, "method": method}
+    for key in ("rel_rms", "sun_err_deg", "energy_err", "time_ms"):
+        med[key] = statistics.median(abs(r[key]) if key == "energy_err" else r[key] for r in mine)
+    return med
+
+
 def run(quick: bool) -> list[dict]:
-    """Run the benchmark; one row per (scene, method) plus ``median`` rows per method."""
+    """Run the benchmark; one row per (scene, method) plus median rows per family and method."""
     geometry = ProbeGeometry(127.5, 127.5, 115.0, camera="perspective", fov_deg=16.0)
-    scenes = SCENES[:2] if quick else SCENES
     suns = SUN_DIRECTIONS_DEG[:1] if quick else SUN_DIRECTIONS_DEG
     floor_s = 8 if quick else 12
     t0 = time.perf_counter()
@@ -168,14 +204,11 @@ def run(quick: bool) -> list[dict]:
                                                     (PROBE_SIZE, PROBE_SIZE))
     naive_x, naive_y = naive_x.astype(np.float32), naive_y.astype(np.float32)
     rows = []
-    for name in scenes:
-        sky, _ = read_image(HDRI_DIR / f"{name}.exr")
-        lum = sky @ np.array([0.2126, 0.7152, 0.0722], np.float32)
-        cap = 20 * float(np.percentile(lum, 99))
-        sky = (sky * np.minimum(1, cap / np.maximum(lum, 1e-12))[..., None]).astype(np.float64)
-        sky_energy = float((solid_angles(sky.shape[0])[:, None, None] * sky).sum() / 3)
+    for label, family, make_sky in _scenes(quick):
         for lon, elev in suns:
             sun_dir = _unit(lon, elev)
+            sky = _capped(make_sky(sun_dir))
+            sky_energy = float((solid_angles(sky.shape[0])[:, None, None] * sky).sum() / 3)
             sun_energy = sky_energy * SUN_ENERGY_SHARE / (1 - SUN_ENERGY_SHARE)
             env = _environment(sky, sun_dir, sun_energy)
             image, _ = render_probe(env, geometry, PROBE_SIZE, camera_blob=False, seed=1)
@@ -190,18 +223,14 @@ def run(quick: bool) -> list[dict]:
                             _median_ms(lambda: _skylibs(image, geometry, OUT_HEIGHT), 3)),
             }
             for method, (latlong, ms) in methods.items():
-                row = {"scene": f"{name}@{lon:+.0f},{elev:.0f}", "method": method}
+                row = {"scene": f"{label}@{lon:+.0f},{elev:.0f}", "family": family, "method": method}
                 row.update(_metrics(latlong, truth, valid, sun_dir))
                 row["time_ms"] = ms
                 rows.append(row)
-    for method in ("ours", "exact-inverse", "naive", "skylibs"):
-        mine = [r for r in rows if r["method"] == method]
-        med = {"scene": "MEDIAN", "method": method}
-        for key in ("rel_rms", "sun_err_deg", "energy_err", "time_ms"):
-            med[key] = statistics.median(abs(r[key]) if key == "energy_err" else r[key] for r in mine)
-        rows.append(med)
-    rows.append({"scene": "map build", "method": "ours", "rel_rms": math.nan, "sun_err_deg": math.nan,
-                 "energy_err": math.nan, "time_ms": build_ms})
+    for family in ("sky", "hdri", None):
+        rows.extend(_median_row(rows, m, family) for m in ("ours", "exact-inverse", "naive", "skylibs"))
+    rows.append({"scene": "map build", "family": None, "method": "ours", "rel_rms": math.nan,
+                 "sun_err_deg": math.nan, "energy_err": math.nan, "time_ms": build_ms})
     return rows
 
 
@@ -211,11 +240,13 @@ def _format(rows: list[dict]) -> str:
     for r in rows:
         lines.append(f"{r['scene']:<22}{r['method']:<15}{r['rel_rms']:>9.4f}{r['sun_err_deg']:>13.3f}"
                      f"{r['energy_err']:>+12.4f}{r['time_ms']:>10.2f}")
-    med = {r["method"]: r for r in rows if r["scene"] == "MEDIAN"}
-    if "ours" in med and "exact-inverse" in med and "skylibs" in med:
-        lines.append(f"ours / exact-inverse error: {med['ours']['rel_rms'] / med['exact-inverse']['rel_rms']:.3f}"
-                     f"  (target <= 1.2);  skylibs / ours error: "
-                     f"{med['skylibs']['rel_rms'] / med['ours']['rel_rms']:.2f}  (target >= 3)")
+    for family in ("sky", "hdri", "all"):
+        med = {r["method"]: r for r in rows if r["scene"] == f"MEDIAN {family}"}
+        if {"ours", "exact-inverse", "skylibs"} <= med.keys():
+            lines.append(f"{family:>4}: ours / exact-inverse error "
+                         f"{med['ours']['rel_rms'] / med['exact-inverse']['rel_rms']:.3f} (target <= 1.2); "
+                         f"skylibs / ours error {med['skylibs']['rel_rms'] / med['ours']['rel_rms']:.2f} "
+                         f"(target >= 3)")
     return "\n".join(lines)
 
 
@@ -229,5 +260,5 @@ def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "unwrap", help="chrome sphere -> lat-long: ours vs skylibs vs the exact-inverse floor",
         description=__doc__.split("\n\n")[1])
-    parser.add_argument("--quick", action="store_true", help="two scenes, one sun position")
+    parser.add_argument("--quick", action="store_true", help="one procedural sky and one HDR map, one sun position")
     parser.set_defaults(func=_handler)

@@ -127,7 +127,10 @@ def run_pipeline(config: Config, stages: list[Stage], *, command: str, force: bo
 def _quiet_dask() -> None:
     """Dask's INFO messages (every worker start and stop) only in verbose mode."""
     if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
-        logging.getLogger("distributed").setLevel(logging.WARNING)
+        # dask's logging config gives several distributed.* loggers their own INFO level
+        for name in ["distributed", *logging.root.manager.loggerDict]:
+            if name == "distributed" or name.startswith("distributed."):
+                logging.getLogger(name).setLevel(logging.WARNING)
 
 
 @contextlib.contextmanager

@@ -62,7 +62,7 @@ def _pair(ctx: RunContext, item: WorkItem, params: dict) -> ItemResult:
         est = estimate_clock_offset(st, [v for *_, v in sky], ct, [v for *_, v in city],
                                     search_s=cfg.offset_search_s, step_s=cfg.step_s,
                                     trend_window_s=cfg.trend_window_s, refine=cfg.refine,
-                                    seed=cfg.seed)
+                                    n_bootstrap=cfg.n_bootstrap, seed=cfg.seed)
         offset, uncertainty, source = est.offset_s, est.uncertainty_s, "estimated"
         details = {"method": est.method, "peak_offset_s": est.peak_offset_s,
                    "peak_correlation": est.peak_correlation,

@@ -24,19 +24,31 @@ from stages.nnls import _nnls_gram
 _FAST = {"reassoc", "contract"}
 
 
-@numba.njit(cache=True)
-def _column(sat, r0, r1, c0, c1, order, fw, thr, out):
-    """Rectangle sums of every frame (weighted, in ``order``) into ``out`` (3, N).
+@numba.njit(cache=True, fastmath=_FAST)
+def _column(sat, r0, r1, c0, c1, thr, out):
+    """Rectangle sums of every frame into ``out`` (3, N); ``sat`` is the internal
+    (h+1, w+1, 3, N) layout (weighted frames in fit order). Sums within ``thr`` of
+    zero (the SAT's cancellation noise) are exact zeros."""
+    n = out.shape[1]
+    for c in range(3):
+        a = sat[r1, c1, c]
+        b = sat[r0, c1, c]
+        e = sat[r1, c0, c]
+        f = sat[r0, c0, c]
+        t = thr[c]
+        o = out[c]
+        for i in range(n):
+            v = (a[i] - b[i]) - (e[i] - f[i])
+            o[i] = v if abs(v) > t[i] else 0.0
 
-    Sums below ``thr`` (the SAT's cancellation noise) are exact zeros.
-    """
-    for i in range(order.shape[0]):
-        f = order[i]
-        for c in range(3):
-            v = sat[r1, c1, f, c] - sat[r0, c1, f, c] - sat[r1, c0, f, c] + sat[r0, c0, f, c]
-            if abs(v) <= thr[f, c]:
-                v = 0.0
-            out[c, i] = v * fw[f]
+
+@numba.njit(cache=True, fastmath=_FAST)
+def _difference(ck, ca, thr, out):
+    """``out = ck - ca`` (the other half of a split), cleaned like :func:`_column`."""
+    for c in range(3):
+        for i in range(out.shape[1]):
+            v = ck[c, i] - ca[c, i]
+            out[c, i] = v if abs(v) > thr[c, i] else 0.0
 
 
 @numba.njit(cache=True, fastmath=_FAST)
@@ -107,14 +119,14 @@ def _set_rss(G, h, bb, n, X, s):
 
 
 @numba.njit(cache=True)
-def _eval_split(sat, order, fw, thr, ranges, rects, n, cols, G, h, bb, X, k, d, bobs,
+def _eval_split(sat, thr, ranges, n_sets, rects, n, cols, G, h, bb, X, k, d, bobs,
                 ca, cb, Gc, hc, Xc, nn):
     """Fit the layout with kernel k split in direction d; fills the candidate
     buffers (columns ca, cb; Gram Gc, hc; weights Xc) and returns the training rss."""
     ar0, ar1, ac0, ac1, br0, br1, bc0, bc1 = _half(rects, k, d)
-    _column(sat, ar0, ar1, ac0, ac1, order, fw, thr, ca)
-    _column(sat, br0, br1, bc0, bc1, order, fw, thr, cb)
-    for s in range(2):
+    _column(sat, ar0, ar1, ac0, ac1, thr, ca)
+    _difference(cols[k], ca, thr, cb)
+    for s in range(n_sets):
         lo, hi = ranges[s], ranges[s + 1]
         for c in range(3):
             for i in range(n):
@@ -145,8 +157,8 @@ def _eval_split(sat, order, fw, thr, ranges, rects, n, cols, G, h, bb, X, k, d, 
 
 
 @numba.njit(cache=True)
-def _copy_state(n, Gs, hs, Xs, Gd, hd, Xd):
-    for s in range(2):
+def _copy_state(n, n_sets, Gs, hs, Xs, Gd, hd, Xd):
+    for s in range(n_sets):
         for c in range(3):
             for i in range(n):
                 for j in range(n):
@@ -188,11 +200,11 @@ def _new_nnls(K):
 
 
 @numba.njit(cache=True)
-def _fit_pixel(sat, order, fw, thr, ranges, K, exhaustive, tol, init_rects, n_init,
+def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
                bobs, rects, cols, G, h, bb, X, cand, Gp, hp, Xp, nn):
     """Kd-tree subdivision of one pixel (§5.2). Returns (n kernels, relative error);
     the layout is rects[:n], the weights X[:, :n]."""
-    N = order.shape[0]
+    N = thr.shape[1]
     H = sat.shape[0] - 1
     W = sat.shape[1] - 1
     ca2, cb2, Gc2, hc2, Xc2 = cand
@@ -205,7 +217,7 @@ def _fit_pixel(sat, order, fw, thr, ranges, K, exhaustive, tol, init_rects, n_in
         n = 1
         rects[0, 0], rects[0, 1], rects[0, 2], rects[0, 3] = 0, H, 0, W
     for j in range(n):
-        _column(sat, rects[j, 0], rects[j, 1], rects[j, 2], rects[j, 3], order, fw, thr, cols[j])
+        _column(sat, rects[j, 0], rects[j, 1], rects[j, 2], rects[j, 3], thr, cols[j])
     _gram_from_scratch(cols, n, bobs, ranges, G, h, bb)
     bb_all = 0.0
     bb_train = 0.0
@@ -217,6 +229,7 @@ def _fit_pixel(sat, order, fw, thr, ranges, K, exhaustive, tol, init_rects, n_in
     X[:, :n] = 0.0
     rss = _solve_all(G, h, bb, n, X, nn)
     validate = ranges[2] > ranges[1]
+    n_sets = 2 if validate else 1
     val_best = _set_rss(G, h, bb, n, X, 1) if validate else 0.0
     tol2 = tol * tol * bb_train
     old = (rects[0, 0], rects[0, 1], rects[0, 2], rects[0, 3])
@@ -244,7 +257,7 @@ def _fit_pixel(sat, order, fw, thr, ranges, K, exhaustive, tol, init_rects, n_in
             for d in range(2):
                 if not _can_split(rects, k, d):
                     continue
-                r = _eval_split(sat, order, fw, thr, ranges, rects, n, cols, G, h, bb, X, k, d,
+                r = _eval_split(sat, thr, ranges, n_sets, rects, n, cols, G, h, bb, X, k, d,
                                 bobs, ca2[cur], cb2[cur], Gc2[cur], hc2[cur], Xc2[cur], nn)
                 if r < best:
                     best = r
@@ -255,14 +268,14 @@ def _fit_pixel(sat, order, fw, thr, ranges, K, exhaustive, tol, init_rects, n_in
             break
         win = 1 - cur
         if validate:
-            _copy_state(n, G, h, X, Gp, hp, Xp)
+            _copy_state(n, n_sets, G, h, X, Gp, hp, Xp)
             old = (rects[bk, 0], rects[bk, 1], rects[bk, 2], rects[bk, 3])
         ar0, ar1, ac0, ac1, br0, br1, bc0, bc1 = _half(rects, bk, bd)
         rects[bk, 0], rects[bk, 1], rects[bk, 2], rects[bk, 3] = ar0, ar1, ac0, ac1
         rects[n, 0], rects[n, 1], rects[n, 2], rects[n, 3] = br0, br1, bc0, bc1
         cols[bk] = ca2[win]
         cols[n] = cb2[win]
-        _copy_state(n + 1, Gc2[win], hc2[win], Xc2[win], G, h, X)
+        _copy_state(n + 1, n_sets, Gc2[win], hc2[win], Xc2[win], G, h, X)
         n += 1
         rss = best
         if validate:
@@ -270,8 +283,8 @@ def _fit_pixel(sat, order, fw, thr, ranges, K, exhaustive, tol, init_rects, n_in
             if v >= val_best:
                 n -= 1
                 rects[bk, 0], rects[bk, 1], rects[bk, 2], rects[bk, 3] = old
-                _column(sat, old[0], old[1], old[2], old[3], order, fw, thr, cols[bk])
-                _copy_state(n, Gp, hp, Xp, G, h, X)
+                _column(sat, old[0], old[1], old[2], old[3], thr, cols[bk])
+                _copy_state(n, n_sets, Gp, hp, Xp, G, h, X)
                 break
             val_best = v
     if validate:
@@ -324,7 +337,7 @@ def _fit_tile(sat, obs, mask, order, ranges, fw, thr, K, exhaustive, tol,
                 _load_obs(obs, y, x, order, fw, bobs)
                 o0 = init_offsets[p]
                 n_init = min(init_offsets[p + 1] - o0, K)
-                n, err = _fit_pixel(sat, order, fw, thr, ranges, K, exhaustive, tol,
+                n, err = _fit_pixel(sat, thr, ranges, K, exhaustive, tol,
                                     init_rects[o0:], n_init, bobs, rects, cols, G, h, bb, X,
                                     cand, Gp, hp, Xp, nn)
                 out_n[p] = n

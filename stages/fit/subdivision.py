@@ -39,6 +39,8 @@ class Problem(NamedTuple):
     ranges: np.ndarray     # (3,) int64: training frames order[0:r1], held out order[r1:r2]
     fw: np.ndarray         # (N,) float64 row factors
     thr: np.ndarray        # (N, 3) float64 cancellation thresholds
+    sat_fit: np.ndarray    # (h+1, w+1, 3, N) float64: sat * fw, frames in ``order``
+    thr_fit: np.ndarray    # (3, N) float64: thr * fw in the same layout
 
 
 def _validation_order(n: int, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -77,8 +79,13 @@ def prepare(sat_cm, observations, mask, params: FitParams, frame_weights=None) -
     peak = np.maximum(np.abs(sat[-1]).max(axis=0), np.abs(sat[:, -1]).max(axis=0))
     thr = CANCELLATION_ULPS * np.finfo(np.float64).eps * peak
     order, ranges = _validation_order(n, params.validation_fraction, params.seed)
+    fw_fit = fw[order]
+    sat_fit = np.empty((hp1, wp1, 3, n))
+    for r in range(hp1):        # row by row: no second full-size temporary
+        np.multiply(sat[r][:, order, :].transpose(0, 2, 1), fw_fit, out=sat_fit[r])
+    thr_fit = np.ascontiguousarray((thr[order] * fw_fit[:, None]).T)
     return Problem(sat, obs, np.ascontiguousarray(mask), order, ranges,
-                   np.ascontiguousarray(fw), np.ascontiguousarray(thr))
+                   np.ascontiguousarray(fw), np.ascontiguousarray(thr), sat_fit, thr_fit)
 
 
 def _init_arrays(init: KernelField | None, th: int, tw: int, h: int, w: int):
@@ -143,8 +150,8 @@ def fit_tile(sat_cm: np.ndarray, observations: np.ndarray, mask: np.ndarray | No
     weights = np.zeros((p, k, 3), np.float32)
     counts = np.zeros(p, np.int64)
     err = np.zeros(p, np.float32)
-    _kernels._fit_tile(prob.sat, prob.obs, prob.mask, prob.order, prob.ranges, prob.fw,
-                       prob.thr, k, params.split == "exhaustive", float(params.tolerance),
+    _kernels._fit_tile(prob.sat_fit, prob.obs, prob.mask, prob.order, prob.ranges, prob.fw,
+                       prob.thr_fit, k, params.split == "exhaustive", float(params.tolerance),
                        init_offsets, init_rects, rects, weights, counts, err,
                        numba.get_num_threads())
     if params.spatial_correction:

@@ -246,7 +246,8 @@ class _SkyRenderer:
         return float(sigma * ndtri(1.0 - cover) - soft / 2), float(soft)
 
     def render(self, suns: np.ndarray, covers: np.ndarray, hours: np.ndarray, out: np.ndarray):
-        """Render frames into ``out`` (N, h, 2h, 3) float32.
+        """Render frames into ``out`` (N, h, 2h, 3) float32: sky above the horizon (one
+        parallel kernel for all frames), then per frame the sun and the ground lit by both.
 
         Returns (sun transmittance through cloud (N,), sun disk radiance (N, 3)).
         """
@@ -290,15 +291,11 @@ class _SkyRenderer:
             irradiance = (np.einsum("rc,rck->k", self.irradiance_weight, out[i, : self.n_up])
                           + sun_energy * max(sun[1], 0.0))
             out[i, self.n_up:] = albedo * irradiance / np.pi
-            if sun_energy.any():  # the ground was just overwritten: re-add samples below it
-                self._splat_sun(sun, disk_radiance[i], out[i], rows_from=self.n_up)
         return transmittance, disk_radiance
 
-    def _splat_sun(self, sun: np.ndarray, radiance: np.ndarray, out: np.ndarray,
-                   rows_from: int = 0) -> np.ndarray:
-        """Add the disk's samples above the horizon to ``out`` (h, 2h, 3) rows >= rows_from.
-
-        Returns the energy added over all rows (3,) (radiance x solid angle).
+    def _splat_sun(self, sun: np.ndarray, radiance: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """Add the disk's samples above the horizon to ``out`` (h, 2h, 3); they all fall
+        in rows above the horizon (< n_up). Returns the energy added (3,), radiance x sr.
         """
         helper = np.array([0.0, 1.0, 0.0]) if abs(sun[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
         t1 = np.cross(sun, helper)
@@ -316,9 +313,8 @@ class _SkyRenderer:
         pixels, counts = np.unique(r * self.w + c, return_counts=True)
         pr, pc = pixels // self.w, pixels % self.w
         energy_each = self.sun_omega / len(dx)
-        keep = pr >= rows_from
-        value = (counts[keep] * energy_each / self.omega[pr[keep]])[:, None] * radiance
-        out[pr[keep], pc[keep]] += value.astype(out.dtype)
+        value = (counts * energy_each / self.omega[pr])[:, None] * radiance
+        out[pr, pc] += value.astype(out.dtype)
         return radiance * energy_each * len(samples)
 
 

@@ -234,36 +234,38 @@ def _prototypes(map_height: int, skyline_deg: np.ndarray) -> tuple[np.ndarray, d
     omega = latlong.solid_angles(map_height)[:, None]
     elevation = np.rad2deg(np.arcsin(np.clip(dirs[..., 1], -1, 1)))
     above_ground = elevation > 0
-    protos, start = [], {}
+    start = {}
+    offset = 0
+    for k in (DIFFUSE, GLOSSY, SUBSURFACE):
+        start[k] = offset
+        offset += _GRID[k][0] * _GRID[k][1]
+    protos = np.empty((offset,) + dirs.shape[:2], dtype=np.float32)
 
-    def diffuse(normal, visible):
-        return np.maximum(dirs @ normal, 0.0) * omega / np.pi * visible
+    def diffuse(normal):
+        return np.maximum(dirs @ normal, 0.0) * omega / np.pi
 
-    start[DIFFUSE] = len(protos)
     n_az, n_shadow = _GRID[DIFFUSE]
     for i in range(n_az):
-        normal = _unit(360.0 * i / n_az, 0.0)
+        lambert = diffuse(_unit(360.0 * i / n_az, 0.0))
         for j in range(n_shadow):
             blocked = above_ground & (elevation < skyline_deg[None, :] + _SHADOW_STEP_DEG * j)
-            protos.append(diffuse(normal, ~blocked))
-    start[GLOSSY] = len(protos)
+            protos[start[DIFFUSE] + i * n_shadow + j] = np.where(blocked, 0.0, lambert)
     n_az, n_el = _GRID[GLOSSY]
     for i in range(n_az):
-        normal = _unit(360.0 * i / n_az, 0.0)
+        lambert = diffuse(_unit(360.0 * i / n_az, 0.0))
         for j in range(n_el):
             cos_a = dirs @ _unit(360.0 * i / n_az, _GLOSSY_ELEVATIONS_DEG[j])
             lobe = np.maximum(cos_a, 0.0) ** _PHONG_EXPONENT * omega
-            protos.append((1 - _GLOSSY_DIFFUSE_SHARE) * lobe / lobe.sum()
-                          + _GLOSSY_DIFFUSE_SHARE * diffuse(normal, 1.0))
-    start[SUBSURFACE] = len(protos)
+            protos[start[GLOSSY] + i * n_el + j] = ((1 - _GLOSSY_DIFFUSE_SHARE) * lobe / lobe.sum()
+                                                    + _GLOSSY_DIFFUSE_SHARE * lambert)
     n_az, n_el = _GRID[SUBSURFACE]
     sigma = np.deg2rad(_SUBSURFACE_SIGMA_DEG)
     for i in range(n_az):
         for j in range(n_el):
             cos_a = np.clip(dirs @ _unit(360.0 * i / n_az, _SUBSURFACE_ELEVATIONS_DEG[j]), -1, 1)
             lobe = np.exp(-0.5 * (np.arccos(cos_a) / sigma) ** 2) * omega
-            protos.append(lobe / lobe.sum())
-    return np.stack(protos).astype(np.float32), start
+            protos[start[SUBSURFACE] + i * n_el + j] = lobe / lobe.sum()
+    return protos, start
 
 
 def _blocks(height: int, width: int, n_blocks: int, rng: np.random.Generator) -> list[tuple[int, int, int, int]]:
