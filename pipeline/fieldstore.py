@@ -23,6 +23,7 @@ be written by several processes at once.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -158,8 +159,6 @@ def new_meta(height: int, width: int, map_height: int, map_width: int, *,
 
 def params_dict(params: Any) -> dict[str, Any]:
     """Fit parameters as a plain dict (from a dataclass, a mapping or None)."""
-    import dataclasses
-
     if params is None:
         return {}
     if dataclasses.is_dataclass(params) and not isinstance(params, type):
@@ -439,6 +438,15 @@ class FieldStore:
             raise
         return dest
 
+    def _tile_arrays(self, key: TileKey, names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        path = self.tile_path(key)
+        if not path.is_file():
+            raise FieldFormatError(f"{path}: tile {key} missing (fit not finished? resume it)")
+        try:
+            return _load_npz(path, names)
+        except _NPZ_ERRORS as exc:
+            raise FieldFormatError(f"{path}: unreadable tile ({type(exc).__name__}: {exc})") from None
+
     def read_tile(self, key: TileKey) -> tuple[KernelField, np.ndarray]:
         """Read and check one tile: ``(KernelField of the tile, (th, tw) float32 error)``.
 
@@ -451,12 +459,7 @@ class FieldStore:
         path = self.tile_path(key)
         r0, r1, c0, c1 = self.bounds(key)
         th, tw = r1 - r0, c1 - c0
-        if not path.is_file():
-            raise FieldFormatError(f"{path}: tile {key} missing (fit not finished? resume it)")
-        try:
-            data = _load_npz(path)
-        except _NPZ_ERRORS as exc:
-            raise FieldFormatError(f"{path}: unreadable tile ({type(exc).__name__}: {exc})") from None
+        data = self._tile_arrays(key)
         need = ("format_version", "fingerprint", "bounds", "offsets", "rects", "weights", "error")
         missing = [n for n in need if n not in data]
         if missing:
@@ -535,12 +538,28 @@ class FieldStore:
         FieldFormatError
             If a tile is missing or corrupt (naming the file).
         """
-        tiles = []
+        # two passes: kernel counts from the (small) offsets arrays, then one tile at a
+        # time into the result, so memory holds the field once, not twice
+        counts = np.zeros((self.meta.height, self.meta.width), dtype=np.int64)
         for key in self.keys():
-            r0, _, c0, _ = self.bounds(key)
-            tiles.append(((r0, c0), self.read_tile(key)[0]))
-        return assemble_tiles(self.meta.height, self.meta.width, self.meta.map_height,
-                              self.meta.map_width, tiles)
+            r0, r1, c0, c1 = self.bounds(key)
+            path = self.tile_path(key)
+            offsets = self._tile_arrays(key, ("offsets",))["offsets"]
+            if offsets.shape != ((r1 - r0) * (c1 - c0) + 1,) or offsets.dtype != np.int64:
+                raise FieldFormatError(f"{path}: offsets {offsets.shape} {offsets.dtype}, expected "
+                                       f"({(r1 - r0) * (c1 - c0) + 1},) int64")
+            counts[r0:r1, c0:c1] = np.diff(offsets).reshape(r1 - r0, c1 - c0)
+
+        def tiles():
+            for key in self.keys():
+                r0, _, c0, _ = self.bounds(key)
+                yield (r0, c0), self.read_tile(key)[0]
+
+        try:
+            return assemble_tiles(self.meta.height, self.meta.width, self.meta.map_height,
+                                  self.meta.map_width, tiles(), counts=counts)
+        except InputError as exc:  # a tile changed between the passes, or negative counts
+            raise FieldFormatError(f"{self.path}: tiles inconsistent ({exc})") from None
 
     def assemble_error(self) -> np.ndarray:
         """(height, width) float32 per-pixel fit error from every tile."""

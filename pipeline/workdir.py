@@ -16,14 +16,21 @@ One work directory per site (``paths.work`` in the config)::
 ``<key>`` is a capture's catalog key, ``<camera>-<first 16 hex digits of its content
 hash>``: stable across reruns and independent of arrival order. Raw captures stay in
 the inbox and are never moved, deleted or rewritten. Every file is written
-atomically (temporary name in the same folder, then rename).
+atomically (temporary name ``.<name>.tmp<pid>`` in the same folder, then rename); a
+run removes the temporaries a killed run left behind before it starts.
 """
 
 from __future__ import annotations
 
 import os
+import re
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
+
+
+_OUTPUT_FOLDERS = ("hdr", "unwrap", "fill", "field", "render", "export")
+_TEMP_NAME = re.compile(r"^\..+\.tmp\d+")
 
 
 @dataclass(frozen=True)
@@ -63,9 +70,28 @@ class WorkDir:
     def export(self) -> Path:
         return self.root / "export"
 
+    def remove_stale_temporaries(self) -> int:
+        """Delete temporary files and folders a killed run left behind; returns how many.
+
+        Every writer in relume uses ``.<name>.tmp<pid>...`` for what it is writing. Call
+        this only while holding :attr:`lock`: then no other relume process is writing
+        here, and every such name is left over from a killed one.
+        """
+        removed = 0
+        for sub in _OUTPUT_FOLDERS:
+            for path in sorted((self.root / sub).rglob(".*.tmp*"), reverse=True):
+                if not _TEMP_NAME.match(path.name):
+                    continue
+                if path.is_dir():
+                    shutil.rmtree(path, ignore_errors=True)
+                else:
+                    path.unlink(missing_ok=True)
+                removed += 1
+        return removed
+
     def ensure(self) -> None:
         """Create the top-level folders (idempotent)."""
-        for sub in ("locks", "logs", "hdr", "unwrap", "fill", "field", "render", "export"):
+        for sub in ("locks", "logs", *_OUTPUT_FOLDERS):
             (self.root / sub).mkdir(parents=True, exist_ok=True)
 
 

@@ -124,8 +124,8 @@ def crop_field(field: KernelField, r0: int, r1: int, c0: int, c1: int) -> Kernel
                        rects=field.rects[src], weights=field.weights[src])
 
 
-def assemble_tiles(height: int, width: int, map_height: int, map_width: int,
-                   tiles) -> KernelField:
+def assemble_tiles(height: int, width: int, map_height: int, map_width: int, tiles, *,
+                   counts: np.ndarray | None = None) -> KernelField:
     """Join tile fields that cover an image exactly once into one field.
 
     Parameters
@@ -137,39 +137,53 @@ def assemble_tiles(height: int, width: int, map_height: int, map_width: int,
     tiles : iterable of ``((row0, col0), KernelField)``
         Each tile's top-left pixel in the image and its field; together the tiles
         must cover every pixel once (no gaps, no overlap).
+    counts : (height, width) int, optional
+        Kernels per pixel of the whole image, when known beforehand: ``tiles`` is
+        then consumed once, one tile at a time (e.g. a generator reading files), so
+        only one tile is in memory besides the result. Each tile must agree.
 
     Returns
     -------
     KernelField of ``(height, width)`` pixels.
     """
-    tiles = list(tiles)
-    counts = np.zeros((height, width), dtype=np.int64)
-    covered = np.zeros((height, width), dtype=np.int32)
-    for (r0, c0), tf in tiles:
-        if (tf.map_height, tf.map_width) != (map_height, map_width):
-            raise InputError(
-                f"tile at ({r0}, {c0}): map {tf.map_width}x{tf.map_height}, expected "
-                f"{map_width}x{map_height}")
-        if not (0 <= r0 and r0 + tf.height <= height and 0 <= c0 and c0 + tf.width <= width):
-            raise InputError(
-                f"tile at ({r0}, {c0}) of {tf.height}x{tf.width} pixels lies outside the "
-                f"{height}x{width} image")
-        counts[r0:r0 + tf.height, c0:c0 + tf.width] = tf.kernels_per_pixel()
-        covered[r0:r0 + tf.height, c0:c0 + tf.width] += 1
-    if (covered != 1).any():
-        gaps, overlaps = int((covered == 0).sum()), int((covered > 1).sum())
-        raise InputError(f"tiles: {gaps} pixels not covered and {overlaps} covered more than once; "
-                         "expected every pixel exactly once")
+    if counts is None:
+        tiles = list(tiles)
+        counts = np.zeros((height, width), dtype=np.int64)
+        for (r0, c0), tf in tiles:
+            _check_tile(tf, r0, c0, height, width, map_height, map_width)
+            counts[r0:r0 + tf.height, c0:c0 + tf.width] = tf.kernels_per_pixel()
+    elif np.shape(counts) != (height, width):
+        raise InputError(f"counts: expected shape {(height, width)}, got {np.shape(counts)}")
     offsets = np.zeros(height * width + 1, dtype=np.int64)
-    np.cumsum(counts.ravel(), out=offsets[1:])
+    np.cumsum(np.asarray(counts, dtype=np.int64).ravel(), out=offsets[1:])
     rects = np.empty((offsets[-1], 4), dtype=np.int32)
     weights = np.empty((offsets[-1], 3), dtype=np.float32)
+    covered = np.zeros((height, width), dtype=np.int32)
     for (r0, c0), tf in tiles:
+        _check_tile(tf, r0, c0, height, width, map_height, map_width)
+        window = (slice(r0, r0 + tf.height), slice(c0, c0 + tf.width))
+        if not np.array_equal(tf.kernels_per_pixel(), counts[window]):
+            raise InputError(f"tile at ({r0}, {c0}): kernels per pixel differ from counts")
+        covered[window] += 1
         # one tile row's kernels are contiguous both in the tile and in the image
         for i in range(tf.height):
             s0, s1 = tf.offsets[i * tf.width], tf.offsets[(i + 1) * tf.width]
             d0 = offsets[(r0 + i) * width + c0]
             rects[d0:d0 + s1 - s0] = tf.rects[s0:s1]
             weights[d0:d0 + s1 - s0] = tf.weights[s0:s1]
+    if (covered != 1).any():
+        gaps, overlaps = int((covered == 0).sum()), int((covered > 1).sum())
+        raise InputError(f"tiles: {gaps} pixels not covered and {overlaps} covered more than once; "
+                         "expected every pixel exactly once")
     return KernelField(height=height, width=width, map_height=map_height, map_width=map_width,
                        offsets=offsets, rects=rects, weights=weights)
+
+
+def _check_tile(tf: KernelField, r0: int, c0: int, height: int, width: int, map_height: int,
+                map_width: int) -> None:
+    if (tf.map_height, tf.map_width) != (map_height, map_width):
+        raise InputError(f"tile at ({r0}, {c0}): map {tf.map_width}x{tf.map_height}, expected "
+                         f"{map_width}x{map_height}")
+    if not (0 <= r0 and r0 + tf.height <= height and 0 <= c0 and c0 + tf.width <= width):
+        raise InputError(f"tile at ({r0}, {c0}) of {tf.height}x{tf.width} pixels lies outside the "
+                         f"{height}x{width} image")

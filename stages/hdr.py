@@ -155,13 +155,16 @@ def merge_brackets(images: np.ndarray, exposure_times, *, response: np.ndarray |
 
 @numba.njit(cache=True)
 def _merge(raw, times, curve, use_curve, low, high, read_var, shot_noise, with_intercept):
-    """Kernel of :func:`merge_brackets` on (E, N) samples, N = pixels x 3 channels."""
+    """Kernel of :func:`merge_brackets` on (E, N) samples, N = pixels x 3 channels.
+
+    Serial on purpose: runners already work in parallel (one capture per task).
+    """
     n_exp, n = raw.shape
     radiance = np.empty(n, dtype=np.float32)
     clipped_all = np.zeros(n, dtype=np.bool_)
     usable_count = np.zeros(n, dtype=np.uint8)
     xs = np.empty(n_exp)
-    state = np.empty(n_exp, dtype=np.int8)  # 0 unusable (NaN), 1 clipped, 2 dark, 3 usable
+    state = np.empty(n_exp, dtype=np.int8)  # 0 NaN, 1 clipped, 2 dark, 3 usable
     last = curve.shape[0] - 1
     bad = 0
     for i in range(n):

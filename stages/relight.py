@@ -181,19 +181,33 @@ def _raise_if_bad(field: KernelField, bad: np.ndarray) -> None:
             "expected 0 <= row0 <= row1 <= map_height and 0 <= col0 <= col1 <= map_width")
 
 
-def _render_corner_major(field: KernelField, table: np.ndarray) -> np.ndarray:
+def _output(name: str, out, shape: tuple[int, ...]) -> np.ndarray:
+    """A fresh output array, or the caller's (checked: shape, float32, C-contiguous)."""
+    if out is None:
+        return np.empty(shape, dtype=np.float32)
+    if not isinstance(out, np.ndarray) or out.shape != shape or out.dtype != np.float32 \
+            or not out.flags.c_contiguous or not out.flags.writeable:
+        got = f"{out.shape} {out.dtype}" if isinstance(out, np.ndarray) else type(out).__name__
+        raise InputError(f"{name}: expected a writeable C-contiguous float32 array of shape {shape}, "
+                         f"got {got}")
+    return out
+
+
+def _render_corner_major(field: KernelField, table: np.ndarray, out) -> np.ndarray:
     """(H, W, 3) float32 from one float64 corner-major table, (h+1, w+1, 3[, 1])."""
     n_pix = field.height * field.width
-    out = np.empty((n_pix, 3), dtype=np.float32)
+    result = _output("out", out, (field.height, field.width, 3))
     bad = np.zeros((n_pix + 1) // 2, dtype=np.uint8)
-    _render_one(*_field_arrays(field), table.reshape(-1), field.map_width + 1, out, bad)
+    _render_one(*_field_arrays(field), table.reshape(-1), field.map_width + 1,
+                result.reshape(n_pix, 3), bad)
     _raise_if_bad(field, bad)
-    return out.reshape(field.height, field.width, 3)
+    return result
 
 
-def _stack_of(lights: np.ndarray) -> np.ndarray:
-    h, w = lights.shape[1], lights.shape[2]
-    stack = np.empty((h + 1, w + 1, 3, lights.shape[0]), dtype=np.float64)
+def _sat_stack_into(lights: np.ndarray, buffer: np.ndarray) -> np.ndarray:
+    """Corner-major tables of ``lights`` (F, h, w, 3) in the front of a flat float64 buffer."""
+    f, h, w = lights.shape[:3]
+    stack = buffer[: (h + 1) * (w + 1) * 3 * f].reshape(h + 1, w + 1, 3, f)
     _sat_stack(lights, stack)
     return stack
 
@@ -202,7 +216,7 @@ def _as_float(arr: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(arr if arr.dtype in (np.float32, np.float64) else arr.astype(np.float64))
 
 
-def render_sat(field: KernelField, sat: np.ndarray) -> np.ndarray:
+def render_sat(field: KernelField, sat: np.ndarray, *, out: np.ndarray | None = None) -> np.ndarray:
     """Relight from a precomputed summed-area table of the new map.
 
     Parameters
@@ -210,10 +224,12 @@ def render_sat(field: KernelField, sat: np.ndarray) -> np.ndarray:
     field : KernelField
     sat : (h+1, 2h+1, 3) float64, :func:`stages.sat.summed_area_table` of a map of the
         field's lat-long size.
+    out : (H, W, 3) float32 C-contiguous array to write into, optional (reusing one
+        saves the page faults of a fresh image on every frame).
 
     Returns
     -------
-    (H, W, 3) float32 linear radiance.
+    (H, W, 3) float32 linear radiance (``out`` if given).
     """
     if not isinstance(field, KernelField):
         raise InputError(f"field: expected a KernelField, got {type(field).__name__}")
@@ -221,26 +237,29 @@ def render_sat(field: KernelField, sat: np.ndarray) -> np.ndarray:
     if arr.shape[:2] != (field.map_height + 1, field.map_width + 1):
         raise InputError(f"sat: expected ({field.map_height + 1}, {field.map_width + 1}, 3) for the "
                          f"field's {field.map_width}x{field.map_height} maps, got {arr.shape}")
-    return _render_corner_major(field, np.ascontiguousarray(arr, dtype=np.float64))
+    return _render_corner_major(field, np.ascontiguousarray(arr, dtype=np.float64), out)
 
 
-def render(field: KernelField, light: np.ndarray) -> np.ndarray:
+def render(field: KernelField, light: np.ndarray, *, out: np.ndarray | None = None) -> np.ndarray:
     """Relight the field under one lat-long map (paper §7, eq. 4).
 
     Parameters
     ----------
     field : KernelField
     light : (h, 2h, 3) float linear radiance, finite, of the field's map size.
+    out : (H, W, 3) float32 C-contiguous array to write into, optional.
 
     Returns
     -------
-    (H, W, 3) float32 linear radiance.
+    (H, W, 3) float32 linear radiance (``out`` if given).
     """
-    arr = _check_lights(field, light, 3)
-    return _render_corner_major(field, _stack_of(_as_float(arr)[None]))
+    arr = _as_float(_check_lights(field, light, 3))[None]
+    buffer = np.empty((field.map_height + 1) * (field.map_width + 1) * 3, dtype=np.float64)
+    return _render_corner_major(field, _sat_stack_into(arr, buffer), out)
 
 
-def render_batch(field: KernelField, lights: np.ndarray, *, batch: int = 32) -> np.ndarray:
+def render_batch(field: KernelField, lights: np.ndarray, *, batch: int = 32,
+                 out: np.ndarray | None = None) -> np.ndarray:
     """Relight the field under a sequence of maps, reading the field once per batch.
 
     Parameters
@@ -250,23 +269,28 @@ def render_batch(field: KernelField, lights: np.ndarray, *, batch: int = 32) -> 
     batch : int
         Frames per pass over the field (their float64 tables take
         ``24 (h+1)(2h+1)`` bytes each: 3.2 MB per frame at 512 x 256).
+    out : (F, H, W, 3) float32 C-contiguous array to write into, optional (a fresh
+        one costs its page faults: about as much as the relighting on some machines).
 
     Returns
     -------
-    (F, H, W, 3) float32 linear radiance; frame f equals ``render(field, lights[f])``
-    bit for bit.
+    (F, H, W, 3) float32 linear radiance (``out`` if given); frame f equals
+    ``render(field, lights[f])`` bit for bit.
     """
     arr = _check_lights(field, lights, 4)
     if isinstance(batch, bool) or int(batch) != batch or batch < 1:
         raise InputError(f"batch: expected a positive integer, got {batch!r}")
     arr = _as_float(arr)
-    n = arr.shape[0]
-    out = np.empty((n, field.height * field.width, 3), dtype=np.float32)
+    n, batch = arr.shape[0], int(batch)
+    n_pix = field.height * field.width
+    result = _output("out", out, (n, field.height, field.width, 3))
+    flat = result.reshape(n, n_pix, 3)
     arrays = _field_arrays(field)
-    bad = np.zeros(-(-field.height * field.width // _PIXEL_CHUNK), dtype=np.uint8)
-    for f0 in range(0, n, int(batch)):
-        stack = _stack_of(arr[f0:f0 + int(batch)])
-        _render_many(*arrays, stack.reshape(-1), field.map_width + 1, stack.shape[3], out, f0,
+    bad = np.zeros(-(-n_pix // _PIXEL_CHUNK), dtype=np.uint8)
+    buffer = np.empty((field.map_height + 1) * (field.map_width + 1) * 3 * min(n, batch))
+    for f0 in range(0, n, batch):
+        stack = _sat_stack_into(arr[f0:f0 + batch], buffer)
+        _render_many(*arrays, stack.reshape(-1), field.map_width + 1, stack.shape[3], flat, f0,
                      _PIXEL_CHUNK, bad)
         _raise_if_bad(field, bad)
-    return out.reshape(n, field.height, field.width, 3)
+    return result

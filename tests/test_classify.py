@@ -107,3 +107,12 @@ def test_bad_inputs():
         ClassifyThresholds(max_sun_fraction=2.0)
     with pytest.raises(InputError, match="missing"):
         classify_sky({"total_energy": 1.0}, ClassifyThresholds())
+
+
+def test_measure_settings_come_from_the_thresholds(skies):
+    default = sky_measures(skies.maps[1])["cloud_fraction"]
+    loose = sky_measures(skies.maps[1], params=ClassifyThresholds(structure_contrast=1e-4))["cloud_fraction"]
+    strict = sky_measures(skies.maps[1], params=ClassifyThresholds(structure_contrast=50.0))["cloud_fraction"]
+    assert loose > default > strict == 0.0
+    wide = sky_measures(skies.maps[0], params=ClassifyThresholds(cone_deg=30.0))["sun_fraction"]
+    assert wide > sky_measures(skies.maps[0])["sun_fraction"]

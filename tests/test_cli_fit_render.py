@@ -111,11 +111,16 @@ def test_fit_with_mask(folders, tmp_path, scheduler):
     mask = np.zeros((IMG_H, IMG_W), np.float32)
     mask[1:4, 2:6] = 1
     write_image(tmp_path / "mask.exr", mask)
+    images = read_back(im)
+    images[:, 2, 3] = 0.5  # never varies: --auto-mask leaves it out
+    for i in range(FRAMES):
+        write_image(im / f"f{i:03d}.exr", images[i])
     out = tmp_path / "m.relume"
     assert main(["-q", "fit", "--lights", str(ld), "--images", str(im), "--out", str(out),
-                 "--mask", str(tmp_path / "mask.exr"), "--kernels", "2", "--scheduler", scheduler,
-                 "--no-spatial-correction"]) == 0
+                 "--mask", str(tmp_path / "mask.exr"), "--auto-mask", "--kernels", "2",
+                 "--scheduler", scheduler, "--no-spatial-correction"]) == 0
     counts = load_field(out)[0].kernels_per_pixel()
+    mask[2, 3] = 0
     assert (counts[mask == 0] == 0).all() and (counts[mask == 1] > 0).all()
 
 
@@ -139,6 +144,17 @@ def test_fit_reports_bad_files_by_name(folders, tmp_path, capsys, damage, match)
     assert err.startswith("relume: error: ") and "Traceback" not in err
     assert re.search(match, err), err
     assert not (tmp_path / "x").exists()
+
+
+def test_fit_refuses_bad_arguments(folders, tmp_path, capsys):
+    ld, im = folders
+    with pytest.raises(SystemExit):
+        main(["fit", "--lights", str(ld), "--images", str(im), "--out", str(tmp_path / "o"),
+              "--tile", "0"])
+    assert "--tile: expected an integer >= 1, got 0" in capsys.readouterr().err
+    assert main(["fit", "--lights", str(ld), "--images", str(im), "--out", str(tmp_path / "o"),
+                 "--tolerance", "-1"]) == 1
+    assert "tolerance: expected >= 0" in capsys.readouterr().err
 
 
 def test_fit_without_pairs_is_an_error(tmp_path, capsys):

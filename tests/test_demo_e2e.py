@@ -3,19 +3,22 @@
 Generates the synthetic site into an empty inbox, runs every stage (the fit on a real
 LocalCluster of 2 workers), reads the MP4 back with PyAV, checks the report, the
 status summary and the clock offset against the site's truth, that a second run
-redoes nothing, and that the raw captures were not touched.
+redoes nothing, that the raw captures were not touched, and that frames arriving
+later refine the field through `relume ingest` once enough new pairs are there.
 """
 
 import hashlib
 import json
+import shutil
 from pathlib import Path
 
 import av
 import pytest
 import yaml
 
+from pipeline.catalog import Catalog
 from pipeline.cli import main
-from pipeline.demo_site import read_demo_truth
+from pipeline.demo_site import read_demo_truth, write_demo_site
 
 REPO = Path(__file__).resolve().parents[1]
 BAR_POSITIONS = 6
@@ -23,22 +26,26 @@ BAR_POSITIONS = 6
 OFFSET_TOLERANCE_S = 5.0
 
 
-def _tiny(folder: Path) -> Path:
+DEMO = {"days": 0.3, "interval_s": 1800, "start_utc": "2026-06-20T04:00:00+00:00", "sky_size": 48,
+        "sky_map_height": 8, "city_height": 12, "city_width": 16}
+
+
+def _tiny(folder: Path, refine_min_new_pairs: int = 50) -> Path:
     override = {
         "include": str(REPO / "configs" / "demo.yaml"),
         "paths": {"inbox": "site/inbox", "work": "site/work"},
         "probe": {"latlong_height": 8, "sphere": {"centre_x": 23.5, "centre_y": 23.5, "radius": 21.6}},
         "pairing": {"n_bootstrap": 5, "offset_search_s": [-300, 300], "step_s": 2.0},
-        "fit": {"kernels": 6, "tile_size": 8, "workers": 2, "holdout_pairs": 2},
+        "fit": {"kernels": 6, "tile_size": 8, "workers": 2, "holdout_pairs": 2,
+                "refine_min_new_pairs": refine_min_new_pairs},
         "render": {"batch_size": 4, "sequences": [
             {"kind": "bars", "name": "bars", "positions": BAR_POSITIONS},
             {"kind": "rotation", "name": "courtyard", "map": "courtyard", "steps": 3},
             {"kind": "heldout", "name": "heldout"}]},
         "export": {"fps": 6},
-        "demo": {"seed": 5, "options": {"days": 0.5, "interval_s": 1800, "sky_size": 48,
-                                        "sky_map_height": 8, "city_height": 12, "city_width": 16}},
+        "demo": {"seed": 5, "options": DEMO},
     }
-    path = folder / "tiny.yaml"
+    path = folder / f"tiny{refine_min_new_pairs}.yaml"
     path.write_text(yaml.safe_dump(override))
     return path
 
@@ -78,3 +85,20 @@ def test_demo_runs_end_to_end_and_reruns_as_a_no_op(tmp_path, capsys):
     assert main(["status", str(config)]) == 0
     status = capsys.readouterr().out
     assert "clock offset: city = sky" in status and "field: " in status and "classes: " in status
+
+    # New frames arrive (the next morning): ingest waits for fit.refine_min_new_pairs of them,
+    # then refines the field from the previous one.
+    with Catalog.open(work / "catalog.sqlite") as cat:
+        first = cat.latest_field()
+    later = tmp_path / "later"
+    write_demo_site(later, seed=5, **{**DEMO, "start_utc": "2026-06-21T04:00:00+00:00"})
+    for camera in ("sky", "city"):
+        shutil.copytree(later / camera, tmp_path / "site" / "inbox" / camera / "later")
+    assert main(["ingest", str(config), "--no-progress"]) == 0
+    waiting = capsys.readouterr().out
+    assert "refining at 50 (fit.refine_min_new_pairs)" in waiting
+    eager = _tiny(tmp_path, refine_min_new_pairs=1)
+    assert main(["ingest", str(eager), "--no-progress"]) == 0
+    with Catalog.open(work / "catalog.sqlite") as cat:
+        refined = cat.latest_field()
+    assert refined.mode == "refine" and len(refined.pair_keys) > len(first.pair_keys)

@@ -65,6 +65,19 @@ def test_assemble_tiles_inverts_crop(rng):
     assert_same_field(assemble_tiles(10, 11, f.map_height, f.map_width, reversed(tiles)), f)
 
 
+def test_assemble_tiles_one_pass_with_known_counts(rng):
+    f = random_field(rng, height=10, width=11)
+    windows = [(r, c) for r in range(0, 10, 4) for c in range(0, 11, 3)]
+    tiles = (((r, c), crop_field(f, r, min(r + 4, 10), c, min(c + 3, 11))) for r, c in windows)
+    assert_same_field(assemble_tiles(10, 11, f.map_height, f.map_width, tiles,
+                                     counts=f.kernels_per_pixel()), f)
+    wrong = f.kernels_per_pixel().copy()
+    wrong[0, 0] += 1
+    tiles = (((r, c), crop_field(f, r, min(r + 4, 10), c, min(c + 3, 11))) for r, c in windows)
+    with pytest.raises(InputError, match="differ from counts"):
+        assemble_tiles(10, 11, f.map_height, f.map_width, tiles, counts=wrong)
+
+
 def test_assemble_tiles_refuses_gaps(rng):
     f = random_field(rng)
     with pytest.raises(InputError, match="not covered"):

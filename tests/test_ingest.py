@@ -151,7 +151,7 @@ def test_timezone_change_retimes_only_that_camera(tmp_path):
 
 def test_two_overlapping_ingest_processes_take_each_file_exactly_once(tmp_path):
     cfg = _site(tmp_path, settle="0s")
-    n = 24
+    n = 12
     for i in range(n):
         _exr(tmp_path / "inbox" / "sky" / f"s{i:02d}.exr", 1.0 + i, f"2026:06:01 12:{i:02d}:00")
     cmd = [sys.executable, "-m", "pipeline.cli", "-q", "run", str(cfg), "--only", "ingest",

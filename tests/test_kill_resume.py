@@ -1,8 +1,9 @@
 """kill -9 at random points of `relume run`, then a rerun: the same results as an uninterrupted run.
 
 Each trial copies the same tiny demo inbox into a fresh site, starts `relume run` in
-a subprocess, kills it with SIGKILL after a random delay (seeded), reruns it to the
-end and compares the catalog and every output file with an uninterrupted run:
+a subprocess, kills it with SIGKILL once a random number (seeded) of item outcomes
+have been committed (so at a random point of a random stage), reruns it to the end
+and compares the catalog and every output file with an uninterrupted run:
 captures, stage outcomes with their input/parameter/output hashes, classes, pairs
 and clock offset. Lost items (in the reference, missing after the rerun) and
 duplicated ones (extra rows or a capture cataloged twice) must both be zero.
@@ -30,9 +31,7 @@ TRIALS = 3
 #: Through pair: every per-capture stage plus the whole-set pairing (the fit's own
 #: kill/resume is tested with fit_tiled in test_distributed.py).
 LAST_STAGE = "pair"
-#: Interpreter and import start-up of a subprocess run, seconds (kills may land in it too).
-STARTUP_S = 1.5
-DEMO = {"days": 0.5, "interval_s": 1800, "sky_size": 48, "sky_map_height": 8,
+DEMO = {"days": 0.3, "interval_s": 1800, "start_utc": "2026-06-20T04:00:00+00:00", "sky_size": 48, "sky_map_height": 8,
         "city_height": 12, "city_width": 16}
 
 
@@ -100,30 +99,47 @@ def test_kill_at_random_points_then_rerun_matches_uninterrupted(tmp_path, inbox)
     ref_dir = tmp_path / "reference"
     ref_dir.mkdir()
     ref_cfg = _site(ref_dir, inbox)
-    start = time.monotonic()
     _run_here(ref_cfg)
-    duration = time.monotonic() - start + STARTUP_S
     reference = _snapshot(ref_dir / "work")
     assert reference["pairs"] and reference["classes"]
 
     rng = np.random.default_rng(2004)
-    totals = {"lost": 0, "duplicated": 0, "killed": 0}
+    total = len(reference["stages"])
+    totals = {"lost": 0, "duplicated": 0}
     for trial in range(TRIALS):
         folder = tmp_path / f"trial{trial}"
         folder.mkdir()
         cfg = _site(folder, inbox)
         proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", *_args(cfg)],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        time.sleep(rng.uniform(0.3, 0.9) * duration)
-        if proc.poll() is None:
-            os.kill(proc.pid, signal.SIGKILL)
-            totals["killed"] += 1
+        target = int(rng.integers(1, total))  # kill once this many item outcomes are recorded
+        done_at_kill = _wait_for_rows(folder / "work" / "catalog.sqlite", target, proc)
+        os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
+        assert done_at_kill < total, f"trial {trial}: the run finished before the kill"
         _run_here(cfg)
         got = _snapshot(folder / "work")
         lost, dup = _lost_and_duplicated(reference, got)
         totals["lost"] += lost
         totals["duplicated"] += dup
-        assert got == reference, f"trial {trial}: lost {lost}, duplicated {dup}"
-    assert totals["killed"] >= 1, "no trial was killed before it finished; the delays are too long"
+        assert got == reference, f"trial {trial} (killed at {done_at_kill}/{total}): lost {lost}, dup {dup}"
     assert (totals["lost"], totals["duplicated"]) == (0, 0)
+
+
+def _wait_for_rows(catalog: Path, target: int, proc: subprocess.Popen) -> int:
+    """Poll the catalog (read-only, WAL) until ``target`` stage outcomes exist; return the count."""
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if catalog.exists():
+            try:
+                con = sqlite3.connect(f"file:{catalog}?mode=ro", uri=True, timeout=1)
+                try:
+                    n = con.execute("SELECT COUNT(*) FROM stage_status").fetchone()[0]
+                finally:
+                    con.close()
+            except sqlite3.OperationalError:  # schema not created yet
+                n = 0
+            if n >= target:
+                return n
+        time.sleep(0.01)
+    raise AssertionError(f"run ended (rc {proc.poll()}) before {target} outcomes were recorded")

@@ -139,3 +139,17 @@ def test_rectangles_outside_the_map_raise(bad_rect):
         render(f, light)
     with pytest.raises(InputError, match="outside the 32x16 map"):
         render_batch(f, light[None])
+
+
+def test_out_buffers_are_filled_and_checked(field, rng):
+    lights = np.stack([_light(rng) for _ in range(3)])
+    out = np.full((3, 9, 11, 3), np.nan, np.float32)
+    assert render_batch(field, lights, batch=2, out=out) is out
+    np.testing.assert_array_equal(out, render_batch(field, lights))
+    one = np.full((9, 11, 3), np.nan, np.float32)
+    assert render(field, lights[1], out=one) is one
+    np.testing.assert_array_equal(one, out[1])
+    with pytest.raises(InputError, match="out"):
+        render(field, lights[0], out=np.zeros((9, 11, 3), np.float64))
+    with pytest.raises(InputError, match="out"):
+        render_batch(field, lights, out=np.zeros((2, 9, 11, 3), np.float32))

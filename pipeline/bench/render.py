@@ -5,8 +5,10 @@ layouts per 8 x 8 pixel tile, random non-negative RGB weights) at 1024 x 768 ove
 512 x 256 maps (``--quick``: 256 x 192 over 128 x 64). Rows: ``field read`` (one pass
 over the field's arrays: the memory floor of any renderer), ``single`` (one procedural
 sky per call, SAT included), ``batched`` (the paper's 64-position sliding bar through
-``render_batch``). Times are medians of ``--repeats`` runs after a warm-up (numba's
-cached compile); error is relative to a float64 per-pixel reference (rectangle sums
+``render_batch``), each also into a reused output (``out=``: no page faults of a
+fresh image per call, as an interactive viewer or a streaming exporter runs).
+Times are medians of ``--repeats`` runs after a warm-up (numba's cached compile);
+error is relative to a float64 per-pixel reference (rectangle sums
 straight from the map) on a random subset of pixels: max |err| / max |ref| per frame.
 ``cpu ms`` is the process's CPU time over all threads (on a shared, loaded machine
 the wall time also holds waits for the cores).
@@ -72,7 +74,8 @@ def _touch(rects, weights):
     """Read every kernel once (the renderer's memory floor)."""
     total = 0.0
     for k in numba.prange(rects.shape[0]):
-        total += rects[k, 1] - rects[k, 0] + rects[k, 3] - rects[k, 2] + weights[k, 0] + weights[k, 1] + weights[k, 2]
+        total += (rects[k, 1] - rects[k, 0] + rects[k, 3] - rects[k, 2]
+                  + weights[k, 0] + weights[k, 1] + weights[k, 2])
     return total
 
 
@@ -124,8 +127,16 @@ def run(quick: bool, repeats: int, frames: int, batch: int, kernels: int, seed: 
     _touch(field.rects, field.weights)
     warm_s = time.perf_counter() - t
     read_s, read_cpu = _median_s(lambda: _touch(field.rects, field.weights), repeats)
-    single_s, single_cpu = _median_s(lambda: render(field, sky), repeats)
-    batch_s, batch_cpu = _median_s(lambda: render_batch(field, bars, batch=batch), repeats)
+    image = np.empty((height, width, 3), dtype=np.float32)
+    images = np.empty((frames, height, width, 3), dtype=np.float32)
+    timed = {
+        "single frame (sky, SAT incl.)": (1, lambda: render(field, sky)),
+        "single frame, out= reused": (1, lambda: render(field, sky, out=image)),
+        f"batched {frames} bars (batch {batch})": (frames, lambda: render_batch(field, bars, batch=batch)),
+        f"batched {frames} bars, out= reused": (
+            frames, lambda: render_batch(field, bars, batch=batch, out=images)),
+    }
+    results = {name: (n, *_median_s(fn, repeats)) for name, (n, fn) in timed.items()}
     err_single = _rel_error(single[None], field, sky[None], pixels)
     relit = render_batch(field, bars, batch=batch)
     check = np.linspace(0, frames - 1, min(frames, 4)).astype(int)
@@ -147,8 +158,8 @@ def run(quick: bool, repeats: int, frames: int, batch: int, kernels: int, seed: 
         f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores",
         head,
         row("field read (floor)", read_s, read_cpu, 1, None),
-        row("single frame (sky, SAT incl.)", single_s, single_cpu, 1, err_single),
-        row(f"batched {frames} bars (batch {batch})", batch_s, batch_cpu, frames, err_batch),
+        *(row(name, wall, cpu, n, err_single if n == 1 else err_batch)
+          for name, (n, wall, cpu) in results.items()),
         f"targets (full size): single <= 65 ms, batched >= 30 frames/s; "
         f"field build {build_s:.1f} s, first calls (compile/cache load) {warm_s:.1f} s, "
         f"peak memory {peak_gb:.2f} GiB",

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import ImageFileError
+from pipeline.errors import FieldFormatError, ImageFileError
 from pipeline.imageio import HDR_SUFFIXES, read_image
 
 log = logging.getLogger(__name__)
@@ -125,6 +125,17 @@ def read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
     return (pixels > 0.5).any(axis=2)
 
 
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
 def register(subparsers) -> None:
     from stages.fit import FitParams
     from stages.fit.params import FRAME_WEIGHTINGS, SPLIT_METHODS
@@ -134,8 +145,7 @@ def register(subparsers) -> None:
         "fit", help="fit a reflectance field from paired light/image folders",
         description="Fit per-pixel kernels (Matusik et al. 2004, §5) from HDR lights (lat-long "
                     "maps) and HDR images with the same file stems, tile by tile on Dask, and "
-                    "write a field store. A killed fit continues with --resume.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                    "write a field store. A killed fit continues with --resume.")
     p.add_argument("--lights", type=Path, required=True, metavar="DIR",
                    help="folder of lat-long HDR maps (EXR/HDR)")
     p.add_argument("--images", type=Path, required=True, metavar="DIR",
@@ -144,21 +154,24 @@ def register(subparsers) -> None:
                    help="field store to write (a directory, e.g. scene.relume)")
     p.add_argument("--mask", type=Path, metavar="FILE",
                    help="image of the images' size: pixels > 0.5 are fitted, the rest get no kernels")
-    p.add_argument("--kernels", type=int, default=d.kernels, help="most kernels per pixel (K)")
-    p.add_argument("--tolerance", type=float, default=d.tolerance,
-                   help="stop splitting a pixel at this relative residual")
-    p.add_argument("--split", choices=SPLIT_METHODS, default=d.split, help="split selection (§5.2)")
+    p.add_argument("--auto-mask", action="store_true",
+                   help="also leave out pixels that are never lit or never vary")
+    p.add_argument("--kernels", type=positive_int, default=d.kernels, metavar="K", help="most kernels per pixel, K (default %(default)s)")
+    p.add_argument("--tolerance", type=float, default=d.tolerance, metavar="T",
+                   help="stop splitting a pixel at this relative residual (default %(default)s)")
+    p.add_argument("--split", choices=SPLIT_METHODS, default=d.split, help="split selection, §5.2 (default %(default)s)")
     p.add_argument("--no-spatial-correction", action="store_true",
                    help="skip the neighbour-layout and position refinement step (§5.3)")
     p.add_argument("--frame-weighting", choices=FRAME_WEIGHTINGS, default=d.frame_weighting,
-                   help="energy: each frame pair normalised by its illumination energy")
-    p.add_argument("--tile", type=int, default=32, metavar="N", help="tile edge in pixels")
+                   help="energy: each frame pair normalised by its illumination energy "
+                        "(default %(default)s)")
+    p.add_argument("--tile", type=positive_int, default=32, metavar="N", help="tile edge in pixels (default %(default)s)")
     p.add_argument("--halo", type=int, default=None, metavar="N",
                    help="pixels fitted around each tile and cropped (default 2 with spatial "
                         "correction, else 0)")
     p.add_argument("--weights", choices=("float32", "float16"), default="float32",
-                   help="storage type of the weights")
-    p.add_argument("--workers", type=int, default=2, metavar="N", help="LocalCluster worker processes")
+                   help="storage type of the weights (default %(default)s)")
+    p.add_argument("--workers", type=positive_int, default=2, metavar="N", help="LocalCluster worker processes (default %(default)s)")
     p.add_argument("--scheduler", metavar="ADDR", help="existing Dask scheduler (tcp://host:8786)")
     p.add_argument("--resume", action="store_true",
                    help="continue the fit in an existing FIELD (same inputs and parameters)")
@@ -169,18 +182,15 @@ def run(args: argparse.Namespace) -> int:
     """Handler of ``relume fit``."""
     from pipeline.distributed import fit_tiled
     from pipeline.fieldstore import FieldStore, file_digest, text_digest
-    from stages.fit import FitParams
+    from stages.fit import FitParams, auto_mask
 
     if not args.verbose:  # Dask's cluster start/stop chatter is not news to the user
         import distributed  # noqa: F401  (importing it sets its loggers' levels, so set ours after)
 
         logging.getLogger("distributed").setLevel(logging.WARNING)
     if args.out.exists() and not args.resume:
-        raise ImageFileError(f"--out {args.out}: already exists; pass --resume to continue that fit "
-                             "or choose another path")
-    for name in ("tile", "workers"):
-        if getattr(args, name) < 1:
-            raise ImageFileError(f"--{name}: expected >= 1, got {getattr(args, name)}")
+        raise FieldFormatError(f"--out {args.out}: already exists; pass --resume to continue that "
+                               "fit or choose another path")
     params = FitParams(kernels=args.kernels, tolerance=args.tolerance, split=args.split,
                        spatial_correction=not args.no_spatial_correction,
                        frame_weighting=args.frame_weighting)
@@ -190,6 +200,8 @@ def run(args: argparse.Namespace) -> int:
     lights = read_hdr_stack([light_files[s] for s in stems], "lights", latlong=True)
     images = read_hdr_stack([image_files[s] for s in stems], "images", latlong=False)
     mask = read_mask(args.mask, images.shape[1:3]) if args.mask else None
+    if args.auto_mask:
+        mask = auto_mask(images) if mask is None else mask & auto_mask(images)
     log.info("%d pairs: lights %dx%d, images %dx%d", len(stems), lights.shape[2], lights.shape[1],
              images.shape[2], images.shape[1])
     files = {s: {"light": file_digest(light_files[s]), "image": file_digest(image_files[s])}

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from pipeline.commands.fit import hdr_files, read_hdr_stack
+from pipeline.commands.fit import hdr_files, positive_int, read_hdr_stack
 from pipeline.errors import ImageFileError
 from pipeline.imageio import HDR_SUFFIXES, write_image
 
@@ -39,13 +39,12 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "render", help="relight a field under lat-long maps, one EXR per light",
         description="Render a stored reflectance field under each light (a lat-long HDR map, or a "
-                    "folder of them) and write OUT/<light stem>.exr.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                    "folder of them) and write OUT/<light stem>.exr.")
     p.add_argument("field", type=Path, metavar="FIELD", help="field store written by relume fit")
     p.add_argument("--lights", type=Path, required=True, metavar="FILE_OR_DIR",
                    help="lat-long HDR map (EXR/HDR) or a folder of them")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder for the relit EXRs")
-    p.add_argument("--batch", type=int, default=16, metavar="N", help="lights rendered per pass")
+    p.add_argument("--batch", type=positive_int, default=16, metavar="N", help="lights rendered per pass (default %(default)s)")
     p.add_argument("--half", action="store_true", help="write half-float EXRs (default float)")
     p.set_defaults(func=run)
 
@@ -56,8 +55,6 @@ def run(args: argparse.Namespace) -> int:
     from stages.lights import resample_latlong
     from stages.relight import render_batch
 
-    if args.batch < 1:
-        raise ImageFileError(f"--batch: expected >= 1, got {args.batch}")
     field, _ = load_field(args.field)
     files = light_files(args.lights)
     stems = sorted(files)

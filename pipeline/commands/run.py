@@ -103,7 +103,11 @@ def run_pipeline(config: Config, stages: list[Stage], *, command: str, force: bo
     _quiet_dask()
     with exclusive_lock(workdir.lock, config.ingest.lock_timeout.total_seconds()), \
             Catalog.open(workdir.catalog) as catalog:
-        catalog.mark_interrupted_runs()
+        if catalog.mark_interrupted_runs():
+            log.info("an earlier run was interrupted; resuming where it stopped")
+        stale = workdir.remove_stale_temporaries()
+        if stale:
+            log.info("removed %d temporary file(s) left by an interrupted run", stale)
         run_id = catalog.start_run(command, config.resolved())
         log_path = workdir.log(run_id)
         catalog.set_run_log(run_id, str(log_path))

@@ -28,7 +28,13 @@ frame is one matrix product ``prototypes @ L``. ``mirror`` and ``refraction`` pi
 use a fixed *grid kernel* (a delta, a Gaussian) shifted to their own target pixel
 (rows clipped, columns wrapping), so a frame is one correlation of ``L`` with the
 kernel followed by a gather. Rendering accumulates prototypes in float32 BLAS
-(relative error ~1e-6 against float64, values being non-negative sums).
+(relative error ~1e-6 against float64, values being non-negative sums). The
+prototypes take ``240 h 2h`` float32 (126 MB for 512 x 256 maps); a render needs
+about three float32 copies of a chunk of lights besides its output.
+
+Natural test lights: the shipped CC0 maps (``stages/data/hdri``, Poly Haven) are in
+this convention as read, without mirroring (see ``tests/test_transport.py``); turn
+them with :func:`stages.lights.rotate_azimuth`.
 """
 
 from __future__ import annotations
@@ -91,6 +97,7 @@ class TransportScene:
 
     @property
     def n_prototypes(self) -> int:
+        """Number of dense prototype functions."""
         return int(self.prototypes.shape[0])
 
     def _check_lights(self, lights) -> tuple[np.ndarray, bool]:
@@ -268,7 +275,8 @@ def _prototypes(map_height: int, skyline_deg: np.ndarray) -> tuple[np.ndarray, d
     return protos, start
 
 
-def _blocks(height: int, width: int, n_blocks: int, rng: np.random.Generator) -> list[tuple[int, int, int, int]]:
+def _blocks(height: int, width: int, n_blocks: int,
+            rng: np.random.Generator) -> list[tuple[int, int, int, int]]:
     """Split the image into rectangles (row0, row1, col0, col1), largest first, at 30-70 %."""
     blocks = [(0, height, 0, width)]
     while len(blocks) < n_blocks:
@@ -296,6 +304,42 @@ def _smooth_field(height: int, width: int, rng: np.random.Generator) -> np.ndarr
     return field
 
 
+def _prototype_sources(k: int, u: np.ndarray, v: np.ndarray, first: int,
+                       rng: np.random.Generator) -> np.ndarray:
+    """Prototype index of each pixel of a dense-kind block from its position (u, v) in [0, 1)."""
+    n_a, n_b = _GRID[k]
+    a = (rng.integers(n_a) + (u * rng.uniform(0.0, 3.0)).astype(int)) % n_a
+    if k == DIFFUSE:  # lower pixels of a facade see a higher skyline
+        b = np.minimum((v * n_b).astype(int), n_b - 1)
+    else:
+        b = np.minimum((rng.uniform(0, n_b) + v * rng.uniform(0, 1.5)).astype(int), n_b - 1)
+    return first + a * n_b + b
+
+
+def _target_pixels(k: int, u: np.ndarray, v: np.ndarray, map_height: int,
+                   rng: np.random.Generator) -> np.ndarray:
+    """Flat map pixel each pixel of a mirror/refraction block looks at: an affine map of
+    (u, v) around a random sky direction, like a reflection in a window or through a lens."""
+    map_width = 2 * map_height
+    row_c = rng.uniform(0.1, 0.45) * map_height
+    col_c = rng.uniform(0, map_width)
+    span = rng.uniform(0.02, 0.15) * map_width * rng.choice([-1, 1], 2)
+    if k == REFRACTION:  # magnify, minify or invert the background across the block
+        span = span * rng.uniform(0.3, 3.0)
+    rows = np.clip(np.round(row_c + span[0] * (v - 0.5)), 0, map_height - 1).astype(np.int64)
+    cols = np.mod(np.round(col_c + span[1] * (u - 0.5)), map_width).astype(np.int64)
+    return rows * map_width + cols
+
+
+def _base_albedo(k: int, rng: np.random.Generator) -> np.ndarray:
+    """An RGB albedo plausible for the kind (neutral mirrors, greenish glass, warm subsurface)."""
+    if k == MIRROR:
+        return rng.uniform(0.7, 0.95) * np.ones(3)
+    low, high, tint = {DIFFUSE: (0.15, 0.7, (1.0, 1.0, 1.0)), GLOSSY: (0.3, 0.8, (1.0, 1.0, 1.0)),
+                       REFRACTION: (0.5, 0.9, (0.85, 1.0, 0.9)), SUBSURFACE: (0.3, 0.8, (1.0, 0.8, 0.6))}[k]
+    return rng.uniform(low, high, 3) * np.asarray(tint)
+
+
 def make_scene(height: int, width: int, map_height: int, *, seed: int,
                n_blocks: int | None = None) -> TransportScene:
     """Build a seeded exact-transport scene.
@@ -320,13 +364,12 @@ def make_scene(height: int, width: int, map_height: int, *, seed: int,
     rng = np.random.default_rng(seed)
     skyline = _skyline(map_width, rng)
     prototypes, start = _prototypes(map_height, skyline)
-    n_proto = len(prototypes)
     hw = map_height * map_width
 
     n_blocks = n_blocks or 6 + height * width // 20000
     blocks = _blocks(height, width, max(n_blocks, len(KIND_NAMES)), rng)
-    kinds = np.concatenate([rng.permutation(len(KIND_NAMES)),
-                            rng.choice(len(KIND_NAMES), len(blocks) - len(KIND_NAMES), p=_KIND_WEIGHTS)])
+    extra = rng.choice(len(KIND_NAMES), len(blocks) - len(KIND_NAMES), p=_KIND_WEIGHTS)
+    kinds = np.concatenate([rng.permutation(len(KIND_NAMES)), extra])
     rng.shuffle(blocks)
 
     kind = np.empty((height, width), dtype=np.int8)
@@ -339,28 +382,11 @@ def make_scene(height: int, width: int, map_height: int, *, seed: int,
         v = (v + 0.5) / (r1 - r0)
         kind[r0:r1, c0:c1] = k
         if k in _GRID:
-            n_a, n_b = _GRID[k]
-            a0, span_a = rng.integers(n_a), rng.uniform(0.0, 3.0)
-            if k == DIFFUSE:  # lower pixels of a facade see a higher skyline
-                b = np.minimum((v * n_b).astype(int), n_b - 1)
-            else:
-                b = np.minimum((rng.uniform(0, n_b) + v * rng.uniform(0, 1.5)).astype(int), n_b - 1)
-            a = (a0 + (u * span_a).astype(int)) % n_a
-            source[r0:r1, c0:c1] = start[k] + a * n_b + b
+            source[r0:r1, c0:c1] = _prototype_sources(k, u, v, start[k], rng)
         else:
-            g = 0 if k == MIRROR else 1
-            row_c = rng.uniform(0.1, 0.45) * map_height
-            col_c = rng.uniform(0, map_width)
-            span = rng.uniform(0.02, 0.15) * map_width * rng.choice([-1, 1], 2)
-            if k == REFRACTION:  # magnify, minify or invert the background across the block
-                span = span * rng.uniform(0.3, 3.0)
-            rows = np.clip(np.round(row_c + span[0] * (v - 0.5)), 0, map_height - 1).astype(np.int64)
-            cols = np.mod(np.round(col_c + span[1] * (u - 0.5)), map_width).astype(np.int64)
-            source[r0:r1, c0:c1] = n_proto + g * hw + rows * map_width + cols
-        base = {DIFFUSE: rng.uniform(0.15, 0.7, 3), GLOSSY: rng.uniform(0.3, 0.8, 3),
-                MIRROR: rng.uniform(0.7, 0.95) * np.ones(3), REFRACTION: rng.uniform(0.5, 0.9, 3) * [0.85, 1.0, 0.9],
-                SUBSURFACE: rng.uniform(0.3, 0.8, 3) * [1.0, 0.8, 0.6]}[k]
-        albedo[r0:r1, c0:c1] = base * variation[r0:r1, c0:c1, None]
+            grid = 0 if k == MIRROR else 1
+            source[r0:r1, c0:c1] = len(prototypes) + grid * hw + _target_pixels(k, u, v, map_height, rng)
+        albedo[r0:r1, c0:c1] = _base_albedo(k, rng) * variation[r0:r1, c0:c1, None]
 
     x = np.arange(-_REFRACTION_RADIUS_PX, _REFRACTION_RADIUS_PX + 1)
     gauss = np.exp(-0.5 * (x / _REFRACTION_SIGMA_PX) ** 2)
