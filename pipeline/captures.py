@@ -31,7 +31,7 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 import numpy as np
 
 from pipeline.errors import ConfigError, ImageFileError
-from pipeline.imageio import HDR_SUFFIXES, ImageInfo, read_image
+from pipeline.imageio import HDR_SUFFIXES, ImageInfo, read_image, read_info
 from stages.errors import InputError
 from stages.hdr import HdrMerge, merge_brackets
 
@@ -271,7 +271,7 @@ def capture_time(path: str | os.PathLike, *, timezone: str = "UTC",
     zone = _zone(timezone)
     sidecar = read_sidecar(p) if is_sidecar(p) else None
     first = sidecar.frames[0].file if sidecar else p
-    _, info = read_image(first)
+    info, _ = read_info(first)
     found = metadata_time(info, zone)
     if found is not None:
         return found

@@ -67,25 +67,54 @@ def read_image(path: str | os.PathLike, *, rgb: bool = True) -> tuple[np.ndarray
         If the file is missing, truncated or not an image, naming the file.
     """
     p = Path(path)
-    if not p.is_file():
-        raise ImageFileError(f"{p}: no such file")
-    inp = oiio.ImageInput.open(str(p))
-    if inp is None:
-        raise ImageFileError(f"{p}: cannot open as an image ({_one_line(oiio.geterror()) or 'unknown format'})")
+    inp = _open(p)
     try:
         spec = inp.spec()
+        info = _info(p, inp, spec)
         pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
         if pixels is None or inp.has_error:
             raise ImageFileError(f"{p}: unreadable pixel data ({_one_line(inp.geterror()) or 'truncated?'})")
-        attributes = {a.name: a.value for a in spec.extra_attribs}
-        info = ImageInfo(path=p, format=inp.format_name(), pixel_type=str(spec.format),
-                         channels=spec.nchannels, attributes=attributes)
     finally:
         inp.close()
     arr = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
     if rgb:
         arr = _to_rgb(arr, p)
     return np.ascontiguousarray(arr), info
+
+
+def read_info(path: str | os.PathLike) -> tuple[ImageInfo, tuple[int, int]]:
+    """Read only an image's header: its metadata and ``(height, width)``.
+
+    Cheap compared with :func:`read_image` (no pixels are decoded); used to take
+    timestamps and exposure times of many captures.
+
+    Raises
+    ------
+    ImageFileError
+        If the file is missing or its header is not readable, naming the file.
+    """
+    p = Path(path)
+    inp = _open(p)
+    try:
+        spec = inp.spec()
+        return _info(p, inp, spec), (spec.height, spec.width)
+    finally:
+        inp.close()
+
+
+def _open(p: Path):
+    if not p.is_file():
+        raise ImageFileError(f"{p}: no such file")
+    inp = oiio.ImageInput.open(str(p))
+    if inp is None:
+        raise ImageFileError(f"{p}: cannot open as an image ({_one_line(oiio.geterror()) or 'unknown format'})")
+    return inp
+
+
+def _info(p: Path, inp, spec) -> ImageInfo:
+    attributes = {a.name: a.value for a in spec.extra_attribs}
+    return ImageInfo(path=p, format=inp.format_name(), pixel_type=str(spec.format),
+                     channels=spec.nchannels, attributes=attributes)
 
 
 def _one_line(message: str) -> str:

@@ -37,7 +37,7 @@ def _tiny(folder: Path, refine_min_new_pairs: int = 50) -> Path:
         "probe": {"latlong_height": 8, "sphere": {"centre_x": 23.5, "centre_y": 23.5, "radius": 21.6}},
         "pairing": {"n_bootstrap": 5, "offset_search_s": [-300, 300], "step_s": 2.0},
         "fit": {"kernels": 6, "tile_size": 8, "workers": 2, "holdout_pairs": 2,
-                "refine_min_new_pairs": refine_min_new_pairs},
+                "refine_min_new_pairs": refine_min_new_pairs, "spatial_correction": False},
         "render": {"batch_size": 4, "sequences": [
             {"kind": "bars", "name": "bars", "positions": BAR_POSITIONS},
             {"kind": "rotation", "name": "courtyard", "map": "courtyard", "steps": 3},
