@@ -48,13 +48,17 @@ _IN_FLIGHT_PER_THREAD = 2
 _GRAPH_WARNING_FLOOR = 10_000_000
 
 
-def _worker_lost_errors() -> tuple[type[BaseException], ...]:
-    """What a future raises when its task or its data died with a worker (not the fit's own errors)."""
-    from distributed import KilledWorker
+def _lost_with_worker_errors() -> tuple[type[BaseException], ...]:
+    """What a future raises when its data died with a worker, so sending it again helps.
+
+    Not :class:`distributed.KilledWorker`: the scheduler raises that after the task
+    itself was running on ``allowed-failures`` workers that died, so it is suspect
+    (memory?) and another try would kill more workers.
+    """
     from distributed.client import FutureCancelledError
     from distributed.comm import CommClosedError
 
-    return (KilledWorker, FutureCancelledError, CommClosedError)
+    return (FutureCancelledError, CommClosedError)
 
 
 def _fit_tile_task(sat_cm: np.ndarray, observations: np.ndarray, mask: np.ndarray | None,
@@ -226,11 +230,11 @@ def fit_tiled(lights: np.ndarray, images: np.ndarray, params: Any, store_path: s
 
 def _run_tiles(store: FieldStore, todo: list[TileKey], lights, images, mask, params, init, halo, *,
                client, scheduler, workers, threads_per_worker, progress, resubmits) -> None:
-    from distributed import as_completed
+    from distributed import KilledWorker, as_completed
 
     from stages.fit import frame_weights
 
-    worker_lost = _worker_lost_errors()
+    lost_with_worker = _lost_with_worker_errors()
     height, width = store.meta.height, store.meta.width
     # the whole training set's weights, exactly as the single-process fit_field computes them
     fweights = frame_weights(lights, params.frame_weighting)
@@ -277,7 +281,7 @@ def _run_tiles(store: FieldStore, todo: list[TileKey], lights, images, mask, par
             key = keys_of.pop(fut.key)
             try:
                 tile_field, error = fut.result()
-            except worker_lost as exc:  # KilledWorker, cancelled with lost data, ...
+            except lost_with_worker as exc:
                 attempts[key] += 1
                 if attempts[key] > resubmits:
                     raise RelumeError(f"tile {key}: failed {attempts[key]} times, last: "
@@ -285,6 +289,11 @@ def _run_tiles(store: FieldStore, todo: list[TileKey], lights, images, mask, par
                 log.warning("tile %s: %s: %s; sending it again", key, type(exc).__name__, exc)
                 submit(key)
                 continue
+            except KilledWorker as exc:
+                raise RelumeError(
+                    f"tile {key}: its task was running on every worker that died ({exc}); out of "
+                    f"memory? {len(store.done_tiles())} finished tiles are kept in {store.path}, "
+                    "a rerun resumes from them") from exc
             finally:
                 fut.release()
             store.write_tile(key, tile_field, error)

@@ -35,12 +35,12 @@ DUAL_TOLERANCE = 1e-11
 
 
 @numba.njit(cache=True)
-def _cholesky_solve(G, h, d, idx, p, L, y):
-    """Solve the scaled passive system ``Gs[P,P] y = hs[P]`` (``Gs = D G D``).
+def _factor(G, h, d, idx, p, L, u):
+    """Cholesky factor ``L`` of the scaled passive matrix ``Gs[P,P]`` (``Gs = D G D``)
+    and ``u = L^-1 hs[P]``.
 
     ``idx[:p]`` lists the passive variables; a variable whose squared pivot falls
-    below PIVOT_TOLERANCE is dropped from the list. Returns the new ``p``; ``y[:p]``
-    holds the scaled solution in the order of ``idx``.
+    below PIVOT_TOLERANCE is dropped from the list. Returns the new ``p``.
     """
     q = 0
     for t in range(p):
@@ -63,8 +63,16 @@ def _cholesky_solve(G, h, d, idx, p, L, y):
     for s in range(q):
         acc = h[idx[s]] * d[idx[s]]
         for r in range(s):
-            acc -= L[s, r] * y[r]
-        y[s] = acc / L[s, s]
+            acc -= L[s, r] * u[r]
+        u[s] = acc / L[s, s]
+    return q
+
+
+@numba.njit(cache=True)
+def _cholesky_solve(G, h, d, idx, p, L, y):
+    """Solve ``Gs[P,P] y = hs[P]`` (see :func:`_factor`); returns the new ``p``,
+    ``y[:p]`` in the order of ``idx``."""
+    q = _factor(G, h, d, idx, p, L, y)
     for s in range(q - 1, -1, -1):
         acc = y[s]
         for r in range(s + 1, q):

@@ -1,9 +1,10 @@
 """Solar position for a site and time, and the sun's direction in relume's world frame.
 
 The position follows the NOAA solar calculator (Meeus, *Astronomical Algorithms*,
-low-precision solar coordinates): about 0.01 degree against full ephemerides for
-years 1800-2200. Elevations are geometric (no atmospheric refraction, which lifts
-the apparent sun by about 0.5 degree at the horizon and < 0.02 degree above 45).
+low-precision solar coordinates): within 0.03 degree of NREL's SPA (pysolar) over
+2001-2023 in the tests, and of that order for 1800-2200. Elevations are geometric
+(no atmospheric refraction, which lifts the apparent sun by about 0.5 degree at the
+horizon and < 0.02 degree above 45).
 
 World frame (DESIGN.md): right-handed, +y up. By default +z points to true north
 and therefore **+x points west** (x = y cross z). In a lat-long map

@@ -37,7 +37,7 @@ def _tiny(folder: Path, refine_min_new_pairs: int = 50) -> Path:
         "probe": {"latlong_height": 8, "sphere": {"centre_x": 23.5, "centre_y": 23.5, "radius": 21.6}},
         "pairing": {"n_bootstrap": 5, "offset_search_s": [-300, 300], "step_s": 2.0},
         "fit": {"kernels": 6, "tile_size": 8, "workers": 2, "holdout_pairs": 2,
-                "refine_min_new_pairs": refine_min_new_pairs, "spatial_correction": False},
+                "refine_min_new_pairs": refine_min_new_pairs},
         "render": {"batch_size": 4, "sequences": [
             {"kind": "bars", "name": "bars", "positions": BAR_POSITIONS},
             {"kind": "rotation", "name": "courtyard", "map": "courtyard", "steps": 3},
@@ -67,10 +67,10 @@ def test_demo_runs_end_to_end_and_reruns_as_a_no_op(tmp_path, capsys):
     with av.open(str(mp4)) as container:
         stream = container.streams.video[0]
         frames = list(container.decode(stream))
-    assert len(frames) == BAR_POSITIONS
-    assert float(stream.average_rate) == pytest.approx(6.0)
+        rate = float(stream.average_rate)
+    assert len(frames) == BAR_POSITIONS and rate == pytest.approx(6.0)
 
-    report = json.loads((work / "export" / "report" / "report.json").read_text())
+    report = json.loads((work / "export" / "report" / "report.json").read_text())["sections"]
     assert report["clock_offset"]["offset_s"] == pytest.approx(
         read_demo_truth(tmp_path / "site" / "inbox").offset_s, abs=OFFSET_TOLERANCE_S)
     assert len(report["held_out"]["frames"]) == 2

@@ -42,7 +42,7 @@ def inbox(tmp_path_factory) -> Path:
     return root
 
 
-def _site(folder: Path, inbox: Path) -> Path:
+def _site(folder: Path, inbox: Path, **sections) -> Path:
     shutil.copytree(inbox, folder / "inbox")
     config = {
         "include": str(REPO / "configs" / "demo.yaml"),
@@ -50,6 +50,7 @@ def _site(folder: Path, inbox: Path) -> Path:
         "probe": {"latlong_height": 8, "sphere": {"centre_x": 23.5, "centre_y": 23.5, "radius": 21.6}},
         "pairing": {"n_bootstrap": 5, "offset_search_s": [-300, 300], "step_s": 2.0},
         "demo": None,
+        **sections,
     }
     path = folder / "site.yaml"
     path.write_text(yaml.safe_dump(config))
@@ -143,3 +144,37 @@ def _wait_for_rows(catalog: Path, target: int, proc: subprocess.Popen) -> int:
                 return n
         time.sleep(0.01)
     raise AssertionError(f"run ended (rc {proc.poll()}) before {target} outcomes were recorded")
+
+
+def _field_arrays(work: Path):
+    from pipeline.catalog import Catalog
+    from pipeline.fieldstore import load_field
+
+    with Catalog.open(work / "catalog.sqlite") as cat:
+        rec = cat.latest_field()
+    field, _ = load_field(rec.path)
+    return rec, field
+
+
+def test_kill_during_the_fit_then_rerun_gives_the_same_field(tmp_path, inbox):
+    fit = {"kernels": 6, "tile_size": 4, "workers": 2, "holdout_pairs": 2}
+    ref_dir, trial_dir = tmp_path / "reference", tmp_path / "trial"
+    ref_dir.mkdir()
+    trial_dir.mkdir()
+    ref_cfg, cfg = _site(ref_dir, inbox, fit=fit), _site(trial_dir, inbox, fit=fit)
+    assert main(["-q", "run", str(ref_cfg), "--to", "fit", "--no-progress"]) == 0
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "-q", "run", str(cfg), "--to", "fit",
+                             "--no-progress"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    tiles = trial_dir / "work" / "field"
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline and not any(tiles.glob("*/tiles/t*.npz")):
+        time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    n_before = len(list(tiles.glob("*/tiles/t*.npz")))
+    assert 0 < n_before < 12, f"kill landed outside the fit ({n_before} of 12 tiles done)"
+    assert main(["-q", "run", str(cfg), "--to", "fit", "--no-progress"]) == 0
+    (ref, a), (got, b) = _field_arrays(ref_dir / "work"), _field_arrays(trial_dir / "work")
+    assert got.pair_keys == ref.pair_keys and got.mode == ref.mode == "fit"
+    for name in ("offsets", "rects", "weights"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))

@@ -1,5 +1,7 @@
 """The generic runner contract, the stage graph selection and the pipeline lock."""
 
+import errno
+
 import pytest
 import yaml
 
@@ -10,6 +12,7 @@ from pipeline.graph import STAGE_NAMES, select
 from pipeline.locks import LockBusy, exclusive_lock
 from pipeline.runners import ItemResult, RunContext, WorkItem, run_items
 from pipeline.workdir import WorkDir, atomic_write_bytes
+from stages.errors import RelumeError
 
 SITE = {
     "site": {"name": "t", "latitude_deg": 0.0, "longitude_deg": 0.0},
@@ -123,3 +126,12 @@ def test_lock_excludes_a_second_holder(tmp_path):
             pass
     with exclusive_lock(lock, 0.0):
         pass
+
+
+def test_full_disk_stops_the_run_instead_of_failing_items(ctx):
+    def process(item):
+        raise OSError(errno.ENOSPC, "No space left on device", str(ctx.workdir.root / "x.exr"))
+
+    with pytest.raises(RelumeError, match="No space left on device"):
+        run_items(ctx, "toy", _items([1, 2]), {}, process)
+    assert ctx.catalog.stage_record("toy", "i0") is None  # nothing recorded: a rerun retries

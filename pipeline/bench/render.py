@@ -70,13 +70,22 @@ def random_field(height: int, width: int, map_height: int, kernels: int, seed: i
 
 
 @numba.njit(cache=True, parallel=True)
-def _touch(rects, weights):
-    """Read every kernel once (the renderer's memory floor)."""
-    total = 0.0
-    for k in numba.prange(rects.shape[0]):
-        total += (rects[k, 1] - rects[k, 0] + rects[k, 3] - rects[k, 2]
-                  + weights[k, 0] + weights[k, 1] + weights[k, 2])
+def _touch(words64, words32, parts):
+    """Stream every byte of the field's kernels once (the renderer's memory floor)."""
+    total = np.uint64(0)
+    n64, n32 = words64.shape[0], words32.shape[0]
+    for part in numba.prange(parts):
+        acc = np.uint64(0)
+        for i in range(part * n64 // parts, (part + 1) * n64 // parts):
+            acc += words64[i]
+        for i in range(part * n32 // parts, (part + 1) * n32 // parts):
+            acc += np.uint64(words32[i])
+        total += acc
     return total
+
+
+def _field_words(field: KernelField) -> tuple[np.ndarray, np.ndarray, int]:
+    return field.rects.view(np.uint64).ravel(), field.weights.view(np.uint32).ravel(), 64
 
 
 def _reference(field: KernelField, light: np.ndarray, pixels: np.ndarray) -> np.ndarray:
@@ -124,9 +133,9 @@ def run(quick: bool, repeats: int, frames: int, batch: int, kernels: int, seed: 
     t = time.perf_counter()
     render_batch(field, bars[:2], batch=batch)
     single = render(field, sky)
-    _touch(field.rects, field.weights)
+    _touch(*_field_words(field))
     warm_s = time.perf_counter() - t
-    read_s, read_cpu = _median_s(lambda: _touch(field.rects, field.weights), repeats)
+    read_s, read_cpu = _median_s(lambda: _touch(*_field_words(field)), repeats)
     image = np.empty((height, width, 3), dtype=np.float32)
     images = np.empty((frames, height, width, 3), dtype=np.float32)
     timed = {

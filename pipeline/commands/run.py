@@ -131,10 +131,9 @@ def run_pipeline(config: Config, stages: list[Stage], *, command: str, force: bo
 def _quiet_dask() -> None:
     """Dask's INFO messages (every worker start and stop) only in verbose mode."""
     if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
-        # dask's logging config gives several distributed.* loggers their own INFO level
-        for name in ["distributed", *logging.root.manager.loggerDict]:
-            if name == "distributed" or name.startswith("distributed."):
-                logging.getLogger(name).setLevel(logging.WARNING)
+        import distributed  # noqa: F401  (its import installs dask's logging levels; then ours)
+
+        logging.getLogger("distributed").setLevel(logging.WARNING)
 
 
 @contextlib.contextmanager

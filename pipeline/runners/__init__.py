@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import errno
 import hashlib
 import json
 import logging
@@ -34,8 +35,12 @@ from tqdm import tqdm
 from pipeline.catalog import Catalog
 from pipeline.config import Config
 from pipeline.workdir import WorkDir
+from stages.errors import RelumeError
 
 log = logging.getLogger(__name__)
+
+#: OS errors that stop a run instead of failing one item: no space, quota, read-only disk.
+_STOP_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS)
 
 
 @dataclass
@@ -150,14 +155,14 @@ def run_items(ctx: RunContext, stage: str, items: Iterable[WorkItem], params: An
                      leave=False):
         try:
             result = process(item)
+        except OSError as exc:
+            if exc.errno in _STOP_ERRNOS:  # the machine's problem, not the item's: stop, rerun resumes
+                raise RelumeError(f"{stage} {item.key}: {exc.strerror} ({exc.filename or ctx.workdir.root}); "
+                                  "fix it and run again, finished items are kept") from exc
+            summary.failed += _record_failure(ctx, stage, item, params_hash, exc, summary)
+            continue
         except Exception as exc:  # noqa: BLE001 - a failing item is recorded and the batch goes on
-            reason = f"{type(exc).__name__}: {exc}" if not _is_ours(exc) else str(exc)
-            log.warning("%s: %s failed: %s", stage, item.key, reason)
-            log.debug("traceback of %s %s", stage, item.key, exc_info=True)
-            ctx.catalog.record_stage(stage, item.key, "failed", input_hash=item.input_hash,
-                                     params_hash=params_hash, reason=reason, run_id=ctx.run_id)
-            summary.failed += 1
-            summary.failures.append((item.key, reason))
+            summary.failed += _record_failure(ctx, stage, item, params_hash, exc, summary)
             continue
         record(ctx, stage, item, params_hash, result)
         if result.status == "skipped":
@@ -165,6 +170,17 @@ def run_items(ctx: RunContext, stage: str, items: Iterable[WorkItem], params: An
         else:
             summary.done += 1
     return summary
+
+
+def _record_failure(ctx: RunContext, stage: str, item: WorkItem, params_hash: str,
+                    exc: Exception, summary: StageSummary) -> int:
+    reason = str(exc) if isinstance(exc, RelumeError) else f"{type(exc).__name__}: {exc}"
+    log.warning("%s: %s failed: %s", stage, item.key, reason)
+    log.debug("traceback of %s %s", stage, item.key, exc_info=True)
+    ctx.catalog.record_stage(stage, item.key, "failed", input_hash=item.input_hash,
+                             params_hash=params_hash, reason=reason, run_id=ctx.run_id)
+    summary.failures.append((item.key, reason))
+    return 1
 
 
 def record(ctx: RunContext, stage: str, item: WorkItem, params_hash: str, result: ItemResult) -> None:
@@ -195,12 +211,6 @@ def same_time(info) -> dict[str, Any]:
     """The time attributes of an input image (:class:`pipeline.imageio.ImageInfo`), for its output."""
     keep = {k: info.attributes[k] for k in ("DateTime", "utcOffset") if k in info.attributes}
     return keep if "DateTime" in keep else {"DateTime": ""}
-
-
-def _is_ours(exc: Exception) -> bool:
-    from stages.errors import RelumeError
-
-    return isinstance(exc, RelumeError)
 
 
 def upstream(ctx: RunContext, stage: str) -> dict[str, Any]:

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from stages.nnls import _nnls_gram
+from stages.nnls import DUAL_TOLERANCE, PIVOT_TOLERANCE, _factor, _nnls_gram
 
 _FAST = {"reassoc", "contract"}
 
@@ -77,18 +77,23 @@ def _can_split(rects, k, d):
     return rects[k, 3] - rects[k, 2] >= 2
 
 
+@numba.njit(cache=True, inline="always")
+def _set_gram(cols, n, bobs, G, h, bb, s, lo, hi):
+    for c in range(3):
+        bb[s, c] = _dot(bobs[c], bobs[c], lo, hi)
+        for j in range(n):
+            h[s, c, j] = _dot(cols[j, c], bobs[c], lo, hi)
+            for i in range(j + 1):
+                g = _dot(cols[i, c], cols[j, c], lo, hi)
+                G[s, c, i, j] = g
+                G[s, c, j, i] = g
+
+
 @numba.njit(cache=True)
 def _gram_from_scratch(cols, n, bobs, ranges, G, h, bb):
-    for s in range(2):
-        lo, hi = ranges[s], ranges[s + 1]
-        for c in range(3):
-            bb[s, c] = _dot(bobs[c], bobs[c], lo, hi)
-            for j in range(n):
-                h[s, c, j] = _dot(cols[j, c], bobs[c], lo, hi)
-                for i in range(j + 1):
-                    g = _dot(cols[i, c], cols[j, c], lo, hi)
-                    G[s, c, i, j] = g
-                    G[s, c, j, i] = g
+    """Gram terms of layout cols[:n] for both frame sets (set 1 empty: zeros)."""
+    _set_gram(cols, n, bobs, G, h, bb, 0, 0, ranges[1])
+    _set_gram(cols, n, bobs, G, h, bb, 1, ranges[1], ranges[2])
 
 
 @numba.njit(cache=True)
@@ -119,41 +124,161 @@ def _set_rss(G, h, bb, n, X, s):
 
 
 @numba.njit(cache=True)
+def _refactor(G, h, bb, n, x, fs):
+    """Store the parent's passive-set Cholesky state of one channel in ``fs``
+    (L, u, pidx, d, scalars) for :func:`_fast_split`; scalars = (p, bb - u.u, ok)."""
+    L, u, pidx, d, sc = fs
+    for j in range(n):
+        d[j] = 1.0 / np.sqrt(G[j, j]) if G[j, j] > 0.0 else 0.0
+    p = 0
+    for j in range(n):
+        if x[j] > 0.0:
+            pidx[p] = j
+            p += 1
+    q = _factor(G, h, d, pidx, p, L, u)
+    uu = 0.0
+    for t in range(q):
+        uu += u[t] * u[t]
+    sc[0] = q
+    sc[1] = max(bb - uu, 0.0)
+    sc[2] = 1.0 if q == p else 0.0
+
+
+@numba.njit(cache=True)
+def _fast_split(Gc, hc, bb, n, k, x, xc, fs, g, y):
+    """NNLS of one channel after splitting kernel k (slot k = half a, slot n = b),
+    from the parent's factor in O(p^2): the span of the new passive set equals the
+    parent's plus column a, so one bordered Cholesky step solves it, and
+    ``w_a = z_k + z_a``, ``w_b = z_k``. Returns the rss, or -1 when the result is not
+    the NNLS optimum (a weight <= 0, a positive gradient, a tiny pivot): the caller
+    then runs the full active-set solve."""
+    L, u, pidx, d, sc = fs
+    if sc[2] == 0.0:
+        return -1.0
+    p = int(sc[0])
+    for i in range(n):
+        xc[i] = x[i]
+    xc[n] = 0.0
+    rss = sc[1]
+    if x[k] > 0.0 and Gc[k, k] > 0.0 and Gc[n, n] > 0.0:
+        da = 1.0 / np.sqrt(Gc[k, k])
+        for t in range(p):
+            j = pidx[t]
+            gaj = Gc[k, k] + Gc[k, n] if j == k else Gc[k, j]
+            acc = gaj * da * d[j]
+            for r in range(t):
+                acc -= L[t, r] * g[r]
+            g[t] = acc / L[t, t]
+        piv = 1.0
+        lu = 0.0
+        for t in range(p):
+            piv -= g[t] * g[t]
+            lu += g[t] * u[t]
+        if piv <= PIVOT_TOLERANCE:
+            return -1.0
+        laa = np.sqrt(piv)
+        ua = (hc[k] * da - lu) / laa
+        ya = ua / laa
+        for t in range(p - 1, -1, -1):
+            acc = u[t] - g[t] * ya
+            for r in range(t + 1, p):
+                acc -= L[r, t] * y[r]
+            y[t] = acc / L[t, t]
+        za = ya * da
+        for t in range(p):
+            j = pidx[t]
+            z = y[t] * d[j]
+            if z <= 0.0:
+                return -1.0
+            if j == k:
+                xc[k] = z + za
+                xc[n] = z
+                if xc[k] <= 0.0:
+                    return -1.0
+            else:
+                xc[j] = z
+        rss = max(rss - ua * ua, 0.0)
+    elif x[k] > 0.0 and Gc[k, k] <= 0.0:      # a is empty: b takes k's weight
+        xc[k] = 0.0
+        xc[n] = x[k]
+    tol = DUAL_TOLERANCE * np.sqrt(max(bb, 0.0))
+    for j in range(n + 1):
+        if xc[j] > 0.0 or Gc[j, j] <= 0.0:
+            continue
+        gr = hc[j]
+        for i in range(n + 1):
+            if xc[i] > 0.0:
+                gr -= Gc[j, i] * xc[i]
+        if gr / np.sqrt(Gc[j, j]) > tol:
+            return -1.0
+    return rss
+
+
+@numba.njit(cache=True)
+def _new_fast(K):
+    """Per-channel fast-path state: (L, u, pidx, d, scalars) for 3 channels."""
+    return (np.zeros((3, K + 1, K + 1)), np.zeros((3, K + 1)), np.zeros((3, K + 1), np.int64),
+            np.zeros((3, K + 1)), np.zeros((3, 3)))
+
+
+@numba.njit(cache=True)
+def _refactor_all(G, h, bb, n, X, fast):
+    for c in range(3):
+        _refactor(G[0, c], h[0, c], bb[0, c], n, X[c],
+                  (fast[0][c], fast[1][c], fast[2][c], fast[3][c], fast[4][c]))
+
+
+@numba.njit(cache=True, inline="always")
+def _gram_rows(ca, cb, cols, G, h, Gc, hc, bobs, n, k, s, lo, hi):
+    """Candidate Gram terms of frame set s (frames lo:hi): the parent's, with row k
+    replaced by half a and row n added for half b. Inlined so that the literal
+    ``lo = 0`` of the training set reaches the dots (they vectorise only then)."""
+    for c in range(3):
+        for i in range(n):
+            for j in range(n):
+                Gc[s, c, i, j] = G[s, c, i, j]
+            hc[s, c, i] = h[s, c, i]
+        for j in range(n):
+            if j == k:
+                continue
+            g = _dot(ca[c], cols[j, c], lo, hi)
+            Gc[s, c, k, j] = g
+            Gc[s, c, j, k] = g
+            g = G[s, c, k, j] - g
+            Gc[s, c, n, j] = g
+            Gc[s, c, j, n] = g
+        Gc[s, c, k, k] = _dot(ca[c], ca[c], lo, hi)
+        Gc[s, c, n, n] = _dot(cb[c], cb[c], lo, hi)
+        g = _dot(ca[c], cb[c], lo, hi)
+        Gc[s, c, k, n] = g
+        Gc[s, c, n, k] = g
+        hc[s, c, k] = _dot(ca[c], bobs[c], lo, hi)
+        hc[s, c, n] = _dot(cb[c], bobs[c], lo, hi)
+
+
+@numba.njit(cache=True)
 def _eval_split(sat, thr, ranges, n_sets, rects, n, cols, G, h, bb, X, k, d, bobs,
-                ca, cb, Gc, hc, Xc, nn):
+                ca, cb, Gc, hc, Xc, nn, fast):
     """Fit the layout with kernel k split in direction d; fills the candidate
     buffers (columns ca, cb; Gram Gc, hc; weights Xc) and returns the training rss."""
     ar0, ar1, ac0, ac1, br0, br1, bc0, bc1 = _half(rects, k, d)
     _column(sat, ar0, ar1, ac0, ac1, thr, ca)
     _difference(cols[k], ca, thr, cb)
-    for s in range(n_sets):
-        lo, hi = ranges[s], ranges[s + 1]
-        for c in range(3):
-            for i in range(n):
-                for j in range(n):
-                    Gc[s, c, i, j] = G[s, c, i, j]
-                hc[s, c, i] = h[s, c, i]
-            for j in range(n):
-                if j == k:
-                    continue
-                g = _dot(ca[c], cols[j, c], lo, hi)
-                Gc[s, c, k, j] = g
-                Gc[s, c, j, k] = g
-                g = G[s, c, k, j] - g
-                Gc[s, c, n, j] = g
-                Gc[s, c, j, n] = g
-            Gc[s, c, k, k] = _dot(ca[c], ca[c], lo, hi)
-            Gc[s, c, n, n] = _dot(cb[c], cb[c], lo, hi)
-            g = _dot(ca[c], cb[c], lo, hi)
-            Gc[s, c, k, n] = g
-            Gc[s, c, n, k] = g
-            hc[s, c, k] = _dot(ca[c], bobs[c], lo, hi)
-            hc[s, c, n] = _dot(cb[c], bobs[c], lo, hi)
+    _gram_rows(ca, cb, cols, G, h, Gc, hc, bobs, n, k, 0, 0, ranges[1])
+    if n_sets == 2:
+        _gram_rows(ca, cb, cols, G, h, Gc, hc, bobs, n, k, 1, ranges[1], ranges[2])
+    rss = 0.0
     for c in range(3):
-        for i in range(n):
-            Xc[c, i] = X[c, i]
-        Xc[c, n] = X[c, k]
-    return _solve_all(Gc, hc, bb, n + 1, Xc, nn)
+        fs = (fast[0][c], fast[1][c], fast[2][c], fast[3][c], fast[4][c])
+        r = _fast_split(Gc[0, c], hc[0, c], bb[0, c], n, k, X[c], Xc[c], fs, nn[0], nn[4])
+        if r < 0.0:
+            for i in range(n):
+                Xc[c, i] = X[c, i]
+            Xc[c, n] = X[c, k]
+            r = _nnls_gram(Gc[0, c], hc[0, c], bb[0, c], n + 1, Xc[c], nn[0], nn[1], nn[2],
+                           nn[3], nn[4], nn[5])
+        rss += r
+    return rss
 
 
 @numba.njit(cache=True)
@@ -183,6 +308,38 @@ def _direct_rss(cols, n, X, bobs, N):
 
 
 @numba.njit(cache=True)
+def _solve_layout(sat, thr, ranges, src, n, bobs, cols, G, h, bb, X, nn):
+    """Columns, Gram terms and NNLS weights of layout ``src[:n]`` for one pixel
+    (weights from zero); returns the training rss."""
+    for j in range(n):
+        _column(sat, src[j, 0], src[j, 1], src[j, 2], src[j, 3], thr, cols[j])
+    _gram_from_scratch(cols, n, bobs, ranges, G, h, bb)
+    X[:, :n] = 0.0
+    return _solve_all(G, h, bb, n, X, nn)
+
+
+@numba.njit(cache=True)
+def _eval_replace(sat, thr, N, n, cols, G, h, bb, X, k, r0, r1, c0, c1, bobs, ca, Gc, hc,
+                  Xc, nn):
+    """Training rss (all N frames in set 0) of the layout with kernel k's rectangle
+    replaced; candidate terms go to ca, Gc, hc, Xc (warm start from X)."""
+    _column(sat, r0, r1, c0, c1, thr, ca)
+    for c in range(3):
+        for i in range(n):
+            for j in range(n):
+                Gc[0, c, i, j] = G[0, c, i, j]
+            hc[0, c, i] = h[0, c, i]
+        for j in range(n):
+            g = _dot(ca[c], ca[c], 0, N) if j == k else _dot(ca[c], cols[j, c], 0, N)
+            Gc[0, c, k, j] = g
+            Gc[0, c, j, k] = g
+        hc[0, c, k] = _dot(ca[c], bobs[c], 0, N)
+        for i in range(n):
+            Xc[c, i] = X[c, i]
+    return _solve_all(Gc, hc, bb, n, Xc, nn)
+
+
+@numba.njit(cache=True)
 def _new_work(K, N):
     rects = np.zeros((K + 1, 4), np.int64)
     cols = np.zeros((K + 1, 3, N))
@@ -201,7 +358,7 @@ def _new_nnls(K):
 
 @numba.njit(cache=True)
 def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
-               bobs, rects, cols, G, h, bb, X, cand, Gp, hp, Xp, nn):
+               bobs, rects, cols, G, h, bb, X, cand, Gp, hp, Xp, nn, fast):
     """Kd-tree subdivision of one pixel (§5.2). Returns (n kernels, relative error);
     the layout is rects[:n], the weights X[:, :n]."""
     N = thr.shape[1]
@@ -228,6 +385,7 @@ def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
         return 0, 0.0
     X[:, :n] = 0.0
     rss = _solve_all(G, h, bb, n, X, nn)
+    _refactor_all(G, h, bb, n, X, fast)
     validate = ranges[2] > ranges[1]
     n_sets = 2 if validate else 1
     val_best = _set_rss(G, h, bb, n, X, 1) if validate else 0.0
@@ -258,7 +416,8 @@ def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
                 if not _can_split(rects, k, d):
                     continue
                 r = _eval_split(sat, thr, ranges, n_sets, rects, n, cols, G, h, bb, X, k, d,
-                                bobs, ca2[cur], cb2[cur], Gc2[cur], hc2[cur], Xc2[cur], nn)
+                                bobs, ca2[cur], cb2[cur], Gc2[cur], hc2[cur], Xc2[cur], nn,
+                                fast)
                 if r < best:
                     best = r
                     bk = k
@@ -278,6 +437,7 @@ def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
         _copy_state(n + 1, n_sets, Gc2[win], hc2[win], Xc2[win], G, h, X)
         n += 1
         rss = best
+        _refactor_all(G, h, bb, n, X, fast)
         if validate:
             v = _set_rss(G, h, bb, n, X, 1)
             if v >= val_best:
@@ -326,6 +486,7 @@ def _fit_tile(sat, obs, mask, order, ranges, fw, thr, K, exhaustive, tol,
         Xp = np.zeros_like(X)
         cand = _new_cand(K, N)
         nn = _new_nnls(K)
+        fast = _new_fast(K)
         bobs = np.zeros((3, N))
         for y in range(t, th, T):
             for x in range(tw):
@@ -339,7 +500,7 @@ def _fit_tile(sat, obs, mask, order, ranges, fw, thr, K, exhaustive, tol,
                 n_init = min(init_offsets[p + 1] - o0, K)
                 n, err = _fit_pixel(sat, thr, ranges, K, exhaustive, tol,
                                     init_rects[o0:], n_init, bobs, rects, cols, G, h, bb, X,
-                                    cand, Gp, hp, Xp, nn)
+                                    cand, Gp, hp, Xp, nn, fast)
                 out_n[p] = n
                 out_err[p] = err
                 for j in range(n):

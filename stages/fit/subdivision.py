@@ -17,6 +17,7 @@ import numpy as np
 from stages.errors import InputError, check_array
 from stages.field import KernelField
 from stages.fit import _kernels
+from stages.fit.correction import correct_dense
 from stages.fit.params import FitParams, TileFit
 from stages.fit.weighting import frame_weights as _frame_weights
 from stages.fit.weighting import weights_from_energy
@@ -155,7 +156,6 @@ def fit_tile(sat_cm: np.ndarray, observations: np.ndarray, mask: np.ndarray | No
                        init_offsets, init_rects, rects, weights, counts, err,
                        numba.get_num_threads())
     if params.spatial_correction:
-        from stages.fit.correction import correct_dense
         correct_dense(prob, params, rects, weights, counts, err)
     return TileFit(dense_to_field(prob, rects, weights, counts), err.reshape(th, tw))
 

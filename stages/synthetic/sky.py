@@ -347,7 +347,7 @@ def cloud_cover_series(times, *, seed: int) -> np.ndarray:
     """
     t = np.atleast_1d(check_array("times", times, finite=True).astype(np.float64)) / 3600.0
     u = 0.65 * _value_noise_1d(t, 24.0, seed) + 0.35 * _value_noise_1d(t, 3.0, seed + 7919)
-    return np.clip(2.2 * (u - 0.5) + 0.5, 0.0, 1.0)
+    return np.clip(2.8 * (u - 0.5) + 0.5, 0.0, 1.0)
 
 
 def _check_height(height: int) -> int:
