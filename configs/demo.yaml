@@ -59,7 +59,7 @@ ingest:
   lock_timeout: 60s
   watch_interval: 60s
 
-demo:                        # pipeline.demo_site.write_demo_site: 2 days, a frame every 20 min
+demo:                        # pipeline.demo_site.write_demo_site: 3 days, a frame every 20 min
   seed: 2004
-  options: {days: 2.0, interval_s: 1200, sky_size: 128, sky_map_height: 64,
+  options: {days: 3.0, interval_s: 1200, sky_size: 128, sky_map_height: 64,
             city_height: 120, city_width: 160}

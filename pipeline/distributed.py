@@ -12,11 +12,16 @@ the caller may own the cluster (``client=`` or ``scheduler=``); otherwise relume
 starts a :class:`distributed.LocalCluster` on loopback and closes it afterwards.
 Workers must import the same ``relume`` (``stages`` package) as the client.
 
-Spatial correction (§5.3) borrows layouts from neighbouring pixels, so at a tile
-border it sees only one side. Each tile is therefore fitted with a ``halo`` of
-extra pixels on every side, which is cropped away before the tile is stored; with
-spatial correction off every pixel is independent and the tiled field equals the
-single-process :func:`stages.fit.fit_field`.
+Spatial correction (§5.3) borrows layouts from the 8 neighbours of a pixel, one
+pixel further per pass, so at a tile border it would see only one side. Each tile
+is therefore fitted with a ``halo`` of extra pixels on every side, cropped away
+before the tile is stored. A halo of ``params.correction_iterations`` pixels
+reproduces the single-process :func:`stages.fit.fit_field` exactly (tested); the
+default :data:`DEFAULT_HALO` costs less (a 32-pixel tile fits 36x36 instead of
+40x40 pixels) and changes the layout of a few border pixels: on a 24x24 random
+scene with 6-pixel tiles and 4 passes, 52 of 576 pixels, mean error 0.36027 against
+0.36005 (halo 0: 219 pixels, 0.36085). With spatial correction off every pixel is
+independent and the tiled field equals ``fit_field`` with any halo.
 """
 
 from __future__ import annotations
@@ -167,7 +172,8 @@ def fit_tiled(lights: np.ndarray, images: np.ndarray, params: Any, store_path: s
         Pixels per tile (the unit of work and of checkpointing).
     halo : int, optional
         Pixels fitted around each tile and cropped away, so that spatial correction
-        sees across tile borders; default :data:`DEFAULT_HALO` when
+        sees across tile borders (``params.correction_iterations`` makes the result
+        equal the single-process fit); default :data:`DEFAULT_HALO` when
         ``params.spatial_correction`` is on, else 0.
     client : distributed.Client, optional
         Use this client (the caller owns it and its cluster).
@@ -199,6 +205,8 @@ def fit_tiled(lights: np.ndarray, images: np.ndarray, params: Any, store_path: s
     KernelField of ``(H, W)`` pixels, assembled from the store. Per-pixel errors:
     ``FieldStore.open(store_path).assemble_error()``.
     """
+    if client is not None and scheduler is not None:
+        raise InputError(f"client and scheduler={scheduler!r}: give one of them, not both")
     lights, images, mask = _check_inputs(lights, images, mask)
     n, height, width = images.shape[:3]
     map_height = lights.shape[1]

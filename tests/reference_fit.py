@@ -96,3 +96,25 @@ def reference_fit_tile(sat_cm, observations, mask, params, frame_weights=None):
             out.append(reference_fit_pixel(prob.sat, b, prob.fw, prob.thr, params.kernels,
                                            params.split == "exhaustive", params.tolerance))
     return out
+
+
+def random_problem(rng, *, frames=40, map_height=6, tile=(3, 4), lobes=3):
+    """A random exact rectangle-transport problem for tests.
+
+    Returns ``(lights (N, h, 2h, 3) float64, transport (th, tw, h, 2h, 3),
+    observations (N, th, tw, 3) float32)`` with ``B = T L`` exactly (per channel).
+    The transport is a sum of random boxes plus a floor, so it is not an even-split
+    layout and residuals stay well above rounding (the split choices are distinct).
+    """
+    h, w = map_height, 2 * map_height
+    th, tw = tile
+    lights = rng.random((frames, h, w, 3)) ** 3 * 10.0
+    transport = np.full((th, tw, h, w, 3), 0.01) * rng.random((th, tw, 1, 1, 3))
+    for y in range(th):
+        for x in range(tw):
+            for _ in range(lobes):
+                r0, c0 = rng.integers(0, h), rng.integers(0, w)
+                r1, c1 = rng.integers(r0 + 1, h + 1), rng.integers(c0 + 1, w + 1)
+                transport[y, x, r0:r1, c0:c1] += rng.random(3)
+    obs = np.einsum("nhwc,yxhwc->nyxc", lights, transport).astype(np.float32)
+    return lights, transport, obs

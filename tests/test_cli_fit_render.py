@@ -17,6 +17,8 @@ from stages.sat import rect_sums, summed_area_table
 
 #: Relit pixels against the float64 rectangle-sum reference (float32 field and output).
 RENDER_RTOL = 1e-5
+#: Half-float EXR output against the float64 reference (11-bit mantissa).
+HALF_RTOL = 2e-3
 #: Relative residual of a pixel whose transport is one kernel the subdivision reaches.
 EXACT_FIT = 1e-4
 #: Map and image sizes of the test scene.
@@ -172,7 +174,7 @@ def fitted(folders, tmp_path, scheduler):
     ld, im = folders
     out = tmp_path / "scene.relume"
     assert main(["-q", "fit", "--lights", str(ld), "--images", str(im), "--out", str(out),
-                 "--kernels", "4", "--scheduler", scheduler, "--no-spatial-correction"]) == 0
+                 "--kernels", "4", "--scheduler", scheduler]) == 0  # spatial correction, halo 2
     return out
 
 
@@ -205,7 +207,21 @@ def test_render_one_file_of_another_size_is_resampled(fitted, tmp_path):
     assert info.pixel_type == "half"
     field, _ = load_field(fitted)
     expect = reference_render(field, resample_latlong(light, MAP_H))
-    np.testing.assert_allclose(got, expect, rtol=2e-3, atol=1e-6)  # half-float output
+    np.testing.assert_allclose(got, expect, rtol=HALF_RTOL, atol=1e-6)
+
+
+def test_render_folder_of_mixed_sizes(fitted, tmp_path):
+    rng = np.random.default_rng(6)
+    small = rng.random((MAP_H, 2 * MAP_H, 3)).astype(np.float32)
+    big = rng.random((2 * MAP_H, 4 * MAP_H, 3)).astype(np.float32)
+    write_latlong_exr(tmp_path / "new" / "a.exr", small)
+    write_latlong_exr(tmp_path / "new" / "b.exr", big)
+    assert main(["-q", "render", str(fitted), "--lights", str(tmp_path / "new"), "--out",
+                 str(tmp_path / "relit")]) == 0
+    field, _ = load_field(fitted)
+    for name, light in (("a", small), ("b", resample_latlong(big, MAP_H))):
+        np.testing.assert_allclose(read_image(tmp_path / "relit" / f"{name}.exr")[0],
+                                   reference_render(field, light), rtol=RENDER_RTOL, atol=1e-9)
 
 
 def test_render_errors(fitted, tmp_path, capsys):

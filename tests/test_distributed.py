@@ -1,9 +1,10 @@
 """Tiled fit on a real Dask LocalCluster (2 worker processes on loopback).
 
-The tiled field must equal the single-process ``fit_field`` (spatial correction off:
-every pixel is independent), also with a halo, a mask and progressive refinement;
-a fit resumes with only the missing tiles; and a worker killed mid-fit does not
-change the result.
+The tiled field must equal the single-process ``fit_field``: with spatial correction
+off (every pixel independent), also with a halo, a mask and progressive refinement,
+and with spatial correction on when the halo covers its passes. A fit resumes with
+only the missing tiles, also after its own process was killed with SIGKILL, and a
+worker killed mid-fit does not change the result.
 """
 
 import os
@@ -19,7 +20,8 @@ from distributed import Client
 
 from pipeline.distributed import fit_tiled, local_cluster
 from pipeline.errors import FieldFormatError
-from pipeline.fieldstore import FieldStore, save_field, new_meta
+from pipeline.fieldstore import FieldStore, new_meta, save_field
+from stages.errors import InputError
 from stages.fit import FitParams, fit_field
 
 #: Tiled and single-process fits run the same compiled code on the same numbers.
@@ -85,6 +87,19 @@ def test_halo_and_mask_equal_single_process(client, problem, tmp_path):
     assert (field.kernels_per_pixel()[~mask] == 0).all()
 
 
+def test_spatial_correction_with_halo_equals_single_process(client, problem, tmp_path):
+    lights, images, _, _ = problem
+    params = FitParams(kernels=4, spatial_correction=True, correction_iterations=2)
+    ref = fit_field(lights, images, params)
+    # each neighbour pass looks one pixel further: a halo of correction_iterations suffices
+    field = fit_tiled(lights, images, params, tmp_path / "c.relume", tile=(4, 4),
+                      halo=params.correction_iterations, client=client, progress=False)
+    assert_fields_equal(field, ref.field)
+    cut = fit_tiled(lights, images, params, tmp_path / "c0.relume", tile=(4, 4), halo=0,
+                    client=client, progress=False)
+    assert not np.array_equal(cut.rects, ref.field.rects)  # without halo the borders differ
+
+
 def test_progressive_refinement_from_init_store(client, problem, tmp_path):
     lights, images, params, ref = problem
     save_field(tmp_path / "init.relume", ref.field,
@@ -121,6 +136,20 @@ def test_resume_fits_only_missing_tiles(client, problem, tmp_path):
             assert (err == UNTOUCHED).all(), key
         else:
             np.testing.assert_array_equal(err, ref.error[r0:r1, c0:c1])
+
+
+def test_bad_arguments_refused_before_any_work(client, problem, tmp_path):
+    lights, images, params, _ = problem
+    with pytest.raises(InputError, match="not both"):
+        fit_tiled(lights, images, params, tmp_path / "a", client=client, scheduler="tcp://x:1")
+    with pytest.raises(InputError, match="images: 11 frames"):
+        fit_tiled(lights, images[:11], params, tmp_path / "a", client=client)
+    with pytest.raises(InputError, match="mask"):
+        fit_tiled(lights, images, params, tmp_path / "a", client=client, mask=np.ones((2, 2), bool))
+    with pytest.raises(InputError, match="NaN"):
+        fit_tiled(lights, np.where(images > 0.99, np.nan, images), params, tmp_path / "a",
+                  client=client)
+    assert not (tmp_path / "a").exists()
 
 
 def test_resume_refuses_other_inputs(client, problem, tmp_path):

@@ -12,6 +12,7 @@ import argparse
 import logging
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from pipeline.commands.fit import hdr_files, positive_int, read_hdr_stack
@@ -35,6 +36,18 @@ def light_files(path: Path) -> dict[str, Path]:
     return {path.stem: path}
 
 
+def _light_for(field, path: Path) -> np.ndarray:
+    """One light read and checked, resampled to the field's map size if it differs."""
+    from stages.lights import resample_latlong
+
+    light = read_hdr_stack([path], "lights", latlong=True)[0]
+    if light.shape[0] != field.map_height:
+        log.info("%s: resampling %dx%d to the field's %dx%d map (energy kept)", path.name,
+                 light.shape[1], light.shape[0], field.map_width, field.map_height)
+        light = resample_latlong(light, field.map_height)
+    return light
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "render", help="relight a field under lat-long maps, one EXR per light",
@@ -52,7 +65,6 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     """Handler of ``relume render``."""
     from pipeline.fieldstore import load_field
-    from stages.lights import resample_latlong
     from stages.relight import render_batch
 
     field, _ = load_field(args.field)
@@ -64,11 +76,7 @@ def run(args: argparse.Namespace) -> int:
               dynamic_ncols=True) as bar:
         for start in range(0, len(stems), args.batch):
             batch = stems[start:start + args.batch]
-            lights = read_hdr_stack([files[s] for s in batch], "lights", latlong=True)
-            if lights.shape[1] != field.map_height:
-                log.info("resampling %d light(s) from %dx%d to the field's %dx%d map (energy kept)",
-                         len(batch), lights.shape[2], lights.shape[1], field.map_width, field.map_height)
-                lights = resample_latlong(lights, field.map_height)
+            lights = np.stack([_light_for(field, files[s]) for s in batch])
             relit = render_batch(field, lights, batch=args.batch)
             for stem, image in zip(batch, relit):
                 write_image(args.out / f"{stem}.exr", image, pixel_type=pixel_type)

@@ -1,0 +1,265 @@
+"""``relume bench fit``: kernel-fit speed, memory and relit error, side by side.
+
+Scene: the exact-transport scene (:mod:`stages.synthetic.transport`), lit by
+procedural skies over a site (:mod:`stages.synthetic.sky`: realistic sun 1e5 x the
+sky, 0.53 degree, on its daily path, drifting clouds), training frames at seeded
+daylight instants over 40 days. Held out: other skies (other days), split into
+sun-dominated (sun visible) and overcast frames, plus the four CC0 HDR maps
+rotated in azimuth (natural). Error: relative RMS of the relit image against the
+exact relit truth, per frame, averaged over the frames of a group.
+
+Rows:
+- fit settings on the whole image (time: median of ``--repeats``; us/pixel wall;
+  peak: the fit's traced allocations, process peak RSS at the end);
+- the direct transcription (``tests/reference_fit.py``: Python loop, dense A,
+  scipy NNLS per candidate and channel) against the engine on the same pixels in
+  the same run, both on one thread: the per-core speed ratio and layout agreement;
+- ``exhaustive`` against ``energy`` on a crop (exhaustive is O(K^2));
+- error against the number of training maps on the crop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import resource
+import statistics
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numba
+import numpy as np
+
+from pipeline.imageio import read_image
+from stages.field import KernelField
+from stages.fit import FitParams, fit_field, fit_tile
+from stages.fit.weighting import frame_weights
+from stages.lights import resample_latlong, rotate_azimuth
+from stages.relight import render_batch
+from stages.sat import corner_major, summed_area_table
+from stages.solar import solar_position
+from stages.synthetic.sky import sky_sequence
+from stages.synthetic.transport import make_scene
+
+SITE = (42.36, -71.06)
+DAY0 = 1717200000.0          # 2024-06-01 00:00 UTC
+SWEEP = (25, 50, 75, 100, 150)
+HDRI_DIR = Path(__file__).resolve().parents[2] / "stages" / "data" / "hdri"
+REFERENCE = Path(__file__).resolve().parents[2] / "tests" / "reference_fit.py"
+
+
+def _daylight_times(n: int, days: tuple[int, int], seed: int) -> np.ndarray:
+    """n seeded instants with the sun above 3 degrees, on days [d0, d1) after DAY0."""
+    rng = np.random.default_rng(seed)
+    out = np.empty(0)
+    while len(out) < n:
+        t = DAY0 + rng.uniform(days[0], days[1], 4 * n) * 86400.0
+        elevation, _ = solar_position(t, *SITE)
+        out = np.concatenate([out, t[elevation > np.deg2rad(3.0)]])
+    return np.sort(out[:n])
+
+
+def _test_lights(map_height: int, n_sky: int, seed: int):
+    sky = sky_sequence(_daylight_times(n_sky, (60, 80), seed + 1), *SITE, map_height, seed=seed + 1)
+    natural = []
+    rng = np.random.default_rng(seed)
+    for path in sorted(HDRI_DIR.glob("*.exr")):
+        latlong, _ = read_image(path)
+        natural.append(rotate_azimuth(resample_latlong(latlong, map_height), rng.uniform(0, 360)))
+    lights = np.concatenate([sky.maps, np.stack(natural)]).astype(np.float32)
+    groups = {"sun": np.flatnonzero(sky.sun_visible),
+              "overcast": np.flatnonzero(~sky.sun_visible),
+              "natural": np.arange(n_sky, n_sky + len(natural))}
+    return lights, groups
+
+
+def _relit_errors(field: KernelField, lights, truth, groups, crop=None) -> dict[str, float]:
+    pred = render_batch(field, lights)
+    if crop is not None:
+        truth = truth[:, crop[0], crop[1]]
+    diff = ((pred.astype(np.float64) - truth) ** 2).mean(axis=(1, 2, 3))
+    ref = (truth.astype(np.float64) ** 2).mean(axis=(1, 2, 3))
+    rel = np.sqrt(diff / np.maximum(ref, 1e-300))
+    return {g: float(rel[idx].mean()) if len(idx) else float("nan") for g, idx in groups.items()}
+
+
+def _grid_field(height: int, width: int, h: int, w: int, n: int = 5) -> KernelField:
+    """The naive baseline layout: a fixed n x n grid of kernels for every pixel."""
+    rows = np.linspace(0, h, n + 1).round().astype(int)
+    cols = np.linspace(0, w, n + 1).round().astype(int)
+    grid = np.array([(rows[i], rows[i + 1], cols[j], cols[j + 1])
+                     for i in range(n) for j in range(n)], dtype=np.int32)
+    p = height * width
+    return KernelField(height, width, h, w, np.arange(p + 1, dtype=np.int64) * n * n,
+                       np.tile(grid, (p, 1)), np.zeros((p * n * n, 3), np.float32))
+
+
+def _timed_fit(fn, repeats: int):
+    """(result, median wall s, peak traced MiB) of ``repeats`` calls."""
+    walls = []
+    peak = 0.0
+    result = None
+    for _ in range(repeats):
+        tracemalloc.start()
+        t = time.perf_counter()
+        result = fn()
+        walls.append(time.perf_counter() - t)
+        peak = max(peak, tracemalloc.get_traced_memory()[1] / 2 ** 20)
+        tracemalloc.stop()
+    return result, statistics.median(walls), peak
+
+
+def _load_reference():
+    spec = importlib.util.spec_from_file_location("reference_fit", REFERENCE)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["reference_fit"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _speed_ratio(lights, images, params: FitParams, n_pixels: int, seed: int):
+    """Per-core speed of the engine against the transcription on the same pixels."""
+    ref = _load_reference()
+    rng = np.random.default_rng(seed)
+    flat = images.reshape(images.shape[0], -1, 3)
+    lit = np.flatnonzero((flat.max(axis=(0, 2)) > 0))
+    pick = np.sort(rng.choice(lit, min(n_pixels, len(lit)), replace=False))
+    obs = np.ascontiguousarray(flat[:, pick][:, None])              # (N, 1, R, 3)
+    sat = corner_major(summed_area_table(lights))
+    fw = frame_weights(lights, params.frame_weighting)
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        fit_tile(sat, obs[:, :, :2], None, params, frame_weights=fw)   # warm (cache load)
+        t = time.perf_counter()
+        fast = fit_tile(sat, obs, None, params, frame_weights=fw)
+        fast_s = time.perf_counter() - t
+    finally:
+        numba.set_num_threads(threads)
+    t = time.perf_counter()
+    slow = ref.reference_fit_tile(sat, obs, None, params, frame_weights=fw)
+    slow_s = time.perf_counter() - t
+    f = fast.field
+    same = sum([tuple(r) for r in f.rects[f.offsets[p]:f.offsets[p + 1]]] == [tuple(r) for r in s[0]]
+               for p, s in enumerate(slow))
+    dw = max((float(np.abs(f.weights[f.offsets[p]:f.offsets[p + 1]] - s[1]).max()
+                    / max(np.abs(s[1]).max(), 1e-30))
+              for p, s in enumerate(slow) if len(s[0]) and
+              [tuple(r) for r in f.rects[f.offsets[p]:f.offsets[p + 1]]] == [tuple(r) for r in s[0]]),
+             default=0.0)
+    return len(pick), fast_s, slow_s, same, dw
+
+
+def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_size, seed):
+    t0 = time.perf_counter()
+    scene = make_scene(height, width, map_height, seed=seed)
+    train = sky_sequence(_daylight_times(frames, (0, 40), seed), *SITE, map_height, seed=seed)
+    lights = train.maps
+    images = scene.render(lights)
+    test, groups = _test_lights(map_height, 40, seed)
+    truth = scene.render(test)
+    sun_share = float(train.sun_visible.mean())
+    data_s = time.perf_counter() - t0
+    n_pix = height * width
+    ch, cw = min(crop_size[0], height), min(crop_size[1], width)
+    crop = (slice((height - ch) // 2, (height - ch) // 2 + ch),
+            slice((width - cw) // 2, (width - cw) // 2 + cw))
+
+    plain = FitParams(kernels=kernels, split="energy", spatial_correction=False)
+    paper = FitParams(kernels=kernels, split="energy", spatial_correction=True)
+    fit_field(lights[:, :2, :4], images[:, :2, :2], paper)               # warm: cache load
+    lines = [
+        f"relume bench fit: {width}x{height} field, {frames} training maps of "
+        f"{2 * map_height}x{map_height} ({100 * sun_share:.0f}% with the sun visible), K={kernels}, "
+        f"{numba.get_num_threads()} threads, load average {os.getloadavg()[0]:.1f} on "
+        f"{os.cpu_count()} cores; data {data_s:.0f} s",
+        f"held-out: {len(groups['sun'])} sun-dominated + {len(groups['overcast'])} overcast skies, "
+        f"{len(groups['natural'])} natural HDR maps; error = relative RMS of the relit image",
+        f"{'setting':<38}{'wall s':>8}{'us/px':>8}{'peak MiB':>9}{'B/px':>7}"
+        f"{'fit err':>9}{'sun':>8}{'overcast':>9}{'natural':>9}",
+    ]
+
+    def row(name, fit, wall, peak, n):
+        e = _relit_errors(fit.field, test, truth, groups,
+                          None if fit.field.height == height and fit.field.width == width else crop)
+        wall_s = "-" if wall is None else f"{wall:.1f}"
+        us = "-" if wall is None else f"{wall / n * 1e6:.0f}"
+        pk = "-" if peak is None else f"{peak:.0f}"
+        return (f"{name:<38}{wall_s:>8}{us:>8}{pk:>9}{fit.field.nbytes() / n:>7.0f}"
+                f"{float(np.mean(fit.error)):>9.4f}{e['sun']:>8.4f}{e['overcast']:>9.4f}"
+                f"{e['natural']:>9.4f}")
+
+    fit_a, wall_a, peak_a = _timed_fit(lambda: fit_field(lights, images, plain), repeats)
+    lines.append(row("energy, no correction (target)", fit_a, wall_a, peak_a, n_pix))
+    fit_b, wall_b, peak_b = _timed_fit(lambda: fit_field(lights, images, paper), 1)
+    lines.append(row("paper: energy + spatial correction", fit_b, wall_b, peak_b, n_pix))
+    grid = _grid_field(height, width, map_height, 2 * map_height)
+    fit_g, wall_g, peak_g = _timed_fit(
+        lambda: fit_field(lights, images, FitParams(kernels=25, spatial_correction=False),
+                          init=grid), 1)
+    lines.append(row("fixed 5x5 grid NNLS (equal storage)", fit_g, wall_g, peak_g, n_pix))
+
+    sub_l, sub_i = lights, images[:, crop[0], crop[1]]
+    n_crop = ch * cw
+    for name, params in (("crop: energy, no correction", plain),
+                         ("crop: exhaustive, no correction", FitParams(
+                             kernels=kernels, split="exhaustive", spatial_correction=False)),
+                         ("crop: paper", paper)):
+        fit_c, wall_c, peak_c = _timed_fit(lambda: fit_field(sub_l, sub_i, params), 1)
+        lines.append(row(f"{name} ({cw}x{ch})", fit_c, wall_c, peak_c, n_crop))
+    for n in SWEEP:
+        if n > frames:
+            break
+        pick = np.linspace(0, frames - 1, n).round().astype(int)
+        for name, params in (("paper", paper), ("no corr.", plain)):
+            fit_n, wall_n, _ = _timed_fit(lambda: fit_field(sub_l[pick], sub_i[pick], params), 1)
+            lines.append(row(f"crop, {n} training maps, {name}", fit_n, wall_n, None, n_crop))
+
+    r, fast_s, slow_s, same, dw = _speed_ratio(lights, images, plain, ref_pixels, seed)
+    lines += [
+        f"transcription vs engine on the same {r} pixels, one thread each: "
+        f"{slow_s / r * 1e3:.2f} ms/px vs {fast_s / r * 1e6:.0f} us/px = "
+        f"{slow_s / fast_s:.0f}x per core; layouts equal {same}/{r}, max weight diff {dw:.1e}",
+        f"spatial correction adds {100 * (wall_b / wall_a - 1):.0f}% to the fit; "
+        f"targets (full size): energy <= 90 s, peak <= 6 GB, correction <= +50%, ratio >= 40x; "
+        f"process peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20:.2f} GiB",
+    ]
+    return lines
+
+
+def _handler(args: argparse.Namespace) -> int:
+    if args.quick:
+        size = dict(height=64, width=96, map_height=32, frames=min(args.frames, 160))
+        crop, ref_pixels = (32, 32), min(args.ref_pixels, 40)
+    else:
+        size = dict(height=args.height, width=args.width, map_height=args.map_height,
+                    frames=args.frames)
+        crop, ref_pixels = (args.crop, args.crop * 4 // 3), args.ref_pixels
+    for line in run(**size, kernels=args.kernels, repeats=args.repeats, ref_pixels=ref_pixels,
+                    crop_size=crop, seed=args.seed):
+        print(line)
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add ``relume bench fit [--quick] [--height --width --map-height --frames ...]``."""
+    parser = subparsers.add_parser(
+        "fit", help="kernel-fit speed, memory and relit error against baselines",
+        description=__doc__.split("\n\n")[1])
+    parser.add_argument("--quick", action="store_true",
+                        help="96x64 field over 64x32 maps, small crop")
+    parser.add_argument("--height", type=int, default=768, help="field height (pixels)")
+    parser.add_argument("--width", type=int, default=1024, help="field width (pixels)")
+    parser.add_argument("--map-height", type=int, default=256, help="lat-long height (width 2x)")
+    parser.add_argument("--frames", type=int, default=180, help="training maps")
+    parser.add_argument("--kernels", type=int, default=25, help="K, kernels per pixel")
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs of the target setting")
+    parser.add_argument("--ref-pixels", type=int, default=200,
+                        help="pixels for the transcription speed ratio")
+    parser.add_argument("--crop", type=int, default=96,
+                        help="crop height for exhaustive and the training-map sweep")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.set_defaults(func=_handler)
