@@ -37,6 +37,7 @@ pairing:
 
 fit:
   kernels: 25
+  frame_weighting: none      # measured on this demo: held-out rel. RMS ~0.3 ("energy": ~2)
   tile_size: 40
   workers: 2
   holdout_pairs: 4

@@ -200,11 +200,10 @@ class PairingConfig(_Strict):
 
 def _stage_section(cls: type, base: type[_Strict], doc: str) -> type[_Strict]:
     """A strict model with ``cls``'s fields plus ``base``'s, checked by ``cls`` itself."""
-    own = set(base.model_fields)
 
     def _check(self):
         try:
-            cls(**{k: getattr(self, k) for k in type(self).model_fields if k not in own})
+            _params(self, cls, base)
         except (RelumeError, ValueError, TypeError) as exc:
             raise ValueError(str(exc)) from None
         return self
@@ -215,6 +214,7 @@ def _stage_section(cls: type, base: type[_Strict], doc: str) -> type[_Strict]:
 
 
 def _params(section: BaseModel, cls: type, base: type[BaseModel]):
+    """The stage dataclass ``cls`` built from the section's fields that ``base`` does not add."""
     own = set(base.model_fields)
     return cls(**{k: getattr(section, k) for k in type(section).model_fields if k not in own})
 

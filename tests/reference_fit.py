@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.optimize
 
+from stages.fit.params import SPLIT_TIE
 from stages.fit.subdivision import prepare
 
 
@@ -74,7 +75,7 @@ def reference_fit_pixel(sat, b, fw, thr, kernels, exhaustive, tolerance):
                 a, c = _halves(rects[k], d)
                 cand = rects[:k] + [a] + rects[k + 1:] + [c]
                 cw, crss = _solve(sat, cand, fw, thr, b)
-                if best is None or crss < best[2]:
+                if best is None or crss < best[2] - SPLIT_TIE * bb:
                     best = (cand, cw, crss)
         if best is None:
             break

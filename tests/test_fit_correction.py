@@ -54,8 +54,8 @@ def test_correction_repairs_planted_bad_pixel(rng):
 
 
 def test_position_refinement_lowers_error(rng):
-    lights, obs = _smooth_scene(rng, th=2, tw=2)
-    base = dict(kernels=5, correction_threshold=0.0, correction_iterations=0)
+    lights, obs = _smooth_scene(rng)
+    base = dict(kernels=5, correction_threshold=0.0, refine_passes=3)
     plain = fit_field(lights, obs, FitParams(refine_positions=False, **base))
     moved = fit_field(lights, obs, FitParams(refine_positions=True, **base))
     assert (moved.error <= plain.error + 1e-7).all()

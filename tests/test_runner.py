@@ -62,7 +62,7 @@ def test_rerun_skips_unchanged_items_and_redoes_changed_ones(ctx):
     changed = run_items(ctx, "toy", _items([1, 5, 3]), {"p": 1}, stage)
     assert (changed.done, changed.unchanged) == (1, 2)
     assert stage.calls == ["i0", "i1", "i2", "i1"]
-    assert ctx.catalog.stage_record("toy", "i1").values == {"double": 10}
+    assert ctx.catalog.stage_record("toy", "i1").values["double"] == 10
     assert (ctx.workdir.root / "toy" / "i1.txt").read_text() == "10"
 
 

@@ -145,12 +145,8 @@ def _speed_ratio(lights, images, params: FitParams, n_pixels: int, seed: int):
     f = fast.field
     same = sum([tuple(r) for r in f.rects[f.offsets[p]:f.offsets[p + 1]]] == [tuple(r) for r in s[0]]
                for p, s in enumerate(slow))
-    dw = max((float(np.abs(f.weights[f.offsets[p]:f.offsets[p + 1]] - s[1]).max()
-                    / max(np.abs(s[1]).max(), 1e-30))
-              for p, s in enumerate(slow) if len(s[0]) and
-              [tuple(r) for r in f.rects[f.offsets[p]:f.offsets[p + 1]]] == [tuple(r) for r in s[0]]),
-             default=0.0)
-    return len(pick), fast_s, slow_s, same, dw
+    slow_err = np.array([s[2] for s in slow])
+    return len(pick), fast_s, slow_s, same, float(fast.error.mean()), float(slow_err.mean())
 
 
 def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_size, seed):
@@ -178,7 +174,7 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
         f"{os.cpu_count()} cores; data {data_s:.0f} s",
         f"held-out: {len(groups['sun'])} sun-dominated + {len(groups['overcast'])} overcast skies, "
         f"{len(groups['natural'])} natural HDR maps; error = relative RMS of the relit image",
-        f"{'setting':<38}{'wall s':>8}{'us/px':>8}{'peak MiB':>9}{'B/px':>7}"
+        f"{'setting':<44}{'wall s':>8}{'us/px':>8}{'peak MiB':>9}{'B/px':>7}"
         f"{'fit err':>9}{'sun':>8}{'overcast':>9}{'natural':>9}",
     ]
 
@@ -188,7 +184,7 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
         wall_s = "-" if wall is None else f"{wall:.1f}"
         us = "-" if wall is None else f"{wall / n * 1e6:.0f}"
         pk = "-" if peak is None else f"{peak:.0f}"
-        return (f"{name:<38}{wall_s:>8}{us:>8}{pk:>9}{fit.field.nbytes() / n:>7.0f}"
+        return (f"{name:<44}{wall_s:>8}{us:>8}{pk:>9}{fit.field.nbytes() / n:>7.0f}"
                 f"{float(np.mean(fit.error)):>9.4f}{e['sun']:>8.4f}{e['overcast']:>9.4f}"
                 f"{e['natural']:>9.4f}")
 
@@ -207,7 +203,9 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
     for name, params in (("crop: energy, no correction", plain),
                          ("crop: exhaustive, no correction", FitParams(
                              kernels=kernels, split="exhaustive", spatial_correction=False)),
-                         ("crop: paper", paper)):
+                         ("crop: paper", paper),
+                         ("crop: paper, unweighted frames", FitParams(
+                             kernels=kernels, split="energy", frame_weighting="none"))):
         fit_c, wall_c, peak_c = _timed_fit(lambda: fit_field(sub_l, sub_i, params), 1)
         lines.append(row(f"{name} ({cw}x{ch})", fit_c, wall_c, peak_c, n_crop))
     for n in SWEEP:
@@ -218,11 +216,14 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
             fit_n, wall_n, _ = _timed_fit(lambda: fit_field(sub_l[pick], sub_i[pick], params), 1)
             lines.append(row(f"crop, {n} training maps, {name}", fit_n, wall_n, None, n_crop))
 
-    r, fast_s, slow_s, same, dw = _speed_ratio(lights, images, plain, ref_pixels, seed)
+    r, fast_s, slow_s, same, fast_err, slow_err = _speed_ratio(lights, images, plain, ref_pixels,
+                                                               seed)
     lines += [
         f"transcription vs engine on the same {r} pixels, one thread each: "
         f"{slow_s / r * 1e3:.2f} ms/px vs {fast_s / r * 1e6:.0f} us/px = "
-        f"{slow_s / fast_s:.0f}x per core; layouts equal {same}/{r}, max weight diff {dw:.1e}",
+        f"{slow_s / fast_s:.0f}x per core; layouts equal {same}/{r} (the rest part at exact ties: "
+        f"uniformly lit ground gives proportional columns), mean fit error {fast_err:.4f} "
+        f"engine vs {slow_err:.4f} transcription",
         f"spatial correction adds {100 * (wall_b / wall_a - 1):.0f}% to the fit; "
         f"targets (full size): energy <= 90 s, peak <= 6 GB, correction <= +50%, ratio >= 40x; "
         f"process peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20:.2f} GiB",

@@ -78,8 +78,9 @@ def summary_lines(catalog: Catalog, *, all_failures: bool = False) -> list[str]:
     if field is None:
         lines.append("field: not fitted yet")
     else:
-        extra = ", ".join(f"{k} {v}" for k, v in sorted(field.values.items())
-                          if isinstance(v, (int, float)))
+        extra = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
+                          for k, v in sorted(field.values.items())
+                          if isinstance(v, (int, float)) and not isinstance(v, bool))
         lines.append(f"field: {field.path} ({field.mode}, {len(field.pair_keys)} pairs, "
                      f"{_when(field.created)}{', ' + extra if extra else ''})")
     failures = catalog.failures()

@@ -25,6 +25,7 @@ import errno
 import hashlib
 import json
 import logging
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -153,18 +154,20 @@ def run_items(ctx: RunContext, stage: str, items: Iterable[WorkItem], params: An
     summary.unchanged = len(items) - len(todo)
     for item in tqdm(todo, desc=stage, unit="item", disable=not ctx.progress or not todo,
                      leave=False):
+        start = time.perf_counter()
         try:
             result = process(item)
         except OSError as exc:
             if exc.errno in _STOP_ERRNOS:  # the machine's problem, not the item's: stop, rerun resumes
-                raise RelumeError(f"{stage} {item.key}: {exc.strerror} ({exc.filename or ctx.workdir.root}); "
-                                  "fix it and run again, finished items are kept") from exc
-            summary.failed += _record_failure(ctx, stage, item, params_hash, exc, summary)
+                where = exc.filename or ctx.workdir.root
+                raise RelumeError(f"{stage} {item.key}: {exc.strerror} ({where}); fix it and run "
+                                  "again, finished items are kept") from exc
+            _record_failure(ctx, stage, item, params_hash, exc, summary)
             continue
         except Exception as exc:  # noqa: BLE001 - a failing item is recorded and the batch goes on
-            summary.failed += _record_failure(ctx, stage, item, params_hash, exc, summary)
+            _record_failure(ctx, stage, item, params_hash, exc, summary)
             continue
-        record(ctx, stage, item, params_hash, result)
+        record(ctx, stage, item, params_hash, result, seconds=time.perf_counter() - start)
         if result.status == "skipped":
             summary.skipped += 1
         else:
@@ -173,18 +176,23 @@ def run_items(ctx: RunContext, stage: str, items: Iterable[WorkItem], params: An
 
 
 def _record_failure(ctx: RunContext, stage: str, item: WorkItem, params_hash: str,
-                    exc: Exception, summary: StageSummary) -> int:
+                    exc: Exception, summary: StageSummary) -> None:
     reason = str(exc) if isinstance(exc, RelumeError) else f"{type(exc).__name__}: {exc}"
     log.warning("%s: %s failed: %s", stage, item.key, reason)
     log.debug("traceback of %s %s", stage, item.key, exc_info=True)
     ctx.catalog.record_stage(stage, item.key, "failed", input_hash=item.input_hash,
                              params_hash=params_hash, reason=reason, run_id=ctx.run_id)
+    summary.failed += 1
     summary.failures.append((item.key, reason))
-    return 1
 
 
-def record(ctx: RunContext, stage: str, item: WorkItem, params_hash: str, result: ItemResult) -> None:
-    """Record one item's outcome and the runner's own rows in one transaction."""
+def record(ctx: RunContext, stage: str, item: WorkItem, params_hash: str, result: ItemResult,
+           *, seconds: float | None = None) -> None:
+    """Record one item's outcome (with its processing time) and the runner's own rows in one
+    transaction."""
+    values = dict(result.values)
+    if seconds is not None:
+        values["seconds"] = round(seconds, 4)
     out_hash = file_hash(result.output_path) if result.output_path is not None else None
     with ctx.catalog.transaction():
         if result.commit is not None:
@@ -192,7 +200,7 @@ def record(ctx: RunContext, stage: str, item: WorkItem, params_hash: str, result
         ctx.catalog.record_stage(
             stage, item.key, result.status, input_hash=item.input_hash, params_hash=params_hash,
             output_path=None if result.output_path is None else str(result.output_path),
-            output_hash=out_hash, reason=result.reason, values=result.values, run_id=ctx.run_id)
+            output_hash=out_hash, reason=result.reason, values=values, run_id=ctx.run_id)
 
 
 def time_attributes(timestamp_utc: float | None) -> dict[str, Any]:

@@ -20,6 +20,7 @@ import numpy as np
 from pipeline.export import (export_sequence, write_comparison_sheet, write_kernel_count_map,
                              write_kernel_pictures)
 from pipeline.fieldstore import load_field
+from pipeline.graph import STAGE_NAMES
 from pipeline.imageio import read_image
 from pipeline.report import build_report
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
@@ -124,9 +125,10 @@ def _report(ctx: RunContext, exports: dict) -> ItemResult:
         figures[f"{name}: contact sheet"] = record["contact"]
         held_out += [{"name": r["name"], "label": "held out", "relative_rms": r["relative_rms"],
                       "psnr_db": r["psnr_db"]} for r in record.get("held_out", [])]
-    fit = ctx.catalog.stage_record("fit", "field")
-    if fit is not None and "fit_seconds" in fit.values:
-        timings["fit"] = fit.values["fit_seconds"]
+    for stage in STAGE_NAMES:  # processing time of the items that made the current outputs
+        seconds = [r.values.get("seconds", 0.0) for r in upstream(ctx, stage).values()]
+        if seconds:
+            timings[stage] = round(sum(seconds), 3)
     path = build_report(out_dir, title=f"relume report: {ctx.config.site.name}",
                         held_out=held_out or None, kernel_stats=kernel_statistics(field),
                         stage_timings=timings or None, classification=facts["classification"],

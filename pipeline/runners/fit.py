@@ -28,6 +28,7 @@ from pipeline.fieldstore import HEADER_NAME, FieldStore
 from pipeline.imageio import read_image
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
+from stages.errors import InputError
 from stages.fit import auto_mask
 
 log = logging.getLogger(__name__)
@@ -90,6 +91,17 @@ def run(ctx: RunContext) -> StageSummary:
     return summary
 
 
+def _stack(files: list[tuple[str, str]], what: str) -> np.ndarray:
+    """(N, H, W, 3) from the RGB of each file; all must have the first one's size."""
+    arrays = [read_image(path, rgb=False)[0][..., :3] for _, path in files]
+    for (key, path), a in zip(files, arrays):
+        if a.shape != arrays[0].shape:
+            raise InputError(f"{what} of {key} ({path}) is {a.shape[1]}x{a.shape[0]}, the first one "
+                             f"({files[0][0]}) {arrays[0].shape[1]}x{arrays[0].shape[0]}; every "
+                             "frame of a fit needs the same size")
+    return np.stack(arrays)
+
+
 def _fit(ctx: RunContext, item: WorkItem, params: dict, previous) -> ItemResult:
     cfg = ctx.config.fit
     train, held_out = item.payload
@@ -100,8 +112,8 @@ def _fit(ctx: RunContext, item: WorkItem, params: dict, previous) -> ItemResult:
             and Path(previous.path, HEADER_NAME).exists()):
         init = previous.path
     store = ctx.workdir.field_dir / f"field-{hash_json([item.input_hash, params_hash, init])[:16]}.relume"
-    lights = np.stack([read_image(fills[s].output_path, rgb=False)[0][..., :3] for s, _ in train])
-    images = np.stack([read_image(hdrs[c].output_path, rgb=False)[0][..., :3] for _, c in train])
+    lights = _stack([(s, fills[s].output_path) for s, _ in train], "sky map")
+    images = _stack([(c, hdrs[c].output_path) for _, c in train], "city image")
     mask = auto_mask(images)
     log.info("fit: %d pairs, city %dx%d (%d pixels fitted), sky maps %dx%d, %s", len(train),
              images.shape[2], images.shape[1], int(mask.sum()), lights.shape[2], lights.shape[1],

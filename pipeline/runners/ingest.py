@@ -38,6 +38,8 @@ log = logging.getLogger(__name__)
 
 STAGE = "ingest"
 CAMERAS = ("sky", "city")
+#: A bracket sidecar older than this with frames still missing is reported (not waited for silently).
+STUCK_BRACKET_S = 3600.0
 
 
 @dataclass(frozen=True)
@@ -88,7 +90,10 @@ def find_candidates(ctx: RunContext, camera: str) -> Iterator[Candidate]:
 def discover(ctx: RunContext, cand: Candidate) -> str:
     """Catalog one candidate; returns 'new', 'duplicate', 'known' or 'pending'."""
     stats = _stats(cand.files)
-    if stats is None or not _settled(stats, ctx.config.ingest.settle.total_seconds()):
+    if stats is None:
+        _warn_if_stuck(cand)
+        return "pending"
+    if not _settled(stats, ctx.config.ingest.settle.total_seconds()):
         return "pending"
     main_size, main_mtime = stats[0]
     seen = ctx.catalog.seen_file(str(cand.path))
@@ -125,6 +130,18 @@ def _stats(files: tuple[Path, ...]) -> list[tuple[int, int]] | None:
             return None
         out.append((st.st_size, st.st_mtime_ns))
     return out
+
+
+def _warn_if_stuck(cand: Candidate) -> None:
+    """A bracket whose sidecar is old but whose frames are missing will not complete by itself."""
+    try:
+        age = time.time() - cand.path.stat().st_mtime
+    except FileNotFoundError:
+        return
+    if age > STUCK_BRACKET_S:
+        missing = [f.name for f in cand.files if not f.exists()]
+        log.warning("ingest: %s lists missing frame(s) %s (sidecar %.0f min old); it waits for them",
+                    cand.path, ", ".join(missing), age / 60)
 
 
 def _settled(stats: list[tuple[int, int]], settle_s: float) -> bool:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+import stages
 from pipeline.config import SHIPPED_MAPS, BarsSequence, HeldoutSequence, RotationSequence
 from pipeline.export import load_light, write_exr_sequence
 from pipeline.fieldstore import FieldStore, array_digest, load_field
@@ -32,7 +33,7 @@ from stages.relight import render_batch
 
 STAGE = "render"
 MANIFEST = "frames.json"
-HDRI_DIR = Path(__file__).resolve().parents[2] / "stages" / "data" / "hdri"
+HDRI_DIR = Path(stages.__file__).resolve().parent / "data" / "hdri"  # the shipped maps
 
 
 def run(ctx: RunContext) -> StageSummary:

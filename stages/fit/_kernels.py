@@ -4,14 +4,21 @@ Per pixel the fit keeps, for the frames it trains on (set 0) and the held-out
 frames (set 1), the Gram matrix ``G = A^T A`` and ``h = A^T b`` of every channel.
 Splitting kernel k into halves a and b changes only row/column k and adds row n:
 ``a . j`` is one dot per existing column and ``b . j = k . j - a . j`` (the halves
-sum to the parent; the difference loses nothing where it matters, since the
-scaled error is eps * |k| / |b|). The diagonal ``b . b``, ``a . b`` and ``b . obs``
-are taken directly: ``k.k - 2 a.k + a.a`` cancels catastrophically when a holds
-the sun. NNLS starts warm from the parent's weights with ``w_a = w_b = w_k`` (the
-same prediction, so feasible and no worse).
+sum to the parent; the scaled error of the difference is only eps |k| / |b|). Column
+b itself is ``k - a`` entrywise, and ``b . b``, ``a . b``, ``b . obs`` are taken
+directly: ``k.k - 2 a.k + a.a`` would cancel catastrophically when a holds the sun.
 
-Columns are stored channel-major ``(3, N)`` so that every dot is contiguous;
-frames are visited in ``order`` (training frames first) so both sets are ranges.
+NNLS of a candidate (:func:`_fast_split`): the parent's passive set P is optimal;
+the new passive set ``P - {k} + {a, b}`` spans the same space as ``P + {a}``, so one
+bordered Cholesky step on the parent's factor gives the least-squares solution in
+O(p^2) (``w_a = z_k + z_a``, ``w_b = z_k``). If that is positive and satisfies the
+KKT conditions it is the NNLS optimum; otherwise the full Lawson-Hanson solve runs,
+warm-started from the parent's weights with ``w_a = w_b = w_k`` (same prediction).
+
+Columns are stored channel-major ``(3, N)`` and the SAT as ``(h+1, w+1, 3, N)`` with
+the frame weights applied, frames in fit ``order`` (training first), so every
+rectangle sum and dot product is a contiguous loop. Rows of the tile are dealt to
+the threads round-robin (early-stopping pixels cluster in space).
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from stages.fit.params import SPLIT_TIE
 from stages.nnls import DUAL_TOLERANCE, PIVOT_TOLERANCE, _factor, _nnls_gram
 
 _FAST = {"reassoc", "contract"}
@@ -308,13 +316,14 @@ def _direct_rss(cols, n, X, bobs, N):
 
 
 @numba.njit(cache=True)
-def _solve_layout(sat, thr, ranges, src, n, bobs, cols, G, h, bb, X, nn):
+def _solve_layout(sat, thr, ranges, src, n, bobs, cols, G, h, bb, X, nn, warm):
     """Columns, Gram terms and NNLS weights of layout ``src[:n]`` for one pixel
-    (weights from zero); returns the training rss."""
+    (from the weights in X if ``warm``, else from zero); returns the training rss."""
     for j in range(n):
         _column(sat, src[j, 0], src[j, 1], src[j, 2], src[j, 3], thr, cols[j])
     _gram_from_scratch(cols, n, bobs, ranges, G, h, bb)
-    X[:, :n] = 0.0
+    if not warm:
+        X[:, :n] = 0.0
     return _solve_all(G, h, bb, n, X, nn)
 
 
@@ -390,6 +399,7 @@ def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
     n_sets = 2 if validate else 1
     val_best = _set_rss(G, h, bb, n, X, 1) if validate else 0.0
     tol2 = tol * tol * bb_train
+    tie = SPLIT_TIE * bb_train
     old = (rects[0, 0], rects[0, 1], rects[0, 2], rects[0, 3])
     while n < K and rss > tol2:
         best = np.inf
@@ -418,7 +428,7 @@ def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
                 r = _eval_split(sat, thr, ranges, n_sets, rects, n, cols, G, h, bb, X, k, d,
                                 bobs, ca2[cur], cb2[cur], Gc2[cur], hc2[cur], Xc2[cur], nn,
                                 fast)
-                if r < best:
+                if r < best - tie:
                     best = r
                     bk = k
                     bd = d

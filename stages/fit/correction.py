@@ -4,9 +4,10 @@ The even-split subdivision and the energy rule can miss a pixel's best layout;
 neighbouring pixels usually have similar reflectance functions. For every pixel
 whose relative error exceeds a threshold, the layouts of its 8 neighbours are tried
 with this pixel's own weights re-solved (NNLS), and the best is adopted if it lowers
-the error; passes repeat over pixels next to a change until nothing changes. Then
-the kernels of pixels still above the threshold are moved by one map pixel in each
-direction while that lowers the error. Works within one tile (a tiled runner may
+the error; passes repeat over pixels next to a change until nothing changes. Then,
+as in the paper, "the new kernels" (those with weight, of the pixels that adopted a
+neighbour's layout) are moved by one map pixel in each direction while that lowers
+the error. Works within one tile (a tiled runner may
 add halos). All frames count here, the held-out ones included.
 """
 
@@ -47,7 +48,7 @@ def _store(p, n, X, rects_src, rects, weights, counts, err, e):
 
 
 @numba.njit(parallel=True, cache=True)
-def _neighbour_pass(sat, thr, obs, order, fw, th, tw, K, src_rects, src_n, active,
+def _neighbour_pass(sat, thr, obs, order, fw, th, tw, K, src_rects, src_n, src_w, active,
                     rects, weights, counts, err, threshold, changed, T):
     """One pass of the neighbour-layout step; reads the snapshot src_*, writes
     pixel p's own entries only (race-free, order-independent)."""
@@ -56,6 +57,7 @@ def _neighbour_pass(sat, thr, obs, order, fw, th, tw, K, src_rects, src_n, activ
     for t in numba.prange(T):
         lay, cols, G, h, bb, X = _k._new_work(K, N)
         Xb = np.zeros_like(X)
+        tried = np.zeros(8, np.int64)
         nn = _k._new_nnls(K)
         bobs = np.zeros((3, N))
         for y in range(t, th, T):
@@ -70,6 +72,7 @@ def _neighbour_pass(sat, thr, obs, order, fw, th, tw, K, src_rects, src_n, activ
                     bball += _k._dot(bobs[c], bobs[c], 0, N)
                 best = err[p] * err[p] * bball * (1.0 - IMPROVEMENT)
                 bq = -1
+                n_tried = 0
                 for dy in range(-1, 2):
                     for dx in range(-1, 2):
                         yq, xq = y + dy, x + dx
@@ -79,18 +82,34 @@ def _neighbour_pass(sat, thr, obs, order, fw, th, tw, K, src_rects, src_n, activ
                         nq = src_n[q]
                         if nq == 0 or _same_layout(src_rects[q], nq, src_rects[p], src_n[p]):
                             continue
+                        seen = False
+                        for i in range(n_tried):
+                            if _same_layout(src_rects[q], nq, src_rects[tried[i]], src_n[tried[i]]):
+                                seen = True
+                        if seen:
+                            continue
+                        tried[n_tried] = q
+                        n_tried += 1
+                        # warm start from the neighbour's own weights: usually close
+                        for j in range(nq):
+                            for c in range(3):
+                                X[c, j] = src_w[q, j, c]
                         rss = _k._solve_layout(sat, thr, ranges, src_rects[q], nq, bobs, cols,
-                                               G, h, bb, X, nn)
+                                               G, h, bb, X, nn, True)
                         if rss < best:
                             best = rss
                             bq = q
+                            for j in range(nq):
+                                for c in range(3):
+                                    Xb[c, j] = X[c, j]
                 if bq >= 0:
                     nq = src_n[bq]
-                    _k._solve_layout(sat, thr, ranges, src_rects[bq], nq, bobs, cols, G, h, bb,
-                                     X, nn)
-                    e = np.sqrt(_k._direct_rss(cols, nq, X, bobs, N) / bball)
+                    for j in range(nq):
+                        _k._column(sat, src_rects[bq, j, 0], src_rects[bq, j, 1],
+                                   src_rects[bq, j, 2], src_rects[bq, j, 3], thr, cols[j])
+                    e = np.sqrt(_k._direct_rss(cols, nq, Xb, bobs, N) / bball)
                     if e < err[p]:
-                        _store(p, nq, X, src_rects[bq], rects, weights, counts, err, e)
+                        _store(p, nq, Xb, src_rects[bq], rects, weights, counts, err, e)
                         changed[p] = True
 
 
@@ -114,11 +133,43 @@ def _move(r, m, H, W):
     return r0 >= 0 and c0 >= 0 and r1 <= H and c1 <= W, r0, r1, c0, c1
 
 
+@numba.njit(cache=True)
+def _residual(cols, n, X, bobs, r):
+    """r = A w - b per channel (3, N)."""
+    for c in range(3):
+        for i in range(r.shape[1]):
+            acc = -bobs[c, i]
+            for j in range(n):
+                acc += X[c, j] * cols[j, c, i]
+            r[c, i] = acc
+
+
+@numba.njit(cache=True)
+def _screen_move(ck, wk, ca, r):
+    """Residual sum of squares when kernel k (column ck, weights wk) is replaced by
+    column ca with only its own weight re-fitted (>= 0), the others fixed: an upper
+    bound of the re-solved NNLS residual, in O(N)."""
+    total = 0.0
+    for c in range(3):
+        ee = 0.0
+        ae = 0.0
+        aa = 0.0
+        for i in range(r.shape[1]):
+            e = wk[c] * ck[c, i] - r[c, i]          # b - prediction without kernel k
+            ee += e * e
+            ae += ca[c, i] * e
+            aa += ca[c, i] * ca[c, i]
+        total += ee - ae * ae / aa if (ae > 0.0 and aa > 0.0) else ee
+    return total
+
+
 @numba.njit(parallel=True, cache=True)
 def _refine_positions(sat, thr, obs, order, fw, th, tw, K, targets, rects, weights, counts,
                       err, passes, T):
-    """Greedy one-pixel moves of each kernel of the target pixels while the
-    residual decreases (at most ``passes`` sweeps over the kernels)."""
+    """One-pixel moves of each weighted kernel of the target pixels while the
+    residual decreases (at most ``passes`` sweeps). A move is screened in O(N) by
+    re-fitting only the moved kernel's weight; a move that passes is kept and all
+    weights re-solved (NNLS), which can only lower the residual further."""
     N = order.shape[0]
     H = sat.shape[0] - 1
     W = sat.shape[1] - 1
@@ -126,6 +177,8 @@ def _refine_positions(sat, thr, obs, order, fw, th, tw, K, targets, rects, weigh
     for t in numba.prange(T):
         lay, cols, G, h, bb, X = _k._new_work(K, N)
         ca = np.zeros((3, N))
+        res = np.zeros((3, N))
+        wk = np.zeros(3)
         Gc = np.zeros_like(G)
         hc = np.zeros_like(h)
         Xc = np.zeros_like(X)
@@ -141,23 +194,33 @@ def _refine_positions(sat, thr, obs, order, fw, th, tw, K, targets, rects, weigh
                 for j in range(n):
                     for q in range(4):
                         lay[j, q] = rects[p, j, q]
-                rss = _k._solve_layout(sat, thr, ranges, lay, n, bobs, cols, G, h, bb, X, nn)
+                    for c in range(3):
+                        X[c, j] = weights[p, j, c]
+                rss = _k._solve_layout(sat, thr, ranges, lay, n, bobs, cols, G, h, bb, X, nn, True)
+                _residual(cols, n, X, bobs, res)
                 moved = False
                 for _ in range(passes):
                     improved = False
                     for k in range(n):
+                        if X[0, k] <= 0.0 and X[1, k] <= 0.0 and X[2, k] <= 0.0:
+                            continue        # an unused kernel: moving it rarely helps
                         for m in range(4):
                             ok, r0, r1, c0, c1 = _move(lay[k], m, H, W)
                             if not ok:
                                 continue
+                            _k._column(sat, r0, r1, c0, c1, thr, ca)
+                            for c in range(3):
+                                wk[c] = X[c, k]
+                            if _screen_move(cols[k], wk, ca, res) >= rss * (1.0 - IMPROVEMENT):
+                                continue
                             r = _k._eval_replace(sat, thr, N, n, cols, G, h, bb, X, k, r0, r1,
                                                  c0, c1, bobs, ca, Gc, hc, Xc, nn)
-                            if r < rss * (1.0 - IMPROVEMENT):
-                                rss = r
-                                lay[k, 0], lay[k, 1], lay[k, 2], lay[k, 3] = r0, r1, c0, c1
-                                cols[k] = ca
-                                _k._copy_state(n, 1, Gc, hc, Xc, G, h, X)
-                                improved = True
+                            rss = r
+                            lay[k, 0], lay[k, 1], lay[k, 2], lay[k, 3] = r0, r1, c0, c1
+                            cols[k] = ca
+                            _k._copy_state(n, 1, Gc, hc, Xc, G, h, X)
+                            _residual(cols, n, X, bobs, res)
+                            improved = True
                     moved = moved or improved
                     if not improved:
                         break
@@ -176,7 +239,7 @@ def correct_dense(prob, params: FitParams, rects: np.ndarray, weights: np.ndarra
     ----------
     prob : stages.fit.subdivision.Problem of the tile.
     params : FitParams (``correction_threshold``, ``correction_iterations``,
-        ``refine_positions``).
+        ``refine_positions``, ``refine_passes``).
     rects : (P, K, 4) int32, weights : (P, K, 3) float32, counts : (P,) int64,
     err : (P,) float32 -- the per-pixel layouts, weights, kernel counts and relative
         errors from the subdivision, updated where the correction lowers the error.
@@ -186,21 +249,19 @@ def correct_dense(prob, params: FitParams, rects: np.ndarray, weights: np.ndarra
     threads = numba.get_num_threads()
     thr = float(params.correction_threshold)
     active = prob.mask.ravel() & (counts > 0)
-    targets = active & (err > thr)
+    adopted = np.zeros(th * tw, dtype=bool)
     changed = np.zeros(th * tw, dtype=bool)
     for _ in range(int(params.correction_iterations)):
         if not (active & (err > thr)).any():
             break
         _neighbour_pass(prob.sat_fit, prob.thr_fit, prob.obs, prob.order, prob.fw, th, tw, k,
-                        rects.copy(), counts.copy(), active, rects, weights, counts, err, thr,
-                        changed, threads)
+                        rects.copy(), counts.copy(), weights.copy(), active, rects, weights,
+                        counts, err, thr, changed, threads)
         if not changed.any():
             break
+        adopted |= changed
         near = binary_dilation(changed.reshape(th, tw), structure=np.ones((3, 3), bool))
         active = prob.mask.ravel() & (counts > 0) & near.ravel()
-    if params.refine_positions:
-        targets = targets & (err > thr)
-        if targets.any():
-            _refine_positions(prob.sat_fit, prob.thr_fit, prob.obs, prob.order, prob.fw, th, tw,
-                              k, targets, rects, weights, counts, err,
-                              max(int(params.correction_iterations), 1), threads)
+    if params.refine_positions and adopted.any():
+        _refine_positions(prob.sat_fit, prob.thr_fit, prob.obs, prob.order, prob.fw, th, tw, k,
+                          adopted, rects, weights, counts, err, int(params.refine_passes), threads)

@@ -11,6 +11,11 @@ from stages.field import KernelField
 
 #: Split-selection strategies of §5.2, by name.
 SPLIT_METHODS = ("energy", "exhaustive")
+#: A split candidate beats the best so far only if it lowers the residual sum of
+#: squares by more than this fraction of ``||b||^2``: exact ties (e.g. halves of a
+#: uniformly lit ground region span the same space) go to the first candidate in
+#: the order kernel, then rows before columns, whatever the rounding.
+SPLIT_TIE = 1e-10
 #: Frame weightings, by name (see :func:`stages.fit.frame_weights`).
 FRAME_WEIGHTINGS = ("none", "energy")
 
@@ -53,6 +58,8 @@ class FitParams:
     refine_positions : bool
         After the neighbour step, move kernels of still-bad pixels by one map
         pixel while the error decreases.
+    refine_passes : int
+        Most sweeps over a pixel's kernels in the position refinement.
     seed : int
         Seed of the validation split.
     """
@@ -66,6 +73,7 @@ class FitParams:
     correction_threshold: float = 0.05
     correction_iterations: int = 4
     refine_positions: bool = True
+    refine_passes: int = 1
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -85,6 +93,8 @@ class FitParams:
                 self.correction_iterations < 0:
             raise InputError(
                 f"correction_iterations: expected an integer >= 0, got {self.correction_iterations!r}")
+        if int(self.refine_passes) != self.refine_passes or self.refine_passes < 0:
+            raise InputError(f"refine_passes: expected an integer >= 0, got {self.refine_passes!r}")
 
 
 @dataclass(frozen=True)
