@@ -10,8 +10,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-import colour
-import colour_hdri
 import numpy as np
 
 from stages.errors import InputError, check_array
@@ -80,15 +78,21 @@ def _linear(rgb: np.ndarray) -> np.ndarray:
 
 
 def _reinhard(rgb: np.ndarray) -> np.ndarray:
+    import colour_hdri  # imported on use: colour pulls in matplotlib (~1 s of CLI start-up)
+
     return colour_hdri.tonemapping_operator_simple(rgb)
 
 
 def _reinhard2004(rgb: np.ndarray) -> np.ndarray:
     # Adapts to each image's own statistics: can flicker over a sequence.
+    import colour_hdri  # imported on use (start-up time)
+
     return colour_hdri.tonemapping_operator_Reinhard2004(np.maximum(rgb, 1e-12), f=0.0, m=0.3)
 
 
 def _filmic(rgb: np.ndarray) -> np.ndarray:
+    import colour_hdri  # imported on use (start-up time)
+
     return colour_hdri.tonemapping_operator_filmic(rgb)
 
 
@@ -136,6 +140,8 @@ def encode_srgb(display: np.ndarray) -> np.ndarray:
     Uses ``colour.cctf_encoding(..., function="sRGB")`` (IEC 61966-2-1); values
     outside [0, 1] are clipped; rounding to nearest.
     """
+    import colour  # imported on use (start-up time)
+
     v = colour.cctf_encoding(np.clip(np.asarray(display, dtype=np.float64), 0.0, 1.0), function="sRGB")
     return np.round(np.clip(v, 0.0, 1.0) * 255.0).astype(np.uint8)
 

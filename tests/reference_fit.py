@@ -85,7 +85,12 @@ def reference_fit_pixel(sat, b, fw, thr, kernels, exhaustive, tolerance):
 
 def reference_fit_tile(sat_cm, observations, mask, params, frame_weights=None):
     """Every pixel of a tile; returns a list (row-major) of reference_fit_pixel results."""
-    prob = prepare(sat_cm, observations, mask, params, frame_weights)
+    return reference_fit_prepared(prepare(sat_cm, observations, mask, params, frame_weights),
+                                  params)
+
+
+def reference_fit_prepared(prob, params):
+    """:func:`reference_fit_tile` on a prepared problem (stages.fit.subdivision.prepare)."""
     th, tw = prob.mask.shape
     out = []
     for y in range(th):

@@ -67,6 +67,7 @@ def test_new_captures_are_cataloged_once_with_their_times(tmp_path):
     with _catalog(config) as cat:
         caps = {Path(c.path).name: c for c in cat.captures()}
         assert caps["a.exr"].timestamp_utc == pytest.approx(1780315200.0)
+        assert cat.run_config(cat.runs()[0]["id"]) == config.resolved()  # the run's record
         assert caps["city_20260601_120010.exr"].time_source == "filename"
         assert caps["b.exr"].time_source.startswith("metadata")
     _, again = _ingest(cfg)

@@ -35,7 +35,9 @@ import numpy as np
 
 from pipeline.imageio import read_image
 from stages.field import KernelField
-from stages.fit import FitParams, fit_field, fit_tile
+from stages.fit import FitParams, fit_field
+from stages.fit.params import TileFit
+from stages.fit.subdivision import dense_to_field, prepare, subdivide
 from stages.fit.weighting import frame_weights
 from stages.lights import resample_latlong, rotate_azimuth
 from stages.relight import render_batch
@@ -121,27 +123,28 @@ def _load_reference():
 
 
 def _speed_ratio(lights, images, params: FitParams, n_pixels: int, seed: int):
-    """Per-core speed of the engine against the transcription on the same pixels."""
+    """Per-core speed of the engine against the transcription on the same pixels and
+    the same prepared problem (the shared SAT set-up is timed by neither)."""
     ref = _load_reference()
     rng = np.random.default_rng(seed)
     flat = images.reshape(images.shape[0], -1, 3)
     lit = np.flatnonzero((flat.max(axis=(0, 2)) > 0))
     pick = np.sort(rng.choice(lit, min(n_pixels, len(lit)), replace=False))
     obs = np.ascontiguousarray(flat[:, pick][:, None])              # (N, 1, R, 3)
-    sat = corner_major(summed_area_table(lights))
-    fw = frame_weights(lights, params.frame_weighting)
+    prob = prepare(corner_major(summed_area_table(lights)), obs, None, params,
+                   frame_weights(lights, params.frame_weighting))
     threads = numba.get_num_threads()
     numba.set_num_threads(1)
     try:
-        fit_tile(sat, obs[:, :, :2], None, params, frame_weights=fw)   # warm (cache load)
         t = time.perf_counter()
-        fast = fit_tile(sat, obs, None, params, frame_weights=fw)
+        rects, weights, counts, err = subdivide(prob, params)
         fast_s = time.perf_counter() - t
     finally:
         numba.set_num_threads(threads)
     t = time.perf_counter()
-    slow = ref.reference_fit_tile(sat, obs, None, params, frame_weights=fw)
+    slow = ref.reference_fit_prepared(prob, params)
     slow_s = time.perf_counter() - t
+    fast = TileFit(dense_to_field(prob, rects, weights, counts), err.reshape(1, -1))
     f = fast.field
     same = sum([tuple(r) for r in f.rects[f.offsets[p]:f.offsets[p + 1]]] == [tuple(r) for r in s[0]]
                for p, s in enumerate(slow))
@@ -167,7 +170,7 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
     plain = FitParams(kernels=kernels, split="energy", spatial_correction=False)
     paper = FitParams(kernels=kernels, split="energy", spatial_correction=True)
     fit_field(lights[:, :2, :4], images[:, :2, :2], paper)               # warm: cache load
-    lines = [
+    yield from [
         f"relume bench fit: {width}x{height} field, {frames} training maps of "
         f"{2 * map_height}x{map_height} ({100 * sun_share:.0f}% with the sun visible), K={kernels}, "
         f"{numba.get_num_threads()} threads, load average {os.getloadavg()[0]:.1f} on "
@@ -189,14 +192,14 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
                 f"{e['natural']:>9.4f}")
 
     fit_a, wall_a, peak_a = _timed_fit(lambda: fit_field(lights, images, plain), repeats)
-    lines.append(row("energy, no correction (target)", fit_a, wall_a, peak_a, n_pix))
+    yield row("energy, no correction (target)", fit_a, wall_a, peak_a, n_pix)
     fit_b, wall_b, peak_b = _timed_fit(lambda: fit_field(lights, images, paper), 1)
-    lines.append(row("paper: energy + spatial correction", fit_b, wall_b, peak_b, n_pix))
+    yield row("paper: energy + spatial correction", fit_b, wall_b, peak_b, n_pix)
     grid = _grid_field(height, width, map_height, 2 * map_height)
     fit_g, wall_g, peak_g = _timed_fit(
         lambda: fit_field(lights, images, FitParams(kernels=25, spatial_correction=False),
                           init=grid), 1)
-    lines.append(row("fixed 5x5 grid NNLS (equal storage)", fit_g, wall_g, peak_g, n_pix))
+    yield row("fixed 5x5 grid NNLS (equal storage)", fit_g, wall_g, peak_g, n_pix)
 
     sub_l, sub_i = lights, images[:, crop[0], crop[1]]
     n_crop = ch * cw
@@ -207,18 +210,18 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
                          ("crop: paper, unweighted frames", FitParams(
                              kernels=kernels, split="energy", frame_weighting="none"))):
         fit_c, wall_c, peak_c = _timed_fit(lambda: fit_field(sub_l, sub_i, params), 1)
-        lines.append(row(f"{name} ({cw}x{ch})", fit_c, wall_c, peak_c, n_crop))
+        yield row(f"{name} ({cw}x{ch})", fit_c, wall_c, peak_c, n_crop)
     for n in SWEEP:
         if n > frames:
             break
         pick = np.linspace(0, frames - 1, n).round().astype(int)
         for name, params in (("paper", paper), ("no corr.", plain)):
             fit_n, wall_n, _ = _timed_fit(lambda: fit_field(sub_l[pick], sub_i[pick], params), 1)
-            lines.append(row(f"crop, {n} training maps, {name}", fit_n, wall_n, None, n_crop))
+            yield row(f"crop, {n} training maps, {name}", fit_n, wall_n, None, n_crop)
 
     r, fast_s, slow_s, same, fast_err, slow_err = _speed_ratio(lights, images, plain, ref_pixels,
                                                                seed)
-    lines += [
+    yield from [
         f"transcription vs engine on the same {r} pixels, one thread each: "
         f"{slow_s / r * 1e3:.2f} ms/px vs {fast_s / r * 1e6:.0f} us/px = "
         f"{slow_s / fast_s:.0f}x per core; layouts equal {same}/{r} (the rest part at exact ties: "
@@ -228,7 +231,6 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
         f"targets (full size): energy <= 90 s, peak <= 6 GB, correction <= +50%, ratio >= 40x; "
         f"process peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20:.2f} GiB",
     ]
-    return lines
 
 
 def _handler(args: argparse.Namespace) -> int:
@@ -241,7 +243,7 @@ def _handler(args: argparse.Namespace) -> int:
         crop, ref_pixels = (args.crop, args.crop * 4 // 3), args.ref_pixels
     for line in run(**size, kernels=args.kernels, repeats=args.repeats, ref_pixels=ref_pixels,
                     crop_size=crop, seed=args.seed):
-        print(line)
+        print(line, flush=True)
     return 0
 
 

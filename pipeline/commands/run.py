@@ -138,17 +138,25 @@ def _quiet_dask() -> None:
 
 @contextlib.contextmanager
 def run_log(path: Path) -> Iterator[None]:
-    """Copy every log record of the block into ``path`` (the run's log file)."""
+    """Copy the block's log records, INFO and up whatever the console shows, into ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handler = logging.FileHandler(path, encoding="utf-8")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     root = logging.getLogger()
+    console_level = root.level
+    consoles = {h: h.level for h in root.handlers}
+    for h in consoles:  # the console keeps showing what -q / -v asked for
+        h.setLevel(max(h.level, console_level))
+    root.setLevel(min(console_level, logging.INFO))
     root.addHandler(handler)
     try:
         yield
     finally:
         root.removeHandler(handler)
         handler.close()
+        root.setLevel(console_level)
+        for h, level in consoles.items():
+            h.setLevel(level)
 
 
 def print_outcome(outcome: RunOutcome) -> None:

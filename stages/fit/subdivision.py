@@ -143,6 +143,20 @@ def fit_tile(sat_cm: np.ndarray, observations: np.ndarray, mask: np.ndarray | No
         raise InputError(f"params: expected FitParams, got {type(params).__name__}")
     prob = prepare(sat_cm, observations, mask, params, frame_weights)
     th, tw = prob.mask.shape
+    rects, weights, counts, err = subdivide(prob, params, init)
+    if params.spatial_correction:
+        correct_dense(prob, params, rects, weights, counts, err)
+    return TileFit(dense_to_field(prob, rects, weights, counts), err.reshape(th, tw))
+
+
+def subdivide(prob: Problem, params: FitParams, init: KernelField | None = None):
+    """The subdivision of every pixel of a prepared tile (no spatial correction).
+
+    Returns dense ``(rects (P, K, 4) int32, weights (P, K, 3) float32,
+    counts (P,) int64, error (P,) float32)``; pixel p's kernels are the first
+    ``counts[p]`` entries.
+    """
+    th, tw = prob.mask.shape
     h, w = prob.sat.shape[0] - 1, prob.sat.shape[1] - 1
     init_offsets, init_rects = _init_arrays(init, th, tw, h, w)
     k = int(params.kernels)
@@ -155,9 +169,7 @@ def fit_tile(sat_cm: np.ndarray, observations: np.ndarray, mask: np.ndarray | No
                        prob.thr_fit, k, params.split == "exhaustive", float(params.tolerance),
                        init_offsets, init_rects, rects, weights, counts, err,
                        numba.get_num_threads())
-    if params.spatial_correction:
-        correct_dense(prob, params, rects, weights, counts, err)
-    return TileFit(dense_to_field(prob, rects, weights, counts), err.reshape(th, tw))
+    return rects, weights, counts, err
 
 
 def fit_field(lights: np.ndarray, images: np.ndarray, params: FitParams, *,
