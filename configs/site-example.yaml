@@ -26,8 +26,8 @@ cameras:
     bracket:                     # stages.hdr.merge_brackets
       low: 0.01                  # raw values at or below: under the noise floor
       high: 0.95                 # raw values at or above: clipped
-      read_noise: 0.002          # full-scale units
-      shot_noise: 0.002
+      read_noise: 0.002          # read-noise std, full-scale units
+      shot_noise: 0.002          # photon-noise variance per unit value
       fit: origin                # origin | line (fit a black offset too)
     response: linear             # linear | path to a .npy/.csv inverse response curve (K,) or (K, 3)
     # capture:                   # OAK camera settings for `relume capture` (pipeline.capture.settings)
@@ -56,40 +56,41 @@ probe:                           # stages.unwrap.ProbeGeometry + output settings
 
 classify:                        # stages.classify.ClassifyThresholds (+ measure settings)
   check_sun: true                # compare the brightest spot with the solar position
-  cone_deg: 3.0                  # half-angle of the sun cone
-  structure_window_deg: 8.0      # cloud-structure measure: window, contrast, lowest elevation,
-  structure_contrast: 0.15       #   exclusion around the sun
-  structure_min_elevation_deg: 5.0
-  structure_exclusion_deg: 12.0
-  min_energy: 0.02               # below: too_dark
-  max_sun_fraction: 0.3          # sun cone holds more of the energy: sun_only (unless clouds)
-  min_cloud_fraction: 0.03
-  max_sun_angle_deg: 10.0        # brightest spot further from the predicted sun: broken
-  max_nonfinite: 0
-  max_saturated_fraction: 0.002
-  min_valid_fraction: 0.5
+  cone_deg: 3.0                  # half-angle of the sun cone, degrees (at least 1.5 map pixels)
+  structure_window_deg: 8.0      # cloud-structure measure: window width, degrees
+  structure_contrast: 0.08       #   RMS detail of natural-log luminance that counts as cloud
+  structure_min_elevation_deg: 5.0   # lowest elevation measured, degrees
+  structure_exclusion_deg: 12.0  #   and the cone left out around the sun, degrees
+  min_energy: 0.02               # total energy (sr x map radiance) below: too_dark
+  max_sun_fraction: 0.3          # share of the energy in the sun cone at or above: sun_only ...
+  min_cloud_fraction: 0.01       #   ... unless this share of the sky is cloud-like
+  max_sun_angle_deg: 10.0        # brightest spot further from the predicted sun (deg): broken
+  max_nonfinite: 0               # more NaN/inf valid pixels: broken
+  max_saturated_fraction: 0.01   # more clipped sky (solid-angle share): broken
+  min_valid_fraction: 0.5        # less valid sphere (solid-angle share): broken
 
 pairing:                         # stages.pair
-  tolerance_s: 30                # largest time difference of a pair after the offset correction
-  offset_search_s: [-900, 900]   # city clock minus sky clock, searched range
-  offset_override_s: null        # a known offset skips the estimate
-  step_s: 1.0
-  trend_window_s: 1800
+  tolerance_s: 30                # largest time difference of a pair after the offset correction, s
+  offset_search_s: [-900, 900]   # city clock minus sky clock, searched range, s
+  offset_override_s: null        # a known offset (s) skips the estimate
+  step_s: 1.0                    # search grid step, s
+  trend_window_s: 1800           # slow brightness trend removed before correlating, s
   refine: pairs                  # pairs (cameras shoot together) | peak (independent schedules)
   n_bootstrap: 50                # resamples for the offset's uncertainty
   seed: 0
 
 fit:                             # stages.fit.FitParams + distribution
   kernels: 25                    # kernels per pixel (paper: 25)
-  split: energy
-  tolerance: 0.0
-  validation_fraction: 0.0
-  frame_weighting: energy
+  split: energy                  # energy (fast, the paper's rule) | exhaustive
+  tolerance: 0.0                 # stop splitting a pixel at this relative residual (0: use all kernels)
+  validation_fraction: 0.0       # share of frames held out to stop splitting early (0: off)
+  frame_weighting: energy        # energy (each frame normalised by its sky energy) | none
   spatial_correction: true       # paper §5.3
-  correction_threshold: 0.05
-  correction_iterations: 4
-  refine_positions: true
-  seed: 0
+  correction_threshold: 0.05     # relative error above which a pixel is corrected
+  correction_iterations: 4       # most neighbour-layout passes
+  refine_positions: true         # then move kernels of still-bad pixels while the error drops
+  refine_passes: 1               # most sweeps of that position refinement
+  seed: 0                        # seed of the validation split
   tile_size: 64                  # city pixels per tile edge (unit of work and checkpoint)
   workers: 2                     # LocalCluster worker processes
   threads_per_worker: 1

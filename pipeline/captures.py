@@ -286,18 +286,21 @@ def capture_time(path: str | os.PathLike, *, timezone: str = "UTC",
     raise ImageFileError(f"{p}: no timestamp (tried {tried}); file times are never used")
 
 
-def load_response(spec: str | os.PathLike | None) -> np.ndarray | None:
-    """The configured inverse response: None for "linear"/None, else a .npy or .csv curve."""
+def load_response(spec: str | os.PathLike | None, *, key: str = "response") -> np.ndarray | None:
+    """The configured inverse response: None for "linear"/None, else a .npy or .csv curve.
+
+    ``key`` is the config key path named in errors (e.g. ``cameras.city.response``).
+    """
     if spec is None or str(spec) == "linear":
         return None
     p = Path(spec)
     try:
         curve = np.load(p) if p.suffix.lower() == ".npy" else np.loadtxt(p, delimiter=",", ndmin=1)
     except (OSError, ValueError) as exc:
-        raise ConfigError(f"response: cannot read inverse response curve {p} ({exc})") from None
+        raise ConfigError(f"{key}: cannot read inverse response curve {p} ({exc})") from None
     curve = np.asarray(curve, dtype=np.float64)
     if curve.ndim not in (1, 2) or (curve.ndim == 2 and curve.shape[1] != 3) or len(curve) < 2:
-        raise ConfigError(f"response: {p} must hold a (K,) or (K, 3) curve, got shape {curve.shape}")
+        raise ConfigError(f"{key}: {p} must hold a (K,) or (K, 3) curve, got shape {curve.shape}")
     return curve
 
 

@@ -386,7 +386,9 @@ def load_config(path: str | Path) -> Config:
         config = Config.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(_format_errors(top, exc)) from None
-    return _resolve_paths(config, top.parent)
+    config = _resolve_paths(config, top.parent)
+    _check_input_files(top, config)
+    return config
 
 
 def deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
@@ -488,6 +490,21 @@ def _model_in(annotation: Any) -> type[BaseModel] | None:
 def _short(value: Any, limit: int = 60) -> str:
     text = repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _check_input_files(top: Path, config: Config) -> None:
+    """Files the config names as inputs must exist before any work starts (key path in the message)."""
+    named: list[tuple[str, Path]] = [
+        (f"cameras.{name}.response", getattr(config.cameras, name).response) for name in ("sky", "city")
+        if isinstance(getattr(config.cameras, name).response, Path)]
+    if config.probe.occlusion_mask is not None:
+        named.append(("probe.occlusion_mask", config.probe.occlusion_mask))
+    named += [(f"render.sequences.{i}.map", Path(s.map)) for i, s in enumerate(config.render.sequences)
+              if isinstance(s, RotationSequence) and s.map not in SHIPPED_MAPS]
+    missing = [f"  {key}: no such file {path} (relative paths are resolved against {top.parent})"
+               for key, path in named if not path.is_file()]
+    if missing:
+        raise ConfigError("\n".join([f"{top}: {len(missing)} problem(s) in the config:", *missing]))
 
 
 def _resolve_paths(config: Config, base: Path) -> Config:

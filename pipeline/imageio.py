@@ -105,6 +105,8 @@ def read_info(path: str | os.PathLike) -> tuple[ImageInfo, tuple[int, int]]:
 def _open(p: Path):
     if not p.is_file():
         raise ImageFileError(f"{p}: no such file")
+    if p.stat().st_size == 0:
+        raise ImageFileError(f"{p}: empty file (0 bytes)")
     inp = oiio.ImageInput.open(str(p))
     if inp is None:
         raise ImageFileError(f"{p}: cannot open as an image ({_one_line(oiio.geterror()) or 'unknown format'})")

@@ -8,12 +8,12 @@ from stages.solar import solar_position
 from stages.synthetic.sky import sky_sequence
 from stages.synthetic.transport import make_scene
 
-#: Relative RMS relit error on held-out overcast skies (measured about 0.05-0.1 at
-#: this size; the sun-dominated frames are the representation's weak case and are
-#: reported by ``relume bench fit``, not bounded here).
-OVERCAST_ERROR = 0.25
-#: Mean fit residual of the training frames.
-FIT_ERROR = 0.15
+#: Mean relative RMS relit error on held-out skies whose sun is hidden (measured
+#: 0.034 at this size; the sun-dominated frames are the representation's weak case
+#: and are reported by ``relume bench fit``, not bounded here).
+OVERCAST_ERROR = 0.08
+#: Mean fit residual of the training frames (measured 0.030).
+FIT_ERROR = 0.06
 SITE = (42.36, -71.06)
 
 

@@ -160,3 +160,9 @@ def test_rejects_bad_arguments(rng):
                         np.ones((1, 3), np.float32))
     with pytest.raises(InputError, match="init: field of 1x1"):
         fit_field(lights, obs, FitParams(), init=wrong)
+    first = fit_field(lights, obs, FitParams(kernels=3, spatial_correction=False)).field
+    with pytest.raises(InputError, match="init: a pixel has 3 kernels, more than kernels=2"):
+        fit_field(lights, obs, FitParams(kernels=2), init=first)
+    outside = KernelField(2, 2, 6, 12, first.offsets, first.rects + 1, first.weights)
+    with pytest.raises(InputError, match="init: rectangles must be non-empty and inside"):
+        fit_field(lights, obs, FitParams(kernels=3), init=outside)

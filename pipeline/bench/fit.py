@@ -43,12 +43,15 @@ from stages.lights import resample_latlong, rotate_azimuth
 from stages.relight import render_batch
 from stages.sat import corner_major, summed_area_table
 from stages.solar import solar_position
-from stages.synthetic.sky import sky_sequence
-from stages.synthetic.transport import make_scene
+from stages.latlong import solid_angles
+from stages.synthetic.sky import SkyParams, sky_sequence, sun_solid_angle
+from stages.synthetic.transport import KIND_NAMES, make_scene
 
 SITE = (42.36, -71.06)
 DAY0 = 1717200000.0          # 2024-06-01 00:00 UTC
 SWEEP = (25, 50, 75, 100, 150)
+SUN_DOMINATED = 0.5   # held-out sky with at least this share of its energy in the sun disk
+OVERCAST = 0.05       # ... at most this share
 HDRI_DIR = Path(__file__).resolve().parents[2] / "stages" / "data" / "hdri"
 REFERENCE = Path(__file__).resolve().parents[2] / "tests" / "reference_fit.py"
 
@@ -64,6 +67,14 @@ def _daylight_times(n: int, days: tuple[int, int], seed: int) -> np.ndarray:
     return np.sort(out[:n])
 
 
+def _sun_share(sky) -> np.ndarray:
+    """(N,) fraction of each map's energy (solid-angle weighted, mean of RGB) in the sun."""
+    omega = solid_angles(sky.maps.shape[1])
+    total = (sky.maps.astype(np.float64) * omega[None, :, None, None]).sum(axis=(1, 2)).mean(-1)
+    sun = sky.sun_disk_radiance.mean(-1) * sun_solid_angle(SkyParams().sun_diameter_deg)
+    return np.where(sky.sun_elevation > 0, sun, 0.0) / np.maximum(total, 1e-300)
+
+
 def _test_lights(map_height: int, n_sky: int, seed: int):
     sky = sky_sequence(_daylight_times(n_sky, (60, 80), seed + 1), *SITE, map_height, seed=seed + 1)
     natural = []
@@ -72,8 +83,10 @@ def _test_lights(map_height: int, n_sky: int, seed: int):
         latlong, _ = read_image(path)
         natural.append(rotate_azimuth(resample_latlong(latlong, map_height), rng.uniform(0, 360)))
     lights = np.concatenate([sky.maps, np.stack(natural)]).astype(np.float32)
-    groups = {"sun": np.flatnonzero(sky.sun_visible),
-              "overcast": np.flatnonzero(~sky.sun_visible),
+    share = _sun_share(sky)
+    groups = {"sun": np.flatnonzero(share >= SUN_DOMINATED),
+              "mixed": np.flatnonzero((share > OVERCAST) & (share < SUN_DOMINATED)),
+              "overcast": np.flatnonzero(share <= OVERCAST),
               "natural": np.arange(n_sky, n_sky + len(natural))}
     return lights, groups
 
@@ -86,6 +99,22 @@ def _relit_errors(field: KernelField, lights, truth, groups, crop=None) -> dict[
     ref = (truth.astype(np.float64) ** 2).mean(axis=(1, 2, 3))
     rel = np.sqrt(diff / np.maximum(ref, 1e-300))
     return {g: float(rel[idx].mean()) if len(idx) else float("nan") for g, idx in groups.items()}
+
+
+def _errors_by_kind(field: KernelField, lights, truth, groups, kind) -> list[str]:
+    """Relit error of each scene kind's pixels alone (where the representation fails)."""
+    pred = render_batch(field, lights).reshape(len(lights), -1, 3).astype(np.float64)
+    flat = truth.reshape(len(lights), -1, 3).astype(np.float64)
+    out = []
+    for k, name in enumerate(KIND_NAMES):
+        m = kind.ravel() == k
+        if not m.any():
+            continue
+        rel = np.sqrt(((pred[:, m] - flat[:, m]) ** 2).mean(axis=(1, 2))
+                      / np.maximum((flat[:, m] ** 2).mean(axis=(1, 2)), 1e-300))
+        out.append(f"{name} " + "/".join(f"{rel[i].mean():.3f}" if len(i) else "-"
+                                         for i in groups.values()))
+    return out
 
 
 def _grid_field(height: int, width: int, h: int, w: int, n: int = 5) -> KernelField:
@@ -136,6 +165,7 @@ def _speed_ratio(lights, images, params: FitParams, n_pixels: int, seed: int):
     threads = numba.get_num_threads()
     numba.set_num_threads(1)
     try:
+        subdivide(prob, params)                                        # warm: thread pool
         t = time.perf_counter()
         rects, weights, counts, err = subdivide(prob, params)
         fast_s = time.perf_counter() - t
@@ -175,10 +205,12 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
         f"{2 * map_height}x{map_height} ({100 * sun_share:.0f}% with the sun visible), K={kernels}, "
         f"{numba.get_num_threads()} threads, load average {os.getloadavg()[0]:.1f} on "
         f"{os.cpu_count()} cores; data {data_s:.0f} s",
-        f"held-out: {len(groups['sun'])} sun-dominated + {len(groups['overcast'])} overcast skies, "
-        f"{len(groups['natural'])} natural HDR maps; error = relative RMS of the relit image",
+        f"held-out skies: {len(groups['sun'])} sun-dominated (sun >= {SUN_DOMINATED:.0%} of the "
+        f"energy), {len(groups['mixed'])} mixed, {len(groups['overcast'])} overcast (<= "
+        f"{OVERCAST:.0%}); {len(groups['natural'])} natural HDR maps; error = relative RMS of the "
+        f"relit image per frame, mean over the group; fit err = mean training residual",
         f"{'setting':<44}{'wall s':>8}{'us/px':>8}{'peak MiB':>9}{'B/px':>7}"
-        f"{'fit err':>9}{'sun':>8}{'overcast':>9}{'natural':>9}",
+        f"{'fit err':>9}{'sun':>8}{'mixed':>8}{'overcast':>9}{'natural':>9}",
     ]
 
     def row(name, fit, wall, peak, n):
@@ -188,11 +220,13 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
         us = "-" if wall is None else f"{wall / n * 1e6:.0f}"
         pk = "-" if peak is None else f"{peak:.0f}"
         return (f"{name:<44}{wall_s:>8}{us:>8}{pk:>9}{fit.field.nbytes() / n:>7.0f}"
-                f"{float(np.mean(fit.error)):>9.4f}{e['sun']:>8.4f}{e['overcast']:>9.4f}"
-                f"{e['natural']:>9.4f}")
+                f"{float(np.mean(fit.error)):>9.4f}{e['sun']:>8.4f}{e['mixed']:>8.4f}"
+                f"{e['overcast']:>9.4f}{e['natural']:>9.4f}")
 
     fit_a, wall_a, peak_a = _timed_fit(lambda: fit_field(lights, images, plain), repeats)
     yield row("energy, no correction (target)", fit_a, wall_a, peak_a, n_pix)
+    yield ("  by scene kind (" + "/".join(groups) + "): "
+           + ", ".join(_errors_by_kind(fit_a.field, test, truth, groups, scene.kind)))
     fit_b, wall_b, peak_b = _timed_fit(lambda: fit_field(lights, images, paper), 1)
     yield row("paper: energy + spatial correction", fit_b, wall_b, peak_b, n_pix)
     grid = _grid_field(height, width, map_height, 2 * map_height)

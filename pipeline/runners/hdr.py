@@ -28,7 +28,7 @@ def run(ctx: RunContext) -> StageSummary:
     params, responses = {}, {}
     for name in ("sky", "city"):
         cam = getattr(cams, name)
-        responses[name] = load_response(cam.response)
+        responses[name] = load_response(cam.response, key=f"cameras.{name}.response")
         params[name] = {"bracket": cam.bracket.model_dump(mode="json"),
                         "response": "linear" if responses[name] is None else file_hash(cam.response)}
     items = []

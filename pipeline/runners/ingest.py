@@ -6,7 +6,9 @@ Two steps, each safe to interrupt:
    dot-files, temporary suffixes (``ingest.temp_suffixes``) and files modified less
    than ``ingest.settle`` ago (still being written). A bracket is found by its sidecar
    (written last, the commit marker) and counts as complete when the sidecar and every
-   frame it lists have settled. Files whose size and mtime match what the catalog
+   frame it lists have settled (or, with frames still missing, once the sidecar is
+   older than :data:`STUCK_BRACKET_S`: the hdr stage then fails it with the reason).
+   Files whose size and mtime match what the catalog
    saw before are not read again; others are hashed (sha256 over the capture's files),
    and a content hash the catalog knows is a duplicate (recorded, not added). Each new
    capture is one transaction, so a kill loses nothing that was committed and never
@@ -38,7 +40,9 @@ log = logging.getLogger(__name__)
 
 STAGE = "ingest"
 CAMERAS = ("sky", "city")
-#: A bracket sidecar older than this with frames still missing is reported (not waited for silently).
+#: A bracket sidecar older than this with frames still missing is taken as it is, so that the
+#: hdr stage fails it naming the missing exposure (``relume status`` lists it; a frame that
+#: turns up later is used by ``relume run --retry-failed``).
 STUCK_BRACKET_S = 3600.0
 
 
@@ -89,18 +93,23 @@ def find_candidates(ctx: RunContext, camera: str) -> Iterator[Candidate]:
 
 def discover(ctx: RunContext, cand: Candidate) -> str:
     """Catalog one candidate; returns 'new', 'duplicate', 'known' or 'pending'."""
-    stats = _stats(cand.files)
+    files = cand.files
+    stats = _stats(files)
     if stats is None:
-        _warn_if_stuck(cand)
-        return "pending"
+        if not _stuck(cand):
+            return "pending"
+        files = tuple(f for f in files if f.exists())
+        stats = _stats(files)
+        if stats is None:
+            return "pending"
     if not _settled(stats, ctx.config.ingest.settle.total_seconds()):
         return "pending"
     main_size, main_mtime = stats[0]
     seen = ctx.catalog.seen_file(str(cand.path))
     if seen is not None and (seen[0], seen[1]) == (main_size, main_mtime):
         return "known"
-    digest = _content_hash(cand.files)
-    if _stats(cand.files) != stats:  # changed while we read it: not complete after all
+    digest = _content_hash(files)
+    if _stats(files) != stats:  # changed while we read it: not complete after all
         return "pending"
     with ctx.catalog.transaction():
         existing = ctx.catalog.capture_by_hash(digest)
@@ -132,16 +141,19 @@ def _stats(files: tuple[Path, ...]) -> list[tuple[int, int]] | None:
     return out
 
 
-def _warn_if_stuck(cand: Candidate) -> None:
-    """A bracket whose sidecar is old but whose frames are missing will not complete by itself."""
+def _stuck(cand: Candidate) -> bool:
+    """True for a bracket whose sidecar (written last) is old but whose frames are missing:
+    it will not complete by itself."""
     try:
         age = time.time() - cand.path.stat().st_mtime
     except FileNotFoundError:
-        return
-    if age > STUCK_BRACKET_S:
-        missing = [f.name for f in cand.files if not f.exists()]
-        log.warning("ingest: %s lists missing frame(s) %s (sidecar %.0f min old); it waits for them",
-                    cand.path, ", ".join(missing), age / 60)
+        return False
+    if age <= STUCK_BRACKET_S:
+        return False
+    missing = [f.name for f in cand.files if not f.exists()]
+    log.warning("ingest: %s lists missing frame(s) %s (sidecar %.0f min old); taken without them",
+                cand.path, ", ".join(missing), age / 60)
+    return True
 
 
 def _settled(stats: list[tuple[int, int]], settle_s: float) -> bool:

@@ -36,18 +36,19 @@ def _unwrap(ctx: RunContext, item: WorkItem, maps: dict) -> ItemResult:
     probe = ctx.config.probe
     pixels, info = read_image(item.payload, rgb=False)
     image, saturated = pixels[..., :3], pixels[..., 3]
+    name = ctx.catalog.capture(item.key).path  # errors name the user's capture, not our copy
     if isinstance(probe.sphere, SphereConfig):
         cx, cy, r = probe.sphere.centre_x, probe.sphere.centre_y, probe.sphere.radius
     else:
-        cx, cy, r = detect_sphere(image, name=item.payload)
+        cx, cy, r = detect_sphere(image, name=name)
     geometry = probe.geometry(cx, cy, r)
     key = (geometry, image.shape)
     if key not in maps:
         maps[key] = make_unwrap_map(geometry, image.shape, probe.latlong_height,
                                     supersample=probe.supersample)
     umap = maps[key]
-    latlong, valid = apply_unwrap_map(image, umap, reflectance=probe.reflectance, name=item.payload)
-    sat_map, _ = apply_unwrap_map(np.repeat(saturated[..., None], 3, axis=2), umap, name=item.payload)
+    latlong, valid = apply_unwrap_map(image, umap, reflectance=probe.reflectance, name=name)
+    sat_map, _ = apply_unwrap_map(np.repeat(saturated[..., None], 3, axis=2), umap, name=name)
     out = np.concatenate([latlong, valid[..., None].astype(np.float32),
                           (sat_map[..., :1] > 0).astype(np.float32)], axis=2)
     path = write_latlong_exr(ctx.workdir.unwrap(item.key), out, attributes=same_time(info))

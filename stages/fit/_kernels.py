@@ -507,7 +507,7 @@ def _fit_tile(sat, obs, mask, order, ranges, fw, thr, K, exhaustive, tol,
                     continue
                 _load_obs(obs, y, x, order, fw, bobs)
                 o0 = init_offsets[p]
-                n_init = min(init_offsets[p + 1] - o0, K)
+                n_init = init_offsets[p + 1] - o0
                 n, err = _fit_pixel(sat, thr, ranges, K, exhaustive, tol,
                                     init_rects[o0:], n_init, bobs, rects, cols, G, h, bb, X,
                                     cand, Gp, hp, Xp, nn, fast)

@@ -89,7 +89,7 @@ def prepare(sat_cm, observations, mask, params: FitParams, frame_weights=None) -
                    np.ascontiguousarray(fw), np.ascontiguousarray(thr), sat_fit, thr_fit)
 
 
-def _init_arrays(init: KernelField | None, th: int, tw: int, h: int, w: int):
+def _init_arrays(init: KernelField | None, th: int, tw: int, h: int, w: int, kernels: int):
     if init is None:
         return np.zeros(th * tw + 1, np.int64), np.zeros((0, 4), np.int64)
     if not isinstance(init, KernelField):
@@ -98,7 +98,14 @@ def _init_arrays(init: KernelField | None, th: int, tw: int, h: int, w: int):
         raise InputError(
             f"init: field of {init.width}x{init.height} pixels over {init.map_width}x"
             f"{init.map_height} maps does not match the tile {tw}x{th} over {w}x{h}")
-    return init.offsets, init.rects.astype(np.int64)
+    r = init.rects.astype(np.int64)
+    if len(r) and ((r[:, 0] < 0) | (r[:, 1] > h) | (r[:, 0] >= r[:, 1])
+                   | (r[:, 2] < 0) | (r[:, 3] > w) | (r[:, 2] >= r[:, 3])).any():
+        raise InputError(f"init: rectangles must be non-empty and inside the {w}x{h} map")
+    most = int(np.diff(init.offsets).max(initial=0))
+    if most > kernels:
+        raise InputError(f"init: a pixel has {most} kernels, more than kernels={kernels}")
+    return init.offsets, r
 
 
 def dense_to_field(prob: Problem, rects, weights, counts) -> KernelField:
@@ -158,8 +165,8 @@ def subdivide(prob: Problem, params: FitParams, init: KernelField | None = None)
     """
     th, tw = prob.mask.shape
     h, w = prob.sat.shape[0] - 1, prob.sat.shape[1] - 1
-    init_offsets, init_rects = _init_arrays(init, th, tw, h, w)
     k = int(params.kernels)
+    init_offsets, init_rects = _init_arrays(init, th, tw, h, w, k)
     p = th * tw
     rects = np.zeros((p, k, 4), np.int32)
     weights = np.zeros((p, k, 3), np.float32)
