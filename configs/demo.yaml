@@ -37,7 +37,7 @@ pairing:
 
 fit:
   kernels: 25
-  frame_weighting: none      # measured on this demo: held-out rel. RMS ~0.3 ("energy": ~2)
+  frame_weighting: sqrt_energy  # held-out rel. RMS here: 0.28 (sqrt_energy), 0.31 (none), 4.9 (energy)
   tile_size: 40
   workers: 2
   holdout_pairs: 4

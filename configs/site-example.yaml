@@ -84,7 +84,7 @@ fit:                             # stages.fit.FitParams + distribution
   split: energy                  # energy (fast, the paper's rule) | exhaustive
   tolerance: 0.0                 # stop splitting a pixel at this relative residual (0: use all kernels)
   validation_fraction: 0.0       # share of frames held out to stop splitting early (0: off)
-  frame_weighting: energy        # energy (each frame normalised by its sky energy) | none
+  frame_weighting: sqrt_energy   # sqrt_energy (frame rows divided by sqrt of sky energy) | energy | none
   spatial_correction: true       # paper §5.3
   correction_threshold: 0.05     # relative error above which a pixel is corrected
   correction_iterations: 4       # most neighbour-layout passes

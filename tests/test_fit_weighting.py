@@ -22,6 +22,16 @@ def test_energy_weights_equalise_frames(rng):
         frame_weights(lights, "sun")
 
 
+def test_sqrt_energy_weights_halve_the_log_spread(rng):
+    lights = rng.random((3, 4, 8, 3))
+    lights[1] *= 1e4
+    fw = frame_weights(lights, "sqrt_energy")
+    energy = lights.sum(axis=(1, 2)).mean(axis=-1)
+    scaled = fw * np.sqrt(energy)
+    np.testing.assert_allclose(scaled, scaled[0], rtol=1e-12)
+    assert np.sqrt(np.mean(fw ** 2)) == pytest.approx(1.0)
+
+
 def test_auto_mask(rng):
     images = rng.random((5, 3, 4, 3)).astype(np.float32)
     images[:, 0, 0] = 0.0                           # black

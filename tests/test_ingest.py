@@ -116,7 +116,8 @@ def test_bracket_waits_for_its_frames_and_sidecar(tmp_path):
                                    "time_utc": "2026-06-01T12:00:00+00:00", "device_timestamp_s": None,
                                    "frames": [{"file": "b_e0.exr", "exposure_time_s": 0.01},
                                               {"file": "b_e1.exr", "exposure_time_s": 0.04}]}))
-    os.utime(sidecar, (OLD, OLD))
+    settled = time.time() - 60  # past the settle time, not yet STUCK_BRACKET_S (then it is taken)
+    os.utime(sidecar, (settled, settled))
     _, summary = _ingest(cfg)
     assert "1 still being written" in summary.note  # b_e1.exr has not arrived
     _exr(city / "b_e1.exr", 0.4, "2026:06:01 12:00:00")

@@ -20,10 +20,11 @@ def weights_from_energy(energy: np.ndarray, method: str) -> np.ndarray:
     Parameters
     ----------
     energy : (N,) float, total radiance of each light (sum over pixels, mean of RGB).
-    method : {"none", "energy"}
-        ``none``: all ones. ``energy``: ``1 / energy``, scaled to RMS 1 over the
-        frames with energy > 0; frames with no energy get 0 (they carry no
-        information about the transport).
+    method : {"none", "energy", "sqrt_energy"}
+        ``none``: all ones. ``energy``: ``1 / energy``; ``sqrt_energy``:
+        ``1 / sqrt(energy)``, halfway (in log) between the two. Scaled to RMS 1
+        over the frames with energy > 0; frames with no energy get 0 (they carry
+        no information about the transport).
 
     Returns
     -------
@@ -35,7 +36,7 @@ def weights_from_energy(energy: np.ndarray, method: str) -> np.ndarray:
         return np.ones_like(energy)
     out = np.zeros_like(energy)
     lit = energy > 0
-    out[lit] = 1.0 / energy[lit]
+    out[lit] = 1.0 / (energy[lit] if method == "energy" else np.sqrt(energy[lit]))
     if lit.any():
         out /= np.sqrt(np.mean(out[lit] ** 2))
     return out
@@ -47,7 +48,7 @@ def frame_weights(lights: np.ndarray, method: str = "energy") -> np.ndarray:
     Parameters
     ----------
     lights : (N, h, w, 3) float, linear radiance lat-long maps.
-    method : {"none", "energy"}
+    method : {"none", "energy", "sqrt_energy"}
 
     Returns
     -------
