@@ -31,6 +31,7 @@ class ImageInfo:
     pixel_type : str        Stored channel type ("half", "float", "uint8", "uint16", ...).
     channels : int          Channels in the file (before any reduction to RGB).
     attributes : dict       Every metadata attribute OpenImageIO reports, by name.
+    channel_names : tuple   Names of the stored channels, in file order.
     """
 
     path: Path
@@ -38,6 +39,7 @@ class ImageInfo:
     pixel_type: str
     channels: int
     attributes: dict[str, Any] = field(default_factory=dict)
+    channel_names: tuple[str, ...] = ()
 
     @property
     def is_float(self) -> bool:
@@ -82,6 +84,32 @@ def read_image(path: str | os.PathLike, *, rgb: bool = True) -> tuple[np.ndarray
     return np.ascontiguousarray(arr), info
 
 
+def read_channels(path: str | os.PathLike, names: tuple[str, ...]) -> tuple[np.ndarray, ImageInfo]:
+    """Read the named channels of an image, in the order asked for.
+
+    OpenEXR stores channels sorted by name, so channel positions are not stable
+    across a write and a read: relume's multi-channel intermediates (e.g. R, G, B,
+    V, S) are always read back by name.
+
+    Returns
+    -------
+    pixels : (H, W, len(names)) float32
+    info : ImageInfo
+
+    Raises
+    ------
+    ImageFileError
+        If a channel is missing, naming the file and the channels it has.
+    """
+    pixels, info = read_image(path, rgb=False)
+    have = list(info.channel_names)
+    missing = [n for n in names if n not in have]
+    if missing:
+        raise ImageFileError(f"{info.path}: no channel(s) {', '.join(missing)}; "
+                             f"the file has {', '.join(have)}")
+    return np.ascontiguousarray(pixels[..., [have.index(n) for n in names]]), info
+
+
 def read_info(path: str | os.PathLike) -> tuple[ImageInfo, tuple[int, int]]:
     """Read only an image's header: its metadata and ``(height, width)``.
 
@@ -116,7 +144,8 @@ def _open(p: Path):
 def _info(p: Path, inp, spec) -> ImageInfo:
     attributes = {a.name: a.value for a in spec.extra_attribs}
     return ImageInfo(path=p, format=inp.format_name(), pixel_type=str(spec.format),
-                     channels=spec.nchannels, attributes=attributes)
+                     channels=spec.nchannels, attributes=attributes,
+                     channel_names=tuple(spec.channelnames))
 
 
 def _one_line(message: str) -> str:
@@ -136,7 +165,7 @@ def _to_rgb(arr: np.ndarray, path: Path) -> np.ndarray:
 
 def write_image(path: str | os.PathLike, pixels: np.ndarray, *,
                 attributes: dict[str, Any] | None = None, pixel_type: str | None = None,
-                compression: str | None = None) -> Path:
+                compression: str | None = None, channels: tuple[str, ...] | None = None) -> Path:
     """Write an image atomically (temporary name in the same folder, then rename).
 
     Parameters
@@ -149,6 +178,7 @@ def write_image(path: str | os.PathLike, pixels: np.ndarray, *,
     pixel_type : "half", "float", "uint8", "uint16"; default float for EXR and the
         array's own type otherwise.
     compression : e.g. "zip", "piz" for EXR (default "zip").
+    channels : channel names, one per channel (default: OpenImageIO's R, G, B, A, ...).
 
     Returns
     -------
@@ -168,6 +198,10 @@ def write_image(path: str | os.PathLike, pixels: np.ndarray, *,
         arr = arr.astype(np.float32)
     h, w, c = arr.shape
     spec = oiio.ImageSpec(w, h, c, pixel_type)
+    if channels is not None:
+        if len(channels) != c:
+            raise ImageFileError(f"{dest}: {len(channels)} channel names for {c} channels")
+        spec.channelnames = tuple(channels)
     if suffix == ".exr":
         spec.attribute("compression", compression or "zip")
     for name, value in (attributes or {}).items():
@@ -195,16 +229,17 @@ def write_image(path: str | os.PathLike, pixels: np.ndarray, *,
 
 
 def write_latlong_exr(path: str | os.PathLike, latlong: np.ndarray, *,
-                      attributes: dict[str, Any] | None = None, pixel_type: str = "float") -> Path:
+                      attributes: dict[str, Any] | None = None, pixel_type: str = "float",
+                      channels: tuple[str, ...] | None = None) -> Path:
     """Write a lat-long map as EXR with the ``envmap`` attribute set to latlong.
 
     Parameters
     ----------
-    latlong : (H, 2H, 3) float32, linear radiance, DESIGN.md orientation.
+    latlong : (H, 2H, C) float32, linear radiance (RGB first), DESIGN.md orientation.
     """
     h, w = latlong.shape[:2]
     if w != 2 * h:
         raise ImageFileError(f"{path}: lat-long map must be 2:1, got {w}x{h}")
     attrs: dict[str, Any] = {"envmap": np.uint8(0)}  # OpenEXR Envmap enum: 0 = ENVMAP_LATLONG
     attrs.update(attributes or {})
-    return write_image(path, latlong, attributes=attrs, pixel_type=pixel_type)
+    return write_image(path, latlong, attributes=attrs, pixel_type=pixel_type, channels=channels)

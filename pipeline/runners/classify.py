@@ -8,7 +8,7 @@ threshold re-labels every frame.
 
 from __future__ import annotations
 
-from pipeline.imageio import read_image
+from pipeline.imageio import read_channels
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
 from stages.classify import classify_sky, sky_measures
@@ -35,7 +35,7 @@ def run(ctx: RunContext) -> StageSummary:
 def _classify(ctx: RunContext, item: WorkItem, params: dict) -> ItemResult:
     cfg = ctx.config
     path, when = item.payload
-    pixels, _ = read_image(path, rgb=False)
+    pixels, _ = read_channels(path, ("R", "G", "B", "F", "S"))
     sun = None
     thresholds = cfg.classify.thresholds()
     if thresholds.check_sun and when is not None:

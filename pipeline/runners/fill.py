@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import ImageFileError
-from pipeline.imageio import read_image, write_latlong_exr
+from pipeline.imageio import read_channels, read_image, write_latlong_exr
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, file_hash, run_items,
                               same_time, upstream)
 from stages.fill import detect_camera_reflection, fill_latlong
@@ -44,7 +44,7 @@ def _read_mask(path: Path, height: int) -> np.ndarray:
 
 
 def _fill(ctx: RunContext, item: WorkItem, camera_mask: np.ndarray | None) -> ItemResult:
-    pixels, info = read_image(item.payload, rgb=False)
+    pixels, info = read_channels(item.payload, ("R", "G", "B", "V", "S"))
     latlong, valid, saturated = pixels[..., :3], pixels[..., 3] > 0.5, pixels[..., 4]
     if camera_mask is None:
         toward_camera = -ctx.config.probe.geometry(0.0, 0.0, 100.0).basis()[2]
@@ -52,6 +52,7 @@ def _fill(ctx: RunContext, item: WorkItem, camera_mask: np.ndarray | None) -> It
     result = fill_latlong(latlong, valid, camera_mask=camera_mask, method=ctx.config.probe.fill_method)
     out = np.concatenate([result.latlong, result.filled[..., None].astype(np.float32),
                           saturated[..., None]], axis=2)
-    path = write_latlong_exr(ctx.workdir.fill(item.key), out, attributes=same_time(info))
+    path = write_latlong_exr(ctx.workdir.fill(item.key), out, attributes=same_time(info),
+                             channels=("R", "G", "B", "F", "S"))
     return ItemResult(output_path=path, values={"filled_fraction": float(result.fraction),
                                                 "camera_pixels": int(camera_mask.sum())})

@@ -54,7 +54,7 @@ def _merge(ctx: RunContext, item: WorkItem, responses: dict) -> ItemResult:
                              "merge; the capture is not used")
     out = np.concatenate([loaded.radiance, loaded.saturated[..., None].astype(np.float32)], axis=2)
     path = write_image(ctx.workdir.hdr(cap.camera, cap.key), out,
-                       attributes=time_attributes(cap.timestamp_utc))
+                       attributes=time_attributes(cap.timestamp_utc), channels=("R", "G", "B", "S"))
     mean_lum = float((loaded.radiance @ _LUMA).mean())
     return ItemResult(output_path=path, values={
         "n_saturated": loaded.n_saturated, "saturated_fraction": loaded.n_saturated / loaded.saturated.size,

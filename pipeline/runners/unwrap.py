@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.imageio import read_image, write_latlong_exr
+from pipeline.imageio import read_channels, write_latlong_exr
 from pipeline.config import SphereConfig
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, run_items, same_time,
                               upstream)
@@ -34,13 +34,14 @@ def run(ctx: RunContext) -> StageSummary:
 
 def _unwrap(ctx: RunContext, item: WorkItem, maps: dict) -> ItemResult:
     probe = ctx.config.probe
-    pixels, info = read_image(item.payload, rgb=False)
+    pixels, info = read_channels(item.payload, ("R", "G", "B", "S"))
     image, saturated = pixels[..., :3], pixels[..., 3]
     name = ctx.catalog.capture(item.key).path  # errors name the user's capture, not our copy
     if isinstance(probe.sphere, SphereConfig):
         cx, cy, r = probe.sphere.centre_x, probe.sphere.centre_y, probe.sphere.radius
     else:
-        cx, cy, r = detect_sphere(image, name=name)
+        # Detection is good to ~0.5 px; a 0.25 px grid lets frames share one map.
+        cx, cy, r = (round(4 * v) / 4 for v in detect_sphere(image, name=name))
     geometry = probe.geometry(cx, cy, r)
     key = (geometry, image.shape)
     if key not in maps:
@@ -51,7 +52,8 @@ def _unwrap(ctx: RunContext, item: WorkItem, maps: dict) -> ItemResult:
     sat_map, _ = apply_unwrap_map(np.repeat(saturated[..., None], 3, axis=2), umap, name=name)
     out = np.concatenate([latlong, valid[..., None].astype(np.float32),
                           (sat_map[..., :1] > 0).astype(np.float32)], axis=2)
-    path = write_latlong_exr(ctx.workdir.unwrap(item.key), out, attributes=same_time(info))
+    path = write_latlong_exr(ctx.workdir.unwrap(item.key), out, attributes=same_time(info),
+                             channels=("R", "G", "B", "V", "S"))
     return ItemResult(output_path=path, values={
         "centre_x": float(cx), "centre_y": float(cy), "radius": float(r),
         "valid_fraction": float(valid.mean())})
