@@ -68,6 +68,7 @@ classify:                        # stages.classify.ClassifyThresholds (+ measure
   max_nonfinite: 0               # more NaN/inf valid pixels: broken
   max_saturated_fraction: 0.01   # more clipped sky (solid-angle share): broken
   min_valid_fraction: 0.5        # less valid sphere (solid-angle share): broken
+  reject_hidden_sun: true        # predicted sun in the blind spot / camera reflection (filled): broken
 
 pairing:                         # stages.pair
   tolerance_s: 30                # largest time difference of a pair after the offset correction, s

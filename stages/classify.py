@@ -26,6 +26,10 @@ luminance is Rec. 709 Y of the linear RGB; non-finite and invalid pixels are lef
   ``structure_contrast``: clear sky is a smooth gradient, which the local mean
   follows, cloud edges are not. Overcast skies are uniform but then
   ``sun_fraction`` is small.
+- ``sun_hidden``: 1 if the predicted sun is above the horizon and its pixel is
+  invalid (the probe's blind spot or the camera's reflection, filled from
+  neighbours: the map then lacks the sun's energy while the city saw it), else 0;
+  NaN without a prediction.
 - ``saturated_fraction``: solid-angle share of valid pixels flagged saturated.
 - ``nonfinite_count``: valid pixels with a NaN/inf channel.
 - ``valid_fraction``: solid-angle share of the sphere that is valid.
@@ -76,6 +80,10 @@ class ClassifyThresholds:
         alone is ~5e-6 of the sphere, but blurred over a few map pixels of a coarse map).
     min_valid_fraction : float
         Less valid sphere than this is ``broken``.
+    reject_hidden_sun : bool
+        With ``check_sun``, a frame whose predicted sun is hidden (``sun_hidden``) is
+        ``broken``: its filled map misses the light that lit the city. Turn off only
+        for overcast-only sites.
     """
 
     check_sun: bool = True
@@ -91,6 +99,7 @@ class ClassifyThresholds:
     max_nonfinite: int = 0
     max_saturated_fraction: float = 0.01
     min_valid_fraction: float = 0.5
+    reject_hidden_sun: bool = True
 
     def __post_init__(self) -> None:
         for name in ("max_sun_fraction", "min_cloud_fraction", "max_saturated_fraction",
@@ -177,8 +186,13 @@ def sky_measures(latlong_map: np.ndarray, valid: np.ndarray | None = None, *,
         "valid_fraction": valid_omega / (4 * np.pi),
         "saturated_fraction": float(omega[sat & mask].sum() / valid_omega) if valid_omega > 0 else 0.0,
         "sun_fraction": float("nan"), "brightest_elevation_deg": float("nan"),
-        "sun_angle_deg": float("nan"), "cloud_fraction": float("nan"),
+        "sun_angle_deg": float("nan"), "cloud_fraction": float("nan"), "sun_hidden": float("nan"),
     }
+    if sun_direction is not None:
+        sun = check_array("sun_direction", sun_direction, ndim=1, last=3, finite=True).astype(np.float64)
+        sun = sun / np.linalg.norm(sun)
+        col, row = latlong.direction_to_pixel(sun, h)
+        out["sun_hidden"] = float(sun[1] > 0 and not mask[min(int(row), h - 1), int(col) % w])
     if not good.any() or total <= 0:
         return out
     r, c = np.unravel_index(int(np.argmax(lum)), lum.shape)
@@ -197,8 +211,6 @@ def sky_measures(latlong_map: np.ndarray, valid: np.ndarray | None = None, *,
     exclusion = np.cos(np.deg2rad(min(p.structure_exclusion_deg + (size / 2) * 180.0 / h, 180.0)))
     away = cos_b < exclusion
     if sun_direction is not None:
-        sun = check_array("sun_direction", sun_direction, ndim=1, last=3, finite=True).astype(np.float64)
-        sun = sun / np.linalg.norm(sun)
         out["sun_angle_deg"] = float(np.rad2deg(np.arccos(np.clip(bright @ sun, -1, 1))))
         away &= dirs @ sun < exclusion
 
@@ -243,6 +255,9 @@ def classify_sky(measures: dict[str, float], thresholds: ClassifyThresholds) -> 
         return "broken", f"total_energy {m['total_energy']:.4g} is not a positive number"
     if m["total_energy"] < t.min_energy:
         return "too_dark", f"total_energy {m['total_energy']:.4g} < min_energy {t.min_energy}"
+    if t.check_sun and t.reject_hidden_sun and m.get("sun_hidden") == 1.0:
+        return "broken", ("the predicted sun lies in the probe's blind spot or camera reflection "
+                          "(filled, so the map lacks its energy); reject_hidden_sun is on")
     point_source = m["sun_fraction"] >= t.max_sun_fraction
     if t.check_sun and point_source and m["sun_angle_deg"] > t.max_sun_angle_deg:
         return "broken", (f"brightest spot {m['sun_angle_deg']:.1f} deg from the predicted sun > "

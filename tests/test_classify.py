@@ -71,6 +71,18 @@ def test_misplaced_sun_is_broken(skies):
     assert classify_sky(m, ClassifyThresholds(check_sun=False))[0] == "sun_only"
 
 
+def test_sun_hidden_in_the_blind_spot_is_broken(skies):
+    sun = np.asarray(skies.sun_direction[1])
+    blind = latlong.directions(H) @ sun > np.cos(np.deg2rad(15.0))  # a blind spot around the sun
+    m = sky_measures(skies.maps[1], valid=~blind, sun_direction=sun)
+    assert m["sun_hidden"] == 1.0
+    label, why = classify_sky(m, ClassifyThresholds())
+    assert label == "broken" and "blind spot" in why
+    assert classify_sky(m, ClassifyThresholds(reject_hidden_sun=False))[0] != "broken"
+    visible = sky_measures(skies.maps[1], valid=np.roll(~blind, H, axis=1), sun_direction=sun)
+    assert visible["sun_hidden"] == 0.0
+
+
 def test_nan_and_saturation_and_invalid_are_broken(skies):
     sky = skies.maps[1].copy()
     sky[5, 7, 1] = np.nan
