@@ -5,6 +5,16 @@ The new illumination is turned into a summed-area table (float64, the additions 
 ``sum_k w_k * (R_k . L)``, four table reads per kernel and channel, accumulated in
 float64 and stored as float32.
 
+Relighting streams the whole field once per frame (or per batch of frames), so its
+speed is set by the bytes read per kernel. :func:`prepare_render` builds, once per
+field, a :class:`RenderPlan`: each kernel's rectangle as one flat table index of its
+first corner plus its height and width (8 bytes instead of 16; the field's float32
+weights are used as they are), checked against the map once instead of per frame.
+Every renderer takes ``plan=``; without one it builds it (about as long as a frame).
+
+Pixels are visited in square tiles (the parallel work items): neighbouring pixels
+share most kernel layouts, so a tile's table reads stay in the core's cache.
+
 :func:`render_batch` reads the field once per batch of frames: the batch's tables
 are laid out corner-major as ``(h+1, w+1, 3, F)`` (one corner's values for every
 frame of a channel contiguous), and the loop runs kernels outer, frames inner.
@@ -13,13 +23,88 @@ Frame f of a batch equals :func:`render` of that frame bit for bit.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numba
 import numpy as np
 
 from stages.errors import InputError, check_array
 from stages.field import KernelField
 
-_PIXEL_CHUNK = 256  # pixels per parallel work item (amortises the accumulator)
+_TILE = 16  # side in pixels of one parallel work item (a 16 x 16 block of the image)
+_SIDE_BITS = 16  # a rectangle's height is stored in the high, its width in the low 16 bits
+_SIDE_MASK = (1 << _SIDE_BITS) - 1
+
+
+@dataclass(frozen=True)
+class RenderPlan:
+    """A field's kernels laid out for relighting (built by :func:`prepare_render`).
+
+    Attributes
+    ----------
+    field : KernelField
+        The field it was built from (its ``offsets`` and ``weights`` are used as they are).
+    corners : (M, 2) uint32
+        Per kernel: the flat index ``row0 * (map_width + 1) + col0`` of its first
+        corner in a summed-area table, and ``(row1 - row0) << 16 | (col1 - col0)``.
+    """
+
+    field: KernelField
+    corners: np.ndarray
+
+
+@numba.njit(cache=True, parallel=True)
+def _plan_corners(rects, h, w, corners):
+    """Fill ``corners`` (M, 2) uint32 from ``rects`` (M, 4) int32 of an (h, w) map;
+    return how many rectangles are unordered or outside the map (left unfilled)."""
+    w1 = np.uint32(w + 1)
+    bad = 0
+    for k in numba.prange(rects.shape[0]):
+        r0, r1, c0, c1 = rects[k, 0], rects[k, 1], rects[k, 2], rects[k, 3]
+        if 0 <= r0 and r0 <= r1 and r1 <= h and 0 <= c0 and c0 <= c1 and c1 <= w:
+            corners[k, 0] = np.uint32(r0) * w1 + np.uint32(c0)
+            corners[k, 1] = (np.uint32(r1 - r0) << np.uint32(16)) | np.uint32(c1 - c0)
+        else:
+            bad += 1
+    return bad
+
+
+def prepare_render(field: KernelField) -> RenderPlan:
+    """Lay a field out for relighting, once, and check its rectangles.
+
+    Parameters
+    ----------
+    field : KernelField
+
+    Returns
+    -------
+    RenderPlan for ``plan=`` of :func:`render`, :func:`render_sat` and
+    :func:`render_batch` (8 bytes per kernel besides the field).
+    """
+    if not isinstance(field, KernelField):
+        raise InputError(f"field: expected a KernelField, got {type(field).__name__}")
+    if field.map_height > _SIDE_MASK or (field.map_height + 1) * (field.map_width + 1) > 2 ** 32:
+        raise InputError(f"field: a {field.map_width}x{field.map_height} map is too large to relight; "
+                         f"expected map_height <= {_SIDE_MASK // 2}")
+    rects = np.ascontiguousarray(field.rects, dtype=np.int32)
+    corners = np.empty((rects.shape[0], 2), dtype=np.uint32)
+    bad = _plan_corners(rects, field.map_height, field.map_width, corners)
+    if bad:
+        raise InputError(
+            f"field: {bad} rectangles outside the {field.map_width}x{field.map_height} map or with "
+            "row0 > row1 / col0 > col1; expected 0 <= row0 <= row1 <= map_height and "
+            "0 <= col0 <= col1 <= map_width")
+    return RenderPlan(field, corners)
+
+
+def _plan_for(field: KernelField, plan: RenderPlan | None) -> RenderPlan:
+    if plan is None:
+        return prepare_render(field)
+    if not isinstance(plan, RenderPlan) or plan.field is not field:
+        raise InputError("plan: expected the RenderPlan that prepare_render built from this field, got "
+                         + (type(plan).__name__ if not isinstance(plan, RenderPlan) else
+                            "one of another field"))
+    return plan
 
 
 def _check_lights(field: KernelField, lights, ndim: int) -> np.ndarray:
@@ -59,104 +144,79 @@ def _sat_stack(lights, out):
 
 
 @numba.njit(cache=True, inline="always")
-def _inside(rects, k, h, w):
-    """Whether kernel k's rectangle is ordered and inside an (h, w) map (negatives fail)."""
-    r0, r1 = np.uint32(rects[k, 0]), np.uint32(rects[k, 1])
-    c0, c1 = np.uint32(rects[k, 2]), np.uint32(rects[k, 3])
-    return r0 <= r1 and r1 <= h and c0 <= c1 and c1 <= w
+def _corner_indices(corners, k, w1, stride):
+    """Flat table indices (i00, i01, i10, i11) of kernel k's corners, ``stride`` values per corner."""
+    i00 = np.uint64(corners[k, 0]) * stride
+    size = corners[k, 1]
+    dc = np.uint64(size & np.uint32(_SIDE_MASK)) * stride
+    dr = np.uint64(size >> np.uint32(_SIDE_BITS)) * w1 * stride
+    return i00, i00 + dc, i00 + dr, i00 + dr + dc
+
+
+@numba.njit(cache=True, inline="always")
+def _tile_pixels(t, height, width):
+    """Rows and columns (r0, r1, c0, c1) of the image covered by tile t."""
+    tiles_across = (width + _TILE - 1) // _TILE
+    r0 = (t // tiles_across) * _TILE
+    c0 = (t % tiles_across) * _TILE
+    return r0, min(height, r0 + _TILE), c0, min(width, c0 + _TILE)
 
 
 @numba.njit(cache=True, parallel=True)
-def _render_one(offsets, rects, weights, table, w1, out, bad):
+def _render_one(offsets, corners, weights, table, w1, height, width, out):
     """out (P, 3) float32 from one flattened padded table ((h+1) (w+1) 4,) float64.
 
     Four slots per corner (RGB + a zero): a corner is 32 aligned bytes, never split
-    across cache lines (measured 15-20 % faster than three slots). A rectangle
-    outside the map is skipped and flagged in ``bad`` (one per pixel).
+    across cache lines (measured 15-20 % faster than three slots).
     """
-    n_pix = offsets.shape[0] - 1
+    n_tiles = ((height + _TILE - 1) // _TILE) * ((width + _TILE - 1) // _TILE)
     w1u = np.uint64(w1)
     four = np.uint64(4)
-    h = np.uint32(table.shape[0] // (4 * w1) - 1)
-    w = np.uint32(w1 - 1)
-    for p in numba.prange(n_pix):
-        a0 = 0.0
-        a1 = 0.0
-        a2 = 0.0
-        for k in range(offsets[p], offsets[p + 1]):
-            if not _inside(rects, k, h, w):
-                bad[p] = 1
-                continue
-            r0 = np.uint64(rects[k, 0]) * w1u
-            r1 = np.uint64(rects[k, 1]) * w1u
-            c0 = np.uint64(rects[k, 2])
-            c1 = np.uint64(rects[k, 3])
-            i11 = (r1 + c1) * four
-            i01 = (r0 + c1) * four
-            i10 = (r1 + c0) * four
-            i00 = (r0 + c0) * four
-            a0 += np.float64(weights[k, 0]) * (table[i11] - table[i01] - table[i10] + table[i00])
-            a1 += np.float64(weights[k, 1]) * (table[i11 + 1] - table[i01 + 1] - table[i10 + 1]
-                                               + table[i00 + 1])
-            a2 += np.float64(weights[k, 2]) * (table[i11 + 2] - table[i01 + 2] - table[i10 + 2]
-                                               + table[i00 + 2])
-        out[p, 0] = a0
-        out[p, 1] = a1
-        out[p, 2] = a2
+    for t in numba.prange(n_tiles):
+        row0, row1, col0, col1 = _tile_pixels(t, height, width)
+        for row in range(row0, row1):
+            for p in range(row * width + col0, row * width + col1):
+                a0 = 0.0
+                a1 = 0.0
+                a2 = 0.0
+                for k in range(offsets[p], offsets[p + 1]):
+                    i00, i01, i10, i11 = _corner_indices(corners, k, w1u, four)
+                    a0 += np.float64(weights[k, 0]) * (table[i11] - table[i01] - table[i10] + table[i00])
+                    a1 += np.float64(weights[k, 1]) * (table[i11 + 1] - table[i01 + 1] - table[i10 + 1]
+                                                       + table[i00 + 1])
+                    a2 += np.float64(weights[k, 2]) * (table[i11 + 2] - table[i01 + 2] - table[i10 + 2]
+                                                       + table[i00 + 2])
+                out[p, 0] = a0
+                out[p, 1] = a1
+                out[p, 2] = a2
 
 
 @numba.njit(cache=True, parallel=True)
-def _render_many(offsets, rects, weights, sat, w1, n_frames, out, f0, chunk, bad):
+def _render_many(offsets, corners, weights, sat, w1, n_frames, height, width, out, f0):
     """out[f0:f0+F] of (N, P, 3) float32 from a flattened corner-major stack
-    ((h+1) (w+1) 3 F,) float64: kernels outer, frames inner (contiguous). A rectangle
-    outside the map is skipped and flagged in ``bad`` (one per chunk of pixels)."""
-    n_pix = offsets.shape[0] - 1
-    n_chunks = (n_pix + chunk - 1) // chunk
+    ((h+1) (w+1) 3 F,) float64: kernels outer, frames inner (contiguous)."""
+    n_tiles = ((height + _TILE - 1) // _TILE) * ((width + _TILE - 1) // _TILE)
     w1u = np.uint64(w1)
     stride = np.uint64(3 * n_frames)
-    h = np.uint32(sat.shape[0] // (3 * n_frames * w1) - 1)
-    w = np.uint32(w1 - 1)
-    for ci in numba.prange(n_chunks):
+    for t in numba.prange(n_tiles):
+        row0, row1, col0, col1 = _tile_pixels(t, height, width)
         acc = np.empty(3 * n_frames)
-        for p in range(ci * chunk, min(n_pix, (ci + 1) * chunk)):
-            acc[:] = 0.0
-            for k in range(offsets[p], offsets[p + 1]):
-                if not _inside(rects, k, h, w):
-                    bad[ci] = 1
-                    continue
-                r0 = np.uint64(rects[k, 0]) * w1u
-                r1 = np.uint64(rects[k, 1]) * w1u
-                c0 = np.uint64(rects[k, 2])
-                c1 = np.uint64(rects[k, 3])
-                i11 = (r1 + c1) * stride
-                i01 = (r0 + c1) * stride
-                i10 = (r1 + c0) * stride
-                i00 = (r0 + c0) * stride
-                for c in range(3):
-                    wc = np.float64(weights[k, c])
-                    if wc == 0.0:
-                        continue
-                    base = np.uint64(c * n_frames)
-                    for f in range(n_frames):
-                        j = base + np.uint64(f)
-                        acc[j] += wc * (sat[i11 + j] - sat[i01 + j] - sat[i10 + j] + sat[i00 + j])
-            for f in range(n_frames):
-                for c in range(3):
-                    out[f0 + f, p, c] = acc[c * n_frames + f]
-
-
-def _field_arrays(field: KernelField):
-    return (np.ascontiguousarray(field.offsets, dtype=np.int64),
-            np.ascontiguousarray(field.rects, dtype=np.int32),
-            np.ascontiguousarray(field.weights, dtype=np.float32))
-
-
-def _raise_if_bad(field: KernelField, bad: np.ndarray) -> None:
-    if bad.any():
-        raise InputError(
-            f"field: rectangles outside the {field.map_width}x{field.map_height} map or with "
-            f"row0 > row1 / col0 > col1 (in {int(bad.sum())} pixels or groups of pixels); "
-            "expected 0 <= row0 <= row1 <= map_height and 0 <= col0 <= col1 <= map_width")
+        for row in range(row0, row1):
+            for p in range(row * width + col0, row * width + col1):
+                acc[:] = 0.0
+                for k in range(offsets[p], offsets[p + 1]):
+                    i00, i01, i10, i11 = _corner_indices(corners, k, w1u, stride)
+                    for c in range(3):
+                        wc = np.float64(weights[k, c])
+                        if wc == 0.0:
+                            continue
+                        base = np.uint64(c * n_frames)
+                        for f in range(n_frames):
+                            j = base + np.uint64(f)
+                            acc[j] += wc * (sat[i11 + j] - sat[i01 + j] - sat[i10 + j] + sat[i00 + j])
+                for f in range(n_frames):
+                    for c in range(3):
+                        out[f0 + f, p, c] = acc[c * n_frames + f]
 
 
 def _output(name: str, out, shape: tuple[int, ...]) -> np.ndarray:
@@ -171,19 +231,23 @@ def _output(name: str, out, shape: tuple[int, ...]) -> np.ndarray:
     return out
 
 
+def _field_arrays(plan: RenderPlan):
+    field = plan.field
+    return (np.ascontiguousarray(field.offsets, dtype=np.int64), plan.corners,
+            np.ascontiguousarray(field.weights, dtype=np.float32))
+
+
 def _padded_table(field: KernelField) -> np.ndarray:
     """A zeroed (h+1, w+1, 4, 1) float64 table for one frame (fourth slot stays 0)."""
     return np.zeros((field.map_height + 1, field.map_width + 1, 4, 1))
 
 
-def _render_padded(field: KernelField, table: np.ndarray, out) -> np.ndarray:
+def _render_padded(plan: RenderPlan, table: np.ndarray, out) -> np.ndarray:
     """(H, W, 3) float32 from one frame's padded corner-major table (h+1, w+1, 4, 1)."""
-    n_pix = field.height * field.width
+    field = plan.field
     result = _output("out", out, (field.height, field.width, 3))
-    bad = np.zeros(n_pix, dtype=np.uint8)
-    _render_one(*_field_arrays(field), table.reshape(-1), field.map_width + 1,
-                result.reshape(n_pix, 3), bad)
-    _raise_if_bad(field, bad)
+    _render_one(*_field_arrays(plan), table.reshape(-1), field.map_width + 1, field.height,
+                field.width, result.reshape(-1, 3))
     return result
 
 
@@ -199,7 +263,8 @@ def _as_float(arr: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(arr if arr.dtype in (np.float32, np.float64) else arr.astype(np.float64))
 
 
-def render_sat(field: KernelField, sat: np.ndarray, *, out: np.ndarray | None = None) -> np.ndarray:
+def render_sat(field: KernelField, sat: np.ndarray, *, out: np.ndarray | None = None,
+               plan: RenderPlan | None = None) -> np.ndarray:
     """Relight from a precomputed summed-area table of the new map.
 
     Parameters
@@ -209,6 +274,8 @@ def render_sat(field: KernelField, sat: np.ndarray, *, out: np.ndarray | None = 
         field's lat-long size.
     out : (H, W, 3) float32 C-contiguous array to write into, optional (reusing one
         saves the page faults of a fresh image on every frame).
+    plan : RenderPlan, optional
+        :func:`prepare_render` of ``field``, reused across calls (built if omitted).
 
     Returns
     -------
@@ -220,12 +287,14 @@ def render_sat(field: KernelField, sat: np.ndarray, *, out: np.ndarray | None = 
     if arr.shape[:2] != (field.map_height + 1, field.map_width + 1):
         raise InputError(f"sat: expected ({field.map_height + 1}, {field.map_width + 1}, 3) for the "
                          f"field's {field.map_width}x{field.map_height} maps, got {arr.shape}")
+    plan = _plan_for(field, plan)
     table = _padded_table(field)
     table[:, :, :3, 0] = arr
-    return _render_padded(field, table, out)
+    return _render_padded(plan, table, out)
 
 
-def render(field: KernelField, light: np.ndarray, *, out: np.ndarray | None = None) -> np.ndarray:
+def render(field: KernelField, light: np.ndarray, *, out: np.ndarray | None = None,
+           plan: RenderPlan | None = None) -> np.ndarray:
     """Relight the field under one lat-long map (paper §7, eq. 4).
 
     Parameters
@@ -233,19 +302,22 @@ def render(field: KernelField, light: np.ndarray, *, out: np.ndarray | None = No
     field : KernelField
     light : (h, 2h, 3) float linear radiance, finite, of the field's map size.
     out : (H, W, 3) float32 C-contiguous array to write into, optional.
+    plan : RenderPlan, optional
+        :func:`prepare_render` of ``field``, reused across calls (built if omitted).
 
     Returns
     -------
     (H, W, 3) float32 linear radiance (``out`` if given).
     """
     arr = _as_float(_check_lights(field, light, 3))
+    plan = _plan_for(field, plan)
     table = _padded_table(field)
     _sat_stack(arr[None], table)
-    return _render_padded(field, table, out)
+    return _render_padded(plan, table, out)
 
 
 def render_batch(field: KernelField, lights: np.ndarray, *, batch: int = 32,
-                 out: np.ndarray | None = None) -> np.ndarray:
+                 out: np.ndarray | None = None, plan: RenderPlan | None = None) -> np.ndarray:
     """Relight the field under a sequence of maps, reading the field once per batch.
 
     Parameters
@@ -257,6 +329,8 @@ def render_batch(field: KernelField, lights: np.ndarray, *, batch: int = 32,
         ``24 (h+1)(2h+1)`` bytes each: 3.2 MB per frame at 512 x 256).
     out : (F, H, W, 3) float32 C-contiguous array to write into, optional (a fresh
         one costs its page faults: about as much as the relighting on some machines).
+    plan : RenderPlan, optional
+        :func:`prepare_render` of ``field``, reused across calls (built if omitted).
 
     Returns
     -------
@@ -267,16 +341,14 @@ def render_batch(field: KernelField, lights: np.ndarray, *, batch: int = 32,
     if isinstance(batch, bool) or int(batch) != batch or batch < 1:
         raise InputError(f"batch: expected a positive integer, got {batch!r}")
     arr = _as_float(arr)
+    plan = _plan_for(field, plan)
     n, batch = arr.shape[0], int(batch)
-    n_pix = field.height * field.width
     result = _output("out", out, (n, field.height, field.width, 3))
-    flat = result.reshape(n, n_pix, 3)
-    arrays = _field_arrays(field)
-    bad = np.zeros(-(-n_pix // _PIXEL_CHUNK), dtype=np.uint8)
+    flat = result.reshape(n, field.height * field.width, 3)
+    arrays = _field_arrays(plan)
     buffer = np.empty((field.map_height + 1) * (field.map_width + 1) * 3 * min(n, batch))
     for f0 in range(0, n, batch):
         stack = _sat_stack_into(arr[f0:f0 + batch], buffer)
-        _render_many(*arrays, stack.reshape(-1), field.map_width + 1, stack.shape[3], flat, f0,
-                     _PIXEL_CHUNK, bad)
-        _raise_if_bad(field, bad)
+        _render_many(*arrays, stack.reshape(-1), field.map_width + 1, stack.shape[3], field.height,
+                     field.width, flat, f0)
     return result

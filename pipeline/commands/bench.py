@@ -15,10 +15,4 @@ def register(subparsers) -> None:
                     "error of each setting; medians of several runs and peak memory.")
     sub = parser.add_subparsers(dest="bench", metavar="NAME", required=True)
     for name in BENCH_MODULES:
-        try:
-            module = importlib.import_module(f"pipeline.bench.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"pipeline.bench.{name}":
-                raise
-            continue
-        module.register(sub)
+        importlib.import_module(f"pipeline.bench.{name}").register(sub)
