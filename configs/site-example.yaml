@@ -112,6 +112,19 @@ export:
   tonemap: filmic                # linear | reinhard | reinhard2004 | filmic
   exposure: null                 # null: from each sequence's statistics
   report: true
+  study:                         # the report's validation studies (pipeline.study), on a crop
+    enabled: true                # refit a crop of the city with the run's training / held-out pairs
+    crop_px: 48                  # edge of the centred square crop, city pixels (clipped to the image)
+    training_frames: [25, 50, 75, 100, 150, 200]   # Figure 7 sizes (with / without spatial
+                                 #   correction); larger than available: dropped; all pairs: added
+    seed: 0                      # phase of the evenly spaced training subsets
+    settings:                    # speed against error: the fit with these changed, all training pairs
+      - {kernels: 5}
+      - {kernels: 10}
+      - {kernels: 25}
+      - {kernels: 5, split: exhaustive}     # exhaustive costs O(K^2) solves: small K only
+      - {kernels: 10, split: exhaustive}
+      - {kernels: 25, tolerance: 0.02}      # stop splitting at 2% relative residual
 
 ingest:
   settle: 30s                    # a file unmodified this long is complete

@@ -41,7 +41,8 @@ from stages.tonemap import OPERATORS
 from stages.unwrap import ProbeGeometry
 
 __all__ = ["Config", "load_config", "deep_merge", "CameraConfig", "ProbeConfig", "PairingConfig",
-           "FitConfig", "RenderConfig", "ExportConfig", "IngestConfig", "DemoConfig"]
+           "FitConfig", "RenderConfig", "StudyConfig", "StudySetting", "ExportConfig", "IngestConfig",
+           "DemoConfig"]
 
 
 class _Strict(BaseModel):
@@ -298,12 +299,39 @@ class RenderConfig(_Strict):
         return value
 
 
+class StudySetting(_Strict):
+    """One point of the report's speed-against-error study: the run's fit with these changed."""
+
+    kernels: int = Field(ge=1, description="K, the most kernels per pixel")
+    split: Literal["energy", "exhaustive"] = "energy"
+    tolerance: float = Field(0.0, ge=0, description="stop splitting at this relative residual")
+
+
+class StudyConfig(_Strict):
+    """The report's validation studies on a crop of the city (pipeline.study): held-out error
+    against the number of training frames (paper Figure 7) and speed against error."""
+
+    enabled: bool = True
+    crop_px: int = Field(48, ge=1, description="edge of the centred square crop, city pixels "
+                                               "(clipped to the image)")
+    training_frames: tuple[Annotated[int, Field(ge=1)], ...] = Field(
+        (25, 50, 75, 100, 150, 200), description="training-set sizes; sizes above the run's "
+                                                 "training pairs are dropped, all of them are added")
+    seed: int = Field(0, description="seed of the phase of the evenly spaced training subsets")
+    settings: tuple[StudySetting, ...] = Field(
+        (StudySetting(kernels=5), StudySetting(kernels=10), StudySetting(kernels=25),
+         StudySetting(kernels=5, split="exhaustive"), StudySetting(kernels=10, split="exhaustive"),
+         StudySetting(kernels=25, tolerance=0.02)),
+        description="fit settings timed on all training pairs")
+
+
 class ExportConfig(_Strict):
     fps: float = Field(12.0, gt=0, le=120)
     quality: int = Field(20, ge=0, le=51, description="H.264 CRF (lower = better)")
     tonemap: str = Field("filmic", description="tone-map operator (stages.tonemap.OPERATORS)")
     exposure: float | None = Field(None, gt=0, description="fixed exposure; None: from the sequence")
     report: bool = True
+    study: StudyConfig = StudyConfig()
 
     @field_validator("tonemap")
     @classmethod

@@ -12,9 +12,6 @@ first corner plus its height and width (8 bytes instead of 16; the field's float
 weights are used as they are), checked against the map once instead of per frame.
 Every renderer takes ``plan=``; without one it builds it (about as long as a frame).
 
-Pixels are visited in square tiles (the parallel work items): neighbouring pixels
-share most kernel layouts, so a tile's table reads stay in the core's cache.
-
 :func:`render_batch` reads the field once per batch of frames: the batch's tables
 are laid out corner-major as ``(h+1, w+1, 3, F)`` (one corner's values for every
 frame of a channel contiguous), and the loop runs kernels outer, frames inner.
@@ -31,7 +28,7 @@ import numpy as np
 from stages.errors import InputError, check_array
 from stages.field import KernelField
 
-_TILE = 16  # side in pixels of one parallel work item (a 16 x 16 block of the image)
+_PIXEL_CHUNK = 256  # pixels per parallel work item of a batch (amortises the accumulator)
 _SIDE_BITS = 16  # a rectangle's height is stored in the high, its width in the low 16 bits
 _SIDE_MASK = (1 << _SIDE_BITS) - 1
 
@@ -63,7 +60,7 @@ def _plan_corners(rects, h, w, corners):
         r0, r1, c0, c1 = rects[k, 0], rects[k, 1], rects[k, 2], rects[k, 3]
         if 0 <= r0 and r0 <= r1 and r1 <= h and 0 <= c0 and c0 <= c1 and c1 <= w:
             corners[k, 0] = np.uint32(r0) * w1 + np.uint32(c0)
-            corners[k, 1] = (np.uint32(r1 - r0) << np.uint32(16)) | np.uint32(c1 - c0)
+            corners[k, 1] = (np.uint32(r1 - r0) << np.uint32(_SIDE_BITS)) | np.uint32(c1 - c0)
         else:
             bad += 1
     return bad
@@ -83,7 +80,7 @@ def prepare_render(field: KernelField) -> RenderPlan:
     """
     if not isinstance(field, KernelField):
         raise InputError(f"field: expected a KernelField, got {type(field).__name__}")
-    if field.map_height > _SIDE_MASK or (field.map_height + 1) * (field.map_width + 1) > 2 ** 32:
+    if field.map_width > _SIDE_MASK:  # then (h+1)(w+1) < 2**31: corner indices fit uint32
         raise InputError(f"field: a {field.map_width}x{field.map_height} map is too large to relight; "
                          f"expected map_height <= {_SIDE_MASK // 2}")
     rects = np.ascontiguousarray(field.rects, dtype=np.int32)
@@ -144,79 +141,71 @@ def _sat_stack(lights, out):
 
 
 @numba.njit(cache=True, inline="always")
-def _corner_indices(corners, k, w1, stride):
-    """Flat table indices (i00, i01, i10, i11) of kernel k's corners, ``stride`` values per corner."""
-    i00 = np.uint64(corners[k, 0]) * stride
-    size = corners[k, 1]
+def _corner_indices(corners, k, stride, row_stride):
+    """Flat table indices (i00, i01, i10, i11) of kernel k's corners in a table of
+    ``stride`` values per corner and ``row_stride`` per map row; ``corners`` and
+    ``k`` flat and unsigned (no negative-index wraparound in the inner loop)."""
+    i00 = np.uint64(corners[k * np.uint64(2)]) * stride
+    size = corners[k * np.uint64(2) + np.uint64(1)]
     dc = np.uint64(size & np.uint32(_SIDE_MASK)) * stride
-    dr = np.uint64(size >> np.uint32(_SIDE_BITS)) * w1 * stride
+    dr = np.uint64(size >> np.uint32(_SIDE_BITS)) * row_stride
     return i00, i00 + dc, i00 + dr, i00 + dr + dc
 
 
-@numba.njit(cache=True, inline="always")
-def _tile_pixels(t, height, width):
-    """Rows and columns (r0, r1, c0, c1) of the image covered by tile t."""
-    tiles_across = (width + _TILE - 1) // _TILE
-    r0 = (t // tiles_across) * _TILE
-    c0 = (t % tiles_across) * _TILE
-    return r0, min(height, r0 + _TILE), c0, min(width, c0 + _TILE)
-
-
 @numba.njit(cache=True, parallel=True)
-def _render_one(offsets, corners, weights, table, w1, height, width, out):
-    """out (P, 3) float32 from one flattened padded table ((h+1) (w+1) 4,) float64.
+def _render_one(offsets, corners, weights, table, w1, out):
+    """out (P, 3) float32 from one flattened padded table ((h+1) (w+1) 4,) float64;
+    ``corners`` (2 M,) and ``weights`` (3 M,) flat.
 
     Four slots per corner (RGB + a zero): a corner is 32 aligned bytes, never split
     across cache lines (measured 15-20 % faster than three slots).
     """
-    n_tiles = ((height + _TILE - 1) // _TILE) * ((width + _TILE - 1) // _TILE)
-    w1u = np.uint64(w1)
     four = np.uint64(4)
-    for t in numba.prange(n_tiles):
-        row0, row1, col0, col1 = _tile_pixels(t, height, width)
-        for row in range(row0, row1):
-            for p in range(row * width + col0, row * width + col1):
-                a0 = 0.0
-                a1 = 0.0
-                a2 = 0.0
-                for k in range(offsets[p], offsets[p + 1]):
-                    i00, i01, i10, i11 = _corner_indices(corners, k, w1u, four)
-                    a0 += np.float64(weights[k, 0]) * (table[i11] - table[i01] - table[i10] + table[i00])
-                    a1 += np.float64(weights[k, 1]) * (table[i11 + 1] - table[i01 + 1] - table[i10 + 1]
-                                                       + table[i00 + 1])
-                    a2 += np.float64(weights[k, 2]) * (table[i11 + 2] - table[i01 + 2] - table[i10 + 2]
-                                                       + table[i00 + 2])
-                out[p, 0] = a0
-                out[p, 1] = a1
-                out[p, 2] = a2
+    row_stride = np.uint64(w1) * four
+    three = np.uint64(3)
+    for p in numba.prange(offsets.shape[0] - 1):
+        a0 = 0.0
+        a1 = 0.0
+        a2 = 0.0
+        for k in range(np.uint64(offsets[p]), np.uint64(offsets[p + 1])):
+            i00, i01, i10, i11 = _corner_indices(corners, k, four, row_stride)
+            kw = k * three
+            a0 += np.float64(weights[kw]) * (table[i11] - table[i01] - table[i10] + table[i00])
+            a1 += np.float64(weights[kw + np.uint64(1)]) * (table[i11 + 1] - table[i01 + 1]
+                                                           - table[i10 + 1] + table[i00 + 1])
+            a2 += np.float64(weights[kw + np.uint64(2)]) * (table[i11 + 2] - table[i01 + 2]
+                                                           - table[i10 + 2] + table[i00 + 2])
+        out[p, 0] = a0
+        out[p, 1] = a1
+        out[p, 2] = a2
 
 
 @numba.njit(cache=True, parallel=True)
-def _render_many(offsets, corners, weights, sat, w1, n_frames, height, width, out, f0):
+def _render_many(offsets, corners, weights, sat, w1, n_frames, out, f0, chunk):
     """out[f0:f0+F] of (N, P, 3) float32 from a flattened corner-major stack
-    ((h+1) (w+1) 3 F,) float64: kernels outer, frames inner (contiguous)."""
-    n_tiles = ((height + _TILE - 1) // _TILE) * ((width + _TILE - 1) // _TILE)
-    w1u = np.uint64(w1)
+    ((h+1) (w+1) 3 F,) float64: kernels outer, frames inner (contiguous);
+    ``corners`` (2 M,) and ``weights`` (3 M,) flat; ``chunk`` pixels per work item."""
+    n_pix = offsets.shape[0] - 1
     stride = np.uint64(3 * n_frames)
-    for t in numba.prange(n_tiles):
-        row0, row1, col0, col1 = _tile_pixels(t, height, width)
+    row_stride = np.uint64(w1) * stride
+    three = np.uint64(3)
+    for ci in numba.prange((n_pix + chunk - 1) // chunk):
         acc = np.empty(3 * n_frames)
-        for row in range(row0, row1):
-            for p in range(row * width + col0, row * width + col1):
-                acc[:] = 0.0
-                for k in range(offsets[p], offsets[p + 1]):
-                    i00, i01, i10, i11 = _corner_indices(corners, k, w1u, stride)
-                    for c in range(3):
-                        wc = np.float64(weights[k, c])
-                        if wc == 0.0:
-                            continue
-                        base = np.uint64(c * n_frames)
-                        for f in range(n_frames):
-                            j = base + np.uint64(f)
-                            acc[j] += wc * (sat[i11 + j] - sat[i01 + j] - sat[i10 + j] + sat[i00 + j])
-                for f in range(n_frames):
-                    for c in range(3):
-                        out[f0 + f, p, c] = acc[c * n_frames + f]
+        for p in range(ci * chunk, min(n_pix, (ci + 1) * chunk)):
+            acc[:] = 0.0
+            for k in range(np.uint64(offsets[p]), np.uint64(offsets[p + 1])):
+                i00, i01, i10, i11 = _corner_indices(corners, k, stride, row_stride)
+                for c in range(3):
+                    wc = np.float64(weights[k * three + np.uint64(c)])
+                    if wc == 0.0:
+                        continue
+                    base = np.uint64(c * n_frames)
+                    for f in range(n_frames):
+                        j = base + np.uint64(f)
+                        acc[j] += wc * (sat[i11 + j] - sat[i01 + j] - sat[i10 + j] + sat[i00 + j])
+            for f in range(n_frames):
+                for c in range(3):
+                    out[f0 + f, p, c] = acc[c * n_frames + f]
 
 
 def _output(name: str, out, shape: tuple[int, ...]) -> np.ndarray:
@@ -232,9 +221,10 @@ def _output(name: str, out, shape: tuple[int, ...]) -> np.ndarray:
 
 
 def _field_arrays(plan: RenderPlan):
+    """offsets (P+1,) int64, corners (2 M,) uint32 and weights (3 M,) float32, flat."""
     field = plan.field
-    return (np.ascontiguousarray(field.offsets, dtype=np.int64), plan.corners,
-            np.ascontiguousarray(field.weights, dtype=np.float32))
+    return (np.ascontiguousarray(field.offsets, dtype=np.int64), plan.corners.reshape(-1),
+            np.ascontiguousarray(field.weights, dtype=np.float32).reshape(-1))
 
 
 def _padded_table(field: KernelField) -> np.ndarray:
@@ -246,8 +236,7 @@ def _render_padded(plan: RenderPlan, table: np.ndarray, out) -> np.ndarray:
     """(H, W, 3) float32 from one frame's padded corner-major table (h+1, w+1, 4, 1)."""
     field = plan.field
     result = _output("out", out, (field.height, field.width, 3))
-    _render_one(*_field_arrays(plan), table.reshape(-1), field.map_width + 1, field.height,
-                field.width, result.reshape(-1, 3))
+    _render_one(*_field_arrays(plan), table.reshape(-1), field.map_width + 1, result.reshape(-1, 3))
     return result
 
 
@@ -349,6 +338,6 @@ def render_batch(field: KernelField, lights: np.ndarray, *, batch: int = 32,
     buffer = np.empty((field.map_height + 1) * (field.map_width + 1) * 3 * min(n, batch))
     for f0 in range(0, n, batch):
         stack = _sat_stack_into(arr[f0:f0 + batch], buffer)
-        _render_many(*arrays, stack.reshape(-1), field.map_width + 1, stack.shape[3], field.height,
-                     field.width, flat, f0)
+        _render_many(*arrays, stack.reshape(-1), field.map_width + 1, stack.shape[3], flat, f0,
+                     _PIXEL_CHUNK)
     return result

@@ -74,6 +74,7 @@ def test_demo_runs_end_to_end_and_reruns_as_a_no_op(tmp_path, capsys):
     assert report["clock_offset"]["offset_s"] == pytest.approx(
         read_demo_truth(tmp_path / "site" / "inbox").offset_s, abs=OFFSET_TOLERANCE_S)
     assert len(report["held_out"]["frames"]) == 2
+    assert report["training_curve"]["frames"] and len(report["speed_error"]) == 6
     assert (work / "export" / "heldout_compare_00.png").is_file()
 
     inbox_before = _inbox_digest(tmp_path / "site" / "inbox")

@@ -6,7 +6,7 @@ import pytest
 
 from stages.errors import InputError
 from stages.field import KernelField
-from stages.relight import render, render_batch, render_sat
+from stages.relight import prepare_render, render, render_batch, render_sat
 from stages.sat import summed_area_table
 
 RENDER_RTOL = 1e-6      # float64 accumulation stored as float32 (~6e-8) plus margin
@@ -139,6 +139,25 @@ def test_rectangles_outside_the_map_raise(bad_rect):
         render(f, light)
     with pytest.raises(InputError, match="outside the 32x16 map"):
         render_batch(f, light[None])
+    with pytest.raises(InputError, match="1 rectangles outside the 32x16 map"):
+        prepare_render(f)
+
+
+def test_a_prepared_plan_gives_the_same_images_and_belongs_to_its_field(field, rng):
+    lights = np.stack([_light(rng) for _ in range(3)])
+    plan = prepare_render(field)
+    ref = reference_render(field, lights[0])
+    np.testing.assert_allclose(render(field, lights[0], plan=plan), ref, rtol=RENDER_RTOL, atol=1e-6)
+    np.testing.assert_array_equal(render(field, lights[0], plan=plan), render(field, lights[0]))
+    np.testing.assert_array_equal(render_sat(field, summed_area_table(lights[1]), plan=plan),
+                                  render(field, lights[1]))
+    np.testing.assert_array_equal(render_batch(field, lights, batch=2, plan=plan),
+                                  render_batch(field, lights))
+    other = random_field(rng, 9, 11, 16)
+    with pytest.raises(InputError, match="plan: .* of another field"):
+        render(other, lights[0], plan=plan)
+    with pytest.raises(InputError, match="plan: .*got ndarray"):
+        render_batch(field, lights, plan=plan.corners)
 
 
 def test_out_buffers_are_filled_and_checked(field, rng):

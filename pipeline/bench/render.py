@@ -3,10 +3,13 @@
 A random K-kernel field (even-split kd-tree layouts over the lat-long map, one of 64
 layouts per 8 x 8 pixel tile, random non-negative RGB weights) at 1024 x 768 over
 512 x 256 maps (``--quick``: 256 x 192 over 128 x 64). Rows: ``field read`` (one pass
-over the field's arrays: the memory floor of any renderer), ``single`` (one procedural
-sky per call, SAT included), ``batched`` (the paper's 64-position sliding bar through
-``render_batch``), each also into a reused output (``out=``: no page faults of a
-fresh image per call, as an interactive viewer or a streaming exporter runs).
+over the field's arrays: the memory floor of any renderer), ``render plan`` (the
+field's render layout, :func:`stages.relight.prepare_render`, built once per field and
+passed as ``plan=`` to the rows below), ``single`` (one procedural sky per call, SAT
+included; once more without ``plan=``, building it per call), ``batched`` (the
+paper's 64-position sliding bar through ``render_batch``), each also into a reused
+output (``out=``: no page faults of a fresh image per call, as an interactive viewer
+or a streaming exporter runs).
 Times are medians of ``--repeats`` runs after a warm-up (numba's cached compile);
 error is relative to a float64 per-pixel reference (rectangle sums
 straight from the map) on a random subset of pixels: max |err| / max |ref| per frame.
@@ -27,7 +30,7 @@ import numpy as np
 
 from stages.field import KernelField
 from stages.lights import paper_bar_sweep
-from stages.relight import render, render_batch
+from stages.relight import prepare_render, render, render_batch
 from stages.synthetic.sky import sky_sequence
 
 FULL = (768, 1024, 256)
@@ -131,23 +134,27 @@ def run(quick: bool, repeats: int, frames: int, batch: int, kernels: int, seed: 
     n_pix = height * width
 
     t = time.perf_counter()
-    render_batch(field, bars[:2], batch=batch)
-    single = render(field, sky)
+    plan = prepare_render(field)
+    render_batch(field, bars[:2], batch=batch, plan=plan)
+    single = render(field, sky, plan=plan)
     _touch(*_field_words(field))
     warm_s = time.perf_counter() - t
     read_s, read_cpu = _median_s(lambda: _touch(*_field_words(field)), repeats)
+    plan_s, plan_cpu = _median_s(lambda: prepare_render(field), repeats)
     image = np.empty((height, width, 3), dtype=np.float32)
     images = np.empty((frames, height, width, 3), dtype=np.float32)
     timed = {
-        "single frame (sky, SAT incl.)": (1, lambda: render(field, sky)),
-        "single frame, out= reused": (1, lambda: render(field, sky, out=image)),
-        f"batched {frames} bars (batch {batch})": (frames, lambda: render_batch(field, bars, batch=batch)),
+        "single frame (sky, SAT incl.)": (1, lambda: render(field, sky, plan=plan)),
+        "single frame, out= reused": (1, lambda: render(field, sky, out=image, plan=plan)),
+        "single frame, out=, no plan=": (1, lambda: render(field, sky, out=image)),
+        f"batched {frames} bars (batch {batch})": (
+            frames, lambda: render_batch(field, bars, batch=batch, plan=plan)),
         f"batched {frames} bars, out= reused": (
-            frames, lambda: render_batch(field, bars, batch=batch, out=images)),
+            frames, lambda: render_batch(field, bars, batch=batch, out=images, plan=plan)),
     }
     results = {name: (n, *_median_s(fn, repeats)) for name, (n, fn) in timed.items()}
     err_single = _rel_error(single[None], field, sky[None], pixels)
-    relit = render_batch(field, bars, batch=batch)
+    relit = render_batch(field, bars, batch=batch, plan=plan)
     check = np.linspace(0, frames - 1, min(frames, 4)).astype(int)
     err_batch = _rel_error(relit[check], field, bars[check], pixels[:100])
     peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
@@ -167,6 +174,7 @@ def run(quick: bool, repeats: int, frames: int, batch: int, kernels: int, seed: 
         f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores",
         head,
         row("field read (floor)", read_s, read_cpu, 1, None),
+        row("render plan (once per field)", plan_s, plan_cpu, 1, None),
         *(row(name, wall, cpu, n, err_single if n == 1 else err_batch)
           for name, (n, wall, cpu) in results.items()),
         f"targets (full size): single <= 65 ms, batched >= 30 frames/s; "

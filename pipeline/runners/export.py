@@ -7,12 +7,16 @@ into ``export/<name>.mp4`` and ``export/<name>_contact.png``
 actual | predicted | error sheet each. Then one item ``report``: kernel pictures
 (paper Figure 8) and the kernels-per-pixel map, and ``export/report/report.html`` +
 ``report.json`` (:func:`pipeline.report.build_report`) with the held-out errors,
-Table 1's kernel statistics, the classification, pairing and clock offset.
+Table 1's kernel statistics, the classification, pairing and clock offset, and, with
+``export.study.enabled``, the validation studies of :mod:`pipeline.study` (error against
+training frames, speed against error) on a crop, from the field's own training and
+held-out pairs. ``export.study`` is a parameter of the report only, not of the videos.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -25,8 +29,11 @@ from pipeline.imageio import read_image
 from pipeline.report import build_report
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
+from pipeline.study import crop_study_data, run_study
 from pipeline.workdir import atomic_write_bytes
 from stages.kernelviz import kernel_statistics
+
+log = logging.getLogger(__name__)
 
 STAGE = "export"
 REPORT = "report"
@@ -37,7 +44,7 @@ KERNEL_PICTURE_PIXELS = 3
 def run(ctx: RunContext) -> StageSummary:
     renders = upstream(ctx, "render")
     wanted = [s.name for s in ctx.config.render.sequences if s.name in renders]
-    params = ctx.config.export.model_dump(mode="json")
+    params = ctx.config.export.model_dump(mode="json", exclude={"study"})
     items = [WorkItem(key=name, input_hash=renders[name].output_hash, payload=renders[name].output_path)
              for name in wanted]
     summary = run_items(ctx, STAGE, items, params, lambda item: _export(ctx, item))
@@ -45,8 +52,8 @@ def run(ctx: RunContext) -> StageSummary:
     if ctx.config.export.report and exports:
         report_in = hash_json([[k, r.output_hash] for k, r in sorted(exports.items())]
                               + [_catalog_facts(ctx)])
-        rep = run_items(ctx, STAGE, [WorkItem(key=REPORT, input_hash=report_in)], params,
-                        lambda item: _report(ctx, exports))
+        rep = run_items(ctx, STAGE, [WorkItem(key=REPORT, input_hash=report_in)],
+                        ctx.config.export.model_dump(mode="json"), lambda item: _report(ctx, exports))
         summary.done += rep.done
         summary.unchanged += rep.unchanged
         summary.failed += rep.failed
@@ -113,12 +120,39 @@ def _catalog_facts(ctx: RunContext) -> dict:
     }
 
 
+def _pair_stacks(ctx: RunContext, pairs) -> tuple[list[tuple[str, str]], np.ndarray, np.ndarray]:
+    """The pairs whose filled sky map and city image exist, their maps (N, h, 2h, 3) and images
+    (N, H, W, 3); None and None when there is none."""
+    fills, hdrs = upstream(ctx, "fill"), upstream(ctx, "hdr")
+    pairs = [(s, c) for s, c in pairs if s in fills and c in hdrs]
+    if not pairs:
+        return pairs, None, None
+    lights = [read_image(fills[s].output_path, rgb=False)[0][..., :3] for s, _ in pairs]
+    images = [read_image(hdrs[c].output_path, rgb=False)[0][..., :3] for _, c in pairs]
+    return pairs, np.stack(lights), np.stack(images)
+
+
+def _study(ctx: RunContext, latest, lights: np.ndarray, images: np.ndarray) -> dict | None:
+    """:func:`pipeline.study.run_study` on the field's training and held-out pairs (None: no
+    held-out pair to score)."""
+    cfg = ctx.config.export.study
+    held, held_lights, held_images = _pair_stacks(ctx, latest.values.get("held_out", []))
+    if not held:
+        log.info("export: no held-out pairs (fit.holdout_pairs), the report has no study")
+        return None
+    data = crop_study_data(lights, images, held_lights, held_images, cfg.crop_px)
+    return run_study(data, ctx.config.fit.params(), training_frames=cfg.training_frames,
+                     settings=[s.model_dump() for s in cfg.settings], seed=cfg.seed)
+
+
 def _report(ctx: RunContext, exports: dict) -> ItemResult:
     facts = _catalog_facts(ctx)
     latest = ctx.catalog.latest_field()
     field, _ = load_field(latest.path)
     out_dir = ctx.workdir.export / REPORT
-    figures = _kernel_figures(ctx, field, latest, out_dir)
+    _, lights, images = _pair_stacks(ctx, latest.pair_keys)
+    figures = _kernel_figures(ctx, field, lights, images, out_dir)
+    study = _study(ctx, latest, lights, images) if ctx.config.export.study.enabled else None
     held_out, timings = [], {}
     for name, rec in sorted(exports.items()):
         record = json.loads(Path(rec.output_path).read_text())
@@ -130,21 +164,24 @@ def _report(ctx: RunContext, exports: dict) -> ItemResult:
         if seconds:
             timings[stage] = round(sum(seconds), 3)
     path = build_report(out_dir, title=f"relume report: {ctx.config.site.name}",
-                        held_out=held_out or None, kernel_stats=kernel_statistics(field),
+                        held_out=held_out or None,
+                        training_curve=study and study["training_curve"],
+                        speed_error=study and study["speed_error"],
+                        kernel_stats=kernel_statistics(field),
                         stage_timings=timings or None, classification=facts["classification"],
                         pairing=facts["pairing"], clock_offset=facts["clock_offset"],
                         figures=figures, operator=ctx.config.export.tonemap,
                         meta={"site": ctx.config.site.name, "run_id": ctx.run_id,
-                              "field": facts["field"]})
-    return ItemResult(output_path=path, values={"held_out_frames": len(held_out)})
+                              "field": facts["field"], "study": study and study["facts"]})
+    values = {"held_out_frames": len(held_out)}
+    if study:
+        values["study_seconds"] = study["facts"]["seconds"]
+    return ItemResult(output_path=path, values=values)
 
 
-def _kernel_figures(ctx: RunContext, field, latest, out_dir: Path) -> dict[str, str]:
+def _kernel_figures(ctx: RunContext, field, lights: np.ndarray, images: np.ndarray,
+                    out_dir: Path) -> dict[str, str]:
     """Kernel pictures (Figure 8) for the pixels with the most kernels, and the kernel-count map."""
-    fills, hdrs = upstream(ctx, "fill"), upstream(ctx, "hdr")
-    pairs = [(s, c) for s, c in latest.pair_keys if s in fills and c in hdrs]
-    lights = np.stack([read_image(fills[s].output_path, rgb=False)[0][..., :3] for s, _ in pairs])
-    images = np.stack([read_image(hdrs[c].output_path, rgb=False)[0][..., :3] for _, c in pairs])
     counts = field.kernels_per_pixel()
     order = np.argsort(counts, axis=None, kind="stable")[::-1][:KERNEL_PICTURE_PIXELS]
     pixels = [tuple(int(v) for v in np.unravel_index(i, counts.shape)) for i in order]

@@ -1,0 +1,221 @@
+"""The report's validation studies (paper §7): error against training frames, speed against error.
+
+Both refit the field on a centred crop of the city image, in this process, with
+:func:`stages.fit.fit_field`, relight the crop under the held-out skies with
+:func:`stages.relight.render_batch` and score it with
+:func:`pipeline.export.frame_metrics` (relative RMS, mean over the held-out frames).
+The training and held-out pairs are the run's own (the fit runner's split).
+
+- :func:`training_curve` (Figure 7): the run's fit settings, with and without spatial
+  correction, on training subsets of increasing size, evenly spaced in time (a
+  seeded phase); the largest subset is every training pair.
+- :func:`speed_error`: the run's fit with K, split strategy and tolerance changed, on
+  every training pair: wall time, held-out error, kernels per pixel.
+
+A fit both studies need (the run's own settings on every training pair) runs once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pipeline.export import frame_metrics
+from stages.errors import InputError, check_array
+from stages.fit import FitParams, auto_mask, fit_field
+from stages.relight import render_batch
+
+log = logging.getLogger(__name__)
+
+__all__ = ["StudyData", "CropFits", "centre_crop", "crop_study_data", "training_subset",
+           "training_counts", "held_out_error", "training_curve", "speed_error", "run_study"]
+
+
+@dataclass(frozen=True)
+class StudyData:
+    """The arrays both studies fit and score.
+
+    Attributes
+    ----------
+    lights : (N, h, 2h, 3) float32 training sky maps, in time order.
+    images : (N, H, W, 3) float32 training city crops.
+    held_lights : (F, h, 2h, 3) float32 held-out sky maps.
+    held_images : (F, H, W, 3) float32 held-out city crops.
+    mask : (H, W) bool, the pixels fitted (:func:`stages.fit.auto_mask` of every training crop,
+        as the fit runner masks the whole image).
+    window : (row0, row1, col0, col1) of the crop in the city image, half-open.
+    """
+
+    lights: np.ndarray
+    images: np.ndarray
+    held_lights: np.ndarray
+    held_images: np.ndarray
+    mask: np.ndarray
+    window: tuple[int, int, int, int]
+
+
+def centre_crop(height: int, width: int, size: int) -> tuple[int, int, int, int]:
+    """``(row0, row1, col0, col1)`` of the centred ``size x size`` window, clipped to the image."""
+    if size < 1:
+        raise InputError(f"crop size: expected >= 1 pixel, got {size!r}")
+    h, w = min(size, height), min(size, width)
+    r0, c0 = (height - h) // 2, (width - w) // 2
+    return r0, r0 + h, c0, c0 + w
+
+
+def crop_study_data(lights: np.ndarray, images: np.ndarray, held_lights: np.ndarray,
+                    held_images: np.ndarray, crop_px: int) -> StudyData:
+    """Cut the centred crop out of the training and held-out city images.
+
+    Parameters
+    ----------
+    lights, held_lights : (N, h, 2h, 3) / (F, h, 2h, 3) float sky maps.
+    images, held_images : (N, H, W, 3) / (F, H, W, 3) float city images, the same size.
+    crop_px : edge of the square crop in city pixels (clipped to the image).
+    """
+    images = check_array("images", images, ndim=4, last=3)
+    held_images = check_array("held_images", held_images, ndim=4, last=3)
+    if held_images.shape[1:] != images.shape[1:]:
+        raise InputError(f"held_images: expected frames of {images.shape[1:]} like images, "
+                         f"got {held_images.shape[1:]}")
+    window = centre_crop(images.shape[1], images.shape[2], crop_px)
+    r0, r1, c0, c1 = window
+    crop = np.ascontiguousarray(images[:, r0:r1, c0:c1])
+    return StudyData(lights=lights, images=crop, held_lights=held_lights,
+                     held_images=np.ascontiguousarray(held_images[:, r0:r1, c0:c1]),
+                     mask=auto_mask(crop), window=window)
+
+
+def training_counts(requested: Sequence[int], available: int) -> list[int]:
+    """The requested training-set sizes below ``available``, then ``available`` itself."""
+    return sorted({int(n) for n in requested if 0 < n < available} | {int(available)})
+
+
+def training_subset(total: int, n: int, seed: int) -> np.ndarray:
+    """``n`` of ``total`` time-ordered frames, evenly spaced, the phase drawn with ``seed``.
+
+    Returns
+    -------
+    (n,) int64 increasing indices; ``arange(total)`` when ``n == total``.
+    """
+    if not 1 <= n <= total:
+        raise InputError(f"training frames: expected 1..{total}, got {n!r}")
+    phase = np.random.default_rng(seed).uniform()
+    return np.floor((np.arange(n) + phase) * (total / n)).astype(np.int64)
+
+
+def held_out_error(field, held_lights: np.ndarray, held_images: np.ndarray) -> float:
+    """Mean over the held-out frames of the relit crop's relative RMS error.
+
+    Parameters
+    ----------
+    field : KernelField of the crop.
+    held_lights : (F, h, 2h, 3) float held-out sky maps.
+    held_images : (F, H, W, 3) float the crop photographed under them.
+    """
+    predicted = render_batch(field, held_lights)
+    return float(np.mean([frame_metrics(a, p)["relative_rms"]
+                          for a, p in zip(held_images, predicted)]))
+
+
+class CropFits:
+    """Fits of a study's crop, by (params, training indices), each run, timed and scored once.
+
+    :meth:`get` returns ``{"fit_s", "fit_ms_per_pixel", "relative_rms", "kernels_per_pixel"}``.
+    """
+
+    def __init__(self, data: StudyData):
+        self.data = data
+        self._done: dict[tuple, dict[str, Any]] = {}
+
+    def get(self, params: FitParams, idx: np.ndarray) -> dict[str, Any]:
+        key = (params, idx.tobytes())
+        if key not in self._done:
+            d = self.data
+            start = time.perf_counter()
+            fit = fit_field(d.lights[idx], d.images[idx], params, mask=d.mask)
+            seconds = time.perf_counter() - start
+            pixels = int(d.mask.sum())
+            self._done[key] = {
+                "fit_s": seconds, "fit_ms_per_pixel": 1e3 * seconds / max(1, pixels),
+                "relative_rms": held_out_error(fit.field, d.held_lights, d.held_images),
+                "kernels_per_pixel": fit.field.n_kernels / max(1, pixels)}
+        return self._done[key]
+
+
+def training_curve(fits: CropFits, params: FitParams, counts: Sequence[int],
+                   seed: int) -> dict[str, list]:
+    """Held-out error against the number of training frames (paper Figure 7).
+
+    Returns
+    -------
+    ``{"frames": [n, ...], "with_correction": [...], "without_correction": [...]}``
+    (mean held-out relative RMS), the form :func:`pipeline.report.build_report` takes.
+    """
+    total = fits.data.lights.shape[0]
+    frames = training_counts(counts, total)
+    curve: dict[str, list] = {"frames": frames, "with_correction": [], "without_correction": []}
+    for n in frames:
+        idx = training_subset(total, n, seed)
+        for key, corrected in (("without_correction", False), ("with_correction", True)):
+            p = dataclasses.replace(params, spatial_correction=corrected)
+            curve[key].append(fits.get(p, idx)["relative_rms"])
+    return curve
+
+
+def _label(p: FitParams) -> str:
+    return f"K={p.kernels} {p.split}" + (f" tol={p.tolerance:g}" if p.tolerance > 0 else "")
+
+
+def speed_error(fits: CropFits, params: FitParams,
+                settings: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Fit time and held-out error of the run's fit with each setting's changes, all frames.
+
+    Parameters
+    ----------
+    settings : FitParams field overrides, e.g. ``{"kernels": 5, "split": "exhaustive"}``.
+
+    Returns
+    -------
+    One row per setting: ``label``, ``kernels``, ``split``, ``tolerance``, ``fit_s``
+    (wall time of the crop's fit), ``fit_ms_per_pixel`` (per fitted pixel),
+    ``relative_rms``, ``kernels_per_pixel``.
+    """
+    idx = np.arange(fits.data.lights.shape[0])
+    rows = []
+    for s in settings:
+        p = dataclasses.replace(params, **dict(s))
+        rows.append({"label": _label(p), "kernels": p.kernels, "split": p.split,
+                     "tolerance": p.tolerance, **fits.get(p, idx)})
+    return rows
+
+
+def run_study(data: StudyData, params: FitParams, *, training_frames: Sequence[int],
+              settings: Sequence[Mapping[str, Any]], seed: int = 0) -> dict[str, Any]:
+    """Both studies on one crop.
+
+    Returns
+    -------
+    ``{"training_curve": ..., "speed_error": ..., "facts": {...}}``: the first two as
+    :func:`training_curve` and :func:`speed_error` return them; ``facts``: the crop
+    window, fitted pixels, training and held-out frame counts, the study's seconds.
+    """
+    if data.held_images.shape[0] == 0:
+        raise InputError("study: no held-out frames to score (fit.holdout_pairs is 0?)")
+    start = time.perf_counter()
+    fits = CropFits(data)
+    curve = training_curve(fits, params, training_frames, seed)
+    speed = speed_error(fits, params, settings)
+    facts = {"crop": list(data.window), "pixels_fitted": int(data.mask.sum()),
+             "training_frames": int(data.lights.shape[0]),
+             "held_out_frames": int(data.held_images.shape[0]), "seed": seed,
+             "seconds": round(time.perf_counter() - start, 3)}
+    log.info("study on %s: %s; speed: %s", facts, curve,
+             [(r["label"], round(r["fit_s"], 3), round(r["relative_rms"], 4)) for r in speed])
+    return {"training_curve": curve, "speed_error": speed, "facts": facts}
