@@ -29,7 +29,7 @@ from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, fi
                               run_items, upstream)
 from pipeline.workdir import atomic_write_bytes
 from stages.lights import azimuth_sweep, sliding_bars
-from stages.relight import render_batch
+from stages.relight import prepare_render, render_batch
 
 STAGE = "render"
 MANIFEST = "frames.json"
@@ -89,8 +89,9 @@ def _render(ctx: RunContext, item: WorkItem, field, held_out, fills) -> ItemResu
     folder = ctx.workdir.render(seq.name)
     batch = ctx.config.render.batch_size
     frames, digests = [], []
+    plan = prepare_render(kf)
     for start in range(0, len(lights), batch):
-        chunk = render_batch(kf, lights[start:start + batch], batch=batch)
+        chunk = render_batch(kf, lights[start:start + batch], batch=batch, plan=plan)
         frames += write_exr_sequence(folder, chunk, stem=seq.name, start=start,
                                      attributes={"DateTime": ""})
         digests += [array_digest(f) for f in chunk]
