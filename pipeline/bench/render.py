@@ -122,8 +122,9 @@ def _median_s(fn, repeats: int) -> tuple[float, float]:
     return statistics.median(wall), statistics.median(cpu)
 
 
-def run(quick: bool, repeats: int, frames: int, batch: int, kernels: int, seed: int) -> list[str]:
-    height, width, map_height = QUICK if quick else FULL
+def run(size: tuple[int, int, int], repeats: int, frames: int, batch: int, kernels: int,
+        seed: int) -> list[str]:
+    height, width, map_height = size
     t = time.perf_counter()
     field = random_field(height, width, map_height, kernels, seed)
     build_s = time.perf_counter() - t
@@ -185,7 +186,10 @@ def run(quick: bool, repeats: int, frames: int, batch: int, kernels: int, seed: 
 
 
 def _handler(args: argparse.Namespace) -> int:
-    for line in run(args.quick, args.repeats, args.frames, args.batch, args.kernels, args.seed):
+    base = QUICK if args.quick else FULL
+    size = tuple(given or default for given, default in
+                 zip((args.height, args.width, args.map_height), base))
+    for line in run(size, args.repeats, args.frames, args.batch, args.kernels, args.seed):
         print(line)
     return 0
 
@@ -196,6 +200,9 @@ def register(subparsers) -> None:
         "render", help="relighting speed: single frame and batched sliding bars, with error",
         description=__doc__.split("\n\n")[1])
     parser.add_argument("--quick", action="store_true", help="256x192 field over 128x64 maps")
+    parser.add_argument("--height", type=int, help="field height in pixels (default 768)")
+    parser.add_argument("--width", type=int, help="field width in pixels (default 1024)")
+    parser.add_argument("--map-height", type=int, help="lat-long map height (default 256)")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per setting (median)")
     parser.add_argument("--frames", type=int, default=64, help="sliding-bar positions")
     parser.add_argument("--batch", type=int, default=32, help="frames per pass over the field")
