@@ -305,7 +305,7 @@ def render(field: KernelField, light: np.ndarray, *, out: np.ndarray | None = No
     return _render_padded(plan, table, out)
 
 
-def render_batch(field: KernelField, lights: np.ndarray, *, batch: int = 32,
+def render_batch(field: KernelField, lights: np.ndarray, *, batch: int = 16,
                  out: np.ndarray | None = None, plan: RenderPlan | None = None) -> np.ndarray:
     """Relight the field under a sequence of maps, reading the field once per batch.
 

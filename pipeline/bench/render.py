@@ -205,7 +205,7 @@ def register(subparsers) -> None:
     parser.add_argument("--map-height", type=int, help="lat-long map height (default 256)")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per setting (median)")
     parser.add_argument("--frames", type=int, default=64, help="sliding-bar positions")
-    parser.add_argument("--batch", type=int, default=32, help="frames per pass over the field")
+    parser.add_argument("--batch", type=int, default=16, help="frames per pass over the field")
     parser.add_argument("--kernels", type=int, default=25, help="kernels per pixel")
     parser.add_argument("--seed", type=int, default=0)
     parser.set_defaults(func=_handler)

@@ -176,7 +176,7 @@ def _fast_split(Gc, hc, bb, n, k, x, xc, fs, g, y):
             acc = gaj * da * d[j]
             for r in range(t):
                 acc -= L[t, r] * g[r]
-            g[t] = acc / L[t, t]
+            g[t] = acc * L[t, t]
         piv = 1.0
         lu = 0.0
         for t in range(p):
@@ -191,7 +191,7 @@ def _fast_split(Gc, hc, bb, n, k, x, xc, fs, g, y):
             acc = u[t] - g[t] * ya
             for r in range(t + 1, p):
                 acc -= L[r, t] * y[r]
-            y[t] = acc / L[t, t]
+            y[t] = acc * L[t, t]
         za = ya * da
         for t in range(p):
             j = pidx[t]
@@ -303,15 +303,21 @@ def _copy_state(n, n_sets, Gs, hs, Xs, Gd, hd, Xd):
 
 
 @numba.njit(cache=True)
-def _direct_rss(cols, n, X, bobs, N):
-    """Residual sum of squares over all N frames computed from the columns."""
+def _direct_rss(cols, n, X, bobs, N, r):
+    """Residual sum of squares over all N frames computed from the columns; ``r`` is
+    (N,) scratch. Column by column (contiguous, vectorised), each frame's residual
+    is still summed in kernel order."""
     rss = 0.0
     for c in range(3):
         for i in range(N):
-            r = -bobs[c, i]
-            for j in range(n):
-                r += X[c, j] * cols[j, c, i]
-            rss += r * r
+            r[i] = -bobs[c, i]
+        for j in range(n):
+            xj = X[c, j]
+            col = cols[j, c]
+            for i in range(N):
+                r[i] += xj * col[i]
+        for i in range(N):
+            rss += r[i] * r[i]
     return rss
 
 
@@ -465,7 +471,7 @@ def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
                 h[0, c, i] += h[1, c, i]
             bb[0, c] += bb[1, c]
         _solve_all(G, h, bb, n, X, nn)
-    return n, np.sqrt(_direct_rss(cols, n, X, bobs, N) / bb_all)
+    return n, np.sqrt(_direct_rss(cols, n, X, bobs, N, ca2[0, 0]) / bb_all)
 
 
 @numba.njit(cache=True)

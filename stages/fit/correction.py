@@ -57,6 +57,7 @@ def _neighbour_pass(sat, thr, obs, order, fw, th, tw, K, src_rects, src_n, src_w
     for t in numba.prange(T):
         lay, cols, G, h, bb, X = _k._new_work(K, N)
         Xb = np.zeros_like(X)
+        res = np.zeros(N)
         tried = np.zeros(8, np.int64)
         nn = _k._new_nnls(K)
         bobs = np.zeros((3, N))
@@ -107,7 +108,7 @@ def _neighbour_pass(sat, thr, obs, order, fw, th, tw, K, src_rects, src_n, src_w
                     for j in range(nq):
                         _k._column(sat, src_rects[bq, j, 0], src_rects[bq, j, 1],
                                    src_rects[bq, j, 2], src_rects[bq, j, 3], thr, cols[j])
-                    e = np.sqrt(_k._direct_rss(cols, nq, Xb, bobs, N) / bball)
+                    e = np.sqrt(_k._direct_rss(cols, nq, Xb, bobs, N, res) / bball)
                     if e < err[p]:
                         _store(p, nq, Xb, src_rects[bq], rects, weights, counts, err, e)
                         changed[p] = True
@@ -226,7 +227,7 @@ def _refine_positions(sat, thr, obs, order, fw, th, tw, K, targets, rects, weigh
                         break
                 if moved:
                     bball = bb[0, 0] + bb[0, 1] + bb[0, 2]
-                    e = np.sqrt(_k._direct_rss(cols, n, X, bobs, N) / bball)
+                    e = np.sqrt(_k._direct_rss(cols, n, X, bobs, N, ca[0]) / bball)
                     if e < err[p]:
                         _store(p, n, X, lay, rects, weights, counts, err, e)
 
