@@ -34,6 +34,7 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 
+from pipeline.atomic import atomic_write_text
 from pipeline.captures import SIDECAR_FORMAT, SIDECAR_SUFFIX
 from pipeline.errors import ConfigError
 from pipeline.imageio import write_image
@@ -118,12 +119,6 @@ def _stem(camera: str, posix: float, zone: ZoneInfo) -> tuple[str, str]:
     return local.strftime("%Y-%m-%d"), f"{camera}_{local.strftime('%Y%m%d_%H%M%S')}"
 
 
-def _write_json_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-
-
 def _write_bracket(folder: Path, stem: str, camera: str, frames: np.ndarray, times, posix: float,
                    zone: ZoneInfo, device_s: float) -> Path:
     stamp, subsec = _exif_local(posix, zone)
@@ -135,7 +130,7 @@ def _write_bracket(folder: Path, stem: str, camera: str, frames: np.ndarray, tim
         entries.append({"file": name, "exposure_time_s": float(t), "iso": 100})
     sidecar = folder / f"{stem}{SIDECAR_SUFFIX}"
     utc = datetime.fromtimestamp(posix, tz=timezone.utc).isoformat(timespec="milliseconds")
-    _write_json_atomic(sidecar, json.dumps({
+    atomic_write_text(sidecar, json.dumps({
         "format": SIDECAR_FORMAT, "camera": camera, "device_id": f"demo-{camera}",
         "time_utc": utc, "device_timestamp_s": round(device_s, 3), "frames": entries}, indent=1))
     return sidecar
@@ -262,7 +257,7 @@ def write_demo_site(root: str | os.PathLike, *, days: float = 2.0, interval_s: f
         city_timezone=city_timezone, probe=asdict(geometry) | {"size": sky_size},
         sky_exposure_times_s=tuple(float(t) for t in sky_exposure_times_s), frames=frames_out,
         class_counts=counts)
-    _write_json_atomic(root / TRUTH_FILE, truth.to_json())
+    atomic_write_text(root / TRUTH_FILE, truth.to_json())
     log.info("demo: %d sky and %d city captures in %s (offset %.1f s; %s)", len(sky_files),
              len(city_files), root, truth.offset_s, counts)
     return truth

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import json
 import logging
 import os
@@ -38,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.atomic import atomic_write_bytes, atomic_write_text
 from pipeline.errors import FieldFormatError
 from stages.errors import InputError
 from stages.field import KernelField, assemble_tiles, crop_field
@@ -274,17 +276,7 @@ def _read_header(path: Path) -> FieldMeta:
 
 
 def _write_json_atomic(dest: Path, doc: dict[str, Any]) -> None:
-    tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "w") as f:
-            json.dump(doc, f, indent=2, sort_keys=False)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, dest)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    atomic_write_text(dest, json.dumps(doc, indent=2, sort_keys=False) + "\n")
 
 
 def _unfinished_create(path: Path) -> bool:
@@ -425,18 +417,9 @@ class FieldStore:
             arrays["weight_scale"] = scale
         else:
             arrays["weights"] = w
-        dest = self.tile_path(key)
-        tmp = dest.with_name(f".{dest.stem}.tmp{os.getpid()}.npz")
-        try:
-            with open(tmp, "wb") as f:
-                np.savez(f, **arrays)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, dest)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        return dest
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
+        return atomic_write_bytes(self.tile_path(key), buffer.getvalue())
 
     def _tile_arrays(self, key: TileKey, names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
         path = self.tile_path(key)

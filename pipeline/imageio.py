@@ -1,8 +1,8 @@
 """Image files through OpenImageIO: every read and write of relume goes here.
 
 HDR goes to OpenEXR (half or float, zip by default); 8/16-bit files are camera or
-display formats. Writes are atomic: a temporary name in the same folder, then a
-rename, so a reader never sees half a file under the final name.
+display formats. Writes are atomic (:mod:`pipeline.atomic`): a temporary name in the same folder,
+then a rename, so a reader never sees half a file under the final name.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import OpenImageIO as oiio
 
+from pipeline.atomic import atomic_path
 from pipeline.errors import ImageFileError
 
 HDR_SUFFIXES = (".exr", ".hdr")
@@ -209,22 +210,16 @@ def write_image(path: str | os.PathLike, pixels: np.ndarray, *,
             spec.attribute(name, oiio.TypeDesc("uint8"), int(value))
         else:
             spec.attribute(name, value)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dest.with_name(f".{dest.stem}.tmp{os.getpid()}{dest.suffix}")
-    out = oiio.ImageOutput.create(str(tmp))
-    if out is None:
-        raise ImageFileError(f"{dest}: no writer for '{suffix}' ({_one_line(oiio.geterror())})")
-    try:
+    with atomic_path(dest) as tmp:
+        out = oiio.ImageOutput.create(str(tmp))
+        if out is None:
+            raise ImageFileError(f"{dest}: no writer for '{suffix}' ({_one_line(oiio.geterror())})")
         if not out.open(str(tmp), spec):
             raise ImageFileError(f"{dest}: cannot open for writing ({_one_line(out.geterror())})")
         ok = out.write_image(arr)
         out.close()
         if not ok:
             raise ImageFileError(f"{dest}: write failed ({_one_line(out.geterror())})")
-        os.replace(tmp, dest)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return dest
 
 

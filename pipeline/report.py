@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
+from pipeline.atomic import atomic_write_text
 from pipeline.errors import ImageFileError
 from pipeline.export import comparison_figure, figure_to_rgb, frame_metrics, png_bytes, prepare_destination
 from pipeline.imageio import read_image
@@ -246,14 +247,10 @@ def _section(key: str, body: str) -> str:
 
 def _atomic_write_text(dest: Path, text: str) -> Path:
     prepare_destination(dest)
-    tmp = dest.with_name(f".{dest.stem}.tmp{os.getpid()}{dest.suffix}")
     try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, dest)
+        return atomic_write_text(dest, text)
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
         raise ImageFileError(f"{dest}: cannot write ({exc.strerror or exc})") from exc
-    return dest
 
 
 def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation report",

@@ -22,7 +22,6 @@ run removes the temporaries a killed run left behind before it starts.
 
 from __future__ import annotations
 
-import os
 import re
 import shutil
 from dataclasses import dataclass
@@ -93,20 +92,3 @@ class WorkDir:
         """Create the top-level folders (idempotent)."""
         for sub in ("locks", "logs", *_OUTPUT_FOLDERS):
             (self.root / sub).mkdir(parents=True, exist_ok=True)
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary name and a rename (fsynced)."""
-    dest = Path(path)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, dest)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return dest

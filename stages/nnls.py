@@ -33,13 +33,8 @@ PIVOT_TOLERANCE = 1e-12
 #: gradient exceeds this fraction of ``||b||``.
 DUAL_TOLERANCE = 1e-11
 
-#: LLVM fast-math flags of the compiled loops: reassociation lets the dot products
-#: of the Cholesky steps vectorise (a serial ``acc -=`` chain runs at one FMA
-#: latency per term); no flag that assumes finite values.
-FASTMATH = {"reassoc", "contract"}
 
-
-@numba.njit(cache=True, fastmath=FASTMATH)
+@numba.njit(cache=True)
 def _factor(G, h, d, idx, p, L, u):
     """Cholesky factor ``L`` of the scaled passive matrix ``Gs[P,P]`` (``Gs = D G D``)
     and ``u = L^-1 hs[P]``. The diagonal is stored inverted (``L[s, s]`` holds
@@ -75,7 +70,7 @@ def _factor(G, h, d, idx, p, L, u):
     return q
 
 
-@numba.njit(cache=True, fastmath=FASTMATH)
+@numba.njit(cache=True)
 def _cholesky_solve(G, h, d, idx, p, L, y):
     """Solve ``Gs[P,P] y = hs[P]`` (see :func:`_factor`); returns the new ``p``,
     ``y[:p]`` in the order of ``idx``."""
@@ -88,7 +83,7 @@ def _cholesky_solve(G, h, d, idx, p, L, y):
     return q
 
 
-@numba.njit(cache=True, fastmath=FASTMATH)
+@numba.njit(cache=True)
 def _passive_solve(G, h, n, x, d, passive, idx, L, y):
     """Lawson-Hanson inner loop: from a feasible ``x`` supported on ``passive``,
     move to the least-squares solution of a passive set on which it is positive."""
@@ -131,7 +126,7 @@ def _passive_solve(G, h, n, x, d, passive, idx, L, y):
                 passive[i] = False
 
 
-@numba.njit(cache=True, fastmath=FASTMATH)
+@numba.njit(cache=True)
 def _nnls_gram(G, h, bb, n, x, d, passive, idx, L, y, blocked):
     """Lawson-Hanson NNLS on the first ``n`` variables of ``(G, h)``; returns the
     residual sum of squares ``||A x - b||^2`` (from the Gram terms, >= 0).

@@ -11,7 +11,8 @@ from pipeline.errors import ConfigError
 from pipeline.graph import STAGE_NAMES, select
 from pipeline.locks import LockBusy, exclusive_lock
 from pipeline.runners import ItemResult, RunContext, WorkItem, run_items
-from pipeline.workdir import WorkDir, atomic_write_bytes
+from pipeline.atomic import atomic_write_bytes
+from pipeline.workdir import WorkDir
 from stages.errors import RelumeError
 
 SITE = {

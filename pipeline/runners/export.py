@@ -30,7 +30,7 @@ from pipeline.report import build_report
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
 from pipeline.study import crop_study_data, run_study
-from pipeline.workdir import atomic_write_bytes
+from pipeline.atomic import atomic_write_bytes
 from stages.kernelviz import kernel_statistics
 
 log = logging.getLogger(__name__)

@@ -27,7 +27,7 @@ from pipeline.fieldstore import FieldStore, array_digest, load_field
 from pipeline.imageio import read_image
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, file_hash, hash_json,
                               run_items, upstream)
-from pipeline.workdir import atomic_write_bytes
+from pipeline.atomic import atomic_write_bytes
 from stages.lights import azimuth_sweep, sliding_bars
 from stages.relight import prepare_render, render_batch
 

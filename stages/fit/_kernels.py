@@ -153,13 +153,13 @@ def _refactor(G, h, bb, n, x, fs):
 
 
 @numba.njit(cache=True)
-def _fast_split(Gc, hc, bb, n, k, x, xc, fs, g, y):
+def _fast_split(Gc, hc, bb, n, k, x, xc, fs, g, y, act):
     """NNLS of one channel after splitting kernel k (slot k = half a, slot n = b),
     from the parent's factor in O(p^2): the span of the new passive set equals the
     parent's plus column a, so one bordered Cholesky step solves it, and
     ``w_a = z_k + z_a``, ``w_b = z_k``. Returns the rss, or -1 when the result is not
     the NNLS optimum (a weight <= 0, a positive gradient, a tiny pivot): the caller
-    then runs the full active-set solve."""
+    then runs the full active-set solve. ``g``, ``y``, ``act`` are scratch."""
     L, u, pidx, d, sc = fs
     if sc[2] == 0.0:
         return -1.0
@@ -210,13 +210,18 @@ def _fast_split(Gc, hc, bb, n, k, x, xc, fs, g, y):
         xc[k] = 0.0
         xc[n] = x[k]
     tol = DUAL_TOLERANCE * np.sqrt(max(bb, 0.0))
+    m = 0
+    for i in range(n + 1):
+        if xc[i] > 0.0:
+            act[m] = i
+            m += 1
     for j in range(n + 1):
         if xc[j] > 0.0 or Gc[j, j] <= 0.0:
             continue
         gr = hc[j]
-        for i in range(n + 1):
-            if xc[i] > 0.0:
-                gr -= Gc[j, i] * xc[i]
+        for t in range(m):
+            i = act[t]
+            gr -= Gc[j, i] * xc[i]
         if gr / np.sqrt(Gc[j, j]) > tol:
             return -1.0
     return rss
@@ -278,7 +283,8 @@ def _eval_split(sat, thr, ranges, n_sets, rects, n, cols, G, h, bb, X, k, d, bob
     rss = 0.0
     for c in range(3):
         fs = (fast[0][c], fast[1][c], fast[2][c], fast[3][c], fast[4][c])
-        r = _fast_split(Gc[0, c], hc[0, c], bb[0, c], n, k, X[c], Xc[c], fs, nn[0], nn[4])
+        r = _fast_split(Gc[0, c], hc[0, c], bb[0, c], n, k, X[c], Xc[c], fs, nn[0], nn[4],
+                        nn[2])
         if r < 0.0:
             for i in range(n):
                 Xc[c, i] = X[c, i]
