@@ -98,6 +98,7 @@ fit:                             # stages.fit.FitParams + distribution
   scheduler: null                # tcp://host:8786 to use an existing Dask cluster
   holdout_pairs: 8               # kept out of the fit, used for validation
   refine_min_new_pairs: 10       # ingest refits when this many new usable pairs arrived
+  mask: null                     # city-sized mask image (non-zero = fit); null: pixels that vary. Pixels clipped in any training frame are never fitted
 
 render:
   batch_size: 16                 # frames per read of the field

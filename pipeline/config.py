@@ -236,6 +236,8 @@ class _FitExtra(_Strict):
                                                     "(evenly spaced in time)")
     refine_min_new_pairs: int = Field(10, ge=1, description="ingest refines the field when at least "
                                                             "this many new usable pairs arrived")
+    mask: Path | None = Field(None, description="city-sized mask image: non-zero = fit this pixel "
+                                                "(paper §6); None: pixels that vary")
 
     def params(self) -> FitParams:
         """The section as the stage's :class:`~stages.fit.FitParams`."""
@@ -527,6 +529,8 @@ def _check_input_files(top: Path, config: Config) -> None:
         if isinstance(getattr(config.cameras, name).response, Path)]
     if config.probe.occlusion_mask is not None:
         named.append(("probe.occlusion_mask", config.probe.occlusion_mask))
+    if config.fit.mask is not None:
+        named.append(("fit.mask", config.fit.mask))
     named += [(f"render.sequences.{i}.map", Path(s.map)) for i, s in enumerate(config.render.sequences)
               if isinstance(s, RotationSequence) and s.map not in SHIPPED_MAPS]
     missing = [f"  {key}: no such file {path} (relative paths are resolved against {top.parent})"
@@ -553,10 +557,13 @@ def _resolve_paths(config: Config, base: Path) -> Config:
     probe = config.probe
     if probe.occlusion_mask is not None:
         probe = probe.model_copy(update={"occlusion_mask": absolute(probe.occlusion_mask)})
+    fit = config.fit
+    if fit.mask is not None:
+        fit = fit.model_copy(update={"mask": absolute(fit.mask)})
     sequences = tuple(
         s.model_copy(update={"map": str(absolute(Path(s.map)))})
         if isinstance(s, RotationSequence) and s.map not in SHIPPED_MAPS else s
         for s in config.render.sequences)
     return config.model_copy(update={
-        "paths": paths, "cameras": config.cameras.model_copy(update=cams), "probe": probe,
+        "paths": paths, "cameras": config.cameras.model_copy(update=cams), "probe": probe, "fit": fit,
         "render": config.render.model_copy(update={"sequences": sequences})})

@@ -25,9 +25,9 @@ import numpy as np
 
 from pipeline.distributed import fit_tiled
 from pipeline.fieldstore import HEADER_NAME, FieldStore
-from pipeline.imageio import read_image
-from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
-                              upstream)
+from pipeline.imageio import read_channels, read_image
+from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, file_hash, hash_json,
+                              run_items, upstream)
 from stages.errors import InputError
 from stages.fit import auto_mask
 
@@ -62,7 +62,8 @@ def split_holdout(pairs: list[tuple[str, str]], n: int) -> tuple[list, list]:
 def fit_params(ctx: RunContext) -> dict:
     """What decides the field's content (not where it runs: workers, scheduler)."""
     fit = ctx.config.fit
-    return {"params": fit.params(), "tile_size": fit.tile_size, "holdout_pairs": fit.holdout_pairs}
+    return {"params": fit.params(), "tile_size": fit.tile_size, "holdout_pairs": fit.holdout_pairs,
+            "mask": file_hash(fit.mask) if fit.mask is not None else None}
 
 
 def run(ctx: RunContext) -> StageSummary:
@@ -91,15 +92,35 @@ def run(ctx: RunContext) -> StageSummary:
     return summary
 
 
-def _stack(files: list[tuple[str, str]], what: str) -> np.ndarray:
-    """(N, H, W, 3) from the RGB of each file; all must have the first one's size."""
-    arrays = [read_image(path, rgb=False)[0][..., :3] for _, path in files]
+def _stack(files: list[tuple[str, str]], what: str, channels: tuple[str, ...] = ("R", "G", "B")
+           ) -> np.ndarray:
+    """(N, H, W, C) of the named channels of each file; all must have the first one's size."""
+    arrays = [read_channels(path, channels)[0] for _, path in files]
     for (key, path), a in zip(files, arrays):
         if a.shape != arrays[0].shape:
             raise InputError(f"{what} of {key} ({path}) is {a.shape[1]}x{a.shape[0]}, the first one "
                              f"({files[0][0]}) {arrays[0].shape[1]}x{arrays[0].shape[0]}; every "
                              "frame of a fit needs the same size")
     return np.stack(arrays)
+
+
+def _fit_mask(images: np.ndarray, saturated: np.ndarray, mask_path: Path | None
+              ) -> tuple[np.ndarray, int]:
+    """Pixels to fit: the configured mask (or those that vary), less any pixel clipped
+    in a training frame (a clipped value is no measurement: DESIGN.md)."""
+    if mask_path is None:
+        mask = auto_mask(images)
+    else:
+        pixels, _ = read_image(mask_path)
+        if pixels.shape[:2] != images.shape[1:3]:
+            raise InputError(f"{mask_path}: fit.mask is {pixels.shape[1]}x{pixels.shape[0]}, the city "
+                             f"images are {images.shape[2]}x{images.shape[1]}")
+        mask = (pixels != 0).any(axis=2)
+    clipped = saturated.any(axis=0) & mask
+    if clipped.any():
+        log.warning("fit: %d city pixels are clipped in at least one training frame; they get no "
+                    "kernels", int(clipped.sum()))
+    return mask & ~clipped, int(clipped.sum())
 
 
 def _fit(ctx: RunContext, item: WorkItem, params: dict, previous) -> ItemResult:
@@ -113,8 +134,9 @@ def _fit(ctx: RunContext, item: WorkItem, params: dict, previous) -> ItemResult:
         init = previous.path
     store = ctx.workdir.field_dir / f"field-{hash_json([item.input_hash, params_hash, init])[:16]}.relume"
     lights = _stack([(s, fills[s].output_path) for s, _ in train], "sky map")
-    images = _stack([(c, hdrs[c].output_path) for _, c in train], "city image")
-    mask = auto_mask(images)
+    city = _stack([(c, hdrs[c].output_path) for _, c in train], "city image", ("R", "G", "B", "S"))
+    images = np.ascontiguousarray(city[..., :3])
+    mask, n_saturated = _fit_mask(images, city[..., 3] > 0.5, cfg.mask)
     log.info("fit: %d pairs, city %dx%d (%d pixels fitted), sky maps %dx%d, %s", len(train),
              images.shape[2], images.shape[1], int(mask.sum()), lights.shape[2], lights.shape[1],
              f"refining {init}" if init else "from scratch")
@@ -127,6 +149,7 @@ def _fit(ctx: RunContext, item: WorkItem, params: dict, previous) -> ItemResult:
     seconds = time.perf_counter() - start
     error = FieldStore.open(store).assemble_error()
     values = {"training_pairs": len(train), "held_out": [list(p) for p in held_out],
+              "saturated_pixels": n_saturated,
               "kernels": field.n_kernels, "kernels_per_pixel": field.n_kernels / max(1, int(mask.sum())),
               "fit_seconds": round(seconds, 3),
               "mean_error": float(error[np.isfinite(error)].mean()) if np.isfinite(error).any() else None,
