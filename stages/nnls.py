@@ -37,9 +37,7 @@ DUAL_TOLERANCE = 1e-11
 @numba.njit(cache=True)
 def _factor(G, h, d, idx, p, L, u):
     """Cholesky factor ``L`` of the scaled passive matrix ``Gs[P,P]`` (``Gs = D G D``)
-    and ``u = L^-1 hs[P]``. The diagonal is stored inverted (``L[s, s]`` holds
-    ``1 / l_ss``): the substitutions multiply instead of dividing, whose latency
-    would otherwise set the pace of these short serial loops.
+    and ``u = L^-1 hs[P]``.
 
     ``idx[:p]`` lists the passive variables; a variable whose squared pivot falls
     below PIVOT_TOLERANCE is dropped from the list. Returns the new ``p``.
@@ -53,20 +51,20 @@ def _factor(G, h, d, idx, p, L, u):
             acc = G[j, i] * dj * d[i]
             for r in range(s):
                 acc -= L[q, r] * L[s, r]
-            L[q, s] = acc * L[s, s]
+            L[q, s] = acc / L[s, s]
         piv = G[j, j] * dj * dj
         for r in range(q):
             piv -= L[q, r] * L[q, r]
         if piv <= PIVOT_TOLERANCE:
             continue
-        L[q, q] = 1.0 / np.sqrt(piv)
+        L[q, q] = np.sqrt(piv)
         idx[q] = j
         q += 1
     for s in range(q):
         acc = h[idx[s]] * d[idx[s]]
         for r in range(s):
             acc -= L[s, r] * u[r]
-        u[s] = acc * L[s, s]
+        u[s] = acc / L[s, s]
     return q
 
 
@@ -79,7 +77,7 @@ def _cholesky_solve(G, h, d, idx, p, L, y):
         acc = y[s]
         for r in range(s + 1, q):
             acc -= L[r, s] * y[r]
-        y[s] = acc * L[s, s]
+        y[s] = acc / L[s, s]
     return q
 
 

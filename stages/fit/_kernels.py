@@ -159,7 +159,8 @@ def _fast_split(Gc, hc, bb, n, k, x, xc, fs, g, y, act):
     parent's plus column a, so one bordered Cholesky step solves it, and
     ``w_a = z_k + z_a``, ``w_b = z_k``. Returns the rss, or -1 when the result is not
     the NNLS optimum (a weight <= 0, a positive gradient, a tiny pivot): the caller
-    then runs the full active-set solve. ``g``, ``y``, ``act`` are scratch."""
+    then runs the full active-set solve. ``g``, ``y`` and ``act`` (int) are scratch;
+    ``act`` lists the new passive set, so the optimality test sums over it alone."""
     L, u, pidx, d, sc = fs
     if sc[2] == 0.0:
         return -1.0
@@ -176,7 +177,7 @@ def _fast_split(Gc, hc, bb, n, k, x, xc, fs, g, y, act):
             acc = gaj * da * d[j]
             for r in range(t):
                 acc -= L[t, r] * g[r]
-            g[t] = acc * L[t, t]
+            g[t] = acc / L[t, t]
         piv = 1.0
         lu = 0.0
         for t in range(p):
@@ -191,7 +192,7 @@ def _fast_split(Gc, hc, bb, n, k, x, xc, fs, g, y, act):
             acc = u[t] - g[t] * ya
             for r in range(t + 1, p):
                 acc -= L[r, t] * y[r]
-            y[t] = acc * L[t, t]
+            y[t] = acc / L[t, t]
         za = ya * da
         for t in range(p):
             j = pidx[t]
