@@ -163,8 +163,8 @@ def register(subparsers) -> None:
     p.add_argument("--no-spatial-correction", action="store_true",
                    help="skip the neighbour-layout and position refinement step (§5.3)")
     p.add_argument("--frame-weighting", choices=FRAME_WEIGHTINGS, default=d.frame_weighting,
-                   help="energy: each frame pair normalised by its illumination energy "
-                        "(default %(default)s)")
+                   help="rows of each frame pair divided by its illumination energy (energy), by its "
+                        "square root (sqrt_energy) or left as measured (none) (default %(default)s)")
     p.add_argument("--tile", type=positive_int, default=32, metavar="N", help="tile edge in pixels (default %(default)s)")
     p.add_argument("--halo", type=int, default=None, metavar="N",
                    help="pixels fitted around each tile and cropped (default 2 with spatial "
