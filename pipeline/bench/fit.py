@@ -243,8 +243,8 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
                          ("crop: paper", paper),
                          ("crop: paper, unweighted frames", FitParams(
                              kernels=kernels, split="energy", frame_weighting="none")),
-                         ("crop: paper, sqrt-energy frames", FitParams(
-                             kernels=kernels, split="energy", frame_weighting="sqrt_energy"))):
+                         ("crop: paper, energy-weighted frames", FitParams(
+                             kernels=kernels, split="energy", frame_weighting="energy"))):
         fit_c, wall_c, peak_c = _timed_fit(lambda: fit_field(sub_l, sub_i, params), 1)
         yield row(f"{name} ({cw}x{ch})", fit_c, wall_c, peak_c, n_crop)
     for n in SWEEP:
