@@ -495,6 +495,18 @@ def _load_obs(obs, y, x, order, fw, bobs):
             bobs[c, i] = obs[f, y, x, c] * fw[f]
 
 
+@numba.njit(cache=True)
+def _store(p, n, X, rects_src, rects, weights, counts, err, e):
+    """Copy one pixel's n kernels (rects_src, weights X (3, K)) and error into row p."""
+    counts[p] = n
+    err[p] = e
+    for j in range(n):
+        for q in range(4):
+            rects[p, j, q] = rects_src[j, q]
+        for c in range(3):
+            weights[p, j, c] = X[c, j]
+
+
 @numba.njit(parallel=True, cache=True)
 def _fit_tile(sat, obs, mask, order, ranges, fw, thr, K, exhaustive, tol,
               init_offsets, init_rects, out_rects, out_w, out_n, out_err, T):
@@ -524,10 +536,4 @@ def _fit_tile(sat, obs, mask, order, ranges, fw, thr, K, exhaustive, tol,
                 n, err = _fit_pixel(sat, thr, ranges, K, exhaustive, tol,
                                     init_rects[o0:], n_init, bobs, rects, cols, G, h, bb, X,
                                     cand, Gp, hp, Xp, nn, fast)
-                out_n[p] = n
-                out_err[p] = err
-                for j in range(n):
-                    for q in range(4):
-                        out_rects[p, j, q] = rects[j, q]
-                    for c in range(3):
-                        out_w[p, j, c] = X[c, j]
+                _store(p, n, X, rects, out_rects, out_w, out_n, out_err, err)

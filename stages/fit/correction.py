@@ -36,17 +36,6 @@ def _same_layout(a, na, b, nb):
     return True
 
 
-@numba.njit(cache=True)
-def _store(p, n, X, rects_src, rects, weights, counts, err, e):
-    counts[p] = n
-    err[p] = e
-    for j in range(n):
-        for q in range(4):
-            rects[p, j, q] = rects_src[j, q]
-        for c in range(3):
-            weights[p, j, c] = X[c, j]
-
-
 @numba.njit(parallel=True, cache=True)
 def _neighbour_pass(sat, thr, obs, order, fw, th, tw, K, src_rects, src_n, src_w, active,
                     rects, weights, counts, err, threshold, changed, T):
@@ -110,7 +99,7 @@ def _neighbour_pass(sat, thr, obs, order, fw, th, tw, K, src_rects, src_n, src_w
                                    src_rects[bq, j, 2], src_rects[bq, j, 3], thr, cols[j])
                     e = np.sqrt(_k._direct_rss(cols, nq, Xb, bobs, N, res) / bball)
                     if e < err[p]:
-                        _store(p, nq, Xb, src_rects[bq], rects, weights, counts, err, e)
+                        _k._store(p, nq, Xb, src_rects[bq], rects, weights, counts, err, e)
                         changed[p] = True
 
 
@@ -229,7 +218,7 @@ def _refine_positions(sat, thr, obs, order, fw, th, tw, K, targets, rects, weigh
                     bball = bb[0, 0] + bb[0, 1] + bb[0, 2]
                     e = np.sqrt(_k._direct_rss(cols, n, X, bobs, N, ca[0]) / bball)
                     if e < err[p]:
-                        _store(p, n, X, lay, rects, weights, counts, err, e)
+                        _k._store(p, n, X, lay, rects, weights, counts, err, e)
 
 
 def correct_dense(prob, params: FitParams, rects: np.ndarray, weights: np.ndarray,
