@@ -69,16 +69,23 @@ def _environment(sky: np.ndarray, sun_dir: np.ndarray, sun_energy: float):
     return radiance
 
 
+def _subpixel_directions(height: int, row: int, s: int) -> np.ndarray:
+    """(s, 2 height s, 3) unit directions of an s x s grid of sub-pixels in each pixel of
+    one map row, in the lat-long convention of :mod:`stages.latlong`."""
+    w = 2 * height
+    lon = np.pi - 2 * np.pi * (np.arange(w * s) + 0.5) / (w * s)
+    elev = np.pi / 2 - np.pi * (row + (np.arange(s) + 0.5) / s) / height
+    return np.stack(np.broadcast_arrays(np.cos(elev)[:, None] * np.sin(lon)[None, :],
+                                        np.sin(elev)[:, None],
+                                        np.cos(elev)[:, None] * np.cos(lon)[None, :]), axis=-1)
+
+
 def _pixel_average(env, height: int, s: int) -> np.ndarray:
     """Truth lat-long: the environment averaged over s x s samples per pixel."""
     out = np.zeros((height, 2 * height, 3))
     w = 2 * height
-    lon = np.pi - 2 * np.pi * (np.arange(w * s) + 0.5) / (w * s)
     for row in range(height):
-        elev = np.pi / 2 - np.pi * (row + (np.arange(s) + 0.5) / s) / height
-        d = np.stack(np.broadcast_arrays(np.cos(elev)[:, None] * np.sin(lon)[None, :],
-                                         np.sin(elev)[:, None],
-                                         np.cos(elev)[:, None] * np.cos(lon)[None, :]), axis=-1)
+        d = _subpixel_directions(height, row, s)
         vals = env(d.reshape(-1, 3)).reshape(s, w, s, 3)
         out[row] = vals.mean(axis=(0, 2))
     return out
@@ -90,12 +97,8 @@ def _exact_inverse(image: np.ndarray, geometry: ProbeGeometry, height: int, s: i
 
     w = 2 * height
     out = np.zeros((height, w, 3))
-    lon = np.pi - 2 * np.pi * (np.arange(w * s) + 0.5) / (w * s)
     for row in range(height):
-        elev = np.pi / 2 - np.pi * (row + (np.arange(s) + 0.5) / s) / height
-        d = np.stack(np.broadcast_arrays(np.cos(elev)[:, None] * np.sin(lon)[None, :],
-                                         np.sin(elev)[:, None],
-                                         np.cos(elev)[:, None] * np.cos(lon)[None, :]), axis=-1)
+        d = _subpixel_directions(height, row, s)
         x, y, valid = direction_to_sphere_pixel(d, geometry, image.shape[:2])
         for c in range(3):
             vals = map_coordinates(image[..., c].astype(np.float64), [y.ravel(), x.ravel()],
