@@ -35,15 +35,17 @@ DUAL_TOLERANCE = 1e-11
 
 
 @numba.njit(cache=True)
-def _factor(G, h, d, idx, p, L, u):
+def _factor(G, h, d, idx, p, L, u, start=0):
     """Cholesky factor ``L`` of the scaled passive matrix ``Gs[P,P]`` (``Gs = D G D``)
     and ``u = L^-1 hs[P]``.
 
     ``idx[:p]`` lists the passive variables; a variable whose squared pivot falls
-    below PIVOT_TOLERANCE is dropped from the list. Returns the new ``p``.
+    below PIVOT_TOLERANCE is dropped from the list. Returns the new ``p``. Rows
+    before ``start`` are taken as already computed (their variables, and so their
+    rows of L and entries of u, are unchanged).
     """
-    q = 0
-    for t in range(p):
+    q = start
+    for t in range(start, p):
         j = idx[t]
         dj = d[j]
         for s in range(q):
@@ -60,7 +62,7 @@ def _factor(G, h, d, idx, p, L, u):
         L[q, q] = np.sqrt(piv)
         idx[q] = j
         q += 1
-    for s in range(q):
+    for s in range(start, q):
         acc = h[idx[s]] * d[idx[s]]
         for r in range(s):
             acc -= L[s, r] * u[r]
@@ -122,6 +124,50 @@ def _passive_solve(G, h, n, x, d, passive, idx, L, y):
             if s == smin or x[i] <= 0.0:
                 x[i] = 0.0
                 passive[i] = False
+
+
+@numba.njit(cache=True)
+def _solve_support(G, h, bb, n, x, d, idx, L, y):
+    """NNLS optimum of ``(G, h)`` on the first ``n`` variables if its support is the
+    support of ``x`` on entry: the least-squares solution on that support, accepted
+    only if it is positive and no other column has a positive gradient (the KKT
+    conditions). Returns the rss with ``x`` the solution, or -1 (``x`` unchanged)
+    when the guess is wrong or a support column is dependent. ``d`` holds the Jacobi
+    scales ``1 / sqrt(G_jj)`` (0 where ``G_jj = 0``); ``idx``, ``L`` and ``y`` are
+    scratch of length >= n. One Cholesky factorisation: a cheap first try before
+    :func:`_nnls_gram`."""
+    p = 0
+    for j in range(n):
+        if x[j] > 0.0 and d[j] > 0.0:
+            idx[p] = j
+            p += 1
+    q = _factor(G, h, d, idx, p, L, y)
+    if q < p:
+        return -1.0
+    uu = 0.0
+    for s in range(q):
+        uu += y[s] * y[s]
+    for s in range(q - 1, -1, -1):
+        acc = y[s]
+        for r in range(s + 1, q):
+            acc -= L[r, s] * y[r]
+        y[s] = acc / L[s, s]
+        if y[s] <= 0.0:
+            return -1.0
+    tol = DUAL_TOLERANCE * np.sqrt(max(bb, 0.0))
+    for j in range(n):
+        if d[j] == 0.0 or x[j] > 0.0:
+            continue
+        g = h[j]
+        for s in range(q):
+            g -= G[j, idx[s]] * y[s] * d[idx[s]]
+        if g * d[j] > tol:
+            return -1.0
+    for j in range(n):
+        x[j] = 0.0
+    for s in range(q):
+        x[idx[s]] = y[s] * d[idx[s]]
+    return max(bb - uu, 0.0)
 
 
 @numba.njit(cache=True)

@@ -24,7 +24,8 @@ def _column(sat, rect, fw, thr):
     return v * fw[:, None]
 
 
-def _solve(sat, rects, fw, thr, b):
+def solve_layout(sat, rects, fw, thr, b):
+    """Weights (n, 3) and rss of one layout by scipy NNLS per channel; b is weighted."""
     a = np.stack([_column(sat, r, fw, thr) for r in rects], axis=1)  # (N, n, 3)
     weights = np.zeros((len(rects), 3))
     rss = 0.0
@@ -56,7 +57,7 @@ def reference_fit_pixel(sat, b, fw, thr, kernels, exhaustive, tolerance):
         return [], np.zeros((0, 3)), 0.0
     h, w = sat.shape[0] - 1, sat.shape[1] - 1
     rects = [(0, h, 0, w)]
-    weights, rss = _solve(sat, rects, fw, thr, b)
+    weights, rss = solve_layout(sat, rects, fw, thr, b)
     while len(rects) < kernels and rss > tolerance ** 2 * bb:
         if exhaustive:
             ks = range(len(rects))
@@ -74,7 +75,7 @@ def reference_fit_pixel(sat, b, fw, thr, kernels, exhaustive, tolerance):
                     continue
                 a, c = _halves(rects[k], d)
                 cand = rects[:k] + [a] + rects[k + 1:] + [c]
-                cw, crss = _solve(sat, cand, fw, thr, b)
+                cw, crss = solve_layout(sat, cand, fw, thr, b)
                 if best is None or crss < best[2] - SPLIT_TIE * bb:
                     best = (cand, cw, crss)
         if best is None:

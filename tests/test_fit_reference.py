@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from reference_fit import random_problem, reference_fit_tile
+from reference_fit import random_problem, reference_fit_tile, solve_layout
 from stages.fit import FitParams, fit_tile
+from stages.fit.subdivision import prepare
 from stages.sat import corner_major, summed_area_table
 
 #: Weights are stored as float32; the engine works on the normal equations.
@@ -32,3 +33,29 @@ def test_fast_equals_reference(rng, split, weighting):
                                    atol=WEIGHT_RTOL * np.abs(weights).max(initial=0.0))
         assert abs(fast.error.flat[p] - err) <= ERROR_ATOL
     assert f.kernels_per_pixel()[1, 2] == 0
+
+
+@pytest.mark.parametrize("kernels", [2, 3, 5, 8])
+def test_weights_are_nnls_optimal_where_halves_are_parallel(rng, kernels):
+    """Lights whose lower half is one fixed pattern scaled per frame (a uniformly lit
+    ground): every rectangle there has a column parallel to every other, so splits
+    hit the engine's shortcuts (a half parallel to its parent, one half dropped).
+    Layouts may then part from the reference at exact ties, but whatever layout a
+    pixel ends with, its weights must be the NNLS optimum for it (scipy)."""
+    lights, _, obs = random_problem(rng, map_height=6, tile=(4, 4))
+    h = lights.shape[1]
+    scale = rng.random((lights.shape[0], 1, 1, 3)) * 5.0
+    lights[:, h // 2:] = scale * rng.random((1, h - h // 2, lights.shape[2], 3))
+    transport = rng.random((4, 4, h, 2 * h, 3))
+    obs = np.einsum("nhwc,yxhwc->nyxc", lights, transport).astype(np.float32)
+    sat = corner_major(summed_area_table(lights))
+    params = FitParams(kernels=kernels, split="energy", spatial_correction=False)
+    fast = fit_tile(sat, obs, None, params)
+    prob = prepare(sat, obs, None, params)
+    f = fast.field
+    for p in range(16):
+        b = prob.obs[:, p // 4, p % 4, :].astype(np.float64) * prob.fw[:, None]
+        rects = [tuple(r) for r in f.rects[f.offsets[p]:f.offsets[p + 1]]]
+        _, rss = solve_layout(prob.sat, rects, prob.fw, prob.thr, b)
+        ref_err = np.sqrt(rss / (b ** 2).sum())
+        assert abs(fast.error.flat[p] - ref_err) <= ERROR_ATOL, f"pixel {p}"

@@ -27,9 +27,15 @@ import numba
 import numpy as np
 
 from stages.fit.params import SPLIT_TIE
-from stages.nnls import DUAL_TOLERANCE, PIVOT_TOLERANCE, _factor, _nnls_gram
+from stages.nnls import (DUAL_TOLERANCE, PIVOT_TOLERANCE, _factor, _nnls_gram,
+                         _solve_support)
 
 _FAST = {"reassoc", "contract"}
+#: :func:`_fast_split` results that are not an rss: run the full solve, or first try
+#: the support without half a (b) of the split.
+_FALLBACK = -1.0
+_DROP_A = -2.0
+_DROP_B = -3.0
 
 
 @numba.njit(cache=True, fastmath=_FAST)
@@ -61,9 +67,13 @@ def _difference(ck, ca, thr, out):
 
 @numba.njit(cache=True, fastmath=_FAST)
 def _dot(a, b, lo, hi):
+    """``a[lo:hi] . b[lo:hi]``. Unsigned indices: with a signed ``lo`` numba's
+    negative-index test keeps the loop from vectorising (7x slower)."""
     s = 0.0
-    for i in range(lo, hi):
-        s += a[i] * b[i]
+    ulo = numba.uint64(lo)
+    for i in range(hi - lo):
+        t = ulo + numba.uint64(i)
+        s += a[t] * b[t]
     return s
 
 
@@ -132,18 +142,29 @@ def _set_rss(G, h, bb, n, X, s):
 
 
 @numba.njit(cache=True)
-def _refactor(G, h, bb, n, x, fs):
-    """Store the parent's passive-set Cholesky state of one channel in ``fs``
-    (L, u, pidx, d, scalars) for :func:`_fast_split`; scalars = (p, bb - u.u, ok)."""
+def _refactor(G, h, bb, n, x, fs, k):
+    """Store the passive-set Cholesky state of one channel in ``fs`` (L, u, pidx, d,
+    scalars) for :func:`_fast_split`; scalars = (p, bb - u.u, ok). ``k >= 0``: the
+    state is the parent's and kernel k has just split (column k changed, column
+    n - 1 is new), so the rows of the factor before k's stay as they are."""
     L, u, pidx, d, sc = fs
-    for j in range(n):
-        d[j] = 1.0 / np.sqrt(G[j, j]) if G[j, j] > 0.0 else 0.0
+    if k < 0:
+        for j in range(n):
+            d[j] = 1.0 / np.sqrt(G[j, j]) if G[j, j] > 0.0 else 0.0
+        q_old = 0
+    else:
+        for j in (k, n - 1):
+            d[j] = 1.0 / np.sqrt(G[j, j]) if G[j, j] > 0.0 else 0.0
+        q_old = int(sc[0])
     p = 0
+    start = -1
     for j in range(n):
         if x[j] > 0.0:
+            if start < 0 and not (p < q_old and pidx[p] == j and j != k):
+                start = p
             pidx[p] = j
             p += 1
-    q = _factor(G, h, d, pidx, p, L, u)
+    q = _factor(G, h, d, pidx, p, L, u, p if start < 0 else start)
     uu = 0.0
     for t in range(q):
         uu += u[t] * u[t]
@@ -157,13 +178,15 @@ def _fast_split(Gc, hc, bb, n, k, x, xc, fs, g, y, act):
     """NNLS of one channel after splitting kernel k (slot k = half a, slot n = b),
     from the parent's factor in O(p^2): the span of the new passive set equals the
     parent's plus column a, so one bordered Cholesky step solves it, and
-    ``w_a = z_k + z_a``, ``w_b = z_k``. Returns the rss, or -1 when the result is not
-    the NNLS optimum (a weight <= 0, a positive gradient, a tiny pivot): the caller
-    then runs the full active-set solve. ``g``, ``y`` and ``act`` (int) are scratch;
+    ``w_a = z_k + z_a``, ``w_b = z_k``. Returns the rss, or a code < 0 when the result
+    is not the NNLS optimum: :data:`_DROP_A` / :data:`_DROP_B` when only that half's
+    weight is <= 0 (or, for b, column a lies in the parent's span), so the optimum
+    most likely keeps the other half alone; :data:`_FALLBACK` otherwise (another
+    weight <= 0, a positive gradient). ``g``, ``y`` and ``act`` (int) are scratch;
     ``act`` lists the new passive set, so the optimality test sums over it alone."""
     L, u, pidx, d, sc = fs
     if sc[2] == 0.0:
-        return -1.0
+        return _FALLBACK
     p = int(sc[0])
     for i in range(n):
         xc[i] = x[i]
@@ -171,9 +194,15 @@ def _fast_split(Gc, hc, bb, n, k, x, xc, fs, g, y, act):
     rss = sc[1]
     if x[k] > 0.0 and Gc[k, k] > 0.0 and Gc[n, n] > 0.0:
         da = 1.0 / np.sqrt(Gc[k, k])
+        ak = Gc[k, k] + Gc[k, n]
+        if 1.0 - (ak * da * d[k]) ** 2 <= PIVOT_TOLERANCE:
+            # a is parallel to k (so is b): a takes k's place with the same prediction,
+            # the parent's rss and gradients, and b's gradient is a multiple of k's (0).
+            xc[k] = x[k] / (ak * d[k] * d[k])
+            return sc[1]
         for t in range(p):
             j = pidx[t]
-            gaj = Gc[k, k] + Gc[k, n] if j == k else Gc[k, j]
+            gaj = ak if j == k else Gc[k, j]
             acc = gaj * da * d[j]
             for r in range(t):
                 acc -= L[t, r] * g[r]
@@ -184,7 +213,7 @@ def _fast_split(Gc, hc, bb, n, k, x, xc, fs, g, y, act):
             piv -= g[t] * g[t]
             lu += g[t] * u[t]
         if piv <= PIVOT_TOLERANCE:
-            return -1.0
+            return _DROP_B
         laa = np.sqrt(piv)
         ua = (hc[k] * da - lu) / laa
         ya = ua / laa
@@ -197,15 +226,17 @@ def _fast_split(Gc, hc, bb, n, k, x, xc, fs, g, y, act):
         for t in range(p):
             j = pidx[t]
             z = y[t] * d[j]
-            if z <= 0.0:
-                return -1.0
             if j == k:
                 xc[k] = z + za
                 xc[n] = z
-                if xc[k] <= 0.0:
-                    return -1.0
+            elif z <= 0.0:
+                return _FALLBACK
             else:
                 xc[j] = z
+        if xc[k] <= 0.0:
+            return _DROP_A if xc[n] > 0.0 else _FALLBACK
+        if xc[n] <= 0.0:
+            return _DROP_B
         rss = max(rss - ua * ua, 0.0)
     elif x[k] > 0.0 and Gc[k, k] <= 0.0:      # a is empty: b takes k's weight
         xc[k] = 0.0
@@ -223,8 +254,8 @@ def _fast_split(Gc, hc, bb, n, k, x, xc, fs, g, y, act):
         for t in range(m):
             i = act[t]
             gr -= Gc[j, i] * xc[i]
-        if gr / np.sqrt(Gc[j, j]) > tol:
-            return -1.0
+        if gr * (1.0 / np.sqrt(Gc[j, j]) if j == k or j == n else d[j]) > tol:
+            return _FALLBACK
     return rss
 
 
@@ -236,17 +267,16 @@ def _new_fast(K):
 
 
 @numba.njit(cache=True)
-def _refactor_all(G, h, bb, n, X, fast):
+def _refactor_all(G, h, bb, n, X, fast, k):
     for c in range(3):
         _refactor(G[0, c], h[0, c], bb[0, c], n, X[c],
-                  (fast[0][c], fast[1][c], fast[2][c], fast[3][c], fast[4][c]))
+                  (fast[0][c], fast[1][c], fast[2][c], fast[3][c], fast[4][c]), k)
 
 
 @numba.njit(cache=True, inline="always")
 def _gram_rows(ca, cb, cols, G, h, Gc, hc, bobs, n, k, s, lo, hi):
     """Candidate Gram terms of frame set s (frames lo:hi): the parent's, with row k
-    replaced by half a and row n added for half b. Inlined so that the literal
-    ``lo = 0`` of the training set reaches the dots (they vectorise only then)."""
+    replaced by half a and row n added for half b."""
     for c in range(3):
         for i in range(n):
             for j in range(n):
@@ -290,6 +320,22 @@ def _eval_split(sat, thr, ranges, n_sets, rects, n, cols, G, h, bb, X, k, d, bob
             for i in range(n):
                 Xc[c, i] = X[c, i]
             Xc[c, n] = X[c, k]
+        if r == _DROP_A or r == _DROP_B:
+            if r == _DROP_A:
+                Xc[c, k] = 0.0
+            else:
+                Xc[c, n] = 0.0
+            ds = nn[0]
+            for j in range(n):
+                ds[j] = fs[3][j]
+            for j in (k, n):
+                ds[j] = 1.0 / np.sqrt(Gc[0, c, j, j]) if Gc[0, c, j, j] > 0.0 else 0.0
+            r = _solve_support(Gc[0, c], hc[0, c], bb[0, c], n + 1, Xc[c], ds, nn[2], nn[3],
+                               nn[4])
+            if r < 0.0:
+                Xc[c, k] = X[c, k]
+                Xc[c, n] = X[c, k]
+        if r < 0.0:
             r = _nnls_gram(Gc[0, c], hc[0, c], bb[0, c], n + 1, Xc[c], nn[0], nn[1], nn[2],
                            nn[3], nn[4], nn[5])
         rss += r
@@ -407,7 +453,7 @@ def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
         return 0, 0.0
     X[:, :n] = 0.0
     rss = _solve_all(G, h, bb, n, X, nn)
-    _refactor_all(G, h, bb, n, X, fast)
+    _refactor_all(G, h, bb, n, X, fast, -1)
     validate = ranges[2] > ranges[1]
     n_sets = 2 if validate else 1
     val_best = _set_rss(G, h, bb, n, X, 1) if validate else 0.0
@@ -460,7 +506,7 @@ def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
         _copy_state(n + 1, n_sets, Gc2[win], hc2[win], Xc2[win], G, h, X)
         n += 1
         rss = best
-        _refactor_all(G, h, bb, n, X, fast)
+        _refactor_all(G, h, bb, n, X, fast, bk)
         if validate:
             v = _set_rss(G, h, bb, n, X, 1)
             if v >= val_best:
