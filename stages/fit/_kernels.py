@@ -174,7 +174,7 @@ def _refactor(G, h, bb, n, x, fs, k):
 
 
 @numba.njit(cache=True)
-def _fast_split(Gc, hc, bb, n, k, x, xc, fs, g, y, act):
+def _fast_split(Gc, hc, bb, n, k, X, Xc, c, fast, g, y, act):
     """NNLS of one channel after splitting kernel k (slot k = half a, slot n = b),
     from the parent's factor in O(p^2): the span of the new passive set equals the
     parent's plus column a, so one bordered Cholesky step solves it, and
@@ -182,79 +182,82 @@ def _fast_split(Gc, hc, bb, n, k, x, xc, fs, g, y, act):
     is not the NNLS optimum: :data:`_DROP_A` / :data:`_DROP_B` when only that half's
     weight is <= 0 (or, for b, column a lies in the parent's span), so the optimum
     most likely keeps the other half alone; :data:`_FALLBACK` otherwise (another
-    weight <= 0, a positive gradient). ``g``, ``y`` and ``act`` (int) are scratch;
-    ``act`` lists the new passive set, so the optimality test sums over it alone."""
-    L, u, pidx, d, sc = fs
-    if sc[2] == 0.0:
+    weight <= 0, a positive gradient). Channel c of the candidate terms (Gc, hc:
+    frame set 0), the parent's weights X and the fast state; the result goes to
+    ``Xc[c]``. Whole arrays and an index, not views: a view costs a reference-count
+    round trip. ``g``, ``y`` and ``act`` (int) are scratch; ``act`` lists the new
+    passive set, so the optimality test sums over it alone."""
+    L, u, pidx, d, sc = fast
+    if sc[c, 2] == 0.0:
         return _FALLBACK
-    p = int(sc[0])
+    p = int(sc[c, 0])
     for i in range(n):
-        xc[i] = x[i]
-    xc[n] = 0.0
-    rss = sc[1]
-    if x[k] > 0.0 and Gc[k, k] > 0.0 and Gc[n, n] > 0.0:
-        da = 1.0 / np.sqrt(Gc[k, k])
-        ak = Gc[k, k] + Gc[k, n]
-        if 1.0 - (ak * da * d[k]) ** 2 <= PIVOT_TOLERANCE:
+        Xc[c, i] = X[c, i]
+    Xc[c, n] = 0.0
+    rss = sc[c, 1]
+    if X[c, k] > 0.0 and Gc[0, c, k, k] > 0.0 and Gc[0, c, n, n] > 0.0:
+        da = 1.0 / np.sqrt(Gc[0, c, k, k])
+        ak = Gc[0, c, k, k] + Gc[0, c, k, n]
+        if 1.0 - (ak * da * d[c, k]) ** 2 <= PIVOT_TOLERANCE:
             # a is parallel to k (so is b): a takes k's place with the same prediction,
             # the parent's rss and gradients, and b's gradient is a multiple of k's (0).
-            xc[k] = x[k] / (ak * d[k] * d[k])
-            return sc[1]
+            Xc[c, k] = X[c, k] / (ak * d[c, k] * d[c, k])
+            return sc[c, 1]
         for t in range(p):
-            j = pidx[t]
-            gaj = ak if j == k else Gc[k, j]
-            acc = gaj * da * d[j]
+            j = pidx[c, t]
+            gaj = ak if j == k else Gc[0, c, k, j]
+            acc = gaj * da * d[c, j]
             for r in range(t):
-                acc -= L[t, r] * g[r]
-            g[t] = acc / L[t, t]
+                acc -= L[c, t, r] * g[r]
+            g[t] = acc / L[c, t, t]
         piv = 1.0
         lu = 0.0
         for t in range(p):
             piv -= g[t] * g[t]
-            lu += g[t] * u[t]
+            lu += g[t] * u[c, t]
         if piv <= PIVOT_TOLERANCE:
             return _DROP_B
         laa = np.sqrt(piv)
-        ua = (hc[k] * da - lu) / laa
+        ua = (hc[0, c, k] * da - lu) / laa
         ya = ua / laa
         for t in range(p - 1, -1, -1):
-            acc = u[t] - g[t] * ya
+            acc = u[c, t] - g[t] * ya
             for r in range(t + 1, p):
-                acc -= L[r, t] * y[r]
-            y[t] = acc / L[t, t]
+                acc -= L[c, r, t] * y[r]
+            y[t] = acc / L[c, t, t]
         za = ya * da
         for t in range(p):
-            j = pidx[t]
-            z = y[t] * d[j]
+            j = pidx[c, t]
+            z = y[t] * d[c, j]
             if j == k:
-                xc[k] = z + za
-                xc[n] = z
+                Xc[c, k] = z + za
+                Xc[c, n] = z
             elif z <= 0.0:
                 return _FALLBACK
             else:
-                xc[j] = z
-        if xc[k] <= 0.0:
-            return _DROP_A if xc[n] > 0.0 else _FALLBACK
-        if xc[n] <= 0.0:
+                Xc[c, j] = z
+        if Xc[c, k] <= 0.0:
+            return _DROP_A if Xc[c, n] > 0.0 else _FALLBACK
+        if Xc[c, n] <= 0.0:
             return _DROP_B
         rss = max(rss - ua * ua, 0.0)
-    elif x[k] > 0.0 and Gc[k, k] <= 0.0:      # a is empty: b takes k's weight
-        xc[k] = 0.0
-        xc[n] = x[k]
+    elif X[c, k] > 0.0 and Gc[0, c, k, k] <= 0.0:      # a is empty: b takes k's weight
+        Xc[c, k] = 0.0
+        Xc[c, n] = X[c, k]
     tol = DUAL_TOLERANCE * np.sqrt(max(bb, 0.0))
     m = 0
     for i in range(n + 1):
-        if xc[i] > 0.0:
+        if Xc[c, i] > 0.0:
             act[m] = i
             m += 1
     for j in range(n + 1):
-        if xc[j] > 0.0 or Gc[j, j] <= 0.0:
+        if Xc[c, j] > 0.0 or Gc[0, c, j, j] <= 0.0:
             continue
-        gr = hc[j]
+        gr = hc[0, c, j]
         for t in range(m):
             i = act[t]
-            gr -= Gc[j, i] * xc[i]
-        if gr * (1.0 / np.sqrt(Gc[j, j]) if j == k or j == n else d[j]) > tol:
+            gr -= Gc[0, c, j, i] * Xc[c, i]
+        if gr * (1.0 / np.sqrt(Gc[0, c, j, j]) if j == k or j == n else d[c, j]) > tol:
             return _FALLBACK
     return rss
 
@@ -313,9 +316,7 @@ def _eval_split(sat, thr, ranges, n_sets, rects, n, cols, G, h, bb, X, k, d, bob
         _gram_rows(ca, cb, cols, G, h, Gc, hc, bobs, n, k, 1, ranges[1], ranges[2])
     rss = 0.0
     for c in range(3):
-        fs = (fast[0][c], fast[1][c], fast[2][c], fast[3][c], fast[4][c])
-        r = _fast_split(Gc[0, c], hc[0, c], bb[0, c], n, k, X[c], Xc[c], fs, nn[0], nn[4],
-                        nn[2])
+        r = _fast_split(Gc, hc, bb[0, c], n, k, X, Xc, c, fast, nn[0], nn[4], nn[2])
         if r < 0.0:
             for i in range(n):
                 Xc[c, i] = X[c, i]
@@ -327,7 +328,7 @@ def _eval_split(sat, thr, ranges, n_sets, rects, n, cols, G, h, bb, X, k, d, bob
                 Xc[c, n] = 0.0
             ds = nn[0]
             for j in range(n):
-                ds[j] = fs[3][j]
+                ds[j] = fast[3][c, j]
             for j in (k, n):
                 ds[j] = 1.0 / np.sqrt(Gc[0, c, j, j]) if Gc[0, c, j, j] > 0.0 else 0.0
             r = _solve_support(Gc[0, c], hc[0, c], bb[0, c], n + 1, Xc[c], ds, nn[2], nn[3],
