@@ -41,7 +41,7 @@ from pipeline.fieldstore import FieldStore, TileKey, array_digest, load_field, n
 from stages.errors import InputError, RelumeError, check_array
 from stages.field import KernelField, crop_field
 from stages.latlong import check_latlong_shape
-from stages.sat import corner_major, summed_area_table
+from stages.sat import corner_major_sat
 
 log = logging.getLogger(__name__)
 
@@ -246,7 +246,7 @@ def _run_tiles(store: FieldStore, todo: list[TileKey], lights, images, mask, par
     height, width = store.meta.height, store.meta.width
     # the whole training set's weights, exactly as the single-process fit_field computes them
     fweights = frame_weights(lights, params.frame_weighting)
-    sat_cm = corner_major(summed_area_table(lights))
+    sat_cm = corner_major_sat(lights)
     windows = {k: _window(store.bounds(k), halo, height, width) for k in todo}
 
     def task_args(key):

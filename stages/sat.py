@@ -9,6 +9,7 @@ rows ``row0 <= r < row1``, columns ``col0 <= c < col1``.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from stages.errors import InputError, check_array
@@ -37,20 +38,49 @@ def summed_area_table(maps: np.ndarray) -> np.ndarray:
     return sat
 
 
-def corner_major(sat: np.ndarray) -> np.ndarray:
-    """Re-lay a stack of SATs so that one corner's ``(N, C)`` values are contiguous.
+def corner_major_sat(maps: np.ndarray) -> np.ndarray:
+    """Summed-area tables of a stack of maps, laid out so that one corner's ``(N, C)``
+    values are contiguous (the layout of the fit, paper §5.2).
 
     Parameters
     ----------
-    sat : (N, H+1, W+1, C) float64, from :func:`summed_area_table`.
+    maps : (N, H, W, C) array, linear radiance (any float dtype).
 
     Returns
     -------
-    (H+1, W+1, N, C) float64, C-contiguous. A rectangle's column of the fit matrix
-    (its sum under every training map) is then four contiguous reads.
+    (H+1, W+1, N, C) float64, C-contiguous, with
+    ``out[r, c, i, :] = maps[i, :r, :c, :].sum()``. A rectangle's column of the fit
+    matrix (its sum under every map) is then four contiguous reads. Built in one
+    pass over the maps on all threads: no (N, H+1, W+1, C) intermediate.
     """
-    arr = check_array("sat", sat, ndim=4)
-    return np.ascontiguousarray(np.moveaxis(arr, 0, 2))
+    arr = check_array("maps", maps, ndim=4)
+    out = np.empty((arr.shape[1] + 1, arr.shape[2] + 1) + (arr.shape[0], arr.shape[3]))
+    _corner_major_sat(arr, out)
+    return out
+
+
+@numba.njit(parallel=True, cache=True)
+def _corner_major_sat(maps, out):
+    n, h, w, nc = maps.shape
+    out[0] = 0.0
+    for r in numba.prange(h):          # row prefix sums, row by row
+        row = out[r + 1]
+        row[0] = 0.0
+        for i in range(n):
+            for c in range(nc):
+                acc = 0.0
+                for x in range(w):
+                    acc += maps[i, r, x, c]
+                    row[x + 1, i, c] = acc
+    flat = out.reshape(h + 1, -1)
+    m = flat.shape[1]
+    chunk = 4096
+    for b in numba.prange((m + chunk - 1) // chunk):   # then down the columns
+        lo = b * chunk
+        hi = min(lo + chunk, m)
+        for r in range(1, h):
+            for j in range(lo, hi):
+                flat[r + 1, j] += flat[r, j]
 
 
 def rect_sums(sat: np.ndarray, rects: np.ndarray) -> np.ndarray:

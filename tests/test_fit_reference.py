@@ -6,7 +6,7 @@ import pytest
 from reference_fit import random_problem, reference_fit_tile, solve_layout
 from stages.fit import FitParams, fit_tile
 from stages.fit.subdivision import prepare
-from stages.sat import corner_major, summed_area_table
+from stages.sat import corner_major_sat
 
 #: Weights are stored as float32; the engine works on the normal equations.
 WEIGHT_RTOL = 1e-5
@@ -18,7 +18,7 @@ ERROR_ATOL = 1e-6
 @pytest.mark.parametrize("weighting", ["energy", "none"])
 def test_fast_equals_reference(rng, split, weighting):
     lights, _, obs = random_problem(rng, map_height=5, tile=(3, 3))   # 5 x 10: odd halves
-    sat = corner_major(summed_area_table(lights))
+    sat = corner_major_sat(lights)
     mask = np.ones((3, 3), bool)
     mask[1, 2] = False
     params = FitParams(kernels=8, split=split, frame_weighting=weighting,
@@ -48,7 +48,7 @@ def test_weights_are_nnls_optimal_where_halves_are_parallel(rng, kernels):
     lights[:, h // 2:] = scale * rng.random((1, h - h // 2, lights.shape[2], 3))
     transport = rng.random((4, 4, h, 2 * h, 3))
     obs = np.einsum("nhwc,yxhwc->nyxc", lights, transport).astype(np.float32)
-    sat = corner_major(summed_area_table(lights))
+    sat = corner_major_sat(lights)
     params = FitParams(kernels=kernels, split="energy", spatial_correction=False)
     fast = fit_tile(sat, obs, None, params)
     prob = prepare(sat, obs, None, params)

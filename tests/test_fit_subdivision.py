@@ -7,7 +7,7 @@ from reference_fit import random_problem
 from stages.errors import InputError
 from stages.field import KernelField
 from stages.fit import FitParams, fit_field, fit_tile
-from stages.sat import corner_major, summed_area_table
+from stages.sat import corner_major_sat, summed_area_table
 
 #: Exact transports are recovered to this relative accuracy (float32 weights).
 EXACT_RTOL = 1e-5
@@ -142,7 +142,7 @@ def test_fit_tile_matches_fit_field(rng):
     lights, _, obs = random_problem(rng, tile=(2, 2))
     params = FitParams(kernels=4, **PLAIN)
     a = fit_field(lights, obs, params)
-    b = fit_tile(corner_major(summed_area_table(lights)), obs, None, params)
+    b = fit_tile(corner_major_sat(lights), obs, None, params)
     assert (a.field.rects == b.field.rects).all() and (a.error == b.error).all()
 
 

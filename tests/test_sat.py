@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from stages.errors import InputError
-from stages.sat import corner_major, rect_sums, summed_area_table
+from stages.sat import corner_major_sat, rect_sums, summed_area_table
 
 # float64 SAT sums agree with direct float64 sums to this relative error.
 SAT_RTOL = 1e-12
@@ -43,11 +43,14 @@ def test_float64_survives_a_bright_sun_where_float32_fails(rng):
     assert abs(lost[0] / sky[250, 500, 0] - 1.0) > 0.01  # the failure this module exists to avoid (>1% off)
 
 
-def test_corner_major_layout(rng):
-    sat = summed_area_table(rng.random((5, 4, 8, 3)))
-    cm = corner_major(sat)
-    assert cm.shape == (5, 9, 5, 3) and cm.flags.c_contiguous
-    np.testing.assert_array_equal(cm[2, 3], sat[:, 2, 3])
+def test_corner_major_sat_matches_the_stacked_tables(rng):
+    maps = rng.random((5, 4, 7, 3)).astype(np.float32) * 10.0 ** rng.uniform(-3, 5, (5, 4, 7, 1))
+    cm = corner_major_sat(maps)
+    assert cm.shape == (5, 8, 5, 3) and cm.dtype == np.float64 and cm.flags.c_contiguous
+    np.testing.assert_allclose(cm, np.moveaxis(summed_area_table(maps), 0, 2), rtol=1e-13,
+                               atol=1e-13 * float(cm.max()))
+    with pytest.raises(InputError, match="maps"):
+        corner_major_sat(np.zeros((4, 8, 3)))
 
 
 def test_bad_rects_are_rejected(rng):

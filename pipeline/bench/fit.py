@@ -41,7 +41,7 @@ from stages.fit.subdivision import dense_to_field, prepare, subdivide
 from stages.fit.weighting import frame_weights
 from stages.lights import resample_latlong, rotate_azimuth
 from stages.relight import render_batch
-from stages.sat import corner_major, summed_area_table
+from stages.sat import corner_major_sat
 from stages.solar import solar_position
 from stages.latlong import solid_angles
 from stages.synthetic.sky import SkyParams, sky_sequence, sun_solid_angle
@@ -160,7 +160,7 @@ def _speed_ratio(lights, images, params: FitParams, n_pixels: int, seed: int):
     lit = np.flatnonzero((flat.max(axis=(0, 2)) > 0))
     pick = np.sort(rng.choice(lit, min(n_pixels, len(lit)), replace=False))
     obs = np.ascontiguousarray(flat[:, pick][:, None])              # (N, 1, R, 3)
-    prob = prepare(corner_major(summed_area_table(lights)), obs, None, params,
+    prob = prepare(corner_major_sat(lights), obs, None, params,
                    frame_weights(lights, params.frame_weighting))
     threads = numba.get_num_threads()
     numba.set_num_threads(1)

@@ -22,7 +22,7 @@ from stages.fit.params import FitParams, TileFit
 from stages.fit.weighting import frame_weights as _frame_weights
 from stages.fit.weighting import weights_from_energy
 from stages.latlong import check_latlong_shape
-from stages.sat import corner_major, summed_area_table
+from stages.sat import corner_major_sat
 
 #: A rectangle sum whose magnitude is below this many ulps of the frame's largest
 #: SAT value is cancellation noise and counts as exactly 0 (an always-black rectangle
@@ -128,7 +128,7 @@ def fit_tile(sat_cm: np.ndarray, observations: np.ndarray, mask: np.ndarray | No
     ----------
     sat_cm : (h+1, w+1, N, 3) float64
         Corner-major summed-area tables of the N training lights
-        (:func:`stages.sat.corner_major`), lat-long maps of h x 2h.
+        (:func:`stages.sat.corner_major_sat`), lat-long maps of h x 2h.
     observations : (N, th, tw, 3) float32
         Linear radiance of the tile's pixels in each frame (finite).
     mask : (th, tw) bool or None
@@ -201,6 +201,6 @@ def fit_field(lights: np.ndarray, images: np.ndarray, params: FitParams, *,
     if images.shape[0] != lights.shape[0]:
         raise InputError(
             f"images: expected {lights.shape[0]} frames to match lights, got {images.shape[0]}")
-    sat_cm = corner_major(summed_area_table(lights))
+    sat_cm = corner_major_sat(lights)
     fw = _frame_weights(lights, params.frame_weighting)
     return fit_tile(sat_cm, images, mask, params, init=init, frame_weights=fw)
