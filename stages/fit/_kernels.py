@@ -12,13 +12,22 @@ NNLS of a candidate (:func:`_fast_split`): the parent's passive set P is optimal
 the new passive set ``P - {k} + {a, b}`` spans the same space as ``P + {a}``, so one
 bordered Cholesky step on the parent's factor gives the least-squares solution in
 O(p^2) (``w_a = z_k + z_a``, ``w_b = z_k``). If that is positive and satisfies the
-KKT conditions it is the NNLS optimum; otherwise the full Lawson-Hanson solve runs,
-warm-started from the parent's weights with ``w_a = w_b = w_k`` (same prediction).
+KKT conditions it is the NNLS optimum. Two common failures have shortcuts: a half
+parallel to k (a uniformly lit region) takes k's place, and when only one half's
+weight is <= 0 the support without it is solved and checked. Otherwise the full
+Lawson-Hanson solve runs, warm-started from the parent's weights with
+``w_a = w_b = w_k`` (same prediction). The held-out frames' Gram rows are computed
+for the winning candidate only.
 
 Columns are stored channel-major ``(3, N)`` and the SAT as ``(h+1, w+1, 3, N)`` with
 the frame weights applied, frames in fit ``order`` (training first), so every
 rectangle sum and dot product is a contiguous loop. Rows of the tile are dealt to
 the threads round-robin (early-stopping pixels cluster in space).
+
+Speed notes: a call (or a view) with array arguments costs reference-count round
+trips, as much as a short dot product, so the per-candidate code indexes whole
+arrays by channel and the two hottest helpers are inlined; a candidate stores only
+the two Gram rows of its halves (:func:`_split_rows`), never a copy of the matrix.
 """
 
 from __future__ import annotations
@@ -86,13 +95,6 @@ def _half(rects, k, d):
         return r0, m, c0, c1, m, r1, c0, c1
     m = (c0 + c1) // 2
     return r0, r1, c0, m, r0, r1, m, c1
-
-
-@numba.njit(cache=True)
-def _can_split(rects, k, d):
-    if d == 0:
-        return rects[k, 1] - rects[k, 0] >= 2
-    return rects[k, 3] - rects[k, 2] >= 2
 
 
 @numba.njit(cache=True, inline="always")
@@ -173,8 +175,8 @@ def _refactor(G, h, bb, n, x, fs, k):
     sc[2] = 1.0 if q == p else 0.0
 
 
-@numba.njit(cache=True)
-def _fast_split(Gc, hc, bb, n, k, X, Xc, c, fast, g, y, act):
+@numba.njit(cache=True, inline="always")
+def _fast_split(G, h, R, Hc, bb, n, k, X, Xc, c, fast, g, y, act):
     """NNLS of one channel after splitting kernel k (slot k = half a, slot n = b),
     from the parent's factor in O(p^2): the span of the new passive set equals the
     parent's plus column a, so one bordered Cholesky step solves it, and
@@ -182,11 +184,11 @@ def _fast_split(Gc, hc, bb, n, k, X, Xc, c, fast, g, y, act):
     is not the NNLS optimum: :data:`_DROP_A` / :data:`_DROP_B` when only that half's
     weight is <= 0 (or, for b, column a lies in the parent's span), so the optimum
     most likely keeps the other half alone; :data:`_FALLBACK` otherwise (another
-    weight <= 0, a positive gradient). Channel c of the candidate terms (Gc, hc:
-    frame set 0), the parent's weights X and the fast state; the result goes to
-    ``Xc[c]``. Whole arrays and an index, not views: a view costs a reference-count
-    round trip. ``g``, ``y`` and ``act`` (int) are scratch; ``act`` lists the new
-    passive set, so the optimality test sums over it alone."""
+    weight <= 0, a positive gradient). Channel c of the candidate (parent terms G, h
+    with the split's rows R, Hc, see :func:`_split_rows`), the parent's weights X and
+    the fast state; the result goes to ``Xc[c]``. ``g``, ``y`` and ``act`` (int) are
+    scratch; ``act`` lists the other passive kernels, so the optimality test sums
+    over them alone."""
     L, u, pidx, d, sc = fast
     if sc[c, 2] == 0.0:
         return _FALLBACK
@@ -195,9 +197,9 @@ def _fast_split(Gc, hc, bb, n, k, X, Xc, c, fast, g, y, act):
         Xc[c, i] = X[c, i]
     Xc[c, n] = 0.0
     rss = sc[c, 1]
-    if X[c, k] > 0.0 and Gc[0, c, k, k] > 0.0 and Gc[0, c, n, n] > 0.0:
-        da = 1.0 / np.sqrt(Gc[0, c, k, k])
-        ak = Gc[0, c, k, k] + Gc[0, c, k, n]
+    if X[c, k] > 0.0 and R[0, c, 0, k] > 0.0 and R[0, c, 1, n] > 0.0:
+        da = 1.0 / np.sqrt(R[0, c, 0, k])
+        ak = R[0, c, 0, k] + R[0, c, 0, n]
         if 1.0 - (ak * da * d[c, k]) ** 2 <= PIVOT_TOLERANCE:
             # a is parallel to k (so is b): a takes k's place with the same prediction,
             # the parent's rss and gradients, and b's gradient is a multiple of k's (0).
@@ -205,7 +207,7 @@ def _fast_split(Gc, hc, bb, n, k, X, Xc, c, fast, g, y, act):
             return sc[c, 1]
         for t in range(p):
             j = pidx[c, t]
-            gaj = ak if j == k else Gc[0, c, k, j]
+            gaj = ak if j == k else R[0, c, 0, j]
             acc = gaj * da * d[c, j]
             for r in range(t):
                 acc -= L[c, t, r] * g[r]
@@ -218,7 +220,7 @@ def _fast_split(Gc, hc, bb, n, k, X, Xc, c, fast, g, y, act):
         if piv <= PIVOT_TOLERANCE:
             return _DROP_B
         laa = np.sqrt(piv)
-        ua = (hc[0, c, k] * da - lu) / laa
+        ua = (Hc[0, c, 0] * da - lu) / laa
         ya = ua / laa
         for t in range(p - 1, -1, -1):
             acc = u[c, t] - g[t] * ya
@@ -241,23 +243,34 @@ def _fast_split(Gc, hc, bb, n, k, X, Xc, c, fast, g, y, act):
         if Xc[c, n] <= 0.0:
             return _DROP_B
         rss = max(rss - ua * ua, 0.0)
-    elif X[c, k] > 0.0 and Gc[0, c, k, k] <= 0.0:      # a is empty: b takes k's weight
+    elif X[c, k] > 0.0 and R[0, c, 0, k] <= 0.0:      # a is empty: b takes k's weight
         Xc[c, k] = 0.0
         Xc[c, n] = X[c, k]
     tol = DUAL_TOLERANCE * np.sqrt(max(bb, 0.0))
-    m = 0
-    for i in range(n + 1):
-        if Xc[c, i] > 0.0:
+    wa = Xc[c, k]
+    wb = Xc[c, n]
+    m = 0                      # the other passive kernels
+    for i in range(n):
+        if Xc[c, i] > 0.0 and i != k:
             act[m] = i
             m += 1
-    for j in range(n + 1):
-        if Xc[c, j] > 0.0 or Gc[0, c, j, j] <= 0.0:
+    for h_row in range(2):     # the halves' gradients, from their rows R
+        j = k if h_row == 0 else n
+        gjj = R[0, c, h_row, j]
+        if Xc[c, j] > 0.0 or gjj <= 0.0:
             continue
-        gr = hc[0, c, j]
+        gr = Hc[0, c, h_row] - R[0, c, h_row, k] * wa - R[0, c, h_row, n] * wb
         for t in range(m):
-            i = act[t]
-            gr -= Gc[0, c, j, i] * Xc[c, i]
-        if gr * (1.0 / np.sqrt(Gc[0, c, j, j]) if j == k or j == n else d[c, j]) > tol:
+            gr -= R[0, c, h_row, act[t]] * Xc[c, act[t]]
+        if gr / np.sqrt(gjj) > tol:
+            return _FALLBACK
+    for j in range(n):         # the others': the parent's row, halves from R
+        if j == k or Xc[c, j] > 0.0 or G[0, c, j, j] <= 0.0:
+            continue
+        gr = h[0, c, j] - R[0, c, 0, j] * wa - R[0, c, 1, j] * wb
+        for t in range(m):
+            gr -= G[0, c, j, act[t]] * Xc[c, act[t]]
+        if gr * d[c, j] > tol:
             return _FALLBACK
     return rss
 
@@ -276,48 +289,77 @@ def _refactor_all(G, h, bb, n, X, fast, k):
                   (fast[0][c], fast[1][c], fast[2][c], fast[3][c], fast[4][c]), k)
 
 
-@numba.njit(cache=True, inline="always")
-def _gram_rows(ca, cb, cols, G, h, Gc, hc, bobs, n, k, s, lo, hi):
-    """Candidate Gram terms of frame set s (frames lo:hi): the parent's, with row k
-    replaced by half a and row n added for half b."""
+@numba.njit(cache=True)
+def _split_rows(ca, cb, cols, G, R, Hc, bobs, n, k, s, lo, hi):
+    """Gram rows of a candidate split of kernel k on frame set s (frames lo:hi):
+    ``R[s, c, 0]`` is half a's row (``a . j``; ``a . a`` at k, ``a . b`` at n),
+    ``R[s, c, 1]`` half b's (``b . j = k . j - a . j``; ``a . b`` at k, ``b . b`` at n)
+    and ``Hc[s, c] = (a . obs, b . obs)``. Every other entry is the parent's (G, h):
+    a candidate's Gram matrix is never copied whole."""
     for c in range(3):
-        for i in range(n):
-            for j in range(n):
-                Gc[s, c, i, j] = G[s, c, i, j]
-            hc[s, c, i] = h[s, c, i]
         for j in range(n):
             if j == k:
                 continue
             g = _dot(ca[c], cols[j, c], lo, hi)
-            Gc[s, c, k, j] = g
-            Gc[s, c, j, k] = g
-            g = G[s, c, k, j] - g
-            Gc[s, c, n, j] = g
-            Gc[s, c, j, n] = g
-        Gc[s, c, k, k] = _dot(ca[c], ca[c], lo, hi)
-        Gc[s, c, n, n] = _dot(cb[c], cb[c], lo, hi)
-        g = _dot(ca[c], cb[c], lo, hi)
-        Gc[s, c, k, n] = g
-        Gc[s, c, n, k] = g
-        hc[s, c, k] = _dot(ca[c], bobs[c], lo, hi)
-        hc[s, c, n] = _dot(cb[c], bobs[c], lo, hi)
+            R[s, c, 0, j] = g
+            R[s, c, 1, j] = G[s, c, k, j] - g
+        ab = _dot(ca[c], cb[c], lo, hi)
+        R[s, c, 0, k] = _dot(ca[c], ca[c], lo, hi)
+        R[s, c, 0, n] = ab
+        R[s, c, 1, k] = ab
+        R[s, c, 1, n] = _dot(cb[c], cb[c], lo, hi)
+        Hc[s, c, 0] = _dot(ca[c], bobs[c], lo, hi)
+        Hc[s, c, 1] = _dot(cb[c], bobs[c], lo, hi)
 
 
 @numba.njit(cache=True)
-def _eval_split(sat, thr, ranges, n_sets, rects, n, cols, G, h, bb, X, k, d, bobs,
-                ca, cb, Gc, hc, Xc, nn, fast):
+def _cand_gram(G, h, R, Hc, n, k, c, Gf, hf):
+    """A candidate's whole (n+1)-kernel training Gram terms of channel c in Gf, hf,
+    for the general solvers."""
+    for j in range(n):
+        for i in range(n):
+            Gf[j, i] = G[0, c, j, i]
+        hf[j] = h[0, c, j]
+    for j in range(n + 1):
+        Gf[k, j] = R[0, c, 0, j]
+        Gf[j, k] = R[0, c, 0, j]
+    for j in range(n + 1):
+        Gf[n, j] = R[0, c, 1, j]
+        Gf[j, n] = R[0, c, 1, j]
+    hf[k] = Hc[0, c, 0]
+    hf[n] = Hc[0, c, 1]
+
+
+@numba.njit(cache=True)
+def _apply_split(G, h, R, Hc, n, k, n_sets):
+    """Turn the parent's Gram terms into the accepted candidate's (n + 1 kernels)."""
+    for s in range(n_sets):
+        for c in range(3):
+            for j in range(n + 1):
+                G[s, c, k, j] = R[s, c, 0, j]
+                G[s, c, j, k] = R[s, c, 0, j]
+            for j in range(n + 1):
+                G[s, c, n, j] = R[s, c, 1, j]
+                G[s, c, j, n] = R[s, c, 1, j]
+            h[s, c, k] = Hc[s, c, 0]
+            h[s, c, n] = Hc[s, c, 1]
+
+
+@numba.njit(cache=True, inline="always")
+def _eval_split(sat, thr, ranges, rects, n, cols, G, h, bb, X, k, d, bobs, ca, cb, R, Hc, Xc,
+                Gf, hf, nn, fast):
     """Fit the layout with kernel k split in direction d; fills the candidate
-    buffers (columns ca, cb; Gram Gc, hc; weights Xc) and returns the training rss."""
+    buffers (columns ca, cb; training Gram rows R, Hc; weights Xc) and returns the
+    training rss."""
     ar0, ar1, ac0, ac1, br0, br1, bc0, bc1 = _half(rects, k, d)
     _column(sat, ar0, ar1, ac0, ac1, thr, ca)
     _difference(cols[k], ca, thr, cb)
-    _gram_rows(ca, cb, cols, G, h, Gc, hc, bobs, n, k, 0, 0, ranges[1])
-    if n_sets == 2:
-        _gram_rows(ca, cb, cols, G, h, Gc, hc, bobs, n, k, 1, ranges[1], ranges[2])
+    _split_rows(ca, cb, cols, G, R, Hc, bobs, n, k, 0, 0, ranges[1])
     rss = 0.0
     for c in range(3):
-        r = _fast_split(Gc, hc, bb[0, c], n, k, X, Xc, c, fast, nn[0], nn[4], nn[2])
+        r = _fast_split(G, h, R, Hc, bb[0, c], n, k, X, Xc, c, fast, nn[0], nn[4], nn[2])
         if r < 0.0:
+            _cand_gram(G, h, R, Hc, n, k, c, Gf, hf)
             for i in range(n):
                 Xc[c, i] = X[c, i]
             Xc[c, n] = X[c, k]
@@ -330,15 +372,14 @@ def _eval_split(sat, thr, ranges, n_sets, rects, n, cols, G, h, bb, X, k, d, bob
             for j in range(n):
                 ds[j] = fast[3][c, j]
             for j in (k, n):
-                ds[j] = 1.0 / np.sqrt(Gc[0, c, j, j]) if Gc[0, c, j, j] > 0.0 else 0.0
-            r = _solve_support(Gc[0, c], hc[0, c], bb[0, c], n + 1, Xc[c], ds, nn[2], nn[3],
-                               nn[4])
+                ds[j] = 1.0 / np.sqrt(Gf[j, j]) if Gf[j, j] > 0.0 else 0.0
+            r = _solve_support(Gf, hf, bb[0, c], n + 1, Xc[c], ds, nn[2], nn[3], nn[4])
             if r < 0.0:
                 Xc[c, k] = X[c, k]
                 Xc[c, n] = X[c, k]
         if r < 0.0:
-            r = _nnls_gram(Gc[0, c], hc[0, c], bb[0, c], n + 1, Xc[c], nn[0], nn[1], nn[2],
-                           nn[3], nn[4], nn[5])
+            r = _nnls_gram(Gf, hf, bb[0, c], n + 1, Xc[c], nn[0], nn[1], nn[2], nn[3], nn[4],
+                           nn[5])
         rss += r
     return rss
 
@@ -433,7 +474,7 @@ def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
     N = thr.shape[1]
     H = sat.shape[0] - 1
     W = sat.shape[1] - 1
-    ca2, cb2, Gc2, hc2, Xc2 = cand
+    ca2, cb2, R2, Hc2, Xc2, Gf, hf = cand
     if n_init > 0:
         n = n_init
         for j in range(n):
@@ -472,7 +513,7 @@ def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
             k_lo = -1
             e_best = -1.0
             for k in range(n):
-                if _can_split(rects, k, 0) or _can_split(rects, k, 1):
+                if rects[k, 1] - rects[k, 0] >= 2 or rects[k, 3] - rects[k, 2] >= 2:
                     area = (rects[k, 1] - rects[k, 0]) * (rects[k, 3] - rects[k, 2])
                     e = area * (X[0, k] + X[1, k] + X[2, k])
                     if e > e_best:
@@ -483,10 +524,10 @@ def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
                 break
         for k in range(k_lo, k_hi):
             for d in range(2):
-                if not _can_split(rects, k, d):
+                if rects[k, 2 * d + 1] - rects[k, 2 * d] < 2:     # side d too short to halve
                     continue
-                r = _eval_split(sat, thr, ranges, n_sets, rects, n, cols, G, h, bb, X, k, d,
-                                bobs, ca2[cur], cb2[cur], Gc2[cur], hc2[cur], Xc2[cur], nn,
+                r = _eval_split(sat, thr, ranges, rects, n, cols, G, h, bb, X, k, d, bobs,
+                                ca2[cur], cb2[cur], R2[cur], Hc2[cur], Xc2[cur], Gf, hf, nn,
                                 fast)
                 if r < best - tie:
                     best = r
@@ -499,12 +540,19 @@ def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
         if validate:
             _copy_state(n, n_sets, G, h, X, Gp, hp, Xp)
             old = (rects[bk, 0], rects[bk, 1], rects[bk, 2], rects[bk, 3])
+        if validate:      # the held-out rows of the winner alone
+            _split_rows(ca2[win], cb2[win], cols, G, R2[win], Hc2[win], bobs, n, bk, 1,
+                        ranges[1], ranges[2])
+        _apply_split(G, h, R2[win], Hc2[win], n, bk, n_sets)
+        Xw = Xc2[win]
+        for c in range(3):
+            for i in range(n + 1):
+                X[c, i] = Xw[c, i]
         ar0, ar1, ac0, ac1, br0, br1, bc0, bc1 = _half(rects, bk, bd)
         rects[bk, 0], rects[bk, 1], rects[bk, 2], rects[bk, 3] = ar0, ar1, ac0, ac1
         rects[n, 0], rects[n, 1], rects[n, 2], rects[n, 3] = br0, br1, bc0, bc1
         cols[bk] = ca2[win]
         cols[n] = cb2[win]
-        _copy_state(n + 1, n_sets, Gc2[win], hc2[win], Xc2[win], G, h, X)
         n += 1
         rss = best
         _refactor_all(G, h, bb, n, X, fast, bk)
@@ -530,8 +578,11 @@ def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
 
 @numba.njit(cache=True)
 def _new_cand(K, N):
-    return (np.zeros((2, 3, N)), np.zeros((2, 3, N)), np.zeros((2, 2, 3, K + 1, K + 1)),
-            np.zeros((2, 2, 3, K + 1)), np.zeros((2, 3, K + 1)))
+    """Two candidate buffers (the best so far and the next): columns of the halves,
+    Gram rows and weights (:func:`_eval_split`); then whole-Gram scratch."""
+    return (np.zeros((2, 3, N)), np.zeros((2, 3, N)), np.zeros((2, 2, 3, 2, K + 1)),
+            np.zeros((2, 2, 3, 2)), np.zeros((2, 3, K + 1)), np.zeros((K + 1, K + 1)),
+            np.zeros(K + 1))
 
 
 @numba.njit(cache=True)
