@@ -36,7 +36,6 @@ import numpy as np
 from pipeline.imageio import read_image
 from stages.field import KernelField
 from stages.fit import FitParams, fit_field
-from stages.fit.params import TileFit
 from stages.fit.subdivision import dense_to_field, prepare, subdivide
 from stages.fit.weighting import frame_weights
 from stages.lights import resample_latlong, rotate_azimuth
@@ -174,12 +173,14 @@ def _speed_ratio(lights, images, params: FitParams, n_pixels: int, seed: int):
     t = time.perf_counter()
     slow = ref.reference_fit_prepared(prob, params)
     slow_s = time.perf_counter() - t
-    fast = TileFit(dense_to_field(prob, rects, weights, counts), err.reshape(1, -1))
-    f = fast.field
-    same = sum([tuple(r) for r in f.rects[f.offsets[p]:f.offsets[p + 1]]] == [tuple(r) for r in s[0]]
-               for p, s in enumerate(slow))
+    f = dense_to_field(prob, rects, weights, counts)
+    same = np.array([[tuple(r) for r in f.rects[f.offsets[p]:f.offsets[p + 1]]]
+                     == [tuple(r) for r in s[0]] for p, s in enumerate(slow)])
+    fast_err = err.ravel()
     slow_err = np.array([s[2] for s in slow])
-    return len(pick), fast_s, slow_s, same, float(fast.error.mean()), float(slow_err.mean())
+    not_worse = int((fast_err[~same] <= slow_err[~same] + 1e-6).sum())
+    return (len(pick), fast_s, slow_s, int(same.sum()), not_worse, float(fast_err.mean()),
+            float(slow_err.mean()))
 
 
 def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_size, seed):
@@ -255,14 +256,15 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
             fit_n, wall_n, _ = _timed_fit(lambda: fit_field(sub_l[pick], sub_i[pick], params), 1)
             yield row(f"crop, {n} training maps, {name}", fit_n, wall_n, None, n_crop)
 
-    r, fast_s, slow_s, same, fast_err, slow_err = _speed_ratio(lights, images, plain, ref_pixels,
-                                                               seed)
+    r, fast_s, slow_s, same, not_worse, fast_err, slow_err = _speed_ratio(
+        lights, images, plain, ref_pixels, seed)
     yield from [
         f"transcription vs engine on the same {r} pixels, one thread each: "
         f"{slow_s / r * 1e3:.2f} ms/px vs {fast_s / r * 1e6:.0f} us/px = "
-        f"{slow_s / fast_s:.0f}x per core; layouts equal {same}/{r} (the rest part at exact ties: "
-        f"uniformly lit ground gives proportional columns), mean fit error {fast_err:.4f} "
-        f"engine vs {slow_err:.4f} transcription",
+        f"{slow_s / fast_s:.0f}x per core; layouts equal {same}/{r}; where they differ (splits "
+        f"of equal residual with non-unique NNLS weights, e.g. uniformly lit ground) the engine's "
+        f"fit error is <= the transcription's on {not_worse}/{r - same}; mean fit error "
+        f"{fast_err:.4f} engine vs {slow_err:.4f} transcription",
         f"spatial correction adds {100 * (wall_b / wall_a - 1):.0f}% to the fit; "
         f"targets (full size): energy <= 90 s, peak <= 6 GB, correction <= +50%, ratio >= 40x; "
         f"process peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20:.2f} GiB",
