@@ -49,6 +49,7 @@ from stages.synthetic.transport import KIND_NAMES, make_scene
 SITE = (42.36, -71.06)
 DAY0 = 1717200000.0          # 2024-06-01 00:00 UTC
 SWEEP = (25, 50, 75, 100, 150)
+HELD_OUT_SKIES = 200   # procedural held-out skies (about 6% sun-dominated)
 SUN_DOMINATED = 0.5   # held-out sky with at least this share of its energy in the sun disk
 OVERCAST = 0.05       # ... at most this share
 HDRI_DIR = Path(__file__).resolve().parents[2] / "stages" / "data" / "hdri"
@@ -90,30 +91,35 @@ def _test_lights(map_height: int, n_sky: int, seed: int):
     return lights, groups
 
 
+def _relit_chunks(field: KernelField, lights, truth, crop=None, chunk: int = 16):
+    """(frames slice, relit (n, H, W, 3) float64, truth float64) over chunks of the
+    held-out lights: a full-size relit stack in float64 would take gigabytes."""
+    for i0 in range(0, len(lights), chunk):
+        sl = slice(i0, min(i0 + chunk, len(lights)))
+        t = truth[sl] if crop is None else truth[sl, crop[0], crop[1]]
+        yield sl, render_batch(field, lights[sl]).astype(np.float64), t.astype(np.float64)
+
+
 def _relit_errors(field: KernelField, lights, truth, groups, crop=None) -> dict[str, float]:
-    pred = render_batch(field, lights)
-    if crop is not None:
-        truth = truth[:, crop[0], crop[1]]
-    diff = ((pred.astype(np.float64) - truth) ** 2).mean(axis=(1, 2, 3))
-    ref = (truth.astype(np.float64) ** 2).mean(axis=(1, 2, 3))
-    rel = np.sqrt(diff / np.maximum(ref, 1e-300))
+    rel = np.empty(len(lights))
+    for sl, pred, t in _relit_chunks(field, lights, truth, crop):
+        rel[sl] = np.sqrt(((pred - t) ** 2).mean(axis=(1, 2, 3))
+                          / np.maximum((t ** 2).mean(axis=(1, 2, 3)), 1e-300))
     return {g: float(rel[idx].mean()) if len(idx) else float("nan") for g, idx in groups.items()}
 
 
 def _errors_by_kind(field: KernelField, lights, truth, groups, kind) -> list[str]:
     """Relit error of each scene kind's pixels alone (where the representation fails)."""
-    pred = render_batch(field, lights).reshape(len(lights), -1, 3).astype(np.float64)
-    flat = truth.reshape(len(lights), -1, 3).astype(np.float64)
-    out = []
-    for k, name in enumerate(KIND_NAMES):
-        m = kind.ravel() == k
-        if not m.any():
-            continue
-        rel = np.sqrt(((pred[:, m] - flat[:, m]) ** 2).mean(axis=(1, 2))
-                      / np.maximum((flat[:, m] ** 2).mean(axis=(1, 2)), 1e-300))
-        out.append(f"{name} " + "/".join(f"{rel[i].mean():.3f}" if len(i) else "-"
-                                         for i in groups.values()))
-    return out
+    kinds = [k for k in range(len(KIND_NAMES)) if (kind == k).any()]
+    rel = np.empty((len(kinds), len(lights)))
+    for sl, pred, t in _relit_chunks(field, lights, truth):
+        for row, k in enumerate(kinds):
+            m = kind == k
+            rel[row, sl] = np.sqrt(((pred[:, m] - t[:, m]) ** 2).mean(axis=(1, 2))
+                                   / np.maximum((t[:, m] ** 2).mean(axis=(1, 2)), 1e-300))
+    return [f"{KIND_NAMES[k]} " + "/".join(f"{rel[row, i].mean():.3f}" if len(i) else "-"
+                                           for i in groups.values())
+            for row, k in enumerate(kinds)]
 
 
 def _grid_field(height: int, width: int, h: int, w: int, n: int = 5) -> KernelField:
@@ -189,7 +195,7 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
     train = sky_sequence(_daylight_times(frames, (0, 40), seed), *SITE, map_height, seed=seed)
     lights = train.maps
     images = scene.render(lights)
-    test, groups = _test_lights(map_height, 40, seed)
+    test, groups = _test_lights(map_height, HELD_OUT_SKIES, seed)
     truth = scene.render(test)
     sun_share = float(train.sun_visible.mean())
     data_s = time.perf_counter() - t0

@@ -537,10 +537,9 @@ def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
         if bk < 0:
             break
         win = 1 - cur
-        if validate:
+        if validate:      # keep the parent for an undo; the held-out rows of the winner
             _copy_state(n, n_sets, G, h, X, Gp, hp, Xp)
             old = (rects[bk, 0], rects[bk, 1], rects[bk, 2], rects[bk, 3])
-        if validate:      # the held-out rows of the winner alone
             _split_rows(ca2[win], cb2[win], cols, G, R2[win], Hc2[win], bobs, n, bk, 1,
                         ranges[1], ranges[2])
         _apply_split(G, h, R2[win], Hc2[win], n, bk, n_sets)
@@ -579,7 +578,7 @@ def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
 @numba.njit(cache=True)
 def _new_cand(K, N):
     """Two candidate buffers (the best so far and the next): columns of the halves,
-    Gram rows and weights (:func:`_eval_split`); then whole-Gram scratch."""
+    Gram rows (:func:`_split_rows`) and weights; then whole-Gram scratch."""
     return (np.zeros((2, 3, N)), np.zeros((2, 3, N)), np.zeros((2, 2, 3, 2, K + 1)),
             np.zeros((2, 2, 3, 2)), np.zeros((2, 3, K + 1)), np.zeros((K + 1, K + 1)),
             np.zeros(K + 1))
