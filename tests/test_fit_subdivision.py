@@ -166,3 +166,18 @@ def test_rejects_bad_arguments(rng):
     outside = KernelField(2, 2, 6, 12, first.offsets, first.rects + 1, first.weights)
     with pytest.raises(InputError, match="init: rectangles must be non-empty and inside"):
         fit_field(lights, obs, FitParams(kernels=3), init=outside)
+
+
+def test_validation_stops_at_splits_that_change_nothing(rng):
+    """Lights that are one pattern scaled per frame make every rectangle's column
+    parallel to every other: no split can lower the held-out error, so with the
+    validation rule every pixel keeps its single kernel whatever the rounding."""
+    frames, h = 60, 6
+    pattern = rng.random((1, h, 2 * h, 3))
+    lights = rng.random((frames, 1, 1, 3)) * 10.0 * pattern
+    obs = np.einsum("nhwc,yxhwc->nyxc", lights,
+                    rng.random((4, 4, h, 2 * h, 3))).astype(np.float32)
+    params = FitParams(kernels=8, validation_fraction=0.3, spatial_correction=False)
+    fit = fit_tile(corner_major_sat(lights), obs, None, params)
+    assert (fit.field.kernels_per_pixel() == 1).all()
+    assert fit.error.max() < 1e-6

@@ -501,6 +501,7 @@ def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
     val_best = _set_rss(G, h, bb, n, X, 1) if validate else 0.0
     tol2 = tol * tol * bb_train
     tie = SPLIT_TIE * bb_train
+    tie_val = SPLIT_TIE * (bb_all - bb_train)    # held-out: a split must beat rounding
     old = (rects[0, 0], rects[0, 1], rects[0, 2], rects[0, 3])
     while n < K and rss > tol2:
         best = np.inf
@@ -557,7 +558,7 @@ def _fit_pixel(sat, thr, ranges, K, exhaustive, tol, init_rects, n_init,
         _refactor_all(G, h, bb, n, X, fast, bk)
         if validate:
             v = _set_rss(G, h, bb, n, X, 1)
-            if v >= val_best:
+            if v >= val_best - tie_val:
                 n -= 1
                 rects[bk, 0], rects[bk, 1], rects[bk, 2], rects[bk, 3] = old
                 _column(sat, old[0], old[1], old[2], old[3], thr, cols[bk])

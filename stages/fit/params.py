@@ -45,7 +45,9 @@ class FitParams:
     validation_fraction : float in [0, 1)
         If > 0, this fraction of the frames (chosen with ``seed``) is held out and
         a pixel stops splitting as soon as a split does not lower the held-out
-        error (that split is undone); the final weights use every frame.
+        error by more than rounding (``SPLIT_TIE`` of the held-out ``||b||^2``; that
+        split is undone), so a split that changes nothing, e.g. halving a uniformly
+        lit region, always stops; the final weights use every frame.
     frame_weighting : {"none", "energy", "sqrt_energy"}
         ``energy`` divides each frame pair (row of A and b) by its illumination
         energy, so a sunny frame does not outweigh an overcast one by 1e4;
