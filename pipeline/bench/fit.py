@@ -111,10 +111,10 @@ def _relit_errors(field: KernelField, lights, truth, groups, crop=None) -> dict[
 def _errors_by_kind(field: KernelField, lights, truth, groups, kind) -> list[str]:
     """Relit error of each scene kind's pixels alone (where the representation fails)."""
     kinds = [k for k in range(len(KIND_NAMES)) if (kind == k).any()]
+    masks = [kind == k for k in kinds]
     rel = np.empty((len(kinds), len(lights)))
     for sl, pred, t in _relit_chunks(field, lights, truth):
-        for row, k in enumerate(kinds):
-            m = kind == k
+        for row, m in enumerate(masks):
             rel[row, sl] = np.sqrt(((pred[:, m] - t[:, m]) ** 2).mean(axis=(1, 2))
                                    / np.maximum((t[:, m] ** 2).mean(axis=(1, 2)), 1e-300))
     return [f"{KIND_NAMES[k]} " + "/".join(f"{rel[row, i].mean():.3f}" if len(i) else "-"

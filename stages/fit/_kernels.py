@@ -364,19 +364,16 @@ def _eval_split(sat, thr, ranges, rects, n, cols, G, h, bb, X, k, d, bobs, ca, c
                 Xc[c, i] = X[c, i]
             Xc[c, n] = X[c, k]
         if r == _DROP_A or r == _DROP_B:
-            if r == _DROP_A:
-                Xc[c, k] = 0.0
-            else:
-                Xc[c, n] = 0.0
+            drop = k if r == _DROP_A else n
+            Xc[c, drop] = 0.0
             ds = nn[0]
             for j in range(n):
                 ds[j] = fast[3][c, j]
             for j in (k, n):
                 ds[j] = 1.0 / np.sqrt(Gf[j, j]) if Gf[j, j] > 0.0 else 0.0
             r = _solve_support(Gf, hf, bb[0, c], n + 1, Xc[c], ds, nn[2], nn[3], nn[4])
-            if r < 0.0:
-                Xc[c, k] = X[c, k]
-                Xc[c, n] = X[c, k]
+            if r < 0.0:                 # Xc is left as it was: restore the warm start
+                Xc[c, drop] = X[c, k]
         if r < 0.0:
             r = _nnls_gram(Gf, hf, bb[0, c], n + 1, Xc[c], nn[0], nn[1], nn[2], nn[3], nn[4],
                            nn[5])
@@ -429,11 +426,10 @@ def _solve_layout(sat, thr, ranges, src, n, bobs, cols, G, h, bb, X, nn, warm):
 
 
 @numba.njit(cache=True)
-def _eval_replace(sat, thr, N, n, cols, G, h, bb, X, k, r0, r1, c0, c1, bobs, ca, Gc, hc,
-                  Xc, nn):
-    """Training rss (all N frames in set 0) of the layout with kernel k's rectangle
-    replaced; candidate terms go to ca, Gc, hc, Xc (warm start from X)."""
-    _column(sat, r0, r1, c0, c1, thr, ca)
+def _eval_replace(N, n, cols, G, h, bb, X, k, bobs, ca, Gc, hc, Xc, nn):
+    """Training rss (all N frames in set 0) of the layout with kernel k's column
+    replaced by ``ca`` (the caller's, already read from the SAT); candidate terms go
+    to Gc, hc, Xc (warm start from X)."""
     for c in range(3):
         for i in range(n):
             for j in range(n):

@@ -203,8 +203,8 @@ def _refine_positions(sat, thr, obs, order, fw, th, tw, K, targets, rects, weigh
                                 wk[c] = X[c, k]
                             if _screen_move(cols[k], wk, ca, res) >= rss * (1.0 - IMPROVEMENT):
                                 continue
-                            r = _k._eval_replace(sat, thr, N, n, cols, G, h, bb, X, k, r0, r1,
-                                                 c0, c1, bobs, ca, Gc, hc, Xc, nn)
+                            r = _k._eval_replace(N, n, cols, G, h, bb, X, k, bobs, ca, Gc, hc,
+                                                 Xc, nn)
                             rss = r
                             lay[k, 0], lay[k, 1], lay[k, 2], lay[k, 3] = r0, r1, c0, c1
                             cols[k] = ca
