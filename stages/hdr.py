@@ -243,8 +243,28 @@ def _merge(raw, times, curve, use_curve, low, high, read_var, shot_noise, with_i
     return radiance, clipped_all, usable_count, bad
 
 
+#: Debevec & Malik's system has one equation per sample and exposure pair for 256
+#: unknown curve values plus one log radiance per sample: N (E - 1) equations are
+#: needed to exceed 256 at all. At OpenCV's default of 70 samples and 5 exposures
+#: the system is barely over-determined (280 rows), and the recovered curve moved by
+#: 5% between OpenCV 4.11, 4.12 and 4.13 (their Debevec weights changed, opencv
+#: PR 27270). Four times the bare minimum keeps the answer the same to 1e-4 across
+#: those versions.
+OVERDETERMINATION = 4
+
+
+def debevec_samples(n_exposures: int, n_pixels: int) -> int:
+    """Pixel samples for a well-posed Debevec calibration of ``n_exposures`` frames.
+
+    ``ceil(OVERDETERMINATION * 256 / (E - 1))``, at least 70 (OpenCV's default) and
+    at most the number of pixels.
+    """
+    wanted = max(70, -(-OVERDETERMINATION * 256 // max(1, n_exposures - 1)))
+    return int(min(wanted, n_pixels))
+
+
 def recover_response(images: np.ndarray, exposure_times, *, method: str = "opencv",
-                     samples: int = 70, smoothing: float = 10.0) -> np.ndarray:
+                     samples: int | None = None, smoothing: float = 10.0) -> np.ndarray:
     """Recover an inverse camera response with Debevec & Malik (1997) calibration.
 
     Parameters
@@ -254,7 +274,9 @@ def recover_response(images: np.ndarray, exposure_times, *, method: str = "openc
     exposure_times : (E,) seconds.
     method : "opencv" (``cv2.createCalibrateDebevec``) or "colour"
         (``colour_hdri.camera_response_functions_Debevec1997``).
-    samples : number of pixel samples (OpenCV: random pixels; colour: Grossberg histogram samples).
+    samples : number of pixel samples (OpenCV: a regular grid of pixels; colour: Grossberg
+        histogram samples); None = :func:`debevec_samples` (enough to make the system
+        well over-determined).
     smoothing : lambda of the smoothness term.
 
     Returns
@@ -270,6 +292,8 @@ def recover_response(images: np.ndarray, exposure_times, *, method: str = "openc
     if times.shape != (stack.shape[0],) or not np.all(times > 0):
         raise InputError(f"exposure_times: expected {stack.shape[0]} positive seconds, got {times.tolist()}")
     codes = np.clip(np.rint(np.nan_to_num(stack, nan=0.0) * 255), 0, 255).astype(np.uint8)
+    if samples is None:
+        samples = debevec_samples(stack.shape[0], stack.shape[1] * stack.shape[2])
     if method == "opencv":
         import cv2
 

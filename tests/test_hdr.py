@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from stages.errors import InputError
-from stages.hdr import linearise, merge_brackets, recover_response
+from stages.hdr import OVERDETERMINATION, debevec_samples, linearise, merge_brackets, recover_response
 from stages.synthetic.captures import BracketCamera, expose_bracket, inverse_gamma_response
 
 EXACT_RTOL = 1e-5          # noiseless linear brackets: float32 round-off only
@@ -141,9 +141,12 @@ def test_known_gamma_response(rng):
     assert np.median(np.abs(without.radiance[ok] / radiance[ok] - 1)) > 5 * GAMMA_MEDIAN_REL
 
 
+@pytest.mark.parametrize("seed", [20041, 1, 2, 3])
 @pytest.mark.parametrize("method", ["opencv", "colour"])
-def test_recovered_response_merges_up_to_one_scale(rng, method):
-    radiance = np.exp(rng.normal(2, 2, (48, 48, 3)))
+def test_recovered_response_merges_up_to_one_scale(seed, method):
+    # Several scenes: with too few samples (OpenCV's default of 70) seed 20041 gave
+    # 0.0294, 0.0282 and 0.0308 under OpenCV 4.11, 4.12 and 4.13+.
+    radiance = np.exp(np.random.default_rng(seed).normal(2, 2, (48, 48, 3)))
     times = (1 / 4000, 1 / 1000, 1 / 250, 1 / 60, 1 / 15)
     frames = expose_bracket(radiance, BracketCamera(exposure_times=times, bits=8, gamma=2.2), seed=2)
     curve = recover_response(frames, times, method=method)
@@ -153,6 +156,13 @@ def test_recovered_response_merges_up_to_one_scale(rng, method):
     ok = ~merged.saturated
     ratio = merged.radiance[ok] / radiance[ok]
     assert np.median(np.abs(ratio / np.median(ratio) - 1)) < CALIBRATED_SPREAD
+
+
+def test_debevec_samples_over_determine_the_system():
+    for exposures in (2, 3, 5, 9):
+        n = debevec_samples(exposures, 10**6)
+        assert n * (exposures - 1) >= OVERDETERMINATION * 256 and n >= 70
+    assert debevec_samples(5, 40) == 40
 
 
 def test_linearise_interpolates_the_curve():

@@ -41,9 +41,16 @@ _BAYER_CODES = {"RGGB": cv2.COLOR_BayerRGGB2RGB, "BGGR": cv2.COLOR_BayerBGGR2RGB
 
 
 def _dai():
-    """depthai, imported on first use (it logs a USB warning at import in containers)."""
-    import depthai
+    """depthai, imported on first use (it logs a USB warning at import in containers).
 
+    depthai is the optional ``oak`` extra: a missing install is a :class:`DeviceError`
+    that names it.
+    """
+    try:
+        import depthai
+    except ImportError as exc:
+        raise DeviceError('OAK capture needs depthai, an optional extra: pip install -e ".[oak]" '
+                          f"({exc})") from exc
     return depthai
 
 
