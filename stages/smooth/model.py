@@ -1,0 +1,497 @@
+"""The smooth shared light-transport model: one regularised solve for every pixel (issue 10).
+
+Per channel c, with A_c the (N, n_cells) cell integrals of the training lights
+(:func:`stages.smooth.grid.cell_integrals`), F the diagonal frame weights and B_c the
+(N, P) observations of the fitted pixels, the transport of every pixel is
+
+    T_c = K_c B_c,    K_c = (G_c + lam s_c R)^-1 A_c' F^2,    G_c = A_c' F^2 A_c,
+
+with R the graph Laplacian of the cell grid and ``s_c = tr(G_c) / tr(R)`` (so lambda
+is dimensionless): one operator K_c serves every pixel. It is computed in closed form
+in the Laplacian's eigenbasis (known from its two 1-D factors), where the normal
+equations reduce to an N x N ridge problem, eigen-decomposed once per channel and
+fold for every lambda (:class:`_Solver`); this equals the Cholesky solution of
+``G_c + lam s_c R`` (positive definite for every lam > 0) without any n_cells x n_cells
+factorisation. Lambda is chosen by cross-validation over blocks of time (days), scored by the
+median held-out image relative RMS computed from the N x N image Grams
+``B_c B_c'`` alone. The transports are then compressed to a shared basis in the light
+metric ``S`` (mean of ``f_i^2 a a'`` over the weighted training rows, plus a ridge):
+the top r eigenvectors U of ``sum_c S^1/2 K_c (B_c B_c') K_c' S^1/2`` give the basis
+``V = S^-1/2 U`` and each pixel's coefficients ``C_c = U' S^1/2 K_c B_c``, stored as
+float16 with a per-pixel float32 scale. Rendering a light l is then ``max(0, C_c . V' l_c)``
+(:mod:`stages.smooth.render`).
+
+Everything per pixel is one matrix product against N x r or N x N matrices, so the
+image side parallelises by tiles: :func:`image_gram` of disjoint tiles add up, and
+:func:`pixel_coefficients` runs per tile with the shared :class:`SmoothBasis`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from stages.errors import InputError, check_array
+from stages.latlong import check_latlong_shape
+from stages.smooth.grid import CellGrid, cell_grid, cell_integrals
+from stages.smooth.params import SmoothParams
+
+_PIXEL_CHUNK = 8192  # pixels per matrix product (bounds the float64 temporaries)
+
+
+@dataclass(frozen=True)
+class SmoothBasis:
+    """The shared part of the smooth fit (from the lights and the N x N image Grams).
+
+    Attributes
+    ----------
+    grid : CellGrid
+    basis : (n_cells, r) float32, ``V = S^-1/2 U``: component k's transport density per cell.
+    projector : (3, r, N) float64, ``U' S^1/2 K_c``: a pixel's coefficients in channel c
+        are ``projector[c] @ B_c`` (B_c: its N training values of channel c).
+    lam : float, the lambda used.
+    cv_curve : dict float -> float, median held-out image relative RMS per lambda
+        (empty when lambda was fixed).
+    component_energy : (r,) float64, share of the weighted transport energy (trace of
+        the compressed Gram) each component holds, descending.
+    frame_weights : (N,) float64, the frame weights f used.
+    """
+
+    grid: CellGrid
+    basis: np.ndarray
+    projector: np.ndarray
+    lam: float
+    cv_curve: dict
+    component_energy: np.ndarray
+    frame_weights: np.ndarray
+
+    @property
+    def rank(self) -> int:
+        """r, the number of components."""
+        return int(self.basis.shape[1])
+
+
+@dataclass(frozen=True)
+class SmoothField:
+    """A fitted smooth reflectance field of an ``(height, width)`` image.
+
+    Attributes
+    ----------
+    height, width : int, image size.
+    map_height, map_width : int, lat-long size of the training maps (the grid's).
+    grid : CellGrid
+    basis : (n_cells, r) float32, the shared basis V.
+    coeffs : (height * width, 3, r) float16, per pixel and channel, divided by ``scale``
+        (masked pixels zero); pixels row-major.
+    scale : (height * width,) float32, per-pixel scale: coefficients = ``coeffs * scale``.
+    lam : float, the smoothness weight of the fit.
+    """
+
+    height: int
+    width: int
+    map_height: int
+    map_width: int
+    grid: CellGrid
+    basis: np.ndarray
+    coeffs: np.ndarray
+    scale: np.ndarray
+    lam: float
+
+    @property
+    def rank(self) -> int:
+        """r, the number of components."""
+        return int(self.basis.shape[1])
+
+    def nbytes(self) -> int:
+        """Bytes of the field's arrays (coefficients, scales, basis, cell edges)."""
+        return int(self.coeffs.nbytes + self.scale.nbytes + self.basis.nbytes
+                   + self.grid.row_edges.nbytes + self.grid.col_edges.nbytes)
+
+
+def _progress(progress: Callable[[str], None] | None, message: str) -> None:
+    if progress is not None:
+        progress(message)
+
+
+def _pixel_index(shape: tuple[int, int], mask: np.ndarray | None) -> np.ndarray | None:
+    """Flat indices of the mask's pixels, or None for every pixel."""
+    if mask is None:
+        return None
+    m = check_array("mask", mask, ndim=2)
+    if m.dtype != np.bool_ or m.shape != shape:
+        raise InputError(f"mask: expected a {shape} bool array, got {m.dtype} of shape {m.shape}")
+    return np.flatnonzero(m)
+
+
+def _chunks(n_pixels: int, index: np.ndarray | None):
+    """Yield selections (slices, or index arrays of the mask) of at most _PIXEL_CHUNK pixels."""
+    total = n_pixels if index is None else len(index)
+    for p0 in range(0, total, _PIXEL_CHUNK):
+        p1 = min(p0 + _PIXEL_CHUNK, total)
+        yield slice(p0, p1) if index is None else index[p0:p1]
+
+
+def _pixel_block(flat: np.ndarray, sel, name: str) -> np.ndarray:
+    """(N, P, 3) float64 of the selected pixels, raising on NaN/inf."""
+    block = np.asarray(flat[:, sel, :], dtype=np.float64)
+    if not np.isfinite(block).all():
+        bad = np.flatnonzero(~np.isfinite(block).all(axis=(0, 2)))
+        first = (sel.start + bad[0]) if isinstance(sel, slice) else sel[bad[0]]
+        raise InputError(f"{name}: NaN/inf values at {len(bad)} pixels (first: flat pixel {first}); "
+                         "mask them before the fit")
+    return block
+
+
+def _check_images(images) -> np.ndarray:
+    arr = check_array("images", images, ndim=4, last=3)
+    if not np.issubdtype(arr.dtype, np.floating):
+        raise InputError(f"images: expected float linear radiance, got {arr.dtype}")
+    return arr
+
+
+def image_gram(images: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """Per-channel Gram matrices ``B_c B_c'`` of a stack of images over the mask's pixels.
+
+    Parameters
+    ----------
+    images : (N, H, W, 3) float, linear radiance of the scene (or one tile of it).
+    mask : (H, W) bool, optional, True = pixel fitted (default: every pixel).
+
+    Returns
+    -------
+    (3, N, N) float64, accumulated in float64 by chunks of pixels. Grams of disjoint
+    tiles add up to the Gram of their union.
+    """
+    arr = _check_images(images)
+    n, h, w, _ = arr.shape
+    index = _pixel_index((h, w), mask)
+    flat = arr.reshape(n, h * w, 3)
+    gram = np.zeros((3, n, n))
+    for sel in _chunks(h * w, index):
+        block = _pixel_block(flat, sel, "images")
+        for c in range(3):
+            bc = np.ascontiguousarray(block[:, :, c])
+            gram[c] += bc @ bc.T
+    return gram
+
+
+def frame_weights(gram: np.ndarray, method: str) -> np.ndarray:
+    """Frame weights from the image Grams (issue 10, item 2).
+
+    Parameters
+    ----------
+    gram : (3, N, N) float64 from :func:`image_gram`.
+    method : {"median_norm", "none"}
+        ``median_norm``: ``f_i = median(n) / n_i`` with ``n_i = ||B_i||`` over the
+        fitted pixels and channels (median over the frames with n_i > 0); a black
+        frame gets 0. ``none``: all ones.
+
+    Returns
+    -------
+    (N,) float64, finite, >= 0.
+    """
+    norms = np.sqrt(np.maximum(np.einsum("cii->i", gram), 0.0))
+    if method == "none":
+        return np.ones_like(norms)
+    if method != "median_norm":
+        raise InputError(f"frame_weighting: unknown method {method!r}; expected median_norm or none")
+    lit = norms > 0
+    out = np.zeros_like(norms)
+    if lit.any():
+        out[lit] = np.median(norms[lit]) / norms[lit]
+    return out
+
+
+def _scaled(aq: np.ndarray, evals: np.ndarray) -> np.ndarray:
+    """(k, m - 1) ``aq[:, 1:] e+^-1/2``: rows in the Laplacian's eigenbasis, scaled."""
+    return aq[:, 1:] / np.sqrt(evals[1:])
+
+
+class _Solver:
+    """Closed-form smooth least squares of one channel on a set of frames, for any lambda.
+
+    Minimises ``||F (A t - b)||^2 + lam s t' R t`` with ``s = tr(G) / tr(R)`` in the
+    eigenbasis ``R = Q diag(e) Q'`` of the Laplacian: ``t = u a + Q+ e+^-1/2 w``, with
+    ``u`` the constant direction (unpenalised, eliminated in closed form) and ``w`` the
+    other coordinates scaled so that the prior is ``lam s ||w||^2``. With
+    ``Zs = P F A Q+ e+^-1/2`` (P projects out ``x = F A u``) the minimiser is the ridge
+    solution ``w = Zs' (Zs Zs' + lam s I)^-1 F b`` (push-through of the normal equations
+    ``(G + lam s R) t = A' F^2 b``), and ``a = x' (F b - F A Q+ e+^-1/2 w) / x'x``; every
+    lambda then costs products with one eigen-decomposed N x N matrix. ``G + lam s R``
+    is positive definite for every lam > 0 as soon as some weighted light has non-zero
+    power (``x != 0``); a channel whose every weighted light is black gets the zero transport.
+
+    Parameters
+    ----------
+    aq : (n, m) the frames' cell integrals in the eigenbasis, ``A Q``.
+    f : (n,) frame weights.
+    evals : (m,) eigenvalues e of R, ``e[0] == 0`` (the constant ``u = Q[:, 0]``).
+    """
+
+    def __init__(self, aq: np.ndarray, f: np.ndarray, evals: np.ndarray):
+        self.f = f
+        self.x = aq[:, 0] * f
+        self.xx = float(self.x @ self.x)
+        self.black = not self.xx > 0
+        if self.black:
+            return
+        trace_g = float(((aq * f[:, None]) ** 2).sum())          # tr(A' F^2 A), Q orthonormal
+        self.s = trace_g / float(evals.sum()) if evals.sum() > 0 else 1.0
+        faqs = _scaled(aq, evals) * f[:, None]
+        self.xfaqs = self.x @ faqs
+        self.zs = faqs - np.outer(self.x, self.xfaqs) / self.xx
+        eta, self.E = np.linalg.eigh(self.zs @ self.zs.T)
+        self.eta = np.maximum(eta, 0.0)
+
+    def project(self, lefts: np.ndarray) -> np.ndarray:
+        """(k, n) ``lefts Zs'`` for rows ``lefts`` (k, m - 1) in the scaled coordinates."""
+        return lefts @ self.zs.T
+
+    def operator(self, lam: float, left0: np.ndarray, projected: np.ndarray) -> np.ndarray:
+        """(k, n) linear map from the frames' observations b (unweighted) to the values
+        ``left . t`` of k linear functionals of the transport, ``left = (left0, lefts)``
+        in the coordinates ``(a, w)``; ``projected = project(lefts)``."""
+        if self.black:
+            return np.zeros((len(left0), len(self.f)))
+        core = ((self.E / (self.eta + lam * self.s)) @ self.E.T) * self.f[None, :]
+        aop = (self.x * self.f - (self.project(self.xfaqs[None, :])[0]) @ core) / self.xx
+        return np.outer(left0, aop) + projected @ core
+
+
+def _folds(n: int, groups: np.ndarray | None, blocks: int) -> list[np.ndarray]:
+    """Held-out frame sets: one per group (day), or contiguous blocks in frame order."""
+    if groups is None:
+        if n < 2:
+            raise InputError(f"cells: cross-validation needs at least 2 frames, got {n}; fix lam")
+        return list(np.array_split(np.arange(n), min(blocks, n)))
+    g = check_array("groups", groups, ndim=1)
+    if g.shape[0] != n or not np.issubdtype(g.dtype, np.integer):
+        raise InputError(f"groups: expected ({n},) integers (a time block per frame), "
+                         f"got {g.dtype} of shape {g.shape}")
+    labels = np.unique(g)
+    if len(labels) < 2:
+        raise InputError(f"groups: cross-validation needs at least 2 groups, got {labels.tolist()}; "
+                         "give more days, groups=None (contiguous blocks) or a fixed lam")
+    return [np.flatnonzero(g == label) for label in labels]
+
+
+def _held_out_errors(aq, evals, f, gram, lambdas, train, held) -> dict:
+    """Per lambda, (len(held),) image relative RMS of the held-out frames of the fit on ``train``.
+
+    The prediction of the held frames is ``P B_train`` (P: (held, train)), so the residual
+    energy ``||B_h - P B_t||^2`` needs only the Grams: ``G_hh - 2 P G_th + P G_tt P'``.
+    """
+    energy = {lam: np.zeros(len(held)) for lam in lambdas}
+    norm = np.zeros(len(held))
+    for c in range(3):
+        solver = _Solver(aq[c][train], f[train], evals)
+        left0 = aq[c][held, 0]
+        projected = None if solver.black else solver.project(_scaled(aq[c][held], evals))
+        g_hh = gram[c][held, held]
+        g_th = gram[c][np.ix_(train, held)]
+        g_tt = gram[c][np.ix_(train, train)]
+        norm += g_hh
+        for lam in lambdas:
+            if solver.black:
+                energy[lam] += g_hh
+                continue
+            P = solver.operator(lam, left0, projected)
+            energy[lam] += (g_hh - 2.0 * np.einsum("ht,th->h", P, g_th)
+                            + np.einsum("ht,ht->h", P @ g_tt, P))
+    lit = norm > 0
+    return {lam: np.sqrt(np.maximum(e[lit], 0.0) / norm[lit]) for lam, e in energy.items()}
+
+
+def _cv_curve(aq, evals, f, gram, lambdas, folds, progress) -> dict:
+    """{lambda: median over every held-out frame of its image relative RMS}."""
+    n = aq.shape[1]
+    parts = {float(lam): [] for lam in lambdas}
+    for held in folds:
+        train = np.setdiff1d(np.arange(n), held)
+        for lam, errors in _held_out_errors(aq, evals, f, gram, list(parts), train, held).items():
+            parts[lam].append(errors)
+    curve = {}
+    for lam, errors in parts.items():
+        pooled = np.concatenate(errors)
+        curve[lam] = float(np.median(pooled)) if len(pooled) else float("inf")
+        _progress(progress, f"smooth fit: lambda {lam:g}: median held-out relative RMS {curve[lam]:.4f}")
+    return curve
+
+
+class _Metric:
+    """The light metric ``S = mean(f^2 a a') + rho I`` over the weighted rows of every
+    channel (``rho = ridge tr(S0) / m``), applied as ``S^1/2 X`` and ``S^-1/2 X``
+    from the thin SVD of the stacked weighted rows (never an m x m eigen-decomposition)."""
+
+    def __init__(self, A: np.ndarray, f: np.ndarray, ridge: float):
+        rows = np.concatenate([A[c] * f[:, None] for c in range(3)])  # (3N, m)
+        _, sigma, self.vt = np.linalg.svd(rows, full_matrices=False)
+        d = sigma ** 2 / max(3 * int(np.count_nonzero(f)), 1)
+        self.rho = ridge * max(float(d.sum()) / A.shape[2], np.finfo(float).tiny)
+        self.d = d
+
+    def _apply(self, X: np.ndarray, power: float) -> np.ndarray:
+        inside = self.vt @ X
+        return (self.vt.T @ (((self.d + self.rho) ** power)[:, None] * inside)
+                + self.rho ** power * (X - self.vt.T @ inside))
+
+    def half(self, X: np.ndarray) -> np.ndarray:
+        """``S^1/2 X``."""
+        return self._apply(X, 0.5)
+
+    def inverse_half(self, X: np.ndarray) -> np.ndarray:
+        """``S^-1/2 X``."""
+        return self._apply(X, -0.5)
+
+
+def _gram_root(gram: np.ndarray) -> np.ndarray:
+    """(N, N) L with ``L L' = gram`` (a symmetric PSD Gram)."""
+    g, E = np.linalg.eigh(gram)
+    return E * np.sqrt(np.maximum(g, 0.0))
+
+
+def _principal(Y: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """Top r left singular vectors of Y (m, k) and the squared singular values (all)."""
+    U, sigma, _ = np.linalg.svd(Y, full_matrices=r > min(Y.shape))
+    U = U[:, :r]
+    U *= np.where(U[np.abs(U).argmax(axis=0), np.arange(r)] < 0, -1.0, 1.0)  # deterministic signs
+    return U, sigma ** 2
+
+
+def fit_basis(cells: np.ndarray, gram: np.ndarray, params: SmoothParams, *, grid: CellGrid,
+              groups: np.ndarray | None = None,
+              progress: Callable[[str], None] | None = None) -> SmoothBasis:
+    """The shared part of the smooth fit: frame weights, lambda, transport operator, basis.
+
+    Parameters
+    ----------
+    cells : (N, n_cells, 3) float64 cell integrals of the training lights
+        (:func:`stages.smooth.grid.cell_integrals` on ``grid``).
+    gram : (3, N, N) float64 image Grams of the fitted pixels (:func:`image_gram`,
+        summed over tiles).
+    params : SmoothParams
+    grid : CellGrid, the grid ``cells`` was integrated on.
+    groups : (N,) int, optional, time block (e.g. day) of each frame for
+        leave-one-group-out cross-validation; None: ``params.cv_blocks`` contiguous
+        blocks in frame order. Unused when ``params.lam`` is set.
+    progress : callable(str), optional, receives one line per lambda tried.
+
+    Returns
+    -------
+    SmoothBasis with rank ``min(params.rank, n_cells)``.
+    """
+    if not isinstance(params, SmoothParams):
+        raise InputError(f"params: expected SmoothParams, got {type(params).__name__}")
+    if not isinstance(grid, CellGrid):
+        raise InputError(f"grid: expected a CellGrid, got {type(grid).__name__}")
+    cells = check_array("cells", cells, ndim=3, last=3, finite=True).astype(np.float64)
+    n, m = cells.shape[:2]
+    if m != grid.n_cells:
+        raise InputError(f"cells: expected {grid.n_cells} cells of the grid, got shape {cells.shape}")
+    gram = check_array("gram", gram, ndim=3, finite=True).astype(np.float64)
+    if gram.shape != (3, n, n):
+        raise InputError(f"gram: expected (3, {n}, {n}) to match cells' {n} frames, got {gram.shape}")
+    f = frame_weights(gram, params.frame_weighting)
+    A = np.ascontiguousarray(cells.transpose(2, 0, 1))            # (3, N, m)
+    evals, Q = grid.laplacian_eigen()
+    aq = A @ Q                                                      # (3, N, m)
+    if all(_Solver(aq[c], f, evals).black for c in range(3)):
+        raise InputError("cells/gram: every weighted training light is black (or every frame "
+                         "of the fitted pixels is); nothing to fit")
+    if params.lam is None:
+        curve = _cv_curve(aq, evals, f, gram, params.lambdas,
+                          _folds(n, groups, params.cv_blocks), progress)
+        lam = min(curve, key=curve.get)
+        _progress(progress, f"smooth fit: chose lambda {lam:g}")
+    else:
+        lam, curve = float(params.lam), {}
+    metric = _Metric(A, f, params.ridge)
+    cells_scaled = _scaled(Q, evals)                                # each cell's functional
+    W = np.empty((3, m, n))
+    for c in range(3):
+        solver = _Solver(aq[c], f, evals)
+        K = solver.operator(lam, Q[:, 0], None if solver.black else solver.project(cells_scaled))
+        W[c] = metric.half(K)                                       # S^1/2 K_c
+    r = min(params.rank, m)
+    U, energies = _principal(np.concatenate([W[c] @ _gram_root(gram[c]) for c in range(3)], axis=1), r)
+    total = float(energies.sum())
+    share = np.zeros(r)
+    share[:min(r, len(energies))] = energies[:r] / total if total > 0 else 0.0
+    return SmoothBasis(grid=grid, basis=metric.inverse_half(U).astype(np.float32),
+                       projector=np.einsum("mk,cmn->ckn", U, W), lam=float(lam),
+                       cv_curve=curve, component_energy=share, frame_weights=f)
+
+
+def pixel_coefficients(basis: SmoothBasis, images: np.ndarray, mask: np.ndarray | None = None
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Coefficients of every pixel of a tile in the shared basis: one matrix product.
+
+    Parameters
+    ----------
+    basis : SmoothBasis
+    images : (N, h, w, 3) float, the tile under the N training lights of the basis.
+    mask : (h, w) bool, optional, True = fitted (others get zeros).
+
+    Returns
+    -------
+    coeffs : (h * w, 3, r) float16, ``C_c = projector[c] @ B_c`` divided by the scale.
+    scale : (h * w,) float32, per pixel ``max |C|`` (0 for masked or black pixels).
+    """
+    if not isinstance(basis, SmoothBasis):
+        raise InputError(f"basis: expected a SmoothBasis, got {type(basis).__name__}")
+    arr = _check_images(images)
+    n, h, w, _ = arr.shape
+    if n != basis.projector.shape[2]:
+        raise InputError(f"images: the basis was fitted on {basis.projector.shape[2]} frames, got {n}")
+    index = _pixel_index((h, w), mask)
+    flat = arr.reshape(n, h * w, 3)
+    r = basis.rank
+    coeffs = np.zeros((h * w, 3, r), dtype=np.float16)
+    scale = np.zeros(h * w, dtype=np.float32)
+    for sel in _chunks(h * w, index):
+        block = _pixel_block(flat, sel, "images")
+        C = np.empty((block.shape[1], 3, r))
+        for c in range(3):
+            C[:, c, :] = (basis.projector[c] @ block[:, :, c]).T
+        top = np.abs(C).max(axis=(1, 2)).astype(np.float32)
+        safe = np.where(top > 0, top, 1.0).astype(np.float64)
+        coeffs[sel] = (C / safe[:, None, None]).astype(np.float16)
+        scale[sel] = top
+    return coeffs, scale
+
+
+def fit_smooth(lights: np.ndarray, images: np.ndarray, params: SmoothParams, *,
+               mask: np.ndarray | None = None, groups: np.ndarray | None = None,
+               progress: Callable[[str], None] | None = None) -> tuple[SmoothField, SmoothBasis]:
+    """The whole smooth fit in one process.
+
+    Parameters
+    ----------
+    lights : (N, h, 2h, 3) finite float, linear radiance lat-long training maps.
+    images : (N, H, W, 3) float, the scene under each light.
+    params : SmoothParams
+    mask : (H, W) bool, optional, True = fit this pixel.
+    groups : (N,) int, optional, time block (day) of each frame for cross-validation.
+    progress : callable(str), optional.
+
+    Returns
+    -------
+    (SmoothField of the H x W image, its SmoothBasis).
+    """
+    lights = check_array("lights", lights, ndim=4, last=3, finite=True)
+    h, _ = check_latlong_shape("lights", lights.shape)
+    images = _check_images(images)
+    if images.shape[0] != lights.shape[0]:
+        raise InputError(f"images: expected {lights.shape[0]} frames to match lights, "
+                         f"got {images.shape[0]}")
+    grid = cell_grid(h, params)
+    cells = cell_integrals(lights, grid)
+    gram = image_gram(images, mask)
+    basis = fit_basis(cells, gram, params, grid=grid, groups=groups, progress=progress)
+    coeffs, scale = pixel_coefficients(basis, images, mask)
+    field = SmoothField(height=images.shape[1], width=images.shape[2], map_height=grid.map_height,
+                        map_width=grid.map_width, grid=grid, basis=basis.basis, coeffs=coeffs,
+                        scale=scale, lam=basis.lam)
+    return field, basis

@@ -1,0 +1,87 @@
+"""Settings of the smooth shared light-transport model (issue 10)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stages.errors import InputError
+from stages.fit.params import validate_method
+
+#: Which part of the sphere the cells cover, by name.
+COVERAGES = ("upper", "full")
+#: Frame weightings of this model, by name (see :func:`stages.smooth.model.frame_weights`).
+SMOOTH_FRAME_WEIGHTINGS = ("median_norm", "none")
+
+
+def _check_int(name: str, value, low: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise InputError(f"{name}: expected an integer >= {low}, got {value!r}")
+
+
+def _check_positive(name: str, value) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
+            or not np.isfinite(value) or value <= 0:
+        raise InputError(f"{name}: expected a finite number > 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class SmoothParams:
+    """Parameters of the smooth model: sky cells, smoothness prior, shared basis.
+
+    Attributes
+    ----------
+    cell_rows, cell_cols : int
+        Cells in latitude over the covered band and in longitude (64 columns: 5.625
+        degrees each). Clamped to the map's resolution by :func:`stages.smooth.grid.cell_grid`.
+    coverage : {"upper", "full"}
+        Cells over the upper hemisphere (light from below the horizon is not modelled)
+        or the whole sphere.
+    rank : int
+        r, the number of components of the shared basis (clamped to the number of cells).
+    lambdas : tuple of float
+        Cross-validation grid of the smoothness weight lambda (each > 0).
+    lam : float or None
+        A fixed lambda (> 0): skips cross-validation.
+    frame_weighting : {"median_norm", "none"}
+        ``median_norm``: frame i weighs ``median(n) / n_i`` with ``n_i = ||B_i||`` over
+        the fitted pixels, so each frame's relative error counts the same.
+    ridge : float
+        Relative ridge (> 0) added to the light metric S: ``ridge * tr(S) / n_cells``
+        (S is singular when there are fewer frames than cells).
+    cv_blocks : int
+        Contiguous blocks of frames (in frame order) for cross-validation when no
+        groups (days) are given; >= 2.
+    seed : int
+        Seed (the fit is deterministic; kept for the config's record).
+    """
+
+    cell_rows: int = 16
+    cell_cols: int = 64
+    coverage: str = "upper"
+    rank: int = 50
+    lambdas: tuple[float, ...] = (0.01, 0.03, 0.1, 0.3, 1.0)
+    lam: float | None = None
+    frame_weighting: str = "median_norm"
+    ridge: float = 1e-6
+    cv_blocks: int = 5
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _check_int("cell_rows", self.cell_rows, 1)
+        _check_int("cell_cols", self.cell_cols, 1)
+        validate_method("coverage", self.coverage, COVERAGES)
+        _check_int("rank", self.rank, 1)
+        if not isinstance(self.lambdas, tuple) or not self.lambdas:
+            raise InputError(f"lambdas: expected a non-empty tuple of numbers > 0, got {self.lambdas!r}")
+        for value in self.lambdas:
+            _check_positive("lambdas", value)
+        if len(set(self.lambdas)) != len(self.lambdas):
+            raise InputError(f"lambdas: expected distinct values, got {self.lambdas!r}")
+        if self.lam is not None:
+            _check_positive("lam", self.lam)
+        validate_method("frame_weighting", self.frame_weighting, SMOOTH_FRAME_WEIGHTINGS)
+        _check_positive("ridge", self.ridge)
+        _check_int("cv_blocks", self.cv_blocks, 2)
+        _check_int("seed", self.seed, 0)

@@ -1,0 +1,113 @@
+"""Relighting a smooth field (issue 10, item 6).
+
+Each new light is projected once onto the shared basis, ``v_c = V' l_c`` with ``l_c``
+the light's cell integrals (radiance x sr, float64 summed-area tables); every pixel's
+value is then ``max(0, C_{p,c} . v_c)``, and a sequence of lights is one matrix
+product per channel.
+
+Lights of another lat-long size than the training maps are resampled to the grid's
+size with :func:`stages.lights.resample_latlong` (area resampling in solid-angle
+measure, which keeps the power of every row and column band, hence of every cell),
+so a 1024x512 map relights a field fitted on 512x256 maps.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stages.errors import InputError, check_array
+from stages.latlong import check_latlong_shape
+from stages.lights import resample_latlong
+from stages.smooth.grid import cell_integrals
+from stages.smooth.model import SmoothBasis, SmoothField
+
+_PIXEL_CHUNK = 4096  # pixels whose float16 coefficients are widened at once
+
+
+def project_lights(model: SmoothField | SmoothBasis, lights: np.ndarray) -> np.ndarray:
+    """Coordinates of lights in a model's basis: ``v_c = V' l_c``.
+
+    Parameters
+    ----------
+    model : SmoothField or SmoothBasis (its ``grid`` and ``basis`` are used).
+    lights : (h, 2h, 3) or (F, h, 2h, 3) finite float, linear radiance lat-long maps of
+        any size (resampled to the grid's, preserving energy).
+
+    Returns
+    -------
+    (F, 3, r) float32 (F = 1 for a single map).
+    """
+    if not isinstance(model, (SmoothField, SmoothBasis)):
+        raise InputError(f"model: expected a SmoothField or SmoothBasis, got {type(model).__name__}")
+    arr = check_array("lights", lights, finite=True)
+    if arr.ndim not in (3, 4) or arr.shape[-1] != 3:
+        raise InputError(f"lights: expected (h, 2h, 3) or (F, h, 2h, 3), got shape {arr.shape}")
+    stack = arr[None] if arr.ndim == 3 else arr
+    h, _ = check_latlong_shape("lights", stack.shape)
+    grid = model.grid
+    if h != grid.map_height:
+        stack = resample_latlong(stack, grid.map_height)
+    cells = cell_integrals(stack, grid)                              # (F, n_cells, 3) float64
+    return np.einsum("fmc,mk->fck", cells, model.basis.astype(np.float64)).astype(np.float32)
+
+
+def render_smooth_batch(field: SmoothField, lights: np.ndarray, *, batch: int = 16,
+                        negatives: np.ndarray | None = None) -> np.ndarray:
+    """Relight a smooth field under a sequence of lights.
+
+    Parameters
+    ----------
+    field : SmoothField
+    lights : (F, h, 2h, 3) finite float lat-long maps (any size, see :func:`project_lights`).
+    batch : int, frames per matrix product (bounds the (pixels, batch) temporaries).
+    negatives : (F,) int64 array, optional, receives per frame how many values
+        (pixels x channels) came out negative and were clipped to 0.
+
+    Returns
+    -------
+    (F, H, W, 3) float32, ``max(0, C_p . v)``; masked pixels 0.
+    """
+    if not isinstance(field, SmoothField):
+        raise InputError(f"field: expected a SmoothField, got {type(field).__name__}")
+    arr = check_array("lights", lights, ndim=4, last=3)
+    if isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 1:
+        raise InputError(f"batch: expected a positive integer, got {batch!r}")
+    n_frames = arr.shape[0]
+    if negatives is not None and (not isinstance(negatives, np.ndarray) or negatives.shape != (n_frames,)
+                                  or negatives.dtype != np.int64):
+        raise InputError(f"negatives: expected a ({n_frames},) int64 array, got "
+                         f"{getattr(negatives, 'dtype', type(negatives).__name__)} "
+                         f"{getattr(negatives, 'shape', '')}")
+    v = project_lights(field, arr)                                    # (F, 3, r)
+    n_pix = field.height * field.width
+    out = np.empty((n_frames, n_pix, 3), dtype=np.float32)
+    counts = np.zeros(n_frames, dtype=np.int64)
+    for p0 in range(0, n_pix, _PIXEL_CHUNK):
+        p1 = min(p0 + _PIXEL_CHUNK, n_pix)
+        coeffs = field.coeffs[p0:p1].astype(np.float32) * field.scale[p0:p1, None, None]
+        for f0 in range(0, n_frames, batch):
+            f1 = min(f0 + batch, n_frames)
+            for c in range(3):
+                values = coeffs[:, c, :] @ v[f0:f1, c, :].T             # (pixels, frames)
+                counts[f0:f1] += np.count_nonzero(values < 0, axis=0)
+                np.maximum(values, 0.0, out=values)
+                out[f0:f1, p0:p1, c] = values.T
+    if negatives is not None:
+        negatives[:] = counts
+    return out.reshape(n_frames, field.height, field.width, 3)
+
+
+def render_smooth(field: SmoothField, light: np.ndarray) -> np.ndarray:
+    """Relight a smooth field under one lat-long light.
+
+    Parameters
+    ----------
+    field : SmoothField
+    light : (h, 2h, 3) finite float, linear radiance (any size, see :func:`project_lights`).
+
+    Returns
+    -------
+    (H, W, 3) float32.
+    """
+    arr = check_array("light", light, ndim=3, last=3)
+    return render_smooth_batch(field, arr[None])[0]
