@@ -36,11 +36,12 @@ pairing:
   offset_search_s: [-600, 600]
 
 fit:
+  model: smooth                 # the shared smooth transport; kernels: the paper's (the keys below)
   kernels: 25
   frame_weighting: sqrt_energy  # held-out rel. RMS here: 0.28 (sqrt_energy), 0.31 (none), 4.9 (energy)
   tile_size: 40
   workers: 2
-  holdout_pairs: 4
+  holdout_fraction: 0.15
   refine_min_new_pairs: 10
 
 render:

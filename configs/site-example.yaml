@@ -80,7 +80,15 @@ pairing:                         # stages.pair
   n_bootstrap: 50                # resamples for the offset's uncertainty
   seed: 0
 
-fit:                             # stages.fit.FitParams + distribution
+fit:                             # which model, its settings, and distribution
+  model: smooth                  # smooth (shared smooth transport, stages.smooth) | kernels (the paper's, the keys below)
+  smooth:                        # stages.smooth.SmoothParams
+    cell_rows: 16                # sky cells in latitude over the covered band
+    cell_cols: 64                # ... and in longitude (5.625 degrees each)
+    coverage: upper              # upper hemisphere | full sphere
+    rank: 50                     # components of the shared basis (6 B per component and pixel)
+    lambdas: [0.01, 0.03, 0.1, 0.3, 1.0]  # smoothness weights tried by leave-one-day-out cross-validation
+    lam: null                    # a fixed smoothness weight instead of cross-validation
   kernels: 25                    # kernels per pixel (paper: 25)
   split: energy                  # energy (fast, the paper's rule) | exhaustive
   tolerance: 0.0                 # stop splitting a pixel at this relative residual (0: use all kernels)
@@ -96,7 +104,8 @@ fit:                             # stages.fit.FitParams + distribution
   workers: 2                     # LocalCluster worker processes
   threads_per_worker: 1
   scheduler: null                # tcp://host:8786 to use an existing Dask cluster
-  holdout_pairs: 8               # kept out of the fit, used for validation
+  holdout_fraction: 0.15         # share of usable pairs kept out of the fit, for validation
+  holdout_pairs: null            # or an exact number of held-out pairs
   refine_min_new_pairs: 10       # ingest refits when this many new usable pairs arrived
   mask: null                     # city-sized mask image (non-zero = fit); null: pixels that vary. Pixels clipped in any training frame are never fitted
 

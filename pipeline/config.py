@@ -37,6 +37,7 @@ from pipeline.errors import ConfigError
 from stages.classify import ClassifyThresholds
 from stages.errors import RelumeError
 from stages.fit import FitParams
+from stages.smooth import SmoothParams
 from stages.tonemap import OPERATORS
 from stages.unwrap import ProbeGeometry
 
@@ -226,22 +227,43 @@ class _ClassifyExtra(_Strict):
         return _params(self, ClassifyThresholds, _ClassifyExtra)
 
 
+class _SmoothExtra(_Strict):
+    def params(self) -> SmoothParams:
+        """The section as the stage's :class:`~stages.smooth.SmoothParams`."""
+        return _params(self, SmoothParams, _SmoothExtra)
+
+
+SmoothConfig = _stage_section(SmoothParams, _SmoothExtra,
+                              "Shared smooth transport model (stages.smooth.SmoothParams).")
+
+
 class _FitExtra(_Strict):
+    model: Literal["smooth", "kernels"] = Field(
+        "smooth", description="'smooth': the shared smooth transport model (fit.smooth); "
+                              "'kernels': the paper's per-pixel kernels (the other fit keys)")
+    smooth: SmoothConfig = Field(default_factory=SmoothConfig,
+                                 description="settings of the smooth model")
     tile_size: int = Field(32, ge=1, description="tile edge in city pixels (unit of work and checkpoint)")
     workers: int = Field(2, ge=1, description="LocalCluster worker processes")
     threads_per_worker: int = Field(1, ge=1)
     scheduler: str | None = Field(None, description="address of an existing Dask scheduler "
                                                     "(tcp://host:8786); None: a LocalCluster")
-    holdout_pairs: int = Field(4, ge=0, description="pairs kept out of the fit for validation "
-                                                    "(evenly spaced in time)")
+    holdout_fraction: float = Field(0.15, ge=0, lt=1, description=(
+        "share of the usable pairs kept out of the fit for validation (evenly spaced in time)"))
+    holdout_pairs: int | None = Field(None, ge=0, description="exact number of held-out pairs "
+                                                              "(overrides holdout_fraction)")
     refine_min_new_pairs: int = Field(10, ge=1, description="ingest refines the field when at least "
                                                             "this many new usable pairs arrived")
     mask: Path | None = Field(None, description="city-sized mask image: non-zero = fit this pixel "
                                                 "(paper §6); None: pixels that vary")
 
     def params(self) -> FitParams:
-        """The section as the stage's :class:`~stages.fit.FitParams`."""
+        """The kernel settings as the stage's :class:`~stages.fit.FitParams`."""
         return _params(self, FitParams, _FitExtra)
+
+    def model_params(self) -> FitParams | SmoothParams:
+        """The parameters of the configured model (``fit.model``)."""
+        return self.smooth.params() if self.model == "smooth" else self.params()
 
 
 ClassifyConfig = _stage_section(ClassifyThresholds, _ClassifyExtra,

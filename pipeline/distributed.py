@@ -1,4 +1,5 @@
-"""Tiled, checkpointed, resumable kernel fit on Dask (issue 4 item 5; paper §5).
+"""Tiled, checkpointed, resumable fits on Dask: the paper's kernels (issue 4 item 5; paper §5)
+and the shared smooth transport model (:func:`fit_smooth_tiled`).
 
 The city image is cut into tiles of pixels; each tile is one Dask task that calls
 :func:`stages.fit.fit_tile` and its result is written to the field store
@@ -29,7 +30,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import dask
@@ -236,17 +237,105 @@ def fit_tiled(lights: np.ndarray, images: np.ndarray, params: Any, store_path: s
     return store.assemble()
 
 
+def _smooth_tile_task(shared: tuple, observations: np.ndarray, mask: np.ndarray | None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One tile of the smooth model: its pixels' coefficients (one matrix product) and
+    per-pixel training error."""
+    from stages.smooth import pixel_coefficients
+    from stages.smooth.diagnostics import pixel_error
+
+    basis, cells = shared
+    coeffs, scale = pixel_coefficients(basis, observations, mask)
+    return coeffs, scale, pixel_error(basis, cells, observations, coeffs, scale, mask)
+
+
+def fit_smooth_tiled(lights: np.ndarray, images: np.ndarray, params: Any,
+                     store_path: str | os.PathLike, *, mask: np.ndarray | None = None,
+                     groups: np.ndarray | None = None, tile: tuple[int, int] = (64, 64),
+                     client=None, scheduler: str | None = None, workers: int = 2,
+                     threads_per_worker: int = 1, progress: bool = True,
+                     provenance: dict[str, Any] | None = None,
+                     input_hashes: dict[str, str] | None = None, resubmits: int = 3):
+    """Fit the shared smooth transport model (:mod:`stages.smooth`) into a field store.
+
+    The shared part (cell integrals of the lights, the (3, N, N) Grams of the images,
+    lambda by cross-validation, the basis) is computed once in this process, where
+    numpy's BLAS uses every core, and written first (``basis.npz``); then each tile's
+    coefficients (one matrix product) are computed and checkpointed tile by tile, so
+    an interrupted fit resumes with the missing tiles. The tiles run on Dask when a
+    ``client`` or ``scheduler`` is given, else in this process: a few milliseconds of
+    work per tile would not pay for starting a LocalCluster.
+
+    Parameters
+    ----------
+    lights : (N, h, 2h, 3) float32, finite, lat-long training illuminations.
+    images : (N, H, W, 3) float32, finite, the city under each light.
+    params : stages.smooth.SmoothParams
+    store_path : path of the field store (created, or resumed when it holds this fit).
+    mask : (H, W) bool, optional; True = fit this pixel (others get zero coefficients).
+    groups : (N,) int, optional; time blocks (e.g. day index) for the cross-validation
+        of lambda; None: ``params.cv_blocks`` contiguous blocks.
+    tile, client, scheduler, workers, threads_per_worker, progress, provenance,
+    input_hashes, resubmits : as :func:`fit_tiled`.
+
+    Returns
+    -------
+    stages.smooth.SmoothField, assembled from the store.
+    """
+    from stages.smooth import cell_grid, cell_integrals, fit_basis, image_gram
+
+    if client is not None and scheduler is not None:
+        raise InputError(f"client and scheduler={scheduler!r}: give one of them, not both")
+    lights, images, mask = _check_inputs(lights, images, mask)
+    n, height, width = images.shape[:3]
+    map_height = lights.shape[1]
+    hashes = dict(input_hashes) if input_hashes is not None else {
+        "lights": array_digest(lights), "images": array_digest(images), "mask": array_digest(mask)}
+    if groups is not None:
+        hashes["groups"] = array_digest(np.asarray(groups, dtype=np.int64))
+    th, tw = (int(tile[0]), int(tile[1]))
+    meta = new_meta(height, width, map_height, 2 * map_height, tile=(th, tw), fit_params=params,
+                    input_hashes=hashes, provenance=dict(provenance or {}, frames=n), model="smooth")
+    store = FieldStore.create(store_path, meta, exist_ok=True)
+    grid = cell_grid(map_height, params)
+    cells = cell_integrals(lights, grid)
+    if store.has_basis():
+        basis = store.read_basis()
+        log.info("%s: shared basis found, resuming the tiles", store.path)
+    else:
+        basis = fit_basis(cells, image_gram(images, mask), params, grid=grid, groups=groups)
+        store.write_basis(basis)
+        log.info("smooth fit: lambda %.3g chosen by cross-validation (%s), rank %d", basis.lam,
+                 ", ".join(f"{k}: {v:.4f}" for k, v in basis.cv_curve.items()), basis.basis.shape[1])
+    todo = store.missing_tiles()
+
+    def task_args(key):
+        r0, r1, c0, c1 = store.bounds(key)
+        return (np.ascontiguousarray(images[:, r0:r1, c0:c1]),
+                None if mask is None else np.ascontiguousarray(mask[r0:r1, c0:c1]))
+
+    def handle(key, result):
+        store.write_smooth_tile(key, *result)
+
+    if todo and (client is not None or scheduler is not None):
+        _map_tiles(store, todo, _smooth_tile_task, (basis, cells), task_args, handle,
+                   payload=th * tw * n * 3 * images.itemsize, client=client, scheduler=scheduler,
+                   workers=workers, threads_per_worker=threads_per_worker, progress=progress,
+                   resubmits=resubmits, desc="smooth tiles")
+    else:
+        for key in tqdm(todo, desc="smooth tiles", unit="tile", disable=not progress or not todo,
+                        dynamic_ncols=True):
+            handle(key, _smooth_tile_task((basis, cells), *task_args(key)))
+    return store.assemble()
+
+
 def _run_tiles(store: FieldStore, todo: list[TileKey], lights, images, mask, params, init, halo, *,
                client, scheduler, workers, threads_per_worker, progress, resubmits) -> None:
-    from distributed import KilledWorker, as_completed
-
     from stages.fit import frame_weights
 
-    lost_with_worker = _lost_with_worker_errors()
     height, width = store.meta.height, store.meta.width
     # the whole training set's weights, exactly as the single-process fit_field computes them
     fweights = frame_weights(lights, params.frame_weighting)
-    sat_cm = corner_major_sat(lights)
     windows = {k: _window(store.bounds(k), halo, height, width) for k in todo}
 
     def task_args(key):
@@ -254,18 +343,40 @@ def _run_tiles(store: FieldStore, todo: list[TileKey], lights, images, mask, par
         obs = np.ascontiguousarray(images[:, f0:f1, g0:g1])
         tmask = None if mask is None else np.ascontiguousarray(mask[f0:f1, g0:g1])
         tinit = None if init is None else crop_field(init, f0, f1, g0, g1)
-        return obs, tmask, tinit, crop
+        return obs, tmask, params, tinit, fweights, crop
 
     biggest = max((w[0][1] - w[0][0]) * (w[0][3] - w[0][2]) for w in windows.values())
     payload = biggest * images.shape[0] * images.shape[3] * images.itemsize
+    _map_tiles(store, todo, _fit_tile_task, corner_major_sat(lights), task_args,
+               lambda key, result: store.write_tile(key, *result), payload=payload,
+               client=client, scheduler=scheduler, workers=workers,
+               threads_per_worker=threads_per_worker, progress=progress, resubmits=resubmits,
+               desc="fit tiles")
+
+
+def _map_tiles(store: FieldStore, todo: list[TileKey], task: Callable, shared: Any,
+               task_args: Callable[[TileKey], tuple], handle: Callable[[TileKey, Any], Any], *,
+               payload: int, client, scheduler, workers, threads_per_worker, progress, resubmits,
+               desc: str) -> None:
+    """Run ``task(shared, *task_args(key))`` on Dask for every tile key in ``todo`` and call
+    ``handle(key, result)`` in this process as each result arrives (e.g. write the tile).
+
+    ``shared`` (what every tile needs) is sent to the workers once and again if every
+    replica died with its workers; each task carries only its own tile's arrays, so the
+    scheduler can rerun a task whose worker died. At most a few tasks per worker thread
+    are in flight, so memory stays bounded. ``payload``: bytes of the largest task.
+    """
+    from distributed import KilledWorker, as_completed
+
+    lost_with_worker = _lost_with_worker_errors()
     # the observations travel inside the task on purpose: the scheduler can then rerun a
     # task whose worker died, which scattered data lost with that worker would not allow
     threshold = max(_GRAPH_WARNING_FLOOR, 2 * payload)
     with _client(client, scheduler, workers, threads_per_worker) as c, \
             dask.config.set({"distributed.admin.large-graph-warning-threshold": threshold}), \
-            tqdm(total=len(store.keys()), initial=len(store.keys()) - len(todo), desc="fit tiles",
+            tqdm(total=len(store.keys()), initial=len(store.keys()) - len(todo), desc=desc,
                  unit="tile", disable=not progress, dynamic_ncols=True) as bar:
-        sat_future = c.scatter(sat_cm, broadcast=True, hash=False)
+        shared_future = c.scatter(shared, broadcast=True, hash=False)
         max_in_flight = _IN_FLIGHT_PER_THREAD * max(sum(c.nthreads().values()), 1)
         queue = list(todo)
         attempts = {k: 0 for k in todo}
@@ -273,12 +384,10 @@ def _run_tiles(store: FieldStore, todo: list[TileKey], lights, images, mask, par
         keys_of = {}
 
         def submit(key):
-            nonlocal sat_future
-            if sat_future.status != "finished":  # every replica of the SAT died with its workers
-                sat_future = c.scatter(sat_cm, broadcast=True, hash=False)
-            obs, tmask, tinit, crop = task_args(key)
-            fut = c.submit(_fit_tile_task, sat_future, obs, tmask, params, tinit, fweights, crop,
-                           pure=False)
+            nonlocal shared_future
+            if shared_future.status != "finished":  # every replica died with its workers
+                shared_future = c.scatter(shared, broadcast=True, hash=False)
+            fut = c.submit(task, shared_future, *task_args(key), pure=False)
             keys_of[fut.key] = key
             pending.add(fut)
 
@@ -288,7 +397,7 @@ def _run_tiles(store: FieldStore, todo: list[TileKey], lights, images, mask, par
         for fut in pending:
             key = keys_of.pop(fut.key)
             try:
-                tile_field, error = fut.result()
+                result = fut.result()
             except lost_with_worker as exc:
                 attempts[key] += 1
                 if attempts[key] > resubmits:
@@ -304,7 +413,7 @@ def _run_tiles(store: FieldStore, todo: list[TileKey], lights, images, mask, par
                     "a rerun resumes from them") from exc
             finally:
                 fut.release()
-            store.write_tile(key, tile_field, error)
+            handle(key, result)
             bar.update(1)
             if queue:
                 submit(queue.pop(0))

@@ -533,6 +533,54 @@ def write_kernel_count_map(path: str | os.PathLike, field: KernelField,
     return write_figure(path, kernel_count_figure(field, city, **kwargs))
 
 
+def transport_pictures_figure(city: np.ndarray, pixels: Sequence[tuple[int, int]],
+                              maps: Sequence[np.ndarray], labels: Sequence[str]) -> Figure:
+    """Each chosen city pixel beside its transport over the sky (the smooth model's picture of
+    a reflectance function, in place of the kernel layouts).
+
+    Parameters
+    ----------
+    city : (H, W, 3) HDR city image; each row starts with it, the pixel marked.
+    pixels : (row, col) per row.
+    maps : (h, 2h, 3) per row, the pixel's transport density on the lat-long map.
+    labels : one row label per pixel.
+    """
+    rows = []
+    for (r, c), tmap, label in zip(pixels, maps, labels):
+        t = np.maximum(np.asarray(tmap, dtype=np.float64), 0.0)
+        top = float(t.max())
+        shown = (t / top) ** (1 / 2.2) if top > 0 else t
+        scale = max(1, KERNEL_PANEL_WIDTH // t.shape[1])
+        big = np.repeat(np.repeat(np.clip(shown, 0, 1), scale, axis=0), scale, axis=1)
+        rows.append((f"{label}\npixel {r}, {c}", [_marked_city(city, r, c), big]))
+    return kernel_figure(rows, column_titles=["pixel", "transport (zenith at top)"])
+
+
+def write_transport_pictures(path: str | os.PathLike, city: np.ndarray,
+                             pixels: Sequence[tuple[int, int]], maps: Sequence[np.ndarray],
+                             labels: Sequence[str]) -> Path:
+    """Write :func:`transport_pictures_figure` as PNG."""
+    return write_figure(path, transport_pictures_figure(city, pixels, maps, labels))
+
+
+def component_energy_figure(energy: np.ndarray) -> Figure:
+    """Cumulative share of the weighted light energy the first r basis components hold."""
+    e = np.asarray(energy, dtype=np.float64)
+    fig = Figure(figsize=(5.5, 3.2), dpi=100, layout="constrained")
+    ax = fig.subplots()
+    ax.plot(np.arange(1, e.size + 1), np.cumsum(e), marker=".")
+    ax.set_xlabel("components r")
+    ax.set_ylabel("share of energy held")
+    ax.set_ylim(0, 1.02)
+    ax.grid(True, alpha=0.3)
+    return fig
+
+
+def write_component_energy(path: str | os.PathLike, energy: np.ndarray) -> Path:
+    """Write :func:`component_energy_figure` as PNG."""
+    return write_figure(path, component_energy_figure(energy))
+
+
 # --------------------------------------------------------------------------- sequences
 
 def contact_indices(n_frames: int, max_panels: int = 16) -> list[int]:

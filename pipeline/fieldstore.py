@@ -10,13 +10,25 @@ A store is a directory (by convention ``NAME.relume``)::
       tiles/t0000_0001.npz   loadable with ``allow_pickle=False``)
       ...
 
-Each tile file holds the tile's kernels as compressed sparse rows (DESIGN.md,
+Two models share the layout; ``header.json``'s ``model`` names which (format
+version 1 stores have no ``model`` and hold kernels).
+
+``model: kernels`` (the paper's). Each tile file holds the tile's kernels as compressed sparse rows (DESIGN.md,
 :class:`stages.field.KernelField`): ``offsets`` (th*tw+1,) int64 relative to the
 tile, ``rects`` (M, 4) int32 half-open ``(row0, row1, col0, col1)`` on the
 lat-long map, ``weights`` (M, 3) non-negative float32 (or float16 scaled by the
 float32 ``weight_scale``), ``error`` (th, tw) float32 per-pixel fit error, plus
 ``bounds`` (its pixel window), ``format_version`` and the header's
-``fingerprint``. Every write is atomic (temporary name, then rename), so a tile is
+``fingerprint``.
+
+``model: smooth`` (:mod:`stages.smooth`, format version 2). ``basis.npz`` holds the
+shared part: the cell grid (``row_edges``, ``col_edges``), the basis ``V`` (cells, r)
+float32, the projector (3, r, N) float64 that gives a pixel's coefficients from its
+observations (so a resumed fit computes the missing tiles), the chosen ``lam``, the
+cross-validation curve and each component's energy share. Each tile file holds
+``coeffs`` (th*tw, 3, r) float16, their per-pixel float32 ``scale`` and ``error``.
+
+Every write is atomic (temporary name, then rename), so a tile is
 done exactly when its file exists and matches the header; tiles of one store can
 be written by several processes at once.
 """
@@ -43,13 +55,17 @@ from pipeline.atomic import atomic_write_bytes, atomic_write_text
 from pipeline.errors import FieldFormatError
 from stages.errors import InputError
 from stages.field import KernelField, assemble_tiles, crop_field
+from stages.smooth import CellGrid, SmoothBasis, SmoothField
 
 log = logging.getLogger(__name__)
 
 FORMAT_NAME = "relume-field"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 HEADER_NAME = "header.json"
+BASIS_NAME = "basis.npz"
 TILE_DIR = "tiles"
+#: Models a store can hold: the paper's per-pixel kernels, or the shared smooth transport.
+MODELS = ("kernels", "smooth")
 LATLONG_CONVENTION = (
     "openexr-latlong: width = 2 x height; top row +y (zenith), bottom row -y; image centre +z; "
     "longitude atan2(x, z) decreases left to right; pixel (col, row) centre at "
@@ -77,6 +93,7 @@ class FieldMeta:
     provenance : dict            ``input_hashes``, ``code_version``, ``created_utc``, ...
     convention : str             The lat-long convention the rectangles use.
     format_version : int         Store format version.
+    model : str                  "kernels" or "smooth" (see the module docstring).
     """
 
     height: int
@@ -91,6 +108,7 @@ class FieldMeta:
     provenance: dict[str, Any] = dc_field(default_factory=dict)
     convention: str = LATLONG_CONVENTION
     format_version: int = FORMAT_VERSION
+    model: str = "kernels"
 
     def __post_init__(self) -> None:
         for name in ("height", "width", "map_height", "tile_height", "tile_width"):
@@ -100,6 +118,8 @@ class FieldMeta:
             raise InputError(f"FieldMeta: map {self.map_width}x{self.map_height} is not 2:1")
         if self.halo < 0:
             raise InputError(f"FieldMeta.halo: expected >= 0, got {self.halo}")
+        if self.model not in MODELS:
+            raise InputError(f"FieldMeta.model: expected one of {MODELS}, got {self.model!r}")
         if self.weights_dtype not in WEIGHT_DTYPES:
             raise InputError(f"FieldMeta.weights_dtype: expected one of {WEIGHT_DTYPES}, "
                              f"got {self.weights_dtype!r}")
@@ -124,6 +144,8 @@ class FieldMeta:
             "input_hashes": self.provenance.get("input_hashes", {}),
             "convention": self.convention,
         }
+        if self.model != "kernels":  # absent for kernels, so version-1 fingerprints still verify
+            key["model"] = self.model
         text = json.dumps(_jsonable(key), sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()
 
@@ -131,7 +153,7 @@ class FieldMeta:
 def new_meta(height: int, width: int, map_height: int, map_width: int, *,
              tile: tuple[int, int] | None = None, halo: int = 0, weights_dtype: str = "float32",
              fit_params: Any = None, input_hashes: dict[str, str] | None = None,
-             provenance: dict[str, Any] | None = None) -> FieldMeta:
+             provenance: dict[str, Any] | None = None, model: str = "kernels") -> FieldMeta:
     """A :class:`FieldMeta` with provenance filled in (code version, creation time).
 
     Parameters
@@ -149,6 +171,7 @@ def new_meta(height: int, width: int, map_height: int, map_width: int, *,
         Digest of every input (files or arrays), by name.
     provenance : dict, optional
         Further facts to record (e.g. the input folders).
+    model : "kernels" or "smooth"
     """
     th, tw = tile if tile is not None else (height, width)
     prov = {"input_hashes": dict(input_hashes or {}), "code_version": code_version(),
@@ -156,7 +179,8 @@ def new_meta(height: int, width: int, map_height: int, map_width: int, *,
     prov.update(provenance or {})
     return FieldMeta(height=height, width=width, map_height=map_height, map_width=map_width,
                      tile_height=th, tile_width=tw, halo=halo, weights_dtype=weights_dtype,
-                     fit_params=_jsonable(params_dict(fit_params)), provenance=_jsonable(prov))
+                     fit_params=_jsonable(params_dict(fit_params)), provenance=_jsonable(prov),
+                     model=model)
 
 
 def params_dict(params: Any) -> dict[str, Any]:
@@ -225,6 +249,7 @@ def _header_json(meta: FieldMeta) -> dict[str, Any]:
     return {
         "format": FORMAT_NAME,
         "version": meta.format_version,
+        "model": meta.model,
         "image": {"height": meta.height, "width": meta.width},
         "latlong": {"height": meta.map_height, "width": meta.map_width,
                     "convention": meta.convention},
@@ -265,7 +290,8 @@ def _read_header(path: Path) -> FieldMeta:
             tile_height=int(doc["tiles"]["height"]), tile_width=int(doc["tiles"]["width"]),
             halo=int(doc["tiles"]["halo"]), weights_dtype=str(doc["weights_dtype"]),
             fit_params=dict(doc["fit_params"]), provenance=dict(doc["provenance"]),
-            convention=str(doc["latlong"]["convention"]), format_version=version)
+            convention=str(doc["latlong"]["convention"]), format_version=version,
+            model=str(doc.get("model", "kernels")))
     except (KeyError, TypeError, ValueError) as exc:
         raise FieldFormatError(f"{hpath}: missing or invalid entry ({type(exc).__name__}: {exc})") from None
     except InputError as exc:
@@ -288,8 +314,8 @@ def _unfinished_create(path: Path) -> bool:
 
 
 def _diff_meta(a: FieldMeta, b: FieldMeta) -> list[str]:
-    names = ["height", "width", "map_height", "map_width", "tile_height", "tile_width", "halo",
-             "weights_dtype", "fit_params", "convention", "format_version"]
+    names = ["model", "height", "width", "map_height", "map_width", "tile_height", "tile_width",
+             "halo", "weights_dtype", "fit_params", "convention", "format_version"]
     out = [f"{n}: {getattr(a, n)!r} vs {getattr(b, n)!r}" for n in names
            if getattr(a, n) != getattr(b, n)]
     ha, hb = a.provenance.get("input_hashes", {}), b.provenance.get("input_hashes", {})
@@ -299,6 +325,11 @@ def _diff_meta(a: FieldMeta, b: FieldMeta) -> list[str]:
 
 
 # --------------------------------------------------------------------------- store
+
+def _cv_curve(text: str) -> dict[float, float]:
+    """The cross-validation curve from its JSON text (JSON keys are strings)."""
+    return {float(k): float(v) for k, v in json.loads(text).items()}
+
 
 _NPZ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError)
 
@@ -513,14 +544,17 @@ class FieldStore:
         done = self.done_tiles()
         return [k for k in self.keys() if k not in done]
 
-    def assemble(self) -> KernelField:
-        """The whole field from every tile (each read and checked).
+    def assemble(self) -> KernelField | SmoothField:
+        """The whole field from every tile (each read and checked): a :class:`KernelField`
+        for ``model: kernels``, a :class:`~stages.smooth.SmoothField` for ``smooth``.
 
         Raises
         ------
         FieldFormatError
             If a tile is missing or corrupt (naming the file).
         """
+        if self.meta.model == "smooth":
+            return self._assemble_smooth()
         # two passes: kernel counts from the (small) offsets arrays, then one tile at a
         # time into the result, so memory holds the field once, not twice
         counts = np.zeros((self.meta.height, self.meta.width), dtype=np.int64)
@@ -547,10 +581,145 @@ class FieldStore:
     def assemble_error(self) -> np.ndarray:
         """(height, width) float32 per-pixel fit error from every tile."""
         out = np.empty((self.meta.height, self.meta.width), dtype=np.float32)
+        read = self.read_tile if self.meta.model == "kernels" else self.read_smooth_tile
         for key in self.keys():
             r0, r1, c0, c1 = self.bounds(key)
-            out[r0:r1, c0:c1] = self.read_tile(key)[1]
+            out[r0:r1, c0:c1] = read(key)[-1]
         return out
+
+    # ---- the smooth model's shared basis and coefficient tiles
+    def _check_model(self, model: str) -> None:
+        if self.meta.model != model:
+            raise FieldFormatError(f"{self.path}: holds a {self.meta.model!r} field, not {model!r}")
+
+    def write_basis(self, basis: SmoothBasis) -> Path:
+        """Write the smooth model's shared part (``basis.npz``) atomically."""
+        self._check_model("smooth")
+        g = basis.grid
+        if (g.map_height, g.map_width) != (self.meta.map_height, self.meta.map_width):
+            raise InputError(f"basis: cell grid over a {g.map_width}x{g.map_height} map, the store's "
+                             f"map is {self.meta.map_width}x{self.meta.map_height}")
+        arrays = {"format_version": np.int64(FORMAT_VERSION), "fingerprint": np.array(self._fingerprint),
+                  "row_edges": np.asarray(g.row_edges, np.int64),
+                  "col_edges": np.asarray(g.col_edges, np.int64),
+                  "basis": np.asarray(basis.basis, np.float32),
+                  "projector": np.asarray(basis.projector, np.float64),
+                  "component_energy": np.asarray(basis.component_energy, np.float64),
+                  "frame_weights": np.asarray(basis.frame_weights, np.float64),
+                  "lam": np.float64(basis.lam),
+                  "cv_curve": np.array(json.dumps(_jsonable(basis.cv_curve)))}
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
+        return atomic_write_bytes(self.path / BASIS_NAME, buffer.getvalue())
+
+    def has_basis(self) -> bool:
+        """True when ``basis.npz`` exists and belongs to this fit."""
+        path = self.path / BASIS_NAME
+        try:
+            return path.is_file() and str(_load_npz(path, ("fingerprint",))["fingerprint"]) == \
+                self._fingerprint
+        except _NPZ_ERRORS:
+            return False
+
+    def read_basis(self) -> SmoothBasis:
+        """The smooth model's shared part, checked against the header."""
+        self._check_model("smooth")
+        path = self.path / BASIS_NAME
+        if not path.is_file():
+            raise FieldFormatError(f"{path}: missing (fit not finished? resume it)")
+        try:
+            d = _load_npz(path)
+            if str(d["fingerprint"]) != self._fingerprint:
+                raise FieldFormatError(f"{path}: belongs to another fit (fingerprint differs from "
+                                       f"{self.path / HEADER_NAME})")
+            grid = CellGrid(map_height=self.meta.map_height, map_width=self.meta.map_width,
+                            row_edges=d["row_edges"], col_edges=d["col_edges"])
+            basis = SmoothBasis(grid=grid, basis=d["basis"], projector=d["projector"],
+                                lam=float(d["lam"]), cv_curve=_cv_curve(str(d["cv_curve"])),
+                                component_energy=d["component_energy"],
+                                frame_weights=d["frame_weights"])
+        except (_NPZ_ERRORS + (json.JSONDecodeError, InputError, TypeError)) as exc:
+            raise FieldFormatError(f"{path}: unreadable basis ({type(exc).__name__}: {exc})") from None
+        if basis.basis.dtype != np.float32 or basis.basis.ndim != 2 or \
+                basis.basis.shape[0] != grid.n_cells:
+            raise FieldFormatError(f"{path}: basis {basis.basis.shape} {basis.basis.dtype}, expected "
+                                   f"({grid.n_cells}, r) float32")
+        return basis
+
+    def write_smooth_tile(self, key: TileKey, coeffs: np.ndarray, scale: np.ndarray,
+                          error: np.ndarray) -> Path:
+        """Write one tile of smooth-model coefficients atomically.
+
+        Parameters
+        ----------
+        key : (i, j) tile key.
+        coeffs : (th*tw, 3, r) float16, per pixel and channel the coefficients on the basis.
+        scale : (th*tw,) float32, per-pixel scale (coefficient = coeffs * scale).
+        error : (th, tw) per-pixel fit error (stored float32).
+        """
+        self._check_model("smooth")
+        r0, r1, c0, c1 = self.bounds(key)
+        n = (r1 - r0) * (c1 - c0)
+        if coeffs.ndim != 3 or coeffs.shape[:2] != (n, 3) or coeffs.dtype != np.float16:
+            raise InputError(f"tile {key}: coeffs {coeffs.shape} {coeffs.dtype}, expected ({n}, 3, r) "
+                             "float16")
+        if scale.shape != (n,) or scale.dtype != np.float32 or not np.isfinite(scale).all():
+            raise InputError(f"tile {key}: scale {scale.shape} {scale.dtype}, expected ({n},) finite "
+                             "float32")
+        err = np.asarray(error, dtype=np.float32)
+        if err.shape != (r1 - r0, c1 - c0):
+            raise InputError(f"tile {key}: error of shape {err.shape}, expected {(r1 - r0, c1 - c0)}")
+        arrays = {"format_version": np.int64(FORMAT_VERSION), "fingerprint": np.array(self._fingerprint),
+                  "bounds": np.array([r0, r1, c0, c1], dtype=np.int64), "coeffs": coeffs,
+                  "scale": scale, "error": err}
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
+        return atomic_write_bytes(self.tile_path(key), buffer.getvalue())
+
+    def read_smooth_tile(self, key: TileKey) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(coeffs (th*tw, 3, r) float16, scale (th*tw,) float32, error (th, tw) float32)``."""
+        self._check_model("smooth")
+        path = self.tile_path(key)
+        r0, r1, c0, c1 = self.bounds(key)
+        n = (r1 - r0) * (c1 - c0)
+        data = self._tile_arrays(key)
+        missing = [k for k in ("fingerprint", "bounds", "coeffs", "scale", "error") if k not in data]
+        if missing:
+            raise FieldFormatError(f"{path}: tile lacks {missing}")
+        if str(data["fingerprint"]) != self._fingerprint:
+            raise FieldFormatError(f"{path}: tile belongs to another fit (fingerprint differs from "
+                                   f"{self.path / HEADER_NAME})")
+        coeffs, scale, error = data["coeffs"], data["scale"], data["error"]
+        if (data["bounds"].tolist() != [r0, r1, c0, c1] or coeffs.dtype != np.float16
+                or coeffs.ndim != 3 or coeffs.shape[:2] != (n, 3) or scale.shape != (n,)
+                or scale.dtype != np.float32 or error.shape != (r1 - r0, c1 - c0)
+                or error.dtype != np.float32):
+            raise FieldFormatError(f"{path}: tile arrays do not match the header ({coeffs.shape} "
+                                   f"{coeffs.dtype} coeffs, {scale.shape} scale, {error.shape} error "
+                                   f"for a {r1 - r0}x{c1 - c0} tile)")
+        if not (np.isfinite(coeffs).all() and np.isfinite(scale).all()):
+            raise FieldFormatError(f"{path}: non-finite coefficients")
+        return coeffs, scale, error
+
+    def _assemble_smooth(self) -> SmoothField:
+        basis = self.read_basis()
+        r = basis.basis.shape[1]
+        n = self.meta.height * self.meta.width
+        coeffs = np.zeros((n, 3, r), dtype=np.float16)
+        scale = np.zeros(n, dtype=np.float32)
+        pixel = np.arange(n).reshape(self.meta.height, self.meta.width)
+        for key in self.keys():
+            r0, r1, c0, c1 = self.bounds(key)
+            c, s, _ = self.read_smooth_tile(key)
+            if c.shape[2] != r:
+                raise FieldFormatError(f"{self.tile_path(key)}: rank {c.shape[2]}, the basis has {r}")
+            idx = pixel[r0:r1, c0:c1].ravel()
+            coeffs[idx] = c
+            scale[idx] = s
+        return SmoothField(height=self.meta.height, width=self.meta.width,
+                           map_height=self.meta.map_height, map_width=self.meta.map_width,
+                           grid=basis.grid, basis=basis.basis, coeffs=coeffs, scale=scale,
+                           lam=basis.lam)
 
     def nbytes_on_disk(self) -> int:
         """Bytes of the header and all tile files."""
@@ -606,8 +775,9 @@ def save_field(path: str | os.PathLike, field: KernelField, meta: FieldMeta, *,
     return FieldStore(path, meta)
 
 
-def load_field(path: str | os.PathLike) -> tuple[KernelField, FieldMeta]:
-    """Read a complete store: ``(KernelField, FieldMeta)``; no pickle involved.
+def load_field(path: str | os.PathLike) -> tuple[KernelField | SmoothField, FieldMeta]:
+    """Read a complete store: ``(field, FieldMeta)``; no pickle involved. The field is a
+    :class:`KernelField` or a :class:`~stages.smooth.SmoothField` (``meta.model``).
 
     Raises
     ------

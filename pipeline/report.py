@@ -32,12 +32,14 @@ from pipeline.errors import ImageFileError
 from pipeline.export import comparison_figure, figure_to_rgb, frame_metrics, png_bytes, prepare_destination
 from pipeline.imageio import read_image
 from stages.errors import InputError
+from stages.metrics import pooled_psnr_db
 from stages.tonemap import tonemap
 
 REPORT_FORMAT = "relume-report/1"
 #: Section keys and their headings, in page order.
 SECTIONS = {
     "held_out": "Held-out frames",
+    "models": "Models side by side: the paper kernels and the shared smooth transport",
     "training_curve": "Error against number of training frames (Figure 7)",
     "speed_error": "Speed against error",
     "kernel_stats": "Kernel statistics (Table 1)",
@@ -55,8 +57,9 @@ def _summary(values: Sequence[float]) -> dict[str, float]:
     v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=np.float64)
     if v.size == 0:
         return {"count": 0}
-    return {"count": int(v.size), "mean": float(v.mean()), "median": float(np.median(v)),
-            "min": float(v.min()), "max": float(v.max())}
+    q1, med, q3 = np.percentile(v, [25, 50, 75])
+    return {"count": int(v.size), "mean": float(v.mean()), "median": float(med),
+            "q1": float(q1), "q3": float(q3), "min": float(v.min()), "max": float(v.max())}
 
 
 def held_out_numbers(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
@@ -83,20 +86,34 @@ def held_out_numbers(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             raise InputError(f"held_out[{i}]: missing 'name'")
         if "actual" in f and "predicted" in f:
             m = frame_metrics(f["actual"], f["predicted"], mask=f.get("mask"))
+            m["mse"] = m["rmse"] ** 2
         elif "relative_rms" in f and "psnr_db" in f:
             m = {k: None if f[k] is None else float(f[k]) for k in ("relative_rms", "psnr_db")}
         else:
             raise InputError(f"held_out[{i}] ({f['name']}): expected 'actual' and 'predicted' arrays "
                              "or 'relative_rms' and 'psnr_db' numbers")
+        if "mse" in f and "peak" in f:
+            m.update(mse=float(f["mse"]), peak=float(f["peak"]))
         rows.append({"name": str(f["name"]), "label": f.get("label"),
-                     "relative_rms": m["relative_rms"], "psnr_db": m["psnr_db"]})
+                     "relative_rms": m["relative_rms"], "psnr_db": m["psnr_db"],
+                     **({"mse": m["mse"], "peak": m["peak"]} if "mse" in m else {})})
     groups: dict[str, list[dict]] = {"all": rows}
     for r in rows:
         if r["label"] is not None:
             groups.setdefault(str(r["label"]), []).append(r)
-    summary = {g: {k: _summary([r[k] for r in rs]) for k in ("relative_rms", "psnr_db")}
-               for g, rs in groups.items()}
+    summary = {}
+    for g, rs in groups.items():
+        summary[g] = {"relative_rms": _summary([r["relative_rms"] for r in rs]),
+                      "psnr_db": _summary([r["psnr_db"] for r in rs])}
+        if all("mse" in r for r in rs):  # the group's PSNR from its pooled squared error
+            summary[g]["pooled_psnr_db"] = pooled_psnr_db([r["mse"] for r in rs],
+                                                          [r["peak"] for r in rs])
     return {"frames": rows, "summary": summary}
+
+
+def _quartiles(stats: Mapping[str, Any]) -> str | None:
+    q1, q3 = stats.get("q1"), stats.get("q3")
+    return None if q1 is None or q3 is None else f"{q1:.4g} - {q3:.4g}"
 
 
 def _jsonable(value: Any) -> Any:
@@ -263,6 +280,7 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
                  pairing: Mapping[str, Any] | None = None,
                  clock_offset: Mapping[str, Any] | None = None,
                  figures: Mapping[str, Any] | None = None,
+                 models: Sequence[Mapping[str, Any]] | None = None, held_out_note: str = "",
                  comparisons: int = 3, operator: str = "filmic",
                  meta: Mapping[str, Any] | None = None) -> Path:
     """Write ``report.html`` (self-contained) and ``report.json`` into ``out_dir``.
@@ -285,6 +303,9 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
     clock_offset : e.g. ``{"offset_s": 12.5, "uncertainty_s": 0.4}``.
     figures : ``{caption: (H, W, 3) uint8 image or path of an image file}`` (kernel
         pictures, relit frames, contact sheets), embedded; HDR files are tone-mapped.
+    models : rows of :func:`pipeline.study.model_comparison` (the models side by side).
+    held_out_note : a sentence above the held-out table (which pixels count, how many
+        were masked).
     comparisons : number of worst held-out frames that get a comparison sheet.
     operator : tone-mapping operator of the comparison sheets and HDR figures.
     meta : extra facts for the JSON's ``meta`` (config name, code version, ...).
@@ -306,11 +327,13 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
                          "PSNR (dB)": r["psnr_db"]} for r in ho["frames"]]),
                 "<h3>Summary</h3>",
                 _table([{"group": g, "frames": s["relative_rms"].get("count", 0),
-                         "mean rel. RMS": s["relative_rms"].get("mean"),
                          "median rel. RMS": s["relative_rms"].get("median"),
+                         "quartiles": _quartiles(s["relative_rms"]),
                          "max rel. RMS": s["relative_rms"].get("max"),
-                         "mean PSNR (dB)": s["psnr_db"].get("mean")}
+                         "PSNR (dB, pooled MSE)": s.get("pooled_psnr_db")}
                         for g, s in ho["summary"].items()])]
+        if held_out_note:
+            body.insert(0, f"<p>{html.escape(held_out_note)}</p>")
         if ho["frames"]:
             body.append(_img_tag(_plot_held_out(ho["frames"]), "held-out errors"))
         with_arrays = [(i, f) for i, f in enumerate(held_out) if "actual" in f and "predicted" in f]
@@ -321,6 +344,19 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
             body.append(f"<figure>{_img_tag(_figure_png(fig), str(f['name']))}"
                         f"<figcaption>{html.escape(str(f['name']))}</figcaption></figure>")
         html_parts["held_out"] = "".join(body)
+
+    if models is not None:
+        numbers["models"] = [dict(r) for r in models]
+        html_parts["models"] = _table([
+            {"model": r["model"], "held-out median": r["held_out"].get("median"),
+             "quartiles": _quartiles(r["held_out"]),
+             **{f"{g} ({r[g].get('count', 0)})": r[g].get("median") for g in ("sun", "mixed", "overcast")},
+             "fit s": r["fit_s"], "bytes/pixel": r["bytes_per_pixel"],
+             "relight ms (1 frame)": r["relight_ms_single"],
+             "relight ms/frame (batched)": r["relight_ms_batched"]} for r in models]) + (
+            "<p>Image relative RMS over the fitted pixels of the study crop, median over the "
+            "held-out frames [quartiles]; sun: at least half the frame's light from the sun, "
+            "overcast: at most 5%. Relighting: median of repeated calls on this machine.</p>")
 
     if training_curve is not None:
         curve = _check_curve(training_curve)

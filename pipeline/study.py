@@ -13,6 +13,11 @@ The training and held-out pairs are the run's own (the fit runner's split).
   every training pair: wall time, held-out error, kernels per pixel.
 
 A fit both studies need (the run's own settings on every training pair) runs once.
+
+- :func:`model_comparison`: the paper's kernels and the shared smooth model
+  (:mod:`stages.smooth`) fitted on the same crop and training frames, scored on the
+  same held-out frames (split by sun share), with fit time, bytes per pixel and
+  relighting speed (one frame, and a batch).
 """
 
 from __future__ import annotations
@@ -29,12 +34,17 @@ import numpy as np
 from pipeline.export import frame_metrics
 from stages.errors import InputError, check_array
 from stages.fit import FitParams, auto_mask, fit_field
-from stages.relight import render_batch
+from stages.metrics import relative_rms, spread, sun_groups, sun_share
+from stages.relight import relighter, render_batch
+from stages.smooth import SmoothParams, fit_smooth
 
 log = logging.getLogger(__name__)
 
 __all__ = ["StudyData", "CropFits", "centre_crop", "crop_study_data", "training_subset",
-           "training_counts", "held_out_error", "training_curve", "speed_error", "run_study"]
+           "training_counts", "held_out_error", "training_curve", "speed_error", "run_study",
+           "model_comparison"]
+#: Repeats of the relighting timings (median).
+RELIGHT_REPEATS = 5
 
 
 @dataclass(frozen=True)
@@ -219,3 +229,57 @@ def run_study(data: StudyData, params: FitParams, *, training_frames: Sequence[i
     log.info("study on %s: %s; speed: %s", facts, curve,
              [(r["label"], round(r["fit_s"], 3), round(r["relative_rms"], 4)) for r in speed])
     return {"training_curve": curve, "speed_error": speed, "facts": facts}
+
+
+def _median_ms(fn, repeats: int = RELIGHT_REPEATS) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(times))
+
+
+def model_comparison(data: StudyData, kernel_params: FitParams, smooth_params: SmoothParams, *,
+                     groups: np.ndarray | None = None) -> list[dict[str, Any]]:
+    """Both models on the crop: held-out error by sun share, fit time, size, relight speed.
+
+    Parameters
+    ----------
+    data : the crop's training and held-out frames.
+    kernel_params, smooth_params : the settings of each model.
+    groups : (N,) int day of each training frame (the smooth model's cross-validation).
+
+    Returns
+    -------
+    One row per model: ``model``, ``held_out`` (:func:`stages.metrics.spread` of the
+    per-frame relative RMS over the crop's fitted pixels), ``sun`` / ``mixed`` /
+    ``overcast`` (the same per group), ``fit_s``, ``bytes_per_pixel``,
+    ``relight_ms_single`` (one frame, median of :data:`RELIGHT_REPEATS`) and
+    ``relight_ms_batched`` (per frame, all held-out frames in one call).
+    """
+    labels = sun_groups(sun_share(data.held_lights))
+    pixels = max(1, int(data.mask.sum()))
+    rows = []
+    for model in ("kernels", "smooth"):
+        start = time.perf_counter()
+        if model == "kernels":
+            field = fit_field(data.lights, data.images, kernel_params, mask=data.mask).field
+        else:
+            field = fit_smooth(data.lights, data.images, smooth_params, mask=data.mask,
+                               groups=groups)[0]
+        fit_s = time.perf_counter() - start
+        relight = relighter(field)
+        predicted = relight(data.held_lights)
+        err = relative_rms(data.held_images, predicted, data.mask)
+        one = data.held_lights[:1]
+        relight(one)  # first call: plan, caches
+        row = {"model": model, "held_out": spread(err),
+               **{g: spread(err[[lab == g for lab in labels]]) for g in ("sun", "mixed", "overcast")},
+               "fit_s": round(fit_s, 3), "bytes_per_pixel": round(field.nbytes() / pixels, 1),
+               "relight_ms_single": round(_median_ms(lambda: relight(one)), 3),
+               "relight_ms_batched": round(_median_ms(lambda: relight(data.held_lights))
+                                           / len(data.held_lights), 3)}
+        rows.append(row)
+    log.info("model comparison on the crop: %s", [(r["model"], r["held_out"]["median"]) for r in rows])
+    return rows

@@ -341,3 +341,27 @@ def render_batch(field: KernelField, lights: np.ndarray, *, batch: int = 16,
         _render_many(*arrays, stack.reshape(-1), field.map_width + 1, stack.shape[3], flat, f0,
                      _PIXEL_CHUNK)
     return result
+
+
+def relighter(field, *, batch: int = 16):
+    """A function that relights ``field`` under a stack of maps, for either model.
+
+    Parameters
+    ----------
+    field : KernelField (the paper's kernels: SAT rendering, its :class:`RenderPlan`
+        built once here) or :class:`stages.smooth.SmoothField` (one matrix product per
+        batch, :func:`stages.smooth.render_smooth_batch`).
+    batch : frames per pass over the field.
+
+    Returns
+    -------
+    callable ``(F, h, 2h, 3) float linear radiance -> (F, H, W, 3) float32``.
+    """
+    if isinstance(field, KernelField):
+        plan = prepare_render(field)
+        return lambda lights: render_batch(field, lights, batch=batch, plan=plan)
+    from stages.smooth import SmoothField, render_smooth_batch
+
+    if not isinstance(field, SmoothField):
+        raise InputError(f"field: expected a KernelField or SmoothField, got {type(field).__name__}")
+    return lambda lights: render_smooth_batch(field, lights, batch=batch)

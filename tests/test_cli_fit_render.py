@@ -76,10 +76,11 @@ def test_fit_pairs_stems_and_matches_single_process(folders, tmp_path, capsys, c
     out = tmp_path / "scene.relume"
     with caplog.at_level(logging.WARNING):
         code = main(["-q", "fit", "--lights", str(ld), "--images", str(im), "--out", str(out),
-                     "--kernels", "4", "--no-spatial-correction", "--tile", "4", "--workers", "1"])
+                     "--model", "kernels", "--holdout", "0", "--kernels", "4",
+                     "--no-spatial-correction", "--tile", "4", "--workers", "1"])
     assert code == 0
     printed = capsys.readouterr().out
-    assert "kernels:" in printed and "bytes/pixel" in printed and "error: mean" in printed
+    assert "kernels:" in printed and "bytes/pixel" in printed and "error (image relative RMS" in printed
     assert "lonely_light" in caplog.text and "lonely_image" in caplog.text
     field, meta = load_field(out)
     expect = fit_field(read_back(ld), read_back(im), FitParams(kernels=4, spatial_correction=False))
@@ -93,8 +94,9 @@ def test_fit_pairs_stems_and_matches_single_process(folders, tmp_path, capsys, c
 def test_fit_resume_and_existing_output(folders, tmp_path, capsys, scheduler):
     ld, im = folders
     out = tmp_path / "scene.relume"
-    args = ["-q", "fit", "--lights", str(ld), "--images", str(im), "--out", str(out), "--kernels",
-            "3", "--tile", "3", "--scheduler", scheduler, "--no-spatial-correction"]
+    args = ["-q", "fit", "--lights", str(ld), "--images", str(im), "--out", str(out), "--model",
+            "kernels", "--kernels", "3", "--tile", "3", "--scheduler", scheduler,
+            "--no-spatial-correction"]
     assert main(args) == 0
     first, _ = load_field(out)
     assert main(args) == 1
@@ -119,7 +121,7 @@ def test_fit_with_mask(folders, tmp_path, scheduler):
         write_image(im / f"f{i:03d}.exr", images[i])
     out = tmp_path / "m.relume"
     assert main(["-q", "fit", "--lights", str(ld), "--images", str(im), "--out", str(out),
-                 "--mask", str(tmp_path / "mask.exr"), "--auto-mask", "--kernels", "2",
+                 "--mask", str(tmp_path / "mask.exr"), "--auto-mask", "--model", "kernels", "--kernels", "2",
                  "--scheduler", scheduler, "--no-spatial-correction"]) == 0
     counts = load_field(out)[0].kernels_per_pixel()
     mask[2, 3] = 0
@@ -155,8 +157,15 @@ def test_fit_refuses_bad_arguments(folders, tmp_path, capsys):
               "--tile", "0"])
     assert "--tile: expected an integer >= 1, got 0" in capsys.readouterr().err
     assert main(["fit", "--lights", str(ld), "--images", str(im), "--out", str(tmp_path / "o"),
-                 "--tolerance", "-1"]) == 1
+                 "--model", "kernels", "--tolerance", "-1"]) == 1
     assert "tolerance: expected >= 0" in capsys.readouterr().err
+    assert main(["fit", "--lights", str(ld), "--images", str(im), "--out", str(tmp_path / "o"),
+                 "--kernels", "5", "--halo", "1"]) == 1  # kernel options with the smooth model
+    assert "--kernels, --halo: not an option of --model smooth" in capsys.readouterr().err
+    assert main(["fit", "--lights", str(ld), "--images", str(im), "--out", str(tmp_path / "o"),
+                 "--model", "kernels", "--rank", "5"]) == 1
+    assert "--rank: not an option of --model kernels" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
 
 
 def test_fit_without_pairs_is_an_error(tmp_path, capsys):
@@ -174,8 +183,31 @@ def fitted(folders, tmp_path, scheduler):
     ld, im = folders
     out = tmp_path / "scene.relume"
     assert main(["-q", "fit", "--lights", str(ld), "--images", str(im), "--out", str(out),
-                 "--kernels", "4", "--scheduler", scheduler]) == 0  # spatial correction, halo 2
+                 "--model", "kernels", "--kernels", "4", "--scheduler", scheduler]) == 0  # halo 2
     return out
+
+
+def test_smooth_fit_holds_out_pairs_and_renders_like_the_stage(folders, tmp_path, capsys):
+    """The default model: a share of the pairs is held out and scored, the field renders
+    through relume render exactly as stages.smooth renders it."""
+    from stages.smooth import render_smooth_batch
+
+    ld, im = folders
+    out = tmp_path / "smooth.relume"
+    assert main(["-q", "fit", "--lights", str(ld), "--images", str(im), "--out", str(out),
+                 "--holdout", "0.25", "--rank", "8", "--tile", "4"]) == 0
+    printed = capsys.readouterr().out
+    assert "smooth model" in printed and "lambda" in printed
+    held = re.search(r"held-out ([0-9.e-]+) \[.*\] over (\d+) pair", printed)
+    assert held and int(held.group(2)) == int(np.ceil(0.25 * FRAMES))
+    field, meta = load_field(out)
+    assert meta.model == "smooth" and len(meta.provenance["held_out"]) == int(held.group(2))
+    new = tmp_path / "new"
+    light = np.random.default_rng(3).random((MAP_H, 2 * MAP_H, 3)).astype(np.float32)
+    write_latlong_exr(new / "sky.exr", light)
+    assert main(["-q", "render", str(out), "--lights", str(new), "--out", str(tmp_path / "r")]) == 0
+    got, _ = read_image(tmp_path / "r" / "sky.exr")
+    np.testing.assert_allclose(got, render_smooth_batch(field, light[None])[0], rtol=1e-6, atol=1e-9)
 
 
 def test_render_folder_in_batches(fitted, tmp_path, capsys):

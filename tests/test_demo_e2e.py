@@ -75,6 +75,9 @@ def test_demo_runs_end_to_end_and_reruns_as_a_no_op(tmp_path, capsys):
         read_demo_truth(tmp_path / "site" / "inbox").offset_s, abs=OFFSET_TOLERANCE_S)
     assert len(report["held_out"]["frames"]) == 2
     assert report["training_curve"]["frames"] and len(report["speed_error"]) == 6
+    # the default model is the smooth one, shown beside the paper's kernels on the same crop
+    assert [m["model"] for m in report["models"]] == ["kernels", "smooth"]
+    assert all(m["held_out"]["count"] == 2 and m["relight_ms_single"] > 0 for m in report["models"])
     assert (work / "export" / "heldout_compare_00.png").is_file()
 
     inbox_before = _inbox_digest(tmp_path / "site" / "inbox")
@@ -86,9 +89,10 @@ def test_demo_runs_end_to_end_and_reruns_as_a_no_op(tmp_path, capsys):
     assert main(["status", str(config)]) == 0
     status = capsys.readouterr().out
     assert "clock offset: city = sky" in status and "field: " in status and "classes: " in status
+    assert "smooth model: training error" in status and "held-out" in status
 
     # New frames arrive (the next morning): ingest waits for fit.refine_min_new_pairs of them,
-    # then refines the field from the previous one.
+    # then refits the smooth field with them (from scratch: closed form).
     with Catalog.open(work / "catalog.sqlite") as cat:
         first = cat.latest_field()
     later = tmp_path / "later"
@@ -102,4 +106,4 @@ def test_demo_runs_end_to_end_and_reruns_as_a_no_op(tmp_path, capsys):
     assert main(["ingest", str(eager), "--no-progress"]) == 0
     with Catalog.open(work / "catalog.sqlite") as cat:
         refined = cat.latest_field()
-    assert refined.mode == "refine" and len(refined.pair_keys) > len(first.pair_keys)
+    assert refined.mode == "refit" and len(refined.pair_keys) > len(first.pair_keys)

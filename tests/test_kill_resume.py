@@ -157,7 +157,7 @@ def _field_arrays(work: Path):
 
 
 def test_kill_during_the_fit_then_rerun_gives_the_same_field(tmp_path, inbox):
-    fit = {"kernels": 6, "tile_size": 4, "workers": 2, "holdout_pairs": 2}
+    fit = {"model": "kernels", "kernels": 6, "tile_size": 4, "workers": 2, "holdout_pairs": 2}
     ref_dir, trial_dir = tmp_path / "reference", tmp_path / "trial"
     ref_dir.mkdir()
     trial_dir.mkdir()

@@ -12,6 +12,7 @@ from pipeline.cli import main
 from pipeline.errors import ImageFileError
 from pipeline.imageio import write_image
 from pipeline.report import SECTIONS, build_report, held_out_numbers
+from stages.metrics import pooled_psnr_db, spread
 from stages.errors import InputError
 
 #: Metrics recomputed in float64 from the same arrays.
@@ -41,6 +42,10 @@ def all_sections(rng):
         pairing={"pairs": 120, "unpaired_sky": 3, "unpaired_city": 1, "tolerance_s": 30.0},
         clock_offset={"offset_s": 12.5, "uncertainty_s": 0.4},
         figures={"kernel pictures": (rng.random((20, 40, 3)) * 255).astype(np.uint8)},
+        models=[{"model": m, "held_out": spread([0.1, 0.2, 0.4]), "sun": spread([0.4]),
+                 "mixed": spread([0.2]), "overcast": spread([0.1]), "fit_s": 1.0,
+                 "bytes_per_pixel": 300.0, "relight_ms_single": 2.0, "relight_ms_batched": 0.5}
+                for m in ("kernels", "smooth")],
     )
 
 
@@ -138,3 +143,15 @@ def test_cli_adds_the_table_1_statistics_of_a_field(tmp_path):
     doc = json.loads((tmp_path / "report.json").read_text())
     assert doc["sections"]["kernel_stats"] == kernel_statistics(field)
     assert doc["sections"]["figures"] == ["kernels per pixel"]
+
+
+def test_group_psnr_comes_from_the_pooled_squared_error(tmp_path):
+    """Mean of per-frame dB values would let one near-perfect frame lift the group."""
+    rows = [{"name": "a", "label": "sun", "relative_rms": 0.1, "psnr_db": None, "mse": 1e-6,
+             "peak": 2.0},
+            {"name": "b", "label": "sun", "relative_rms": 0.5, "psnr_db": None, "mse": 0.25,
+             "peak": 1.0}]
+    got = held_out_numbers(rows)["summary"]["sun"]
+    assert got["pooled_psnr_db"] == pytest.approx(10 * np.log10(2.0 ** 2 / ((1e-6 + 0.25) / 2)))
+    assert got["pooled_psnr_db"] == pytest.approx(pooled_psnr_db([1e-6, 0.25], [2.0, 1.0]))
+    assert got["relative_rms"]["median"] == pytest.approx(0.3)

@@ -147,16 +147,15 @@ def run(args: argparse.Namespace) -> int:
         if args.field is None:
             raise InputError("--field: required to render --bars, --paper-bars, --rotate or --lights")
         from pipeline.fieldstore import load_field
-        from stages.relight import prepare_render, render_batch
+        from stages.relight import relighter
 
         field, _ = load_field(args.field)
         source, n, make = _light_source(args, field.map_height)
         name = args.name or source
-
-        plan = prepare_render(field)
+        relight = relighter(field)
 
         def render(idx):
-            return render_batch(field, make(idx), plan=plan)
+            return relight(make(idx))
     result = export_sequence(render, args.out, name=name, n_frames=n, batch_size=args.batch,
                              fps=args.fps, crf=args.crf, size=args.size, operator=args.operator,
                              exposure=args.exposure, exr=not args.no_exr, mp4=not args.no_mp4,

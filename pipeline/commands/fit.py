@@ -16,11 +16,16 @@ import numpy as np
 
 from pipeline.errors import FieldFormatError, ImageFileError
 from pipeline.imageio import HDR_SUFFIXES, read_image
+from stages.errors import InputError
 
 log = logging.getLogger(__name__)
 
 #: Image files that cannot hold HDR radiance (8/16-bit camera or display formats).
 LDR_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
+#: Options of one model only (argparse destinations); naming one with the other model is an error.
+KERNEL_OPTIONS = ("kernels", "tolerance", "split", "no_spatial_correction", "frame_weighting",
+                  "halo", "weights")
+SMOOTH_OPTIONS = ("rank", "cells", "coverage", "lam")
 #: Bad files listed by name in one error message before "... and N more".
 _MAX_LISTED = 10
 
@@ -125,6 +130,17 @@ def read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
     return (pixels > 0.5).any(axis=2)
 
 
+def cell_counts(text: str) -> tuple[int, int]:
+    """argparse type: ``ROWSxCOLS``, two integers >= 1."""
+    try:
+        rows, cols = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected ROWSxCOLS such as 16x64, got {text!r}") from None
+    if rows < 1 or cols < 1:
+        raise argparse.ArgumentTypeError(f"expected counts >= 1, got {text!r}")
+    return rows, cols
+
+
 def positive_int(text: str) -> int:
     """argparse type: an integer >= 1."""
     try:
@@ -136,16 +152,46 @@ def positive_int(text: str) -> int:
     return value
 
 
+def holdout_fraction(text: str) -> float:
+    """argparse type: a share in [0, 1)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected 0 <= share < 1, got {value}")
+    return value
+
+
 def register(subparsers) -> None:
     from stages.fit import FitParams
     from stages.fit.params import FRAME_WEIGHTINGS, SPLIT_METHODS
+    from stages.smooth import SmoothParams
 
-    d = FitParams()
+    d, sd = FitParams(), SmoothParams()
     p = subparsers.add_parser(
         "fit", help="fit a reflectance field from paired light/image folders",
-        description="Fit per-pixel kernels (Matusik et al. 2004, §5) from HDR lights (lat-long "
-                    "maps) and HDR images with the same file stems, tile by tile on Dask, and "
-                    "write a field store. A killed fit continues with --resume.")
+        description="Fit the light transport from HDR lights (lat-long maps) and HDR images with "
+                    "the same file stems and write a field store: the shared smooth transport "
+                    "model (default) or the paper's per-pixel kernels (Matusik et al. 2004, §5, "
+                    "tile by tile on Dask). A share of the pairs is held out and the held-out "
+                    "error printed beside the training error. A killed fit continues with --resume.")
+    p.add_argument("--model", choices=("smooth", "kernels"), default="smooth",
+                   help="smooth: shared smooth transport over sky cells; kernels: the paper's "
+                        "per-pixel kernels (default %(default)s)")
+    p.add_argument("--holdout", type=holdout_fraction, default=0.15, metavar="SHARE",
+                   help="share of the pairs (evenly spaced by stem) kept out of the fit and scored "
+                        "(default %(default)s)")
+    sm = p.add_argument_group("smooth model (--model smooth)")
+    sm.add_argument("--rank", type=positive_int, default=argparse.SUPPRESS, metavar="R",
+                    help=f"components of the shared basis (default {sd.rank})")
+    sm.add_argument("--cells", type=cell_counts, default=argparse.SUPPRESS, metavar="ROWSxCOLS",
+                    help=f"sky cells in latitude x longitude (default {sd.cell_rows}x{sd.cell_cols})")
+    sm.add_argument("--coverage", choices=("upper", "full"), default=argparse.SUPPRESS,
+                    help=f"cells over the upper hemisphere or the full sphere (default {sd.coverage})")
+    sm.add_argument("--lam", type=float, default=argparse.SUPPRESS, metavar="L",
+                    help="fixed smoothness weight (default: cross-validated over "
+                         f"{', '.join(map(str, sd.lambdas))})")
     p.add_argument("--lights", type=Path, required=True, metavar="DIR",
                    help="folder of lat-long HDR maps (EXR/HDR)")
     p.add_argument("--images", type=Path, required=True, metavar="DIR",
@@ -156,21 +202,25 @@ def register(subparsers) -> None:
                    help="image of the images' size: pixels > 0.5 are fitted, the rest get no kernels")
     p.add_argument("--auto-mask", action="store_true",
                    help="also leave out pixels that are never lit or never vary")
-    p.add_argument("--kernels", type=positive_int, default=d.kernels, metavar="K", help="most kernels per pixel, K (default %(default)s)")
-    p.add_argument("--tolerance", type=float, default=d.tolerance, metavar="T",
-                   help="stop splitting a pixel at this relative residual (default %(default)s)")
-    p.add_argument("--split", choices=SPLIT_METHODS, default=d.split, help="split selection, §5.2 (default %(default)s)")
-    p.add_argument("--no-spatial-correction", action="store_true",
-                   help="skip the neighbour-layout and position refinement step (§5.3)")
-    p.add_argument("--frame-weighting", choices=FRAME_WEIGHTINGS, default=d.frame_weighting,
-                   help="rows of each frame pair divided by its illumination energy (energy), by its "
-                        "square root (sqrt_energy) or left as measured (none) (default %(default)s)")
+    kp = p.add_argument_group("the paper's kernels (--model kernels)")
+    kp.add_argument("--kernels", type=positive_int, default=argparse.SUPPRESS, metavar="K",
+                    help=f"most kernels per pixel, K (default {d.kernels})")
+    kp.add_argument("--tolerance", type=float, default=argparse.SUPPRESS, metavar="T",
+                    help=f"stop splitting a pixel at this relative residual (default {d.tolerance})")
+    kp.add_argument("--split", choices=SPLIT_METHODS, default=argparse.SUPPRESS,
+                    help=f"split selection, §5.2 (default {d.split})")
+    kp.add_argument("--no-spatial-correction", action="store_true", default=argparse.SUPPRESS,
+                    help="skip the neighbour-layout and position refinement step (§5.3)")
+    kp.add_argument("--frame-weighting", choices=FRAME_WEIGHTINGS, default=argparse.SUPPRESS,
+                    help="rows of each frame pair divided by its illumination energy (energy), by "
+                         "its square root (sqrt_energy) or left as measured (none) (default "
+                         f"{d.frame_weighting})")
     p.add_argument("--tile", type=positive_int, default=32, metavar="N", help="tile edge in pixels (default %(default)s)")
-    p.add_argument("--halo", type=int, default=None, metavar="N",
-                   help="pixels fitted around each tile and cropped (default 2 with spatial "
-                        "correction, else 0)")
-    p.add_argument("--weights", choices=("float32", "float16"), default="float32",
-                   help="storage type of the weights (default %(default)s)")
+    kp.add_argument("--halo", type=int, default=argparse.SUPPRESS, metavar="N",
+                    help="pixels fitted around each tile and cropped (default 2 with spatial "
+                         "correction, else 0)")
+    kp.add_argument("--weights", choices=("float32", "float16"), default=argparse.SUPPRESS,
+                    help="storage type of the weights (default float32)")
     p.add_argument("--workers", type=positive_int, default=2, metavar="N", help="LocalCluster worker processes (default %(default)s)")
     p.add_argument("--scheduler", metavar="ADDR", help="existing Dask scheduler (tcp://host:8786)")
     p.add_argument("--resume", action="store_true",
@@ -180,9 +230,12 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``relume fit``."""
-    from pipeline.distributed import fit_tiled
+    from pipeline.distributed import fit_smooth_tiled, fit_tiled
     from pipeline.fieldstore import FieldStore, file_digest, text_digest
+    from pipeline.runners.fit import split_holdout
     from stages.fit import FitParams, auto_mask
+    from stages.metrics import relit_errors, spread
+    from stages.smooth import SmoothParams
 
     if not args.verbose:  # Dask's cluster start/stop chatter is not news to the user
         import distributed  # noqa: F401  (importing it sets its loggers' levels, so set ours after)
@@ -191,42 +244,82 @@ def run(args: argparse.Namespace) -> int:
     if args.out.exists() and not args.resume:
         raise FieldFormatError(f"--out {args.out}: already exists; pass --resume to continue that "
                                "fit or choose another path")
-    params = FitParams(kernels=args.kernels, tolerance=args.tolerance, split=args.split,
-                       spatial_correction=not args.no_spatial_correction,
-                       frame_weighting=args.frame_weighting)
+    given = vars(args)
+    other = KERNEL_OPTIONS if args.model == "smooth" else SMOOTH_OPTIONS
+    wrong = [f"--{k.replace('_', '-')}" for k in other if k in given]
+    if wrong:
+        raise InputError(f"{', '.join(wrong)}: not an option of --model {args.model} (it belongs to "
+                         f"--model {'kernels' if args.model == 'smooth' else 'smooth'})")
+    if args.model == "smooth":
+        sd = SmoothParams()
+        rows, cols = given.get("cells", (sd.cell_rows, sd.cell_cols))
+        params = SmoothParams(cell_rows=rows, cell_cols=cols,
+                              coverage=given.get("coverage", sd.coverage),
+                              rank=given.get("rank", sd.rank), lam=given.get("lam"))
+    else:
+        d = FitParams()
+        params = FitParams(kernels=given.get("kernels", d.kernels),
+                           tolerance=given.get("tolerance", d.tolerance),
+                           split=given.get("split", d.split),
+                           spatial_correction=not given.get("no_spatial_correction", False),
+                           frame_weighting=given.get("frame_weighting", d.frame_weighting))
     light_files = hdr_files(args.lights, "lights")
     image_files = hdr_files(args.images, "images")
     stems = pair_stems(light_files, image_files)
-    lights = read_hdr_stack([light_files[s] for s in stems], "lights", latlong=True)
-    images = read_hdr_stack([image_files[s] for s in stems], "images", latlong=False)
+    n_held = min(int(np.ceil(args.holdout * len(stems))), len(stems) - 1)
+    train_idx, held_idx = split_holdout(list(range(len(stems))), n_held)
+    lights_all = read_hdr_stack([light_files[s] for s in stems], "lights", latlong=True)
+    images_all = read_hdr_stack([image_files[s] for s in stems], "images", latlong=False)
+    lights, images = lights_all[train_idx], images_all[train_idx]
+    train = [stems[i] for i in train_idx]
     mask = read_mask(args.mask, images.shape[1:3]) if args.mask else None
     if args.auto_mask:
         mask = auto_mask(images) if mask is None else mask & auto_mask(images)
-    log.info("%d pairs: lights %dx%d, images %dx%d", len(stems), lights.shape[2], lights.shape[1],
-             images.shape[2], images.shape[1])
+    log.info("%d pairs (%d held out): lights %dx%d, images %dx%d", len(stems), len(held_idx),
+             lights.shape[2], lights.shape[1], images.shape[2], images.shape[1])
     files = {s: {"light": file_digest(light_files[s]), "image": file_digest(image_files[s])}
-             for s in stems}
+             for s in train}
     provenance = {"lights_dir": str(args.lights.resolve()), "images_dir": str(args.images.resolve()),
-                  "mask_file": str(args.mask.resolve()) if args.mask else None, "files": files}
+                  "mask_file": str(args.mask.resolve()) if args.mask else None, "files": files,
+                  "held_out": [stems[i] for i in held_idx]}
     # the files' digests identify the inputs (hashing the decoded arrays again would cost as much)
-    input_hashes = {role: text_digest("\n".join(f"{s}:{files[s][role]}" for s in stems))
+    input_hashes = {role: text_digest("\n".join(f"{s}:{files[s][role]}" for s in train))
                     for role in ("light", "image")}
     input_hashes["mask"] = file_digest(args.mask) if args.mask else "none"
-    field = fit_tiled(lights, images, params, args.out, mask=mask, tile=(args.tile, args.tile),
-                      halo=args.halo, scheduler=args.scheduler, workers=args.workers,
-                      progress=not args.quiet, weights_dtype=args.weights, provenance=provenance,
-                      input_hashes=input_hashes)
+    common = dict(mask=mask, tile=(args.tile, args.tile), scheduler=args.scheduler,
+                  workers=args.workers, progress=not args.quiet, provenance=provenance,
+                  input_hashes=input_hashes)
+    if args.model == "smooth":
+        field = fit_smooth_tiled(lights, images, params, args.out, **common)
+    else:
+        field = fit_tiled(lights, images, params, args.out, halo=given.get("halo"),
+                          weights_dtype=given.get("weights", "float32"), **common)
     store = FieldStore.open(args.out)
-    error = store.assemble_error()
-    counts = field.kernels_per_pixel()
-    fitted = counts > 0
-    mean_err = float(error[fitted].mean()) if fitted.any() else float("nan")
-    print(f"field: {args.out} ({field.width}x{field.height} pixels, {len(stems)} pairs, "
-          f"map {field.map_width}x{field.map_height})")
-    print(f"kernels: {field.n_kernels} total, {counts[fitted].mean() if fitted.any() else 0:.2f} "
-          f"per fitted pixel (max {counts.max()}), {int(fitted.sum())} of {counts.size} pixels fitted")
+    fitted = mask if mask is not None else np.ones(images.shape[1:3], dtype=bool)
+    train_err = spread(relit_errors(field, lights, images, fitted)[0])
+    held_err = spread(relit_errors(field, lights_all[held_idx], images_all[held_idx], fitted)[0]
+                      if held_idx else [])
+    print(f"field: {args.out} ({args.model} model, {field.width}x{field.height} pixels, "
+          f"{len(train)} training pairs, map {field.map_width}x{field.map_height})")
+    if args.model == "smooth":
+        basis = store.read_basis()
+        print(f"smooth: rank {basis.basis.shape[1]} over {basis.grid.n_cells} sky cells, lambda "
+              f"{basis.lam:.3g} (cross-validated: " + ", ".join(
+                  f"{k} {v:.4g}" for k, v in basis.cv_curve.items()) + ")")
+    else:
+        counts = field.kernels_per_pixel()
+        has = counts > 0
+        print(f"kernels: {field.n_kernels} total, {counts[has].mean() if has.any() else 0:.2f} "
+              f"per fitted pixel (max {counts.max()}), {int(has.sum())} of {counts.size} pixels fitted")
     print(f"storage: {store.bytes_per_pixel():.1f} bytes/pixel on disk "
-          f"({field.nbytes() / counts.size:.1f} in memory)")
-    print(f"error: mean relative residual {mean_err:.4g} over fitted pixels "
-          f"(max {float(error.max()) if error.size else 0:.4g})")
+          f"({field.nbytes() / (field.height * field.width):.1f} in memory)")
+    print(f"error (image relative RMS over {int(fitted.sum())} fitted pixels, median [quartiles]): "
+          f"training {_spread_text(train_err)}; held-out {_spread_text(held_err)} over "
+          f"{held_err['count']} pair(s)")
     return 0
+
+
+def _spread_text(d: dict) -> str:
+    if d["median"] is None:
+        return "n/a"
+    return f"{d['median']:.4g} [{d['q1']:.4g}-{d['q3']:.4g}]"

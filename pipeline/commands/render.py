@@ -1,7 +1,7 @@
 """``relume render``: relight a stored field under lat-long maps (paper §7; issue 2 item 10).
 
 Writes one relit EXR per light, named with the light's stem, rendering the lights
-in batches through :func:`stages.relight.render_batch` (the field is read once per
+in batches through :func:`stages.relight.relighter` (either model; the field is read once per
 batch). A light of another size than the field's map is resampled to it with its
 energy preserved (:func:`stages.lights.resample_latlong`).
 """
@@ -65,20 +65,20 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     """Handler of ``relume render``."""
     from pipeline.fieldstore import load_field
-    from stages.relight import prepare_render, render_batch
+    from stages.relight import relighter
 
     field, _ = load_field(args.field)
     files = light_files(args.lights)
     stems = sorted(files)
     args.out.mkdir(parents=True, exist_ok=True)
     pixel_type = "half" if args.half else "float"
-    plan = prepare_render(field)
+    relight = relighter(field, batch=args.batch)
     with tqdm(total=len(stems), desc="render", unit="frame", disable=args.quiet,
               dynamic_ncols=True) as bar:
         for start in range(0, len(stems), args.batch):
             batch = stems[start:start + args.batch]
             lights = np.stack([_light_for(field, files[s]) for s in batch])
-            relit = render_batch(field, lights, batch=args.batch, plan=plan)
+            relit = relight(lights)
             for stem, image in zip(batch, relit):
                 write_image(args.out / f"{stem}.exr", image, pixel_type=pixel_type)
             bar.update(len(batch))

@@ -15,6 +15,7 @@ from pipeline.catalog import Catalog
 from pipeline.config import load_config
 from pipeline.errors import CatalogError
 from pipeline.graph import STAGE_NAMES
+from pipeline.runners.fit import error_line
 from pipeline.workdir import WorkDir
 
 _MAX_FAILURES = 20
@@ -83,6 +84,11 @@ def summary_lines(catalog: Catalog, *, all_failures: bool = False) -> list[str]:
                           if isinstance(v, (int, float)) and not isinstance(v, bool))
         lines.append(f"field: {field.path} ({field.mode}, {len(field.pair_keys)} pairs, "
                      f"{_when(field.created)}{', ' + extra if extra else ''})")
+        lines.append(f"  {error_line(field.values)}")
+        by_sun = field.values.get("held_out_by_sun") or {}
+        if any(v.get("count") for v in by_sun.values()):
+            lines.append("  held-out by sun share: " + ", ".join(
+                f"{g} {v['median']:.3g} ({v['count']})" for g, v in by_sun.items() if v.get("count")))
     failures = catalog.failures()
     if failures:
         lines.append(f"failures ({len(failures)}):")

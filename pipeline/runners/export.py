@@ -17,28 +17,30 @@ from __future__ import annotations
 
 import json
 import logging
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.export import (export_sequence, write_comparison_sheet, write_kernel_count_map,
-                             write_kernel_pictures)
-from pipeline.fieldstore import load_field
+from pipeline.export import (export_sequence, write_comparison_sheet, write_component_energy,
+                             write_kernel_count_map, write_kernel_pictures, write_transport_pictures)
+from pipeline.fieldstore import FieldStore, load_field
 from pipeline.graph import STAGE_NAMES
 from pipeline.imageio import read_image
 from pipeline.report import build_report
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
-from pipeline.study import crop_study_data, run_study
+from pipeline.runners.fit import _day_groups
+from pipeline.study import crop_study_data, model_comparison, run_study
 from pipeline.atomic import atomic_write_bytes
+from stages.field import KernelField
 from stages.kernelviz import kernel_statistics
+from stages.smooth.diagnostics import transport_concentration, transport_map
 
 log = logging.getLogger(__name__)
 
 STAGE = "export"
 REPORT = "report"
-#: City pixels shown in the kernel pictures: the ones with the most kernels, at most this many.
-KERNEL_PICTURE_PIXELS = 3
 
 
 def run(ctx: RunContext) -> StageSummary:
@@ -141,8 +143,11 @@ def _study(ctx: RunContext, latest, lights: np.ndarray, images: np.ndarray) -> d
         log.info("export: no held-out pairs (fit.holdout_pairs), the report has no study")
         return None
     data = crop_study_data(lights, images, held_lights, held_images, cfg.crop_px)
-    return run_study(data, ctx.config.fit.params(), training_frames=cfg.training_frames,
-                     settings=[s.model_dump() for s in cfg.settings], seed=cfg.seed)
+    study = run_study(data, ctx.config.fit.params(), training_frames=cfg.training_frames,
+                      settings=[s.model_dump() for s in cfg.settings], seed=cfg.seed)
+    study["models"] = model_comparison(data, ctx.config.fit.params(), ctx.config.fit.smooth.params(),
+                                       groups=_day_groups(ctx, latest.pair_keys))
+    return study
 
 
 def _report(ctx: RunContext, exports: dict) -> ItemResult:
@@ -151,23 +156,35 @@ def _report(ctx: RunContext, exports: dict) -> ItemResult:
     field, _ = load_field(latest.path)
     out_dir = ctx.workdir.export / REPORT
     _, lights, images = _pair_stacks(ctx, latest.pair_keys)
-    figures = _kernel_figures(ctx, field, lights, images, out_dir)
+    if isinstance(field, KernelField):
+        figures = _kernel_figures(ctx, field, lights, images, out_dir)
+    else:
+        figures = _transport_figures(field, latest.path, images, out_dir)
     study = _study(ctx, latest, lights, images) if ctx.config.export.study.enabled else None
-    held_out, timings = [], {}
+    times = {c.key: c.timestamp_utc for c in ctx.catalog.captures("sky")}
+    held_out = [{"name": _capture_time(times.get(r["sky"])), "label": r["group"],
+                 "relative_rms": r["relative_rms"], "psnr_db": None, "mse": r["mse"],
+                 "peak": r["peak"]} for r in latest.values.get("held_out_frames", [])]
+    timings = {}
     for name, rec in sorted(exports.items()):
         record = json.loads(Path(rec.output_path).read_text())
         figures[f"{name}: contact sheet"] = record["contact"]
-        held_out += [{"name": r["name"], "label": "held out", "relative_rms": r["relative_rms"],
-                      "psnr_db": r["psnr_db"]} for r in record.get("held_out", [])]
+    fitted, masked = latest.values.get("fitted_pixels"), latest.values.get("masked_pixels")
+    note = (f"Image relative RMS over the {fitted} pixels the fit covers; the {masked} pixels "
+            "the fit mask leaves out (never lit, constant, clipped in a training frame, or painted "
+            "out) are predicted black and not counted. Groups by the share of the sky's light in "
+            "the sun." if fitted is not None else "")
     for stage in STAGE_NAMES:  # processing time of the items that made the current outputs
         seconds = [r.values.get("seconds", 0.0) for r in upstream(ctx, stage).values()]
         if seconds:
             timings[stage] = round(sum(seconds), 3)
     path = build_report(out_dir, title=f"relume report: {ctx.config.site.name}",
-                        held_out=held_out or None,
+                        held_out=held_out or None, held_out_note=note,
+                        models=study and study.get("models"),
                         training_curve=study and study["training_curve"],
                         speed_error=study and study["speed_error"],
-                        kernel_stats=kernel_statistics(field),
+                        kernel_stats=kernel_statistics(field) if isinstance(field, KernelField)
+                        else None,
                         stage_timings=timings or None, classification=facts["classification"],
                         pairing=facts["pairing"], clock_offset=facts["clock_offset"],
                         figures=figures, operator=ctx.config.export.tonemap,
@@ -179,15 +196,59 @@ def _report(ctx: RunContext, exports: dict) -> ItemResult:
     return ItemResult(output_path=path, values=values)
 
 
+def _distinct_pixels(scores: list[np.ndarray], mask: np.ndarray) -> list[tuple[int, int]]:
+    """One pixel per score map: its highest-scoring fitted pixel not already chosen."""
+    chosen: list[tuple[int, int]] = []
+    for score in scores:
+        order = np.argsort(np.where(mask, score, -np.inf), axis=None, kind="stable")[::-1]
+        for i in order:
+            rc = tuple(int(v) for v in np.unravel_index(i, mask.shape))
+            if mask[rc] and rc not in chosen:
+                chosen.append(rc)
+                break
+    return chosen
+
+
 def _kernel_figures(ctx: RunContext, field, lights: np.ndarray, images: np.ndarray,
                     out_dir: Path) -> dict[str, str]:
-    """Kernel pictures (Figure 8) for the pixels with the most kernels, and the kernel-count map."""
+    """Kernel pictures (Figure 8) of the pixel with the most kernels (ties: the larger error),
+    the one with the largest fit error and a typical one (median error); the kernel-count map."""
     counts = field.kernels_per_pixel()
-    order = np.argsort(counts, axis=None, kind="stable")[::-1][:KERNEL_PICTURE_PIXELS]
-    pixels = [tuple(int(v) for v in np.unravel_index(i, counts.shape)) for i in order]
+    error = np.nan_to_num(FieldStore.open(ctx.catalog.latest_field().path).assemble_error(), nan=0.0)
+    median = np.median(error[counts > 0]) if (counts > 0).any() else 0.0
+    pixels = _distinct_pixels([counts + error / (1.0 + error.max()), error, -np.abs(error - median)],
+                              counts > 0)
     city = images.mean(axis=0)
     pictures = write_kernel_pictures(out_dir / "kernel_pictures.png", lights, images, pixels,
                                      ctx.config.fit.params(), city=city)
     count_map = write_kernel_count_map(out_dir / "kernels_per_pixel.png", field, city)
-    return {"kernel layouts after 1..24 subdivisions (Figure 8)": str(pictures),
+    return {"kernel layouts after 1..24 subdivisions (Figure 8) of the pixel with the most "
+            "kernels, the one with the largest fit error and a typical one": str(pictures),
             "kernels per pixel": str(count_map)}
+
+
+def _transport_figures(field, store_path: str, images: np.ndarray, out_dir: Path) -> dict[str, str]:
+    """The smooth model's pictures: the transport of a specular, a diffuse and the worst-fitted
+    pixel as lat-long maps, and the light energy each basis component holds."""
+    store = FieldStore.open(store_path)
+    error = np.nan_to_num(store.assemble_error(), nan=0.0)
+    concentration = transport_concentration(field)
+    fitted = field.scale.reshape(field.height, field.width) > 0
+    pixels = _distinct_pixels([concentration, -concentration, error], fitted)
+    labels = ["specular", "diffuse", "worst fit"]
+    city = images.mean(axis=0)
+    maps = [transport_map(field, r * field.width + c) for r, c in pixels]
+    pictures = write_transport_pictures(out_dir / "transport_pictures.png", city, pixels, maps,
+                                        labels[:len(pixels)])
+    energy = write_component_energy(out_dir / "component_energy.png",
+                                    store.read_basis().component_energy)
+    return {"transport over the sky of three city pixels (smooth model): the most concentrated "
+            "(specular), the least (diffuse) and the one with the largest fit error": str(pictures),
+            "light energy held by the basis components (in place of Table 1)": str(energy)}
+
+
+def _capture_time(posix: float | None) -> str:
+    """A capture's time (camera clock) for titles: ``2024-06-01 14:20 UTC``."""
+    if posix is None:
+        return "unknown time"
+    return datetime.fromtimestamp(posix, timezone.utc).strftime("%Y-%m-%d %H:%M UTC")

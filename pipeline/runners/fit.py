@@ -1,14 +1,23 @@
 """Runner of the ``fit`` stage: the reflectance field from the usable pairs (paper §5, :mod:`stages.fit`).
 
 Usable pairs: the latest pairing's pairs whose sky frame is classified ``ok`` and
-whose filled sky map and city image exist. ``fit.holdout_pairs`` of them, evenly
-spaced in time, are kept out for validation (the ``heldout`` render sequence); the
-rest train the field with :func:`pipeline.distributed.fit_tiled` (tiles on Dask,
-every tile checkpointed, so a killed fit resumes).
+whose filled sky map and city image exist. ``fit.holdout_fraction`` of them (or
+``fit.holdout_pairs``), evenly spaced in time, are kept out for validation (the
+``heldout`` render sequence); the rest train the field: ``fit.model: smooth`` with
+:func:`pipeline.distributed.fit_smooth_tiled` (the shared smooth transport, lambda
+cross-validated leaving one day out), ``kernels`` with
+:func:`pipeline.distributed.fit_tiled` (the paper's kernels, tiles on Dask). Either
+way every tile is checkpointed, so a killed fit resumes.
+
+The fit's record holds the held-out error beside the training error, both as image
+relative RMS over the fitted pixels (median and quartiles over frames), the
+held-out frames split by sun share (:func:`stages.metrics.sun_groups`); a warning
+says when the held-out error is far above the training error (overfitting).
 
 One item, ``field``. Its input hash covers the training pairs' files, so a new frame
 means a new fit; when a previous field of the same parameters exists, the new fit
-starts from it (progressive refinement, ``init_store``) unless ``--force``. Under
+starts from it (progressive refinement, ``init_store``) unless ``--force``; the
+smooth model refits from scratch instead (closed form, seconds), and says so. Under
 ``relume ingest``/``watch`` a refit waits until ``fit.refine_min_new_pairs`` new
 usable pairs have arrived. Each fit has its own store
 ``field/field-<hash>.relume``, named by its inputs, parameters and starting field,
@@ -23,18 +32,21 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.distributed import fit_tiled
+from pipeline.distributed import fit_smooth_tiled, fit_tiled
 from pipeline.fieldstore import HEADER_NAME, FieldStore
 from pipeline.imageio import read_channels, read_image
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, file_hash, hash_json,
                               run_items, upstream)
 from stages.errors import InputError
 from stages.fit import auto_mask
+from stages.metrics import pooled_psnr_db, relit_errors, spread, sun_groups, sun_share
 
 log = logging.getLogger(__name__)
 
 STAGE = "fit"
 ITEM = "field"
+#: Warn when the held-out error's median exceeds the training error's by this factor.
+OVERFIT_RATIO = 2.0
 
 
 def usable_pairs(ctx: RunContext) -> list[tuple[str, str]]:
@@ -50,6 +62,13 @@ def usable_pairs(ctx: RunContext) -> list[tuple[str, str]]:
     return sorted(pairs, key=lambda p: (times[p[0]], p[0]))
 
 
+def holdout_count(n_pairs: int, fraction: float, count: int | None) -> int:
+    """Pairs to hold out: ``count`` if given, else ``ceil(fraction * n_pairs)``, and at
+    least one pair for training."""
+    n = count if count is not None else int(np.ceil(fraction * n_pairs))
+    return max(0, min(n, n_pairs - 1))
+
+
 def split_holdout(pairs: list[tuple[str, str]], n: int) -> tuple[list, list]:
     """``(train, held_out)``: ``n`` pairs evenly spaced over the sequence are held out."""
     if n <= 0 or len(pairs) <= n:
@@ -62,13 +81,16 @@ def split_holdout(pairs: list[tuple[str, str]], n: int) -> tuple[list, list]:
 def fit_params(ctx: RunContext) -> dict:
     """What decides the field's content (not where it runs: workers, scheduler)."""
     fit = ctx.config.fit
-    return {"params": fit.params(), "tile_size": fit.tile_size, "holdout_pairs": fit.holdout_pairs,
+    return {"model": fit.model, "params": fit.model_params(), "tile_size": fit.tile_size,
+            "holdout_fraction": fit.holdout_fraction, "holdout_pairs": fit.holdout_pairs,
             "mask": file_hash(fit.mask) if fit.mask is not None else None}
 
 
 def run(ctx: RunContext) -> StageSummary:
     pairs = usable_pairs(ctx)
-    train, held_out = split_holdout(pairs, ctx.config.fit.holdout_pairs)
+    cfg = ctx.config.fit
+    train, held_out = split_holdout(pairs, holdout_count(len(pairs), cfg.holdout_fraction,
+                                                         cfg.holdout_pairs))
     fills, hdrs = upstream(ctx, "fill"), upstream(ctx, "hdr")
     input_hash = hash_json([[s, fills[s].output_hash, c, hdrs[c].output_hash] for s, c in train])
     params = fit_params(ctx)
@@ -87,9 +109,23 @@ def run(ctx: RunContext) -> StageSummary:
     summary = run_items(ctx, STAGE, [item], params, lambda it: _fit(ctx, it, params, previous))
     latest = ctx.catalog.latest_field()
     if latest is not None:
-        summary.note = f"{latest.mode}, {len(latest.pair_keys)} training pairs"
+        summary.note = f"{latest.mode}, {len(latest.pair_keys)} training pairs; " + error_line(latest.values)
         summary.outputs["field"] = Path(latest.path)
     return summary
+
+
+def error_line(values: dict) -> str:
+    """``training 0.05, held-out 0.08 [0.06-0.11] over 12 frames`` from a fit record."""
+    train, held = values.get("training_error") or {}, values.get("held_out_error") or {}
+
+    def fmt(d: dict) -> str:
+        return "n/a" if d.get("median") is None else f"{d['median']:.3g}"
+
+    text = f"{values.get('model', 'kernels')} model: training error {fmt(train)}"
+    if held.get("median") is None:
+        return text + ", no held-out frames"
+    return (text + f", held-out {fmt(held)} [{held['q1']:.3g}-{held['q3']:.3g}] over "
+            f"{held['count']} frames (image relative RMS over fitted pixels, median [quartiles])")
 
 
 def _stack(files: list[tuple[str, str]], what: str, channels: tuple[str, ...] = ("R", "G", "B")
@@ -123,37 +159,88 @@ def _fit_mask(images: np.ndarray, saturated: np.ndarray, mask_path: Path | None
     return mask & ~clipped, int(clipped.sum())
 
 
+def _day_groups(ctx: RunContext, train: list[tuple[str, str]]) -> np.ndarray:
+    """(N,) int local solar day of each training pair's sky frame (cross-validation folds)."""
+    times = {c.key: c.timestamp_utc for c in ctx.catalog.captures("sky")}
+    shift = ctx.config.site.longitude_deg / 15.0 * 3600.0
+    return np.array([int((times[s] + shift) // 86400) for s, _ in train], dtype=np.int64)
+
+
+def _held_out_values(ctx: RunContext, field, held_out, mask: np.ndarray) -> dict:
+    """Held-out frames' errors over the fitted pixels, split by sun share."""
+    if not held_out or not mask.any():
+        return {"held_out_error": spread([]), "held_out_frames": []}
+    fills, hdrs = upstream(ctx, "fill"), upstream(ctx, "hdr")
+    lights = _stack([(s, fills[s].output_path) for s, _ in held_out], "sky map")
+    images = _stack([(c, hdrs[c].output_path) for _, c in held_out], "city image")
+    err, mse = relit_errors(field, lights, images, mask)
+    peak = images[:, mask].max(axis=(1, 2))
+    share = sun_share(lights)
+    groups = sun_groups(share)
+    frames = [{"sky": s, "city": c, "relative_rms": float(e), "mse": float(m), "peak": float(p),
+               "sun_share": round(float(f), 4), "group": g}
+              for (s, c), e, m, p, f, g in zip(held_out, err, mse, peak, share, groups)]
+    by_group = {g: spread([r["relative_rms"] for r in frames if r["group"] == g])
+                for g in ("sun", "mixed", "overcast")}
+    return {"held_out_error": spread(err), "held_out_by_sun": by_group, "held_out_frames": frames,
+            "held_out_psnr_db": pooled_psnr_db(mse, peak)}
+
+
 def _fit(ctx: RunContext, item: WorkItem, params: dict, previous) -> ItemResult:
     cfg = ctx.config.fit
     train, held_out = item.payload
     fills, hdrs = upstream(ctx, "fill"), upstream(ctx, "hdr")
     init = None
     params_hash = hash_json(params)
-    if (previous is not None and not ctx.force and previous.params_hash == params_hash
-            and Path(previous.path, HEADER_NAME).exists()):
+    if (cfg.model == "kernels" and previous is not None and not ctx.force
+            and previous.params_hash == params_hash and Path(previous.path, HEADER_NAME).exists()):
         init = previous.path
     store = ctx.workdir.field_dir / f"field-{hash_json([item.input_hash, params_hash, init])[:16]}.relume"
     lights = _stack([(s, fills[s].output_path) for s, _ in train], "sky map")
     city = _stack([(c, hdrs[c].output_path) for _, c in train], "city image", ("R", "G", "B", "S"))
     images = np.ascontiguousarray(city[..., :3])
     mask, n_saturated = _fit_mask(images, city[..., 3] > 0.5, cfg.mask)
-    log.info("fit: %d pairs, city %dx%d (%d pixels fitted), sky maps %dx%d, %s", len(train),
-             images.shape[2], images.shape[1], int(mask.sum()), lights.shape[2], lights.shape[1],
-             f"refining {init}" if init else "from scratch")
+    refit = cfg.model == "smooth" and previous is not None and previous.input_hash != item.input_hash
+    log.info("fit: %s model, %d pairs, city %dx%d (%d pixels fitted), sky maps %dx%d, %s", cfg.model,
+             len(train), images.shape[2], images.shape[1], int(mask.sum()), lights.shape[2],
+             lights.shape[1], f"refining {init}" if init else
+             "refitting from scratch with the new frames (closed form)" if refit else "from scratch")
     start = time.perf_counter()
-    field = fit_tiled(lights, images, cfg.params(), store, mask=mask,
-                      tile=(cfg.tile_size, cfg.tile_size), scheduler=ctx.scheduler,
-                      workers=cfg.workers, threads_per_worker=cfg.threads_per_worker,
-                      init_store=init, progress=ctx.progress,
-                      provenance={"pairs": [list(p) for p in train], "run_id": ctx.run_id})
+    provenance = {"pairs": [list(p) for p in train], "run_id": ctx.run_id}
+    if cfg.model == "smooth":
+        field = fit_smooth_tiled(lights, images, cfg.smooth.params(), store, mask=mask,
+                                 groups=_day_groups(ctx, train), tile=(cfg.tile_size, cfg.tile_size),
+                                 scheduler=ctx.scheduler, workers=cfg.workers,
+                                 threads_per_worker=cfg.threads_per_worker, progress=ctx.progress,
+                                 provenance=provenance)
+    else:
+        field = fit_tiled(lights, images, cfg.params(), store, mask=mask,
+                          tile=(cfg.tile_size, cfg.tile_size), scheduler=ctx.scheduler,
+                          workers=cfg.workers, threads_per_worker=cfg.threads_per_worker,
+                          init_store=init, progress=ctx.progress, provenance=provenance)
     seconds = time.perf_counter() - start
-    error = FieldStore.open(store).assemble_error()
-    values = {"training_pairs": len(train), "held_out": [list(p) for p in held_out],
-              "saturated_pixels": n_saturated,
-              "kernels": field.n_kernels, "kernels_per_pixel": field.n_kernels / max(1, int(mask.sum())),
+    opened = FieldStore.open(store)
+    values = {"model": cfg.model, "training_pairs": len(train), "held_out": [list(p) for p in held_out],
+              "saturated_pixels": n_saturated, "fitted_pixels": int(mask.sum()),
+              "masked_pixels": int(mask.size - mask.sum()),
+              "bytes_per_pixel": round(opened.bytes_per_pixel(), 1),
               "fit_seconds": round(seconds, 3),
-              "mean_error": float(error[np.isfinite(error)].mean()) if np.isfinite(error).any() else None,
-              "mode": "refine" if init else "fit"}
+              "training_error": spread(relit_errors(field, lights, images, mask)[0] if mask.any() else []),
+              "mode": "refine" if init else "refit" if refit else "fit"}
+    if cfg.model == "smooth":
+        basis = opened.read_basis()
+        values.update(lam=basis.lam, cv_curve=basis.cv_curve, rank=int(basis.basis.shape[1]))
+    else:
+        values.update(kernels=field.n_kernels,
+                      kernels_per_pixel=field.n_kernels / max(1, int(mask.sum())))
+    values.update(_held_out_values(ctx, field, held_out, mask))
+    train_med, held_med = values["training_error"]["median"], values["held_out_error"]["median"]
+    if train_med is not None and held_med is not None and held_med > OVERFIT_RATIO * train_med:
+        hint = ("fewer kernels (fit.kernels) or more training frames" if cfg.model == "kernels"
+                else "a larger fit.smooth.lambdas grid or more training frames")
+        log.warning("fit: held-out error %.3g is %.1fx the training error %.3g over %d frames: the "
+                    "field overfits its %d training frames; try %s", held_med, held_med / train_med,
+                    train_med, values["held_out_error"]["count"], len(train), hint)
 
     def commit() -> None:
         ctx.catalog.save_field_state(path=str(store), mode=values["mode"], pair_keys=train,

@@ -7,8 +7,8 @@ One item per ``render.sequences`` entry:
   (:func:`pipeline.export.load_light` + :func:`stages.lights.azimuth_sweep`);
 - ``heldout``: the filled sky maps of the pairs the fit held out.
 
-Frames are rendered ``render.batch_size`` at a time (:func:`stages.relight.render_batch`
-reads the field once per batch) and written as float EXR into ``render/<name>/``;
+Frames are rendered ``render.batch_size`` at a time (:func:`stages.relight.relighter`:
+either model reads the field once per batch) and written as float EXR into ``render/<name>/``;
 ``frames.json`` (written last) lists them with digests of their pixels and, for
 ``heldout``, the pairs. A sequence is redone when the field or its settings change.
 """
@@ -29,7 +29,7 @@ from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, fi
                               run_items, upstream)
 from pipeline.atomic import atomic_write_bytes
 from stages.lights import azimuth_sweep, sliding_bars
-from stages.relight import prepare_render, render_batch
+from stages.relight import relighter
 
 STAGE = "render"
 MANIFEST = "frames.json"
@@ -89,9 +89,9 @@ def _render(ctx: RunContext, item: WorkItem, field, held_out, fills) -> ItemResu
     folder = ctx.workdir.render(seq.name)
     batch = ctx.config.render.batch_size
     frames, digests = [], []
-    plan = prepare_render(kf)
+    relight = relighter(kf, batch=batch)
     for start in range(0, len(lights), batch):
-        chunk = render_batch(kf, lights[start:start + batch], batch=batch, plan=plan)
+        chunk = relight(lights[start:start + batch])
         frames += write_exr_sequence(folder, chunk, stem=seq.name, start=start,
                                      attributes={"DateTime": ""})
         digests += [array_digest(f) for f in chunk]

@@ -1,0 +1,175 @@
+"""Errors of relit frames against photographs, and how they are summarised.
+
+What a user reads about a field is its error on frames the fit did not see, over
+the pixels the fit covers: a pixel the fit mask leaves out (directly visible sky,
+a clipped pixel) is predicted black on purpose and says nothing about the model.
+Frames are grouped by how much of their light comes from the sun, because the
+sun is where models of outdoor transport fail.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from stages.errors import InputError, check_array
+from stages.latlong import directions, solid_angles
+from stages.relight import relighter
+
+#: A frame is sun-dominated when at least this share of its light comes from the sun.
+SUN_DOMINATED = 0.5
+#: ... and overcast when at most this share does.
+OVERCAST = 0.05
+#: Half-angle (degrees) of the cone around the brightest map pixel counted as the sun.
+SUN_CONE_DEG = 3.0
+
+
+def relative_rms(actual: np.ndarray, predicted: np.ndarray, mask: np.ndarray | None = None
+                 ) -> np.ndarray:
+    """Image-level relative RMS error of each frame: ``||predicted - actual|| / ||actual||``.
+
+    Parameters
+    ----------
+    actual, predicted : (F, H, W, 3) float, linear radiance, finite.
+    mask : (H, W) bool, optional; True = the pixel counts (default every pixel).
+
+    Returns
+    -------
+    (F,) float64; inf where a frame's actual pixels are all zero and the prediction is not.
+    """
+    a = check_array("actual", actual, ndim=4, last=3, finite=True)
+    p = check_array("predicted", predicted, ndim=4, last=3, finite=True)
+    if a.shape != p.shape:
+        raise InputError(f"predicted: expected shape {a.shape} like actual, got {p.shape}")
+    if mask is not None:
+        mask = check_array("mask", mask, ndim=2).astype(bool)
+        if mask.shape != a.shape[1:3]:
+            raise InputError(f"mask: expected shape {a.shape[1:3]}, got {mask.shape}")
+        a, p = a[:, mask], p[:, mask]
+    a = a.reshape(a.shape[0], -1).astype(np.float64)
+    p = p.reshape(p.shape[0], -1).astype(np.float64)
+    diff = np.sum((p - a) ** 2, axis=1)
+    ref = np.sum(a ** 2, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.sqrt(diff / ref)
+    out[(ref == 0) & (diff == 0)] = 0.0
+    out[(ref == 0) & (diff > 0)] = np.inf
+    return out
+
+
+def mean_squared_error(actual: np.ndarray, predicted: np.ndarray, mask: np.ndarray | None = None
+                       ) -> np.ndarray:
+    """(F,) float64 mean squared error of each frame over its (masked) pixels and channels."""
+    a = check_array("actual", actual, ndim=4, last=3, finite=True)
+    p = check_array("predicted", predicted, ndim=4, last=3, finite=True)
+    if a.shape != p.shape:
+        raise InputError(f"predicted: expected shape {a.shape} like actual, got {p.shape}")
+    if mask is not None:
+        a, p = a[:, mask], p[:, mask]
+    if a[0].size == 0:
+        raise InputError("mask: no pixel left to compare")
+    return np.mean((p.reshape(len(p), -1).astype(np.float64) - a.reshape(len(a), -1)) ** 2, axis=1)
+
+
+def pooled_psnr_db(mse, peak) -> float | None:
+    """PSNR in dB of frames of equal pixel count from their MSEs and peaks:
+    ``10 log10(max(peak)^2 / mean(mse))``; None when there is no frame, inf when exact."""
+    mse, peak = np.asarray(mse, dtype=np.float64), np.asarray(peak, dtype=np.float64)
+    if mse.size == 0:
+        return None
+    m, top = float(mse.mean()), float(peak.max())
+    return 10 * math.log10(top ** 2 / m) if m > 0 and top > 0 else math.inf
+
+
+def relit_errors(field, lights: np.ndarray, images: np.ndarray, mask: np.ndarray | None = None, *,
+                 batch: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Relight a field (either model) under ``lights`` and score it against ``images``.
+
+    Parameters
+    ----------
+    field : KernelField or SmoothField.
+    lights : (F, h, 2h, 3) float lat-long maps of the field's map size.
+    images : (F, H, W, 3) float, the photographs under them.
+    mask : (H, W) bool, optional; the pixels that count.
+    batch : frames relit per pass.
+
+    Returns
+    -------
+    ``(relative RMS, MSE)``, (F,) float64 each.
+    """
+    relight = relighter(field, batch=batch)
+    rel, mse = [], []
+    for i in range(0, len(lights), batch):
+        predicted = relight(lights[i:i + batch])
+        rel.append(relative_rms(images[i:i + batch], predicted, mask))
+        mse.append(mean_squared_error(images[i:i + batch], predicted, mask))
+    return (np.concatenate(rel), np.concatenate(mse)) if rel else (np.zeros(0), np.zeros(0))
+
+
+def psnr_db(actual: np.ndarray, predicted: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """PSNR of a set of frames from their pooled mean squared error, in dB.
+
+    ``10 log10(peak^2 / MSE)`` with ``peak`` the largest actual value and the MSE over
+    every frame, (masked) pixel and channel: one number for the set, not a mean of
+    per-frame dB values (which one perfect frame would lift without bound).
+
+    Parameters
+    ----------
+    actual, predicted : (F, H, W, 3) float, linear radiance, finite.
+    mask : (H, W) bool, optional.
+    """
+    a = check_array("actual", actual, ndim=4, last=3, finite=True)
+    p = check_array("predicted", predicted, ndim=4, last=3, finite=True)
+    if a.shape != p.shape:
+        raise InputError(f"predicted: expected shape {a.shape} like actual, got {p.shape}")
+    if mask is not None:
+        a, p = a[:, mask], p[:, mask]
+    if a.size == 0:
+        raise InputError("mask: no pixel left to compare")
+    return pooled_psnr_db([np.mean((p.astype(np.float64) - a) ** 2)], [a.max()])
+
+
+def sun_share(lights: np.ndarray) -> np.ndarray:
+    """Share of each map's light (radiance x solid angle, mean of RGB) within
+    :data:`SUN_CONE_DEG` of its brightest pixel.
+
+    Parameters
+    ----------
+    lights : (F, h, 2h, 3) float lat-long maps (DESIGN.md convention), linear radiance.
+
+    Returns
+    -------
+    (F,) float64 in [0, 1]; 0 for a black map.
+    """
+    lights = check_array("lights", lights, ndim=4, last=3, finite=True)
+    h = lights.shape[1]
+    omega = solid_angles(h)[:, None]
+    power = lights.mean(axis=-1, dtype=np.float64) * omega          # (F, h, w)
+    dirs = directions(h).reshape(-1, 3)
+    cos_cone = math.cos(math.radians(SUN_CONE_DEG))
+    out = np.zeros(lights.shape[0])
+    radiance = lights.mean(axis=-1).reshape(lights.shape[0], -1)
+    for f in range(lights.shape[0]):
+        total = power[f].sum()
+        if total <= 0:
+            continue
+        sun = dirs[int(np.argmax(radiance[f]))]
+        near = (dirs @ sun) >= cos_cone
+        out[f] = power[f].reshape(-1)[near].sum() / total
+    return np.clip(out, 0.0, 1.0)
+
+
+def sun_groups(share: np.ndarray) -> list[str]:
+    """"sun" (>= :data:`SUN_DOMINATED`), "overcast" (<= :data:`OVERCAST`) or "mixed" per frame."""
+    return ["sun" if s >= SUN_DOMINATED else "overcast" if s <= OVERCAST else "mixed"
+            for s in np.asarray(share, dtype=np.float64)]
+
+
+def spread(values) -> dict[str, float | int | None]:
+    """Median and quartiles of finite values: ``{count, median, q1, q3}`` (None when empty)."""
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=np.float64)
+    if v.size == 0:
+        return {"count": 0, "median": None, "q1": None, "q3": None}
+    q1, med, q3 = np.percentile(v, [25, 50, 75])
+    return {"count": int(v.size), "median": float(med), "q1": float(q1), "q3": float(q3)}

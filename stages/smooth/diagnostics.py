@@ -1,0 +1,94 @@
+"""What a fitted smooth field says about single pixels: its training error, and its
+transport over the sky as a picture (the smooth model's view of a reflectance function)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stages.errors import InputError, check_array
+from stages.smooth.model import SmoothBasis, SmoothField
+
+
+def pixel_error(basis: SmoothBasis, cells: np.ndarray, images: np.ndarray, coeffs: np.ndarray,
+                scale: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """Per-pixel training residual ``||A_c V C_c - b_c|| / ||b||`` over frames and channels.
+
+    Parameters
+    ----------
+    basis : the shared part of the fit.
+    cells : (N, n_cells, 3) float64 cell integrals of the training lights.
+    images : (N, h, w, 3) float, a tile of training observations.
+    coeffs, scale : (h*w, 3, r) float16 and (h*w,) float32 from
+        :func:`stages.smooth.pixel_coefficients`.
+    mask : (h, w) bool, optional; unmasked pixels get 0.
+
+    Returns
+    -------
+    (h, w) float32 relative residual without the render's clipping at 0 (0 for black
+    or masked pixels). Frames are unweighted.
+    """
+    obs = check_array("images", images, ndim=4, last=3, finite=True)
+    n, h, w = obs.shape[:3]
+    if cells.shape[0] != n or coeffs.shape[0] != h * w:
+        raise InputError(f"cells/coeffs: {cells.shape[0]} frames and {coeffs.shape[0]} pixels for a "
+                         f"{n}-frame {h}x{w} tile")
+    flat = obs.reshape(n, h * w, 3).astype(np.float64)
+    c = coeffs.astype(np.float64) * scale[:, None, None]
+    resid = np.zeros(h * w)
+    ref = np.zeros(h * w)
+    v = basis.basis.astype(np.float64)
+    for ch in range(3):
+        light = cells[:, :, ch] @ v                       # (N, r)
+        predicted = light @ c[:, ch, :].T                 # (N, P)
+        resid += np.sum((predicted - flat[:, :, ch]) ** 2, axis=0)
+        ref += np.sum(flat[:, :, ch] ** 2, axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.where(ref > 0, np.sqrt(resid / np.where(ref > 0, ref, 1.0)), 0.0)
+    if mask is not None:
+        err[~np.asarray(mask, dtype=bool).reshape(-1)] = 0.0
+    return err.reshape(h, w).astype(np.float32)
+
+
+def _transport(field: SmoothField, pixels: np.ndarray) -> np.ndarray:
+    """(P, n_cells, 3) float64 transport density of the given pixel indices."""
+    c = field.coeffs[pixels].astype(np.float64) * field.scale[pixels, None, None]
+    return np.einsum("kr,pcr->pkc", field.basis.astype(np.float64), c)
+
+
+def transport_map(field: SmoothField, pixel: int) -> np.ndarray:
+    """One pixel's transport density painted on the lat-long map (cells outside the grid 0).
+
+    Parameters
+    ----------
+    field : SmoothField
+    pixel : row-major pixel index ``row * width + col``.
+
+    Returns
+    -------
+    (map_height, map_width, 3) float32, RGB transport per steradian of each cell.
+    """
+    if not 0 <= pixel < field.height * field.width:
+        raise InputError(f"pixel: expected 0..{field.height * field.width - 1}, got {pixel}")
+    t = _transport(field, np.array([pixel]))[0]
+    out = np.zeros((field.map_height, field.map_width, 3), dtype=np.float32)
+    for k, (r0, r1, c0, c1) in enumerate(field.grid.rects()):
+        out[r0:r1, c0:c1] = t[k]
+    return out
+
+
+def transport_concentration(field: SmoothField, chunk: int = 4096) -> np.ndarray:
+    """How sharp each pixel's transport is: the largest cell's share of its (positive,
+    channel-summed) transport; near 1 for a mirror, near 1/n_cells for a diffuse pixel.
+
+    Returns
+    -------
+    (height, width) float64 in [0, 1]; 0 for pixels with no transport.
+    """
+    n = field.height * field.width
+    out = np.zeros(n)
+    for start in range(0, n, chunk):
+        idx = np.arange(start, min(n, start + chunk))
+        t = np.maximum(_transport(field, idx).sum(axis=2), 0.0)      # (P, n_cells)
+        total = t.sum(axis=1)
+        out[idx] = np.where(total > 0, t.max(axis=1) / np.where(total > 0, total, 1.0), 0.0)
+    return out.reshape(field.height, field.width)
