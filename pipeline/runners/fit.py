@@ -159,11 +159,18 @@ def _fit_mask(images: np.ndarray, saturated: np.ndarray, mask_path: Path | None
     return mask & ~clipped, int(clipped.sum())
 
 
-def _day_groups(ctx: RunContext, train: list[tuple[str, str]]) -> np.ndarray:
-    """(N,) int local solar day of each training pair's sky frame (cross-validation folds)."""
+def _day_groups(ctx: RunContext, train: list[tuple[str, str]]) -> np.ndarray | None:
+    """(N,) int local solar day of each training pair's sky frame: the folds of lambda's
+    cross-validation. None when the pairs span fewer than two days (the fit then holds
+    out contiguous blocks of time instead)."""
     times = {c.key: c.timestamp_utc for c in ctx.catalog.captures("sky")}
     shift = ctx.config.site.longitude_deg / 15.0 * 3600.0
-    return np.array([int((times[s] + shift) // 86400) for s, _ in train], dtype=np.int64)
+    days = np.array([int((times[s] + shift) // 86400) for s, _ in train], dtype=np.int64)
+    if len(np.unique(days)) < 2:
+        log.info("fit: the training pairs span one day; lambda is cross-validated on contiguous "
+                 "blocks of time instead of days")
+        return None
+    return days
 
 
 def _held_out_values(ctx: RunContext, field, held_out, mask: np.ndarray) -> dict:
