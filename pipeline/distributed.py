@@ -10,7 +10,10 @@ task carries only its own tile's observations.
 Dask is a wrapper here, not a rewrite: the same stage function runs per tile, and
 the caller may own the cluster (``client=`` or ``scheduler=``); otherwise relume
 starts a :class:`distributed.LocalCluster` on loopback and closes it afterwards.
-Workers must import the same ``relume`` (``stages`` package) as the client.
+Workers must import the same ``relume`` (``stages`` package) as the client. When
+they run on this machine, the numba kernels are compiled (or loaded from numba's
+cache) here first, by :func:`pipeline.jit.warm_up_fit`, so the workers load them
+from the cache instead of each compiling them for minutes.
 
 Spatial correction (§5.3) borrows layouts from the 8 neighbours of a pixel, one
 pixel further per pass, so at a tile border it would see only one side. Each tile
@@ -29,6 +32,10 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import signal
+import socket
+import threading
+import urllib.parse
 from collections.abc import Iterator
 from typing import Any
 
@@ -38,6 +45,8 @@ from tqdm import tqdm
 
 from pipeline.errors import FieldFormatError
 from pipeline.fieldstore import FieldStore, TileKey, array_digest, load_field, new_meta
+from pipeline.jit import warm_up_fit
+from pipeline.logs import orderly_close
 from stages.errors import InputError, RelumeError, check_array
 from stages.field import KernelField, crop_field
 from stages.latlong import check_latlong_shape
@@ -98,8 +107,13 @@ def _client(client, scheduler: str | None, workers: int, threads_per_worker: int
         with c:
             yield c
         return
-    with local_cluster(workers, threads_per_worker) as cluster, Client(cluster) as c:
-        yield c
+    cluster = local_cluster(workers, threads_per_worker)
+    try:
+        with Client(cluster) as c:
+            yield c
+    finally:
+        with orderly_close():
+            cluster.close()
 
 
 def local_cluster(workers: int = 2, threads_per_worker: int = 1):
@@ -107,14 +121,49 @@ def local_cluster(workers: int = 2, threads_per_worker: int = 1):
 
     Its HTTP endpoint takes a free loopback port (port 8787 may be another cluster's),
     and numba in each worker uses ``threads_per_worker`` threads, so that workers do
-    not oversubscribe the cores. Use it as a context manager (it closes the cluster).
+    not oversubscribe the cores. The workers never see SIGINT (:func:`_sigint_held`):
+    on Ctrl-C the caller closes them, instead of every worker printing a traceback.
+    Use it as a context manager (it closes the cluster).
     """
     from distributed import LocalCluster
 
-    return LocalCluster(n_workers=workers, threads_per_worker=threads_per_worker, processes=True,
-                        host="127.0.0.1", dashboard_address=None,
-                        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
-                        env={"NUMBA_NUM_THREADS": str(threads_per_worker)})
+    with _sigint_held():
+        return LocalCluster(n_workers=workers, threads_per_worker=threads_per_worker,
+                            processes=True, host="127.0.0.1", dashboard_address=None,
+                            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                            env={"NUMBA_NUM_THREADS": str(threads_per_worker)})
+
+
+@contextlib.contextmanager
+def _sigint_held() -> Iterator[None]:
+    """Block SIGINT in this thread, and so in the threads and processes started inside the block.
+
+    A blocked signal's mask is inherited by new threads and kept across fork and exec,
+    so worker processes started here never receive the terminal's Ctrl-C. A Ctrl-C
+    during the block stays pending and raises KeyboardInterrupt as soon as it ends.
+    multiprocessing's resource tracker is started first: starting it unblocks SIGINT
+    in the thread that starts it, which would then pass SIGINT on to the workers.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    from multiprocessing import resource_tracker
+
+    resource_tracker.ensure_running()
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+def _workers_on_this_machine(client, scheduler: str | None) -> bool:
+    """True when the fit's workers share this machine (and so numba's cache) with this process."""
+    address = client.scheduler.address if client is not None else scheduler
+    if address is None:
+        return True
+    host = urllib.parse.urlsplit(address if "://" in address else f"tcp://{address}").hostname
+    return host in ("127.0.0.1", "localhost", "::1", socket.gethostname())
 
 
 def _check_inputs(lights, images, mask) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -230,6 +279,8 @@ def fit_tiled(lights: np.ndarray, images: np.ndarray, params: Any, store_path: s
              th, tw, halo)
     if todo:
         init = _load_init(init_store, height, width, map_height) if init_store is not None else None
+        if _workers_on_this_machine(client, scheduler):  # compile here once, not in every worker
+            warm_up_fit(params)
         _run_tiles(store, todo, lights, images, mask, params, init, halo,
                    client=client, scheduler=scheduler, workers=workers,
                    threads_per_worker=threads_per_worker, progress=progress, resubmits=resubmits)

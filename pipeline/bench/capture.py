@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import captures
+from pipeline.bench import description
 from pipeline.bench import hdr as bench_hdr
 from pipeline.demo_site import write_demo_site
 from stages.classify import LABELS, ClassifyThresholds, classify_sky, sky_measures
@@ -160,6 +161,6 @@ def register(subparsers) -> None:
     """Add ``relume bench capture [--quick]``."""
     parser = subparsers.add_parser(
         "capture", help="capture stages: HDR merge, unwrap, classification, clock offset",
-        description=__doc__.split("\n\n")[1])
+        description=description(__doc__))
     parser.add_argument("--quick", action="store_true", help="smaller inputs, fewer repetitions")
     parser.set_defaults(func=_handler)

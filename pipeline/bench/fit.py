@@ -33,16 +33,17 @@ from pathlib import Path
 import numba
 import numpy as np
 
+from pipeline.bench import description
 from pipeline.imageio import read_image
 from stages.field import KernelField
 from stages.fit import FitParams, fit_field
 from stages.fit.subdivision import dense_to_field, prepare, subdivide
 from stages.fit.weighting import frame_weights
+from stages.latlong import solid_angles
 from stages.lights import resample_latlong, rotate_azimuth
 from stages.relight import render_batch
 from stages.sat import corner_major_sat
 from stages.solar import solar_position
-from stages.latlong import solid_angles
 from stages.synthetic.sky import SkyParams, sky_sequence, sun_solid_angle
 from stages.synthetic.transport import KIND_NAMES, make_scene
 
@@ -295,7 +296,7 @@ def register(subparsers) -> None:
     """Add ``relume bench fit [--quick] [--height --width --map-height --frames ...]``."""
     parser = subparsers.add_parser(
         "fit", help="kernel-fit speed, memory and relit error against baselines",
-        description=__doc__.split("\n\n")[1])
+        description=description(__doc__))
     parser.add_argument("--quick", action="store_true",
                         help="96x64 field over 64x32 maps, small crop")
     parser.add_argument("--height", type=int, default=768, help="field height (pixels)")

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.bench import description
 from pipeline.imageio import read_image
 from stages.hdr import merge_brackets
 from stages.synthetic.captures import BracketCamera, expose_bracket, inverse_gamma_response
@@ -138,6 +139,6 @@ def _handler(args: argparse.Namespace) -> int:
 def register(subparsers) -> None:
     """Add ``relume bench hdr [--quick]``."""
     parser = subparsers.add_parser("hdr", help="bracket merge: ours vs colour-hdri vs OpenCV",
-                                   description=__doc__.split("\n\n")[1])
+                                   description=description(__doc__))
     parser.add_argument("--quick", action="store_true", help="one image, fewer repetitions")
     parser.set_defaults(func=_handler)

@@ -28,6 +28,7 @@ import time
 import numba
 import numpy as np
 
+from pipeline.bench import description
 from stages.field import KernelField
 from stages.lights import paper_bar_sweep
 from stages.relight import prepare_render, render, render_batch
@@ -198,7 +199,7 @@ def register(subparsers) -> None:
     """Add ``relume bench render [--quick] [--repeats N] [--frames F] [--batch B]``."""
     parser = subparsers.add_parser(
         "render", help="relighting speed: single frame and batched sliding bars, with error",
-        description=__doc__.split("\n\n")[1])
+        description=description(__doc__))
     parser.add_argument("--quick", action="store_true", help="256x192 field over 128x64 maps")
     parser.add_argument("--height", type=int, help="field height in pixels (default 768)")
     parser.add_argument("--width", type=int, help="field width in pixels (default 1024)")

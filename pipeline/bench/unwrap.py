@@ -32,6 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pipeline.bench import description
 from pipeline.imageio import read_image
 from stages.errors import RelumeError
 from stages.latlong import directions, solid_angles
@@ -262,6 +263,6 @@ def register(subparsers) -> None:
     """Add ``relume bench unwrap [--quick]``."""
     parser = subparsers.add_parser(
         "unwrap", help="chrome sphere -> lat-long: ours vs skylibs vs the exact-inverse floor",
-        description=__doc__.split("\n\n")[1])
+        description=description(__doc__))
     parser.add_argument("--quick", action="store_true", help="one procedural sky and one HDR map, one sun position")
     parser.set_defaults(func=_handler)

@@ -1,1 +1,19 @@
-"""One module per ``relume`` subcommand; each exposes ``register(subparsers)``."""
+"""One module per ``relume`` subcommand; each exposes ``register(subparsers)``.
+
+:data:`SUMMARIES` holds each subcommand's one-line help, so that ``relume --help``
+can list them all without importing any of their modules.
+"""
+
+#: Subcommand -> its one-line help, in the order ``relume --help`` lists them.
+SUMMARIES = {
+    "run": "run the stage graph on a site config",
+    "ingest": "catalog new captures and bring pairs and field up to date (for cron)",
+    "watch": "run ingest in a loop (polling the inbox)",
+    "status": "summarise a site's catalog",
+    "fit": "fit a reflectance field from paired light/image folders",
+    "render": "relight a field under lat-long maps, one EXR per light",
+    "export": "relit sequences as EXR frames, MP4 video and a contact sheet",
+    "report": "build the HTML + JSON validation report",
+    "bench": "run a benchmark (fit, render, capture, ..., cli)",
+    "capture": "take HDR exposure brackets from a Luxonis OAK camera into the inbox",
+}

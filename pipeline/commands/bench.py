@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 import importlib
 
+from pipeline.commands import SUMMARIES
+
 BENCH_MODULES = ("fit", "render", "capture", "hdr", "unwrap")
 
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
-        "bench", help="run a benchmark (fit, render, capture, ...)",
+        "bench", help=SUMMARIES["bench"],
         description="Benchmarks print speed side by side with the named baseline and the "
                     "error of each setting; medians of several runs and peak memory.")
     sub = parser.add_subparsers(dest="bench", metavar="NAME", required=True)

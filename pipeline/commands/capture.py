@@ -16,6 +16,7 @@ import logging
 import signal
 from pathlib import Path
 
+from pipeline.commands import SUMMARIES
 from pipeline.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -23,7 +24,7 @@ log = logging.getLogger(__name__)
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
-        "capture", help="take HDR exposure brackets from a Luxonis OAK camera into the inbox",
+        "capture", help=SUMMARIES["capture"],
         description="Capture HDR exposure brackets (manual exposure and ISO, white balance fixed) "
                     "from an OAK camera at the configured cadence and window, writing each "
                     "bracket's frames and then its .bracket.json sidecar into the camera's inbox.")

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.commands import SUMMARIES
 from pipeline.errors import ImageFileError
 from pipeline.export import export_sequence, load_light
 from pipeline.imageio import HDR_SUFFIXES, read_image
@@ -42,11 +43,10 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "export", help="relit sequences as EXR frames, MP4 video and a contact sheet",
+        "export", help=SUMMARIES["export"],
         description="Render a relit sequence from a field (--bars, --paper-bars, --rotate, --lights) "
                     "or take rendered EXR frames (--frames), and write EXR frames, a tone-mapped "
-                    "H.264 MP4 and a PNG contact sheet.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                    "H.264 MP4 and a PNG contact sheet.")
     p.add_argument("--field", type=Path, metavar="FIELD", help="field store written by relume fit")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--bars", action="store_true", help="a sliding bar (see --orientation ...)")
@@ -57,25 +57,33 @@ def register(subparsers) -> None:
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     p.add_argument("--name", help="sequence name (file names); default from the source")
     bars = p.add_argument_group("bars")
-    bars.add_argument("--orientation", choices=("vertical", "horizontal"), default="vertical")
-    bars.add_argument("--positions", type=int, default=64, help="bar positions (frames)")
+    bars.add_argument("--orientation", choices=("vertical", "horizontal"), default="vertical",
+                      help="direction the bar slides in (default %(default)s)")
+    bars.add_argument("--positions", type=int, default=64,
+                      help="bar positions (frames) (default %(default)s)")
     bars.add_argument("--width-deg", type=float, help="bar width in degrees (default: the paper's)")
-    bars.add_argument("--value", type=float, default=1.0, help="radiance inside the bar")
-    bars.add_argument("--soft-edge", type=float, default=0.0, metavar="PX", help="edge ramp width")
-    p.add_argument("--steps", type=int, default=32, help="rotation steps for --rotate")
-    p.add_argument("--scale", type=float, default=1.0, help="radiance multiplier for --rotate/--lights")
+    bars.add_argument("--value", type=float, default=1.0,
+                      help="radiance inside the bar (default %(default)s)")
+    bars.add_argument("--soft-edge", type=float, default=0.0, metavar="PX",
+                      help="edge ramp width (default %(default)s)")
+    p.add_argument("--steps", type=int, default=32,
+                   help="rotation steps for --rotate (default %(default)s)")
+    p.add_argument("--scale", type=float, default=1.0,
+                   help="radiance multiplier for --rotate/--lights (default %(default)s)")
     video = p.add_argument_group("video")
-    video.add_argument("--fps", type=float, default=12.0)
-    video.add_argument("--crf", type=int, default=20, help="H.264 quality, 0 (lossless)..51")
+    video.add_argument("--fps", type=float, default=12.0, help="frame rate (default %(default)s)")
+    video.add_argument("--crf", type=int, default=20,
+                       help="H.264 quality, 0 (lossless)..51 (default %(default)s)")
     video.add_argument("--size", type=parse_size, metavar="WxH", help="scale frames to this size")
     video.add_argument("--operator", choices=sorted(OPERATORS), default="filmic",
-                       help="tone-mapping operator")
+                       help="tone-mapping operator (default %(default)s)")
     video.add_argument("--exposure", type=float, help="fixed exposure (default: from the sequence)")
     p.add_argument("--no-exr", action="store_true", help="no EXR frames")
     p.add_argument("--no-mp4", action="store_true", help="no MP4")
     p.add_argument("--no-contact", action="store_true", help="no contact sheet")
     p.add_argument("--half", action="store_true", help="half-float EXR frames (default float)")
-    p.add_argument("--batch", type=int, default=16, metavar="N", help="frames rendered per pass")
+    p.add_argument("--batch", type=int, default=16, metavar="N",
+                   help="frames rendered per pass (default %(default)s)")
     p.set_defaults(func=run)
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.commands import SUMMARIES
 from pipeline.errors import FieldFormatError, ImageFileError
 from pipeline.imageio import HDR_SUFFIXES, read_image
 
@@ -142,7 +143,7 @@ def register(subparsers) -> None:
 
     d = FitParams()
     p = subparsers.add_parser(
-        "fit", help="fit a reflectance field from paired light/image folders",
+        "fit", help=SUMMARIES["fit"],
         description="Fit per-pixel kernels (Matusik et al. 2004, §5) from HDR lights (lat-long "
                     "maps) and HDR images with the same file stems, tile by tile on Dask, and "
                     "write a field store. A killed fit continues with --resume.")

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import logging
 
+from pipeline.commands import SUMMARIES
 from pipeline.commands.run import add_progress_flag, print_outcome, run_pipeline
 from pipeline.config import Config, load_config
 from pipeline.graph import select
@@ -25,7 +26,7 @@ INGEST_STAGES = ("ingest", "fit")  # first and last stage of an ingest pass
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
-        "ingest", help="catalog new captures and bring pairs and field up to date (for cron)",
+        "ingest", help=SUMMARIES["ingest"],
         description="Scan the inbox for complete new captures (settled, not temporary, not "
                     "duplicates), run the capture stages on them, re-pair, and refine the field "
                     "when enough new usable pairs arrived. Safe to run every few minutes.")

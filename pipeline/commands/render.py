@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from pipeline.commands import SUMMARIES
 from pipeline.commands.fit import hdr_files, positive_int, read_hdr_stack
 from pipeline.errors import ImageFileError
 from pipeline.imageio import HDR_SUFFIXES, write_image
@@ -50,7 +51,7 @@ def _light_for(field, path: Path) -> np.ndarray:
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "render", help="relight a field under lat-long maps, one EXR per light",
+        "render", help=SUMMARIES["render"],
         description="Render a stored reflectance field under each light (a lat-long HDR map, or a "
                     "folder of them) and write OUT/<light stem>.exr.")
     p.add_argument("field", type=Path, metavar="FIELD", help="field store written by relume fit")

@@ -12,6 +12,7 @@ import argparse
 import json
 from pathlib import Path
 
+from pipeline.commands import SUMMARIES
 from pipeline.errors import ConfigError
 from pipeline.export import to_display
 from pipeline.report import SECTIONS, build_report
@@ -22,18 +23,18 @@ NUMBER_SECTIONS = tuple(k for k in SECTIONS if k != "figures")
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "report", help="build the HTML + JSON validation report",
+        "report", help=SUMMARIES["report"],
         description="Build report.html (self-contained) and report.json from the numbers in "
                     "NUMBERS (a report.json or an object of report sections); --field adds the "
-                    "kernel statistics of the paper's Table 1 and a kernels-per-pixel map.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                    "kernel statistics of the paper's Table 1 and a kernels-per-pixel map.")
     p.add_argument("numbers", type=Path, nargs="?", metavar="NUMBERS",
                    help="report.json or a JSON object of report sections")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder for report.html/json")
     p.add_argument("--field", type=Path, metavar="FIELD", help="add Table-1 statistics of this field")
     p.add_argument("--figure", action="append", default=[], metavar="CAPTION=PNG",
                    help="embed a picture (repeatable)")
-    p.add_argument("--title", default="relume validation report")
+    p.add_argument("--title", default="relume validation report",
+                   help="the page's title (default %(default)s)")
     p.set_defaults(func=run)
 
 

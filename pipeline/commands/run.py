@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.catalog import Catalog
+from pipeline.commands import SUMMARIES
 from pipeline.config import Config, load_config
 from pipeline.graph import STAGE_NAMES, Stage, run_stages, select
 from pipeline.locks import exclusive_lock
@@ -41,7 +42,7 @@ class RunOutcome:
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
-        "run", help="run the stage graph on a site config",
+        "run", help=SUMMARIES["run"],
         description="Take every capture of the site through "
                     f"{' -> '.join(STAGE_NAMES)}. Each stage skips items whose inputs and "
                     "parameters are unchanged, so a rerun (also after kill -9) only does what is "

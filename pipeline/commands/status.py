@@ -12,6 +12,7 @@ import datetime as dt
 from collections import Counter
 
 from pipeline.catalog import Catalog
+from pipeline.commands import SUMMARIES
 from pipeline.config import load_config
 from pipeline.errors import CatalogError
 from pipeline.graph import STAGE_NAMES
@@ -22,7 +23,7 @@ _MAX_FAILURES = 20
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
-        "status", help="summarise a site's catalog",
+        "status", help=SUMMARIES["status"],
         description="Counts of captures per camera, classes, stage outcomes, failures with "
                     "reasons, the estimated clock offset, the field's state and recent runs.")
     parser.add_argument("config", help="site config (YAML)")

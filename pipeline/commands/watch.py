@@ -12,6 +12,7 @@ import logging
 import signal
 import threading
 
+from pipeline.commands import SUMMARIES
 from pipeline.commands.ingest import ingest_once
 from pipeline.commands.run import add_progress_flag
 from pipeline.config import load_config
@@ -25,7 +26,7 @@ class _Stop(BaseException):
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
-        "watch", help="run ingest in a loop (polling the inbox)",
+        "watch", help=SUMMARIES["watch"],
         description="Poll the inbox every ingest.watch_interval and run an ingest pass; stops "
                     "cleanly on Ctrl-C or SIGTERM.")
     parser.add_argument("config", help="site config (YAML)")

@@ -1,0 +1,110 @@
+"""The numba kernels compiled once per machine, in this process, before Dask workers start.
+
+Every kernel of relume is ``cache=True``: numba writes the compiled code next to its
+source (``__pycache__/*.nbi, *.nbc``, keyed by the source file, the function and
+the signature) and any later process on this machine loads it instead of compiling.
+Left alone, the first fit would compile in every worker at once, for minutes and
+in silence. :func:`warm_up_fit` instead runs the fit once on a 2 x 2-pixel problem
+of the same dtypes in the calling process: cold, that compiles and caches every
+kernel a fit worker calls, with a log line first (``compiling ... kernels (once
+per machine, about N s)``) and the measured cost after; warm, it loads them from
+the cache in well under a second and logs nothing above DEBUG.
+
+Whether a compile happened is taken from numba's ``numba:compile`` event, which
+fires only when a kernel is compiled, not when it is loaded from the cache.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from numba.core import event
+
+log = logging.getLogger(__name__)
+
+#: Cold compile of the fit's kernels on an idle 2-core machine, seconds (measured
+#: 147 s wall, numba 0.68): the estimate the announcement gives.
+FIT_COMPILE_ESTIMATE_S = 150.0
+
+
+@dataclass(frozen=True)
+class WarmUp:
+    """What a warm-up did: its wall time and how many functions numba compiled (0: all cached)."""
+
+    seconds: float
+    compiled: int
+
+
+def warm_up(what: str, calls: Callable[[], Any], *, estimate_s: float) -> WarmUp:
+    """Run ``calls`` (small calls that reach the kernels), saying so when they compile.
+
+    Parameters
+    ----------
+    what : name of the kernels in the messages, e.g. "fit".
+    calls : runs the kernels once on tiny inputs of the real dtypes.
+    estimate_s : expected cold compile time, seconds, for the announcement.
+
+    Returns
+    -------
+    WarmUp
+    """
+    listener = _CompileCounter(lambda: log.info(
+        "compiling %s kernels (once per machine, about %.0f s); later runs load them from "
+        "numba's cache", what, estimate_s))
+    start = time.perf_counter()
+    with event.install_listener("numba:compile", listener):
+        calls()
+    seconds = time.perf_counter() - start
+    if listener.compiled:
+        log.info("compiled %s kernels in %.1f s (%d functions)", what, seconds, listener.compiled)
+    else:
+        log.debug("%s kernels loaded from numba's cache in %.2f s", what, seconds)
+    return WarmUp(seconds=seconds, compiled=listener.compiled)
+
+
+def warm_up_fit(params: Any) -> WarmUp:
+    """Compile or load every kernel a fit worker runs (:func:`stages.fit.fit_tile`).
+
+    Fits a random 2 x 2-pixel tile over a 4 x 2 map twice, from scratch and then
+    refining the first result, with ``params`` (a :class:`stages.fit.FitParams`;
+    spatial correction forced on, 3 kernels). The kernels' argument types do not
+    depend on the sizes or the parameter values, so this compiles the signatures
+    the real tiles use.
+    """
+    import numpy as np
+
+    from stages.fit import fit_tile
+    from stages.sat import corner_major_sat
+
+    tiny = dataclasses.replace(params, kernels=3, spatial_correction=True)
+
+    def calls() -> None:
+        rng = np.random.default_rng(0)
+        sat_cm = corner_major_sat(rng.random((6, 2, 4, 3)).astype(np.float32))
+        observations = rng.random((6, 2, 2, 3)).astype(np.float32)
+        mask = np.ones((2, 2), dtype=bool)
+        first = fit_tile(sat_cm, observations, mask, tiny)
+        fit_tile(sat_cm, observations, mask, tiny, init=first.field)
+
+    return warm_up("fit", calls, estimate_s=FIT_COMPILE_ESTIMATE_S)
+
+
+class _CompileCounter(event.Listener):
+    """Counts numba compiles (nested ones included); calls ``on_first`` at the first one."""
+
+    def __init__(self, on_first: Callable[[], None]):
+        self.compiled = 0
+        self._on_first = on_first
+
+    def on_start(self, ev: event.Event) -> None:
+        if self.compiled == 0:
+            self._on_first()
+        self.compiled += 1
+
+    def on_end(self, ev: event.Event) -> None:
+        pass
