@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.commands import SUMMARIES
 from pipeline.errors import FieldFormatError, ImageFileError
 from pipeline.imageio import HDR_SUFFIXES, read_image
 from stages.errors import InputError
@@ -170,7 +171,7 @@ def register(subparsers) -> None:
 
     d, sd = FitParams(), SmoothParams()
     p = subparsers.add_parser(
-        "fit", help="fit a reflectance field from paired light/image folders",
+        "fit", help=SUMMARIES["fit"],
         description="Fit the light transport from HDR lights (lat-long maps) and HDR images with "
                     "the same file stems and write a field store: the shared smooth transport "
                     "model (default) or the paper's per-pixel kernels (Matusik et al. 2004, §5, "
