@@ -111,6 +111,10 @@ def held_out_numbers(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return {"frames": rows, "summary": summary}
 
 
+def _note(text: str) -> str:
+    return f"<p>{html.escape(text)}</p>" if text else ""
+
+
 def _quartiles(stats: Mapping[str, Any]) -> str | None:
     q1, q3 = stats.get("q1"), stats.get("q3")
     return None if q1 is None or q3 is None else f"{q1:.4g} - {q3:.4g}"
@@ -157,12 +161,16 @@ def _plot_training_curve(curve: Mapping[str, Any]) -> bytes:
     fig = Figure(figsize=(5.5, 3.6), dpi=100, layout="constrained")
     ax = fig.subplots()
     for key, values in curve.items():
-        if key == "frames":
+        if key == "frames" or key.endswith(("_q1", "_q3")):
             continue
         y = [np.nan if v is None else v for v in values]
-        ax.plot(curve["frames"], y, marker="o", label=key.replace("_", " "))
+        line, = ax.plot(curve["frames"], y, marker="o", label=key.replace("_", " "))
+        if f"{key}_q1" in curve and f"{key}_q3" in curve:  # quartiles over the held-out frames
+            lo = [np.nan if v is None else v for v in curve[f"{key}_q1"]]
+            hi = [np.nan if v is None else v for v in curve[f"{key}_q3"]]
+            ax.fill_between(curve["frames"], lo, hi, color=line.get_color(), alpha=0.15)
     ax.set_xlabel("training frames")
-    ax.set_ylabel("relative RMS error (held out)")
+    ax.set_ylabel("held-out relative RMS (median, quartiles)")
     ax.set_yscale("log")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
@@ -177,7 +185,7 @@ def _plot_speed_error(points: Sequence[Mapping[str, Any]]) -> bytes:
         ax.annotate(str(p.get("label", "")), (p["fit_s"], p["relative_rms"]), fontsize=7,
                     xytext=(4, 3), textcoords="offset points")
     ax.set_xlabel("fit time (s)")
-    ax.set_ylabel("relative RMS error (held out)")
+    ax.set_ylabel("held-out relative RMS (median, quartiles)")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.grid(True, alpha=0.3)
@@ -281,6 +289,7 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
                  clock_offset: Mapping[str, Any] | None = None,
                  figures: Mapping[str, Any] | None = None,
                  models: Sequence[Mapping[str, Any]] | None = None, held_out_note: str = "",
+                 study_note: str = "",
                  comparisons: int = 3, operator: str = "filmic",
                  meta: Mapping[str, Any] | None = None) -> Path:
     """Write ``report.html`` (self-contained) and ``report.json`` into ``out_dir``.
@@ -306,6 +315,8 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
     models : rows of :func:`pipeline.study.model_comparison` (the models side by side).
     held_out_note : a sentence above the held-out table (which pixels count, how many
         were masked).
+    study_note : a sentence above the studies (models, Figure 7, speed against error):
+        which crop, how many pixels and frames.
     comparisons : number of worst held-out frames that get a comparison sheet.
     operator : tone-mapping operator of the comparison sheets and HDR figures.
     meta : extra facts for the JSON's ``meta`` (config name, code version, ...).
@@ -347,7 +358,7 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
 
     if models is not None:
         numbers["models"] = [dict(r) for r in models]
-        html_parts["models"] = _table([
+        html_parts["models"] = _note(study_note) + _table([
             {"model": r["model"], "held-out median": r["held_out"].get("median"),
              "quartiles": _quartiles(r["held_out"]),
              **{f"{g} ({r[g].get('count', 0)})": r[g].get("median") for g in ("sun", "mixed", "overcast")},
@@ -364,15 +375,15 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
         keys = [k for k in curve if k != "frames"]
         rows = [{"training frames": n, **{k: curve[k][j] for k in keys}}
                 for j, n in enumerate(curve["frames"])]
-        html_parts["training_curve"] = _table(rows) + _img_tag(_plot_training_curve(curve),
-                                                               "error vs training frames")
+        html_parts["training_curve"] = _note(study_note) + _table(rows) + _img_tag(
+            _plot_training_curve(curve), "error vs training frames")
 
     if speed_error is not None:
         for i, p in enumerate(speed_error):
             if "fit_s" not in p or "relative_rms" not in p:
                 raise InputError(f"speed_error[{i}]: expected 'fit_s' and 'relative_rms'")
         numbers["speed_error"] = [dict(p) for p in speed_error]
-        html_parts["speed_error"] = _table(speed_error) + (
+        html_parts["speed_error"] = _note(study_note) + _table(speed_error) + (
             _img_tag(_plot_speed_error(speed_error), "speed vs error") if speed_error else "")
 
     if kernel_stats is not None:

@@ -1,9 +1,10 @@
 """The report's validation studies (paper §7): error against training frames, speed against error.
 
 Both refit the field on a centred crop of the city image, in this process, with
-:func:`stages.fit.fit_field`, relight the crop under the held-out skies with
-:func:`stages.relight.render_batch` and score it with
-:func:`pipeline.export.frame_metrics` (relative RMS, mean over the held-out frames).
+:func:`stages.fit.fit_field` (and :func:`stages.smooth.fit_smooth` for the smooth
+series), relight the crop under the held-out skies and score it with
+:func:`stages.metrics.relit_errors` (image relative RMS over the crop's fitted pixels;
+median and quartiles over the held-out frames).
 The training and held-out pairs are the run's own (the fit runner's split).
 
 - :func:`training_curve` (Figure 7): the run's fit settings, with and without spatial
@@ -31,11 +32,11 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.export import frame_metrics
 from stages.errors import InputError, check_array
 from stages.fit import FitParams, auto_mask, fit_field
-from stages.metrics import relative_rms, spread, sun_groups, sun_share
-from stages.relight import relighter, render_batch
+from stages.field import KernelField
+from stages.metrics import relative_rms, relit_errors, spread, sun_groups, sun_share
+from stages.relight import relighter
 from stages.smooth import SmoothParams, fit_smooth
 
 log = logging.getLogger(__name__)
@@ -120,62 +121,83 @@ def training_subset(total: int, n: int, seed: int) -> np.ndarray:
     return np.floor((np.arange(n) + phase) * (total / n)).astype(np.int64)
 
 
-def held_out_error(field, held_lights: np.ndarray, held_images: np.ndarray) -> float:
-    """Mean over the held-out frames of the relit crop's relative RMS error.
+def held_out_error(field, held_lights: np.ndarray, held_images: np.ndarray,
+                   mask: np.ndarray | None = None) -> dict[str, Any]:
+    """Median and quartiles over the held-out frames of the relit crop's relative RMS.
 
     Parameters
     ----------
-    field : KernelField of the crop.
+    field : KernelField or SmoothField of the crop.
     held_lights : (F, h, 2h, 3) float held-out sky maps.
     held_images : (F, H, W, 3) float the crop photographed under them.
+    mask : (H, W) bool, the fitted pixels (the only ones that count); default all.
+
+    Returns
+    -------
+    :func:`stages.metrics.spread` of the per-frame errors (``count``, ``median``, ``q1``, ``q3``).
     """
-    predicted = render_batch(field, held_lights)
-    return float(np.mean([frame_metrics(a, p)["relative_rms"]
-                          for a, p in zip(held_images, predicted)]))
+    return spread(relit_errors(field, held_lights, held_images, mask)[0])
 
 
 class CropFits:
     """Fits of a study's crop, by (params, training indices), each run, timed and scored once.
 
-    :meth:`get` returns ``{"fit_s", "fit_ms_per_pixel", "relative_rms", "kernels_per_pixel"}``.
+    :meth:`get` returns ``{"fit_s", "fit_ms_per_pixel", "relative_rms", "q1", "q3",
+    "kernels_per_pixel"}`` (held-out median and quartiles over frames, fitted pixels only)
+    for kernel settings, and the same without ``kernels_per_pixel`` for smooth ones.
     """
 
     def __init__(self, data: StudyData):
         self.data = data
         self._done: dict[tuple, dict[str, Any]] = {}
 
-    def get(self, params: FitParams, idx: np.ndarray) -> dict[str, Any]:
+    def get(self, params: FitParams | SmoothParams, idx: np.ndarray) -> dict[str, Any]:
         key = (params, idx.tobytes())
         if key not in self._done:
             d = self.data
             start = time.perf_counter()
-            fit = fit_field(d.lights[idx], d.images[idx], params, mask=d.mask)
+            if isinstance(params, SmoothParams):
+                field = fit_smooth(d.lights[idx], d.images[idx], params, mask=d.mask)[0]
+            else:
+                field = fit_field(d.lights[idx], d.images[idx], params, mask=d.mask).field
             seconds = time.perf_counter() - start
             pixels = int(d.mask.sum())
+            err = held_out_error(field, d.held_lights, d.held_images, d.mask)
             self._done[key] = {
                 "fit_s": seconds, "fit_ms_per_pixel": 1e3 * seconds / max(1, pixels),
-                "relative_rms": held_out_error(fit.field, d.held_lights, d.held_images),
-                "kernels_per_pixel": fit.field.n_kernels / max(1, pixels)}
+                "relative_rms": err["median"], "q1": err["q1"], "q3": err["q3"]}
+            if isinstance(field, KernelField):
+                self._done[key]["kernels_per_pixel"] = field.n_kernels / max(1, pixels)
         return self._done[key]
 
 
 def training_curve(fits: CropFits, params: FitParams, counts: Sequence[int],
-                   seed: int) -> dict[str, list]:
+                   seed: int, smooth_params: SmoothParams | None = None) -> dict[str, list]:
     """Held-out error against the number of training frames (paper Figure 7).
 
     Returns
     -------
     ``{"frames": [n, ...], "with_correction": [...], "without_correction": [...]}``
-    (mean held-out relative RMS), the form :func:`pipeline.report.build_report` takes.
+    (median held-out relative RMS over the fitted pixels), each with ``<key>_q1`` and
+    ``<key>_q3`` quartiles beside it, and a ``smooth`` series when ``smooth_params`` is
+    given: the form :func:`pipeline.report.build_report` takes.
     """
     total = fits.data.lights.shape[0]
     frames = training_counts(counts, total)
-    curve: dict[str, list] = {"frames": frames, "with_correction": [], "without_correction": []}
+    series = {"without_correction": dataclasses.replace(params, spatial_correction=False),
+              "with_correction": dataclasses.replace(params, spatial_correction=True)}
+    if smooth_params is not None:
+        series["smooth"] = smooth_params
+    curve: dict[str, list] = {"frames": frames}
+    for key in series:
+        curve.update({key: [], f"{key}_q1": [], f"{key}_q3": []})
     for n in frames:
         idx = training_subset(total, n, seed)
-        for key, corrected in (("without_correction", False), ("with_correction", True)):
-            p = dataclasses.replace(params, spatial_correction=corrected)
-            curve[key].append(fits.get(p, idx)["relative_rms"])
+        for key, p in series.items():
+            got = fits.get(p, idx)
+            curve[key].append(got["relative_rms"])
+            curve[f"{key}_q1"].append(got["q1"])
+            curve[f"{key}_q3"].append(got["q3"])
     return curve
 
 
@@ -207,7 +229,8 @@ def speed_error(fits: CropFits, params: FitParams,
 
 
 def run_study(data: StudyData, params: FitParams, *, training_frames: Sequence[int],
-              settings: Sequence[Mapping[str, Any]], seed: int = 0) -> dict[str, Any]:
+              settings: Sequence[Mapping[str, Any]], seed: int = 0,
+              smooth_params: SmoothParams | None = None) -> dict[str, Any]:
     """Both studies on one crop.
 
     Returns
@@ -220,7 +243,7 @@ def run_study(data: StudyData, params: FitParams, *, training_frames: Sequence[i
         raise InputError("study: no held-out frames to score (fit.holdout_pairs is 0?)")
     start = time.perf_counter()
     fits = CropFits(data)
-    curve = training_curve(fits, params, training_frames, seed)
+    curve = training_curve(fits, params, training_frames, seed, smooth_params)
     speed = speed_error(fits, params, settings)
     facts = {"crop": list(data.window), "pixels_fitted": int(data.mask.sum()),
              "training_frames": int(data.lights.shape[0]),

@@ -51,10 +51,10 @@ def data(rng):
 def _direct_error(data, params, idx):
     """Fit and relight without pipeline.study; relative RMS per frame computed here."""
     fit = fit_field(data.lights[idx], data.images[idx], params, mask=data.mask)
-    pred = render_batch(fit.field, data.held_lights).astype(np.float64)
-    act = data.held_images.astype(np.float64)
-    per_frame = np.sqrt(((pred - act) ** 2).sum(axis=(1, 2, 3)) / (act ** 2).sum(axis=(1, 2, 3)))
-    return float(per_frame.mean())
+    pred = render_batch(fit.field, data.held_lights).astype(np.float64)[:, data.mask]
+    act = data.held_images.astype(np.float64)[:, data.mask]
+    per_frame = np.sqrt(((pred - act) ** 2).sum(axis=(1, 2)) / (act ** 2).sum(axis=(1, 2)))
+    return float(np.median(per_frame))
 
 
 def test_training_subsets_are_evenly_spaced_seeded_and_complete_at_the_top():

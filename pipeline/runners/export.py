@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.export import (export_sequence, write_comparison_sheet, write_component_energy,
+from pipeline.export import (error_map, export_sequence, write_comparison_sheet, write_component_energy,
                              write_kernel_count_map, write_kernel_pictures, write_transport_pictures)
 from pipeline.fieldstore import FieldStore, load_field
 from pipeline.graph import STAGE_NAMES
@@ -35,6 +35,7 @@ from pipeline.study import crop_study_data, model_comparison, run_study
 from pipeline.atomic import atomic_write_bytes
 from stages.field import KernelField
 from stages.kernelviz import kernel_statistics
+from stages.tonemap import exposure_from_statistics
 from stages.smooth.diagnostics import transport_concentration, transport_map
 
 log = logging.getLogger(__name__)
@@ -89,16 +90,40 @@ def _export(ctx: RunContext, item: WorkItem) -> ItemResult:
 
 
 def _comparisons(ctx: RunContext, name: str, manifest: dict, predicted: np.ndarray) -> list[dict]:
+    """actual | predicted | error sheets of the held-out frames, on one error colour scale and
+    one exposure, titled with the capture time; errors over the fitted pixels."""
     hdrs = upstream(ctx, "hdr")
+    times = {c.key: c.timestamp_utc for c in ctx.catalog.captures("sky")}
+    pairs = manifest["pairs"]
+    actual = np.stack([read_image(hdrs[city].output_path, rgb=False)[0][..., :3] for _, city in pairs])
+    mask = _fit_mask_of_latest(ctx, actual.shape[1:3])
+    errors = [np.where(mask, error_map(a, p), 0.0) for a, p in zip(actual, predicted)]
+    error_max = max(max(float(np.percentile(e, 99)) for e in errors), 1e-6) if errors else None
+    exposure = exposure_from_statistics(np.median(actual, axis=0)) if len(actual) else None
     rows = []
-    for i, ((sky, city), pred) in enumerate(zip(manifest["pairs"], predicted)):
-        actual = read_image(hdrs[city].output_path, rgb=False)[0][..., :3]
+    for i, ((sky, city), a, pred) in enumerate(zip(pairs, actual, predicted)):
+        when = _capture_time(times.get(sky))
         sheet, metrics = write_comparison_sheet(ctx.workdir.export / f"{name}_compare_{i:02d}.png",
-                                                actual, pred, operator=ctx.config.export.tonemap,
-                                                title=sky)
-        rows.append({"name": sky, "city": city, "sheet": str(sheet),
+                                                a, pred, operator=ctx.config.export.tonemap,
+                                                mask=mask, error_max=error_max, exposure=exposure,
+                                                title=f"held out, {when}")
+        rows.append({"name": when, "sky": sky, "city": city, "sheet": str(sheet),
                      "relative_rms": metrics["relative_rms"], "psnr_db": _finite(metrics["psnr_db"])})
     return rows
+
+
+def _fit_mask_of_latest(ctx: RunContext, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool: the pixels the latest field covers (its per-pixel error is stored > 0 or
+    its pixels own transport); every pixel when unknown."""
+    latest = ctx.catalog.latest_field()
+    if latest is None:
+        return np.ones(shape, dtype=bool)
+    field, _ = load_field(latest.path)
+    if isinstance(field, KernelField):
+        covered = field.kernels_per_pixel() > 0
+    else:
+        covered = field.scale.reshape(field.height, field.width) > 0
+    return covered if covered.shape == shape and covered.any() else np.ones(shape, dtype=bool)
 
 
 def _finite(x: float) -> float | None:
@@ -144,7 +169,8 @@ def _study(ctx: RunContext, latest, lights: np.ndarray, images: np.ndarray) -> d
         return None
     data = crop_study_data(lights, images, held_lights, held_images, cfg.crop_px)
     study = run_study(data, ctx.config.fit.params(), training_frames=cfg.training_frames,
-                      settings=[s.model_dump() for s in cfg.settings], seed=cfg.seed)
+                      settings=[s.model_dump() for s in cfg.settings], seed=cfg.seed,
+                      smooth_params=ctx.config.fit.smooth.params())
     study["models"] = model_comparison(data, ctx.config.fit.params(), ctx.config.fit.smooth.params(),
                                        groups=_day_groups(ctx, latest.pair_keys))
     return study
@@ -180,7 +206,7 @@ def _report(ctx: RunContext, exports: dict) -> ItemResult:
             timings[stage] = round(sum(seconds), 3)
     path = build_report(out_dir, title=f"relume report: {ctx.config.site.name}",
                         held_out=held_out or None, held_out_note=note,
-                        models=study and study.get("models"),
+                        models=study and study.get("models"), study_note=_study_note(study),
                         training_curve=study and study["training_curve"],
                         speed_error=study and study["speed_error"],
                         kernel_stats=kernel_statistics(field) if isinstance(field, KernelField)
@@ -245,6 +271,17 @@ def _transport_figures(field, store_path: str, images: np.ndarray, out_dir: Path
     return {"transport over the sky of three city pixels (smooth model): the most concentrated "
             "(specular), the least (diffuse) and the one with the largest fit error": str(pictures),
             "light energy held by the basis components (in place of Table 1)": str(energy)}
+
+
+def _study_note(study: dict | None) -> str:
+    """Which crop and frames the studies ran on."""
+    if not study:
+        return ""
+    f = study["facts"]
+    r0, r1, c0, c1 = f["crop"]
+    return (f"Studies on a {c1 - c0}x{r1 - r0} pixel crop of the city image (rows {r0}-{r1}, "
+            f"columns {c0}-{c1}; {f['pixels_fitted']} fitted pixels), {f['training_frames']} "
+            f"training and {f['held_out_frames']} held-out frames; errors over the fitted pixels.")
 
 
 def _capture_time(posix: float | None) -> str:
