@@ -408,7 +408,9 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
             html_parts[key] = _kv_table(value)
 
     if figures is not None:
-        numbers["figures"] = list(figures)
+        # the files' paths, so that relume report can embed the same pictures again
+        numbers["figures"] = {k: str(Path(v).resolve()) if isinstance(v, (str, os.PathLike)) else None
+                              for k, v in figures.items()}
         html_parts["figures"] = "".join(
             f"<figure>{_img_tag(_figure_image_png(v, k, operator), k)}<figcaption>{html.escape(k)}"
             f"</figcaption></figure>" for k, v in figures.items())

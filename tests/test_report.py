@@ -73,7 +73,7 @@ def test_json_numbers_match_a_direct_recomputation(tmp_path, rng):
     assert got["kernel_stats"] == sections["kernel_stats"]
     assert got["stage_timings"] == sections["stage_timings"]
     assert got["clock_offset"] == sections["clock_offset"]
-    assert got["figures"] == ["kernel pictures"]
+    assert got["figures"] == {"kernel pictures": None}  # an array: no file to embed again
 
 
 def test_html_holds_every_section_and_embedded_images(tmp_path, rng):
@@ -122,7 +122,7 @@ def test_cli_rebuilds_the_report_from_its_json(tmp_path, rng):
                  "--figure", f"a picture={png}", "--figure", f"relit={exr}"]) == 0
     a = json.loads((tmp_path / "a" / "report.json").read_text())["sections"]
     b = json.loads((tmp_path / "b" / "report.json").read_text())["sections"]
-    assert b.pop("figures") == ["a picture", "relit"]
+    assert b.pop("figures") == {"a picture": str(png.resolve()), "relit": str(exr.resolve())}
     assert (tmp_path / "b" / "report.html").read_text().count("data:image/png;base64,") == 6  # 4 plots + 2 figures
     a.pop("figures")
     assert a == b
@@ -142,7 +142,7 @@ def test_cli_adds_the_table_1_statistics_of_a_field(tmp_path):
     assert main(["-q", "report", "--field", str(tmp_path / "field"), "--out", str(tmp_path)]) == 0
     doc = json.loads((tmp_path / "report.json").read_text())
     assert doc["sections"]["kernel_stats"] == kernel_statistics(field)
-    assert doc["sections"]["figures"] == ["kernels per pixel"]
+    assert list(doc["sections"]["figures"]) == ["kernels per pixel"]
 
 
 def test_group_psnr_comes_from_the_pooled_squared_error(tmp_path):
@@ -155,3 +155,17 @@ def test_group_psnr_comes_from_the_pooled_squared_error(tmp_path):
     assert got["pooled_psnr_db"] == pytest.approx(10 * np.log10(2.0 ** 2 / ((1e-6 + 0.25) / 2)))
     assert got["pooled_psnr_db"] == pytest.approx(pooled_psnr_db([1e-6, 0.25], [2.0, 1.0]))
     assert got["relative_rms"]["median"] == pytest.approx(0.3)
+
+
+def test_relume_report_embeds_the_stored_figures_again(tmp_path, rng):
+    """Figures given as files are named in report.json and come back in a rebuilt page."""
+    png = tmp_path / "kernels.png"
+    write_image(png, (rng.random((8, 8, 3)) * 255).astype(np.uint8))
+    gone = tmp_path / "gone.png"
+    write_image(gone, (rng.random((8, 8, 3)) * 255).astype(np.uint8))
+    build_report(tmp_path / "a", figures={"kernels": png, "gone": gone})
+    gone.unlink()
+    assert main(["-q", "report", str(tmp_path / "a" / "report.json"), "--out", str(tmp_path / "b")]) == 0
+    b = json.loads((tmp_path / "b" / "report.json").read_text())["sections"]
+    assert b["figures"] == {"kernels": str(png.resolve())}
+    assert (tmp_path / "b" / "report.html").read_text().count("data:image/png;base64,") == 1

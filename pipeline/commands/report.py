@@ -10,12 +10,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 from pathlib import Path
 
 from pipeline.commands import SUMMARIES
 from pipeline.errors import ConfigError
 from pipeline.export import to_display
 from pipeline.report import SECTIONS, build_report
+
+log = logging.getLogger(__name__)
 
 #: Sections that can come from a numbers file (figures are images, given with --figure).
 NUMBER_SECTIONS = tuple(k for k in SECTIONS if k != "figures")
@@ -53,14 +56,28 @@ def read_numbers(path: Path) -> dict:
     if unknown:
         raise ConfigError(f"{path}: unknown report section(s) {unknown}; expected some of "
                           f"{list(NUMBER_SECTIONS)}")
-    sections.pop("figures", None)  # captions only: the pictures are not in the JSON
     return sections
+
+
+def stored_figures(sections: dict) -> dict[str, Path]:
+    """The figures a report.json names by file, those whose file still exists (removed from
+    ``sections``); pictures that were passed as arrays, or whose file is gone, are logged."""
+    stored = sections.pop("figures", None) or {}
+    if isinstance(stored, list):  # reports written before the paths were kept
+        stored = dict.fromkeys(stored)
+    found = {}
+    for caption, path in stored.items():
+        if path is not None and Path(path).is_file():
+            found[caption] = Path(path)
+        else:
+            log.warning("report: figure %r is not on disk any more (%s); left out", caption, path)
+    return found
 
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``relume report``."""
     sections = read_numbers(args.numbers) if args.numbers is not None else {}
-    figures = {}
+    figures = stored_figures(sections)
     for item in args.figure:
         caption, sep, path = item.partition("=")
         if not sep or not caption or not path:

@@ -26,6 +26,7 @@ from pipeline.export import (error_map, export_sequence, write_comparison_sheet,
                              write_kernel_count_map, write_kernel_pictures, write_transport_pictures)
 from pipeline.fieldstore import FieldStore, load_field
 from pipeline.graph import STAGE_NAMES
+from pipeline.jit import warm_up_fit
 from pipeline.imageio import read_image
 from pipeline.report import build_report
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
@@ -168,6 +169,7 @@ def _study(ctx: RunContext, latest, lights: np.ndarray, images: np.ndarray) -> d
         log.info("export: no held-out pairs (fit.holdout_pairs), the report has no study")
         return None
     data = crop_study_data(lights, images, held_lights, held_images, cfg.crop_px)
+    warm_up_fit(ctx.config.fit.params())  # the paper's kernels are fitted here: say so when cold
     study = run_study(data, ctx.config.fit.params(), training_frames=cfg.training_frames,
                       settings=[s.model_dump() for s in cfg.settings], seed=cfg.seed,
                       smooth_params=ctx.config.fit.smooth.params())
