@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import av
+from av.video.reformatter import ColorPrimaries, ColorRange, Colorspace, ColorTrc
 import cv2
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -198,10 +199,19 @@ def check_codec(codec: str, path: str | os.PathLike = "video") -> None:
         raise ImageFileError(f"{path}: codec {codec!r} is a {c.type} codec, expected video")
 
 
+#: YUV matrix and range of relume's MP4s (also written into the stream's colour tags).
+MP4_MATRIX = Colorspace.ITU709
+MP4_RANGE = ColorRange.MPEG  # limited ("tv") range
+
+
 def write_mp4(path: str | os.PathLike, frames: Iterable[np.ndarray], *, fps: float = 24.0,
               crf: int = 18, size: tuple[int, int] | None = None, codec: str = "libx264",
               preset: str = "medium") -> Path:
-    """Encode 8-bit RGB frames as an H.264 (yuv420p) MP4, atomically.
+    """Encode 8-bit RGB frames as an H.264 (yuv420p) MP4 tagged BT.709, limited range, atomically.
+
+    Frames go to YUV with the BT.709 matrix in limited ("tv", 16-235) range, and the
+    stream is tagged so (primaries, transfer and matrix bt709, range tv), which is
+    how players and browsers read sRGB-encoded video; untagged, each guesses.
 
     Parameters
     ----------
@@ -247,6 +257,9 @@ def write_mp4(path: str | os.PathLike, frames: Iterable[np.ndarray], *, fps: flo
     try:
         stream = container.add_stream(codec, rate=Fraction(fps).limit_denominator(1001))
         stream.pix_fmt = "yuv420p"
+        context = stream.codec_context
+        context.color_primaries, context.color_trc = ColorPrimaries.BT709, ColorTrc.BT709
+        context.colorspace, context.color_range = MP4_MATRIX, MP4_RANGE
         stream.options = {"crf": str(int(crf)), "preset": preset}
         for frame in frames:
             arr = check_array(f"frame {count}", frame, ndim=3, last=3)
@@ -258,7 +271,9 @@ def write_mp4(path: str | os.PathLike, frames: Iterable[np.ndarray], *, fps: flo
             elif (arr.shape[1], arr.shape[0]) != (stream.width, stream.height):
                 raise InputError(f"frame {count}: size {arr.shape[1]}x{arr.shape[0]} differs from "
                                  f"the first frame's {stream.width}x{stream.height}")
-            for packet in stream.encode(av.VideoFrame.from_ndarray(arr, format="rgb24")):
+            rgb = av.VideoFrame.from_ndarray(arr, format="rgb24")
+            yuv = rgb.reformat(format="yuv420p", dst_colorspace=MP4_MATRIX, dst_color_range=MP4_RANGE)
+            for packet in stream.encode(yuv):
                 container.mux(packet)
             count += 1
         if count == 0:

@@ -19,6 +19,8 @@ from pipeline.atomic import atomic_path
 from pipeline.errors import ImageFileError
 
 HDR_SUFFIXES = (".exr", ".hdr")
+#: OpenImageIO's ``textureformat`` of a latitude-longitude environment map (OpenEXR ``envmap``).
+LATLONG_TEXTUREFORMAT = "LatLong Environment"
 
 
 @dataclass(frozen=True)
@@ -175,7 +177,9 @@ def write_image(path: str | os.PathLike, pixels: np.ndarray, *,
     pixels : (H, W) or (H, W, C) array. Float data for EXR; uint8/uint16 for display
         formats (floats in [0, 1] are quantised by OpenImageIO).
     attributes : metadata to store (OpenEXR standard names where they exist:
-        ``capDate``, ``utcOffset``, ``expTime``, ``envmap``, ...).
+        ``capDate``, ``utcOffset``, ``expTime``, ...; an environment map's
+        ``envmap`` comes from OpenImageIO's ``textureformat``, see
+        :func:`write_latlong_exr`).
     pixel_type : "half", "float", "uint8", "uint16"; default float for EXR and the
         array's own type otherwise.
     compression : e.g. "zip", "piz" for EXR (default "zip").
@@ -206,10 +210,7 @@ def write_image(path: str | os.PathLike, pixels: np.ndarray, *,
     if suffix == ".exr":
         spec.attribute("compression", compression or "zip")
     for name, value in (attributes or {}).items():
-        if isinstance(value, np.uint8):  # OpenEXR enums such as envmap are stored as uint8
-            spec.attribute(name, oiio.TypeDesc("uint8"), int(value))
-        else:
-            spec.attribute(name, value)
+        spec.attribute(name, value)
     with atomic_path(dest) as tmp:
         out = oiio.ImageOutput.create(str(tmp))
         if out is None:
@@ -218,15 +219,24 @@ def write_image(path: str | os.PathLike, pixels: np.ndarray, *,
             raise ImageFileError(f"{dest}: cannot open for writing ({_one_line(out.geterror())})")
         ok = out.write_image(arr)
         out.close()
+        error = _one_line(out.geterror())
+        # OpenEXR environment maps reach the disk only when the writer is destroyed, after
+        # close(): drop it before the rename, so the final name never shows an empty file
+        del out
         if not ok:
-            raise ImageFileError(f"{dest}: write failed ({_one_line(out.geterror())})")
+            raise ImageFileError(f"{dest}: write failed ({error})")
     return dest
 
 
 def write_latlong_exr(path: str | os.PathLike, latlong: np.ndarray, *,
                       attributes: dict[str, Any] | None = None, pixel_type: str = "float",
                       channels: tuple[str, ...] | None = None) -> Path:
-    """Write a lat-long map as EXR with the ``envmap`` attribute set to latlong.
+    """Write a lat-long map as EXR tagged as a latitude-longitude environment map.
+
+    OpenImageIO's ``textureformat`` = :data:`LATLONG_TEXTUREFORMAT` is what its
+    OpenEXR writer turns into the standard ``envmap`` header attribute (value
+    ``ENVMAP_LATLONG``); reading such a file, OpenImageIO reports that
+    ``textureformat`` again, with ``oiio:updirection`` "y".
 
     Parameters
     ----------
@@ -235,6 +245,6 @@ def write_latlong_exr(path: str | os.PathLike, latlong: np.ndarray, *,
     h, w = latlong.shape[:2]
     if w != 2 * h:
         raise ImageFileError(f"{path}: lat-long map must be 2:1, got {w}x{h}")
-    attrs: dict[str, Any] = {"envmap": np.uint8(0)}  # OpenEXR Envmap enum: 0 = ENVMAP_LATLONG
+    attrs: dict[str, Any] = {"textureformat": LATLONG_TEXTUREFORMAT}
     attrs.update(attributes or {})
     return write_image(path, latlong, attributes=attrs, pixel_type=pixel_type, channels=channels)

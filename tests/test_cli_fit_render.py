@@ -1,5 +1,6 @@
 """``relume fit`` and ``relume render`` on real EXR files, driven through ``pipeline.cli.main``."""
 
+import json
 import logging
 import re
 
@@ -75,7 +76,7 @@ def test_fit_pairs_stems_and_matches_single_process(folders, tmp_path, capsys, c
     ld, im = folders
     out = tmp_path / "scene.relume"
     with caplog.at_level(logging.WARNING):
-        code = main(["-q", "fit", "--lights", str(ld), "--images", str(im), "--out", str(out),
+        code = main(["fit", "--lights", str(ld), "--images", str(im), "--out", str(out),
                      "--kernels", "4", "--no-spatial-correction", "--tile", "4", "--workers", "1"])
     assert code == 0
     printed = capsys.readouterr().out
@@ -169,6 +170,20 @@ def test_fit_without_pairs_is_an_error(tmp_path, capsys):
     assert "share a file stem" in capsys.readouterr().err
 
 
+def test_fit_json_summary_and_quiet(folders, tmp_path, capsys, scheduler):
+    ld, im = folders
+    args = ["fit", "--lights", str(ld), "--images", str(im), "--kernels", "3", "--tile", "4",
+            "--scheduler", scheduler, "--no-spatial-correction"]
+    assert main(args + ["--out", str(tmp_path / "a"), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    field, _ = load_field(tmp_path / "a")
+    assert summary["kernels"] == field.n_kernels and summary["pairs"] == FRAMES
+    assert summary["fitted_pixels"] == summary["pixels"] == IMG_H * IMG_W
+    assert summary["max_error"] < EXACT_FIT
+    assert main(args + ["--out", str(tmp_path / "b"), "-q"]) == 0
+    assert capsys.readouterr().out == ""
+
+
 @pytest.fixture
 def fitted(folders, tmp_path, scheduler):
     ld, im = folders
@@ -185,7 +200,7 @@ def test_render_folder_in_batches(fitted, tmp_path, capsys):
     for i, name in enumerate(["dawn", "noon", "dusk"]):
         write_latlong_exr(new / f"{name}.exr", lights[i])
     out = tmp_path / "relit"
-    assert main(["-q", "render", str(fitted), "--lights", str(new), "--out", str(out),
+    assert main(["render", str(fitted), "--lights", str(new), "--out", str(out),
                  "--batch", "2"]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["dawn.exr", "dusk.exr", "noon.exr"]
     field, _ = load_field(fitted)

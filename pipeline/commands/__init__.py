@@ -17,3 +17,9 @@ SUMMARIES = {
     "bench": "run a benchmark (fit, render, capture, ..., cli)",
     "capture": "take HDR exposure brackets from a Luxonis OAK camera into the inbox",
 }
+
+
+def add_json_flag(parser) -> None:
+    """``--json``: the command prints its summary as one JSON object instead of text."""
+    parser.add_argument("--json", action="store_true",
+                        help="print the summary as one JSON object (for scripts)")

@@ -7,7 +7,7 @@ import importlib
 
 from pipeline.commands import SUMMARIES
 
-BENCH_MODULES = ("fit", "render", "capture", "hdr", "unwrap")
+BENCH_MODULES = ("fit", "render", "capture", "hdr", "unwrap", "cli")
 
 
 def register(subparsers) -> None:

@@ -23,6 +23,7 @@ from pipeline.commands import SUMMARIES
 from pipeline.errors import ImageFileError
 from pipeline.export import export_sequence, load_light
 from pipeline.imageio import HDR_SUFFIXES, read_image
+from pipeline.logs import say
 from stages.errors import InputError
 from stages.tonemap import OPERATORS
 
@@ -173,5 +174,6 @@ def run(args: argparse.Namespace) -> int:
     written = [str(result[k]) for k in ("mp4", "contact") if k in result]
     if "exr" in result:
         written.append(f"{len(result['exr'])} EXR frames in {result['exr'][0].parent}")
-    print(f"exported {name}: {n} frames, exposure {result['exposure']:.4g}; " + "; ".join(written))
+    say([f"exported {name}: {n} frames, exposure {result['exposure']:.4g}; " + "; ".join(written)],
+        quiet=args.quiet)
     return 0

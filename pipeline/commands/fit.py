@@ -9,14 +9,16 @@ or Radiance HDR); lights are lat-long maps (width = 2 x height, DESIGN.md).
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.commands import SUMMARIES
+from pipeline.commands import SUMMARIES, add_json_flag
 from pipeline.errors import FieldFormatError, ImageFileError
 from pipeline.imageio import HDR_SUFFIXES, read_image
+from pipeline.logs import say
 
 log = logging.getLogger(__name__)
 
@@ -176,6 +178,7 @@ def register(subparsers) -> None:
     p.add_argument("--scheduler", metavar="ADDR", help="existing Dask scheduler (tcp://host:8786)")
     p.add_argument("--resume", action="store_true",
                    help="continue the fit in an existing FIELD (same inputs and parameters)")
+    add_json_flag(p)
     p.set_defaults(func=run)
 
 
@@ -221,13 +224,30 @@ def run(args: argparse.Namespace) -> int:
     error = store.assemble_error()
     counts = field.kernels_per_pixel()
     fitted = counts > 0
-    mean_err = float(error[fitted].mean()) if fitted.any() else float("nan")
-    print(f"field: {args.out} ({field.width}x{field.height} pixels, {len(stems)} pairs, "
-          f"map {field.map_width}x{field.map_height})")
-    print(f"kernels: {field.n_kernels} total, {counts[fitted].mean() if fitted.any() else 0:.2f} "
-          f"per fitted pixel (max {counts.max()}), {int(fitted.sum())} of {counts.size} pixels fitted")
-    print(f"storage: {store.bytes_per_pixel():.1f} bytes/pixel on disk "
-          f"({field.nbytes() / counts.size:.1f} in memory)")
-    print(f"error: mean relative residual {mean_err:.4g} over fitted pixels "
-          f"(max {float(error.max()) if error.size else 0:.4g})")
+    summary = {"field": str(args.out), "width": field.width, "height": field.height,
+               "pairs": len(stems), "map_width": field.map_width, "map_height": field.map_height,
+               "kernels": field.n_kernels,
+               "kernels_per_fitted_pixel": float(counts[fitted].mean()) if fitted.any() else 0.0,
+               "max_kernels": int(counts.max()), "fitted_pixels": int(fitted.sum()),
+               "pixels": int(counts.size), "bytes_per_pixel_disk": store.bytes_per_pixel(),
+               "bytes_per_pixel_memory": field.nbytes() / counts.size,
+               "mean_error": float(error[fitted].mean()) if fitted.any() else None,
+               "max_error": float(error.max()) if error.size else 0.0}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        say(summary_lines(summary), quiet=args.quiet)
     return 0
+
+
+def summary_lines(s: dict) -> list[str]:
+    """The text report of a fit's summary (the ``--json`` object)."""
+    mean_error = float("nan") if s["mean_error"] is None else s["mean_error"]
+    return [f"field: {s['field']} ({s['width']}x{s['height']} pixels, {s['pairs']} pairs, "
+            f"map {s['map_width']}x{s['map_height']})",
+            f"kernels: {s['kernels']} total, {s['kernels_per_fitted_pixel']:.2f} per fitted pixel "
+            f"(max {s['max_kernels']}), {s['fitted_pixels']} of {s['pixels']} pixels fitted",
+            f"storage: {s['bytes_per_pixel_disk']:.1f} bytes/pixel on disk "
+            f"({s['bytes_per_pixel_memory']:.1f} in memory)",
+            f"error: mean relative residual {mean_error:.4g} over fitted pixels "
+            f"(max {s['max_error']:.4g})"]

@@ -39,9 +39,9 @@ def register(subparsers) -> None:
 def handle(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     outcome = ingest_once(config, command=f"ingest {args.config}", retry_failed=args.retry_failed,
-                          progress=not args.no_progress)
+                          progress=not (args.no_progress or args.quiet))
     if outcome is not None:
-        print_outcome(outcome)
+        print_outcome(outcome, args)
     return 0
 
 

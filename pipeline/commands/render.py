@@ -19,6 +19,7 @@ from pipeline.commands import SUMMARIES
 from pipeline.commands.fit import hdr_files, positive_int, read_hdr_stack
 from pipeline.errors import ImageFileError
 from pipeline.imageio import HDR_SUFFIXES, write_image
+from pipeline.logs import say
 
 log = logging.getLogger(__name__)
 
@@ -83,5 +84,6 @@ def run(args: argparse.Namespace) -> int:
             for stem, image in zip(batch, relit):
                 write_image(args.out / f"{stem}.exr", image, pixel_type=pixel_type)
             bar.update(len(batch))
-    print(f"rendered {len(stems)} frame(s) of {field.width}x{field.height} into {args.out}")
+    say([f"rendered {len(stems)} frame(s) of {field.width}x{field.height} into {args.out}"],
+        quiet=args.quiet)
     return 0

@@ -15,6 +15,7 @@ from pathlib import Path
 from pipeline.commands import SUMMARIES
 from pipeline.errors import ConfigError
 from pipeline.export import to_display
+from pipeline.logs import say
 from pipeline.report import SECTIONS, build_report
 
 #: Sections that can come from a numbers file (figures are images, given with --figure).
@@ -74,5 +75,5 @@ def run(args: argparse.Namespace) -> int:
         sections["kernel_stats"] = kernel_statistics(field)
         figures["kernels per pixel"] = to_display(kernel_count_image(field))
     path = build_report(args.out, title=args.title, figures=figures or None, **sections)
-    print(f"wrote {path} and {path.with_name('report.json')}")
+    say([f"wrote {path} and {path.with_name('report.json')}"], quiet=args.quiet)
     return 0

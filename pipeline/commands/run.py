@@ -10,16 +10,18 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import logging
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.catalog import Catalog
-from pipeline.commands import SUMMARIES
+from pipeline.commands import SUMMARIES, add_json_flag
 from pipeline.config import Config, load_config
 from pipeline.graph import STAGE_NAMES, Stage, run_stages, select
 from pipeline.locks import exclusive_lock
+from pipeline.logs import FILE_ONLY
 from pipeline.runners import RunContext, StageSummary
 from pipeline.workdir import WorkDir
 
@@ -38,6 +40,33 @@ class RunOutcome:
     @property
     def n_failed(self) -> int:
         return sum(s.failed for s in self.summaries)
+
+    def outputs(self) -> dict[str, Path]:
+        """What the stages point a user at, by label; only files and folders that exist."""
+        return {label: Path(path) for s in self.summaries for label, path in s.outputs.items()
+                if Path(path).exists()}
+
+    def lines(self) -> list[str]:
+        """The run's report as text: one line per stage, failures, outputs, the log file."""
+        return [s.line() for s in self.summaries] + self.footer() + [f"log: {self.log_path}"]
+
+    def footer(self) -> list[str]:
+        """The report's lines after the stages' own: failures, where the outputs are."""
+        lines = []
+        if self.n_failed:
+            lines.append(f"{self.n_failed} item(s) failed; `relume status CONFIG` lists them with "
+                         "reasons")
+        return lines + [f"{label}: {path}" for label, path in self.outputs().items()]
+
+    def as_dict(self) -> dict:
+        """The run's report as JSON-able data (``relume run --json``)."""
+        return {"run_id": self.run_id, "log": str(self.log_path), "failed": self.n_failed,
+                "stages": [{"stage": s.stage, "done": s.done, "unchanged": s.unchanged,
+                            "skipped": s.skipped, "failed": s.failed, "note": s.note,
+                            "failures": [{"item": item, "reason": reason}
+                                         for item, reason in s.failures]}
+                           for s in self.summaries],
+                "outputs": {label: str(path) for label, path in self.outputs().items()}}
 
 
 def register(subparsers) -> None:
@@ -60,6 +89,7 @@ def register(subparsers) -> None:
     parser.add_argument("--scheduler", metavar="ADDR",
                         help="Dask scheduler address for the fit (overrides fit.scheduler)")
     add_progress_flag(parser)
+    add_json_flag(parser)
     parser.set_defaults(func=handle)
 
 
@@ -72,8 +102,8 @@ def handle(args: argparse.Namespace) -> int:
     stages = select(args.start, args.stop, args.only)
     outcome = run_pipeline(config, stages, command=_command_line(args), force=args.force,
                            retry_failed=args.retry_failed, scheduler=args.scheduler,
-                           progress=not args.no_progress)
-    print_outcome(outcome)
+                           progress=not (args.no_progress or args.quiet))
+    print_outcome(outcome, args)
     return 0
 
 
@@ -121,12 +151,22 @@ def run_pipeline(config: Config, stages: list[Stage], *, command: str, force: bo
                      workdir.root)
             try:
                 summaries = run_stages(ctx, stages)
+            except KeyboardInterrupt:
+                log.warning("run %d interrupted; a rerun resumes where it stopped", run_id,
+                            extra=FILE_ONLY)  # the console's one line is the CLI's
+                catalog.finish_run(run_id, "interrupted")
+                raise
             except BaseException as exc:
                 catalog.finish_run(run_id, "failed", f"{type(exc).__name__}: {exc}")
                 raise
-            failed = sum(s.failed for s in summaries)
-            catalog.finish_run(run_id, "done", f"{failed} item(s) failed" if failed else None)
-    return RunOutcome(run_id=run_id, log_path=log_path, summaries=summaries, workdir=workdir)
+            outcome = RunOutcome(run_id=run_id, log_path=log_path, summaries=summaries,
+                                 workdir=workdir)
+            # run_stages logged each stage's line; the console shows the report on stdout
+            for line in outcome.footer():
+                log.info(line, extra=FILE_ONLY)
+            catalog.finish_run(run_id, "done",
+                               f"{outcome.n_failed} item(s) failed" if outcome.n_failed else None)
+    return outcome
 
 
 def _quiet_dask() -> None:
@@ -160,13 +200,12 @@ def run_log(path: Path) -> Iterator[None]:
             h.setLevel(level)
 
 
-def print_outcome(outcome: RunOutcome) -> None:
-    """The CLI's report of a run: one line per stage, failures, where the outputs are."""
-    for s in outcome.summaries:
-        print(s.line())
-    if outcome.n_failed:
-        print(f"{outcome.n_failed} item(s) failed; `relume status CONFIG` lists them with reasons")
-    for s in outcome.summaries:
-        for label, path in s.outputs.items():
-            print(f"{label}: {path}")
-    print(f"log: {outcome.log_path}")
+def print_outcome(outcome: RunOutcome, args: argparse.Namespace) -> None:
+    """The CLI's report of a run on stdout: JSON with ``--json``, nothing under ``-q``.
+
+    The run's log file has the same lines in any case.
+    """
+    if getattr(args, "json", False):
+        print(json.dumps(outcome.as_dict()))
+    elif not args.quiet:
+        print("\n".join(outcome.lines()))

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-from collections import Counter
+import json
+from typing import Any
 
 from pipeline.catalog import Catalog
 from pipeline.commands import SUMMARIES
@@ -28,6 +29,8 @@ def register(subparsers) -> None:
                     "reasons, the estimated clock offset, the field's state and recent runs.")
     parser.add_argument("config", help="site config (YAML)")
     parser.add_argument("--all-failures", action="store_true", help="list every failure")
+    parser.add_argument("--json", action="store_true",
+                        help="print the status as one JSON object (for scripts; every failure)")
     parser.set_defaults(func=handle)
 
 
@@ -38,66 +41,100 @@ def handle(args: argparse.Namespace) -> int:
         raise CatalogError(f"{workdir.catalog}: no catalog yet; run `relume ingest {args.config}` "
                            "or `relume run` first")
     with Catalog.open(workdir.catalog) as catalog:
-        print("\n".join(summary_lines(catalog, all_failures=args.all_failures)))
+        data = status_data(catalog)
+    if args.json:
+        print(json.dumps(data))
+    else:
+        print("\n".join(status_lines(data, all_failures=args.all_failures)))
     return 0
 
 
-def summary_lines(catalog: Catalog, *, all_failures: bool = False) -> list[str]:
-    """The status report as text lines."""
-    lines = [f"catalog: {catalog.path} (schema v{catalog.schema_version})"]
+def status_data(catalog: Catalog) -> dict[str, Any]:
+    """What the catalog knows about the site, as JSON-able data (times as ISO 8601 UTC)."""
     caps = catalog.captures()
-    per_cam = Counter(c.camera for c in caps)
-    lines.append("captures: " + (", ".join(f"{cam} {n}" for cam, n in sorted(per_cam.items()))
-                                 or "none"))
-    for cam in sorted(per_cam):
+    captures = {}
+    for cam in sorted({c.camera for c in caps}):
         times = [c.timestamp_utc for c in caps if c.camera == cam and c.timestamp_utc is not None]
-        if times:
-            lines.append(f"  {cam}: {_when(min(times))} .. {_when(max(times))} (camera clock)")
+        captures[cam] = {"count": sum(c.camera == cam for c in caps),
+                         "first_utc": _iso(min(times)) if times else None,
+                         "last_utc": _iso(max(times)) if times else None}
     seen = catalog.seen_counts()
-    if seen.get("duplicate") or seen.get("rejected"):
-        lines.append(f"inbox files: {seen.get('duplicate', 0)} duplicate(s), "
-                     f"{seen.get('rejected', 0)} rejected")
-    classes = catalog.class_counts()
-    if classes:
-        lines.append("classes: " + ", ".join(f"{k} {v}" for k, v in sorted(classes.items())))
     counts = catalog.stage_counts()
-    lines.append("stages:")
-    for stage in STAGE_NAMES:
-        c = counts.get(stage)
-        if c:
-            lines.append(f"  {stage:9s} " + ", ".join(f"{k} {c[k]}" for k in ("done", "skipped", "failed")
-                                                      if k in c))
     pairing = catalog.latest_pairing()
-    if pairing is None:
+    field = catalog.latest_field()
+    return {
+        "catalog": str(catalog.path),
+        "schema_version": catalog.schema_version,
+        "captures": captures,
+        "inbox_files": {"duplicate": seen.get("duplicate", 0), "rejected": seen.get("rejected", 0)},
+        "classes": dict(sorted(catalog.class_counts().items())),
+        "stages": {stage: dict(counts[stage]) for stage in STAGE_NAMES if counts.get(stage)},
+        "clock_offset": None if pairing is None else {
+            "offset_s": pairing.offset_s, "uncertainty_s": pairing.uncertainty_s,
+            "source": pairing.source, "pairs": len(pairing.pairs),
+            "unpaired": {k: len(v) for k, v in sorted(pairing.unpaired.items())}},
+        "field": None if field is None else {
+            "path": str(field.path), "mode": field.mode, "pairs": len(field.pair_keys),
+            "created_utc": _iso(field.created), "values": field.values},
+        "failures": [{"stage": f.stage, "item": f.item, "reason": f.reason}
+                     for f in catalog.failures()],
+        "recent_runs": [{"id": r["id"], "status": r["status"], "started_utc": _iso(r["started"]),
+                         "command": r["command"], "message": r["message"]}
+                        for r in catalog.runs(limit=5)],
+    }
+
+
+def status_lines(data: dict[str, Any], *, all_failures: bool = False) -> list[str]:
+    """The status report of :func:`status_data` as text lines."""
+    lines = [f"catalog: {data['catalog']} (schema v{data['schema_version']})"]
+    caps = data["captures"]
+    lines.append("captures: " + (", ".join(f"{cam} {c['count']}" for cam, c in caps.items())
+                                 or "none"))
+    lines += [f"  {cam}: {_when(c['first_utc'])} .. {_when(c['last_utc'])} (camera clock)"
+              for cam, c in caps.items() if c["first_utc"] is not None]
+    inbox = data["inbox_files"]
+    if inbox["duplicate"] or inbox["rejected"]:
+        lines.append(f"inbox files: {inbox['duplicate']} duplicate(s), {inbox['rejected']} rejected")
+    if data["classes"]:
+        lines.append("classes: " + ", ".join(f"{k} {v}" for k, v in data["classes"].items()))
+    lines.append("stages:")
+    for stage, c in data["stages"].items():
+        lines.append(f"  {stage:9s} " + ", ".join(f"{k} {c[k]}" for k in ("done", "skipped", "failed")
+                                                  if k in c))
+    offset = data["clock_offset"]
+    if offset is None:
         lines.append("clock offset: not estimated yet")
     else:
-        unc = "" if pairing.uncertainty_s is None else f" ± {pairing.uncertainty_s:.1f}"
-        unp = ", ".join(f"{k} {len(v)}" for k, v in sorted(pairing.unpaired.items())) or "none"
-        lines.append(f"clock offset: city = sky {pairing.offset_s:+.1f}{unc} s ({pairing.source}); "
-                     f"{len(pairing.pairs)} pairs; unpaired: {unp}")
-    field = catalog.latest_field()
+        unc = "" if offset["uncertainty_s"] is None else f" ± {offset['uncertainty_s']:.1f}"
+        unp = ", ".join(f"{k} {n}" for k, n in offset["unpaired"].items()) or "none"
+        lines.append(f"clock offset: city = sky {offset['offset_s']:+.1f}{unc} s ({offset['source']}); "
+                     f"{offset['pairs']} pairs; unpaired: {unp}")
+    field = data["field"]
     if field is None:
         lines.append("field: not fitted yet")
     else:
         extra = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
-                          for k, v in sorted(field.values.items())
+                          for k, v in sorted(field["values"].items())
                           if isinstance(v, (int, float)) and not isinstance(v, bool))
-        lines.append(f"field: {field.path} ({field.mode}, {len(field.pair_keys)} pairs, "
-                     f"{_when(field.created)}{', ' + extra if extra else ''})")
-    failures = catalog.failures()
+        lines.append(f"field: {field['path']} ({field['mode']}, {field['pairs']} pairs, "
+                     f"{_when(field['created_utc'])}{', ' + extra if extra else ''})")
+    failures = data["failures"]
     if failures:
         lines.append(f"failures ({len(failures)}):")
         shown = failures if all_failures else failures[:_MAX_FAILURES]
-        lines += [f"  {f.stage} {f.item}: {f.reason}" for f in shown]
+        lines += [f"  {f['stage']} {f['item']}: {f['reason']}" for f in shown]
         if len(shown) < len(failures):
             lines.append(f"  ... {len(failures) - len(shown)} more (--all-failures)")
-    runs = catalog.runs(limit=5)
-    if runs:
+    if data["recent_runs"]:
         lines.append("recent runs:")
-        lines += [f"  #{r['id']} {r['status']:11s} {_when(r['started'])} {r['command']}"
-                  + (f" ({r['message']})" if r["message"] else "") for r in runs]
+        lines += [f"  #{r['id']} {r['status']:11s} {_when(r['started_utc'])} {r['command']}"
+                  + (f" ({r['message']})" if r["message"] else "") for r in data["recent_runs"]]
     return lines
 
 
-def _when(posix: float) -> str:
-    return dt.datetime.fromtimestamp(posix, dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+def _iso(posix: float) -> str:
+    return dt.datetime.fromtimestamp(posix, dt.UTC).isoformat()
+
+
+def _when(iso: str) -> str:
+    return dt.datetime.fromisoformat(iso).strftime("%Y-%m-%d %H:%M:%S UTC")

@@ -55,7 +55,7 @@ def handle(args: argparse.Namespace) -> int:
             in_pass.set()
             try:
                 outcome = ingest_once(config, command=f"watch {args.config}",
-                                      progress=not args.no_progress)
+                                      progress=not (args.no_progress or args.quiet))
             except _Stop:
                 break
             finally:
