@@ -1,0 +1,54 @@
+"""Kernels compiled once, before the workers (issue 12 item 2), and workers deaf to Ctrl-C."""
+
+import logging
+import signal
+
+import numba
+import pytest
+from distributed import Client
+
+from pipeline.distributed import _workers_on_this_machine, local_cluster
+from pipeline.jit import warm_up, warm_up_fit
+from stages.fit import FitParams
+
+
+@pytest.fixture(scope="module")
+def client():
+    with local_cluster(workers=1) as cluster, Client(cluster) as c:
+        yield c
+
+
+def test_a_compile_is_announced_with_its_estimate_and_measured(caplog):
+    @numba.njit(cache=False)
+    def twice(x):
+        return 2 * x
+
+    with caplog.at_level(logging.DEBUG, logger="pipeline.jit"):
+        cold = warm_up("test", lambda: twice(1.5), estimate_s=7)
+    messages = [r.getMessage() for r in caplog.records if r.levelno >= logging.INFO]
+    assert cold.compiled >= 1 and len(messages) == 2
+    assert messages[0].startswith("compiling test kernels (once per machine, about 7 s)")
+    assert messages[1].startswith("compiled test kernels in ")
+    caplog.clear()
+    with caplog.at_level(logging.DEBUG, logger="pipeline.jit"):
+        warm = warm_up("test", lambda: twice(2.5), estimate_s=7)
+    assert warm.compiled == 0
+    assert not [r for r in caplog.records if r.levelno >= logging.INFO]  # warm: nothing to say
+
+
+def test_workers_load_the_fit_kernels_from_the_parents_cache(client):
+    warm_up_fit(FitParams())  # compiles into numba's cache if this machine never did
+    in_worker = client.submit(warm_up_fit, FitParams(kernels=7), pure=False).result()
+    assert in_worker.compiled == 0
+
+
+def test_workers_never_receive_sigint(client):
+    blocked = client.run(signal.pthread_sigmask, signal.SIG_BLOCK, [])
+    assert blocked and all(signal.SIGINT in mask for mask in blocked.values())
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])  # here: restored
+
+
+@pytest.mark.parametrize("address, local", [(None, True), ("tcp://127.0.0.1:8786", True),
+                                            ("localhost:8786", True), ("tcp://10.9.8.7:8786", False)])
+def test_warm_up_only_for_workers_on_this_machine(address, local):
+    assert _workers_on_this_machine(None, address) is local
