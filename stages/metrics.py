@@ -173,3 +173,18 @@ def spread(values) -> dict[str, float | int | None]:
         return {"count": 0, "median": None, "q1": None, "q3": None}
     q1, med, q3 = np.percentile(v, [25, 50, 75])
     return {"count": int(v.size), "median": float(med), "q1": float(q1), "q3": float(q3)}
+
+
+def error_line(values: dict) -> str:
+    """``smooth model: training error 0.05, held-out 0.08 [0.06-0.11] over 12 frames ...``
+    from a fit record (``model``, ``training_error`` and ``held_out_error`` as :func:`spread`)."""
+    train, held = values.get("training_error") or {}, values.get("held_out_error") or {}
+
+    def fmt(d: dict) -> str:
+        return "n/a" if d.get("median") is None else f"{d['median']:.3g}"
+
+    text = f"{values.get('model', 'kernels')} model: training error {fmt(train)}"
+    if held.get("median") is None:
+        return text + ", no held-out frames"
+    return (text + f", held-out {fmt(held)} [{held['q1']:.3g}-{held['q3']:.3g}] over "
+            f"{held['count']} frames (image relative RMS over fitted pixels, median [quartiles])")

@@ -1,5 +1,6 @@
 """``relume fit`` and ``relume render`` on real EXR files, driven through ``pipeline.cli.main``."""
 
+import json
 import logging
 import re
 
@@ -75,7 +76,7 @@ def test_fit_pairs_stems_and_matches_single_process(folders, tmp_path, capsys, c
     ld, im = folders
     out = tmp_path / "scene.relume"
     with caplog.at_level(logging.WARNING):
-        code = main(["-q", "fit", "--lights", str(ld), "--images", str(im), "--out", str(out),
+        code = main(["fit", "--lights", str(ld), "--images", str(im), "--out", str(out),
                      "--model", "kernels", "--holdout", "0", "--kernels", "4",
                      "--no-spatial-correction", "--tile", "4", "--workers", "1"])
     assert code == 0
@@ -178,6 +179,22 @@ def test_fit_without_pairs_is_an_error(tmp_path, capsys):
     assert "share a file stem" in capsys.readouterr().err
 
 
+def test_fit_json_summary_and_quiet(folders, tmp_path, capsys, scheduler):
+    ld, im = folders
+    args = ["fit", "--lights", str(ld), "--images", str(im), "--model", "kernels", "--kernels", "3",
+            "--tile", "4", "--scheduler", scheduler, "--no-spatial-correction", "--holdout", "0.2"]
+    assert main(args + ["--out", str(tmp_path / "a"), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    field, _ = load_field(tmp_path / "a")
+    assert summary["kernels"] == field.n_kernels and summary["pairs"] == FRAMES
+    assert summary["held_out_pairs"] == 2 and summary["training_pairs"] == FRAMES - 2
+    assert summary["fitted_pixels"] == summary["pixels"] == IMG_H * IMG_W
+    assert summary["training_error"]["median"] < EXACT_FIT  # one-kernel transport is found
+    assert summary["held_out_error"]["count"] == 2
+    assert main(args + ["--out", str(tmp_path / "b"), "-q"]) == 0
+    assert capsys.readouterr().out == ""
+
+
 @pytest.fixture
 def fitted(folders, tmp_path, scheduler):
     ld, im = folders
@@ -194,7 +211,7 @@ def test_smooth_fit_holds_out_pairs_and_renders_like_the_stage(folders, tmp_path
 
     ld, im = folders
     out = tmp_path / "smooth.relume"
-    assert main(["-q", "fit", "--lights", str(ld), "--images", str(im), "--out", str(out),
+    assert main(["fit", "--lights", str(ld), "--images", str(im), "--out", str(out),
                  "--holdout", "0.25", "--rank", "8", "--tile", "4"]) == 0
     printed = capsys.readouterr().out
     assert "smooth model" in printed and "lambda" in printed
@@ -217,7 +234,7 @@ def test_render_folder_in_batches(fitted, tmp_path, capsys):
     for i, name in enumerate(["dawn", "noon", "dusk"]):
         write_latlong_exr(new / f"{name}.exr", lights[i])
     out = tmp_path / "relit"
-    assert main(["-q", "render", str(fitted), "--lights", str(new), "--out", str(out),
+    assert main(["render", str(fitted), "--lights", str(new), "--out", str(out),
                  "--batch", "2"]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["dawn.exr", "dusk.exr", "noon.exr"]
     field, _ = load_field(fitted)

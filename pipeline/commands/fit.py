@@ -9,14 +9,16 @@ or Radiance HDR); lights are lat-long maps (width = 2 x height, DESIGN.md).
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.commands import SUMMARIES
+from pipeline.commands import SUMMARIES, add_json_flag
 from pipeline.errors import FieldFormatError, ImageFileError
 from pipeline.imageio import HDR_SUFFIXES, read_image
+from pipeline.logs import say
 from stages.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -226,6 +228,7 @@ def register(subparsers) -> None:
     p.add_argument("--scheduler", metavar="ADDR", help="existing Dask scheduler (tcp://host:8786)")
     p.add_argument("--resume", action="store_true",
                    help="continue the fit in an existing FIELD (same inputs and parameters)")
+    add_json_flag(p)
     p.set_defaults(func=run)
 
 
@@ -300,24 +303,47 @@ def run(args: argparse.Namespace) -> int:
     train_err = spread(relit_errors(field, lights, images, fitted)[0])
     held_err = spread(relit_errors(field, lights_all[held_idx], images_all[held_idx], fitted)[0]
                       if held_idx else [])
-    print(f"field: {args.out} ({args.model} model, {field.width}x{field.height} pixels, "
-          f"{len(train)} training pairs, map {field.map_width}x{field.map_height})")
+    pixels = field.height * field.width
+    summary = {"field": str(args.out), "model": args.model, "width": field.width,
+               "height": field.height, "pairs": len(stems), "training_pairs": len(train),
+               "held_out_pairs": len(held_idx), "map_width": field.map_width,
+               "map_height": field.map_height, "fitted_pixels": int(fitted.sum()), "pixels": pixels,
+               "bytes_per_pixel_disk": store.bytes_per_pixel(),
+               "bytes_per_pixel_memory": field.nbytes() / pixels,
+               "training_error": train_err, "held_out_error": held_err}
     if args.model == "smooth":
         basis = store.read_basis()
-        print(f"smooth: rank {basis.basis.shape[1]} over {basis.grid.n_cells} sky cells, lambda "
-              f"{basis.lam:.3g} (cross-validated: " + ", ".join(
-                  f"{k} {v:.4g}" for k, v in basis.cv_curve.items()) + ")")
+        summary.update(rank=basis.rank, cells=basis.grid.n_cells, lam=basis.lam,
+                       cv_curve={str(k): v for k, v in basis.cv_curve.items()})
     else:
         counts = field.kernels_per_pixel()
         has = counts > 0
-        print(f"kernels: {field.n_kernels} total, {counts[has].mean() if has.any() else 0:.2f} "
-              f"per fitted pixel (max {counts.max()}), {int(has.sum())} of {counts.size} pixels fitted")
-    print(f"storage: {store.bytes_per_pixel():.1f} bytes/pixel on disk "
-          f"({field.nbytes() / (field.height * field.width):.1f} in memory)")
-    print(f"error (image relative RMS over {int(fitted.sum())} fitted pixels, median [quartiles]): "
-          f"training {_spread_text(train_err)}; held-out {_spread_text(held_err)} over "
-          f"{held_err['count']} pair(s)")
+        summary.update(kernels=field.n_kernels, max_kernels=int(counts.max()),
+                       kernels_per_fitted_pixel=float(counts[has].mean()) if has.any() else 0.0)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        say(summary_lines(summary), quiet=args.quiet)
     return 0
+
+
+def summary_lines(s: dict) -> list[str]:
+    """The text report of a fit's summary (the ``--json`` object)."""
+    lines = [f"field: {s['field']} ({s['model']} model, {s['width']}x{s['height']} pixels, "
+             f"{s['training_pairs']} training pairs, map {s['map_width']}x{s['map_height']})"]
+    if s["model"] == "smooth":
+        lines.append(f"smooth: rank {s['rank']} over {s['cells']} sky cells, lambda {s['lam']:.3g} "
+                     "(cross-validated: " + (", ".join(f"{k} {v:.4g}" for k, v in s["cv_curve"].items())
+                                             or "fixed") + ")")
+    else:
+        lines.append(f"kernels: {s['kernels']} total, {s['kernels_per_fitted_pixel']:.2f} per fitted "
+                     f"pixel (max {s['max_kernels']})")
+    lines.append(f"storage: {s['bytes_per_pixel_disk']:.1f} bytes/pixel on disk "
+                 f"({s['bytes_per_pixel_memory']:.1f} in memory)")
+    lines.append(f"error (image relative RMS over {s['fitted_pixels']} of {s['pixels']} pixels, "
+                 f"median [quartiles]): training {_spread_text(s['training_error'])}; held-out "
+                 f"{_spread_text(s['held_out_error'])} over {s['held_out_pairs']} pair(s)")
+    return lines
 
 
 def _spread_text(d: dict) -> str:

@@ -39,7 +39,7 @@ from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, fi
                               run_items, upstream)
 from stages.errors import InputError
 from stages.fit import auto_mask
-from stages.metrics import pooled_psnr_db, relit_errors, spread, sun_groups, sun_share
+from stages.metrics import error_line, pooled_psnr_db, relit_errors, spread, sun_groups, sun_share
 
 log = logging.getLogger(__name__)
 
@@ -113,19 +113,6 @@ def run(ctx: RunContext) -> StageSummary:
         summary.outputs["field"] = Path(latest.path)
     return summary
 
-
-def error_line(values: dict) -> str:
-    """``training 0.05, held-out 0.08 [0.06-0.11] over 12 frames`` from a fit record."""
-    train, held = values.get("training_error") or {}, values.get("held_out_error") or {}
-
-    def fmt(d: dict) -> str:
-        return "n/a" if d.get("median") is None else f"{d['median']:.3g}"
-
-    text = f"{values.get('model', 'kernels')} model: training error {fmt(train)}"
-    if held.get("median") is None:
-        return text + ", no held-out frames"
-    return (text + f", held-out {fmt(held)} [{held['q1']:.3g}-{held['q3']:.3g}] over "
-            f"{held['count']} frames (image relative RMS over fitted pixels, median [quartiles])")
 
 
 def _stack(files: list[tuple[str, str]], what: str, channels: tuple[str, ...] = ("R", "G", "B")
