@@ -123,7 +123,11 @@ def local_cluster(workers: int = 2, threads_per_worker: int = 1):
     and numba in each worker uses ``threads_per_worker`` threads, so that workers do
     not oversubscribe the cores. The workers never see SIGINT (:func:`_sigint_held`):
     on Ctrl-C the caller closes them, instead of every worker printing a traceback.
-    Use it as a context manager (it closes the cluster).
+    The worker processes' own Dask log output is limited to CRITICAL: what they would
+    say while being closed (cancelled tasks, a lost heartbeat) is no news, a task's
+    error reaches the caller through its future, and the nanny, which reports memory
+    kills and restarts, logs in this process. Use it as a context manager (it closes
+    the cluster).
     """
     from distributed import LocalCluster
 
@@ -131,6 +135,7 @@ def local_cluster(workers: int = 2, threads_per_worker: int = 1):
         return LocalCluster(n_workers=workers, threads_per_worker=threads_per_worker,
                             processes=True, host="127.0.0.1", dashboard_address=None,
                             scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                            silence_logs=logging.CRITICAL,
                             env={"NUMBA_NUM_THREADS": str(threads_per_worker)})
 
 

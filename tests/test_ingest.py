@@ -156,7 +156,7 @@ def test_two_overlapping_ingest_processes_take_each_file_exactly_once(tmp_path):
     n = 12
     for i in range(n):
         _exr(tmp_path / "inbox" / "sky" / f"s{i:02d}.exr", 1.0 + i, f"2026:06:01 12:{i:02d}:00")
-    cmd = [sys.executable, "-m", "pipeline.cli", "-q", "ingest", str(cfg), "--no-progress"]
+    cmd = [sys.executable, "-m", "pipeline.cli", "ingest", str(cfg), "--no-progress"]  # summary: stdout
     procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for _ in range(2)]
     outs = [p.communicate(timeout=120) for p in procs]

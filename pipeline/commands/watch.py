@@ -20,8 +20,9 @@ from pipeline.config import load_config
 log = logging.getLogger(__name__)
 
 
-class _Stop(BaseException):
-    """Raised by the signal handler to leave a pass (not an Exception: nothing catches it)."""
+class _Stop(KeyboardInterrupt):
+    """Raised by the signal handler to leave a pass (not an Exception: nothing catches it;
+    a KeyboardInterrupt, so the run is recorded as interrupted)."""
 
 
 def register(subparsers) -> None:
