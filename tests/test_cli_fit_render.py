@@ -143,8 +143,8 @@ def test_fit_reports_bad_files_by_name(folders, tmp_path, capsys, damage, match)
     damage(ld, im)
     code = main(["fit", "--lights", str(ld), "--images", str(im), "--out", str(tmp_path / "x")])
     assert code == 1
-    err = capsys.readouterr().err
-    assert err.startswith("relume: error: ") and "Traceback" not in err
+    err = capsys.readouterr().err  # warnings about unpaired files, then the one error line
+    assert err.splitlines()[-1].startswith("relume: error: ") and "Traceback" not in err
     assert re.search(match, err), err
     assert not (tmp_path / "x").exists()
 
