@@ -10,16 +10,22 @@ kernel a fit worker calls, with a log line first (``compiling ... kernels (once
 per machine, about N s)``) and the measured cost after; warm, it loads them from
 the cache in well under a second and logs nothing above DEBUG.
 
+Stages that run their kernels in this process compile them on first use;
+:func:`compile_notice` (around a whole run) says so at the first such compile and
+reports the run's total compile time at the end.
+
 Whether a compile happened is taken from numba's ``numba:compile`` event, which
 fires only when a kernel is compiled, not when it is loaded from the cache.
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import dataclasses
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,6 +36,8 @@ log = logging.getLogger(__name__)
 #: Cold compile of the fit's kernels on an idle 2-core machine, seconds (measured
 #: 147 s wall, numba 0.68): the estimate the announcement gives.
 FIT_COMPILE_ESTIMATE_S = 150.0
+#: True inside :func:`warm_up`, which announces its own compiles (:func:`compile_notice` keeps quiet).
+_IN_WARM_UP: contextvars.ContextVar[bool] = contextvars.ContextVar("relume_in_warm_up", default=False)
 
 
 @dataclass(frozen=True)
@@ -57,8 +65,12 @@ def warm_up(what: str, calls: Callable[[], Any], *, estimate_s: float) -> WarmUp
         "compiling %s kernels (once per machine, about %.0f s); later runs load them from "
         "numba's cache", what, estimate_s))
     start = time.perf_counter()
-    with event.install_listener("numba:compile", listener):
-        calls()
+    token = _IN_WARM_UP.set(True)
+    try:
+        with event.install_listener("numba:compile", listener):
+            calls()
+    finally:
+        _IN_WARM_UP.reset(token)
     seconds = time.perf_counter() - start
     if listener.compiled:
         log.info("compiled %s kernels in %.1f s (%d functions)", what, seconds, listener.compiled)
@@ -94,17 +106,48 @@ def warm_up_fit(params: Any) -> WarmUp:
     return warm_up("fit", calls, estimate_s=FIT_COMPILE_ESTIMATE_S)
 
 
-class _CompileCounter(event.Listener):
-    """Counts numba compiles (nested ones included); calls ``on_first`` at the first one."""
+@contextlib.contextmanager
+def compile_notice() -> Iterator[None]:
+    """Log the first numba compile in the block (outside a :func:`warm_up`) and the total time.
 
-    def __init__(self, on_first: Callable[[], None]):
+    Silent when every kernel came from numba's cache.
+    """
+    listener = _CompileCounter(lambda: log.info(
+        "compiling numba kernels on first use (once per machine; later runs load them from "
+        "numba's cache)"), quiet_in_warm_up=True)
+    with event.install_listener("numba:compile", listener):
+        yield
+    if listener.compiled:
+        log.info("numba compiled %d functions in %.0f s of this run (once per machine)",
+                 listener.compiled, listener.seconds)
+
+
+class _CompileCounter(event.Listener):
+    """Counts numba compiles (nested ones included) and their wall time (outermost ones).
+
+    ``on_first`` is called at the first compile (with ``quiet_in_warm_up``: the first
+    one outside a :func:`warm_up`).
+    """
+
+    def __init__(self, on_first: Callable[[], None], *, quiet_in_warm_up: bool = False):
         self.compiled = 0
+        self.seconds = 0.0
         self._on_first = on_first
+        self._quiet_in_warm_up = quiet_in_warm_up
+        self._announced = False
+        self._depth = 0
+        self._start = 0.0
 
     def on_start(self, ev: event.Event) -> None:
-        if self.compiled == 0:
-            self._on_first()
         self.compiled += 1
+        if self._depth == 0:
+            self._start = time.perf_counter()
+        self._depth += 1
+        if not self._announced and not (self._quiet_in_warm_up and _IN_WARM_UP.get()):
+            self._announced = True
+            self._on_first()
 
     def on_end(self, ev: event.Event) -> None:
-        pass
+        self._depth -= 1
+        if self._depth == 0:
+            self.seconds += time.perf_counter() - self._start

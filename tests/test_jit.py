@@ -8,7 +8,7 @@ import pytest
 from distributed import Client
 
 from pipeline.distributed import _workers_on_this_machine, local_cluster
-from pipeline.jit import warm_up, warm_up_fit
+from pipeline.jit import compile_notice, warm_up, warm_up_fit
 from stages.fit import FitParams
 
 
@@ -34,6 +34,28 @@ def test_a_compile_is_announced_with_its_estimate_and_measured(caplog):
         warm = warm_up("test", lambda: twice(2.5), estimate_s=7)
     assert warm.compiled == 0
     assert not [r for r in caplog.records if r.levelno >= logging.INFO]  # warm: nothing to say
+
+
+def test_a_run_announces_compiles_outside_warm_ups_once_and_their_total(caplog):
+    @numba.njit(cache=False)
+    def plus(x):
+        return x + 1
+
+    @numba.njit(cache=False)
+    def minus(x):
+        return x - 1
+
+    with caplog.at_level(logging.INFO, logger="pipeline.jit"), compile_notice():
+        warm_up("inner", lambda: plus(1.0), estimate_s=1)  # announces itself, once
+        minus(1.0)
+        minus(2)  # a second signature: compiled, not announced again
+    messages = [r.getMessage() for r in caplog.records]
+    assert [m.split()[:2] for m in messages] == [["compiling", "inner"], ["compiled", "inner"],
+                                                 ["compiling", "numba"], ["numba", "compiled"]]
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="pipeline.jit"), compile_notice():
+        minus(3.0)  # compiled before: nothing to say
+    assert not caplog.records
 
 
 def test_workers_load_the_fit_kernels_from_the_parents_cache(client):

@@ -20,6 +20,7 @@ from pipeline.catalog import Catalog
 from pipeline.commands import SUMMARIES, add_json_flag
 from pipeline.config import Config, load_config
 from pipeline.graph import STAGE_NAMES, Stage, run_stages, select
+from pipeline.jit import compile_notice
 from pipeline.locks import exclusive_lock
 from pipeline.logs import FILE_ONLY
 from pipeline.runners import RunContext, StageSummary
@@ -150,7 +151,8 @@ def run_pipeline(config: Config, stages: list[Stage], *, command: str, force: bo
             log.info("run %d: %s (site %s, work %s)", run_id, command, config.site.name,
                      workdir.root)
             try:
-                summaries = run_stages(ctx, stages)
+                with compile_notice():
+                    summaries = run_stages(ctx, stages)
             except KeyboardInterrupt:
                 log.warning("run %d interrupted; a rerun resumes where it stopped", run_id,
                             extra=FILE_ONLY)  # the console's one line is the CLI's
