@@ -20,9 +20,14 @@ naming the file.
 
 from __future__ import annotations
 
+import errno
+import fnmatch
 import json
+import math
 import os
-from dataclasses import dataclass
+import stat
+from collections import Counter
+from dataclasses import dataclass, field
 from datetime import datetime, timedelta, timezone as dt_timezone
 from pathlib import Path
 from typing import Any
@@ -41,6 +46,19 @@ METADATA_TIME_KEYS = ("DateTimeOriginal", "Exif:DateTimeOriginal", "DateTime")
 _EXIF_TIME = "%Y:%m:%d %H:%M:%S"
 _OFFSET_KEYS = ("Exif:OffsetTimeOriginal", "Exif:OffsetTime")
 _SUBSEC_KEYS = ("Exif:SubsecTimeOriginal", "Exif:SubsecTime")
+#: Largest capture file read (bytes): a bigger one is refused, never read.
+MAX_FILE_BYTES = 2 << 30
+#: Largest sidecar read (bytes) and deepest JSON nesting accepted in it.
+MAX_SIDECAR_BYTES = 1 << 20
+MAX_JSON_DEPTH = 8
+#: Most exposures in one bracket.
+MAX_BRACKET_FRAMES = 64
+#: Radiance above this (any unit) is no measurement: a corrupt or uninitialised file.
+MAX_RADIANCE = 1e20
+#: Capture times before this year or more than :data:`MAX_FUTURE_S` ahead of the
+#: machine's clock are impossible (an unset camera clock, a typo).
+MIN_YEAR = 1990
+MAX_FUTURE_S = 86400.0
 
 
 @dataclass(frozen=True)
@@ -87,6 +105,149 @@ class LoadedCapture:
     exposure_times_s: tuple[float, ...]
 
 
+def file_problem(path: str | os.PathLike) -> str | None:
+    """Why ``path`` cannot be read as a capture file, or None for a regular file.
+
+    Follows symlinks; names dangling and looping links, directories, FIFOs,
+    devices and sockets, and files over :data:`MAX_FILE_BYTES`. Never opens the file.
+    """
+    p = Path(path)
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        return "dangling symlink" if os.path.islink(p) else "no such file"
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            return "symlink loop"
+        return f"cannot stat ({exc.strerror})"
+    if stat.S_ISDIR(st.st_mode):
+        return "a directory, not a file"
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("a FIFO" if stat.S_ISFIFO(st.st_mode) else "a device" if stat.S_ISCHR(st.st_mode)
+                or stat.S_ISBLK(st.st_mode) else "a socket" if stat.S_ISSOCK(st.st_mode) else "special")
+        return f"{kind}, not a regular file"
+    if st.st_size > MAX_FILE_BYTES:
+        return f"{st.st_size} bytes, over the {MAX_FILE_BYTES} byte limit of a capture file"
+    return None
+
+
+def check_file(path: str | os.PathLike) -> Path:
+    """``path`` if it is a regular file within the size limit, else :class:`ImageFileError`."""
+    problem = file_problem(path)
+    if problem is not None:
+        raise ImageFileError(f"{path}: {problem}")
+    return Path(path)
+
+
+def open_regular(path: str | os.PathLike, max_bytes: int = MAX_FILE_BYTES):
+    """Open a regular file for binary reading without ever blocking on a FIFO or device.
+
+    The file is opened non-blocking and checked on the open descriptor (no race with
+    a file swapped after a check), so a FIFO or ``/dev/zero`` is refused, not read.
+
+    Raises
+    ------
+    ImageFileError
+        Not a regular file, missing, or larger than ``max_bytes``.
+    """
+    p = Path(path)
+    problem = file_problem(p)
+    if problem is not None:
+        raise ImageFileError(f"{p}: {problem}")
+    try:
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        raise ImageFileError(f"{p}: cannot open ({exc.strerror})") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or st.st_size > max_bytes:
+        os.close(fd)
+        raise ImageFileError(f"{p}: not a regular file of at most {max_bytes} bytes")
+    os.set_blocking(fd, True)
+    return os.fdopen(fd, "rb")
+
+
+def display_path(path: str | os.PathLike) -> str:
+    """A path as text that any log or the catalog can hold (undecodable bytes escaped)."""
+    return os.fsencode(path).decode("utf-8", "backslashreplace")
+
+
+def is_utf8_name(path: str | os.PathLike) -> bool:
+    """False for a file name holding bytes that are not UTF-8 (undecodable on this system)."""
+    try:
+        os.fspath(path).encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+@dataclass
+class InboxScan:
+    """What :func:`scan_captures` found in a camera's folder.
+
+    Attributes
+    ----------
+    captures : the capture files (HDR files and sidecars), sorted.
+    rejected : ``(path, reason)`` of names matching a pattern that cannot be taken.
+    unmatched : count of files matching no pattern, by lower-case extension.
+    """
+
+    captures: list[Path] = field(default_factory=list)
+    rejected: list[tuple[Path, str]] = field(default_factory=list)
+    unmatched: Counter = field(default_factory=Counter)
+
+
+def matches(name: str, patterns: tuple[str, ...]) -> bool:
+    """True when a file name matches one of the glob ``patterns``, ignoring case."""
+    low = name.lower()
+    return any(fnmatch.fnmatchcase(low, pat.lower()) for pat in patterns)
+
+
+def scan_captures(folder: str | os.PathLike,
+                  patterns: tuple[str, ...] = ("*.exr", "*.hdr", "*" + SIDECAR_SUFFIX), *,
+                  ignore_suffixes: tuple[str, ...] = ()) -> InboxScan:
+    """Walk ``folder`` (any depth, symlinked folders not followed, dot-names skipped).
+
+    Names matching a pattern (case-insensitive) are captures when they are regular
+    files with UTF-8 names; any other kind (directory, FIFO, device, dangling or
+    looping symlink, oversized) is rejected with the reason. Frames named by a
+    sidecar belong to that bracket. Names ending in ``ignore_suffixes`` (temporary
+    files) are skipped; other names are counted by extension.
+    """
+    root = Path(folder)
+    scan = InboxScan()
+    found: list[Path] = []
+    others: list[Path] = []
+    ignore = tuple(s.lower() for s in ignore_suffixes)
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+        base = Path(dirpath)
+        for name in dirnames:  # a folder named like a capture is reported (and still walked)
+            if matches(name, patterns) and not os.path.islink(base / name):
+                scan.rejected.append((base / name, "a directory, not a file"))
+        for name in filenames + [d for d in dirnames if os.path.islink(base / d)]:
+            if name.startswith(".") or name.lower().endswith(ignore):
+                continue
+            p = base / name
+            if not matches(name, patterns):
+                others.append(p)
+                continue
+            problem = None if is_utf8_name(p) else "file name is not valid UTF-8"
+            problem = problem or file_problem(p)
+            if problem is None:
+                found.append(p)
+            else:
+                scan.rejected.append((p, problem))
+    found.sort()
+    framed: set[Path] = set()
+    for p in found:
+        if is_sidecar(p):
+            framed.update(capture_files(p)[1:])
+    scan.captures = [p for p in found if p not in framed]
+    scan.unmatched = Counter(p.suffix.lower() or "(none)" for p in others if p not in framed)
+    scan.rejected.sort(key=lambda r: display_path(r[0]))
+    return scan
+
+
 def is_sidecar(path: str | os.PathLike) -> bool:
     """True for a bracket sidecar (``*.bracket.json``)."""
     return Path(path).name.lower().endswith(SIDECAR_SUFFIX)
@@ -108,16 +269,10 @@ def find_captures(folder: str | os.PathLike,
     """Captures under ``folder`` (any depth), sorted; dot-files and frames of brackets excluded.
 
     A bracket is listed by its sidecar; an EXR frame named by a sidecar is part of
-    that bracket, not a capture of its own.
+    that bracket, not a capture of its own. :func:`scan_captures` also says what
+    was left out and why.
     """
-    root = Path(folder)
-    found = sorted({p for pat in patterns for p in root.rglob(pat) if p.is_file()
-                    and not any(part.startswith(".") for part in p.relative_to(root).parts)})
-    framed = set()
-    for p in found:
-        if is_sidecar(p):
-            framed.update(capture_files(p)[1:])
-    return [p for p in found if p not in framed]
+    return scan_captures(folder, patterns).captures
 
 
 def capture_files(path: str | os.PathLike) -> list[Path]:
@@ -145,27 +300,50 @@ def read_sidecar(path: str | os.PathLike) -> Sidecar:
     """
     p = Path(path)
     try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ImageFileError(f"{p}: no such sidecar") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        with open_regular(p, MAX_SIDECAR_BYTES) as fh:
+            raw = fh.read(MAX_SIDECAR_BYTES + 1)
+    except ImageFileError as exc:
+        if file_problem(p) == "no such file":
+            raise ImageFileError(f"{p}: no such sidecar") from None
+        raise ImageFileError(f"{p}: unreadable bracket sidecar ({exc}; at most "
+                             f"{MAX_SIDECAR_BYTES} bytes)") from None
+    except OSError as exc:
+        raise ImageFileError(f"{p}: unreadable bracket sidecar ({exc.strerror})") from None
+    try:
+        data = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ImageFileError(f"{p}: unreadable bracket sidecar ({exc})") from None
+    except RecursionError:
+        data = None
+    if data is None or _json_depth(data) > MAX_JSON_DEPTH:
+        raise ImageFileError(f"{p}: bracket sidecar nested deeper than {MAX_JSON_DEPTH} levels")
     if not isinstance(data, dict) or data.get("format") != SIDECAR_FORMAT:
         got = data.get("format") if isinstance(data, dict) else type(data).__name__
-        raise ImageFileError(f"{p}: expected a sidecar with format {SIDECAR_FORMAT!r}, got {got!r}")
+        raise ImageFileError(f"{p}: expected a sidecar with format {SIDECAR_FORMAT!r}, got {_short(got)}")
     frames_in = data.get("frames")
     if not isinstance(frames_in, list) or not frames_in:
         raise ImageFileError(f"{p}: 'frames' must be a non-empty list of exposures")
+    if len(frames_in) > MAX_BRACKET_FRAMES:
+        raise ImageFileError(f"{p}: {len(frames_in)} frames, at most {MAX_BRACKET_FRAMES} expected")
     frames = []
     for i, f in enumerate(frames_in):
         if not isinstance(f, dict) or not isinstance(f.get("file"), str):
-            raise ImageFileError(f"{p}: frames[{i}] needs a 'file' name, got {f!r}")
+            raise ImageFileError(f"{p}: frames[{i}] needs a 'file' name, got {_short(f)}")
         t = f.get("exposure_time_s")
-        if not isinstance(t, (int, float)) or isinstance(t, bool) or not np.isfinite(t) or t <= 0:
-            raise ImageFileError(f"{p}: frames[{i}].exposure_time_s must be > 0 seconds, got {t!r}")
+        if (not isinstance(t, (int, float)) or isinstance(t, bool) or not math.isfinite(t) or t <= 0
+                or t > 1e6):
+            raise ImageFileError(f"{p}: frames[{i}].exposure_time_s must be > 0 seconds, got {_short(t)}")
         iso = f.get("iso")
-        frames.append(BracketFrame(file=p.parent / f["file"], exposure_time_s=float(t),
+        frames.append(BracketFrame(file=_frame_path(p, i, f["file"]), exposure_time_s=float(t),
                                    iso=float(iso) if isinstance(iso, (int, float)) else None))
+    times = [f.exposure_time_s for f in frames]
+    repeated = sorted({t for t in times if times.count(t) > 1})
+    if repeated:
+        raise ImageFileError(f"{p}: exposure time(s) {', '.join(f'{t:g} s' for t in repeated)} appear "
+                             "more than once; a bracket needs distinct exposures")
+    files = [f.file for f in frames]
+    if len(set(files)) < len(files):
+        raise ImageFileError(f"{p}: a frame file is listed more than once")
     time_utc = data.get("time_utc")
     when = None
     if time_utc is not None:
@@ -180,6 +358,43 @@ def read_sidecar(path: str | os.PathLike) -> Sidecar:
     return Sidecar(path=p, camera=data.get("camera"), device_id=data.get("device_id"), time_utc=when,
                    device_timestamp_s=float(device_ts) if isinstance(device_ts, (int, float)) else None,
                    frames=tuple(frames))
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _json_depth(data: Any) -> int:
+    """Nesting depth of parsed JSON (iterative: no recursion limit)."""
+    deepest, stack = 0, [(data, 1)]
+    while stack:
+        value, depth = stack.pop()
+        if isinstance(value, (dict, list)):
+            deepest = max(deepest, depth)
+            if depth > MAX_JSON_DEPTH:
+                return depth
+            items = value.values() if isinstance(value, dict) else value
+            stack.extend((v, depth + 1) for v in items)
+    return deepest
+
+
+def _frame_path(sidecar: Path, i: int, name: str) -> Path:
+    """A frame's file: a plain name (or sub-path) inside the sidecar's folder, nothing else."""
+    rel = Path(name)
+    if (not name or rel.is_absolute() or ".." in rel.parts or "\0" in name
+            or not is_utf8_name(name)):
+        raise ImageFileError(f"{sidecar}: frames[{i}].file {_short(name)} must name a file in the "
+                             f"sidecar's folder {sidecar.parent} (no absolute path, no '..')")
+    target = sidecar.parent / rel
+    try:
+        inside = os.path.realpath(target).startswith(os.path.realpath(sidecar.parent) + os.sep)
+    except (OSError, ValueError):
+        inside = False
+    if not inside:
+        raise ImageFileError(f"{sidecar}: frames[{i}].file {_short(name)} leads outside the "
+                             f"sidecar's folder {sidecar.parent} (a symlink?)")
+    return target
 
 
 def _zone(name: str) -> ZoneInfo:
@@ -270,20 +485,36 @@ def capture_time(path: str | os.PathLike, *, timezone: str = "UTC",
     p = Path(path)
     zone = _zone(timezone)
     sidecar = read_sidecar(p) if is_sidecar(p) else None
-    first = sidecar.frames[0].file if sidecar else p
+    first = check_file(sidecar.frames[0].file if sidecar else p)
     info, _ = read_info(first)
-    found = metadata_time(info, zone)
+    try:
+        found = metadata_time(info, zone)
+    except (OverflowError, ValueError, TypeError) as exc:  # year 1 less an offset, a bad utcOffset
+        raise ImageFileError(f"{p}: metadata time out of range ({exc})") from None
     if found is not None:
-        return found
+        return _possible(p, *found)
     if sidecar is not None and sidecar.time_utc is not None:
-        return sidecar.time_utc, "sidecar:time_utc"
+        return _possible(p, sidecar.time_utc, "sidecar:time_utc")
     if filename_pattern:
-        when = filename_time(p, filename_pattern, zone)
+        try:
+            when = filename_time(p, filename_pattern, zone)
+        except OverflowError as exc:
+            raise ImageFileError(f"{p}: file-name time out of range ({exc})") from None
         if when is not None:
-            return when, "filename"
+            return _possible(p, when, "filename")
     tried = "metadata " + "/".join(METADATA_TIME_KEYS) + (", sidecar time_utc" if sidecar else "")
     tried += f", filename pattern {filename_pattern!r}" if filename_pattern else ", no filename pattern set"
     raise ImageFileError(f"{p}: no timestamp (tried {tried}); file times are never used")
+
+
+def _possible(path: Path, when: datetime, source: str) -> tuple[datetime, str]:
+    """``(when, source)`` unless the time is impossible (before :data:`MIN_YEAR`, or more than
+    :data:`MAX_FUTURE_S` ahead of this machine's clock)."""
+    now = datetime.now(dt_timezone.utc)
+    if when.year < MIN_YEAR or (when - now).total_seconds() > MAX_FUTURE_S:
+        raise ImageFileError(f"{path}: capture time {when.isoformat()} ({source}) is impossible "
+                             f"(before {MIN_YEAR} or in the future); is the camera clock set?")
+    return when, source
 
 
 def load_response(spec: str | os.PathLike | None, *, key: str = "response") -> np.ndarray | None:
@@ -327,13 +558,19 @@ def read_capture(path: str | os.PathLike, *, response: np.ndarray | None = None,
     sidecar = read_sidecar(p)
     frames, times = [], []
     for i, frame in enumerate(sidecar.frames):
-        if not frame.file.is_file():
+        problem = file_problem(frame.file)
+        if problem is not None:
+            what = "is missing" if problem == "no such file" else f"is {problem}"
             raise ImageFileError(f"{p}: bracket exposure {i} ({frame.file.name}, "
-                                 f"{frame.exposure_time_s:g} s) is missing")
-        pixels, info = read_image(frame.file)
+                                 f"{frame.exposure_time_s:g} s) {what}")
+        pixels, info = read_image(frame.file, rgb=False)
+        if info.channels != 3:
+            raise ImageFileError(f"{frame.file}: {info.channels} channel(s) "
+                                 f"({', '.join(info.channel_names)}); a bracket frame must be RGB")
         if frames and pixels.shape != frames[0].shape:
             raise ImageFileError(f"{frame.file}: size {pixels.shape[1]}x{pixels.shape[0]} differs from "
                                  f"the bracket's first exposure ({frames[0].shape[1]}x{frames[0].shape[0]})")
+        _check_values(frame.file, pixels)
         frames.append(pixels)
         times.append(frame.exposure_time_s)
     try:
@@ -346,13 +583,39 @@ def read_capture(path: str | os.PathLike, *, response: np.ndarray | None = None,
                          exposure_times_s=tuple(times))
 
 
+def _check_values(path: Path, pixels: np.ndarray) -> None:
+    """Refuse pixel values no camera records: negative, absurdly large, or all zero."""
+    finite = pixels[np.isfinite(pixels)]
+    if finite.size == 0:
+        return  # every pixel NaN/inf: counted and failed by the caller
+    low, high = float(finite.min()), float(finite.max())
+    if low < 0:
+        raise ImageFileError(f"{path}: {int((finite < 0).sum())} negative value(s) (lowest {low:.4g}); "
+                             "radiance cannot be negative")
+    if high > MAX_RADIANCE:
+        raise ImageFileError(f"{path}: value(s) up to {high:.4g}, over {MAX_RADIANCE:g}: not a "
+                             "measurement (corrupt or uninitialised data?)")
+    if high == 0:
+        raise ImageFileError(f"{path}: every pixel is 0 (lens cap, or an empty frame)")
+
+
 def _read_hdr(p: Path) -> LoadedCapture:
     if p.suffix.lower() not in HDR_SUFFIXES:
         raise ImageFileError(f"{p}: a single-file capture must be HDR ({', '.join(HDR_SUFFIXES)}); "
                              f"for 8/16-bit frames write an exposure bracket with a sidecar")
-    pixels, info = read_image(p)
+    check_file(p)
+    pixels, info = read_image(p, rgb=False)
     if not info.is_float:
         raise ImageFileError(f"{p}: holds {info.pixel_type} pixels where linear float HDR was expected")
-    finite = np.isfinite(pixels).all(axis=-1)
-    return LoadedCapture(path=p, kind="hdr", radiance=pixels, saturated=np.zeros(pixels.shape[:2], bool),
+    names = info.channel_names
+    if info.format == "hdr" and info.channels == 3:
+        rgb = pixels
+    elif all(c in names for c in "RGB"):
+        rgb = np.ascontiguousarray(pixels[..., [names.index(c) for c in "RGB"]])
+    else:
+        raise ImageFileError(f"{p}: channels {', '.join(names) or '(none)'}; an HDR capture needs R, G "
+                             "and B (grey, XYZ or two-channel images are not RGB radiance)")
+    _check_values(p, rgb)
+    finite = np.isfinite(rgb).all(axis=-1)
+    return LoadedCapture(path=p, kind="hdr", radiance=rgb, saturated=np.zeros(rgb.shape[:2], bool),
                          n_saturated=0, n_nonfinite=int((~finite).sum()), exposure_times_s=())

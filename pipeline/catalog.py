@@ -122,6 +122,44 @@ MIGRATIONS: tuple[str, ...] = (
         vals TEXT NOT NULL                -- JSON (kernels, timings, training error)
     );
     """,
+    # version 2: captures unique per (camera, content), not per content alone (a stray copy of a
+    # city frame in the sky folder must not claim the city frame); the site's probe calibration.
+    """
+    CREATE TABLE captures_v2 (
+        key TEXT PRIMARY KEY,
+        camera TEXT NOT NULL,
+        path TEXT NOT NULL,
+        content_hash TEXT NOT NULL,
+        kind TEXT NOT NULL,
+        timestamp_utc REAL,
+        time_source TEXT,
+        origin TEXT NOT NULL,
+        size INTEGER NOT NULL,
+        ingested_at REAL NOT NULL,
+        run_id INTEGER,
+        UNIQUE (camera, content_hash)
+    );
+    INSERT INTO captures_v2 SELECT * FROM captures;
+    DROP TABLE captures;
+    ALTER TABLE captures_v2 RENAME TO captures;
+    CREATE INDEX captures_camera ON captures(camera, timestamp_utc);
+    CREATE INDEX captures_hash ON captures(content_hash);
+    CREATE TABLE calibration (
+        id INTEGER PRIMARY KEY,
+        created REAL NOT NULL,
+        run_id INTEGER,
+        image_width INTEGER NOT NULL,     -- probe image size the circle is for
+        image_height INTEGER NOT NULL,
+        centre_x REAL NOT NULL,           -- pixels, OpenCV convention
+        centre_y REAL NOT NULL,
+        radius REAL NOT NULL,
+        confidence REAL NOT NULL,         -- 0..1 (stages.unwrap_detect)
+        frames TEXT NOT NULL,             -- JSON list of the capture keys it came from
+        input_hash TEXT NOT NULL,
+        params_hash TEXT NOT NULL,
+        details TEXT NOT NULL             -- JSON (per-frame checks, rim support, spread)
+    );
+    """,
 )
 
 
@@ -138,6 +176,24 @@ class CaptureRecord:
     time_source: str | None
     origin: str
     size: int
+
+
+@dataclass(frozen=True)
+class CalibrationRecord:
+    """The site's probe calibration: the sphere's circle in the probe images."""
+
+    id: int
+    created: float
+    image_width: int
+    image_height: int
+    centre_x: float
+    centre_y: float
+    radius: float
+    confidence: float
+    frames: list[str]
+    input_hash: str
+    params_hash: str
+    details: dict[str, Any]
 
 
 @dataclass(frozen=True)
@@ -320,9 +376,9 @@ class Catalog:
     # -- captures ------------------------------------------------------------------
 
     def add_capture(self, rec: CaptureRecord, *, run_id: int | None = None) -> bool:
-        """Insert a capture; False (and nothing written) if its content hash is known."""
+        """Insert a capture; False (and nothing written) if its camera has its content already."""
         with self.transaction():
-            if self.capture_by_hash(rec.content_hash) is not None:
+            if self.capture_by_hash(rec.content_hash, camera=rec.camera) is not None:
                 return False
             self._exec(
                 "INSERT INTO captures VALUES (?,?,?,?,?,?,?,?,?,?,?)",
@@ -336,10 +392,21 @@ class Catalog:
         self._write("UPDATE captures SET timestamp_utc = ?, time_source = ? WHERE key = ?",
                     (float(timestamp_utc), time_source, key), doing=f"timestamping {key}")
 
-    def capture_by_hash(self, content_hash: str) -> CaptureRecord | None:
-        row = self._exec(f"SELECT {_CAPTURE_COLS} FROM captures WHERE content_hash = ?",
-                         (content_hash,), doing="looking up a capture").fetchone()
+    def capture_by_hash(self, content_hash: str, camera: str | None = None) -> CaptureRecord | None:
+        """The capture with this content (of ``camera``; of any camera, first by key, if None)."""
+        where, params = ("AND camera = ?", (content_hash, camera)) if camera else ("", (content_hash,))
+        row = self._exec(f"SELECT {_CAPTURE_COLS} FROM captures WHERE content_hash = ? {where} "
+                         "ORDER BY key LIMIT 1", params, doing="looking up a capture").fetchone()
         return CaptureRecord(*row) if row else None
+
+    def captures_near(self, camera: str, timestamp_utc: float, within_s: float, *,
+                      exclude: str | None = None) -> list[CaptureRecord]:
+        """Captures of ``camera`` timestamped within ``within_s`` of ``timestamp_utc``."""
+        rows = self._exec(
+            f"SELECT {_CAPTURE_COLS} FROM captures WHERE camera = ? AND timestamp_utc BETWEEN ? AND ? "
+            "AND key != ? ORDER BY key", (camera, timestamp_utc - within_s, timestamp_utc + within_s,
+                                          exclude or ""), doing="looking up capture times").fetchall()
+        return [CaptureRecord(*r) for r in rows]
 
     def capture(self, key: str) -> CaptureRecord | None:
         row = self._exec(f"SELECT {_CAPTURE_COLS} FROM captures WHERE key = ?", (key,),
@@ -363,6 +430,20 @@ class Catalog:
                   note: str) -> None:
         self._write("INSERT OR REPLACE INTO seen_files VALUES (?,?,?,?,?)",
                     (path, size, mtime_ns, capture_key, note), doing=f"marking {path} seen")
+
+    def rejected_files(self) -> list[tuple[str, str]]:
+        """``(inbox path, reason)`` of every file ingest rejected (and that is still there)."""
+        rows = self._exec("SELECT path, note FROM seen_files WHERE note LIKE 'rejected:%' ORDER BY path",
+                          doing="listing rejected files").fetchall()
+        return [(p, note.split(":", 1)[1].strip()) for p, note in rows]
+
+    def forget_rejected(self, keep: set[str]) -> None:
+        """Drop the rejections of files not in ``keep`` (gone, or taken since)."""
+        with self.transaction():
+            for path, _ in self.rejected_files():
+                if path not in keep:
+                    self._exec("DELETE FROM seen_files WHERE path = ? AND note LIKE 'rejected:%'",
+                               (path,), doing="forgetting a rejection")
 
     def seen_counts(self) -> dict[str, int]:
         rows = self._exec("SELECT note, COUNT(*) FROM seen_files GROUP BY note",
@@ -469,6 +550,32 @@ class Catalog:
                              input_hash=row[4], params_hash=row[5],
                              pairs=[tuple(p) for p in pairs], unpaired=unpaired,
                              details=json.loads(row[6]))
+
+    # -- probe calibration -----------------------------------------------------------
+
+    def save_calibration(self, *, image_size: tuple[int, int], circle: tuple[float, float, float],
+                         confidence: float, frames: Sequence[str], input_hash: str, params_hash: str,
+                         details: dict[str, Any], run_id: int | None = None) -> int:
+        """Store the site's probe calibration (the latest one is the current one).
+
+        ``image_size`` is (width, height) of the probe images, ``circle`` (cx, cy, r) pixels.
+        """
+        cur = self._write(
+            "INSERT INTO calibration (created, run_id, image_width, image_height, centre_x, centre_y, "
+            "radius, confidence, frames, input_hash, params_hash, details) VALUES (?,?,?,?,?,?,?,?,?,?,?,?)",
+            (time.time(), run_id, int(image_size[0]), int(image_size[1]), *map(float, circle),
+             float(confidence), json.dumps(list(frames)), input_hash, params_hash,
+             json.dumps(details, sort_keys=True)), doing="saving the probe calibration")
+        return int(cur.lastrowid)
+
+    def latest_calibration(self) -> CalibrationRecord | None:
+        row = self._exec("SELECT id, created, image_width, image_height, centre_x, centre_y, radius, "
+                         "confidence, frames, input_hash, params_hash, details FROM calibration "
+                         "ORDER BY id DESC LIMIT 1", doing="reading the probe calibration").fetchone()
+        if row is None:
+            return None
+        return CalibrationRecord(*row[:8], frames=json.loads(row[8]), input_hash=row[9],
+                                 params_hash=row[10], details=json.loads(row[11]))
 
     # -- runs ----------------------------------------------------------------------
 

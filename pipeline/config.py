@@ -46,7 +46,7 @@ __all__ = ["Config", "load_config", "deep_merge", "CameraConfig", "ProbeConfig",
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class SiteConfig(_Strict):
@@ -359,6 +359,19 @@ class DemoConfig(_Strict):
     options: dict[str, Any] = Field(default_factory=dict,
                                     description="keyword arguments of pipeline.demo_site.write_demo_site")
 
+    @field_validator("options")
+    @classmethod
+    def _known_options(cls, value: dict[str, Any]) -> dict[str, Any]:
+        import inspect
+
+        from pipeline.demo_site import write_demo_site
+
+        known = set(inspect.signature(write_demo_site).parameters) - {"root", "seed"}
+        unknown = sorted(set(value) - known)
+        if unknown:
+            raise ValueError(f"unknown option(s) {unknown}; expected some of {sorted(known)}")
+        return value
+
 
 class Config(_Strict):
     """A whole site config (see configs/site-example.yaml for every key, documented)."""
@@ -450,16 +463,52 @@ def _read_with_includes(path: Path, chain: tuple[Path, ...]) -> dict[str, Any]:
     return deep_merge(merged, data)
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """yaml.SafeLoader that refuses a key given twice in one mapping (the last would win silently)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen: dict = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            try:
+                hashable = hash(key) is not None
+            except TypeError:
+                hashable = False
+            if hashable and key in seen:
+                raise yaml.constructor.ConstructorError(
+                    "while constructing a mapping", node.start_mark,
+                    f"found duplicate key {key!r} (first at line {seen[key] + 1})", key_node.start_mark)
+            if hashable:
+                seen[key] = key_node.start_mark.line
+        return super().construct_mapping(node, deep=deep)
+
+
+#: Largest config file read, bytes.
+_MAX_CONFIG_BYTES = 1 << 20
+
+
 def _read_yaml(path: Path, included_from: Path | None) -> dict[str, Any]:
     where = f" (included from {included_from})" if included_from else ""
+    if path.exists() and not path.is_file():
+        raise ConfigError(f"{path}: not a regular file{where}")
     try:
-        text = path.read_text()
+        raw = path.read_bytes()[: _MAX_CONFIG_BYTES + 1] if path.stat().st_size <= _MAX_CONFIG_BYTES \
+            else None
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read config file{where}: {exc.strerror}") from None
+    if raw is None:
+        raise ConfigError(f"{path}: config file over {_MAX_CONFIG_BYTES} bytes{where}")
     try:
-        data = yaml.safe_load(text)
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text{where} (byte {exc.start}: {raw[exc.start:exc.start + 1]!r}); "
+                          "save the config as UTF-8") from None
+    try:
+        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML{where}: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: YAML nested too deeply{where}") from None
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -533,10 +582,33 @@ def _check_input_files(top: Path, config: Config) -> None:
         named.append(("fit.mask", config.fit.mask))
     named += [(f"render.sequences.{i}.map", Path(s.map)) for i, s in enumerate(config.render.sequences)
               if isinstance(s, RotationSequence) and s.map not in SHIPPED_MAPS]
-    missing = [f"  {key}: no such file {path} (relative paths are resolved against {top.parent})"
-               for key, path in named if not path.is_file()]
-    if missing:
-        raise ConfigError("\n".join([f"{top}: {len(missing)} problem(s) in the config:", *missing]))
+    problems = [f"  {key}: no such file {path} (relative paths are resolved against {top.parent})"
+                for key, path in named if not path.is_file()]
+    problems += [f"  {key}: {problem}" for key, path in named if path.is_file()
+                 for problem in [_unreadable(key, path)] if problem]
+    for key in ("inbox", "work"):
+        path = getattr(config.paths, key)
+        if path.exists() and not path.is_dir():
+            problems.append(f"  paths.{key}: {path} is a file, expected a folder")
+    if problems:
+        raise ConfigError("\n".join([f"{top}: {len(problems)} problem(s) in the config:", *problems]))
+
+
+def _unreadable(key: str, path: Path) -> str | None:
+    """Why a named input file cannot be used (opened now, before any work), or None."""
+    from pipeline.captures import load_response
+    from pipeline.imageio import read_info
+
+    try:
+        if key.endswith(".response"):
+            load_response(path, key=key)
+        else:
+            read_info(path)
+    except RelumeError as exc:
+        return str(exc).removeprefix(f"{key}: ")
+    except (OSError, ValueError) as exc:
+        return f"cannot read {path} ({exc})"
+    return None
 
 
 def _resolve_paths(config: Config, base: Path) -> Config:

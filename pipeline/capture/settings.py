@@ -23,6 +23,7 @@ __all__ = [
 
 _DURATION = re.compile(r"^\s*(\d+(?:\.\d*)?|\.\d+)\s*(ms|s|sec|min|m|h)?\s*$")
 _UNIT_S = {"ms": 1e-3, "s": 1.0, "sec": 1.0, "min": 60.0, "m": 60.0, "h": 3600.0, None: 1.0}
+MAX_DURATION_S = 366 * 86400.0  # a year: anything longer is a typo
 
 
 def parse_duration(value: object) -> timedelta:
@@ -35,15 +36,19 @@ def parse_duration(value: object) -> timedelta:
         validation error that names the config key).
     """
     if isinstance(value, timedelta):
-        return value
-    if isinstance(value, bool):
+        seconds = value.total_seconds()
+    elif isinstance(value, bool):
         raise ValueError(f"expected a duration such as '2min', got {value!r}")
-    if isinstance(value, (int, float)):
-        return timedelta(seconds=float(value))
-    match = _DURATION.match(value) if isinstance(value, str) else None
-    if match is None:
-        raise ValueError(f"expected a duration such as '2min', '30s', '1h' or '500ms', got {value!r}")
-    return timedelta(seconds=float(match.group(1)) * _UNIT_S[match.group(2)])
+    elif isinstance(value, (int, float)):
+        seconds = float(value)
+    else:
+        match = _DURATION.match(value) if isinstance(value, str) else None
+        if match is None:
+            raise ValueError(f"expected a duration such as '2min', '30s', '1h' or '500ms', got {value!r}")
+        seconds = float(match.group(1)) * _UNIT_S[match.group(2)]
+    if not 0.0 <= seconds <= MAX_DURATION_S:  # also refuses NaN and inf
+        raise ValueError(f"expected a duration from 0 to {MAX_DURATION_S:g} s (a year), got {value!r}")
+    return timedelta(seconds=seconds)
 
 
 Duration = Annotated[timedelta, BeforeValidator(parse_duration)]

@@ -87,9 +87,18 @@ def summary_lines(catalog: Catalog, *, all_failures: bool = False) -> list[str]:
     if failures:
         lines.append(f"failures ({len(failures)}):")
         shown = failures if all_failures else failures[:_MAX_FAILURES]
-        lines += [f"  {f.stage} {f.item}: {f.reason}" for f in shown]
+        paths = {c.key: c.path for c in caps}
+        lines += [f"  {f.stage} {paths[f.item]} ({f.item}): {f.reason}" if f.item in paths
+                  else f"  {f.stage} {f.item}: {f.reason}" for f in shown]
         if len(shown) < len(failures):
             lines.append(f"  ... {len(failures) - len(shown)} more (--all-failures)")
+    rejected = catalog.rejected_files()
+    if rejected:
+        lines.append(f"rejected inbox files ({len(rejected)}):")
+        shown_r = rejected if all_failures else rejected[:_MAX_FAILURES]
+        lines += [f"  {path}: {reason}" for path, reason in shown_r]
+        if len(shown_r) < len(rejected):
+            lines.append(f"  ... {len(rejected) - len(shown_r)} more (--all-failures)")
     runs = catalog.runs(limit=5)
     if runs:
         lines.append("recent runs:")

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +47,14 @@ def usable_pairs(ctx: RunContext) -> list[tuple[str, str]]:
     fills, hdrs = upstream(ctx, "fill"), upstream(ctx, "hdr")
     pairs = [(s, c) for s, c, _ in pairing.pairs
              if classes.get(s, ("",))[0] == "ok" and s in fills and c in hdrs]
+    # A city frame of another size than most (a stray file) is left out, not the whole fit.
+    size = lambda c: (hdrs[c].values.get("width"), hdrs[c].values.get("height"))  # noqa: E731
+    common = Counter(size(c) for _, c in pairs).most_common(1)
+    odd = [c for _, c in pairs if size(c) != common[0][0]]
+    if odd:
+        log.warning("fit: %d city frame(s) are not %sx%s like the others, left out: %s", len(odd),
+                    *common[0][0], ", ".join(ctx.catalog.capture(c).path for c in odd))
+        pairs = [p for p in pairs if p[1] not in odd]
     times = {c.key: c.timestamp_utc for c in ctx.catalog.captures("sky")}
     return sorted(pairs, key=lambda p: (times[p[0]], p[0]))
 

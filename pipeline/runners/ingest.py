@@ -2,15 +2,23 @@
 
 Two steps, each safe to interrupt:
 
-1. **Discover.** Walk each camera's folder for files matching its patterns, ignoring
-   dot-files, temporary suffixes (``ingest.temp_suffixes``) and files modified less
-   than ``ingest.settle`` ago (still being written). A bracket is found by its sidecar
+1. **Discover.** Walk each camera's folder for files matching its patterns (ignoring
+   case), ignoring dot-files, temporary suffixes (``ingest.temp_suffixes``) and files
+   modified less than ``ingest.settle`` ago (still being written). Only regular
+   files are opened (never FIFOs, devices or folders, even behind symlinks; reads are
+   bounded); a name that matches but cannot be taken (dangling or looping link,
+   folder, FIFO, undecodable name, unreadable file, a sidecar naming frames outside
+   its folder, any error at all) is *rejected*: named by its inbox path in the run log
+   and in ``relume status``, and the batch goes on. Files matching no pattern are
+   counted by extension in the run log. A missing inbox is an error. A bracket is found by its sidecar
    (written last, the commit marker) and counts as complete when the sidecar and every
    frame it lists have settled (or, with frames still missing, once the sidecar is
    older than :data:`STUCK_BRACKET_S`: the hdr stage then fails it with the reason).
    Files whose size and mtime match what the catalog
    saw before are not read again; others are hashed (sha256 over the capture's files),
-   and a content hash the catalog knows is a duplicate (recorded, not added). Each new
+   and a content hash the catalog knows for the same camera is a duplicate (recorded,
+   not added); the same content under the other camera is added and reported (a stray
+   copy must not claim the other camera's frame). Each new
    capture is one transaction, so a kill loses nothing that was committed and never
    adds a capture twice; arrival order does not matter.
 2. **Timestamp** (through :func:`~pipeline.runners.run_items`): each capture's camera
@@ -23,17 +31,19 @@ Raw captures are only ever read.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import logging
 import os
 import shutil
 import time
-from collections.abc import Iterator
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline import captures
 from pipeline.catalog import CaptureRecord
+from pipeline.errors import CatalogError, ConfigError, ImageFileError
 from pipeline.runners import ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items
 
 log = logging.getLogger(__name__)
@@ -44,6 +54,10 @@ CAMERAS = ("sky", "city")
 #: hdr stage fails it naming the missing exposure (``relume status`` lists it; a frame that
 #: turns up later is used by ``relume run --retry-failed``).
 STUCK_BRACKET_S = 3600.0
+#: OS errors that stop the run instead of rejecting one file (as in :func:`run_items`).
+_STOP_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS)
+#: Two captures of one camera closer in time than this have "the same" timestamp.
+SAME_TIME_S = 1e-3
 
 
 @dataclass(frozen=True)
@@ -59,40 +73,95 @@ class Candidate:
 def run(ctx: RunContext) -> StageSummary:
     """Discover new captures, then timestamp every capture whose settings changed."""
     ensure_demo_inbox(ctx)
-    pending, duplicates, added = 0, 0, 0
+    inbox = ctx.config.paths.inbox
+    if not inbox.is_dir():
+        raise ConfigError(f"paths.inbox: {inbox} is not a folder (missing or a file); create it or "
+                          "fix the config")
+    outcomes: Counter = Counter()
+    rejected: dict[str, tuple[Path, str]] = {}
     for camera in CAMERAS:
-        for cand in find_candidates(ctx, camera):
-            outcome = discover(ctx, cand)
-            pending += outcome == "pending"
-            duplicates += outcome == "duplicate"
-            added += outcome == "new"
+        scan = scan_camera(ctx, camera)
+        for path, reason in scan.rejected:
+            rejected[captures.display_path(path)] = (path, reason)
+        for path in scan.captures:
+            try:
+                outcomes[discover(ctx, candidate(camera, path))] += 1
+            except CatalogError:
+                raise
+            except OSError as exc:
+                if exc.errno in _STOP_ERRNOS:
+                    raise
+                rejected[captures.display_path(path)] = (path, _reason(exc))
+            except Exception as exc:  # noqa: BLE001 - one file never stops the batch
+                rejected[captures.display_path(path)] = (path, _reason(exc))
+        if scan.unmatched:
+            log.info("ingest: %d %s file(s) match no pattern (%s): %s", sum(scan.unmatched.values()),
+                     camera, ", ".join(getattr(ctx.config.cameras, camera).patterns),
+                     ", ".join(f"{ext} {n}" for ext, n in sorted(scan.unmatched.items())))
+        outcomes["unmatched"] += sum(scan.unmatched.values())
+    _record_rejected(ctx, rejected)
     # Each camera's time settings are in its items' input hashes (see _timestamp_items).
     summary = run_items(ctx, STAGE, _timestamp_items(ctx), {"stage": STAGE},
                         lambda item: _timestamp(ctx, item))
-    summary.note = f"{added} new, {duplicates} duplicate(s), {pending} still being written"
+    summary.note = (f"{outcomes['new']} new, {outcomes['duplicate']} duplicate(s), "
+                    f"{outcomes['pending']} still being written, {len(rejected)} rejected, "
+                    f"{outcomes['unmatched']} matching no pattern")
     return summary
+
+
+def _reason(exc: BaseException) -> str:
+    text = str(exc) if isinstance(exc, (ImageFileError, CatalogError)) else f"{type(exc).__name__}: {exc}"
+    return captures.display_path(text) if not captures.is_utf8_name(text) else text
 
 
 # -- discovery -----------------------------------------------------------------------
 
 
-def find_candidates(ctx: RunContext, camera: str) -> Iterator[Candidate]:
-    """Captures of ``camera`` in the inbox (:func:`pipeline.captures.find_captures`), sorted,
-    without temporary files; whether they have settled is checked by :func:`discover`."""
+def scan_camera(ctx: RunContext, camera: str) -> captures.InboxScan:
+    """Captures, rejected names and unmatched files of ``camera``'s folder
+    (:func:`pipeline.captures.scan_captures`); an absent folder is warned about."""
     cam = getattr(ctx.config.cameras, camera)
     folder = ctx.config.camera_folder(camera)
     if not folder.is_dir():
         log.warning("ingest: %s folder %s does not exist (yet)", camera, folder)
-        return
-    temp = tuple(s.lower() for s in ctx.config.ingest.temp_suffixes)
-    for path in captures.find_captures(folder, cam.patterns):
-        if not path.name.lower().endswith(temp):
-            yield Candidate(camera=camera, path=path, files=tuple(captures.capture_files(path)),
-                            kind=captures.capture_kind(path))
+        return captures.InboxScan()
+    return captures.scan_captures(folder, cam.patterns, ignore_suffixes=ctx.config.ingest.temp_suffixes)
+
+
+def candidate(camera: str, path: Path) -> Candidate:
+    """The capture at ``path`` with every file it consists of."""
+    return Candidate(camera=camera, path=path, files=tuple(captures.capture_files(path)),
+                     kind=captures.capture_kind(path))
+
+
+def _record_rejected(ctx: RunContext, rejected: dict[str, tuple[Path, str]]) -> None:
+    """Record every rejected inbox file (warned about when new or changed); forget rejections
+    of files that are gone or were taken since."""
+    for shown, (path, reason) in sorted(rejected.items()):
+        try:
+            st = os.lstat(path)
+            size, mtime = st.st_size, st.st_mtime_ns
+        except OSError:
+            size, mtime = 0, 0
+        note = f"rejected: {reason}"
+        seen = ctx.catalog.seen_file(shown)
+        if seen is None or (seen[0], seen[1], seen[3]) != (size, mtime, note):
+            log.warning("ingest: rejected %s: %s", shown, reason)
+            ctx.catalog.mark_seen(shown, size, mtime, None, note)
+    ctx.catalog.forget_rejected(keep=set(rejected))
+    known = len(rejected)
+    if known:
+        log.info("ingest: %d inbox file(s) rejected (relume status lists them with reasons)", known)
 
 
 def discover(ctx: RunContext, cand: Candidate) -> str:
-    """Catalog one candidate; returns 'new', 'duplicate', 'known' or 'pending'."""
+    """Catalog one candidate; returns 'new', 'duplicate', 'known' or 'pending'.
+
+    Raises
+    ------
+    ImageFileError
+        A file of the capture is not a regular file (or over the size limit).
+    """
     files = cand.files
     stats = _stats(files)
     if stats is None:
@@ -106,13 +175,14 @@ def discover(ctx: RunContext, cand: Candidate) -> str:
         return "pending"
     main_size, main_mtime = stats[0]
     seen = ctx.catalog.seen_file(str(cand.path))
-    if seen is not None and (seen[0], seen[1]) == (main_size, main_mtime):
+    if seen is not None and (seen[0], seen[1]) == (main_size, main_mtime) and \
+            not seen[3].startswith("rejected"):
         return "known"
     digest = _content_hash(files)
     if _stats(files) != stats:  # changed while we read it: not complete after all
         return "pending"
     with ctx.catalog.transaction():
-        existing = ctx.catalog.capture_by_hash(digest)
+        existing = ctx.catalog.capture_by_hash(digest, camera=cand.camera)
         if existing is not None:
             note = "known" if existing.path == str(cand.path) else "duplicate"
             ctx.catalog.mark_seen(str(cand.path), main_size, main_mtime, existing.key,
@@ -120,6 +190,11 @@ def discover(ctx: RunContext, cand: Candidate) -> str:
             if note == "duplicate":
                 log.info("ingest: %s duplicates %s (same content)", cand.path, existing.path)
             return note
+        other = ctx.catalog.capture_by_hash(digest)
+        if other is not None:
+            log.warning("ingest: %s (%s) has the same content as %s capture %s: a stray copy? Both "
+                        "are kept, each for its own camera", cand.path, cand.camera, other.camera,
+                        other.path)
         key = f"{cand.camera}-{digest[:16]}"
         ctx.catalog.add_capture(CaptureRecord(
             key=key, camera=cand.camera, path=str(cand.path), content_hash=digest, kind=cand.kind,
@@ -162,10 +237,11 @@ def _settled(stats: list[tuple[int, int]], settle_s: float) -> bool:
 
 
 def _content_hash(files: tuple[Path, ...]) -> str:
-    """sha256 over the files' bytes, in the capture's own order (sidecar first)."""
+    """sha256 over the files' bytes, in the capture's own order (sidecar first); only regular
+    files within :data:`pipeline.captures.MAX_FILE_BYTES` are opened."""
     h = hashlib.sha256()
     for f in files:
-        with open(f, "rb") as fh:
+        with captures.open_regular(f) as fh:
             h.update(hashlib.file_digest(fh, "sha256").digest())
     return h.hexdigest()
 
@@ -192,6 +268,11 @@ def _timestamp(ctx: RunContext, item: WorkItem) -> ItemResult:
     when, source = captures.capture_time(Path(cap.path), timezone=cam.timezone,
                                          filename_pattern=cam.filename_time_pattern)
     posix = when.timestamp()
+    same = ctx.catalog.captures_near(cap.camera, posix, SAME_TIME_S, exclude=cap.key)
+    if same:
+        raise ImageFileError(f"{cap.path}: camera time {when.isoformat()} ({source}) is the same as "
+                             f"that of {same[0].path}; left out (which one is right is unknown, the "
+                             "first one catalogued is kept)")
 
     def commit() -> None:
         ctx.catalog.set_capture_time(cap.key, posix, source)
@@ -218,7 +299,12 @@ def ensure_demo_inbox(ctx: RunContext) -> None:
         shutil.rmtree(stale, ignore_errors=True)
     staging = inbox.with_name(f".{inbox.name}.writing{os.getpid()}")
     log.info("demo: writing the synthetic site into %s", inbox)
-    write_demo_site(staging, seed=demo.seed, **demo.options)
+    try:
+        write_demo_site(staging, seed=demo.seed, **demo.options)
+    except (TypeError, ValueError) as exc:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise ConfigError(f"demo.options: {exc}") from None
     if inbox.exists():
         inbox.rmdir()  # empty (checked above)
     os.replace(staging, inbox)
+
