@@ -41,7 +41,14 @@ cameras:
     response: linear
 
 probe:                           # stages.unwrap.ProbeGeometry + output settings
-  sphere: detect                 # detect | {centre_x: 640.5, centre_y: 480.2, radius: 311.0} (pixels)
+  sphere: detect                 # detect (site calibration, relume calibrate) | {centre_x: 640.5, centre_y: 480.2, radius: 311.0} (px)
+  detect:                        # stages.unwrap_detect.DetectParams: the site calibration
+    min_radius_frac: 0.15        # radius range searched, fractions of the shorter image side
+    max_radius_frac: 0.5
+    max_frames: 64               # frames in the temporal median (evenly spaced)
+    min_confidence: 0.5          # below: the unwrap stops with the reason instead of guessing
+    search_px: 8.0               # per-frame rim check: window around the calibrated rim, px
+    seed: 0
   camera: perspective            # perspective | orthographic
   fov_deg: 16.0                  # probe camera's horizontal field of view (perspective)
   # focal_px: 1800.0             # or the focal length in pixels (overrides fov_deg)
@@ -61,11 +68,13 @@ classify:                        # stages.classify.ClassifyThresholds (+ measure
   structure_contrast: 0.08       #   RMS detail of natural-log luminance that counts as cloud
   structure_min_elevation_deg: 5.0   # lowest elevation measured, degrees
   structure_exclusion_deg: 12.0  #   and the cone left out around the sun, degrees
-  min_energy: 0.02               # total energy (sr x map radiance) below: too_dark
+  min_energy_fraction: 0.01      # total energy below this share of the site's lit median: too_dark
+  lit_fraction: 0.05             #   lit frames: energy above this share of the 95th percentile
   max_sun_fraction: 0.3          # share of the energy in the sun cone at or above: sun_only ...
   min_cloud_fraction: 0.01       #   ... unless this share of the sky is cloud-like
   max_sun_angle_deg: 10.0        # brightest spot further from the predicted sun (deg): broken
   max_nonfinite: 0               # more NaN/inf valid pixels: broken
+  max_rim_shift_px: 1.5          # probe rim further from the site calibration (px): broken (bumped)
   max_saturated_fraction: 0.01   # more clipped sky (solid-angle share): broken
   min_valid_fraction: 0.5        # less valid sphere (solid-angle share): broken
   reject_hidden_sun: true        # predicted sun in the blind spot / camera reflection (filled): broken

@@ -16,7 +16,7 @@ import sys
 from stages.errors import RelumeError
 
 COMMAND_MODULES = (
-    "run", "ingest", "watch", "status", "fit", "render", "export", "report", "bench", "capture",
+    "run", "ingest", "watch", "status", "calibrate", "fit", "render", "export", "report", "bench", "capture",
 )
 
 log = logging.getLogger("relume")

@@ -39,6 +39,7 @@ from stages.errors import RelumeError
 from stages.fit import FitParams
 from stages.tonemap import OPERATORS
 from stages.unwrap import ProbeGeometry
+from stages.unwrap_detect import DetectParams
 
 __all__ = ["Config", "load_config", "deep_merge", "CameraConfig", "ProbeConfig", "PairingConfig",
            "FitConfig", "RenderConfig", "StudyConfig", "StudySetting", "ExportConfig", "IngestConfig",
@@ -129,6 +130,37 @@ def _dataclass_fields(cls: type) -> dict[str, tuple[Any, Any]]:
     return out
 
 
+def _stage_section(cls: type, base: type[_Strict], doc: str) -> type[_Strict]:
+    """A strict model with ``cls``'s fields plus ``base``'s, checked by ``cls`` itself."""
+
+    def _check(self):
+        try:
+            _params(self, cls, base)
+        except (RelumeError, ValueError, TypeError) as exc:
+            raise ValueError(str(exc)) from None
+        return self
+
+    return create_model(f"{cls.__name__}Config", __base__=base, __doc__=doc,
+                        __validators__={"_stage_check": model_validator(mode="after")(_check)},
+                        **_dataclass_fields(cls))
+
+
+def _params(section: BaseModel, cls: type, base: type[BaseModel]):
+    """The stage dataclass ``cls`` built from the section's fields that ``base`` does not add."""
+    own = set(base.model_fields)
+    return cls(**{k: getattr(section, k) for k in type(section).model_fields if k not in own})
+
+
+class _DetectExtra(_Strict):
+    def params(self) -> DetectParams:
+        """The section as the stage's :class:`~stages.unwrap_detect.DetectParams`."""
+        return _params(self, DetectParams, _DetectExtra)
+
+
+DetectConfig = _stage_section(DetectParams, _DetectExtra,
+                              "Site probe calibration (stages.unwrap_detect.DetectParams).")
+
+
 class SphereConfig(_Strict):
     """The chrome sphere's image position, in pixels of the sky capture."""
 
@@ -139,7 +171,10 @@ class SphereConfig(_Strict):
 
 class _ProbeExtra(_Strict):
     sphere: Literal["detect"] | SphereConfig = Field(
-        "detect", description="'detect' (Hough + sub-pixel rim fit per frame) or fixed centre/radius")
+        "detect", description="'detect' (the site's calibration, found once from many frames and "
+                              "kept in the catalog; relume calibrate) or a pinned centre/radius")
+    detect: DetectConfig = Field(default_factory=DetectConfig,
+                                 description="settings of the site calibration and per-frame rim check")
     latlong_height: int = Field(64, ge=4, le=4096, description="output map height (width = 2x)")
     supersample: int = Field(4, ge=1, le=16, description="sub-samples per output pixel per axis")
     reflectance: float = Field(1.0, gt=0, le=1, description="mirror reflectance of the sphere")
@@ -197,27 +232,6 @@ class PairingConfig(_Strict):
         if value[0] >= value[1]:
             raise ValueError(f"expected [low, high] with low < high, got {list(value)}")
         return value
-
-
-def _stage_section(cls: type, base: type[_Strict], doc: str) -> type[_Strict]:
-    """A strict model with ``cls``'s fields plus ``base``'s, checked by ``cls`` itself."""
-
-    def _check(self):
-        try:
-            _params(self, cls, base)
-        except (RelumeError, ValueError, TypeError) as exc:
-            raise ValueError(str(exc)) from None
-        return self
-
-    return create_model(f"{cls.__name__}Config", __base__=base, __doc__=doc,
-                        __validators__={"_stage_check": model_validator(mode="after")(_check)},
-                        **_dataclass_fields(cls))
-
-
-def _params(section: BaseModel, cls: type, base: type[BaseModel]):
-    """The stage dataclass ``cls`` built from the section's fields that ``base`` does not add."""
-    own = set(base.model_fields)
-    return cls(**{k: getattr(section, k) for k in type(section).model_fields if k not in own})
 
 
 class _ClassifyExtra(_Strict):

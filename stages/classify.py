@@ -33,6 +33,13 @@ luminance is Rec. 709 Y of the linear RGB; non-finite and invalid pixels are lef
 - ``saturated_fraction``: solid-angle share of valid pixels flagged saturated.
 - ``nonfinite_count``: valid pixels with a NaN/inf channel.
 - ``valid_fraction``: solid-angle share of the sphere that is valid.
+
+``too_dark`` is relative to the site, not a number in camera units: a frame is too
+dark when its ``total_energy`` is below ``min_energy_fraction`` of the site's
+reference energy (:func:`site_reference_energy`: the median energy of the site's lit
+frames), so the same thresholds hold for any camera, exposure and unit. A frame
+whose probe rim moved from the site calibration by more than ``max_rim_shift_px``
+(``rim_shift_px``, measured by the unwrap) is ``broken``: the camera was bumped.
 """
 
 from __future__ import annotations
@@ -64,8 +71,12 @@ class ClassifyThresholds:
         The cloud-structure measure: window width (degrees), threshold on the local
         detail of natural-log luminance, lowest elevation (degrees) and the exclusion
         around the sun (degrees).
-    min_energy : float
-        ``total_energy`` below this is ``too_dark`` (same radiance units as the maps).
+    min_energy_fraction : float
+        ``total_energy`` below this fraction of the site's reference energy
+        (:func:`site_reference_energy`) is ``too_dark``.
+    lit_fraction : float
+        Frames with more than this fraction of the site's 95th-percentile energy count
+        as lit for the reference energy (their median).
     max_sun_fraction : float
         ``sun_fraction`` at or above this ...
     min_cloud_fraction : float
@@ -75,6 +86,8 @@ class ClassifyThresholds:
         further than this from the predicted sun is ``broken`` (wrong time or orientation).
     max_nonfinite : int
         More non-finite valid pixels than this is ``broken``.
+    max_rim_shift_px : float
+        A probe rim further than this from the site calibration (pixels) is ``broken``.
     max_saturated_fraction : float
         More saturated sky (solid-angle share) than this is ``broken`` (the sun
         alone is ~5e-6 of the sphere, but blurred over a few map pixels of a coarse map).
@@ -92,18 +105,20 @@ class ClassifyThresholds:
     structure_contrast: float = 0.08
     structure_min_elevation_deg: float = 5.0
     structure_exclusion_deg: float = 12.0
-    min_energy: float = 0.02
+    min_energy_fraction: float = 0.01
+    lit_fraction: float = 0.05
     max_sun_fraction: float = 0.3
     min_cloud_fraction: float = 0.01
     max_sun_angle_deg: float = 10.0
     max_nonfinite: int = 0
+    max_rim_shift_px: float = 1.5
     max_saturated_fraction: float = 0.01
     min_valid_fraction: float = 0.5
     reject_hidden_sun: bool = True
 
     def __post_init__(self) -> None:
         for name in ("max_sun_fraction", "min_cloud_fraction", "max_saturated_fraction",
-                     "min_valid_fraction"):
+                     "min_valid_fraction", "min_energy_fraction", "lit_fraction"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise InputError(f"{name}: expected a fraction in [0, 1], got {value}")
@@ -114,10 +129,12 @@ class ClassifyThresholds:
         if not -90.0 <= self.structure_min_elevation_deg < 90.0:
             raise InputError(f"structure_min_elevation_deg: expected [-90, 90), "
                              f"got {self.structure_min_elevation_deg}")
-        if self.min_energy < 0 or self.max_nonfinite < 0 or self.structure_contrast <= 0:
+        if not (self.max_rim_shift_px > 0 and np.isfinite(self.max_rim_shift_px)):
+            raise InputError(f"max_rim_shift_px: expected a finite number > 0, got {self.max_rim_shift_px}")
+        if self.max_nonfinite < 0 or self.structure_contrast <= 0:
             raise InputError(
-                f"min_energy/max_nonfinite/structure_contrast: expected >= 0, >= 0 and > 0, got "
-                f"{self.min_energy}, {self.max_nonfinite}, {self.structure_contrast}")
+                f"max_nonfinite/structure_contrast: expected >= 0 and > 0, got "
+                f"{self.max_nonfinite}, {self.structure_contrast}")
 
 
 def _local_mean(values: np.ndarray, mask: np.ndarray, size: int) -> np.ndarray:
@@ -226,12 +243,45 @@ def sky_measures(latlong_map: np.ndarray, valid: np.ndarray | None = None, *,
     return out
 
 
-def classify_sky(measures: dict[str, float], thresholds: ClassifyThresholds) -> tuple[str, str]:
+def site_reference_energy(energies, lit_fraction: float = 0.05) -> float:
+    """The site's reference energy: the median ``total_energy`` of its lit frames.
+
+    Lit frames have more than ``lit_fraction`` of the 95th percentile of the finite,
+    positive energies (the percentile, not the maximum, so a few absurd frames do
+    not move it). NaN without any such energy.
+
+    Parameters
+    ----------
+    energies : (N,) array of float, ``total_energy`` of the site's frames.
+    lit_fraction : float in [0, 1].
+
+    Returns
+    -------
+    float, same units as the energies.
+    """
+    e = np.asarray(energies, dtype=np.float64).ravel()
+    e = e[np.isfinite(e) & (e > 0)]
+    if e.size == 0:
+        return float("nan")
+    lit = e[e > lit_fraction * np.percentile(e, 95)]
+    return float(np.median(lit)) if lit.size else float(np.median(e))
+
+
+def classify_sky(measures: dict[str, float], thresholds: ClassifyThresholds, *,
+                 reference_energy: float | None = None) -> tuple[str, str]:
     """Label a sky frame from its :func:`sky_measures`.
 
     Checks in order: broken (non-finite pixels, too little valid sphere, too much
-    saturation, no energy, or, with ``check_sun``, a dominant point source far from
-    the predicted sun), too_dark, sun_only, else ok.
+    saturation, no energy, a probe rim off the site calibration, or, with
+    ``check_sun``, a dominant point source far from the predicted sun), too_dark,
+    sun_only, else ok.
+
+    Parameters
+    ----------
+    measures : dict from :func:`sky_measures` (plus ``rim_shift_px`` when measured).
+    thresholds : ClassifyThresholds
+    reference_energy : float, optional, the site's :func:`site_reference_energy`;
+        without it ``too_dark`` is not judged.
 
     Returns
     -------
@@ -253,8 +303,14 @@ def classify_sky(measures: dict[str, float], thresholds: ClassifyThresholds) -> 
                           f"{t.max_saturated_fraction}")
     if not np.isfinite(m["total_energy"]) or m["total_energy"] <= 0:
         return "broken", f"total_energy {m['total_energy']:.4g} is not a positive number"
-    if m["total_energy"] < t.min_energy:
-        return "too_dark", f"total_energy {m['total_energy']:.4g} < min_energy {t.min_energy}"
+    shift = m.get("rim_shift_px", float("nan"))
+    if shift is not None and shift > t.max_rim_shift_px:
+        return "broken", (f"probe rim {shift:.2f} px from the site calibration > max_rim_shift_px "
+                          f"{t.max_rim_shift_px} (camera bumped?)")
+    ref = reference_energy
+    if ref is not None and np.isfinite(ref) and ref > 0 and m["total_energy"] < t.min_energy_fraction * ref:
+        return "too_dark", (f"total_energy {m['total_energy']:.4g} is {m['total_energy'] / ref:.4f} of the "
+                            f"site's lit median {ref:.4g} < min_energy_fraction {t.min_energy_fraction}")
     if t.check_sun and t.reject_hidden_sun and m.get("sun_hidden") == 1.0:
         return "broken", ("the predicted sun lies in the probe's blind spot or camera reflection "
                           "(filled, so the map lacks its energy); reject_hidden_sun is on")

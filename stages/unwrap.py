@@ -42,17 +42,15 @@ import cv2
 import numpy as np
 
 from stages.errors import InputError, check_array
+from stages.unwrap_detect import DetectParams, calibrate_sphere
 
 CAMERA_MODELS = ("orthographic", "perspective")
 # Newton iterations for the reflection angle: the residual falls below 1e-12 rad
 # after 5 from the orthographic start; 8 leaves a margin for D close to 1.
 _NEWTON_ITERATIONS = 8
-_HOUGH_CANDIDATES = 5
 # make_unwrap_map works in bands of about this many sub-samples (bounded memory).
 _BAND_SUBSAMPLES = 1 << 20
 _MAX_REMAP_SIDE = 32767  # OpenCV remap maps are limited to SHRT_MAX per side
-# Fraction of radial lines whose outermost edge must lie within 1 px of the circle.
-_MIN_RIM_SUPPORT = 0.4
 
 
 @dataclass(frozen=True)
@@ -147,80 +145,11 @@ def camera_basis(heading_deg: float, tilt_deg: float) -> tuple[np.ndarray, np.nd
 
 # ----------------------------------------------------------------------------- detection
 
-def _tone_map(image: np.ndarray) -> np.ndarray:
-    """Luminance of an HDR image, log-compressed to [0, 255] float32 (robust to a sun)."""
-    lum = image @ np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
-    lum = np.maximum(lum, 0)
-    scale = float(np.percentile(lum, 50)) or float(lum.max()) or 1.0
-    t = np.log1p(lum / (0.1 * scale))
-    hi = float(np.percentile(t, 99.5)) or 1.0
-    return np.clip(255 * t / hi, 0, 255).astype(np.float32)
-
-
-def _fit_circle(px: np.ndarray, py: np.ndarray) -> tuple[float, float, float]:
-    """Algebraic (Kasa) least-squares circle through points."""
-    a = np.column_stack([px, py, np.ones(len(px))])
-    sol = np.linalg.lstsq(a, px ** 2 + py ** 2, rcond=None)[0]
-    cx, cy = sol[0] / 2, sol[1] / 2
-    return float(cx), float(cy), math.sqrt(max(sol[2] + cx ** 2 + cy ** 2, 0.0))
-
-
-def _rim_points(gray: np.ndarray, cx: float, cy: float, r: float,
-                n_rays: int = 360) -> tuple[np.ndarray, np.ndarray]:
-    """Sub-pixel outermost strong edge along radial lines around a circle guess."""
-    smooth = cv2.GaussianBlur(gray, (0, 0), 0.7)
-    angles = np.linspace(0, 2 * np.pi, n_rays, endpoint=False)
-    step = 0.25
-    radii = np.arange(0.9 * r, 1.1 * r, step)
-    ca, sa = np.cos(angles)[:, None], np.sin(angles)[:, None]
-    xs = (cx + ca * radii[None, :]).astype(np.float32)
-    ys = (cy + sa * radii[None, :]).astype(np.float32)
-    prof = cv2.remap(smooth, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    grad = np.abs(np.gradient(prof, axis=1))
-    # The rim is the outermost strong edge: reflections just inside it can be sharper.
-    peak = (grad[:, 1:-1] >= grad[:, :-2]) & (grad[:, 1:-1] >= grad[:, 2:])
-    strong = peak & (grad[:, 1:-1] >= 0.3 * grad.max(axis=1, keepdims=True))
-    k = grad.shape[1] - 2 - np.argmax(strong[:, ::-1], axis=1)
-    rows = np.arange(n_rays)
-    g0, g1, g2 = grad[rows, k - 1], grad[rows, k], grad[rows, k + 1]
-    denom = g0 - 2 * g1 + g2
-    safe = np.where(np.abs(denom) > 1e-12, denom, 1.0)
-    shift = np.where(np.abs(denom) > 1e-12, 0.5 * (g0 - g2) / safe, 0.0)
-    rr = radii[k] + np.clip(shift, -1, 1) * step
-    return cx + ca[:, 0] * rr, cy + sa[:, 0] * rr
-
-
-def _refine_rim(gray: np.ndarray, cx: float, cy: float, r: float, *,
-                tolerance_px: float = 1.0, trials: int = 300,
-                seed: int = 0) -> tuple[tuple[float, float, float], float]:
-    """Circle fitted to rim edge points robustly (RANSAC, then least squares on
-    the inliers); returns the circle and its inlier fraction."""
-    px, py = _rim_points(gray, cx, cy, r)
-    rng = np.random.default_rng(seed)
-    i, j, k = rng.integers(0, len(px), size=(3, trials))
-    ax, ay, bx, by, qx, qy = px[i], py[i], px[j], py[j], px[k], py[k]
-    # Circles through each random triple (circumcentres), all trials at once.
-    d = 2 * (ax * (by - qy) + bx * (qy - ay) + qx * (ay - by))
-    ok = np.abs(d) > 1e-9
-    d = np.where(ok, d, 1.0)
-    a2, b2, q2 = ax * ax + ay * ay, bx * bx + by * by, qx * qx + qy * qy
-    ux = (a2 * (by - qy) + b2 * (qy - ay) + q2 * (ay - by)) / d
-    uy = (a2 * (qx - bx) + b2 * (ax - qx) + q2 * (bx - ax)) / d
-    ur = np.hypot(ax - ux, ay - uy)
-    inliers = np.abs(np.hypot(px[None, :] - ux[:, None], py[None, :] - uy[:, None])
-                     - ur[:, None]) < tolerance_px
-    inliers &= ok[:, None]
-    best = inliers[np.argmax(inliers.sum(axis=1))]
-    if best.sum() < 8:
-        return (cx, cy, r), 0.0
-    circle = _fit_circle(px[best], py[best])
-    inl = np.abs(np.hypot(px - circle[0], py - circle[1]) - circle[2]) < tolerance_px
-    return _fit_circle(px[inl], py[inl]) if inl.sum() >= 8 else circle, float(inl.mean())
-
-
 def detect_sphere(image: np.ndarray, *, radius_range: tuple[float, float] | None = None,
                   name: str = "image") -> tuple[float, float, float]:
-    """Find the chrome sphere's outline: Hough circles, refined to sub-pixel on the rim.
+    """Find the chrome sphere's outline in one photograph (:mod:`stages.unwrap_detect` on a
+    single frame; a site calibrates from many frames with
+    :func:`stages.unwrap_detect.calibrate_sphere`).
 
     Parameters
     ----------
@@ -237,31 +166,22 @@ def detect_sphere(image: np.ndarray, *, radius_range: tuple[float, float] | None
     Raises
     ------
     InputError
-        "no sphere found in <name>" when no circle is detected, or bad pixels.
+        "no sphere found in <name>" when no circle is found or the one found is doubtful
+        (confidence below the default ``min_confidence``), or bad pixels.
     """
-    image = check_array(name, image, ndim=3, last=3, finite=True).astype(np.float32, copy=False)
-    h, w = image.shape[:2]
-    lo, hi = radius_range or (0.15 * min(h, w), 0.5 * min(h, w))
-    gray = _tone_map(image)
-    blurred = cv2.GaussianBlur(gray.astype(np.uint8), (0, 0), 1.5)
-    circles = cv2.HoughCircles(blurred, cv2.HOUGH_GRADIENT_ALT, dp=1.5, minDist=2,
-                               param1=100, param2=0.5, minRadius=int(lo),
-                               maxRadius=int(math.ceil(hi)))
-    if circles is None or len(circles) == 0:
-        raise InputError(f"no sphere found in {name}: no circle of radius {lo:.0f}-{hi:.0f} px "
-                         f"in the {w}x{h} image")
-    best, support = None, 0.0
-    for cx, cy, r in circles[0, :_HOUGH_CANDIDATES].astype(float):
-        for _ in range(3):  # re-centre the radial lines on the refined circle
-            (cx, cy, r), frac = _refine_rim(gray, cx, cy, r)
-        if frac > support and lo * 0.9 <= r <= hi * 1.1:
-            best, support = (cx, cy, r), frac
-    if best is None or support < _MIN_RIM_SUPPORT:
-        raise InputError(f"no sphere found in {name}: no circle of radius {lo:.0f}-{hi:.0f} px "
-                         f"has a rim edge along {100 * _MIN_RIM_SUPPORT:.0f}% of its outline "
-                         f"(best {100 * support:.0f}%)")
-    cx, cy, r = best
-    return cx, cy, r
+    image = check_array(name, image, ndim=3, last=3, finite=True)
+    side = min(image.shape[:2])
+    lo, hi = radius_range or (0.15 * side, 0.5 * side)
+    params = DetectParams(min_radius_frac=lo / side, max_radius_frac=min(hi / side, 1.0))
+    try:
+        found = calibrate_sphere([image], params)
+    except InputError as exc:
+        raise InputError(f"no sphere found in {name}: {str(exc).removeprefix('no sphere found: ')}") from None
+    if found.confidence < params.min_confidence:
+        raise InputError(f"no sphere found in {name}: the best circle (centre {found.centre_x:.1f}, "
+                         f"{found.centre_y:.1f}, radius {found.radius:.1f} px) is doubtful, confidence "
+                         f"{found.confidence:.2f} ({found.reason})")
+    return found.circle
 
 
 # ----------------------------------------------------------------------------- inverse map
@@ -296,8 +216,9 @@ def reflection_angle(beta: np.ndarray, distance: float) -> np.ndarray:
     return theta
 
 
-def _cutoff_beta(distance: float, cutoff_deg: float) -> float:
-    """Largest valid ``beta``: where the angle of incidence reaches the cutoff."""
+def cutoff_beta(distance: float, cutoff_deg: float) -> float:
+    """Largest valid ``beta`` (radians, from the way back to the camera): where the angle of
+    incidence reaches ``cutoff_deg`` for a camera ``distance`` sphere radii away."""
     cutoff = math.radians(cutoff_deg)
     if math.isinf(distance):
         return 2 * cutoff
@@ -346,7 +267,7 @@ def direction_to_sphere_pixel(d: np.ndarray, geometry: ProbeGeometry,
         depth = ray @ forward
         x = geometry.centre_x + focal * (ray @ right) / depth
         y = geometry.centre_y - focal * (ray @ up) / depth
-    valid = beta <= _cutoff_beta(dist, geometry.grazing_cutoff_deg)
+    valid = beta <= cutoff_beta(dist, geometry.grazing_cutoff_deg)
     return x, y, valid
 
 

@@ -85,7 +85,8 @@ def test_a_missing_rotation_map_stops_at_load_with_the_key(tmp_path):
 
 
 def test_a_probe_without_a_sphere_fails_naming_the_users_file(tmp_path, capsys):
-    """The unwrap failure must name the capture in the inbox, not relume's working copy."""
+    """The site calibration stops the unwrap naming the captures in the inbox, not relume's
+    working copies (issue 11: no unwrap from a guessed circle)."""
     probe = tmp_path / "inbox" / "sky" / "probe-2026-07-02T12-05-00.exr"
     probe.parent.mkdir(parents=True)
     write_image(probe, np.random.default_rng(5).random((60, 80, 3)).astype(np.float32))
@@ -93,10 +94,10 @@ def test_a_probe_without_a_sphere_fails_naming_the_users_file(tmp_path, capsys):
     site = {**SITE, "cameras": {"sky": {"filename_time_pattern": "probe-%Y-%m-%dT%H-%M-%S"}, "city": {}},
             "probe": {"sphere": "detect", "camera": "orthographic"}, "ingest": {"settle": "0s"}}
     config = _write(tmp_path, site)
-    assert main(["run", str(config), "--to", "unwrap", "--no-progress"]) == 0
-    assert main(["status", str(config)]) == 0
-    failures = capsys.readouterr().out.split("failures")[1]
-    assert f"no sphere found in {probe}: no circle" in failures
+    assert main(["run", str(config), "--to", "unwrap", "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "probe calibration from 1 sky frame(s)" in err and str(probe) in err, err
+    assert "no sphere found" in err or "confidence" in err
 
 
 def test_the_site_template_documents_every_classify_and_fit_key():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from stages import latlong
-from stages.classify import LABELS, ClassifyThresholds, classify_sky, sky_measures
+from stages.classify import LABELS, ClassifyThresholds, classify_sky, site_reference_energy, sky_measures
 from stages.errors import InputError
 from stages.synthetic.sky import sky_sequence, sun_solid_angle
 
@@ -24,9 +24,13 @@ def skies():
     return seq
 
 
+def _reference(seq):
+    return site_reference_energy([sky_measures(m)["total_energy"] for m in seq.maps])
+
+
 def _label(seq, i):
     m = sky_measures(seq.maps[i], sun_direction=seq.sun_direction[i])
-    return classify_sky(m, ClassifyThresholds()), m
+    return classify_sky(m, ClassifyThresholds(), reference_energy=_reference(seq)), m
 
 
 def test_known_classes(skies):
@@ -38,7 +42,7 @@ def test_known_classes(skies):
     (label, why), m_over = _label(skies, 2)
     assert label == "ok", why
     (label, why), _ = _label(skies, 3)
-    assert label == "too_dark" and "min_energy" in why
+    assert label == "too_dark" and "min_energy_fraction" in why and "lit median" in why
     assert m_cloud["cloud_fraction"] > 5 * m_clear["cloud_fraction"]
     assert m_over["sun_fraction"] < 0.1 < m_clear["sun_fraction"]
     assert m_clear["sun_angle_deg"] < 0.5 * 180.0 / H  # half a pixel
@@ -105,9 +109,22 @@ def test_thresholds_drive_the_decision(skies):
     m = sky_measures(skies.maps[0], sun_direction=skies.sun_direction[0])
     lenient = dataclasses.replace(ClassifyThresholds(), max_sun_fraction=0.99)
     assert classify_sky(m, lenient)[0] == "ok"
-    dark = dataclasses.replace(ClassifyThresholds(), min_energy=1e6)
-    assert classify_sky(m, dark)[0] == "too_dark"
+    dark = dataclasses.replace(ClassifyThresholds(), min_energy_fraction=1.0)
+    assert classify_sky(m, dark, reference_energy=2 * m["total_energy"])[0] == "too_dark"
+    assert classify_sky(m, dark)[0] != "too_dark"  # no site reference: too_dark is not judged
+    bumped = {**m, "rim_shift_px": 2.5}
+    label, why = classify_sky(bumped, ClassifyThresholds())
+    assert label == "broken" and "2.50 px" in why and "max_rim_shift_px" in why
     assert set(LABELS) == {"ok", "sun_only", "too_dark", "broken"}
+
+
+def test_the_reference_energy_is_the_median_of_the_lit_frames():
+    # Nights and a few absurd frames do not move it; the same site in other units scales it.
+    lit = np.array([10.0, 12.0, 14.0, 16.0, 18.0])
+    energies = np.concatenate([lit, [1e-4, 2e-4, 0.0, np.nan, 3e-3]])
+    assert site_reference_energy(energies) == pytest.approx(float(np.median(lit)))
+    assert site_reference_energy(1e3 * energies) == pytest.approx(1e3 * float(np.median(lit)))
+    assert np.isnan(site_reference_energy([0.0, np.nan]))
 
 
 def test_bad_inputs():

@@ -1,17 +1,23 @@
 """Runner of the ``classify`` stage: ok / sun_only / too_dark / broken per sky frame (:mod:`stages.classify`).
 
-Input: ``fill/<key>.exr`` (R, G, B, F filled, S saturated) and the capture's camera
-time (for the predicted sun direction, ``classify.check_sun``). The measured values,
-the label and its reason go into the catalog (table ``classification``); a changed
-threshold re-labels every frame.
+Input: ``fill/<key>.exr`` (R, G, B, F filled, S saturated), the capture's camera
+time (for the predicted sun direction, ``classify.check_sun``) and the unwrap's
+rim check (``rim_shift_px``: a bumped camera is ``broken``). ``too_dark`` is judged
+against the site's own energies (:func:`stages.classify.site_reference_energy`, the
+median of its lit frames, rounded to two significant digits so that every new frame
+does not relabel the site); the reference is part of the stage's parameters, so when
+it moves every frame is relabelled. The measured values, the label and its reason
+go into the catalog (table ``classification``); a changed threshold re-labels every frame.
 """
 
 from __future__ import annotations
 
+import math
+
 from pipeline.imageio import read_channels
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
-from stages.classify import classify_sky, sky_measures
+from stages.classify import classify_sky, site_reference_energy, sky_measures
 from stages.solar import solar_position, sun_direction
 
 STAGE = "classify"
@@ -20,21 +26,55 @@ PREVIOUS = "fill"
 
 def run(ctx: RunContext) -> StageSummary:
     cfg = ctx.config
-    params = {"classify": cfg.classify.model_dump(mode="json"), "site": cfg.site.model_dump(mode="json")}
     items = []
+    unwraps = ctx.catalog.stage_records("unwrap")
     for key, rec in upstream(ctx, PREVIOUS).items():
         cap = ctx.catalog.capture(key)
-        items.append(WorkItem(key=key, input_hash=hash_json([rec.output_hash, cap.timestamp_utc]),
-                              payload=(rec.output_path, cap.timestamp_utc)))
-    summary = run_items(ctx, STAGE, items, params, lambda item: _classify(ctx, item, params))
+        shift = unwraps[key].values.get("rim_shift_px") if key in unwraps else None
+        items.append(WorkItem(key=key, input_hash=hash_json([rec.output_hash, cap.timestamp_utc, shift]),
+                              payload=(rec.output_path, cap.timestamp_utc, shift)))
+    measured = _measure_changed(ctx, items)
+    known = ctx.catalog.classifications()
+    energies = [measured[i.key]["total_energy"] if i.key in measured else known[i.key][2]["total_energy"]
+                for i in items if i.key in measured or i.key in known]
+    reference = _two_digits(site_reference_energy(energies, cfg.classify.thresholds().lit_fraction))
+    params = {"classify": cfg.classify.model_dump(mode="json"), "site": cfg.site.model_dump(mode="json"),
+              "reference_energy": reference}
+    summary = run_items(ctx, STAGE, items, params,
+                        lambda item: _classify(ctx, item, params, measured.get(item.key)))
     counts = ctx.catalog.class_counts()
     summary.note = ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+    if reference is not None:
+        summary.note += f"; site lit median energy {reference:.3g}"
     return summary
 
 
-def _classify(ctx: RunContext, item: WorkItem, params: dict) -> ItemResult:
+def _two_digits(value: float) -> float | None:
+    if not (math.isfinite(value) and value > 0):
+        return None
+    return float(f"{value:.2g}")
+
+
+def _measure_changed(ctx: RunContext, items: list[WorkItem]) -> dict[str, dict]:
+    """Measures of the items whose input changed since they were classified (the others' are
+    in the catalog), for the site's reference energy."""
+    known = ctx.catalog.classifications()
+    records = ctx.catalog.stage_records(STAGE)
+    out = {}
+    for item in items:
+        rec = records.get(item.key)
+        if item.key in known and rec is not None and rec.input_hash == item.input_hash:
+            continue
+        try:
+            out[item.key] = _measures(ctx, item)
+        except Exception:  # noqa: BLE001 - the item's own pass records why it fails
+            continue
+    return out
+
+
+def _measures(ctx: RunContext, item: WorkItem) -> dict:
     cfg = ctx.config
-    path, when = item.payload
+    path, when, shift = item.payload
     pixels, _ = read_channels(path, ("R", "G", "B", "F", "S"))
     sun = None
     thresholds = cfg.classify.thresholds()
@@ -43,7 +83,14 @@ def _classify(ctx: RunContext, item: WorkItem, params: dict) -> ItemResult:
         sun = sun_direction(elevation, azimuth, cfg.site.north_heading_deg)[0]
     measures = sky_measures(pixels[..., :3], valid=pixels[..., 3] < 0.5, saturated=pixels[..., 4] > 0.5,
                             sun_direction=sun, params=thresholds)
-    label, reason = classify_sky(measures, thresholds)
+    measures["rim_shift_px"] = float("nan") if shift is None else float(shift)
+    return measures
+
+
+def _classify(ctx: RunContext, item: WorkItem, params: dict, measures: dict | None) -> ItemResult:
+    measures = measures if measures is not None else _measures(ctx, item)
+    label, reason = classify_sky(measures, ctx.config.classify.thresholds(),
+                                 reference_energy=params["reference_energy"])
 
     def commit() -> None:
         ctx.catalog.set_classification(item.key, label, reason, measures, hash_json(params))

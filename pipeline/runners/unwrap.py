@@ -3,57 +3,220 @@
 Input per sky capture: its HDR image ``hdr/sky/<key>.exr`` (channels R, G, B, S with
 S = 1 where the bracket was clipped in every exposure). Output ``unwrap/<key>.exr``:
 channels R, G, B (lat-long radiance), V (1 where the sphere shows the direction) and
-S (the saturation mask carried to the map). The sphere is detected per frame
-(``probe.sphere: detect``) or taken from the config; the unwrap map (the expensive
-part) is built once per geometry and image size within a run.
+S (the saturation mask carried to the map).
+
+Every frame is unwrapped with the **site's probe calibration**: the circle pinned in
+the config (``probe.sphere``), or, with ``probe.sphere: detect``, the circle found
+once from many frames (:func:`stages.unwrap_detect.calibrate_sphere`) and kept in
+the catalog with the frames it came from (:func:`site_calibration`; ``relume
+calibrate`` redoes it). It is redone by itself when the probe images change size,
+the detection settings change, or the site has at least twice as many frames as the
+calibration saw (while under ``probe.detect.max_frames``). A calibration below
+``probe.detect.min_confidence`` stops the stage with the reason instead of guessing.
+Each frame's rim is checked against the circle (:func:`stages.unwrap_detect.check_frame`);
+the measured shift goes to the classifier, which labels a bumped frame ``broken``.
+The unwrap map (the expensive part) is built once per run.
 """
 
 from __future__ import annotations
 
+import logging
+import math
+from collections import Counter
+
 import numpy as np
 
-from pipeline.imageio import read_channels, write_latlong_exr
 from pipeline.config import SphereConfig
-from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, run_items, same_time,
-                              upstream)
-from stages.unwrap import apply_unwrap_map, detect_sphere, make_unwrap_map
+from pipeline.errors import ImageFileError
+from pipeline.imageio import read_channels, write_latlong_exr
+from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
+                              same_time, upstream)
+from stages.errors import InputError
+from stages.unwrap import apply_unwrap_map, make_unwrap_map
+from stages.unwrap_detect import SphereCalibration, calibrate_sphere, check_frame, pinned_calibration
 
+log = logging.getLogger(__name__)
 
 STAGE = "unwrap"
 PREVIOUS = "hdr"
+#: Pinned circles: frames read to measure the rim's step for the per-frame check.
+_PINNED_STEP_FRAMES = 8
+
+
+def sky_frames(ctx: RunContext) -> tuple[list[tuple[str, str]], tuple[int, int] | None]:
+    """``[(key, hdr path)]`` of the sky frames of the site's usual size (sorted by key), and that
+    size as (H, W) (None without frames)."""
+    recs = {k: r for k, r in upstream(ctx, PREVIOUS).items() if k.startswith("sky-")}
+    sizes = Counter((r.values.get("height"), r.values.get("width")) for r in recs.values())
+    if not sizes:
+        return [], None
+    shape = sizes.most_common(1)[0][0]
+    return [(k, r.output_path) for k, r in sorted(recs.items())
+            if (r.values.get("height"), r.values.get("width")) == shape], shape
+
+
+def _read_frames(files: list[tuple[str, str]], n: int) -> tuple[list[str], list[np.ndarray]]:
+    picks = np.unique(np.linspace(0, len(files) - 1, min(n, len(files))).round().astype(int))
+    keys = [files[i][0] for i in picks]
+    return keys, [read_channels(files[i][1], ("R", "G", "B"))[0] for i in picks]
+
+
+def site_calibration(ctx: RunContext, *, force: bool = False, check: bool = True
+                     ) -> SphereCalibration | None:
+    """The site's probe calibration: pinned, stored in the catalog, or computed now (and stored).
+
+    Returns None when there is no sky frame yet. ``force`` recomputes a detected one.
+
+    Raises
+    ------
+    InputError
+        With ``check``, the calibration's confidence is below
+        ``probe.detect.min_confidence`` (the message gives the circle, the confidence
+        and what limits it); no circle at all.
+    """
+    probe = ctx.config.probe
+    files, shape = sky_frames(ctx)
+    if shape is None:
+        return None
+    params = probe.detect.params()
+    if isinstance(probe.sphere, SphereConfig):
+        circle = (probe.sphere.centre_x, probe.sphere.centre_y, probe.sphere.radius)
+        return pinned_calibration(circle, shape, _read_frames(files, _PINNED_STEP_FRAMES)[1])
+    source = frames_named(ctx, files)
+    try:
+        calibration = _detected(ctx, files, shape, params, force)
+    except InputError as exc:
+        raise InputError(f"probe calibration from {source}: {exc}") from None
+    if check:
+        require_confidence(calibration, params.min_confidence, source)
+    return calibration
+
+
+def frames_named(ctx: RunContext, files: list[tuple[str, str]]) -> str:
+    """"N sky frame(s) (<inbox path>, ...)" for messages."""
+    named = ", ".join(ctx.catalog.capture(k).path for k, _ in files[:3])
+    return f"{len(files)} sky frame(s) ({named}{', ...' if len(files) > 3 else ''})"
+
+
+def _detected(ctx: RunContext, files: list[tuple[str, str]], shape: tuple[int, int], params,
+              force: bool) -> SphereCalibration:
+    params_hash = hash_json(params)
+    stored = ctx.catalog.latest_calibration()
+    if (not force and stored is not None and stored.params_hash == params_hash
+            and (stored.image_height, stored.image_width) == tuple(shape)
+            and not (len(stored.frames) < params.max_frames and len(files) >= 2 * len(stored.frames))):
+        calibration = _from_record(stored)
+    else:
+        keys, frames = _read_frames(files, params.max_frames)
+        calibration = calibrate_sphere(frames, params)
+        details = {"reason": calibration.reason, "scores": calibration.scores,
+                   "support": calibration.support, "residual_px": calibration.residual_px,
+                   "spread_px": None if math.isnan(calibration.spread_px) else calibration.spread_px,
+                   "rim_step": calibration.rim_step}
+        ctx.catalog.save_calibration(image_size=(shape[1], shape[0]), circle=calibration.circle,
+                                     confidence=calibration.confidence, frames=keys,
+                                     input_hash=hash_json(keys), params_hash=params_hash,
+                                     details=details, run_id=ctx.run_id)
+        log.info("probe calibration from %d frame(s): centre (%.2f, %.2f) px, radius %.2f px, "
+                 "confidence %.2f (%s)", len(keys), *calibration.circle, calibration.confidence,
+                 calibration.reason)
+    return calibration
+
+
+def require_confidence(calibration: SphereCalibration, min_confidence: float, source: str) -> None:
+    """Raise :class:`InputError` (what was found from ``source``, why it is doubtful, what to do)
+    below the bar."""
+    if calibration.confidence >= min_confidence:
+        return
+    cx, cy, r = calibration.circle
+    raise InputError(
+        f"probe calibration from {source}: confidence {calibration.confidence:.2f} < probe.detect.min_confidence "
+        f"{min_confidence} for the circle centre ({cx:.1f}, {cy:.1f}) px, radius {r:.1f} px "
+        f"({calibration.reason}); not unwrapping from a doubtful circle. Check the overlay of "
+        "`relume calibrate CONFIG`, or pin probe.sphere {centre_x, centre_y, radius} in the config")
+
+
+def _from_record(rec) -> SphereCalibration:
+    d = rec.details
+    return SphereCalibration(
+        centre_x=rec.centre_x, centre_y=rec.centre_y, radius=rec.radius, confidence=rec.confidence,
+        reason=d["reason"], scores=d["scores"], support=d["support"], residual_px=d["residual_px"],
+        spread_px=math.nan if d["spread_px"] is None else d["spread_px"], rim_step=d["rim_step"],
+        image_shape=(rec.image_height, rec.image_width), n_frames=len(rec.frames))
 
 
 def run(ctx: RunContext) -> StageSummary:
     probe = ctx.config.probe
-    params = probe.model_dump(mode="json", exclude={"occlusion_mask", "fill_method"})
-    maps: dict = {}  # (geometry, image shape) -> UnwrapMap, for this run only
     items = [WorkItem(key=k, input_hash=r.output_hash, payload=r.output_path)
              for k, r in upstream(ctx, PREVIOUS).items() if k.startswith("sky-")]
-    return run_items(ctx, STAGE, items, params, lambda item: _unwrap(ctx, item, maps))
+    calibration = site_calibration(ctx) if items else None
+    if calibration is None:
+        return run_items(ctx, STAGE, [], {}, lambda item: ItemResult())
+    params = {**probe.model_dump(mode="json", exclude={"occlusion_mask", "fill_method"}),
+              "circle": [round(v, 4) for v in calibration.circle]}
+    maps: dict = {}  # image shape -> UnwrapMap, for this run only
+    summary = run_items(ctx, STAGE, items, params, lambda item: _unwrap(ctx, item, calibration, maps))
+    summary.note = (f"circle ({calibration.centre_x:.2f}, {calibration.centre_y:.2f}) r "
+                    f"{calibration.radius:.2f} px, confidence {calibration.confidence:.2f}")
+    return summary
 
 
-def _unwrap(ctx: RunContext, item: WorkItem, maps: dict) -> ItemResult:
+def _unwrap(ctx: RunContext, item: WorkItem, calibration: SphereCalibration, maps: dict) -> ItemResult:
     probe = ctx.config.probe
     pixels, info = read_channels(item.payload, ("R", "G", "B", "S"))
     image, saturated = pixels[..., :3], pixels[..., 3]
     name = ctx.catalog.capture(item.key).path  # errors name the user's capture, not our copy
-    if isinstance(probe.sphere, SphereConfig):
-        cx, cy, r = probe.sphere.centre_x, probe.sphere.centre_y, probe.sphere.radius
-    else:
-        # Detection is good to ~0.5 px; a 0.25 px grid lets frames share one map.
-        cx, cy, r = (round(4 * v) / 4 for v in detect_sphere(image, name=name))
-    geometry = probe.geometry(cx, cy, r)
-    key = (geometry, image.shape)
-    if key not in maps:
-        maps[key] = make_unwrap_map(geometry, image.shape, probe.latlong_height,
-                                    supersample=probe.supersample)
-    umap = maps[key]
+    if image.shape[:2] != tuple(calibration.image_shape):
+        raise ImageFileError(f"{name}: probe image is {image.shape[1]}x{image.shape[0]}, the site's "
+                             f"probe images (and calibration) are {calibration.image_shape[1]}x"
+                             f"{calibration.image_shape[0]}; left out")
+    check = check_frame(image, calibration, probe.detect.params(), name=name)
+    if image.shape not in maps:
+        maps[image.shape] = make_unwrap_map(probe.geometry(*calibration.circle), image.shape,
+                                            probe.latlong_height, supersample=probe.supersample)
+    umap = maps[image.shape]
     latlong, valid = apply_unwrap_map(image, umap, reflectance=probe.reflectance, name=name)
     sat_map, _ = apply_unwrap_map(np.repeat(saturated[..., None], 3, axis=2), umap, name=name)
     out = np.concatenate([latlong, valid[..., None].astype(np.float32),
                           (sat_map[..., :1] > 0).astype(np.float32)], axis=2)
     path = write_latlong_exr(ctx.workdir.unwrap(item.key), out, attributes=same_time(info),
                              channels=("R", "G", "B", "V", "S"))
+    finite = lambda v: None if math.isnan(v) else float(v)  # noqa: E731
     return ItemResult(output_path=path, values={
-        "centre_x": float(cx), "centre_y": float(cy), "radius": float(r),
-        "valid_fraction": float(valid.mean())})
+        "centre_x": calibration.centre_x, "centre_y": calibration.centre_y,
+        "radius": calibration.radius, "valid_fraction": float(valid.mean()),
+        "rim_shift_px": finite(check.shift_px), "rim_check": check.reason})
+
+
+def probe_to_latlong(config, image: np.ndarray, calibration: SphereCalibration, *, name: str = "probe"
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A new sphere photograph of this site's probe -> filled lat-long map, with the site's
+    calibration and the config's probe, occlusion and fill settings (as the unwrap and
+    fill stages do).
+
+    Returns
+    -------
+    latlong : (h, 2h, 3) float32 filled radiance; valid : (h, 2h) bool (measured, not
+    filled); camera : (h, 2h) bool, the camera's reflection.
+    """
+    from pipeline.runners.fill import _read_mask
+    from stages.fill import detect_camera_reflection, fill_latlong
+
+    probe = config.probe
+    if image.shape[:2] != tuple(calibration.image_shape):
+        raise ImageFileError(f"{name}: probe image is {image.shape[1]}x{image.shape[0]}, the site's "
+                             f"calibration is for {calibration.image_shape[1]}x"
+                             f"{calibration.image_shape[0]}")
+    check = check_frame(image, calibration, probe.detect.params(), name=name)
+    if check.shift_px > config.classify.thresholds().max_rim_shift_px:
+        log.warning("%s: %s; the probe camera may have moved since the site was calibrated", name,
+                    check.reason)
+    geometry = probe.geometry(*calibration.circle)
+    umap = make_unwrap_map(geometry, image.shape, probe.latlong_height, supersample=probe.supersample)
+    latlong, valid = apply_unwrap_map(image, umap, reflectance=probe.reflectance, name=name)
+    if probe.occlusion_mask is not None:
+        camera = _read_mask(probe.occlusion_mask, probe.latlong_height)
+    else:
+        camera = detect_camera_reflection(latlong, valid, -geometry.basis()[2])
+    filled = fill_latlong(latlong, valid, camera_mask=camera, method=probe.fill_method)
+    return filled.latlong, valid & ~camera, camera

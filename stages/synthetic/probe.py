@@ -12,8 +12,11 @@ at ``D`` sphere radii, or orthographic). The camera body is modelled as a dark
 sphere around the camera's centre of projection, seen from the probe at angular
 radius ``camera_blob_deg``: reflected rays that hit it show the body's radiance
 instead of the sky (the dark compact blob at the sphere's centre). Pixels off the
-sphere show a dim, seeded, textured background. The blind spot behind the sphere
-is never rendered, as in a real photograph.
+sphere show a dim, seeded, textured background, or (``background="sky"``) the
+environment seen directly along the camera ray, as on a rooftop where the sky is
+visible all around the sphere. The blind spot behind the sphere is never rendered,
+as in a real photograph. A chrome ``reflectance`` below 1 darkens the sphere, and
+seeded relative ``noise`` imitates a sensor.
 """
 
 from __future__ import annotations
@@ -60,7 +63,7 @@ def sample_latlong_bilinear(latlong: np.ndarray, d: np.ndarray) -> np.ndarray:
 
 def _trace(px: np.ndarray, py: np.ndarray, geometry: ProbeGeometry, size: int,
            blob_cos: float, blob_radius: float):
-    """Reflected ray of each sub-pixel position: (dirs, on_sphere, hits_camera)."""
+    """Reflected ray of each sub-pixel position: (dirs, on_sphere, hits_camera, camera_ray)."""
     right, up, forward = geometry.basis()
     dist = geometry.distance(size)
     if math.isinf(dist):
@@ -73,7 +76,7 @@ def _trace(px: np.ndarray, py: np.ndarray, geometry: ProbeGeometry, size: int,
         w = np.broadcast_to(forward, normal.shape)
         refl = w - 2 * np.sum(w * normal, axis=1, keepdims=True) * normal
         hits = refl @ (-forward) > blob_cos
-        return refl, on, hits
+        return refl, on, hits, w
     focal = geometry.focal_length(size)
     w = (forward[None, :] + ((px - geometry.centre_x) / focal)[:, None] * right
          - ((py - geometry.centre_y) / focal)[:, None] * up)
@@ -89,7 +92,7 @@ def _trace(px: np.ndarray, py: np.ndarray, geometry: ProbeGeometry, size: int,
     rel = normal - origin[None, :]
     hb = np.sum(refl * rel, axis=1)
     hits = (hb < 0) & (hb * hb - (np.sum(rel * rel, axis=1) - blob_radius ** 2) >= 0)
-    return refl, on, hits
+    return refl, on, hits, w
 
 
 def _smooth_noise(size: int, rng: np.random.Generator, cells: int = 8) -> np.ndarray:
@@ -104,8 +107,9 @@ def _smooth_noise(size: int, rng: np.random.Generator, cells: int = 8) -> np.nda
 
 def render_probe(latlong: Environment, geometry: ProbeGeometry, size: int, *,
                  camera_blob: bool = True, camera_blob_deg: float = 6.0,
-                 camera_albedo: float = 0.03, background: float | None = None,
-                 supersample: int = 4, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                 camera_albedo: float = 0.03, background: float | str | None = None,
+                 supersample: int = 4, reflectance: float = 1.0, noise: float = 0.0,
+                 seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Photograph of a chrome sphere reflecting an environment (paper §6 setup).
 
     Parameters
@@ -119,10 +123,13 @@ def render_probe(latlong: Environment, geometry: ProbeGeometry, size: int, *,
     camera_blob : bool, render the camera body's reflection.
     camera_blob_deg : float, angular radius of the camera body seen from the sphere.
     camera_albedo : float, body radiance as a fraction of the environment's mean.
-    background : float, optional, radiance off the sphere (default 0.3 x the
-        environment's mean, with seeded texture).
+    background : float or "sky", optional, radiance off the sphere (default 0.3 x the
+        environment's mean, with seeded texture); "sky": the environment itself,
+        seen directly along each camera ray.
     supersample : int, rays per pixel along each axis (box-filtered).
-    seed : int, seeds the body's and the background's texture.
+    reflectance : float in (0, 1], the mirror's reflectance (scales the sphere).
+    noise : float >= 0, relative standard deviation of seeded Gaussian sensor noise.
+    seed : int, seeds the body's and the background's texture and the noise.
 
     Returns
     -------
@@ -138,6 +145,11 @@ def render_probe(latlong: Environment, geometry: ProbeGeometry, size: int, *,
         env = lambda d: sample_latlong_bilinear(arr, d)  # noqa: E731
     if size < 8 or supersample < 1:
         raise InputError(f"size/supersample: expected >= 8 / >= 1, got {size}/{supersample}")
+    if not 0 < reflectance <= 1 or not noise >= 0:
+        raise InputError(f"reflectance/noise: expected (0, 1] / >= 0, got {reflectance}/{noise}")
+    if isinstance(background, str) and background != "sky":
+        raise InputError(f"background: expected a radiance or 'sky', got {background!r}")
+    direct = background == "sky"
     rng = np.random.default_rng(seed)
     dist = geometry.distance(size)
     blob = math.radians(camera_blob_deg) if camera_blob else 0.0
@@ -145,7 +157,9 @@ def render_probe(latlong: Environment, geometry: ProbeGeometry, size: int, *,
     blob_cos = math.cos(blob) if camera_blob else 2.0
     mean_env = float(np.mean(env(_fibonacci_directions(4096)), axis=0).mean())
     body = camera_albedo * mean_env * (0.8 + 0.4 * _smooth_noise(size, rng, 16))
-    back = (0.3 * mean_env if background is None else background) * (0.5 + _smooth_noise(size, rng))
+    texture = _smooth_noise(size, rng)
+    if not direct:
+        back = (0.3 * mean_env if background is None else background) * (0.5 + texture)
     s = supersample
     offsets = (np.arange(s) + 0.5) / s - 0.5
     image = np.zeros((size, size, 3))
@@ -156,19 +170,25 @@ def render_probe(latlong: Environment, geometry: ProbeGeometry, size: int, *,
               + np.zeros((1, 1, size, s)))
         xx = (np.arange(size)[None, None, :, None] + offsets[None, None, None, :]
               + np.zeros((len(rows), s, 1, 1)))
-        refl, on, hits = _trace(xx.ravel(), yy.ravel(), geometry, size, blob_cos, blob_radius)
+        refl, on, hits, ray = _trace(xx.ravel(), yy.ravel(), geometry, size, blob_cos, blob_radius)
         hits &= on
         sky = on & ~hits
         rad = np.zeros((refl.shape[0], 3))
         if sky.any():
-            rad[sky] = env(refl[sky])
+            rad[sky] = reflectance * env(refl[sky])
+        if direct and (~on).any():
+            rad[~on] = env(ray[~on])
         shape = (len(rows), s, size, s)
         on_f = on.reshape(shape).mean(axis=(1, 3))
         hit_f = hits.reshape(shape).mean(axis=(1, 3))
         sky_sum = rad.reshape(*shape, 3).mean(axis=(1, 3))
-        image[rows] = (sky_sum + hit_f[..., None] * body[rows][..., None]
-                       + (1 - on_f)[..., None] * back[rows][..., None])
+        image[rows] = sky_sum + hit_f[..., None] * body[rows][..., None]
+        if not direct:
+            image[rows] += (1 - on_f)[..., None] * back[rows][..., None]
         body_frac[rows] = hit_f
+    if noise > 0:
+        image *= 1 + noise * rng.standard_normal(image.shape)
+        image = np.maximum(image, 0)
     return image.astype(np.float32), body_frac > 0.5
 
 
@@ -179,3 +199,78 @@ def _fibonacci_directions(n: int) -> np.ndarray:
     phi = k * math.pi * (3 - math.sqrt(5))
     r = np.sqrt(1 - y * y)
     return np.stack([r * np.cos(phi), y, r * np.sin(phi)], axis=1)
+
+
+# ----------------------------------------------------------------------------- probe sites
+
+PROBE_SITE_KINDS = ("mixed", "overcast", "glint", "buildings")
+
+
+def rooftop_geometry(size: int = 256, *, distance: float = 8.0, fov_deg: float = 16.0,
+                     offset_px: tuple[float, float] = (0.3, -0.2), heading_deg: float = 20.0,
+                     tilt_deg: float = -5.0) -> ProbeGeometry:
+    """A rooftop probe: a perspective camera ``distance`` sphere radii away with a ``fov_deg``
+    field of view, the sphere centred (up to ``offset_px``) and filling the frame as the
+    distance gives (about 90% of a 256 px frame at 8 radii and 16 degrees)."""
+    focal = 0.5 * size / math.tan(math.radians(fov_deg) / 2)
+    radius = focal * math.tan(math.asin(1 / distance))
+    c = (size - 1) / 2
+    return ProbeGeometry(c + offset_px[0], c + offset_px[1], radius, fov_deg=fov_deg,
+                         heading_deg=heading_deg, tilt_deg=tilt_deg)
+
+
+def _buildings(env: Callable[[np.ndarray], np.ndarray], seed: int) -> Callable[[np.ndarray], np.ndarray]:
+    """The environment with a seeded skyline of dark blocks up to 25 degrees high."""
+    rng = np.random.default_rng(seed)
+    edges = np.sort(rng.uniform(-np.pi, np.pi, 24))
+    heights = np.radians(rng.uniform(3, 25, 24))
+    albedo = rng.uniform(0.05, 0.3, 24)
+
+    def lookup(d: np.ndarray) -> np.ndarray:
+        lon = np.arctan2(d[:, 0], d[:, 2])
+        elev = np.arcsin(np.clip(d[:, 1], -1, 1))
+        block = np.searchsorted(edges, lon) % len(edges)
+        wall = (elev < heights[block]) & (elev > -0.05)
+        out = env(d)
+        out[wall] = albedo[block[wall], None] * out[wall].mean(axis=1, keepdims=True).clip(0.05)
+        return out
+
+    return lookup
+
+
+def probe_site_frames(geometry: ProbeGeometry, size: int, n: int, *, kind: str = "mixed",
+                      seed: int = 0, supersample: int = 2, reflectance: float = 0.8,
+                      noise: float = 0.01, map_height: int = 48) -> list[np.ndarray]:
+    """``n`` probe photographs of one site under changing procedural skies, the sky visible
+    all around the sphere (``background="sky"``).
+
+    ``kind``: "mixed" (random sun and cloud cover), "overcast" (full cover, low
+    contrast), "glint" (the sun just outside the frame, behind the sphere: a glint
+    on the rim) or "buildings" (a skyline behind and around the sphere).
+    """
+    from stages.synthetic.sky import procedural_sky
+
+    if kind not in PROBE_SITE_KINDS:
+        raise InputError(f"kind: expected one of {PROBE_SITE_KINDS}, got {kind!r}")
+    rng = np.random.default_rng(seed)
+    _, up, forward = geometry.basis()
+    right = np.cross(forward, up)
+    frames = []
+    for i in range(n):
+        if kind == "glint":  # 9-11 degrees from the viewing direction, all round it
+            a, off = rng.uniform(0, 2 * np.pi), math.radians(rng.uniform(9, 11))
+            sun = math.cos(off) * forward + math.sin(off) * (math.cos(a) * up + math.sin(a) * right)
+            if sun[1] < 0.05:
+                sun = sun * np.array([1, -1, 1])
+        else:
+            el, az = math.radians(rng.uniform(5, 60)), rng.uniform(0, 2 * np.pi)
+            sun = np.array([math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az)])
+        cover = 1.0 if kind == "overcast" else float(rng.uniform(0, 1))
+        sky = procedural_sky(map_height, sun, cover=cover, seed=seed + i, time_s=600.0 * i).astype(np.float64)
+        env: Callable = lambda d, sky=sky: sample_latlong_bilinear(sky, d)  # noqa: E731
+        if kind == "buildings":
+            env = _buildings(env, seed)
+        image, _ = render_probe(env, geometry, size, supersample=supersample, background="sky",
+                                reflectance=reflectance, noise=noise, seed=seed + i)
+        frames.append(image)
+    return frames

@@ -1,0 +1,135 @@
+"""``relume calibrate CONFIG``: find, show and store the site's probe calibration.
+
+Brings the captures up to date through the ``hdr`` stage, then finds the sphere's
+circle from many sky frames (:func:`pipeline.runners.unwrap.site_calibration`,
+recomputed; a circle pinned in the config is shown as it is), stores it in the
+catalog, prints centre, radius and confidence with what limits it, and writes an
+overlay picture: the circle, the edge of the trusted region (``grazing_cutoff_deg``)
+and the camera's reflection drawn on a frame, beside the unwrapped map with the
+blind region (red) and the camera's reflection (blue) marked. ``--yaml`` prints the
+block that pins the circle in the config. Exits 1 when the confidence is below
+``probe.detect.min_confidence``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.catalog import Catalog
+from pipeline.commands.run import add_progress_flag, run_pipeline
+from pipeline.config import Config, SphereConfig, load_config
+from pipeline.errors import CatalogError
+from pipeline.graph import select
+from pipeline.imageio import read_channels, write_image
+from pipeline.locks import exclusive_lock
+from pipeline.runners import RunContext
+from pipeline.runners.unwrap import (frames_named, probe_to_latlong, require_confidence, site_calibration,
+                                    sky_frames)
+from pipeline.workdir import WorkDir
+from stages.latlong import directions
+from stages.unwrap import cutoff_beta, direction_to_sphere_pixel
+from stages.unwrap_detect import SphereCalibration
+
+_CUTOFF_POINTS = 720
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "calibrate", help="find the probe sphere once from many frames; print it, draw it, store it",
+        description=__doc__.split("\n\n")[1])
+    parser.add_argument("config", help="site config (YAML)")
+    parser.add_argument("--overlay", type=Path, metavar="PNG",
+                        help="overlay picture (default <paths.work>/calibration/overlay.png)")
+    parser.add_argument("--yaml", action="store_true", help="print the YAML block that pins the circle")
+    add_progress_flag(parser)
+    parser.set_defaults(func=handle)
+
+
+def handle(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    run_pipeline(config, select(start="ingest", stop="hdr"), command=f"calibrate {args.config}",
+                 progress=not args.no_progress)
+    workdir = WorkDir(config.paths.work)
+    with exclusive_lock(workdir.lock, config.ingest.lock_timeout.total_seconds()), \
+            Catalog.open(workdir.catalog) as catalog:
+        ctx = RunContext(config=config, workdir=workdir, catalog=catalog, run_id=None, progress=False)
+        calibration = site_calibration(ctx, force=True, check=False)
+        if calibration is None:
+            raise CatalogError(f"{workdir.catalog}: no sky frame with an HDR image yet; put captures "
+                               f"into {config.camera_folder('sky')} and run again")
+        files, _ = sky_frames(ctx)
+        source = frames_named(ctx, files)
+        frame = read_channels(files[len(files) // 2][1], ("R", "G", "B"))[0]
+    overlay = args.overlay or workdir.root / "calibration" / "overlay.png"
+    print("\n".join(describe(config, calibration, len(files))))
+    write_image(overlay, overlay_picture(config, frame, calibration))
+    print(f"overlay: {overlay}")
+    if args.yaml:
+        print(pin_block(calibration))
+    require_confidence(calibration, config.probe.detect.min_confidence, source)
+    return 0
+
+
+def describe(config: Config, cal: SphereCalibration, n_frames: int) -> list[str]:
+    """The calibration as text lines."""
+    pinned = isinstance(config.probe.sphere, SphereConfig)
+    where = "pinned in the config" if pinned else f"found from {cal.n_frames} of {n_frames} sky frame(s)"
+    lines = [f"probe calibration ({where}), {cal.image_shape[1]}x{cal.image_shape[0]} px images:",
+             f"  centre ({cal.centre_x:.2f}, {cal.centre_y:.2f}) px, radius {cal.radius:.2f} px",
+             f"  confidence {cal.confidence:.2f} ({cal.reason}; unwrap needs >= "
+             f"{config.probe.detect.min_confidence})"]
+    if cal.scores:
+        lines.append("  scores: " + ", ".join(f"{k} {v:.2f}" for k, v in cal.scores.items()))
+    return lines
+
+
+def pin_block(cal: SphereCalibration) -> str:
+    """The YAML that pins this circle (``probe.sphere``)."""
+    return (f"probe:\n  sphere: {{centre_x: {cal.centre_x:.3f}, centre_y: {cal.centre_y:.3f}, "
+            f"radius: {cal.radius:.3f}}}")
+
+
+def overlay_picture(config: Config, frame: np.ndarray, cal: SphereCalibration) -> np.ndarray:
+    """(H, W + 2 H', 3) uint8: the frame with the circle (green), the trusted region's edge
+    (yellow) and the camera's reflection (blue), beside the unwrapped map (blind region
+    red, camera blue), tone-mapped."""
+    import cv2
+
+    from stages.tonemap import tonemap
+
+    geometry = config.probe.geometry(*cal.circle)
+    latlong, valid, camera = probe_to_latlong(config, frame, cal, name="overlay frame")
+    left = np.ascontiguousarray(tonemap(frame))
+    h, w = left.shape[:2]
+    scale = 4  # sub-pixel drawing: OpenCV's shift bits
+    cv2.circle(left, (round(cal.centre_x * 2 ** scale), round(cal.centre_y * 2 ** scale)),
+               round(cal.radius * 2 ** scale), (0, 255, 0), 1, cv2.LINE_AA, scale)
+    edge = _cutoff_outline(geometry, frame.shape[:2])
+    cv2.polylines(left, [np.round(edge * 2 ** scale).astype(np.int32)], True, (255, 255, 0), 1,
+                  cv2.LINE_AA, scale)
+    hm = latlong.shape[0]
+    dirs = directions(hm)[camera]
+    if len(dirs):
+        x, y, _ = direction_to_sphere_pixel(dirs, geometry, frame.shape[:2])
+        ok = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+        left[np.round(y[ok]).astype(int).clip(0, h - 1), np.round(x[ok]).astype(int).clip(0, w - 1)] = (0, 0, 255)
+    right = tonemap(latlong).astype(np.float32)
+    right[~valid & ~camera] = 0.5 * right[~valid & ~camera] + (127, 0, 0)
+    right[camera] = 0.5 * right[camera] + (0, 0, 127)
+    right = cv2.resize(right.clip(0, 255).astype(np.uint8), (2 * h, h), interpolation=cv2.INTER_NEAREST)
+    return np.concatenate([left, right], axis=1)
+
+
+def _cutoff_outline(geometry, shape: tuple[int, int]) -> np.ndarray:
+    """(N, 2) pixel points where the angle of incidence reaches ``grazing_cutoff_deg``."""
+    right, up, forward = geometry.basis()
+    beta = cutoff_beta(geometry.distance(shape[1]), geometry.grazing_cutoff_deg)
+    phi = np.linspace(0, 2 * math.pi, _CUTOFF_POINTS, endpoint=False)
+    dirs = (math.cos(beta) * -forward[None, :]
+            + math.sin(beta) * (np.cos(phi)[:, None] * right + np.sin(phi)[:, None] * up))
+    x, y, _ = direction_to_sphere_pixel(dirs, geometry, shape)
+    return np.stack([x, y], axis=1)
