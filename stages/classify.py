@@ -105,10 +105,10 @@ class ClassifyThresholds:
     structure_contrast: float = 0.08
     structure_min_elevation_deg: float = 5.0
     structure_exclusion_deg: float = 12.0
-    min_energy_fraction: float = 0.01
+    min_energy_fraction: float = 0.003
     lit_fraction: float = 0.05
     max_sun_fraction: float = 0.3
-    min_cloud_fraction: float = 0.01
+    min_cloud_fraction: float = 0.015
     max_sun_angle_deg: float = 10.0
     max_nonfinite: int = 0
     max_rim_shift_px: float = 1.5

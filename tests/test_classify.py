@@ -118,6 +118,17 @@ def test_thresholds_drive_the_decision(skies):
     assert set(LABELS) == {"ok", "sun_only", "too_dark", "broken"}
 
 
+def test_labels_do_not_depend_on_the_cameras_units(skies):
+    # too_dark is relative to the site: the same site in units 1000x larger labels the same.
+    for scale in (1e-3, 1e3):
+        maps = [scale * m for m in skies.maps]
+        ref = site_reference_energy([sky_measures(m)["total_energy"] for m in maps])
+        for i, m in enumerate(maps):
+            label = classify_sky(sky_measures(m, sun_direction=skies.sun_direction[i]), ClassifyThresholds(),
+                                 reference_energy=ref)[0]
+            assert label == _label(skies, i)[0][0]
+
+
 def test_the_reference_energy_is_the_median_of_the_lit_frames():
     # Nights and a few absurd frames do not move it; the same site in other units scales it.
     lit = np.array([10.0, 12.0, 14.0, 16.0, 18.0])

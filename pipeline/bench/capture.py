@@ -3,10 +3,17 @@
 1. HDR merge error and time, ours vs colour-hdri vs OpenCV (:mod:`pipeline.bench.hdr`).
 2. Chrome-sphere unwrap error and time, ours vs the exact inverse and skylibs on
    perspective captures (:mod:`pipeline.bench.unwrap`, when installed).
-3. On a synthetic site written by :func:`pipeline.demo_site.write_demo_site` and read
+3. Site probe calibration (:func:`stages.unwrap_detect.calibrate_sphere`) on synthetic
+   probe sites (:func:`stages.synthetic.probe.probe_site_frames`: the sky visible all
+   around a chrome sphere of reflectance 0.8): a rooftop probe filling 90% of a 256 px
+   frame (200 frames; 40 with ``--quick``) and hard sites (overcast, rim glints,
+   buildings, a small off-centre sphere): centre and radius error, confidence, time,
+   and how many circles more than 0.5 px off passed the confidence bar.
+4. On a synthetic site written by :func:`pipeline.demo_site.write_demo_site` and read
    back from its files (brackets merged, sphere unwrapped with the known geometry,
-   holes filled): classification against the truth (confusion matrix, accuracy) and
-   the recovered clock offset against the truth, with the pairing it gives.
+   holes filled): classification against the truth (confusion matrix, accuracy; too_dark
+   relative to the site's lit median energy) and the recovered clock offset against the
+   truth, with the pairing it gives.
 """
 
 from __future__ import annotations
@@ -23,15 +30,18 @@ import numpy as np
 from pipeline import captures
 from pipeline.bench import hdr as bench_hdr
 from pipeline.demo_site import write_demo_site
-from stages.classify import LABELS, ClassifyThresholds, classify_sky, sky_measures
+from stages.classify import LABELS, ClassifyThresholds, classify_sky, site_reference_energy, sky_measures
 from stages.fill import detect_camera_reflection, fill_latlong
 from stages.pair import estimate_clock_offset, pair_by_time
 from stages.solar import solar_position, sun_direction
+from stages.synthetic.probe import probe_site_frames, rooftop_geometry
 from stages.unwrap import ProbeGeometry, apply_unwrap_map, make_unwrap_map
+from stages.unwrap_detect import DetectParams, calibrate_sphere
 
 LATLONG_HEIGHT = 32
 PAIR_TOLERANCE_S = 30.0
 MAX_LISTED = 6  # misclassified frames printed
+CIRCLE_TOL_PX = 0.5  # issue 11: a circle further off than this must not pass the confidence bar
 
 
 def synthetic_sequence(root: Path, *, quick: bool, seed: int = 2004) -> dict:
@@ -59,7 +69,7 @@ def synthetic_sequence(root: Path, *, quick: bool, seed: int = 2004) -> dict:
     thresholds = ClassifyThresholds()
 
     t0 = time.perf_counter()
-    sky_t, sky_signal, wrong = [], [], []
+    sky_t, sky_signal, wrong, measured = [], [], [], []
     confusion = {a: {b: 0 for b in LABELS} for a in LABELS}
     for frame in truth.frames:
         if frame.sky_file is None:
@@ -75,13 +85,16 @@ def synthetic_sequence(root: Path, *, quick: bool, seed: int = 2004) -> dict:
                                             truth.longitude_deg)
         sun = sun_direction(elevation, azimuth, truth.north_heading_deg)[0]
         m = sky_measures(filled.latlong, saturated=sat[..., 0] > 0, sun_direction=sun, params=thresholds)
-        label, reason = classify_sky(m, thresholds)
+        measured.append((frame, m))
+        sky_t.append(when.timestamp())
+        sky_signal.append(m["total_energy"])
+    reference = site_reference_energy(sky_signal, thresholds.lit_fraction)
+    for frame, m in measured:
+        label, reason = classify_sky(m, thresholds, reference_energy=reference)
         confusion[frame.label][label] += 1
         if label != frame.label:
             wrong.append(f"{frame.true_time_utc} truth {frame.label} (cover {frame.cover:.2f}, sun "
                          f"{frame.sun_elevation_deg:.1f} deg) -> {label}: {reason}")
-        sky_t.append(when.timestamp())
-        sky_signal.append(m["total_energy"])
     seconds["sky_stages"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -107,6 +120,42 @@ def synthetic_sequence(root: Path, *, quick: bool, seed: int = 2004) -> dict:
             "possible_pairs": len(set(sky_frames) & set(city_frames)),
             "unpaired_sky": int(pairing.unpaired_sky.size), "unpaired_city": int(pairing.unpaired_city.size),
             "seconds": seconds}
+
+
+def detection_sites(quick: bool, seed: int = 11) -> list[dict]:
+    """Calibrate synthetic probe sites; one row per site (errors in px, confidence, seconds)."""
+    small = ProbeGeometry(60.3, 92.6, 33.4, fov_deg=16.0, heading_deg=20.0, tilt_deg=-3.0)
+    n_hard = 8 if quick else 16
+    sites = [("rooftop 90% fill", rooftop_geometry(256), 256, "mixed", 40 if quick else 200, 0.8, 0.01)]
+    sites += [(f"{kind} (160 px)", rooftop_geometry(160), 160, kind, n_hard, 0.9 if kind == "overcast" else 0.8,
+               0.02 if kind == "overcast" else 0.01) for kind in ("overcast", "glint", "buildings")]
+    sites.append(("small off-centre, buildings", small, 160, "buildings", n_hard, 0.8, 0.01))
+    rows = []
+    for k, (name, geometry, size, kind, n, reflectance, noise) in enumerate(sites):
+        t0 = time.perf_counter()
+        frames = probe_site_frames(geometry, size, n, kind=kind, seed=seed + k, supersample=2,
+                                   reflectance=reflectance, noise=noise)
+        rendered = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        cal = calibrate_sphere(frames)
+        seconds = time.perf_counter() - t0
+        err = (cal.centre_x - geometry.centre_x, cal.centre_y - geometry.centre_y, cal.radius - geometry.radius)
+        rows.append({"site": name, "frames": n, "size": size, "err": err, "confidence": cal.confidence,
+                     "reason": cal.reason, "seconds": seconds, "render_s": rendered,
+                     "wrong": max(map(abs, err)) > CIRCLE_TOL_PX and cal.confidence >= DetectParams().min_confidence})
+    return rows
+
+
+def format_detection(rows: list[dict]) -> str:
+    lines = [f"{'site':<30}{'frames':>7}{'dx':>8}{'dy':>8}{'dr':>8}{'conf':>6}{'cal_s':>7}  limited by"]
+    for r in rows:
+        dx, dy, dr = r["err"]
+        lines.append(f"{r['site']:<30}{r['frames']:>7}{dx:>+8.3f}{dy:>+8.3f}{dr:>+8.3f}{r['confidence']:>6.2f}"
+                     f"{r['seconds']:>7.2f}  {r['reason']}")
+    worst = max(max(map(abs, r["err"])) for r in rows)
+    lines.append(f"largest error {worst:.3f} px; circles off by > {CIRCLE_TOL_PX} px passing the "
+                 f"confidence bar ({DetectParams().min_confidence}): {sum(r['wrong'] for r in rows)}")
+    return "\n".join(lines)
 
 
 def _unwrap_medians(quick: bool) -> list[dict] | None:
@@ -150,6 +199,8 @@ def _handler(args: argparse.Namespace) -> int:
         for r in unwrap:
             print(f"{r['scene']:<22}{r['method']:<15}{r['rel_rms']:>9.4f}{r['sun_err_deg']:>13.3f}"
                   f"{r['energy_err']:>+12.4f}{r['time_ms']:>10.2f}")
+    print("\n== Site probe calibration: synthetic probe sites (stages.unwrap_detect) ==")
+    print(format_detection(detection_sites(args.quick)))
     print("\n== Synthetic site: classification and clock offset ==")
     with tempfile.TemporaryDirectory(prefix="relume-bench-") as tmp:
         print(format_sequence(synthetic_sequence(Path(tmp), quick=args.quick)))
