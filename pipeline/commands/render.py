@@ -3,7 +3,9 @@
 Writes one relit EXR per light, named with the light's stem, rendering the lights
 in batches through :func:`stages.relight.render_batch` (the field is read once per
 batch). A light of another size than the field's map is resampled to it with its
-energy preserved (:func:`stages.lights.resample_latlong`).
+energy preserved (:func:`stages.lights.resample_latlong`). ``--probe`` takes new
+chrome-sphere photographs instead of maps: each is unwrapped and filled with the
+site's probe calibration (``--config``; :func:`pipeline.runners.unwrap.probe_photo_reader`).
 """
 
 from __future__ import annotations
@@ -16,31 +18,33 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline.commands.fit import hdr_files, positive_int, read_hdr_stack
-from pipeline.errors import ImageFileError
+from pipeline.captures import capture_stem, is_sidecar
+from pipeline.errors import ConfigError, ImageFileError
 from pipeline.imageio import HDR_SUFFIXES, write_image
 
 log = logging.getLogger(__name__)
 
 
-def light_files(path: Path) -> dict[str, Path]:
+def light_files(path: Path, option: str = "--lights") -> dict[str, Path]:
     """One HDR file, or the HDR files of a folder, by stem."""
     if path.is_dir():
-        found = hdr_files(path, "lights")
+        found = hdr_files(path, option.lstrip("-"))
         if not found:
-            raise ImageFileError(f"--lights {path}: no EXR/HDR files in this folder")
+            raise ImageFileError(f"{option} {path}: no EXR/HDR files in this folder")
         return found
     if not path.is_file():
-        raise ImageFileError(f"--lights {path}: no such file or directory")
-    if path.suffix.lower() not in HDR_SUFFIXES:
-        raise ImageFileError(f"--lights {path}: expected an HDR lat-long map (.exr or .hdr)")
-    return {path.stem: path}
+        raise ImageFileError(f"{option} {path}: no such file or directory")
+    if path.suffix.lower() not in HDR_SUFFIXES and not (option == "--probe" and is_sidecar(path)):
+        raise ImageFileError(f"{option} {path}: expected an HDR image (.exr or .hdr)")
+    return {capture_stem(path): path}
 
 
-def _light_for(field, path: Path) -> np.ndarray:
-    """One light read and checked, resampled to the field's map size if it differs."""
+def _light_for(field, path: Path, probe=None) -> np.ndarray:
+    """One light read and checked (``probe``: a sphere photo -> lat-long reader), resampled to
+    the field's map size if it differs."""
     from stages.lights import resample_latlong
 
-    light = read_hdr_stack([path], "lights", latlong=True)[0]
+    light = read_hdr_stack([path], "lights", latlong=True)[0] if probe is None else probe(path)
     if light.shape[0] != field.map_height:
         log.info("%s: resampling %dx%d to the field's %dx%d map (energy kept)", path.name,
                  light.shape[1], light.shape[0], field.map_width, field.map_height)
@@ -54,8 +58,13 @@ def register(subparsers) -> None:
         description="Render a stored reflectance field under each light (a lat-long HDR map, or a "
                     "folder of them) and write OUT/<light stem>.exr.")
     p.add_argument("field", type=Path, metavar="FIELD", help="field store written by relume fit")
-    p.add_argument("--lights", type=Path, required=True, metavar="FILE_OR_DIR",
-                   help="lat-long HDR map (EXR/HDR) or a folder of them")
+    given = p.add_mutually_exclusive_group(required=True)
+    given.add_argument("--lights", type=Path, metavar="FILE_OR_DIR",
+                       help="lat-long HDR map (EXR/HDR) or a folder of them")
+    given.add_argument("--probe", type=Path, metavar="FILE_OR_DIR",
+                       help="new chrome-sphere photo(s) of the site's probe (HDR or bracket sidecar), "
+                            "unwrapped and filled with the site's calibration (needs --config)")
+    p.add_argument("--config", type=Path, metavar="SITE_YAML", help="site config for --probe")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder for the relit EXRs")
     p.add_argument("--batch", type=positive_int, default=16, metavar="N", help="lights rendered per pass (default %(default)s)")
     p.add_argument("--half", action="store_true", help="write half-float EXRs (default float)")
@@ -67,8 +76,17 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.fieldstore import load_field
     from stages.relight import prepare_render, render_batch
 
+    probe = None
+    if args.probe is not None:
+        if args.config is None:
+            raise ConfigError("--probe needs --config SITE_YAML: the site whose probe calibration "
+                              "unwraps the photos")
+        from pipeline.config import load_config
+        from pipeline.runners.unwrap import probe_photo_reader
+
+        probe = probe_photo_reader(load_config(args.config))
     field, _ = load_field(args.field)
-    files = light_files(args.lights)
+    files = light_files(args.lights, "--lights") if probe is None else light_files(args.probe, "--probe")
     stems = sorted(files)
     args.out.mkdir(parents=True, exist_ok=True)
     pixel_type = "half" if args.half else "float"
@@ -77,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
               dynamic_ncols=True) as bar:
         for start in range(0, len(stems), args.batch):
             batch = stems[start:start + args.batch]
-            lights = np.stack([_light_for(field, files[s]) for s in batch])
+            lights = np.stack([_light_for(field, files[s], probe) for s in batch])
             relit = render_batch(field, lights, batch=args.batch, plan=plan)
             for stem, image in zip(batch, relit):
                 write_image(args.out / f"{stem}.exr", image, pixel_type=pixel_type)

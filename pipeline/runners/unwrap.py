@@ -23,11 +23,13 @@ from __future__ import annotations
 import logging
 import math
 from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
 from pipeline.config import SphereConfig
-from pipeline.errors import ImageFileError
+from pipeline.errors import CatalogError, ImageFileError
 from pipeline.imageio import read_channels, write_latlong_exr
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               same_time, upstream)
@@ -220,3 +222,44 @@ def probe_to_latlong(config, image: np.ndarray, calibration: SphereCalibration, 
         camera = detect_camera_reflection(latlong, valid, -geometry.basis()[2])
     filled = fill_latlong(latlong, valid, camera_mask=camera, method=probe.fill_method)
     return filled.latlong, valid & ~camera, camera
+
+
+def probe_photo_reader(config) -> Callable[[Path], np.ndarray]:
+    """For ``relume render --probe``: a function from a new sphere photograph of this site's
+    probe (HDR file or bracket sidecar) to its filled lat-long map, with the site's
+    calibration (pinned in the config, or the one in the catalog: ``relume calibrate``).
+
+    Raises
+    ------
+    CatalogError
+        With ``probe.sphere: detect`` and no calibration in the catalog yet.
+    """
+    from pipeline.captures import load_response, read_capture
+    from pipeline.catalog import Catalog
+    from pipeline.workdir import WorkDir
+
+    probe = config.probe
+    stored = None
+    if not isinstance(probe.sphere, SphereConfig):
+        catalog_path = WorkDir(config.paths.work).catalog
+        if catalog_path.exists():
+            with Catalog.open(catalog_path) as catalog:
+                stored = catalog.latest_calibration()
+        if stored is None:
+            raise CatalogError(f"{catalog_path}: no probe calibration for this site yet; run "
+                               "`relume calibrate CONFIG`, or pin probe.sphere in the config")
+        stored = _from_record(stored)
+        require_confidence(stored, probe.detect.min_confidence, "the catalog's calibration")
+    cam = config.cameras.sky
+    response = load_response(cam.response, key="cameras.sky.response")
+
+    def read(path: Path) -> np.ndarray:
+        loaded = read_capture(path, response=response, merge_options=cam.bracket.model_dump())
+        if loaded.n_nonfinite:
+            raise ImageFileError(f"{path}: {loaded.n_nonfinite} NaN/inf pixels; not a usable probe photo")
+        cal = stored or pinned_calibration((probe.sphere.centre_x, probe.sphere.centre_y,
+                                            probe.sphere.radius), loaded.radiance.shape[:2],
+                                           [loaded.radiance])
+        return probe_to_latlong(config, loaded.radiance, cal, name=str(path))[0]
+
+    return read
