@@ -10,6 +10,7 @@ SUMMARIES = {
     "ingest": "catalog new captures and bring pairs and field up to date (for cron)",
     "watch": "run ingest in a loop (polling the inbox)",
     "status": "summarise a site's catalog",
+    "calibrate": "find the probe sphere once from many frames; print it, draw it, store it",
     "fit": "fit a reflectance field from paired light/image folders",
     "render": "relight a field under lat-long maps, one EXR per light",
     "export": "relit sequences as EXR frames, MP4 video and a contact sheet",

@@ -54,6 +54,7 @@ def handle(args: argparse.Namespace) -> int:
 def status_data(catalog: Catalog) -> dict[str, Any]:
     """What the catalog knows about the site, as JSON-able data (times as ISO 8601 UTC)."""
     caps = catalog.captures()
+    paths = {c.key: str(c.path) for c in caps}  # failures name the inbox file, not only the key
     captures = {}
     for cam in sorted({c.camera for c in caps}):
         times = [c.timestamp_utc for c in caps if c.camera == cam and c.timestamp_utc is not None]
@@ -78,8 +79,10 @@ def status_data(catalog: Catalog) -> dict[str, Any]:
         "field": None if field is None else {
             "path": str(field.path), "mode": field.mode, "pairs": len(field.pair_keys),
             "created_utc": _iso(field.created), "values": field.values},
-        "failures": [{"stage": f.stage, "item": f.item, "reason": f.reason}
+        "failures": [{"stage": f.stage, "item": f.item, "path": paths.get(f.item), "reason": f.reason}
                      for f in catalog.failures()],
+        "rejected_files": [{"path": str(path), "reason": reason}
+                           for path, reason in catalog.rejected_files()],
         "recent_runs": [{"id": r["id"], "status": r["status"], "started_utc": _iso(r["started"]),
                          "command": r["command"], "message": r["message"]}
                         for r in catalog.runs(limit=5)],
@@ -129,9 +132,17 @@ def status_lines(data: dict[str, Any], *, all_failures: bool = False) -> list[st
     if failures:
         lines.append(f"failures ({len(failures)}):")
         shown = failures if all_failures else failures[:_MAX_FAILURES]
-        lines += [f"  {f['stage']} {f['item']}: {f['reason']}" for f in shown]
+        lines += [f"  {f['stage']} {f['path']} ({f['item']}): {f['reason']}" if f["path"]
+                  else f"  {f['stage']} {f['item']}: {f['reason']}" for f in shown]
         if len(shown) < len(failures):
             lines.append(f"  ... {len(failures) - len(shown)} more (--all-failures)")
+    rejected = data["rejected_files"]
+    if rejected:
+        lines.append(f"rejected inbox files ({len(rejected)}):")
+        shown_r = rejected if all_failures else rejected[:_MAX_FAILURES]
+        lines += [f"  {r['path']}: {r['reason']}" for r in shown_r]
+        if len(shown_r) < len(rejected):
+            lines.append(f"  ... {len(rejected) - len(shown_r)} more (--all-failures)")
     if data["recent_runs"]:
         lines.append("recent runs:")
         lines += [f"  #{r['id']} {r['status']:11s} {_when(r['started_utc'])} {r['command']}"
