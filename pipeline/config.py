@@ -515,8 +515,9 @@ def _read_yaml(path: Path, included_from: Path | None) -> dict[str, Any]:
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not UTF-8 text{where} (byte {exc.start}: {raw[exc.start:exc.start + 1]!r}); "
-                          "save the config as UTF-8") from None
+        bad = raw[exc.start:exc.start + 1]
+        raise ConfigError(f"{path}: not UTF-8 text{where} (byte {exc.start}: {bad!r}); save the config "
+                          "as UTF-8") from None
     try:
         data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as exc:

@@ -94,10 +94,11 @@ def test_a_probe_without_a_sphere_fails_naming_the_users_file(tmp_path, capsys):
     site = {**SITE, "cameras": {"sky": {"filename_time_pattern": "probe-%Y-%m-%dT%H-%M-%S"}, "city": {}},
             "probe": {"sphere": "detect", "camera": "orthographic"}, "ingest": {"settle": "0s"}}
     config = _write(tmp_path, site)
-    assert main(["run", str(config), "--to", "unwrap", "--no-progress"]) == 1
-    err = capsys.readouterr().err
-    assert "probe calibration from 1 sky frame(s)" in err and str(probe) in err, err
-    assert "no sphere found" in err or "confidence" in err
+    assert main(["run", str(config), "--to", "unwrap", "--no-progress"]) == 0
+    assert main(["status", str(config)]) == 0
+    failures = capsys.readouterr().out.split("failures")[1]
+    assert f"probe calibration from 1 sky frame(s) ({probe})" in failures, failures
+    assert "no sphere found" in failures or "confidence" in failures
 
 
 def test_the_site_template_documents_every_classify_and_fit_key():

@@ -70,8 +70,11 @@ def test_calibrate_prints_stores_and_draws_the_sites_circle(tmp_path, capsys):
 
 def test_a_doubtful_circle_stops_the_unwrap(tmp_path, capsys):
     config, _ = _site(tmp_path, sphere=False)
-    assert main(["run", str(config), "--to", "unwrap", "--no-progress"]) == 1
-    err = capsys.readouterr().err
-    assert f"probe calibration from {N_SKY} sky frame(s)" in err and "inbox/sky/sky" in err, err
-    assert "no sphere found" in err or "< probe.detect.min_confidence" in err
+    assert main(["run", str(config), "--to", "unwrap", "--no-progress"]) == 0
+    assert main(["status", str(config)]) == 0
+    out = capsys.readouterr().out
+    assert out.count("probe calibration from") == N_SKY and "inbox/sky/sky" in out, out
+    assert "no sphere found" in out or "< probe.detect.min_confidence" in out
+    with Catalog.open(tmp_path / "work" / "catalog.sqlite") as cat:
+        assert not [r for r in cat.stage_records("unwrap").values() if r.status == "done"]
     assert main(["calibrate", str(config), "--no-progress"]) == 1  # shown, and refused

@@ -116,7 +116,8 @@ def overlay_picture(config: Config, frame: np.ndarray, cal: SphereCalibration) -
     if len(dirs):
         x, y, _ = direction_to_sphere_pixel(dirs, geometry, frame.shape[:2])
         ok = (x >= 0) & (x < w) & (y >= 0) & (y < h)
-        left[np.round(y[ok]).astype(int).clip(0, h - 1), np.round(x[ok]).astype(int).clip(0, w - 1)] = (0, 0, 255)
+        rows, cols = np.round(y[ok]).astype(int), np.round(x[ok]).astype(int)
+        left[rows.clip(0, h - 1), cols.clip(0, w - 1)] = (0, 0, 255)
     right = tonemap(latlong).astype(np.float32)
     right[~valid & ~camera] = 0.5 * right[~valid & ~camera] + (127, 0, 0)
     right[camera] = 0.5 * right[camera] + (0, 0, 127)

@@ -12,7 +12,8 @@ the catalog with the frames it came from (:func:`site_calibration`; ``relume
 calibrate`` redoes it). It is redone by itself when the probe images change size,
 the detection settings change, or the site has at least twice as many frames as the
 calibration saw (while under ``probe.detect.max_frames``). A calibration below
-``probe.detect.min_confidence`` stops the stage with the reason instead of guessing.
+``probe.detect.min_confidence`` (or none found) stops the stage instead of guessing: no
+frame is unwrapped, each is recorded as failed with the reason (``relume status``).
 Each frame's rim is checked against the circle (:func:`stages.unwrap_detect.check_frame`);
 the measured shift goes to the classifier, which labels a bumped frame ``broken``.
 The unwrap map (the expensive part) is built once per run.
@@ -151,16 +152,26 @@ def run(ctx: RunContext) -> StageSummary:
     probe = ctx.config.probe
     items = [WorkItem(key=k, input_hash=r.output_hash, payload=r.output_path)
              for k, r in upstream(ctx, PREVIOUS).items() if k.startswith("sky-")]
-    calibration = site_calibration(ctx) if items else None
+    base = probe.model_dump(mode="json", exclude={"occlusion_mask", "fill_method"})
+    try:
+        calibration = site_calibration(ctx) if items else None
+    except InputError as exc:  # no frame is unwrapped from a doubtful circle: each says why
+        log.error("unwrap: %s", exc)
+        summary = run_items(ctx, STAGE, items, {**base, "circle": None}, lambda item: _refuse(exc))
+        summary.note = "stopped: no trusted probe calibration (relume calibrate CONFIG shows it)"
+        return summary
     if calibration is None:
         return run_items(ctx, STAGE, [], {}, lambda item: ItemResult())
-    params = {**probe.model_dump(mode="json", exclude={"occlusion_mask", "fill_method"}),
-              "circle": [round(v, 4) for v in calibration.circle]}
+    params = {**base, "circle": [round(v, 4) for v in calibration.circle]}
     maps: dict = {}  # image shape -> UnwrapMap, for this run only
     summary = run_items(ctx, STAGE, items, params, lambda item: _unwrap(ctx, item, calibration, maps))
     summary.note = (f"circle ({calibration.centre_x:.2f}, {calibration.centre_y:.2f}) r "
                     f"{calibration.radius:.2f} px, confidence {calibration.confidence:.2f}")
     return summary
+
+
+def _refuse(exc: InputError) -> ItemResult:
+    raise InputError(str(exc))
 
 
 def _unwrap(ctx: RunContext, item: WorkItem, calibration: SphereCalibration, maps: dict) -> ItemResult:
