@@ -258,8 +258,10 @@ def _profiles(logimg: np.ndarray, cx: float, cy: float, r: float, half: float):
     return prof, radii, ca, sa, inside, noise
 
 
-def _rim_points(logimg: np.ndarray, cx: float, cy: float, r: float, half: float):
-    """The edge nearest the circle on each radial line, to sub-pixel.
+def _rim_points(logimg: np.ndarray, cx: float, cy: float, r: float, half: float,
+                outermost: bool = False):
+    """The edge nearest the circle on each radial line (``outermost``: the outermost edge in
+    the window), to sub-pixel.
 
     Returns x, y (N_RAYS,) float64, found (N_RAYS,) bool and the outward step of log
     luminance across each found edge.
@@ -271,7 +273,8 @@ def _rim_points(logimg: np.ndarray, cx: float, cy: float, r: float, half: float)
     peak[:, 1:-1] = (mag[:, 1:-1] >= mag[:, :-2]) & (mag[:, 1:-1] > mag[:, 2:])
     ray_max = mag.max(axis=1, keepdims=True)
     strong = peak & (mag >= 0.3 * ray_max) & (mag >= 3 * noise) & inside
-    dist = np.where(strong, np.abs(radii - r)[None, :], np.inf)
+    key = -radii if outermost else np.abs(radii - r)
+    dist = np.where(strong, key[None, :], np.inf)
     k = np.argmin(dist, axis=1)
     rows = np.arange(N_RAYS)
     found = np.isfinite(dist[rows, k]) & (k > 0) & (k < len(radii) - 1)
@@ -373,7 +376,7 @@ def _consensus(stack: np.ndarray, circle: tuple[float, float, float], rng: np.ra
     cx, cy, r = circle
     radii = np.full((len(stack), N_RAYS), np.nan)
     for i, logimg in enumerate(stack):
-        px, py, found, _ = _rim_points(logimg, cx, cy, r, 2.0)
+        px, py, found, _ = _rim_points(logimg, cx, cy, r, 2.0, outermost=True)
         radii[i, found] = np.hypot(px[found] - cx, py[found] - cy)
     count = np.isfinite(radii).sum(axis=0)
     srt = np.sort(radii, axis=0)  # NaN last

@@ -37,7 +37,7 @@ def test_a_sphere_filling_90_percent_of_the_frame_with_sky_around_it(rooftop):
     assert 0.85 <= 2 * g.radius / 256 <= 0.95
     cal = calibrate_sphere(frames)
     assert np.abs(_errors(cal, g)).max() < CIRCLE_TOL_PX, (cal.circle, cal.reason)
-    assert cal.confidence >= 0.9, cal.reason
+    assert cal.confidence >= DetectParams().min_confidence, cal.reason
     assert cal.image_shape == (256, 256) and cal.n_frames == N_FRAMES
     for frame in frames:  # every frame agrees with the site's circle
         check = check_frame(frame, cal)
