@@ -44,6 +44,44 @@ def test_duplicate_content_hash_is_not_added(catalog):
     assert catalog.capture_by_hash("h0").path == "/in/sky/a.exr"
 
 
+def test_the_same_content_under_the_other_camera_is_its_own_capture(catalog):
+    # A stray copy of a city frame in the sky folder must not claim the city frame (issue 11).
+    assert catalog.add_capture(_capture())
+    city = CaptureRecord(key="city-00", camera="city", path="/in/city/a.exr", content_hash="h0",
+                         kind="hdr", timestamp_utc=1.0e9, time_source="metadata", origin="inbox", size=10)
+    assert catalog.add_capture(city)
+    assert catalog.capture_by_hash("h0", camera="city").key == "city-00"
+    assert catalog.capture_by_hash("h0", camera="sky").key == "sky-00"
+
+
+def test_a_version_1_catalog_migrates_keeping_its_captures(tmp_path):
+    path = tmp_path / "v1.sqlite"
+    conn = sqlite3.connect(path)
+    conn.executescript(MIGRATIONS[0] + "CREATE TABLE schema_version (version INTEGER NOT NULL);"
+                       "INSERT INTO schema_version VALUES (1);")
+    conn.execute("INSERT INTO captures VALUES ('sky-00','sky','/in/a.exr','h0','hdr',1.0,'m','inbox',"
+                 "10,1.0,NULL)")
+    conn.commit()
+    conn.close()
+    with Catalog.open(path) as cat:
+        assert cat.schema_version == len(MIGRATIONS) == 2
+        assert [c.key for c in cat.captures()] == ["sky-00"]
+        assert cat.latest_calibration() is None
+        cat.save_calibration(image_size=(256, 128), circle=(1.0, 2.0, 3.0), confidence=0.9,
+                             frames=["sky-00"], input_hash="i", params_hash="p", details={"a": 1})
+        cal = cat.latest_calibration()
+        assert (cal.image_width, cal.image_height, cal.radius, cal.frames) == (256, 128, 3.0, ["sky-00"])
+
+
+def test_rejected_files_are_listed_and_forgotten(catalog):
+    catalog.mark_seen("/in/sky/x.exr", 0, 0, None, "rejected: a FIFO, not a regular file")
+    catalog.mark_seen("/in/sky/y.exr", 0, 0, None, "rejected: dangling symlink")
+    assert catalog.rejected_files() == [("/in/sky/x.exr", "a FIFO, not a regular file"),
+                                        ("/in/sky/y.exr", "dangling symlink")]
+    catalog.forget_rejected(keep={"/in/sky/y.exr"})
+    assert [p for p, _ in catalog.rejected_files()] == ["/in/sky/y.exr"]
+
+
 def test_stage_record_round_trip_and_replace(catalog):
     catalog.record_stage("hdr", "sky-00", "failed", input_hash="i", params_hash="p",
                          reason="truncated file")
