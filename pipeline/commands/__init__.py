@@ -4,6 +4,8 @@
 can list them all without importing any of their modules.
 """
 
+import re
+
 #: Subcommand -> its one-line help, in the order ``relume --help`` lists them.
 SUMMARIES = {
     "run": "run the stage graph on a site config",
@@ -24,3 +26,13 @@ def add_json_flag(parser) -> None:
     """``--json``: the command prints its summary as one JSON object instead of text."""
     parser.add_argument("--json", action="store_true",
                         help="print the summary as one JSON object (for scripts)")
+
+
+def description(doc: str) -> str:
+    """A command or benchmark module's docstring as its help text: the second paragraph, markup removed.
+
+    reST roles (e.g. ``:func:``) and double-backquoted literals become plain text, so
+    every subcommand's help reads the same.
+    """
+    text = doc.split("\n\n")[1]
+    return re.sub(r":[a-z]+:`~?([^`]+)`", r"\1", text).replace("``", "")

@@ -13,7 +13,7 @@ block that pins the circle in the config. Exits 1 when the confidence is below
 
 from __future__ import annotations
 
-from pipeline.commands import SUMMARIES
+from pipeline.commands import SUMMARIES, description
 
 import argparse
 import math
@@ -42,7 +42,7 @@ _CUTOFF_POINTS = 720
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "calibrate", help=SUMMARIES["calibrate"],
-        description=__doc__.split("\n\n")[1])
+        description=description(__doc__))
     parser.add_argument("config", help="site config (YAML)")
     parser.add_argument("--overlay", type=Path, metavar="PNG",
                         help="overlay picture (default <paths.work>/calibration/overlay.png)")
