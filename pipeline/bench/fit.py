@@ -15,7 +15,13 @@ Rows:
   scipy NNLS per candidate and channel) against the engine on the same pixels in
   the same run, both on one thread: the per-core speed ratio and layout agreement;
 - ``exhaustive`` against ``energy`` on a crop (exhaustive is O(K^2));
-- error against the number of training maps on the crop.
+- error against the number of training maps on the crop;
+- the smooth shared model (issue 10) side by side with the paper's kernels and a fixed
+  grid of cells fitted by NNLS with the same frame weights (``median_norm``), on the
+  same held-out lights plus vertical and horizontal white bars: fit time, bytes per
+  pixel, relit error as median over lights of the image relative RMS and "typical"
+  (median over pixels of the pixel's relative error over the group's lights); then
+  speed against error as r and lambda change, and render speed.
 """
 
 from __future__ import annotations
@@ -36,14 +42,16 @@ import numpy as np
 from pipeline.imageio import read_image
 from stages.field import KernelField
 from stages.fit import FitParams, fit_field
-from stages.fit.subdivision import dense_to_field, prepare, subdivide
+from stages.fit.subdivision import dense_to_field, fit_tile, prepare, subdivide
 from stages.fit.weighting import frame_weights
-from stages.lights import resample_latlong, rotate_azimuth
+from stages.lights import resample_latlong, rotate_azimuth, sliding_bars
 from stages.relight import render_batch
 from stages.sat import corner_major_sat
 from stages.solar import solar_position
 from stages.latlong import solid_angles
 from stages.synthetic.sky import SkyParams, sky_sequence, sun_solid_angle
+from stages.smooth import (SmoothParams, cell_grid, fit_smooth, frame_weights as smooth_frame_weights,
+                           image_gram, prepare_smooth_render, render_smooth, render_smooth_batch)
 from stages.synthetic.transport import KIND_NAMES, make_scene
 
 SITE = (42.36, -71.06)
@@ -52,6 +60,10 @@ SWEEP = (25, 50, 75, 100, 150)
 HELD_OUT_SKIES = 200   # procedural held-out skies (about 6% sun-dominated)
 SUN_DOMINATED = 0.5   # held-out sky with at least this share of its energy in the sun disk
 OVERCAST = 0.05       # ... at most this share
+BAR_POSITIONS = 16    # vertical white bars (35 degrees wide); horizontal bars: half as many
+NNLS_GRIDS = ((16, 8), (32, 8))   # fixed cell grids (columns x rows, upper hemisphere)
+SMOOTH_RANKS = (10, 25, 50, 100)  # r of the speed-against-error sweep
+RENDER_FRAMES = 32    # frames of the batched render-speed measurement
 HDRI_DIR = Path(__file__).resolve().parents[2] / "stages" / "data" / "hdri"
 REFERENCE = Path(__file__).resolve().parents[2] / "tests" / "reference_fit.py"
 
@@ -189,7 +201,138 @@ def _speed_ratio(lights, images, params: FitParams, n_pixels: int, seed: int):
             float(slow_err.mean()))
 
 
-def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_size, seed):
+def _group_errors(render_fn, lights, truth, groups, chunk: int = 16) -> dict[str, tuple[float, float]]:
+    """Per group: (median over its lights of the image relative RMS, "typical": median
+    over pixels of each pixel's relative error over the group's lights and channels)."""
+    n_pix = truth.shape[1] * truth.shape[2]
+    member = np.empty(len(lights), dtype=object)
+    for g, idx in groups.items():
+        member[idx] = g
+    rel = np.empty(len(lights))
+    err2 = {g: np.zeros(n_pix) for g in groups}
+    true2 = {g: np.zeros(n_pix) for g in groups}
+    for i0 in range(0, len(lights), chunk):
+        sl = slice(i0, min(i0 + chunk, len(lights)))
+        pred = render_fn(lights[sl]).astype(np.float64)
+        t = truth[sl].astype(np.float64)
+        d2 = ((pred - t) ** 2).sum(axis=-1).reshape(len(pred), -1)
+        t2 = (t ** 2).sum(axis=-1).reshape(len(pred), -1)
+        rel[sl] = np.sqrt(d2.sum(axis=1) / np.maximum(t2.sum(axis=1), 1e-300))
+        for j, f in enumerate(range(sl.start, sl.stop)):
+            err2[member[f]] += d2[j]
+            true2[member[f]] += t2[j]
+    out = {}
+    for g, idx in groups.items():
+        lit = true2[g] > 0
+        typical = float(np.median(np.sqrt(err2[g][lit] / true2[g][lit]))) if lit.any() else float("nan")
+        out[g] = (float(np.median(rel[idx])) if len(idx) else float("nan"), typical)
+    return out
+
+
+def _cell_field(height: int, width: int, grid) -> KernelField:
+    """The fixed-grid baseline layout: every pixel owns one kernel per cell of ``grid``."""
+    rects = grid.rects().astype(np.int32)
+    p, m = height * width, len(rects)
+    return KernelField(height, width, grid.map_height, grid.map_width,
+                       np.arange(p + 1, dtype=np.int64) * m, np.tile(rects, (p, 1)),
+                       np.zeros((p * m, 3), np.float32))
+
+
+def _fit_cell_nnls(lights, images, cols: int, rows: int):
+    """Per-pixel NNLS on a fixed grid of cells, frames weighted like the smooth model."""
+    grid = cell_grid(lights.shape[1], SmoothParams(cell_rows=rows, cell_cols=cols))
+    fw = smooth_frame_weights(image_gram(images), "median_norm")
+    return fit_tile(corner_major_sat(lights), images, None,
+                    FitParams(kernels=grid.n_cells, spatial_correction=False),
+                    init=_cell_field(images.shape[1], images.shape[2], grid), frame_weights=fw)
+
+
+def _smooth_renderer(field):
+    """A batch renderer of a smooth field with its plan built once."""
+    plan = prepare_smooth_render(field)
+    return lambda lights: render_smooth_batch(field, lights, plan=plan)
+
+
+def _render_speed(field) -> tuple[float, float, float]:
+    """(s to build the render plan, frames/s one light at a time, frames/s in one batch of
+    RENDER_FRAMES) of a smooth field."""
+    lights = sliding_bars(field.map_height, positions=RENDER_FRAMES)
+    t = time.perf_counter()
+    plan = prepare_smooth_render(field)
+    plan_s = time.perf_counter() - t
+    render_smooth(field, lights[0], plan=plan)                        # warm
+    t = time.perf_counter()
+    for light in lights[:8]:
+        render_smooth(field, light, plan=plan)
+    single = 8 / (time.perf_counter() - t)
+    t = time.perf_counter()
+    render_smooth_batch(field, lights, batch=RENDER_FRAMES, plan=plan)
+    return plan_s, single, RENDER_FRAMES / (time.perf_counter() - t)
+
+
+def _smooth_table(lights, images, test, truth, groups, kernel_rows, repeats, nnls: bool):
+    """The side-by-side table of issue 10: smooth model, the paper's kernels, fixed-grid NNLS."""
+    n_pix = images.shape[1] * images.shape[2]
+    names = list(groups)
+    yield (f"side by side (issue 10): error = median over the group's lights of the image "
+           f"relative RMS / typical = median over pixels of the pixel's relative error; vbars "
+           f"{len(groups['vbars'])} vertical and hbars {len(groups['hbars'])} horizontal white bars")
+    yield f"{'model':<46}{'fit s':>7}{'peak MiB':>9}{'B/px':>7}" + "".join(f"{g:>14}" for g in names)
+
+    def line(name, wall, peak, nbytes, errors):
+        pk = "-" if peak is None else f"{peak:.0f}"
+        wl = "-" if wall is None else f"{wall:.1f}"
+        return (f"{name:<46}{wl:>7}{pk:>9}{nbytes / n_pix:>7.0f}"
+                + "".join(f"{errors[g][0]:>8.3f}/{errors[g][1]:.3f}"[-14:].rjust(14) for g in names))
+
+    (field, basis), wall, peak = _timed_fit(lambda: fit_smooth(lights, images, SmoothParams()), repeats)
+    yield line(f"smooth 64x16 cells, r={basis.rank}, lambda {basis.lam:g} (CV)", wall, peak,
+               field.nbytes(), _group_errors(_smooth_renderer(field), test, truth, groups))
+    yield ("  CV curve (median held-out relative RMS): "
+           + ", ".join(f"{lam:g}: {err:.4f}" for lam, err in basis.cv_curve.items())
+           + f"; energy in the first 1/5/10/25 components: "
+           + "/".join(f"{basis.component_energy[:k].sum():.4f}" for k in (1, 5, 10, 25)))
+    plan_s, single, batched = _render_speed(field)
+    yield (f"  render {images.shape[2]}x{images.shape[1]}: {single:.0f} frames/s one at a time, "
+           f"{batched:.0f} frames/s in a batch of {RENDER_FRAMES} (targets at 1024x768: >= 60 / >= 200); "
+           f"render plan (float32 coefficients) built once in {plan_s:.2f} s")
+    full_params = SmoothParams(coverage="full", cell_rows=32, lam=basis.lam)
+    (full, _), wall_f, peak_f = _timed_fit(lambda: fit_smooth(lights, images, full_params), 1)
+    yield line(f"smooth, full sphere 64x32 cells, lambda {basis.lam:g}", wall_f, peak_f, full.nbytes(),
+               _group_errors(_smooth_renderer(full), test, truth, groups))
+    for name, fit, wall_k in kernel_rows:
+        yield line(name, wall_k, None, fit.field.nbytes(),
+                   _group_errors(lambda maps: render_batch(fit.field, maps), test, truth, groups))
+    if nnls:
+        for cols, rows in NNLS_GRIDS:
+            fit, wall_n, peak_n = _timed_fit(lambda: _fit_cell_nnls(lights, images, cols, rows), 1)
+            yield line(f"fixed {cols}x{rows} cells NNLS, median_norm", wall_n, peak_n, fit.field.nbytes(),
+                       _group_errors(lambda maps: render_batch(fit.field, maps), test, truth, groups))
+    yield "speed against error (smooth, lambda fixed: no cross-validation in the time)"
+    sweep = [(f"r={r}, lambda {basis.lam:g}", SmoothParams(rank=r, lam=basis.lam)) for r in SMOOTH_RANKS]
+    sweep += [(f"r=50, lambda {lam:g}", SmoothParams(lam=lam)) for lam in SmoothParams().lambdas]
+    for name, params in sweep:
+        (f_s, _), wall_s, peak_s = _timed_fit(lambda: fit_smooth(lights, images, params), 1)
+        yield line(f"  smooth {name}", wall_s, peak_s, f_s.nbytes(),
+                   _group_errors(_smooth_renderer(f_s), test, truth, groups))
+
+
+def _with_bars(scene, test, truth, groups):
+    """The held-out lights and truth with the vertical and horizontal white bars appended."""
+    h = test.shape[1]
+    bars = {"vbars": sliding_bars(h, orientation="vertical", positions=BAR_POSITIONS),
+            "hbars": sliding_bars(h, orientation="horizontal", positions=BAR_POSITIONS // 2)}
+    out = dict(groups)
+    start = len(test)
+    for name, maps in bars.items():
+        out[name] = np.arange(start, start + len(maps))
+        start += len(maps)
+    extra = np.concatenate(list(bars.values()))
+    return (np.concatenate([test, extra]), np.concatenate([truth, scene.render(extra)]), out)
+
+
+def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_size, seed,
+        only_smooth: bool = False):
     t0 = time.perf_counter()
     scene = make_scene(height, width, map_height, seed=seed)
     train = sky_sequence(_daylight_times(frames, (0, 40), seed), *SITE, map_height, seed=seed)
@@ -197,6 +340,15 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
     images = scene.render(lights)
     test, groups = _test_lights(map_height, HELD_OUT_SKIES, seed)
     truth = scene.render(test)
+    if only_smooth:
+        yield (f"relume bench fit --only-smooth: {width}x{height} field, {frames} training maps of "
+               f"{2 * map_height}x{map_height}, load average {os.getloadavg()[0]:.1f} on "
+               f"{os.cpu_count()} cores (shared machine); data {time.perf_counter() - t0:.0f} s")
+        yield from _smooth_table(lights, images, *_with_bars(scene, test, truth, groups), [],
+                                 repeats, nnls=False)
+        yield (f"process peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20:.2f} GiB "
+               f"(data included)")
+        return
     sun_share = float(train.sun_visible.mean())
     data_s = time.perf_counter() - t0
     n_pix = height * width
@@ -275,6 +427,10 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
         f"targets (full size): energy <= 90 s, peak <= 6 GB, correction <= +50%, ratio >= 40x; "
         f"process peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20:.2f} GiB",
     ]
+    yield from _smooth_table(lights, images, *_with_bars(scene, test, truth, groups),
+                             [(f"paper kernels K={kernels}, no correction", fit_a, wall_a),
+                              (f"paper kernels K={kernels} + spatial correction", fit_b, wall_b)],
+                             1, nnls=True)
 
 
 def _handler(args: argparse.Namespace) -> int:
@@ -286,7 +442,7 @@ def _handler(args: argparse.Namespace) -> int:
                     frames=args.frames)
         crop, ref_pixels = (args.crop, args.crop * 4 // 3), args.ref_pixels
     for line in run(**size, kernels=args.kernels, repeats=args.repeats, ref_pixels=ref_pixels,
-                    crop_size=crop, seed=args.seed):
+                    crop_size=crop, seed=args.seed, only_smooth=args.only_smooth):
         print(line, flush=True)
     return 0
 
@@ -309,4 +465,6 @@ def register(subparsers) -> None:
     parser.add_argument("--crop", type=int, default=96,
                         help="crop height for exhaustive and the training-map sweep")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--only-smooth", action="store_true",
+                        help="only the smooth model's rows (fit time, render speed, sweep)")
     parser.set_defaults(func=_handler)

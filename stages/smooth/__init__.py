@@ -5,8 +5,10 @@ from stages.smooth.grid import CellGrid, cell_grid, cell_integrals
 from stages.smooth.model import (SmoothBasis, SmoothField, fit_basis, fit_smooth, frame_weights,
                                  image_gram, pixel_coefficients)
 from stages.smooth.params import SmoothParams
-from stages.smooth.render import project_lights, render_smooth, render_smooth_batch
+from stages.smooth.render import (SmoothRenderPlan, prepare_smooth_render, project_lights,
+                                 render_smooth, render_smooth_batch)
 
 __all__ = ["CellGrid", "SmoothBasis", "SmoothField", "SmoothParams", "cell_grid", "cell_integrals",
-           "fit_basis", "fit_smooth", "frame_weights", "image_gram", "pixel_coefficients",
-           "project_lights", "render_smooth", "render_smooth_batch"]
+           "SmoothRenderPlan", "fit_basis", "fit_smooth", "frame_weights", "image_gram",
+           "pixel_coefficients", "prepare_smooth_render", "project_lights", "render_smooth",
+           "render_smooth_batch"]

@@ -3,7 +3,8 @@
 Each new light is projected once onto the shared basis, ``v_c = V' l_c`` with ``l_c``
 the light's cell integrals (radiance x sr, float64 summed-area tables); every pixel's
 value is then ``max(0, C_{p,c} . v_c)``, and a sequence of lights is one matrix
-product per channel.
+product per channel. The field's float16 coefficients are widened to float32 once per
+field (:func:`prepare_smooth_render`, pass ``plan=``), not once per frame.
 
 Lights of another lat-long size than the training maps are resampled to the grid's
 size with :func:`stages.lights.resample_latlong` (area resampling in solid-angle
@@ -13,6 +14,8 @@ so a 1024x512 map relights a field fitted on 512x256 maps.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from stages.errors import InputError, check_array
@@ -21,7 +24,8 @@ from stages.lights import resample_latlong
 from stages.smooth.grid import cell_integrals
 from stages.smooth.model import SmoothBasis, SmoothField
 
-_PIXEL_CHUNK = 4096  # pixels whose float16 coefficients are widened at once
+_PIXEL_CHUNK = 4096    # pixels whose float16 coefficients are widened at once
+_RENDER_CHUNK = 16384  # pixels per product in a render (keeps the (frames, pixels) block in cache)
 
 
 def project_lights(model: SmoothField | SmoothBasis, lights: np.ndarray) -> np.ndarray:
@@ -51,17 +55,60 @@ def project_lights(model: SmoothField | SmoothBasis, lights: np.ndarray) -> np.n
     return np.einsum("fmc,mk->fck", cells, model.basis.astype(np.float64)).astype(np.float32)
 
 
+@dataclass(frozen=True)
+class SmoothRenderPlan:
+    """A smooth field's coefficients widened for relighting (built by :func:`prepare_smooth_render`).
+
+    Attributes
+    ----------
+    field : SmoothField, the field it was built from.
+    coeffs : (3, height * width, r) float32, per channel the pixels' coefficients
+        ``coeffs * scale`` (12 r bytes per pixel: 600 B at r = 50).
+    """
+
+    field: SmoothField
+    coeffs: np.ndarray
+
+
+def prepare_smooth_render(field: SmoothField) -> SmoothRenderPlan:
+    """Widen a field's float16 coefficients once, for :func:`render_smooth` and
+    :func:`render_smooth_batch` (``plan=``): numpy's float16 conversion costs more than
+    the products themselves, so it is paid once per field, not once per frame."""
+    if not isinstance(field, SmoothField):
+        raise InputError(f"field: expected a SmoothField, got {type(field).__name__}")
+    n_pix = field.height * field.width
+    out = np.empty((3, n_pix, field.rank), dtype=np.float32)
+    for p0 in range(0, n_pix, _PIXEL_CHUNK):
+        p1 = min(p0 + _PIXEL_CHUNK, n_pix)
+        block = field.coeffs[p0:p1].astype(np.float32) * field.scale[p0:p1, None, None]
+        out[:, p0:p1] = block.transpose(1, 0, 2)
+    return SmoothRenderPlan(field, out)
+
+
+def _plan_for(field: SmoothField, plan: SmoothRenderPlan | None) -> SmoothRenderPlan:
+    if plan is None:
+        return prepare_smooth_render(field)
+    if not isinstance(plan, SmoothRenderPlan) or plan.field is not field:
+        raise InputError("plan: expected the SmoothRenderPlan that prepare_smooth_render built from "
+                         "this field, got " + (type(plan).__name__ if not isinstance(plan, SmoothRenderPlan)
+                                               else "one of another field"))
+    return plan
+
+
 def render_smooth_batch(field: SmoothField, lights: np.ndarray, *, batch: int = 16,
-                        negatives: np.ndarray | None = None) -> np.ndarray:
+                        negatives: np.ndarray | None = None,
+                        plan: SmoothRenderPlan | None = None) -> np.ndarray:
     """Relight a smooth field under a sequence of lights.
 
     Parameters
     ----------
     field : SmoothField
     lights : (F, h, 2h, 3) finite float lat-long maps (any size, see :func:`project_lights`).
-    batch : int, frames per matrix product (bounds the (pixels, batch) temporaries).
+    batch : int, frames per matrix product (bounds the (batch, pixels) temporaries).
     negatives : (F,) int64 array, optional, receives per frame how many values
         (pixels x channels) came out negative and were clipped to 0.
+    plan : SmoothRenderPlan of this field, optional (built here if None: for many calls,
+        build it once with :func:`prepare_smooth_render`).
 
     Returns
     -------
@@ -78,36 +125,38 @@ def render_smooth_batch(field: SmoothField, lights: np.ndarray, *, batch: int = 
         raise InputError(f"negatives: expected a ({n_frames},) int64 array, got "
                          f"{getattr(negatives, 'dtype', type(negatives).__name__)} "
                          f"{getattr(negatives, 'shape', '')}")
+    coeffs = _plan_for(field, plan).coeffs
     v = project_lights(field, arr)                                    # (F, 3, r)
     n_pix = field.height * field.width
     out = np.empty((n_frames, n_pix, 3), dtype=np.float32)
     counts = np.zeros(n_frames, dtype=np.int64)
-    for p0 in range(0, n_pix, _PIXEL_CHUNK):
-        p1 = min(p0 + _PIXEL_CHUNK, n_pix)
-        coeffs = field.coeffs[p0:p1].astype(np.float32) * field.scale[p0:p1, None, None]
-        for f0 in range(0, n_frames, batch):
-            f1 = min(f0 + batch, n_frames)
+    for f0 in range(0, n_frames, batch):
+        f1 = min(f0 + batch, n_frames)
+        for p0 in range(0, n_pix, _RENDER_CHUNK):
+            p1 = min(p0 + _RENDER_CHUNK, n_pix)
             for c in range(3):
-                values = coeffs[:, c, :] @ v[f0:f1, c, :].T             # (pixels, frames)
-                counts[f0:f1] += np.count_nonzero(values < 0, axis=0)
+                values = v[f0:f1, c] @ coeffs[c, p0:p1].T                # (frames, pixels)
+                counts[f0:f1] += np.count_nonzero(values < 0, axis=1)
                 np.maximum(values, 0.0, out=values)
-                out[f0:f1, p0:p1, c] = values.T
+                out[f0:f1, p0:p1, c] = values
     if negatives is not None:
         negatives[:] = counts
     return out.reshape(n_frames, field.height, field.width, 3)
 
 
-def render_smooth(field: SmoothField, light: np.ndarray) -> np.ndarray:
+def render_smooth(field: SmoothField, light: np.ndarray, *,
+                  plan: SmoothRenderPlan | None = None) -> np.ndarray:
     """Relight a smooth field under one lat-long light.
 
     Parameters
     ----------
     field : SmoothField
     light : (h, 2h, 3) finite float, linear radiance (any size, see :func:`project_lights`).
+    plan : SmoothRenderPlan of this field, optional (see :func:`render_smooth_batch`).
 
     Returns
     -------
     (H, W, 3) float32.
     """
     arr = check_array("light", light, ndim=3, last=3)
-    return render_smooth_batch(field, arr[None])[0]
+    return render_smooth_batch(field, arr[None], plan=plan)[0]
