@@ -450,3 +450,22 @@ def test_recovers_the_exact_transport_scene_better_than_the_kernels():
     kernel_err = np.median([rel_rms(p, t) for p, t in zip(render_batch(kernels, test), truth)])
     assert smooth_err <= RECOVERY_BOUND
     assert smooth_err < kernel_err
+
+
+# --- float16 conversion ------------------------------------------------------------------
+
+def test_half_conversion_is_bit_exact_with_numpy(rng):
+    from stages.smooth._half import from_half, to_half
+    every = np.arange(65536, dtype=np.uint16).view(np.float16)
+    finite = every[np.isfinite(every)]
+    np.testing.assert_array_equal(from_half(finite).view(np.uint32),
+                                  finite.astype(np.float32).view(np.uint32))
+    x = np.concatenate([rng.uniform(-1, 1, 20000), rng.uniform(-1, 1, 20000) * 1e-5,
+                        rng.uniform(-1, 1, 5000) * 1e-7, [0.0, -0.0, 1.0, -1.0, 2.0 ** -25,
+                                                          3 * 2.0 ** -26, 65504.0]]).astype(np.float32)
+    x = np.concatenate([x, finite.astype(np.float32) + np.float32(0)])
+    mid = (finite[:-1].astype(np.float64) + finite[1:].astype(np.float64)) / 2   # exact ties
+    x = np.concatenate([x, mid[np.isfinite(mid)].astype(np.float32)])
+    np.testing.assert_array_equal(to_half(x).view(np.uint16), x.astype(np.float16).view(np.uint16))
+    with pytest.raises(InputError, match="float16"):
+        to_half(np.array([1e6], np.float32))

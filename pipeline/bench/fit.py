@@ -60,6 +60,7 @@ SWEEP = (25, 50, 75, 100, 150)
 HELD_OUT_SKIES = 200   # procedural held-out skies (about 6% sun-dominated)
 SUN_DOMINATED = 0.5   # held-out sky with at least this share of its energy in the sun disk
 OVERCAST = 0.05       # ... at most this share
+NEXT_DAY_SKIES = 40   # held-out skies of the three days right after the training days
 BAR_POSITIONS = 16    # vertical white bars (35 degrees wide); horizontal bars: half as many
 NNLS_GRIDS = ((16, 8), (32, 8))   # fixed cell grids (columns x rows, upper hemisphere)
 SMOOTH_RANKS = (10, 25, 50, 100)  # r of the speed-against-error sweep
@@ -275,7 +276,9 @@ def _smooth_table(lights, images, test, truth, groups, kernel_rows, repeats, nnl
     n_pix = images.shape[1] * images.shape[2]
     names = list(groups)
     yield (f"side by side (issue 10): error = median over the group's lights of the image "
-           f"relative RMS / typical = median over pixels of the pixel's relative error; vbars "
+           f"relative RMS / typical = median over pixels of the pixel's relative error; sun/mixed/"
+           f"overcast/natural as above (skies 20-40 days after training: the sun off the training "
+           f"path), next days = {len(groups['next days'])} skies of the 3 days after training, vbars "
            f"{len(groups['vbars'])} vertical and hbars {len(groups['hbars'])} horizontal white bars")
     yield f"{'model':<46}{'fit s':>7}{'peak MiB':>9}{'B/px':>7}" + "".join(f"{g:>14}" for g in names)
 
@@ -317,18 +320,21 @@ def _smooth_table(lights, images, test, truth, groups, kernel_rows, repeats, nnl
                    _group_errors(_smooth_renderer(f_s), test, truth, groups))
 
 
-def _with_bars(scene, test, truth, groups):
-    """The held-out lights and truth with the vertical and horizontal white bars appended."""
+def _issue10_lights(scene, test, truth, groups, seed: int):
+    """The held-out lights and truth with skies of the days right after training ("next
+    days": the sun on the training path) and vertical and horizontal white bars appended."""
     h = test.shape[1]
-    bars = {"vbars": sliding_bars(h, orientation="vertical", positions=BAR_POSITIONS),
-            "hbars": sliding_bars(h, orientation="horizontal", positions=BAR_POSITIONS // 2)}
+    extra = {"next days": sky_sequence(_daylight_times(NEXT_DAY_SKIES, (40, 43), seed + 2), *SITE, h,
+                                       seed=seed + 2).maps,
+             "vbars": sliding_bars(h, orientation="vertical", positions=BAR_POSITIONS),
+             "hbars": sliding_bars(h, orientation="horizontal", positions=BAR_POSITIONS // 2)}
     out = dict(groups)
     start = len(test)
-    for name, maps in bars.items():
+    for name, maps in extra.items():
         out[name] = np.arange(start, start + len(maps))
         start += len(maps)
-    extra = np.concatenate(list(bars.values()))
-    return (np.concatenate([test, extra]), np.concatenate([truth, scene.render(extra)]), out)
+    maps = np.concatenate(list(extra.values())).astype(np.float32)
+    return np.concatenate([test, maps]), np.concatenate([truth, scene.render(maps)]), out
 
 
 def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_size, seed,
@@ -344,7 +350,7 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
         yield (f"relume bench fit --only-smooth: {width}x{height} field, {frames} training maps of "
                f"{2 * map_height}x{map_height}, load average {os.getloadavg()[0]:.1f} on "
                f"{os.cpu_count()} cores (shared machine); data {time.perf_counter() - t0:.0f} s")
-        yield from _smooth_table(lights, images, *_with_bars(scene, test, truth, groups), [],
+        yield from _smooth_table(lights, images, *_issue10_lights(scene, test, truth, groups, seed), [],
                                  repeats, nnls=False)
         yield (f"process peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20:.2f} GiB "
                f"(data included)")
@@ -427,7 +433,7 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
         f"targets (full size): energy <= 90 s, peak <= 6 GB, correction <= +50%, ratio >= 40x; "
         f"process peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20:.2f} GiB",
     ]
-    yield from _smooth_table(lights, images, *_with_bars(scene, test, truth, groups),
+    yield from _smooth_table(lights, images, *_issue10_lights(scene, test, truth, groups, seed),
                              [(f"paper kernels K={kernels}, no correction", fit_a, wall_a),
                               (f"paper kernels K={kernels} + spatial correction", fit_b, wall_b)],
                              1, nnls=True)

@@ -35,6 +35,7 @@ import numpy as np
 
 from stages.errors import InputError, check_array
 from stages.latlong import check_latlong_shape
+from stages.smooth._half import to_half
 from stages.smooth.grid import CellGrid, cell_grid, cell_integrals
 from stages.smooth.params import SmoothParams
 
@@ -454,10 +455,10 @@ def pixel_coefficients(basis: SmoothBasis, images: np.ndarray, mask: np.ndarray 
         block = _pixel_block(flat, sel, "images")
         C = np.empty((block.shape[1], 3, r))
         for c in range(3):
-            C[:, c, :] = (basis.projector[c] @ block[:, :, c]).T
+            C[:, c, :] = (basis.projector[c] @ np.ascontiguousarray(block[:, :, c])).T
         top = np.abs(C).max(axis=(1, 2)).astype(np.float32)
         safe = np.where(top > 0, top, 1.0).astype(np.float64)
-        coeffs[sel] = (C / safe[:, None, None]).astype(np.float16)
+        coeffs[sel] = to_half((C / safe[:, None, None]).astype(np.float32))
         scale[sel] = top
     return coeffs, scale
 

@@ -21,10 +21,11 @@ import numpy as np
 from stages.errors import InputError, check_array
 from stages.latlong import check_latlong_shape
 from stages.lights import resample_latlong
+from stages.smooth._half import from_half
 from stages.smooth.grid import cell_integrals
 from stages.smooth.model import SmoothBasis, SmoothField
 
-_PIXEL_CHUNK = 4096    # pixels whose float16 coefficients are widened at once
+_PIXEL_CHUNK = 16384   # pixels whose float16 coefficients are widened at once
 _RENDER_CHUNK = 16384  # pixels per product in a render (keeps the (frames, pixels) block in cache)
 
 
@@ -72,15 +73,15 @@ class SmoothRenderPlan:
 
 def prepare_smooth_render(field: SmoothField) -> SmoothRenderPlan:
     """Widen a field's float16 coefficients once, for :func:`render_smooth` and
-    :func:`render_smooth_batch` (``plan=``): numpy's float16 conversion costs more than
-    the products themselves, so it is paid once per field, not once per frame."""
+    :func:`render_smooth_batch` (``plan=``): the conversion costs about as much as a
+    batch of products, so it is paid once per field, not once per frame."""
     if not isinstance(field, SmoothField):
         raise InputError(f"field: expected a SmoothField, got {type(field).__name__}")
     n_pix = field.height * field.width
     out = np.empty((3, n_pix, field.rank), dtype=np.float32)
     for p0 in range(0, n_pix, _PIXEL_CHUNK):
         p1 = min(p0 + _PIXEL_CHUNK, n_pix)
-        block = field.coeffs[p0:p1].astype(np.float32) * field.scale[p0:p1, None, None]
+        block = from_half(field.coeffs[p0:p1], field.scale[p0:p1, None, None])
         out[:, p0:p1] = block.transpose(1, 0, 2)
     return SmoothRenderPlan(field, out)
 
