@@ -134,15 +134,18 @@ def _chunks(n_pixels: int, index: np.ndarray | None):
         yield slice(p0, p1) if index is None else index[p0:p1]
 
 
-def _pixel_block(flat: np.ndarray, sel, name: str) -> np.ndarray:
-    """(N, P, 3) float64 of the selected pixels, raising on NaN/inf."""
-    block = np.asarray(flat[:, sel, :], dtype=np.float64)
-    if not np.isfinite(block).all():
-        bad = np.flatnonzero(~np.isfinite(block).all(axis=(0, 2)))
-        first = (sel.start + bad[0]) if isinstance(sel, slice) else sel[bad[0]]
-        raise InputError(f"{name}: NaN/inf values at {len(bad)} pixels (first: flat pixel {first}); "
-                         "mask them before the fit")
-    return block
+def _channel_blocks(flat: np.ndarray, sel, name: str) -> list[np.ndarray]:
+    """Per channel the (N, P) contiguous values (float32, or float64 for float64 images) of
+    the selected pixels, raising on NaN/inf."""
+    dtype = np.float64 if flat.dtype == np.float64 else np.float32
+    blocks = [np.ascontiguousarray(flat[:, sel, c], dtype=dtype) for c in range(3)]
+    for block in blocks:
+        if not np.isfinite(block).all():
+            bad = np.flatnonzero(~np.isfinite(block).all(axis=0))
+            first = (sel.start + bad[0]) if isinstance(sel, slice) else sel[bad[0]]
+            raise InputError(f"{name}: NaN/inf values at {len(bad)} pixels (first: flat pixel {first}); "
+                             "mask them before the fit")
+    return blocks
 
 
 def _check_images(images) -> np.ndarray:
@@ -171,10 +174,9 @@ def image_gram(images: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray
     flat = arr.reshape(n, h * w, 3)
     gram = np.zeros((3, n, n))
     for sel in _chunks(h * w, index):
-        block = _pixel_block(flat, sel, "images")
-        for c in range(3):
-            bc = np.ascontiguousarray(block[:, :, c])
-            gram[c] += bc @ bc.T
+        for c, block in enumerate(_channel_blocks(flat, sel, "images")):
+            b64 = block.astype(np.float64, copy=False)
+            gram[c] += b64 @ b64.T
     return gram
 
 
@@ -437,7 +439,8 @@ def pixel_coefficients(basis: SmoothBasis, images: np.ndarray, mask: np.ndarray 
 
     Returns
     -------
-    coeffs : (h * w, 3, r) float16, ``C_c = projector[c] @ B_c`` divided by the scale.
+    coeffs : (h * w, 3, r) float16, ``C_c = projector[c] @ B_c`` (a float32 product: the
+        result is stored to float16's 5e-4 anyway) divided by the scale.
     scale : (h * w,) float32, per pixel ``max |C|`` (0 for masked or black pixels).
     """
     if not isinstance(basis, SmoothBasis):
@@ -451,14 +454,15 @@ def pixel_coefficients(basis: SmoothBasis, images: np.ndarray, mask: np.ndarray 
     r = basis.rank
     coeffs = np.zeros((h * w, 3, r), dtype=np.float16)
     scale = np.zeros(h * w, dtype=np.float32)
+    projector = basis.projector.astype(np.float32)
     for sel in _chunks(h * w, index):
-        block = _pixel_block(flat, sel, "images")
-        C = np.empty((block.shape[1], 3, r))
-        for c in range(3):
-            C[:, c, :] = (basis.projector[c] @ np.ascontiguousarray(block[:, :, c])).T
-        top = np.abs(C).max(axis=(1, 2)).astype(np.float32)
-        safe = np.where(top > 0, top, 1.0).astype(np.float64)
-        coeffs[sel] = to_half((C / safe[:, None, None]).astype(np.float32))
+        blocks = _channel_blocks(flat, sel, "images")
+        C = np.empty((blocks[0].shape[1], 3, r), dtype=np.float32)
+        for c, block in enumerate(blocks):
+            C[:, c, :] = (projector[c] @ block.astype(np.float32, copy=False)).T
+        top = np.abs(C).max(axis=(1, 2))
+        C /= np.where(top > 0, top, 1.0)[:, None, None]
+        coeffs[sel] = to_half(C)
         scale[sel] = top
     return coeffs, scale
 
