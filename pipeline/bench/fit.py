@@ -313,7 +313,8 @@ def _smooth_table(lights, images, test, truth, groups, kernel_rows, repeats, nnl
                        _group_errors(lambda maps: render_batch(fit.field, maps), test, truth, groups))
     yield "speed against error (smooth, lambda fixed: no cross-validation in the time)"
     sweep = [(f"r={r}, lambda {basis.lam:g}", SmoothParams(rank=r, lam=basis.lam)) for r in SMOOTH_RANKS]
-    sweep += [(f"r=50, lambda {lam:g}", SmoothParams(lam=lam)) for lam in SmoothParams().lambdas]
+    sweep += [(f"r=50, lambda {lam:g}", SmoothParams(lam=lam)) for lam in SmoothParams().lambdas
+              if lam != basis.lam or basis.rank != 50]
     for name, params in sweep:
         (f_s, _), wall_s, peak_s = _timed_fit(lambda: fit_smooth(lights, images, params), 1)
         yield line(f"  smooth {name}", wall_s, peak_s, f_s.nbytes(),
