@@ -15,8 +15,8 @@ from stages.fit import FitParams, fit_field
 from stages.lights import resample_latlong, sliding_bars
 from stages.relight import render_batch
 from stages.smooth import (CellGrid, SmoothField, SmoothParams, cell_grid, cell_integrals, fit_basis,
-                           fit_smooth, frame_weights, image_gram, pixel_coefficients, project_lights,
-                           render_smooth, render_smooth_batch)
+                           fit_smooth, frame_weights, image_gram, pixel_coefficients,
+                           prepare_smooth_render, project_lights, render_smooth, render_smooth_batch)
 from stages.synthetic.sky import sky_sequence
 from stages.synthetic.transport import make_scene
 
@@ -341,6 +341,10 @@ def test_render_equals_float64_transport_dotted_with_cells(rng):
         assert rel_rms(got[f], ref[f]) <= RENDER_RTOL
         np.testing.assert_allclose(render_smooth(field, test[f]), got[f], rtol=RENDER_RTOL,
                                    atol=RENDER_RTOL * np.abs(got[f]).max())
+    plan = prepare_smooth_render(field)
+    np.testing.assert_array_equal(render_smooth_batch(field, test, batch=2, plan=plan), got)
+    with pytest.raises(InputError, match="plan"):
+        render_smooth(field, test[0], plan=prepare_smooth_render(fit_smooth(lights, images, PARAMS)[0]))
     v = project_lights(field, test)
     assert v.shape == (5, 3, 10) and v.dtype == np.float32
 
@@ -385,7 +389,8 @@ def test_pixel_coefficients_by_tile_and_mask(rng):
     assert not field.coeffs[[1 * 6 + 2, 4 * 6]].any() and not field.scale[[8, 24]].any()
     top, _ = pixel_coefficients(basis, images[:, :3], mask[:3])
     bottom, _ = pixel_coefficients(basis, images[:, 3:], mask[3:])
-    np.testing.assert_array_equal(np.concatenate([top, bottom]), field.coeffs)
+    tiles = np.concatenate([top, bottom]).astype(np.float32)
+    np.testing.assert_allclose(tiles, field.coeffs.astype(np.float32), rtol=1e-3, atol=1e-3)
     assert not render_smooth(field, lights[0])[1, 2].any()
 
 
@@ -446,3 +451,22 @@ def test_recovers_the_exact_transport_scene_better_than_the_kernels():
     kernel_err = np.median([rel_rms(p, t) for p, t in zip(render_batch(kernels, test), truth)])
     assert smooth_err <= RECOVERY_BOUND
     assert smooth_err < kernel_err
+
+
+# --- float16 conversion ------------------------------------------------------------------
+
+def test_half_conversion_is_bit_exact_with_numpy(rng):
+    from stages.smooth._half import from_half, to_half
+    every = np.arange(65536, dtype=np.uint16).view(np.float16)
+    finite = every[np.isfinite(every)]
+    np.testing.assert_array_equal(from_half(finite).view(np.uint32),
+                                  finite.astype(np.float32).view(np.uint32))
+    x = np.concatenate([rng.uniform(-1, 1, 20000), rng.uniform(-1, 1, 20000) * 1e-5,
+                        rng.uniform(-1, 1, 5000) * 1e-7, [0.0, -0.0, 1.0, -1.0, 2.0 ** -25,
+                                                          3 * 2.0 ** -26, 65504.0]]).astype(np.float32)
+    x = np.concatenate([x, finite.astype(np.float32) + np.float32(0)])
+    mid = (finite[:-1].astype(np.float64) + finite[1:].astype(np.float64)) / 2   # exact ties
+    x = np.concatenate([x, mid[np.isfinite(mid)].astype(np.float32)])
+    np.testing.assert_array_equal(to_half(x).view(np.uint16), x.astype(np.float16).view(np.uint16))
+    with pytest.raises(InputError, match="float16"):
+        to_half(np.array([1e6], np.float32))
