@@ -78,13 +78,13 @@ def test_single_bright_pixel_lands_on_its_direction():
 
 def test_converted_map_keeps_the_power(rng):
     """Midpoint quadrature of the bilinear emitter over the sphere against sum(L omega)."""
-    h, n = 8, 512
+    h, n = 8, 256
     latlong = _random_map(rng, h)
     theta = np.pi * (np.arange(n) + 0.5) / n
     phi = 2 * np.pi * (np.arange(2 * n) + 0.5) / (2 * n)
     st = np.sin(theta)[:, None]
-    d = np.stack([st * np.sin(phi), np.broadcast_to(np.cos(theta)[:, None], st.shape * np.array([1, 2 * n])),
-                  -st * np.cos(phi)], axis=-1)
+    d = np.stack([st * np.sin(phi), np.cos(theta)[:, None] * np.ones_like(phi), -st * np.cos(phi)],
+                 axis=-1)
     emitted = mitsuba_lookup(to_mitsuba_texels(latlong, 4), d)
     power = (emitted * st[..., None]).sum(axis=(0, 1)) * (np.pi / n) * (np.pi / n)
     expected = (latlong * solid_angles(h)[:, None, None]).sum(axis=(0, 1))

@@ -50,8 +50,8 @@ from stages.synthetic.sky import SkyParams, sky_sequence, sun_solid_angle
 LOG = logging.getLogger("render_validation")
 
 SITE = (42.36, -71.06)  # Boston; +z = north, +x = west (stages.solar)
-TRAIN_DAYS = ((2024, 10, 20), (2024, 10, 21), (2024, 10, 22))
-HELDOUT_DAY = (2024, 10, 27)
+TRAIN_DAYS = ((2024, 10, 20), (2024, 10, 21), (2024, 10, 23))
+HELDOUT_DAY = (2024, 10, 22)
 #: Cloud cover at the first and last training frame of each day (linear in between).
 TRAIN_COVER = ((0.0, 0.3), (0.6, 0.2), (0.15, 1.0))
 #: Held-out skies of the fourth day: (hour fraction of the daylight span, cover).
@@ -243,11 +243,15 @@ def _sky_lights(day, fractions, covers, group, prefix, map_height, seed) -> list
 
 
 def training_lights(settings: RenderSettings) -> list[Light]:
-    """Procedural skies of the three training days (``settings.frames_per_day`` each)."""
+    """Procedural skies of the three training days (``settings.frames_per_day`` each).
+
+    The days' instants interleave (day k is offset by k / (3 n) of the daylight span),
+    so that together they sample the sun's path 3 n times, not n times thrice.
+    """
     out = []
     n = settings.frames_per_day
-    fractions = np.linspace(0.0, 1.0, n)
     for k, (day, (c0, c1)) in enumerate(zip(TRAIN_DAYS, TRAIN_COVER)):
+        fractions = (np.arange(n) + k / len(TRAIN_DAYS)) / n
         covers = np.linspace(c0, c1, n)
         out += _sky_lights(day, fractions, covers, "train", "train", settings.map_height,
                            settings.seed + 101 * (k + 1))
@@ -353,7 +357,7 @@ def _rectangle(mi, centre, right, up, bsdf) -> dict:
 
 
 def scene_dict(mi, texels: np.ndarray, settings: RenderSettings, seed: int, *,
-               spp: int, shapes: bool = True, max_depth: int | None = None,
+               spp: int, max_depth: int | None = None,
                black: bool = False) -> dict:
     """The Mitsuba scene under one envmap (texels from :func:`to_mitsuba_texels`).
 
@@ -373,8 +377,6 @@ def scene_dict(mi, texels: np.ndarray, settings: RenderSettings, seed: int, *,
         },
         "sky": {"type": "envmap", "bitmap": mi.Bitmap(texels)},
     }
-    if not shapes:
-        return scene
     black_bsdf = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}}
 
     def material(name):
