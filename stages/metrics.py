@@ -25,6 +25,22 @@ OVERCAST = 0.05
 SUN_CONE_DEG = 3.0
 
 
+def _paired(actual: np.ndarray, predicted: np.ndarray, mask: np.ndarray | None
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Checked frames as (F, pixels * 3) float64, the mask's pixels only."""
+    a = check_array("actual", actual, ndim=4, last=3, finite=True)
+    p = check_array("predicted", predicted, ndim=4, last=3, finite=True)
+    if a.shape != p.shape:
+        raise InputError(f"predicted: expected shape {a.shape} like actual, got {p.shape}")
+    if mask is not None:
+        mask = check_array("mask", mask, ndim=2).astype(bool)
+        if mask.shape != a.shape[1:3]:
+            raise InputError(f"mask: expected shape {a.shape[1:3]}, got {mask.shape}")
+        a, p = a[:, mask], p[:, mask]
+    return (a.reshape(a.shape[0], -1).astype(np.float64),
+            p.reshape(p.shape[0], -1).astype(np.float64))
+
+
 def relative_rms(actual: np.ndarray, predicted: np.ndarray, mask: np.ndarray | None = None
                  ) -> np.ndarray:
     """Image-level relative RMS error of each frame: ``||predicted - actual|| / ||actual||``.
@@ -38,17 +54,7 @@ def relative_rms(actual: np.ndarray, predicted: np.ndarray, mask: np.ndarray | N
     -------
     (F,) float64; inf where a frame's actual pixels are all zero and the prediction is not.
     """
-    a = check_array("actual", actual, ndim=4, last=3, finite=True)
-    p = check_array("predicted", predicted, ndim=4, last=3, finite=True)
-    if a.shape != p.shape:
-        raise InputError(f"predicted: expected shape {a.shape} like actual, got {p.shape}")
-    if mask is not None:
-        mask = check_array("mask", mask, ndim=2).astype(bool)
-        if mask.shape != a.shape[1:3]:
-            raise InputError(f"mask: expected shape {a.shape[1:3]}, got {mask.shape}")
-        a, p = a[:, mask], p[:, mask]
-    a = a.reshape(a.shape[0], -1).astype(np.float64)
-    p = p.reshape(p.shape[0], -1).astype(np.float64)
+    a, p = _paired(actual, predicted, mask)
     diff = np.sum((p - a) ** 2, axis=1)
     ref = np.sum(a ** 2, axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -61,15 +67,10 @@ def relative_rms(actual: np.ndarray, predicted: np.ndarray, mask: np.ndarray | N
 def mean_squared_error(actual: np.ndarray, predicted: np.ndarray, mask: np.ndarray | None = None
                        ) -> np.ndarray:
     """(F,) float64 mean squared error of each frame over its (masked) pixels and channels."""
-    a = check_array("actual", actual, ndim=4, last=3, finite=True)
-    p = check_array("predicted", predicted, ndim=4, last=3, finite=True)
-    if a.shape != p.shape:
-        raise InputError(f"predicted: expected shape {a.shape} like actual, got {p.shape}")
-    if mask is not None:
-        a, p = a[:, mask], p[:, mask]
-    if a[0].size == 0:
+    a, p = _paired(actual, predicted, mask)
+    if a.shape[1] == 0:
         raise InputError("mask: no pixel left to compare")
-    return np.mean((p.reshape(len(p), -1).astype(np.float64) - a.reshape(len(a), -1)) ** 2, axis=1)
+    return np.mean((p - a) ** 2, axis=1)
 
 
 def pooled_psnr_db(mse, peak) -> float | None:
@@ -105,29 +106,6 @@ def relit_errors(field, lights: np.ndarray, images: np.ndarray, mask: np.ndarray
         rel.append(relative_rms(images[i:i + batch], predicted, mask))
         mse.append(mean_squared_error(images[i:i + batch], predicted, mask))
     return (np.concatenate(rel), np.concatenate(mse)) if rel else (np.zeros(0), np.zeros(0))
-
-
-def psnr_db(actual: np.ndarray, predicted: np.ndarray, mask: np.ndarray | None = None) -> float:
-    """PSNR of a set of frames from their pooled mean squared error, in dB.
-
-    ``10 log10(peak^2 / MSE)`` with ``peak`` the largest actual value and the MSE over
-    every frame, (masked) pixel and channel: one number for the set, not a mean of
-    per-frame dB values (which one perfect frame would lift without bound).
-
-    Parameters
-    ----------
-    actual, predicted : (F, H, W, 3) float, linear radiance, finite.
-    mask : (H, W) bool, optional.
-    """
-    a = check_array("actual", actual, ndim=4, last=3, finite=True)
-    p = check_array("predicted", predicted, ndim=4, last=3, finite=True)
-    if a.shape != p.shape:
-        raise InputError(f"predicted: expected shape {a.shape} like actual, got {p.shape}")
-    if mask is not None:
-        a, p = a[:, mask], p[:, mask]
-    if a.size == 0:
-        raise InputError("mask: no pixel left to compare")
-    return pooled_psnr_db([np.mean((p.astype(np.float64) - a) ** 2)], [a.max()])
 
 
 def sun_share(lights: np.ndarray) -> np.ndarray:
