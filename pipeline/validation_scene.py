@@ -1,8 +1,8 @@
 """The path-traced validation scene shipped in ``stages/data/validation`` (issue 10).
 
 A small city block rendered by Mitsuba 3 (``tools/render_validation.py``) under
-procedural skies of three training days and under held-out lights: skies of a
-fourth day, real HDR maps and white bars. The renderer knows nothing of relume's
+procedural skies of six training days and under held-out lights: skies of a
+seventh day inside them, real HDR maps and white bars. The renderer knows nothing of relume's
 transport representation, so fitting the training pairs and relighting the test
 lights measures a model against physics rather than against its own assumptions.
 
@@ -36,8 +36,8 @@ class ValidationScene:
     ----------
     train_lights : (N, h, 2h, 3) float32 lat-long radiance (DESIGN.md convention).
     train_images : (N, H, W, 3) float32 linear radiance, mean of the two halves.
-    groups : (N,) int64 index of each training frame's day (0, 1, 2): for
-        cross-validation that leaves a day out.
+    groups : (N,) int64 index of each training frame's day (0 for the earliest
+        day, one index per day): for cross-validation that leaves a day out.
     train_names : tuple of N str.
     test_lights : (M, h, 2h, 3) float32.
     test_images : (M, H, W, 3) float32, mean of the two halves.

@@ -37,6 +37,8 @@ NOISE_RTOL = 0.02
 NOISE_CEILING = 0.05
 #: The halves' mean difference (a bias) within this many standard errors.
 BIAS_SIGMAS = 6.0
+#: Shipped lights per group.
+GROUP_COUNTS = {"train": 120, "heldout_sky": 12, "hdri": 8, "bar_v": 8, "bar_h": 4}
 
 
 def _random_map(rng, h=8):
@@ -154,7 +156,7 @@ def test_shipped_scene_shapes_and_values(scene):
     assert scene.test_lights.shape == (m, mh, 2 * mh, 3)
     assert scene.test_images.shape == (m, h, w, 3)
     assert scene.test_halves.shape == (m, 2, h, w, 3)
-    assert scene.groups.shape == (n,) and set(scene.groups) == {0, 1, 2}
+    assert scene.groups.shape == (n,) and set(scene.groups) == set(range(len(_tool.TRAIN_DAYS)))
     assert len(scene.test_groups) == m and set(scene.test_groups) == set(TEST_GROUPS)
     assert scene.noise.shape == scene.test_sun_share.shape == (m,)
     assert scene.mask.dtype == bool and 0.5 < scene.mask.mean() < 1.0
@@ -183,3 +185,51 @@ def test_shipped_halves_agree_within_their_noise(scene):
 def test_missing_folder_names_the_manifest(tmp_path):
     with pytest.raises(ImageFileError, match="manifest.json"):
         load_validation_scene(tmp_path)
+
+
+def test_shipped_counts_and_one_group_per_training_day(scene):
+    got = {g: 0 for g in GROUP_COUNTS}
+    for entry in scene.manifest["lights"]:
+        got[entry["group"]] += 1
+    assert got == GROUP_COUNTS
+    train = [e for e in scene.manifest["lights"] if e["group"] == "train"]
+    days = sorted({e["day"] for e in train})
+    assert days == sorted(f"{y:04d}-{m:02d}-{d:02d}" for y, m, d in (t.date for t in _tool.TRAIN_DAYS))
+    for entry, group in zip(train, scene.groups):
+        assert days[group] == entry["day"]
+    np.testing.assert_array_equal(np.bincount(scene.groups), [20] * len(days))
+    # the held-out day lies inside the training days
+    y, m, d = _tool.HELDOUT_DAY
+    assert days[0] < f"{y:04d}-{m:02d}-{d:02d}" < days[-1]
+
+
+def test_shipped_seeds_follow_the_render_order(scene):
+    """Image i of the render order got seed 2 i: days added later kept the earlier images' seeds."""
+    settings = _tool.RenderSettings()
+    order = _tool.render_order([e for e in scene.manifest["lights"] if e["group"] == "train"],
+                               [e for e in scene.manifest["lights"] if e["group"] != "train"],
+                               settings)
+    assert [e["seed"] for e in order] == [settings.seed + 2 * i for i in range(len(order))]
+
+
+def test_training_days_interleave():
+    """No two days share a phase, so every day samples the sun's path at its own instants."""
+    phases = sorted(day.phase for day in _tool.TRAIN_DAYS)
+    assert len(set(phases)) == len(phases) and 0 <= phases[0] and phases[-1] < 1
+    assert len({day.seed for day in _tool.TRAIN_DAYS}) == len(phases)
+
+
+def test_an_image_is_kept_only_for_its_own_light_samples_and_seed(tmp_path, rng):
+    from pipeline.imageio import write_image, write_latlong_exr
+
+    latlong = _tool._as_half(_random_map(rng))
+    light = _tool.Light("train_x", "train", latlong, None, None, 0.0)
+    write_latlong_exr(tmp_path / "lights" / "train_x.exr", latlong, pixel_type="half")
+    write_image(tmp_path / "images" / "train_x.exr", np.ones((2, 3, 3), np.float32), pixel_type="half")
+    entry = {"name": "train_x", "spp": 128, "seed": 6}
+    assert _tool._kept(tmp_path, light, entry, 64, 6)
+    assert not _tool._kept(tmp_path, light, entry, 64, 8)
+    assert not _tool._kept(tmp_path, light, entry, 256, 6)
+    assert not _tool._kept(tmp_path, light, None, 64, 6)
+    other = _tool.Light("train_x", "train", _tool._as_half(2 * latlong), None, None, 0.0)
+    assert not _tool._kept(tmp_path, other, entry, 64, 6)

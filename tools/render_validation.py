@@ -9,23 +9,27 @@ sun caustics through a mirror, checked for every light before rendering).
 
 Lights (lat-long maps in relume's convention, :mod:`stages.latlong`):
 
-- ``train``: procedural skies (:func:`stages.synthetic.sky.sky_sequence`) of three
-  consecutive October days at Boston, each day with its own clouds;
-- ``heldout_sky``: skies of a fourth day, sun-dominated, mixed and overcast;
+- ``train``: procedural skies (:func:`stages.synthetic.sky.sky_sequence`) of six
+  October days at Boston, each day with its own clouds;
+- ``heldout_sky``: skies of a seventh day inside the training days, sun-dominated,
+  mixed and overcast;
 - ``hdri``: the shipped real HDR maps, resampled and turned so that their sun is in
   the southern sky;
 - ``bar_v`` / ``bar_h``: white sliding bars (:func:`stages.lights.sliding_bars`).
 
 Every image is rendered as two independent halves (different sampler seeds); their
 difference is the image's own noise level. Outputs (float16 OpenEXR, zip) and a JSON
-manifest go to ``--out``; :mod:`pipeline.validation_scene` loads them.
+manifest go to ``--out``; :mod:`pipeline.validation_scene` loads them. An image already
+in ``--out`` is kept when the manifest there was rendered with the same settings and
+its entry has the same samples and seed and its stored light equals the light now
+generated (``--rerender`` renders everything again).
 
 Mitsuba is a validation-only dependency (``pip install relume[validation]``); the
 envmap conversion below is plain numpy so that it can be tested without it.
 
 Usage::
 
-    python tools/render_validation.py --out stages/data/validation [--quick]
+    python tools/render_validation.py --out stages/data/validation [--quick] [--rerender]
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.imageio import read_image, write_image, write_latlong_exr
+from pipeline.imageio import read_channels, read_image, write_image, write_latlong_exr
 from stages.latlong import directions, solid_angles
 from stages.lights import resample_latlong, rotate_azimuth, sliding_bars
 from stages.solar import solar_position
@@ -50,10 +54,40 @@ from stages.synthetic.sky import SkyParams, sky_sequence, sun_solid_angle
 LOG = logging.getLogger("render_validation")
 
 SITE = (42.36, -71.06)  # Boston; +z = north, +x = west (stages.solar)
-TRAIN_DAYS = ((2024, 10, 20), (2024, 10, 21), (2024, 10, 23))
+
+
+@dataclass(frozen=True)
+class TrainDay:
+    """One training day of procedural skies.
+
+    Attributes
+    ----------
+    date : (year, month, day).
+    cover : (first, last) cloud cover of the day's frames (linear in between).
+    phase : float in [0, 1), offset of the day's instants in steps of the daylight
+        span divided by the frames per day: the days' phases interleave, so that
+        together they sample the sun's path at distinct places.
+    seed : int, the day's cloud seed (added to the settings' seed).
+    """
+
+    date: tuple[int, int, int]
+    cover: tuple[float, float]
+    phase: float
+    seed: int
+
+
+#: In render order: the first FIRST_BATCH_DAYS days were rendered before the test
+#: lights, the others were added after them (see :func:`render_order`).
+TRAIN_DAYS = (
+    TrainDay((2024, 10, 20), (0.0, 0.3), 0 / 6, 101),
+    TrainDay((2024, 10, 21), (0.6, 0.2), 2 / 6, 202),
+    TrainDay((2024, 10, 23), (0.15, 1.0), 4 / 6, 303),
+    TrainDay((2024, 10, 18), (0.1, 0.0), 1 / 6, 404),
+    TrainDay((2024, 10, 19), (1.0, 0.4), 3 / 6, 505),
+    TrainDay((2024, 10, 24), (0.4, 0.8), 5 / 6, 606),
+)
+FIRST_BATCH_DAYS = 3
 HELDOUT_DAY = (2024, 10, 22)
-#: Cloud cover at the first and last training frame of each day (linear in between).
-TRAIN_COVER = ((0.0, 0.3), (0.6, 0.2), (0.15, 1.0))
 #: Held-out skies of the fourth day: (hour fraction of the daylight span, cover).
 HELDOUT_SKIES = ((0.10, 0.0), (0.35, 0.05), (0.60, 0.0), (0.85, 0.1),
                  (0.20, 0.45), (0.45, 0.55), (0.70, 0.4), (0.95, 0.5),
@@ -243,18 +277,19 @@ def _sky_lights(day, fractions, covers, group, prefix, map_height, seed) -> list
 
 
 def training_lights(settings: RenderSettings) -> list[Light]:
-    """Procedural skies of the three training days (``settings.frames_per_day`` each).
+    """Procedural skies of the training days (``settings.frames_per_day`` each), in TRAIN_DAYS order.
 
-    The days' instants interleave (day k is offset by k / (3 n) of the daylight span),
-    so that together they sample the sun's path 3 n times, not n times thrice.
+    Frame j of a day with phase p falls at (j + p) / n of its daylight span: the six
+    phases are sixths of a step, so that together the days sample the sun's path
+    6 n times, not n times six-fold.
     """
     out = []
     n = settings.frames_per_day
-    for k, (day, (c0, c1)) in enumerate(zip(TRAIN_DAYS, TRAIN_COVER)):
-        fractions = (np.arange(n) + k / len(TRAIN_DAYS)) / n
-        covers = np.linspace(c0, c1, n)
-        out += _sky_lights(day, fractions, covers, "train", "train", settings.map_height,
-                           settings.seed + 101 * (k + 1))
+    for day in TRAIN_DAYS:
+        fractions = (np.arange(n) + day.phase) / n
+        covers = np.linspace(*day.cover, n)
+        out += _sky_lights(day.date, fractions, covers, "train", "train", settings.map_height,
+                           settings.seed + day.seed)
     return out
 
 
@@ -435,31 +470,89 @@ def _noise(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
     return float(np.sqrt(((a - b)[mask] ** 2).sum()) / (2 * np.sqrt((m[mask] ** 2).sum())))
 
 
-def render_all(out: Path, settings: RenderSettings) -> dict:
-    """Render every light's two halves into ``out``; return the manifest (also written)."""
+def render_order(train: list[Light], test: list[Light], settings: RenderSettings) -> list[Light]:
+    """Every light in the order that gives its images their sampler seeds.
+
+    The first FIRST_BATCH_DAYS training days, then the test lights, then the training
+    days added later: image i's halves get seeds ``settings.seed + 2 i`` and ``+ 1``,
+    so adding days left the seeds of the images rendered before them unchanged.
+    """
+    first = FIRST_BATCH_DAYS * settings.frames_per_day
+    return train[:first] + test + train[first:]
+
+
+def _same_settings(manifest: dict, settings: RenderSettings) -> bool:
+    """Whether a manifest was rendered with these settings (the thread count aside)."""
+    ours = {k: v for k, v in asdict(settings).items() if k != "threads"}
+    return {k: v for k, v in manifest.get("settings", {}).items() if k != "threads"} == ours
+
+
+def _previous_entries(out: Path, settings: RenderSettings) -> dict[str, dict]:
+    """Manifest entries already in ``out`` by light name; none if its settings differ."""
+    path = out / "manifest.json"
+    if not path.is_file():
+        return {}
+    manifest = json.loads(path.read_text())
+    if not _same_settings(manifest, settings):
+        LOG.info("%s: other render settings, rendering everything", path)
+        return {}
+    return {e["name"]: e for e in manifest["lights"]}
+
+
+def _kept(out: Path, light: Light, entry: dict | None, spp: int, seed: int) -> bool:
+    """Whether the image already rendered for ``entry`` is this light's, with these samples."""
+    if entry is None or entry.get("seed") != seed or entry.get("spp") != 2 * spp:
+        return False
+    image, stored = out / "images" / f"{light.name}.exr", out / "lights" / f"{light.name}.exr"
+    if not (image.is_file() and stored.is_file()):
+        return False
+    return bool(np.array_equal(read_image(stored)[0], light.latlong))
+
+
+def _sky_mask(mi, out: Path, settings: RenderSettings, reuse: bool) -> np.ndarray:
+    """(H, W) bool pixels no sample of which sees the sky; ``mask.exr`` rendered unless reused."""
+    path = out / "mask.exr"
+    if reuse and path.is_file():
+        return read_channels(path, ("mask",))[0][..., 0] > 0.5
+    visible = sky_visibility(mi, settings)
+    mask = visible == 0
+    write_image(path, np.stack([mask.astype(np.float32), visible], -1), pixel_type="half",
+                channels=("mask", "sky"))
+    return mask
+
+
+def render_all(out: Path, settings: RenderSettings, rerender: bool = False) -> dict:
+    """Render every light's two halves into ``out``; return the manifest (also written).
+
+    Images already there for the same light, settings, samples and seed are kept
+    (their manifest entries with them) unless ``rerender``.
+    """
     import drjit as dr  # validation-only dependencies
     import mitsuba as mi
 
     mi.set_variant("scalar_rgb")
     mi.set_log_level(mi.LogLevel.Warn)
     dr.set_thread_count(settings.threads)
-    train, test = training_lights(settings), test_lights(settings)
-    for light in train + test:
+    lights = render_order(training_lights(settings), test_lights(settings), settings)
+    for light in lights:
         check_mirror_unlit(light)
+    previous = {} if rerender else _previous_entries(out, settings)
     (out / "lights").mkdir(parents=True, exist_ok=True)
     (out / "images").mkdir(parents=True, exist_ok=True)
 
-    visible = sky_visibility(mi, settings)
-    mask = visible == 0
-    write_image(out / "mask.exr", np.stack([mask.astype(np.float32), visible], -1), pixel_type="half",
-                channels=("mask", "sky"))
-    entries = []
+    mask = _sky_mask(mi, out, settings, reuse=bool(previous))
+    entries, kept = [], 0
     start = time.perf_counter()
-    for i, light in enumerate(train + test):
+    for i, light in enumerate(lights):
         t0 = time.perf_counter()
         spp = settings.spp_train if light.group == "train" else settings.spp_test
-        a, b = (render_image(mi, light.latlong, settings, settings.seed + 2 * i + k, spp)
-                for k in (0, 1))
+        seed = settings.seed + 2 * i
+        entry = previous.get(light.name)
+        if _kept(out, light, entry, spp, seed):
+            entries.append(entry)
+            kept += 1
+            continue
+        a, b = (render_image(mi, light.latlong, settings, seed + k, spp) for k in (0, 1))
         # train images keep only the mean; test images keep both halves
         _write_light(out, light)
         path = out / "images" / f"{light.name}.exr"
@@ -472,9 +565,11 @@ def render_all(out: Path, settings: RenderSettings) -> dict:
         entries.append({"name": light.name, "group": light.group, "day": light.day,
                         "time_utc": light.time_utc, "cover": light.cover,
                         "sun_share": round(light.sun_share, 5), "noise": round(noise, 6),
-                        "spp": 2 * spp, "seconds": round(time.perf_counter() - t0, 1)})
-        LOG.info("%3d/%d %-28s noise %.4f  %.1f s", i + 1, len(train) + len(test), light.name,
+                        "spp": 2 * spp, "seed": seed, "seconds": round(time.perf_counter() - t0, 1)})
+        LOG.info("%3d/%d %-28s noise %.4f  %.1f s", i + 1, len(lights), light.name,
                  noise, time.perf_counter() - t0)
+    LOG.info("this run: %d images rendered, %d kept, %.0f s", len(lights) - kept, kept,
+             time.perf_counter() - start)
     manifest = {
         "format": 1,
         "renderer": f"mitsuba {mi.__version__} scalar_rgb, path tracer",
@@ -482,7 +577,9 @@ def render_all(out: Path, settings: RenderSettings) -> dict:
         "site": {"latitude_deg": SITE[0], "longitude_deg": SITE[1], "world": "+y up, +z north, +x west"},
         "noise_definition": "||h0 - h1|| / (2 ||(h0 + h1) / 2||) over the mask: the relative "
                             "RMS noise of the stored mean image",
-        "render_seconds": round(time.perf_counter() - start, 1),
+        "render_seconds_definition": "sum of the images' seconds (each image's own render, "
+                                     "whichever run rendered it)",
+        "render_seconds": round(sum(e["seconds"] for e in entries), 1),
         "mask_pixels": int(mask.sum()),
         "lights": entries,
     }
@@ -495,13 +592,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--quick", action="store_true", help="tiny images, few frames (a smoke run)")
     parser.add_argument("--threads", type=int, help="Mitsuba threads (overrides)")
+    parser.add_argument("--rerender", action="store_true",
+                        help="render every image again, keeping none already in --out")
     args = parser.parse_args(argv)
     settings = QUICK if args.quick else RenderSettings()
     if args.threads:
         settings = replace(settings, threads=args.threads)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    manifest = render_all(args.out, settings)
-    LOG.info("rendered %d images in %.0f s", len(manifest["lights"]), manifest["render_seconds"])
+    manifest = render_all(args.out, settings, rerender=args.rerender)
+    LOG.info("%d images, %.0f s of rendering in all", len(manifest["lights"]), manifest["render_seconds"])
     return 0
 
 
