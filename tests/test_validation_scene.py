@@ -113,8 +113,8 @@ def _emitted(mi, emitter, d):
 
 @pytest.fixture(scope="module")
 def mi():
-    mitsuba = pytest.importorskip("mitsuba", reason="Mitsuba 3 is the validation renderer "
-                                  "(pip install relume[validation]); not installed")
+    import mitsuba  # the validation renderer, in the test extra: these tests never skip
+
     mitsuba.set_variant("scalar_rgb")
     return mitsuba
 
