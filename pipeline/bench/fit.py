@@ -21,7 +21,12 @@ Rows:
   same held-out lights plus vertical and horizontal white bars: fit time, bytes per
   pixel, relit error as median over lights of the image relative RMS and "typical"
   (median over pixels of the pixel's relative error over the group's lights); then
-  speed against error as r and lambda change, and render speed.
+  speed against error as r and lambda change, and render speed;
+- the same models on the path-traced validation scene (:mod:`pipeline.validation_scene`,
+  printed always, alone with ``--only-pathtraced``): smooth (lambda by leave-one-day-out
+  CV, then fixed lambdas), the paper's kernels with and without spatial correction, and
+  fixed-grid NNLS, fitted and scored over the scene's mask against the path tracer's
+  test images, with each group's noise floor (the images' own noise).
 """
 
 from __future__ import annotations
@@ -34,6 +39,8 @@ import statistics
 import sys
 import time
 import tracemalloc
+from dataclasses import replace
+from collections.abc import Iterator
 from pathlib import Path
 
 import numba
@@ -41,13 +48,14 @@ import numpy as np
 
 from pipeline.bench import description
 from pipeline.imageio import read_image
+from pipeline.validation_scene import TEST_GROUPS, ValidationScene, load_validation_scene
 from stages.field import KernelField
 from stages.fit import FitParams, fit_field
 from stages.fit.subdivision import dense_to_field, fit_tile, prepare, subdivide
 from stages.fit.weighting import frame_weights
 from stages.latlong import solid_angles
 from stages.lights import resample_latlong, rotate_azimuth, sliding_bars
-from stages.relight import render_batch
+from stages.relight import relighter, render_batch
 from stages.sat import corner_major_sat
 from stages.solar import solar_position
 from stages.synthetic.sky import SkyParams, sky_sequence, sun_solid_angle
@@ -65,6 +73,8 @@ NEXT_DAY_SKIES = 40   # held-out skies of the three days right after the trainin
 BAR_POSITIONS = 16    # vertical white bars (35 degrees wide); horizontal bars: half as many
 NNLS_GRIDS = ((16, 8), (32, 8))   # fixed cell grids (columns x rows, upper hemisphere)
 SMOOTH_RANKS = (10, 25, 50, 100)  # r of the speed-against-error sweep
+PT_NNLS_GRIDS = ((16, 8), (32, 8))   # fixed-grid NNLS baselines on the path-traced scene
+PT_LAMBDAS = (0.01, 0.1, 1.0)        # fixed lambdas of the smooth model there
 RENDER_FRAMES = 32    # frames of the batched render-speed measurement
 HDRI_DIR = Path(__file__).resolve().parents[2] / "stages" / "data" / "hdri"
 REFERENCE = Path(__file__).resolve().parents[2] / "tests" / "reference_fit.py"
@@ -203,10 +213,27 @@ def _speed_ratio(lights, images, params: FitParams, n_pixels: int, seed: int):
             float(slow_err.mean()))
 
 
-def _group_errors(render_fn, lights, truth, groups, chunk: int = 16) -> dict[str, tuple[float, float]]:
-    """Per group: (median over its lights of the image relative RMS, "typical": median
-    over pixels of each pixel's relative error over the group's lights and channels)."""
-    n_pix = truth.shape[1] * truth.shape[2]
+def group_errors(render_fn, lights: np.ndarray, truth: np.ndarray, groups: dict[str, np.ndarray],
+                 mask: np.ndarray | None = None, chunk: int = 16) -> dict[str, tuple[float, float]]:
+    """Relit error of a model per group of test lights.
+
+    Parameters
+    ----------
+    render_fn : callable, (n, h, 2h, 3) float maps -> (n, H, W, 3) relit images.
+    lights : (F, h, 2h, 3) float test maps.
+    truth : (F, H, W, 3) float, the images under them.
+    groups : group name -> (n_g,) int indices into ``lights``.
+    mask : (H, W) bool, optional; only these pixels count (default every pixel).
+    chunk : lights relit per pass.
+
+    Returns
+    -------
+    Per group ``(median over its lights of the image relative RMS over the mask,
+    "typical": median over the lit masked pixels of each pixel's relative error over the
+    group's lights and channels)``; NaN for an empty group.
+    """
+    pix = slice(None) if mask is None else np.flatnonzero(np.asarray(mask, dtype=bool).ravel())
+    n_pix = truth.shape[1] * truth.shape[2] if mask is None else len(pix)
     member = np.empty(len(lights), dtype=object)
     for g, idx in groups.items():
         member[idx] = g
@@ -217,12 +244,13 @@ def _group_errors(render_fn, lights, truth, groups, chunk: int = 16) -> dict[str
         sl = slice(i0, min(i0 + chunk, len(lights)))
         pred = render_fn(lights[sl]).astype(np.float64)
         t = truth[sl].astype(np.float64)
-        d2 = ((pred - t) ** 2).sum(axis=-1).reshape(len(pred), -1)
-        t2 = (t ** 2).sum(axis=-1).reshape(len(pred), -1)
+        d2 = ((pred - t) ** 2).sum(axis=-1).reshape(len(pred), -1)[:, pix]
+        t2 = (t ** 2).sum(axis=-1).reshape(len(pred), -1)[:, pix]
         rel[sl] = np.sqrt(d2.sum(axis=1) / np.maximum(t2.sum(axis=1), 1e-300))
         for j, f in enumerate(range(sl.start, sl.stop)):
-            err2[member[f]] += d2[j]
-            true2[member[f]] += t2[j]
+            if member[f] is not None:
+                err2[member[f]] += d2[j]
+                true2[member[f]] += t2[j]
     out = {}
     for g, idx in groups.items():
         lit = true2[g] > 0
@@ -240,11 +268,11 @@ def _cell_field(height: int, width: int, grid) -> KernelField:
                        np.zeros((p * m, 3), np.float32))
 
 
-def _fit_cell_nnls(lights, images, cols: int, rows: int):
+def _fit_cell_nnls(lights, images, cols: int, rows: int, mask=None):
     """Per-pixel NNLS on a fixed grid of cells, frames weighted like the smooth model."""
     grid = cell_grid(lights.shape[1], SmoothParams(cell_rows=rows, cell_cols=cols))
-    fw = smooth_frame_weights(image_gram(images), "median_norm")
-    return fit_tile(corner_major_sat(lights), images, None,
+    fw = smooth_frame_weights(image_gram(images, mask), "median_norm")
+    return fit_tile(corner_major_sat(lights), images, mask,
                     FitParams(kernels=grid.n_cells, spatial_correction=False),
                     init=_cell_field(images.shape[1], images.shape[2], grid), frame_weights=fw)
 
@@ -272,6 +300,23 @@ def _render_speed(field) -> tuple[float, float, float]:
     return plan_s, single, RENDER_FRAMES / (time.perf_counter() - t)
 
 
+def _table_header(names) -> str:
+    return f"{'model':<46}{'fit s':>7}{'peak MiB':>9}{'B/px':>7}" + "".join(f"{g:>14}" for g in names)
+
+
+def _table_row(name, wall, peak, bytes_px, errors, names) -> str:
+    """One row of the side-by-side table: error/typical per group."""
+    pk = "-" if peak is None else f"{peak:.0f}"
+    wl = "-" if wall is None else f"{wall:.1f}"
+    return (f"{name:<46}{wl:>7}{pk:>9}{bytes_px:>7.0f}"
+            + "".join(f"{errors[g][0]:>8.3f}/{errors[g][1]:.3f}"[-14:].rjust(14) for g in names))
+
+
+def _cv_line(basis) -> str:
+    return ("  CV curve (median held-out relative RMS): "
+            + ", ".join(f"{lam:g}: {err:.4f}" for lam, err in basis.cv_curve.items()))
+
+
 def _smooth_table(lights, images, test, truth, groups, kernel_rows, repeats, nnls: bool):
     """The side-by-side table of issue 10: smooth model, the paper's kernels, fixed-grid NNLS."""
     n_pix = images.shape[1] * images.shape[2]
@@ -281,20 +326,15 @@ def _smooth_table(lights, images, test, truth, groups, kernel_rows, repeats, nnl
            f"overcast/natural as above (skies 20-40 days after training: the sun off the training "
            f"path), next days = {len(groups['next days'])} skies of the 3 days after training, vbars "
            f"{len(groups['vbars'])} vertical and hbars {len(groups['hbars'])} horizontal white bars")
-    yield f"{'model':<46}{'fit s':>7}{'peak MiB':>9}{'B/px':>7}" + "".join(f"{g:>14}" for g in names)
+    yield _table_header(names)
 
     def line(name, wall, peak, nbytes, errors):
-        pk = "-" if peak is None else f"{peak:.0f}"
-        wl = "-" if wall is None else f"{wall:.1f}"
-        return (f"{name:<46}{wl:>7}{pk:>9}{nbytes / n_pix:>7.0f}"
-                + "".join(f"{errors[g][0]:>8.3f}/{errors[g][1]:.3f}"[-14:].rjust(14) for g in names))
+        return _table_row(name, wall, peak, nbytes / n_pix, errors, names)
 
     (field, basis), wall, peak = _timed_fit(lambda: fit_smooth(lights, images, SmoothParams()), repeats)
     yield line(f"smooth 64x16 cells, r={basis.rank}, lambda {basis.lam:g} (CV)", wall, peak,
-               field.nbytes(), _group_errors(_smooth_renderer(field), test, truth, groups))
-    yield ("  CV curve (median held-out relative RMS): "
-           + ", ".join(f"{lam:g}: {err:.4f}" for lam, err in basis.cv_curve.items())
-           + f"; energy in the first 1/5/10/25 components: "
+               field.nbytes(), group_errors(_smooth_renderer(field), test, truth, groups))
+    yield (_cv_line(basis) + f"; energy in the first 1/5/10/25 components: "
            + "/".join(f"{basis.component_energy[:k].sum():.4f}" for k in (1, 5, 10, 25)))
     plan_s, single, batched = _render_speed(field)
     yield (f"  render {images.shape[2]}x{images.shape[1]}: {single:.0f} frames/s one at a time, "
@@ -303,15 +343,15 @@ def _smooth_table(lights, images, test, truth, groups, kernel_rows, repeats, nnl
     full_params = SmoothParams(coverage="full", cell_rows=32, lam=basis.lam)
     (full, _), wall_f, peak_f = _timed_fit(lambda: fit_smooth(lights, images, full_params), 1)
     yield line(f"smooth, full sphere 64x32 cells, lambda {basis.lam:g}", wall_f, peak_f, full.nbytes(),
-               _group_errors(_smooth_renderer(full), test, truth, groups))
+               group_errors(_smooth_renderer(full), test, truth, groups))
     for name, fit, wall_k in kernel_rows:
         yield line(name, wall_k, None, fit.field.nbytes(),
-                   _group_errors(lambda maps: render_batch(fit.field, maps), test, truth, groups))
+                   group_errors(lambda maps: render_batch(fit.field, maps), test, truth, groups))
     if nnls:
         for cols, rows in NNLS_GRIDS:
             fit, wall_n, peak_n = _timed_fit(lambda: _fit_cell_nnls(lights, images, cols, rows), 1)
             yield line(f"fixed {cols}x{rows} cells NNLS, median_norm", wall_n, peak_n, fit.field.nbytes(),
-                       _group_errors(lambda maps: render_batch(fit.field, maps), test, truth, groups))
+                       group_errors(lambda maps: render_batch(fit.field, maps), test, truth, groups))
     yield "speed against error (smooth, lambda fixed: no cross-validation in the time)"
     sweep = [(f"r={r}, lambda {basis.lam:g}", SmoothParams(rank=r, lam=basis.lam)) for r in SMOOTH_RANKS]
     sweep += [(f"r=50, lambda {lam:g}", SmoothParams(lam=lam)) for lam in SmoothParams().lambdas
@@ -319,7 +359,94 @@ def _smooth_table(lights, images, test, truth, groups, kernel_rows, repeats, nnl
     for name, params in sweep:
         (f_s, _), wall_s, peak_s = _timed_fit(lambda: fit_smooth(lights, images, params), 1)
         yield line(f"  smooth {name}", wall_s, peak_s, f_s.nbytes(),
-                   _group_errors(_smooth_renderer(f_s), test, truth, groups))
+                   group_errors(_smooth_renderer(f_s), test, truth, groups))
+
+
+def pathtraced_rows(scene: ValidationScene, *, kernel_params: FitParams = FitParams(),
+                    nnls_grids: tuple[tuple[int, int], ...] = PT_NNLS_GRIDS,
+                    lambdas: tuple[float, ...] = PT_LAMBDAS, only_smooth: bool = False
+                    ) -> Iterator[dict]:
+    """Fit every model on the path-traced scene's training pairs and score it on its test lights.
+
+    Parameters
+    ----------
+    scene : ValidationScene (:func:`pipeline.validation_scene.load_validation_scene`).
+    kernel_params : FitParams of the paper's kernels (a second row without the spatial
+        correction is added).
+    nnls_grids : (columns, rows) of each fixed-grid NNLS baseline (upper hemisphere,
+        frames weighted ``median_norm`` like the smooth model).
+    lambdas : fixed lambdas of the smooth model's sweep rows.
+    only_smooth : only the smooth model's rows (CV row and lambda sweep).
+
+    Yields
+    ------
+    One dict per model, as it is fitted (numba warmed first, outside the time): ``model`` (str), ``fit_s`` (wall s), ``peak_mib`` (traced
+    allocations of the fit), ``bytes_per_px`` (field bytes / image pixels), ``errors``
+    (group -> (image relative RMS over the mask, median over the group's lights;
+    typical pixel), as :func:`group_errors`), ``basis`` (the SmoothBasis, smooth rows; else None).
+    """
+    lights, images, mask = scene.train_lights, scene.train_images, scene.mask
+    n_pix = mask.size
+    groups = _pathtraced_groups(scene)
+
+    def row(name, wall, peak, field, basis=None):
+        errors = group_errors(relighter(field), scene.test_lights, scene.test_images, groups, mask)
+        return {"model": name, "fit_s": wall, "peak_mib": peak,
+                "bytes_per_px": field.nbytes() / n_pix, "errors": errors, "basis": basis}
+
+    def smooth(params, groups_cv=None):
+        return _timed_fit(lambda: fit_smooth(lights, images, params, mask=mask, groups=groups_cv), 1)
+
+    fit_smooth(lights, images[:, :2, :2], SmoothParams(lam=1.0))            # warm: cache load
+    (field, basis), wall, peak = smooth(SmoothParams(), scene.groups)
+    yield row(f"smooth 64x16 cells, r={basis.rank}, lambda {basis.lam:g} (CV by day)", wall, peak,
+              field, basis)
+    if not only_smooth:
+        fit_field(lights[:, :2, :4], images[:, :2, :2], kernel_params)      # warm: cache load
+        for name, params in ((f"paper kernels K={kernel_params.kernels} + spatial correction",
+                              kernel_params),
+                             (f"paper kernels K={kernel_params.kernels}, no correction",
+                              replace(kernel_params, spatial_correction=False))):
+            fit, wall_k, peak_k = _timed_fit(lambda: fit_field(lights, images, params, mask=mask), 1)
+            yield row(name, wall_k, peak_k, fit.field)
+        for cols, cell_rows in nnls_grids:
+            fit, wall_n, peak_n = _timed_fit(
+                lambda: _fit_cell_nnls(lights, images, cols, cell_rows, mask), 1)
+            yield row(f"fixed {cols}x{cell_rows} cells NNLS, median_norm", wall_n, peak_n, fit.field)
+    for lam in lambdas:
+        (f_s, b_s), wall_s, peak_s = smooth(SmoothParams(lam=lam))
+        yield row(f"  smooth r={b_s.rank}, lambda {lam:g} (fixed)", wall_s, peak_s, f_s, b_s)
+
+
+def _pathtraced_groups(scene: ValidationScene) -> dict[str, np.ndarray]:
+    """Test group name -> indices of its lights, in :data:`TEST_GROUPS` order (present ones)."""
+    names = np.array(scene.test_groups)
+    return {g: np.flatnonzero(names == g) for g in TEST_GROUPS if (names == g).any()}
+
+
+def pathtraced_section(scene: ValidationScene | None = None, only_smooth: bool = False):
+    """Lines of the path-traced table (issue 10): every model side by side, the noise floor."""
+    scene = load_validation_scene() if scene is None else scene
+    groups = _pathtraced_groups(scene)
+    names = list(groups)
+    n, h = scene.train_lights.shape[:2]
+    height, width = scene.mask.shape
+    yield (f"path-traced scene (Mitsuba renders, stages/data/validation): {width}x{height} pixels, "
+           f"{int(scene.mask.sum())} scored (mask), {n} training maps of {2 * h}x{h} over "
+           f"{len(np.unique(scene.groups))} days; test lights "
+           + ", ".join(f"{g} {len(i)}" for g, i in groups.items())
+           + "; error = median over the group's lights of the image relative RMS over the mask / "
+           "typical = median over masked pixels of the pixel's relative error; B/px = field bytes "
+           f"over all {height * width} pixels; load average {os.getloadavg()[0]:.1f} on "
+           f"{os.cpu_count()} cores (shared machine: fit times are loaded)")
+    yield _table_header(names)
+    for r in pathtraced_rows(scene, only_smooth=only_smooth):
+        yield _table_row(r["model"], r["fit_s"], r["peak_mib"], r["bytes_per_px"], r["errors"], names)
+        if r["basis"] is not None and r["basis"].cv_curve:
+            yield _cv_line(r["basis"])
+    noise = np.asarray(scene.noise)
+    yield (f"{'noise floor (median of the test images own noise)':<69}"
+           + "".join(f"{np.median(noise[i]):>14.3f}" for i in groups.values()))
 
 
 def _issue10_lights(scene, test, truth, groups, seed: int):
@@ -354,6 +481,7 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
                f"{os.cpu_count()} cores (shared machine); data {time.perf_counter() - t0:.0f} s")
         yield from _smooth_table(lights, images, *_issue10_lights(scene, test, truth, groups, seed), [],
                                  repeats, nnls=False)
+        yield from pathtraced_section(only_smooth=True)
         yield (f"process peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20:.2f} GiB "
                f"(data included)")
         return
@@ -439,9 +567,14 @@ def run(height, width, map_height, frames, kernels, repeats, ref_pixels, crop_si
                              [(f"paper kernels K={kernels}, no correction", fit_a, wall_a),
                               (f"paper kernels K={kernels} + spatial correction", fit_b, wall_b)],
                              1, nnls=True)
+    yield from pathtraced_section()
 
 
 def _handler(args: argparse.Namespace) -> int:
+    if args.only_pathtraced:
+        for line in pathtraced_section(only_smooth=args.only_smooth):
+            print(line, flush=True)
+        return 0
     if args.quick:
         size = dict(height=64, width=96, map_height=32, frames=min(args.frames, 160))
         crop, ref_pixels = (32, 32), min(args.ref_pixels, 40)
@@ -474,5 +607,9 @@ def register(subparsers) -> None:
                         help="crop height for exhaustive and the training-map sweep")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--only-smooth", action="store_true",
-                        help="only the smooth model's rows (fit time, render speed, sweep)")
+                        help="only the smooth model's rows (fit time, render speed, sweep; with "
+                             "--only-pathtraced: its smooth rows)")
+    parser.add_argument("--only-pathtraced", action="store_true",
+                        help="only the path-traced scene's table (every model, or the smooth "
+                             "model's rows with --only-smooth)")
     parser.set_defaults(func=_handler)
