@@ -39,8 +39,8 @@ import statistics
 import sys
 import time
 import tracemalloc
-from dataclasses import replace
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import numba
@@ -73,8 +73,7 @@ NEXT_DAY_SKIES = 40   # held-out skies of the three days right after the trainin
 BAR_POSITIONS = 16    # vertical white bars (35 degrees wide); horizontal bars: half as many
 NNLS_GRIDS = ((16, 8), (32, 8))   # fixed cell grids (columns x rows, upper hemisphere)
 SMOOTH_RANKS = (10, 25, 50, 100)  # r of the speed-against-error sweep
-PT_NNLS_GRIDS = ((16, 8), (32, 8))   # fixed-grid NNLS baselines on the path-traced scene
-PT_LAMBDAS = (0.01, 0.1, 1.0)        # fixed lambdas of the smooth model there
+PT_LAMBDAS = (0.01, 0.1, 1.0)     # fixed lambdas of the smooth model on the path-traced scene
 RENDER_FRAMES = 32    # frames of the batched render-speed measurement
 HDRI_DIR = Path(__file__).resolve().parents[2] / "stages" / "data" / "hdri"
 REFERENCE = Path(__file__).resolve().parents[2] / "tests" / "reference_fit.py"
@@ -363,7 +362,7 @@ def _smooth_table(lights, images, test, truth, groups, kernel_rows, repeats, nnl
 
 
 def pathtraced_rows(scene: ValidationScene, *, kernel_params: FitParams = FitParams(),
-                    nnls_grids: tuple[tuple[int, int], ...] = PT_NNLS_GRIDS,
+                    nnls_grids: tuple[tuple[int, int], ...] = NNLS_GRIDS,
                     lambdas: tuple[float, ...] = PT_LAMBDAS, only_smooth: bool = False
                     ) -> Iterator[dict]:
     """Fit every model on the path-traced scene's training pairs and score it on its test lights.
