@@ -363,6 +363,9 @@ def fit_smooth_tiled(lights: np.ndarray, images: np.ndarray, params: Any,
         store.write_basis(basis)
         log.info("smooth fit: lambda %.3g chosen by cross-validation (%s), rank %d", basis.lam,
                  ", ".join(f"{k}: {v:.4f}" for k, v in basis.cv_curve.items()), basis.basis.shape[1])
+        if basis.cv_curve and basis.lam in (min(basis.cv_curve), max(basis.cv_curve)):
+            log.warning("smooth fit: the cross-validated lambda %.3g is at the edge of the grid %s; "
+                        "widen fit.smooth.lambdas", basis.lam, sorted(basis.cv_curve))
     todo = store.missing_tiles()
 
     def task_args(key):
