@@ -44,7 +44,7 @@ GRAPH: tuple[Stage, ...] = (
     Stage("fill", "fill the camera's reflection and the blind spot from neighbours"),
     Stage("classify", "ok / sun_only / too_dark / broken, with the measured values"),
     Stage("pair", "estimate the clock offset, pair sky and city frames one to one"),
-    Stage("fit", "per-pixel kernels on the usable pairs, tiled on Dask, resumable"),
+    Stage("fit", "light transport of the usable pairs (fit.model: smooth or the paper's kernels), tiled, resumable"),
     Stage("render", "relight: sliding bars, rotated maps, held-out skies (EXR frames)"),
     Stage("export", "tone-mapped MP4s, contact sheets, comparison sheet, report"),
 )
