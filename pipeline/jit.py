@@ -16,6 +16,11 @@ reports the run's total compile time at the end.
 
 Whether a compile happened is taken from numba's ``numba:compile`` event, which
 fires only when a kernel is compiled, not when it is loaded from the cache.
+
+:class:`BackgroundWarmUp` runs :func:`warm_up_fit` in a child process from the start
+of a run, so that on a cold machine the fit kernels compile on the other core while
+the early stages (ingest, HDR merge, unwrap) run; the stage that needs them waits for
+the child (:meth:`BackgroundWarmUp.wait`) and then loads them from the cache.
 """
 
 from __future__ import annotations
@@ -23,7 +28,11 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import dataclasses
+import json
 import logging
+import signal
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -151,3 +160,57 @@ class _CompileCounter(event.Listener):
         self._depth -= 1
         if self._depth == 0:
             self.seconds += time.perf_counter() - self._start
+
+
+class BackgroundWarmUp:
+    """:func:`warm_up_fit` in a child process (``python -m pipeline.jit PARAMS_JSON``).
+
+    Use it as a context manager around a run: the child starts on entry and is waited
+    for (or, if the run ends first, stopped) on exit. :meth:`wait` blocks until the
+    child is done, so a stage compiles nothing the child is compiling. The child logs
+    to this process's console (its compile announcement and time), at this process's
+    level.
+    """
+
+    def __init__(self, params: Any):
+        quiet = logging.getLogger().getEffectiveLevel() > logging.INFO
+        self._args = [sys.executable, "-m", "pipeline.jit", json.dumps(dataclasses.asdict(params)),
+                      "quiet" if quiet else "info"]
+        self._proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> "BackgroundWarmUp":
+        self._proc = subprocess.Popen(self._args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+        return self
+
+    def wait(self) -> None:
+        """Block until the child has compiled (or loaded) the fit kernels."""
+        if self._proc is None or self._proc.returncode is not None:
+            return
+        start = time.perf_counter()
+        self._proc.wait()
+        waited = time.perf_counter() - start
+        if waited > 1.0:
+            log.info("waited %.0f s for the fit kernels compiling in the background", waited)
+        if self._proc.returncode != 0:  # the stage then compiles them itself: slower, not wrong
+            log.warning("background compile of the fit kernels failed (exit %d); compiling them "
+                        "here", self._proc.returncode)
+
+    def __exit__(self, *exc) -> None:
+        if self._proc is not None and self._proc.returncode is None:
+            self._proc.terminate()
+            self._proc.wait()
+
+
+def _main(argv: list[str]) -> int:
+    """Child of :class:`BackgroundWarmUp`: warm up the fit kernels for the given parameters."""
+    from pipeline.logs import configure_logging
+    from stages.fit import FitParams
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's; it stops this child
+    configure_logging(quiet=argv[1] == "quiet")
+    warm_up_fit(FitParams(**json.loads(argv[0])))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main(sys.argv[1:]))

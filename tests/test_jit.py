@@ -8,7 +8,7 @@ import pytest
 from distributed import Client
 
 from pipeline.distributed import _workers_on_this_machine, local_cluster
-from pipeline.jit import compile_notice, warm_up, warm_up_fit
+from pipeline.jit import BackgroundWarmUp, compile_notice, warm_up, warm_up_fit
 from stages.fit import FitParams
 
 
@@ -74,3 +74,19 @@ def test_workers_never_receive_sigint(client):
                                             ("localhost:8786", True), ("tcp://10.9.8.7:8786", False)])
 def test_warm_up_only_for_workers_on_this_machine(address, local):
     assert _workers_on_this_machine(None, address) is local
+
+
+def test_background_warm_up_compiles_in_a_child_and_is_waited_for():
+    """The child loads (or compiles) the fit kernels; wait() returns once it is done."""
+    with BackgroundWarmUp(FitParams(kernels=4)) as background:
+        background.wait()
+        assert background._proc.returncode == 0
+        background.wait()  # a second wait is a no-op
+
+
+def test_a_failing_background_warm_up_is_reported_not_fatal(caplog):
+    background = BackgroundWarmUp(FitParams())
+    background._args[3] = '{"kernels": 0}'  # FitParams refuses it in the child
+    with caplog.at_level(logging.WARNING), background:
+        background.wait()
+    assert "background compile of the fit kernels failed" in caplog.text

@@ -20,7 +20,7 @@ from pipeline.catalog import Catalog
 from pipeline.commands import SUMMARIES, add_json_flag
 from pipeline.config import Config, load_config
 from pipeline.graph import STAGE_NAMES, Stage, run_stages, select
-from pipeline.jit import compile_notice
+from pipeline.jit import BackgroundWarmUp, compile_notice
 from pipeline.locks import exclusive_lock
 from pipeline.logs import FILE_ONLY
 from pipeline.runners import RunContext, StageSummary
@@ -143,11 +143,15 @@ def run_pipeline(config: Config, stages: list[Stage], *, command: str, force: bo
         run_id = catalog.start_run(command, config.resolved())
         log_path = workdir.log(run_id)
         catalog.set_run_log(run_id, str(log_path))
+        # the paper's kernel fit (fit.model: kernels, and the report's comparison) compiles
+        # on the other core while the early stages run
+        wants_kernels = any(s.name in ("fit", "export") for s in stages)
+        background = BackgroundWarmUp(config.fit.params()) if wants_kernels else None
         ctx = RunContext(config=config, workdir=workdir, catalog=catalog, run_id=run_id,
                          force=force, retry_failed=retry_failed,
                          scheduler=scheduler or config.fit.scheduler, progress=progress,
-                         refine_only=refine_only)
-        with run_log(log_path):
+                         refine_only=refine_only, background_warm_up=background)
+        with run_log(log_path), (background or contextlib.nullcontext()):
             log.info("run %d: %s (site %s, work %s)", run_id, command, config.site.name,
                      workdir.root)
             try:

@@ -57,6 +57,13 @@ class RunContext:
     scheduler: str | None = None
     progress: bool = True
     refine_only: bool = False  # ingest/watch: refit only when fit.refine_min_new_pairs new pairs arrived
+    #: the fit kernels compiling in a child process since the run started (pipeline.jit)
+    background_warm_up: Any = None
+
+    def fit_kernels_ready(self) -> None:
+        """Wait for the background compile of the kernel fit, if one is running."""
+        if self.background_warm_up is not None:
+            self.background_warm_up.wait()
 
 
 @dataclass(frozen=True)

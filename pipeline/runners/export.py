@@ -169,6 +169,7 @@ def _study(ctx: RunContext, latest, lights: np.ndarray, images: np.ndarray) -> d
         log.info("export: no held-out pairs (fit.holdout_pairs), the report has no study")
         return None
     data = crop_study_data(lights, images, held_lights, held_images, cfg.crop_px)
+    ctx.fit_kernels_ready()
     warm_up_fit(ctx.config.fit.params())  # the paper's kernels are fitted here: say so when cold
     study = run_study(data, ctx.config.fit.params(), training_frames=cfg.training_frames,
                       settings=[s.model_dump() for s in cfg.settings], seed=cfg.seed,

@@ -217,6 +217,7 @@ def _fit(ctx: RunContext, item: WorkItem, params: dict, previous) -> ItemResult:
                                  threads_per_worker=cfg.threads_per_worker, progress=ctx.progress,
                                  provenance=provenance)
     else:
+        ctx.fit_kernels_ready()
         field = fit_tiled(lights, images, cfg.params(), store, mask=mask,
                           tile=(cfg.tile_size, cfg.tile_size), scheduler=ctx.scheduler,
                           workers=cfg.workers, threads_per_worker=cfg.threads_per_worker,
