@@ -40,7 +40,7 @@ from typing import Any
 
 from numba.core import event
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("pipeline.jit")  # also when run as the background child (__main__)
 
 #: Cold compile of the fit's kernels on an idle 2-core machine, seconds (measured
 #: 147 s wall, numba 0.68): the estimate the announcement gives.
