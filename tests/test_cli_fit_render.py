@@ -281,3 +281,14 @@ def test_render_errors(fitted, tmp_path, capsys):
     assert main(["render", str(fitted), "--lights", str(tmp_path / "square.exr"),
                  "--out", str(tmp_path / "o")]) == 1
     assert "not a lat-long map" in capsys.readouterr().err
+
+
+def test_export_relights_a_smooth_field_into_a_bar_sweep(folders, tmp_path):
+    ld, im = folders
+    out = tmp_path / "smooth.relume"
+    assert main(["-q", "fit", "--lights", str(ld), "--images", str(im), "--out", str(out),
+                 "--rank", "8"]) == 0
+    assert main(["-q", "export", "--field", str(out), "--bars", "--positions", "4", "--out", str(tmp_path / "bars"),
+                 "--no-mp4", "--no-contact"]) == 0
+    frames = sorted((tmp_path / "bars").rglob("*.exr"))
+    assert len(frames) == 4 and all(np.isfinite(read_image(f)[0]).all() for f in frames)

@@ -88,7 +88,10 @@ def run(args: argparse.Namespace) -> int:
         from pipeline.fieldstore import load_field
         from stages.kernelviz import kernel_count_image, kernel_statistics
 
-        field, _ = load_field(args.field)
+        field, meta = load_field(args.field)
+        if meta.model != "kernels":
+            raise ConfigError(f"--field {args.field}: a {meta.model!r} field has no kernels; Table 1's "
+                              "statistics and the kernels-per-pixel map need a fit.model: kernels field")
         sections["kernel_stats"] = kernel_statistics(field)
         figures["kernels per pixel"] = to_display(kernel_count_image(field))
     path = build_report(args.out, title=args.title, figures=figures or None, **sections)
