@@ -36,3 +36,16 @@ def test_an_odd_size_city_frame_is_left_out_with_a_warning(tmp_path, caplog):
             used = usable_pairs(ctx)
     assert used == [("sky-0", "city-0"), ("sky-1", "city-1"), ("sky-3", "city-3")]
     assert "/in/city/2.exr" in caplog.text and "8x6" in caplog.text
+
+
+def test_the_overfit_warning_names_the_ratio_and_what_to_try():
+    from pipeline.runners.fit import OVERFIT_RATIO, overfit_warning
+    from stages.metrics import spread
+
+    record = {"model": "kernels", "training_pairs": 20, "training_error": spread([0.05, 0.05]),
+              "held_out_error": spread([0.05 * OVERFIT_RATIO * 1.1] * 4)}
+    text = overfit_warning(record)
+    assert f"{OVERFIT_RATIO * 1.1:.1f}x the training error" in text and "fewer kernels" in text
+    assert overfit_warning({**record, "held_out_error": spread([0.05 * OVERFIT_RATIO])}) is None
+    assert overfit_warning({**record, "held_out_error": spread([])}) is None
+    assert "fit.smooth.lambdas" in overfit_warning({**record, "model": "smooth"})

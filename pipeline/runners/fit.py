@@ -47,7 +47,7 @@ log = logging.getLogger(__name__)
 STAGE = "fit"
 ITEM = "field"
 #: Warn when the held-out error's median exceeds the training error's by this factor.
-OVERFIT_RATIO = 2.0
+OVERFIT_RATIO = 3.0  # the demo's healthy smooth fit sits at 2.2 (new days, noise); K=25 kernels at 4
 
 
 def usable_pairs(ctx: RunContext) -> list[tuple[str, str]]:
@@ -155,6 +155,19 @@ def _fit_mask(images: np.ndarray, saturated: np.ndarray, mask_path: Path | None
     return mask & ~clipped, int(clipped.sum())
 
 
+def overfit_warning(values: dict) -> str | None:
+    """Why a fit record looks overfitted (held-out error above :data:`OVERFIT_RATIO` x the
+    training error), with what to try; None when it does not."""
+    train, held = values["training_error"]["median"], values["held_out_error"]["median"]
+    if train is None or held is None or held <= OVERFIT_RATIO * train:
+        return None
+    hint = ("fewer kernels (fit.kernels) or more training frames" if values["model"] == "kernels"
+            else "a larger fit.smooth.lambdas grid or more training frames")
+    return (f"held-out error {held:.3g} is {held / train:.1f}x the training error {train:.3g} over "
+            f"{values['held_out_error']['count']} frames: the field overfits its "
+            f"{values['training_pairs']} training frames; try {hint}")
+
+
 def _day_groups(ctx: RunContext, train: list[tuple[str, str]]) -> np.ndarray | None:
     """(N,) int local solar day of each training pair's sky frame: the folds of lambda's
     cross-validation. None when the pairs span fewer than two days (the fit then holds
@@ -238,13 +251,9 @@ def _fit(ctx: RunContext, item: WorkItem, params: dict, previous) -> ItemResult:
         values.update(kernels=field.n_kernels,
                       kernels_per_pixel=field.n_kernels / max(1, int(mask.sum())))
     values.update(_held_out_values(ctx, field, held_out, mask))
-    train_med, held_med = values["training_error"]["median"], values["held_out_error"]["median"]
-    if train_med is not None and held_med is not None and held_med > OVERFIT_RATIO * train_med:
-        hint = ("fewer kernels (fit.kernels) or more training frames" if cfg.model == "kernels"
-                else "a larger fit.smooth.lambdas grid or more training frames")
-        log.warning("fit: held-out error %.3g is %.1fx the training error %.3g over %d frames: the "
-                    "field overfits its %d training frames; try %s", held_med, held_med / train_med,
-                    train_med, values["held_out_error"]["count"], len(train), hint)
+    warning = overfit_warning(values)
+    if warning:
+        log.warning("fit: %s", warning)
 
     def commit() -> None:
         ctx.catalog.save_field_state(path=str(store), mode=values["mode"], pair_keys=train,
