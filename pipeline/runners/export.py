@@ -31,7 +31,7 @@ from pipeline.imageio import read_image
 from pipeline.report import build_report
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
-from pipeline.runners.fit import _day_groups
+from pipeline.runners.fit import day_groups
 from pipeline.study import crop_study_data, model_comparison, run_study
 from pipeline.atomic import atomic_write_bytes
 from stages.field import KernelField
@@ -160,7 +160,7 @@ def _pair_stacks(ctx: RunContext, pairs) -> tuple[list[tuple[str, str]], np.ndar
     return pairs, np.stack(lights), np.stack(images)
 
 
-def _study(ctx: RunContext, latest, lights: np.ndarray, images: np.ndarray) -> dict | None:
+def _study(ctx: RunContext, latest, pairs, lights: np.ndarray, images: np.ndarray) -> dict | None:
     """:func:`pipeline.study.run_study` on the field's training and held-out pairs (None: no
     held-out pair to score)."""
     cfg = ctx.config.export.study
@@ -175,7 +175,7 @@ def _study(ctx: RunContext, latest, lights: np.ndarray, images: np.ndarray) -> d
                       settings=[s.model_dump() for s in cfg.settings], seed=cfg.seed,
                       smooth_params=ctx.config.fit.smooth.params())
     study["models"] = model_comparison(data, ctx.config.fit.params(), ctx.config.fit.smooth.params(),
-                                       groups=_day_groups(ctx, latest.pair_keys))
+                                       groups=day_groups(ctx, pairs))
     return study
 
 
@@ -184,12 +184,12 @@ def _report(ctx: RunContext, exports: dict) -> ItemResult:
     latest = ctx.catalog.latest_field()
     field, _ = load_field(latest.path)
     out_dir = ctx.workdir.export / REPORT
-    _, lights, images = _pair_stacks(ctx, latest.pair_keys)
+    pairs, lights, images = _pair_stacks(ctx, latest.pair_keys)
     if isinstance(field, KernelField):
         figures = _kernel_figures(ctx, field, lights, images, out_dir)
     else:
         figures = _transport_figures(field, latest.path, images, out_dir)
-    study = _study(ctx, latest, lights, images) if ctx.config.export.study.enabled else None
+    study = _study(ctx, latest, pairs, lights, images) if ctx.config.export.study.enabled else None
     times = {c.key: c.timestamp_utc for c in ctx.catalog.captures("sky")}
     held_out = [{"name": _capture_time(times.get(r["sky"])), "label": r["group"],
                  "relative_rms": r["relative_rms"], "psnr_db": None, "mse": r["mse"],

@@ -168,7 +168,7 @@ def overfit_warning(values: dict) -> str | None:
             f"{values['training_pairs']} training frames; try {hint}")
 
 
-def _day_groups(ctx: RunContext, train: list[tuple[str, str]]) -> np.ndarray | None:
+def day_groups(ctx: RunContext, train: list[tuple[str, str]]) -> np.ndarray | None:
     """(N,) int local solar day of each training pair's sky frame: the folds of lambda's
     cross-validation. None when the pairs span fewer than two days (the fit then holds
     out contiguous blocks of time instead)."""
@@ -225,7 +225,7 @@ def _fit(ctx: RunContext, item: WorkItem, params: dict, previous) -> ItemResult:
     provenance = {"pairs": [list(p) for p in train], "run_id": ctx.run_id}
     if cfg.model == "smooth":
         field = fit_smooth_tiled(lights, images, cfg.smooth.params(), store, mask=mask,
-                                 groups=_day_groups(ctx, train), tile=(cfg.tile_size, cfg.tile_size),
+                                 groups=day_groups(ctx, train), tile=(cfg.tile_size, cfg.tile_size),
                                  scheduler=ctx.scheduler, workers=cfg.workers,
                                  threads_per_worker=cfg.threads_per_worker, progress=ctx.progress,
                                  provenance=provenance)
