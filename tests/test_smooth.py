@@ -343,6 +343,9 @@ def test_render_equals_float64_transport_dotted_with_cells(rng):
                                    atol=RENDER_RTOL * np.abs(got[f]).max())
     plan = prepare_smooth_render(field)
     np.testing.assert_array_equal(render_smooth_batch(field, test, batch=2, plan=plan), got)
+    # a batch above _FUSED_FRAMES takes the BLAS path: the same values
+    np.testing.assert_allclose(render_smooth_batch(field, test, batch=5, plan=plan), got,
+                               rtol=RENDER_RTOL, atol=RENDER_RTOL * np.abs(got).max())
     with pytest.raises(InputError, match="plan"):
         render_smooth(field, test[0], plan=prepare_smooth_render(fit_smooth(lights, images, PARAMS)[0]))
     v = project_lights(field, test)
@@ -359,11 +362,12 @@ def test_negative_outputs_are_clipped_and_counted():
     field = SmoothField(height=1, width=3, map_height=8, map_width=16, grid=grid,
                         basis=np.eye(8, dtype=np.float32), coeffs=coeffs,
                         scale=np.array([2.0, 1.0, 4.0], np.float32), lam=0.1)
-    lights = np.ones((2, 8, 16, 3), np.float32)
-    negatives = np.zeros(2, np.int64)
-    out = render_smooth_batch(field, lights, negatives=negatives)
-    assert (out >= 0).all()
-    np.testing.assert_array_equal(negatives, [4, 4])
+    lights = np.ones((6, 8, 16, 3), np.float32)
+    for batch in (2, 6):  # the fused kernel and the BLAS path count alike
+        negatives = np.zeros(6, np.int64)
+        out = render_smooth_batch(field, lights, batch=batch, negatives=negatives)
+        assert (out >= 0).all()
+        np.testing.assert_array_equal(negatives, [4] * 6)
     power = cell_integrals(lights[:1], grid)[0, :, 0].sum()
     np.testing.assert_allclose(out[0, 0, 1], 0.5 * power, rtol=1e-6)
     np.testing.assert_allclose(out[0, 0, 2], [power, 0.0, power], rtol=1e-6)

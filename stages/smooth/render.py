@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from stages.errors import InputError, check_array
@@ -26,7 +27,31 @@ from stages.smooth.grid import cell_integrals
 from stages.smooth.model import SmoothBasis, SmoothField
 
 _PIXEL_CHUNK = 16384   # pixels whose float16 coefficients are widened at once
-_RENDER_CHUNK = 16384  # pixels per product in a render (keeps the (frames, pixels) block in cache)
+_RENDER_CHUNK = 4096   # pixels per parallel work item of the fused render
+_PRODUCT_CHUNK = 16384  # pixels per BLAS product (keeps the (frames, pixels) block in cache)
+#: Batches of at most this many frames take the fused one-pass kernel, larger ones BLAS
+#: products (measured at 1024x768, r=50: 39 against 24 frames/s for one frame, 35 against
+#: 62 for 32 frames).
+_FUSED_FRAMES = 4
+
+
+@numba.njit(parallel=True, cache=True, fastmath=True)
+def _render(coeffs, v, out, counts, chunk):
+    """out[f, p, c] = max(0, coeffs[c, p] . v[f, c]); counts[k, f] += the clipped values of
+    frame f in pixel chunk k. One pass over the coefficients per batch of frames."""
+    n_pix, rank = coeffs.shape[1], coeffs.shape[2]
+    n_frames = v.shape[0]
+    for k in numba.prange(counts.shape[0]):
+        for p in range(k * chunk, min(n_pix, (k + 1) * chunk)):
+            for c in range(3):
+                for f in range(n_frames):
+                    acc = np.float32(0.0)
+                    for j in range(rank):
+                        acc += coeffs[c, p, j] * v[f, c, j]
+                    if acc < 0:
+                        counts[k, f] += 1
+                        acc = np.float32(0.0)
+                    out[f, p, c] = acc
 
 
 def project_lights(model: SmoothField | SmoothBasis, lights: np.ndarray) -> np.ndarray:
@@ -127,14 +152,20 @@ def render_smooth_batch(field: SmoothField, lights: np.ndarray, *, batch: int = 
                          f"{getattr(negatives, 'dtype', type(negatives).__name__)} "
                          f"{getattr(negatives, 'shape', '')}")
     coeffs = _plan_for(field, plan).coeffs
-    v = project_lights(field, arr)                                    # (F, 3, r)
+    v = np.ascontiguousarray(project_lights(field, arr))             # (F, 3, r)
     n_pix = field.height * field.width
     out = np.empty((n_frames, n_pix, 3), dtype=np.float32)
     counts = np.zeros(n_frames, dtype=np.int64)
+    chunk_counts = np.zeros((-(-n_pix // _RENDER_CHUNK), _FUSED_FRAMES), np.int64)
     for f0 in range(0, n_frames, batch):
         f1 = min(f0 + batch, n_frames)
-        for p0 in range(0, n_pix, _RENDER_CHUNK):
-            p1 = min(p0 + _RENDER_CHUNK, n_pix)
+        if f1 - f0 <= _FUSED_FRAMES:  # one pass, no temporaries: reading the coefficients is the cost
+            chunk_counts[:] = 0
+            _render(coeffs, v[f0:f1], out[f0:f1], chunk_counts[:, :f1 - f0], _RENDER_CHUNK)
+            counts[f0:f1] = chunk_counts[:, :f1 - f0].sum(axis=0)
+            continue
+        for p0 in range(0, n_pix, _PRODUCT_CHUNK):  # many frames: BLAS products win
+            p1 = min(p0 + _PRODUCT_CHUNK, n_pix)
             for c in range(3):
                 values = v[f0:f1, c] @ coeffs[c, p0:p1].T                # (frames, pixels)
                 counts[f0:f1] += np.count_nonzero(values < 0, axis=1)
