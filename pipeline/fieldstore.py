@@ -721,6 +721,22 @@ class FieldStore:
                            grid=basis.grid, basis=basis.basis, coeffs=coeffs, scale=scale,
                            lam=basis.lam)
 
+    def covered(self) -> np.ndarray:
+        """(height, width) bool: pixels the field models (own kernels, or a non-zero
+        coefficient scale), read from each tile's small arrays only."""
+        out = np.zeros((self.meta.height, self.meta.width), dtype=bool)
+        for key in self.keys():
+            r0, r1, c0, c1 = self.bounds(key)
+            if self.meta.model == "kernels":
+                counts = np.diff(self._tile_arrays(key, ("offsets",))["offsets"])
+            else:
+                counts = self._tile_arrays(key, ("scale",))["scale"]
+            if counts.shape != ((r1 - r0) * (c1 - c0),):
+                raise FieldFormatError(f"{self.tile_path(key)}: {counts.shape[0]} pixels, expected "
+                                       f"{(r1 - r0) * (c1 - c0)}")
+            out[r0:r1, c0:c1] = (counts > 0).reshape(r1 - r0, c1 - c0)
+        return out
+
     def nbytes_on_disk(self) -> int:
         """Bytes of the header and all tile files."""
         files = [self.path / HEADER_NAME] + [self.tile_path(k) for k in self.keys()]

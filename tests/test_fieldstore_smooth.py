@@ -113,3 +113,16 @@ def test_diagnostics_against_direct_evaluation(rng):
     conc = transport_concentration(field)
     pos = np.maximum(t.sum(axis=2), 0)
     np.testing.assert_allclose(conc.reshape(-1), pos.max(axis=1) / pos.sum(axis=1), rtol=1e-9)
+
+
+def test_covered_pixels_come_from_the_tiles_small_arrays(rng, tmp_path):
+    lights, images = _scene(rng)
+    mask = np.ones((6, 7), bool)
+    mask[2, 3] = mask[5, 0] = False
+    fit_smooth_tiled(lights, images, PARAMS, tmp_path / "s.relume", mask=mask, tile=(4, 3),
+                     progress=False)
+    np.testing.assert_array_equal(FieldStore.open(tmp_path / "s.relume").covered(), mask)
+    kernels = empty_field(3, 4, 4, 8)
+    store = FieldStore.create(tmp_path / "k.relume", new_meta(3, 4, 4, 8))
+    store.write_tile((0, 0), kernels, np.zeros((3, 4), np.float32))
+    assert not store.covered().any()

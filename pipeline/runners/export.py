@@ -114,16 +114,12 @@ def _comparisons(ctx: RunContext, name: str, manifest: dict, predicted: np.ndarr
 
 
 def _fit_mask_of_latest(ctx: RunContext, shape: tuple[int, int]) -> np.ndarray:
-    """(H, W) bool: the pixels the latest field covers (its per-pixel error is stored > 0 or
-    its pixels own transport); every pixel when unknown."""
+    """(H, W) bool: the pixels the latest field covers (:meth:`FieldStore.covered`); every
+    pixel when there is no field or it covers none of this shape."""
     latest = ctx.catalog.latest_field()
     if latest is None:
         return np.ones(shape, dtype=bool)
-    field, _ = load_field(latest.path)
-    if isinstance(field, KernelField):
-        covered = field.kernels_per_pixel() > 0
-    else:
-        covered = field.scale.reshape(field.height, field.width) > 0
+    covered = FieldStore.open(latest.path).covered()
     return covered if covered.shape == shape and covered.any() else np.ones(shape, dtype=bool)
 
 
