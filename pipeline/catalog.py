@@ -1,10 +1,11 @@
 """The site catalog: one SQLite file per site (WAL mode), the pipeline's memory.
 
-It holds every capture (path, content hash, camera, timestamp, origin, size), every
-stage's status per item (done / failed with reason / skipped, the hashes of its
-inputs and parameters, the output file and its hash), the classification values,
-the pairing decisions with the clock-offset estimate, the run history with each
-run's resolved config, and the reflectance field's state.
+It holds every capture (path, content hash, camera, timestamp, origin, size), every stage's
+status per item (done / failed with reason / skipped, the hashes of its inputs and
+parameters, the output file and its hash, the item's values: the ``classify`` stage's label
+and measures among them, :meth:`Catalog.classifications`), the pairing decisions with the
+clock-offset estimate, the run history with each run's resolved config, and the reflectance
+field's state.
 
 Writes happen in ``BEGIN IMMEDIATE`` transactions (:meth:`Catalog.transaction`), so a
 process killed at any point leaves either all or none of an item's records; WAL
@@ -23,6 +24,7 @@ import json
 import os
 import sqlite3
 import time
+from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -160,7 +162,17 @@ MIGRATIONS: tuple[str, ...] = (
         details TEXT NOT NULL             -- JSON (per-frame checks, rim support, spread)
     );
     """,
+    # version 3: a frame's class is stored once, in its classify stage record (vals: label and
+    # measures, reason); the old records kept them flat beside the table: the frames are
+    # classified again on the next run.
+    """
+    DROP TABLE classification;
+    DELETE FROM stage_status WHERE stage = 'classify';
+    """,
 )
+
+#: The stage whose records hold the sky frames' classes (:meth:`Catalog.classifications`).
+CLASSIFY_STAGE = "classify"
 
 
 @dataclass(frozen=True)
@@ -493,22 +505,15 @@ class Catalog:
 
     # -- classification ------------------------------------------------------------
 
-    def set_classification(self, key: str, label: str, reason: str,
-                           measures: dict[str, float], params_hash: str) -> None:
-        self._write("INSERT OR REPLACE INTO classification VALUES (?,?,?,?,?)",
-                    (key, label, reason, json.dumps(measures, sort_keys=True), params_hash),
-                    doing=f"recording the class of {key}")
-
     def classifications(self) -> dict[str, tuple[str, str, dict[str, float]]]:
-        """``{capture key: (label, reason, measures)}``."""
-        rows = self._exec("SELECT key, label, reason, measures FROM classification ORDER BY key",
-                          doing="reading classes").fetchall()
-        return {k: (lab, why, json.loads(m)) for k, lab, why, m in rows}
+        """``{capture key: (label, reason, measures)}`` of every sky frame the ``classify``
+        stage labelled (its ``done`` records: values ``{"label": ..., "measures": {...}}``)."""
+        return {key: (rec.values["label"], rec.reason, rec.values["measures"])
+                for key, rec in self.stage_records(CLASSIFY_STAGE).items() if rec.status == "done"}
 
     def class_counts(self) -> dict[str, int]:
-        rows = self._exec("SELECT label, COUNT(*) FROM classification GROUP BY label",
-                          doing="counting classes").fetchall()
-        return dict(rows)
+        """``{label: frames}`` of :meth:`classifications`."""
+        return dict(Counter(label for label, _, _ in self.classifications().values()))
 
     # -- pairing -------------------------------------------------------------------
 

@@ -61,8 +61,9 @@ def test_night_frames_neither_spoil_nor_are_needed_for_the_offset(ctx, city):
     t0 = 1.78e9
     for i, (t, irr, dark) in enumerate(zip(data["sky_t"], data["sky_irradiance"], data["sky_dark"])):
         _add(ctx.catalog, f"sky-{i:04d}", "sky", t0 + t)
-        ctx.catalog.set_classification(f"sky-{i:04d}", "too_dark" if dark else "ok", "recorded",
-                                       {"irradiance_up": float(irr)}, "p")
+        ctx.catalog.record_stage("classify", f"sky-{i:04d}", "done", input_hash="i", params_hash="p",
+                                 reason="recorded", values={"label": "too_dark" if dark else "ok",
+                                                            "measures": {"irradiance_up": float(irr)}})
     for i, (t, lum) in enumerate(zip(data[f"{city}city_t"], data[f"{city}city_luminance"])):
         _add(ctx.catalog, f"city-{i:04d}", "city", t0 + t)
         ctx.catalog.record_stage("hdr", f"city-{i:04d}", "done", input_hash="i", params_hash="p",

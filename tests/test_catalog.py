@@ -64,13 +64,48 @@ def test_a_version_1_catalog_migrates_keeping_its_captures(tmp_path):
     conn.commit()
     conn.close()
     with Catalog.open(path) as cat:
-        assert cat.schema_version == len(MIGRATIONS) == 2
+        assert cat.schema_version == len(MIGRATIONS) == 3
         assert [c.key for c in cat.captures()] == ["sky-00"]
         assert cat.latest_calibration() is None
         cat.save_calibration(image_size=(256, 128), circle=(1.0, 2.0, 3.0), confidence=0.9,
                              frames=["sky-00"], input_hash="i", params_hash="p", details={"a": 1})
         cal = cat.latest_calibration()
         assert (cal.image_width, cal.image_height, cal.radius, cal.frames) == (256, 128, 3.0, ["sky-00"])
+
+
+def test_a_version_2_catalog_keeps_classes_in_one_place_only(tmp_path):
+    """Version 3 drops the classification table; the old classify records (flat values beside
+    that table) go with it, so the next run classifies the frames again."""
+    path = tmp_path / "v2.sqlite"
+    conn = sqlite3.connect(path)
+    conn.executescript(MIGRATIONS[0] + MIGRATIONS[1] + "CREATE TABLE schema_version (version INTEGER "
+                       "NOT NULL); INSERT INTO schema_version VALUES (2);")
+    conn.execute("INSERT INTO classification VALUES ('sky-00', 'ok', 'fine', '{}', 'p')")
+    for stage in ("classify", "fill"):
+        conn.execute("INSERT INTO stage_status VALUES (?, 'sky-00', 'done', 'fine', 'i', 'p', NULL, NULL, "
+                     "'{\"label\": \"ok\"}', NULL, 1.0)", (stage,))
+    conn.commit()
+    conn.close()
+    with Catalog.open(path) as cat:
+        assert cat.schema_version == len(MIGRATIONS) == 3
+        assert cat.classifications() == {} and cat.stage_record("classify", "sky-00") is None
+        assert cat.stage_record("fill", "sky-00").status == "done"
+        tables = {r[0] for r in cat._conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        assert "classification" not in tables
+
+
+def test_classes_are_the_classify_stage_records(catalog):
+    """One store: the label, reason and measures are the classify record; a frame whose
+    classification failed since has no class (the old table kept the stale label)."""
+    for key, label in (("sky-00", "ok"), ("sky-01", "too_dark"), ("sky-02", "ok")):
+        catalog.record_stage("classify", key, "done", input_hash="i", params_hash="p", reason=f"{label}: why",
+                             values={"label": label, "measures": {"total_energy": 1.5}, "seconds": 0.1})
+    assert catalog.classifications()["sky-01"] == ("too_dark", "too_dark: why", {"total_energy": 1.5})
+    assert catalog.class_counts() == {"ok": 2, "too_dark": 1}
+    catalog.record_stage("classify", "sky-02", "failed", input_hash="j", params_hash="p",
+                         reason="ImageFileError: gone")
+    assert sorted(catalog.classifications()) == ["sky-00", "sky-01"]
+    assert catalog.class_counts() == {"ok": 1, "too_dark": 1}
 
 
 def test_rejected_files_are_listed_and_forgotten(catalog):

@@ -98,13 +98,13 @@ def test_force_and_missing_output_redo_items(ctx):
 def test_commit_rows_are_written_with_the_status(ctx):
     def process(item):
         def commit():
-            ctx.catalog.set_classification(item.key, "ok", "fine", {"e": 1.0}, "p")
+            ctx.catalog.mark_seen("/in/x.exr", 1, 1, item.key, "new")
             raise RuntimeError("catalog write failed")
         return ItemResult(commit=commit)
 
     with pytest.raises(RuntimeError):
         run_items(ctx, "toy", _items([1]), {}, process)
-    assert ctx.catalog.classifications() == {} and ctx.catalog.stage_record("toy", "i0") is None
+    assert ctx.catalog.seen_file("/in/x.exr") is None and ctx.catalog.stage_record("toy", "i0") is None
 
 
 def test_select_from_to_only():

@@ -21,12 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.artefacts import read_hdr_frame
 from pipeline.catalog import Catalog
 from pipeline.commands.run import add_progress_flag, run_pipeline
 from pipeline.config import Config, SphereConfig, load_config
 from pipeline.errors import CatalogError
 from pipeline.graph import select
-from pipeline.imageio import read_channels, write_image
+from pipeline.imageio import write_image
 from pipeline.locks import exclusive_lock
 from pipeline.runners import RunContext
 from pipeline.runners.unwrap import (frames_named, probe_to_latlong, require_confidence, site_calibration,
@@ -65,7 +66,7 @@ def handle(args: argparse.Namespace) -> int:
                                f"into {config.camera_folder('sky')} and run again")
         files, _ = sky_frames(ctx)
         source = frames_named(ctx, files)
-        frame = read_channels(files[len(files) // 2][1], ("R", "G", "B"))[0]
+        frame = read_hdr_frame(files[len(files) // 2][1]).radiance
     overlay = args.overlay or workdir.root / "calibration" / "overlay.png"
     print("\n".join(describe(config, calibration, len(files))))
     write_image(overlay, overlay_picture(config, frame, calibration))

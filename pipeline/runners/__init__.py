@@ -20,7 +20,6 @@ reason and the batch goes on.
 from __future__ import annotations
 
 import dataclasses
-import datetime
 import errno
 import hashlib
 import json
@@ -208,24 +207,6 @@ def record(ctx: RunContext, stage: str, item: WorkItem, params_hash: str, result
             stage, item.key, result.status, input_hash=item.input_hash, params_hash=params_hash,
             output_path=None if result.output_path is None else str(result.output_path),
             output_hash=out_hash, reason=result.reason, values=values, run_id=ctx.run_id)
-
-
-def time_attributes(timestamp_utc: float | None) -> dict[str, Any]:
-    """EXR attributes stamping an intermediate file with its capture's camera time.
-
-    Without them OpenImageIO writes the time of writing, and a redone item would get
-    different bytes (and output hash) for the same pixels.
-    """
-    if timestamp_utc is None:
-        return {"DateTime": ""}
-    when = datetime.datetime.fromtimestamp(timestamp_utc, datetime.UTC)
-    return {"DateTime": when.strftime("%Y:%m:%d %H:%M:%S"), "utcOffset": 0.0}
-
-
-def same_time(info) -> dict[str, Any]:
-    """The time attributes of an input image (:class:`pipeline.imageio.ImageInfo`), for its output."""
-    keep = {k: info.attributes[k] for k in ("DateTime", "utcOffset") if k in info.attributes}
-    return keep if "DateTime" in keep else {"DateTime": ""}
 
 
 def upstream(ctx: RunContext, stage: str) -> dict[str, Any]:

@@ -1,26 +1,28 @@
 """Runner of the ``classify`` stage: ok / sun_only / too_dark / broken per sky frame (:mod:`stages.classify`).
 
-Input: ``fill/<key>.exr`` (R, G, B, F filled, S saturated), the capture's camera
+Input: the filled :class:`~pipeline.artefacts.SkyMap` ``fill/<key>.exr``, the capture's camera
 time (for the predicted sun direction, ``classify.check_sun``) and the unwrap's
 rim check (``rim_shift_px``: a bumped camera is ``broken``). ``too_dark`` is judged
 against the site's own energies (:func:`stages.classify.site_reference_energy`, the
 median of its lit frames, rounded to two significant digits so that every new frame
 does not relabel the site); the reference is part of the stage's parameters, so when
 it moves every frame is relabelled. The measured values, the label and its reason
-go into the catalog (table ``classification``); a changed threshold re-labels every frame.
+are the item's record (values ``label`` and ``measures``, the reason: what
+:meth:`pipeline.catalog.Catalog.classifications` reads); a changed threshold re-labels every frame.
 """
 
 from __future__ import annotations
 
 import math
 
-from pipeline.imageio import read_channels
+from pipeline.artefacts import read_sky_map
+from pipeline.catalog import CLASSIFY_STAGE
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
 from stages.classify import classify_sky, site_reference_energy, sky_measures
 from stages.solar import solar_position, sun_direction
 
-STAGE = "classify"
+STAGE = CLASSIFY_STAGE
 PREVIOUS = "fill"
 
 
@@ -75,14 +77,14 @@ def _measure_changed(ctx: RunContext, items: list[WorkItem]) -> dict[str, dict]:
 def _measures(ctx: RunContext, item: WorkItem) -> dict:
     cfg = ctx.config
     path, when, shift = item.payload
-    pixels, _ = read_channels(path, ("R", "G", "B", "F", "S"))
+    sky = read_sky_map(path)
     sun = None
     thresholds = cfg.classify.thresholds()
     if thresholds.check_sun and when is not None:
         elevation, azimuth = solar_position([when], cfg.site.latitude_deg, cfg.site.longitude_deg)
         sun = sun_direction(elevation, azimuth, cfg.site.north_heading_deg)[0]
-    measures = sky_measures(pixels[..., :3], valid=pixels[..., 3] < 0.5, saturated=pixels[..., 4] > 0.5,
-                            sun_direction=sun, params=thresholds)
+    measures = sky_measures(sky.radiance, valid=sky.valid, saturated=sky.saturated, sun_direction=sun,
+                            params=thresholds)
     measures["rim_shift_px"] = float("nan") if shift is None else float(shift)
     return measures
 
@@ -91,8 +93,4 @@ def _classify(ctx: RunContext, item: WorkItem, params: dict, measures: dict | No
     measures = measures if measures is not None else _measures(ctx, item)
     label, reason = classify_sky(measures, ctx.config.classify.thresholds(),
                                  reference_energy=params["reference_energy"])
-
-    def commit() -> None:
-        ctx.catalog.set_classification(item.key, label, reason, measures, hash_json(params))
-
-    return ItemResult(values={"label": label, **measures}, reason=reason, commit=commit)
+    return ItemResult(values={"label": label, "measures": measures}, reason=reason)

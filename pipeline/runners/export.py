@@ -27,11 +27,11 @@ from pipeline.export import (error_map, export_sequence, write_comparison_sheet,
 from pipeline.fieldstore import FieldStore, load_field
 from pipeline.graph import STAGE_NAMES
 from pipeline.jit import warm_up_fit
-from pipeline.imageio import read_image
+from pipeline.artefacts import RenderedSequence, read_rendered_sequence
 from pipeline.report import build_report
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
-from pipeline.runners.fit import day_groups
+from pipeline.runners.fit import city_frames, day_groups, sky_radiance
 from pipeline.study import crop_study_data, model_comparison, run_study
 from pipeline.atomic import atomic_write_bytes
 from stages.field import KernelField
@@ -69,34 +69,28 @@ def run(ctx: RunContext) -> StageSummary:
     return summary
 
 
-def _frames(manifest_path: str) -> tuple[dict, np.ndarray]:
-    manifest = json.loads(Path(manifest_path).read_text())
-    folder = Path(manifest_path).parent
-    return manifest, np.stack([read_image(folder / f)[0] for f in manifest["frames"]])
-
-
 def _export(ctx: RunContext, item: WorkItem) -> ItemResult:
     cfg = ctx.config.export
-    manifest, frames = _frames(item.payload)
+    rendered, frames = read_rendered_sequence(item.payload)
     out = export_sequence(frames, ctx.workdir.export, name=item.key, fps=cfg.fps, crf=cfg.quality,
                           operator=cfg.tonemap, exposure=cfg.exposure, exr=False, mp4=True,
                           contact=True)
     record = {"sequence": item.key, "frames": int(out["frames"]), "exposure": float(out["exposure"]),
               "mp4": str(out["mp4"]), "contact": str(out["contact"])}
-    if manifest["kind"] == "heldout":
-        record["held_out"] = _comparisons(ctx, item.key, manifest, frames)
+    if rendered.kind == "heldout":
+        record["held_out"] = _comparisons(ctx, item.key, rendered, frames)
     path = atomic_write_bytes(ctx.workdir.export / f"{item.key}.json",
                               json.dumps(record, indent=1).encode())
     return ItemResult(output_path=path, values={k: v for k, v in record.items() if k != "held_out"})
 
 
-def _comparisons(ctx: RunContext, name: str, manifest: dict, predicted: np.ndarray) -> list[dict]:
+def _comparisons(ctx: RunContext, name: str, rendered: RenderedSequence, predicted: np.ndarray
+                 ) -> list[dict]:
     """actual | predicted | error sheets of the held-out frames, on one error colour scale and
     one exposure, titled with the capture time; errors over the fitted pixels."""
-    hdrs = upstream(ctx, "hdr")
     times = {c.key: c.timestamp_utc for c in ctx.catalog.captures("sky")}
-    pairs = manifest["pairs"]
-    actual = np.stack([read_image(hdrs[city].output_path, rgb=False)[0][..., :3] for _, city in pairs])
+    pairs = list(rendered.pairs)
+    actual, _ = city_frames(ctx, pairs)
     mask = _fit_mask_of_latest(ctx, actual.shape[1:3])
     errors = [np.where(mask, error_map(a, p), 0.0) for a, p in zip(actual, predicted)]
     error_max = max(max(float(np.percentile(e, 99)) for e in errors), 1e-6) if errors else None
@@ -151,9 +145,7 @@ def _pair_stacks(ctx: RunContext, pairs) -> tuple[list[tuple[str, str]], np.ndar
     pairs = [(s, c) for s, c in pairs if s in fills and c in hdrs]
     if not pairs:
         return pairs, None, None
-    lights = [read_image(fills[s].output_path, rgb=False)[0][..., :3] for s, _ in pairs]
-    images = [read_image(hdrs[c].output_path, rgb=False)[0][..., :3] for _, c in pairs]
-    return pairs, np.stack(lights), np.stack(images)
+    return pairs, sky_radiance(ctx, pairs), city_frames(ctx, pairs)[0]
 
 
 def _study(ctx: RunContext, latest, pairs, lights: np.ndarray, images: np.ndarray) -> dict | None:

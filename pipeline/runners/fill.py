@@ -1,9 +1,11 @@
 """Runner of the ``fill`` stage: fill the blind spot and the camera's reflection (:mod:`stages.fill`).
 
-Input: ``unwrap/<key>.exr`` (R, G, B, V valid, S saturated). The camera's reflection
+Input: the :class:`~pipeline.artefacts.SkyMap` ``unwrap/<key>.exr``. The camera's reflection
 is ``probe.occlusion_mask`` (a lat-long image of the map's size, non-zero = camera)
 when configured, else detected per frame around the direction back at the probe
-camera. Output ``fill/<key>.exr``: R, G, B filled radiance, F (1 where filled), S.
+camera. Output ``fill/<key>.exr``: the filled :class:`~pipeline.artefacts.SkyMap`, valid
+where the probe measured the sky (the unwrap's valid pixels less the camera's reflection;
+every other pixel is filled), its saturation mask unchanged.
 """
 
 from __future__ import annotations
@@ -12,10 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.artefacts import FORMAT, SkyMap, read_sky_map, write_sky_map
 from pipeline.errors import ImageFileError
-from pipeline.imageio import read_channels, read_image, write_latlong_exr
+from pipeline.imageio import read_image
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, file_hash, run_items,
-                              same_time, upstream)
+                              upstream)
 from stages.fill import detect_camera_reflection, fill_latlong
 
 
@@ -28,7 +31,7 @@ def run(ctx: RunContext) -> StageSummary:
     mask_path = probe.occlusion_mask
     params = {"method": probe.fill_method, "heading_deg": probe.heading_deg,
               "tilt_deg": probe.tilt_deg,
-              "occlusion_mask": None if mask_path is None else file_hash(mask_path)}
+              "occlusion_mask": None if mask_path is None else file_hash(mask_path), "format": FORMAT}
     camera_mask = None if mask_path is None else _read_mask(mask_path, probe.latlong_height)
     items = [WorkItem(key=k, input_hash=r.output_hash, payload=r.output_path)
              for k, r in upstream(ctx, PREVIOUS).items()]
@@ -44,15 +47,14 @@ def _read_mask(path: Path, height: int) -> np.ndarray:
 
 
 def _fill(ctx: RunContext, item: WorkItem, camera_mask: np.ndarray | None) -> ItemResult:
-    pixels, info = read_channels(item.payload, ("R", "G", "B", "V", "S"))
-    latlong, valid, saturated = pixels[..., :3], pixels[..., 3] > 0.5, pixels[..., 4]
+    sky = read_sky_map(item.payload)
     if camera_mask is None:
         toward_camera = -ctx.config.probe.geometry(0.0, 0.0, 100.0).basis()[2]
-        camera_mask = detect_camera_reflection(latlong, valid, toward_camera)
-    result = fill_latlong(latlong, valid, camera_mask=camera_mask, method=ctx.config.probe.fill_method)
-    out = np.concatenate([result.latlong, result.filled[..., None].astype(np.float32),
-                          saturated[..., None]], axis=2)
-    path = write_latlong_exr(ctx.workdir.fill(item.key), out, attributes=same_time(info),
-                             channels=("R", "G", "B", "F", "S"))
+        camera_mask = detect_camera_reflection(sky.radiance, sky.valid, toward_camera)
+    result = fill_latlong(sky.radiance, sky.valid, camera_mask=camera_mask,
+                          method=ctx.config.probe.fill_method)
+    filled = SkyMap(radiance=result.latlong, valid=~result.filled, saturated=sky.saturated,
+                    time=sky.time)
+    path = write_sky_map(ctx.workdir.fill(item.key), filled)
     return ItemResult(output_path=path, values={"filled_fraction": float(result.fraction),
                                                 "camera_pixels": int(camera_mask.sum())})

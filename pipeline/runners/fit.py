@@ -1,13 +1,17 @@
 """Runner of the ``fit`` stage: the reflectance field from the usable pairs (paper §5, :mod:`stages.fit`).
 
-Usable pairs: the latest pairing's pairs whose sky frame is classified ``ok`` and
-whose filled sky map and city image exist. ``fit.holdout_fraction`` of them (or
-``fit.holdout_pairs``), evenly spaced in time, are kept out for validation (the
+Usable pairs: the latest pairing's pairs whose sky frame is classified ``ok`` and whose
+filled sky map and city image exist, less those whose measured sky holds clipped pixels
+(classify's ``saturated_fraction`` > 0, from the sky map's saturation mask: a clipped sun's
+radiance is only a lower bound, so the light that lit the city is unknown; DESIGN.md keeps
+clipped values out of every fit) and those whose city frame has another size than most; the
+fit's record lists what was left out and why (``left_out``). ``fit.holdout_fraction`` of
+them (or ``fit.holdout_pairs``), evenly spaced in time, are kept out for validation (the
 ``heldout`` render sequence); the rest train the field: ``fit.model: smooth`` with
 :func:`pipeline.distributed.fit_smooth_tiled` (the shared smooth transport, lambda
-cross-validated leaving one day out), ``kernels`` with
-:func:`pipeline.distributed.fit_tiled` (the paper's kernels, tiles on Dask). Either
-way every tile is checkpointed, so a killed fit resumes.
+cross-validated leaving one day out), ``kernels`` with :func:`pipeline.distributed.fit_tiled`
+(the paper's kernels, tiles on Dask). Either way every tile is checkpointed, so a killed fit
+resumes.
 
 The fit's record holds the held-out error beside the training error, both as image
 relative RMS over the fitted pixels (median and quartiles over frames), the
@@ -29,13 +33,16 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from pipeline.distributed import fit_smooth_tiled, fit_tiled
 from pipeline.fieldstore import HEADER_NAME, FieldStore
-from pipeline.imageio import read_channels, read_image
+from pipeline.artefacts import read_hdr_frame, read_sky_map
+from pipeline.imageio import read_image
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, file_hash, hash_json,
                               run_items, upstream)
 from stages.errors import InputError
@@ -50,25 +57,40 @@ ITEM = "field"
 OVERFIT_RATIO = 3.0  # the demo's healthy smooth fit sits at 2.2 (new days, noise); K=25 kernels at 4
 
 
-def usable_pairs(ctx: RunContext) -> list[tuple[str, str]]:
-    """(sky key, city key) of the latest pairing usable for fitting, in sky-time order."""
+def usable_pairs(ctx: RunContext) -> tuple[list[tuple[str, str]], dict[str, list[list[str]]]]:
+    """The latest pairing's pairs usable for fitting, and the ones left out.
+
+    Returns
+    -------
+    pairs : (sky key, city key) in sky-time order.
+    left_out : ``{"clipped_sky": [[sky, city], ...], "odd_city_size": [...]}``, the pairs of
+        frames classified ``ok`` whose sky map holds clipped measured pixels, or whose city
+        frame is not of the size most have (a stray file is left out, not the whole fit).
+    """
     pairing = ctx.catalog.latest_pairing()
     if pairing is None:
-        return []
+        return [], {}
     classes = ctx.catalog.classifications()
     fills, hdrs = upstream(ctx, "fill"), upstream(ctx, "hdr")
     pairs = [(s, c) for s, c, _ in pairing.pairs
              if classes.get(s, ("",))[0] == "ok" and s in fills and c in hdrs]
-    # A city frame of another size than most (a stray file) is left out, not the whole fit.
+    clipped = [p for p in pairs if classes[p[0]][2]["saturated_fraction"] > 0]
+    if clipped:
+        log.warning("fit: %d sky frame(s) have clipped pixels in the measured sky (their light is "
+                    "only a lower bound), left out: %s; shorter sky exposures (or an ND filter) keep "
+                    "the sun unclipped", len(clipped),
+                    ", ".join(ctx.catalog.capture(s).path for s, _ in clipped))
+    pairs = [p for p in pairs if p not in clipped]
     size = {c: (hdrs[c].values.get("width"), hdrs[c].values.get("height")) for _, c in pairs}
     common = Counter(size.values()).most_common(1)
-    odd = [c for _, c in pairs if size[c] != common[0][0]]
+    odd = [p for p in pairs if size[p[1]] != common[0][0]]
     if odd:
         log.warning("fit: %d city frame(s) are not %sx%s like the others, left out: %s", len(odd),
-                    *common[0][0], ", ".join(ctx.catalog.capture(c).path for c in odd))
-        pairs = [p for p in pairs if p[1] not in odd]
+                    *common[0][0], ", ".join(ctx.catalog.capture(c).path for _, c in odd))
+    pairs = [p for p in pairs if p not in odd]
     times = {c.key: c.timestamp_utc for c in ctx.catalog.captures("sky")}
-    return sorted(pairs, key=lambda p: (times[p[0]], p[0]))
+    left_out = {"clipped_sky": [list(p) for p in clipped], "odd_city_size": [list(p) for p in odd]}
+    return sorted(pairs, key=lambda p: (times[p[0]], p[0])), left_out
 
 
 def holdout_count(n_pairs: int, fraction: float, count: int | None) -> int:
@@ -96,7 +118,7 @@ def fit_params(ctx: RunContext) -> dict:
 
 
 def run(ctx: RunContext) -> StageSummary:
-    pairs = usable_pairs(ctx)
+    pairs, left_out = usable_pairs(ctx)
     cfg = ctx.config.fit
     train, held_out = split_holdout(pairs, holdout_count(len(pairs), cfg.holdout_fraction,
                                                          cfg.holdout_pairs))
@@ -114,7 +136,7 @@ def run(ctx: RunContext) -> StageSummary:
             summary.note = (f"{new} new usable pair(s); refining at "
                             f"{ctx.config.fit.refine_min_new_pairs} (fit.refine_min_new_pairs)")
             return summary
-    item = WorkItem(key=ITEM, input_hash=input_hash, payload=(train, held_out))
+    item = WorkItem(key=ITEM, input_hash=input_hash, payload=(train, held_out, left_out))
     summary = run_items(ctx, STAGE, [item], params, lambda it: _fit(ctx, it, params, previous))
     latest = ctx.catalog.latest_field()
     if latest is not None:
@@ -124,16 +146,32 @@ def run(ctx: RunContext) -> StageSummary:
 
 
 
-def _stack(files: list[tuple[str, str]], what: str, channels: tuple[str, ...] = ("R", "G", "B")
-           ) -> np.ndarray:
-    """(N, H, W, C) of the named channels of each file; all must have the first one's size."""
-    arrays = [read_channels(path, channels)[0] for _, path in files]
-    for (key, path), a in zip(files, arrays):
-        if a.shape != arrays[0].shape:
-            raise InputError(f"{what} of {key} ({path}) is {a.shape[1]}x{a.shape[0]}, the first one "
-                             f"({files[0][0]}) {arrays[0].shape[1]}x{arrays[0].shape[0]}; every "
-                             "frame of a fit needs the same size")
-    return np.stack(arrays)
+def _read_same_size(files: list[tuple[str, str]], what: str, read: Callable[[str], Any]) -> list:
+    """``read(path)`` of each ``(key, path)``: artefacts whose ``radiance`` all have the first
+    one's size."""
+    artefacts = [read(path) for _, path in files]
+    first = artefacts[0].radiance.shape
+    for (key, path), a in zip(files, artefacts):
+        if a.radiance.shape != first:
+            raise InputError(f"{what} of {key} ({path}) is {a.radiance.shape[1]}x{a.radiance.shape[0]}, "
+                             f"the first one ({files[0][0]}) {first[1]}x{first[0]}; every frame of a "
+                             "fit needs the same size")
+    return artefacts
+
+
+def sky_radiance(ctx: RunContext, pairs: list[tuple[str, str]]) -> np.ndarray:
+    """(N, h, 2h, 3) float32 radiance of the pairs' filled sky maps (all of one size)."""
+    fills = upstream(ctx, "fill")
+    skies = _read_same_size([(s, fills[s].output_path) for s, _ in pairs], "sky map", read_sky_map)
+    return np.stack([sky.radiance for sky in skies])
+
+
+def city_frames(ctx: RunContext, pairs: list[tuple[str, str]]) -> tuple[np.ndarray, np.ndarray]:
+    """(N, H, W, 3) float32 radiance of the pairs' city frames (all of one size) and (N, H, W)
+    bool their clipped pixels."""
+    hdrs = upstream(ctx, "hdr")
+    frames = _read_same_size([(c, hdrs[c].output_path) for _, c in pairs], "city image", read_hdr_frame)
+    return np.stack([f.radiance for f in frames]), np.stack([f.saturated for f in frames])
 
 
 def _fit_mask(images: np.ndarray, saturated: np.ndarray, mask_path: Path | None
@@ -186,9 +224,8 @@ def _held_out_values(ctx: RunContext, field, held_out, mask: np.ndarray) -> dict
     """Held-out frames' errors over the fitted pixels, split by sun share."""
     if not held_out or not mask.any():
         return {"held_out_error": spread([]), "held_out_frames": []}
-    fills, hdrs = upstream(ctx, "fill"), upstream(ctx, "hdr")
-    lights = _stack([(s, fills[s].output_path) for s, _ in held_out], "sky map")
-    images = _stack([(c, hdrs[c].output_path) for _, c in held_out], "city image")
+    lights = sky_radiance(ctx, held_out)
+    images, _ = city_frames(ctx, held_out)
     err, mse = relit_errors(field, lights, images, mask)
     peak = images[:, mask].max(axis=(1, 2))
     share = sun_share(lights)
@@ -204,18 +241,16 @@ def _held_out_values(ctx: RunContext, field, held_out, mask: np.ndarray) -> dict
 
 def _fit(ctx: RunContext, item: WorkItem, params: dict, previous) -> ItemResult:
     cfg = ctx.config.fit
-    train, held_out = item.payload
-    fills, hdrs = upstream(ctx, "fill"), upstream(ctx, "hdr")
+    train, held_out, left_out = item.payload
     init = None
     params_hash = hash_json(params)
     if (cfg.model == "kernels" and previous is not None and not ctx.force
             and previous.params_hash == params_hash and Path(previous.path, HEADER_NAME).exists()):
         init = previous.path
     store = ctx.workdir.field_dir / f"field-{hash_json([item.input_hash, params_hash, init])[:16]}.relume"
-    lights = _stack([(s, fills[s].output_path) for s, _ in train], "sky map")
-    city = _stack([(c, hdrs[c].output_path) for _, c in train], "city image", ("R", "G", "B", "S"))
-    images = np.ascontiguousarray(city[..., :3])
-    mask, n_saturated = _fit_mask(images, city[..., 3] > 0.5, cfg.mask)
+    lights = sky_radiance(ctx, train)
+    images, saturated = city_frames(ctx, train)
+    mask, n_saturated = _fit_mask(images, saturated, cfg.mask)
     refit = cfg.model == "smooth" and previous is not None and previous.input_hash != item.input_hash
     log.info("fit: %s model, %d pairs, city %dx%d (%d pixels fitted), sky maps %dx%d, %s", cfg.model,
              len(train), images.shape[2], images.shape[1], int(mask.sum()), lights.shape[2],
@@ -238,6 +273,7 @@ def _fit(ctx: RunContext, item: WorkItem, params: dict, previous) -> ItemResult:
     seconds = time.perf_counter() - start
     opened = FieldStore.open(store)
     values = {"model": cfg.model, "training_pairs": len(train), "held_out": [list(p) for p in held_out],
+              "left_out": left_out,
               "saturated_pixels": n_saturated, "fitted_pixels": int(mask.sum()),
               "masked_pixels": int(mask.size - mask.sum()),
               "bytes_per_pixel": round(opened.bytes_per_pixel(), 1),

@@ -8,26 +8,26 @@ One item per ``render.sequences`` entry:
 - ``heldout``: the filled sky maps of the pairs the fit held out.
 
 Frames are rendered ``render.batch_size`` at a time (:func:`stages.relight.relighter`:
-either model reads the field once per batch) and written as float EXR into ``render/<name>/``;
-``frames.json`` (written last) lists them with digests of their pixels and, for
-``heldout``, the pairs. A sequence is redone when the field or its settings change.
+either model reads the field once per batch) and written as float EXR into
+``render/<name>/``; ``frames.json`` (written last;
+:class:`pipeline.artefacts.RenderedSequence`) lists them with digests of their pixels and,
+for ``heldout``, the pairs. A sequence is redone when the field or its settings change.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 import stages
+from pipeline.artefacts import RenderedSequence, write_rendered_sequence
 from pipeline.config import SHIPPED_MAPS, BarsSequence, HeldoutSequence, RotationSequence
 from pipeline.export import load_light, write_exr_sequence
 from pipeline.fieldstore import FieldStore, array_digest, load_field
-from pipeline.imageio import read_image
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, file_hash, hash_json,
                               run_items, upstream)
-from pipeline.atomic import atomic_write_bytes
+from pipeline.runners.fit import sky_radiance
 from stages.lights import azimuth_sweep, sliding_bars
 from stages.relight import relighter
 
@@ -44,13 +44,13 @@ def run(ctx: RunContext) -> StageSummary:
         summary.note = "no field yet"
         return summary
     fingerprint = FieldStore.open(latest.path).meta.fingerprint()
-    held_out = [tuple(p) for p in fit.values.get("held_out", [])]
     fills = upstream(ctx, "fill")
+    held_out = [(s, c) for s, c in fit.values.get("held_out", []) if s in fills]
     items = []
     for seq in ctx.config.render.sequences:
         inputs = [fingerprint, seq.model_dump(mode="json")]
         if isinstance(seq, HeldoutSequence):
-            inputs.append([[s, fills[s].output_hash] for s, _ in held_out if s in fills])
+            inputs.append([[s, fills[s].output_hash] for s, _ in held_out])
         elif isinstance(seq, RotationSequence) and seq.map not in SHIPPED_MAPS:
             inputs.append(file_hash(seq.map))
         items.append(WorkItem(key=seq.name, input_hash=hash_json(inputs), payload=seq))
@@ -62,13 +62,13 @@ def run(ctx: RunContext) -> StageSummary:
         return cache["field"]
 
     summary = run_items(ctx, STAGE, items, {"batch_size": ctx.config.render.batch_size},
-                        lambda item: _render(ctx, item, field, held_out, fills))
+                        lambda item: _render(ctx, item, field, held_out))
     for seq in ctx.config.render.sequences:
         summary.outputs[f"render {seq.name}"] = ctx.workdir.render(seq.name)
     return summary
 
 
-def _lights(seq, height: int, held_out, fills) -> np.ndarray:
+def _lights(ctx: RunContext, seq, height: int, held_out: list[tuple[str, str]]) -> np.ndarray:
     """The sequence's lat-long maps, (F, h, 2h, 3) float32."""
     if isinstance(seq, BarsSequence):
         return sliding_bars(height, orientation=seq.orientation, width_deg=seq.width_deg,
@@ -76,16 +76,15 @@ def _lights(seq, height: int, held_out, fills) -> np.ndarray:
     if isinstance(seq, RotationSequence):
         path = HDRI_DIR / f"{seq.map}.exr" if seq.map in SHIPPED_MAPS else Path(seq.map)
         return azimuth_sweep(seq.scale * load_light(path, height), seq.steps)
-    maps = [read_image(fills[s].output_path, rgb=False)[0][..., :3] for s, _ in held_out if s in fills]
-    if not maps:
+    if not held_out:
         raise ValueError("no held-out pairs (fit.holdout_pairs is 0 or too few usable pairs)")
-    return np.stack(maps)
+    return sky_radiance(ctx, held_out)
 
 
-def _render(ctx: RunContext, item: WorkItem, field, held_out, fills) -> ItemResult:
+def _render(ctx: RunContext, item: WorkItem, field, held_out: list[tuple[str, str]]) -> ItemResult:
     seq = item.payload
     kf = field()
-    lights = _lights(seq, kf.map_height, held_out, fills)
+    lights = _lights(ctx, seq, kf.map_height, held_out)
     folder = ctx.workdir.render(seq.name)
     batch = ctx.config.render.batch_size
     frames, digests = [], []
@@ -95,9 +94,8 @@ def _render(ctx: RunContext, item: WorkItem, field, held_out, fills) -> ItemResu
         frames += write_exr_sequence(folder, chunk, stem=seq.name, start=start,
                                      attributes={"DateTime": ""})
         digests += [array_digest(f) for f in chunk]
-    manifest = {"sequence": seq.name, "kind": seq.kind, "field": str(ctx.catalog.latest_field().path),
-                "frames": [p.name for p in frames], "digests": digests}
-    if isinstance(seq, HeldoutSequence):
-        manifest["pairs"] = [list(p) for p in held_out if p[0] in fills]
-    path = atomic_write_bytes(folder / MANIFEST, json.dumps(manifest, indent=1).encode())
+    rendered = RenderedSequence(name=seq.name, kind=seq.kind, field=str(ctx.catalog.latest_field().path),
+                                frames=tuple(p.name for p in frames), digests=tuple(digests),
+                                pairs=tuple(held_out) if isinstance(seq, HeldoutSequence) else None)
+    path = write_rendered_sequence(folder / MANIFEST, rendered)
     return ItemResult(output_path=path, values={"frames": len(frames)})

@@ -1,9 +1,9 @@
 """Runner of the ``unwrap`` stage: sky HDR images -> lat-long maps (:mod:`stages.unwrap`).
 
-Input per sky capture: its HDR image ``hdr/sky/<key>.exr`` (channels R, G, B, S with
-S = 1 where the bracket was clipped in every exposure). Output ``unwrap/<key>.exr``:
-channels R, G, B (lat-long radiance), V (1 where the sphere shows the direction) and
-S (the saturation mask carried to the map).
+Input per sky capture: its :class:`~pipeline.artefacts.HdrFrame` ``hdr/sky/<key>.exr``.
+Output ``unwrap/<key>.exr``: a :class:`~pipeline.artefacts.SkyMap` (lat-long radiance,
+valid where the sphere shows the direction, and the frame's saturation mask carried to
+the map: a map pixel is saturated when any probe pixel it samples is).
 
 Every frame is unwrapped with the **site's probe calibration**: the circle pinned in
 the config (``probe.sphere``), or, with ``probe.sphere: detect``, the circle found
@@ -29,11 +29,11 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.artefacts import FORMAT, SkyMap, read_hdr_frame, write_sky_map
 from pipeline.config import SphereConfig
 from pipeline.errors import CatalogError, ImageFileError
-from pipeline.imageio import read_channels, write_latlong_exr
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
-                              same_time, upstream)
+                              upstream)
 from stages.errors import InputError
 from stages.unwrap import apply_unwrap_map, make_unwrap_map
 from stages.unwrap_detect import SphereCalibration, calibrate_sphere, check_frame, pinned_calibration
@@ -61,7 +61,7 @@ def sky_frames(ctx: RunContext) -> tuple[list[tuple[str, str]], tuple[int, int] 
 def _read_frames(files: list[tuple[str, str]], n: int) -> tuple[list[str], list[np.ndarray]]:
     picks = np.unique(np.linspace(0, len(files) - 1, min(n, len(files))).round().astype(int))
     keys = [files[i][0] for i in picks]
-    return keys, [read_channels(files[i][1], ("R", "G", "B"))[0] for i in picks]
+    return keys, [read_hdr_frame(files[i][1]).radiance for i in picks]
 
 
 def site_calibration(ctx: RunContext, *, force: bool = False, check: bool = True
@@ -152,7 +152,7 @@ def run(ctx: RunContext) -> StageSummary:
     probe = ctx.config.probe
     items = [WorkItem(key=k, input_hash=r.output_hash, payload=r.output_path)
              for k, r in upstream(ctx, PREVIOUS).items() if k.startswith("sky-")]
-    base = probe.model_dump(mode="json", exclude={"occlusion_mask", "fill_method"})
+    base = {**probe.model_dump(mode="json", exclude={"occlusion_mask", "fill_method"}), "format": FORMAT}
     try:
         calibration = site_calibration(ctx) if items else None
     except InputError as exc:  # no frame is unwrapped from a doubtful circle: each says why
@@ -176,8 +176,8 @@ def _refuse(exc: InputError) -> ItemResult:
 
 def _unwrap(ctx: RunContext, item: WorkItem, calibration: SphereCalibration, maps: dict) -> ItemResult:
     probe = ctx.config.probe
-    pixels, info = read_channels(item.payload, ("R", "G", "B", "S"))
-    image, saturated = pixels[..., :3], pixels[..., 3]
+    frame = read_hdr_frame(item.payload)
+    image = frame.radiance
     name = ctx.catalog.capture(item.key).path  # errors name the user's capture, not our copy
     if image.shape[:2] != tuple(calibration.image_shape):
         raise ImageFileError(f"{name}: probe image is {image.shape[1]}x{image.shape[0]}, the site's "
@@ -189,11 +189,10 @@ def _unwrap(ctx: RunContext, item: WorkItem, calibration: SphereCalibration, map
                                             probe.latlong_height, supersample=probe.supersample)
     umap = maps[image.shape]
     latlong, valid = apply_unwrap_map(image, umap, reflectance=probe.reflectance, name=name)
-    sat_map, _ = apply_unwrap_map(np.repeat(saturated[..., None], 3, axis=2), umap, name=name)
-    out = np.concatenate([latlong, valid[..., None].astype(np.float32),
-                          (sat_map[..., :1] > 0).astype(np.float32)], axis=2)
-    path = write_latlong_exr(ctx.workdir.unwrap(item.key), out, attributes=same_time(info),
-                             channels=("R", "G", "B", "V", "S"))
+    sat_map, _ = apply_unwrap_map(np.repeat(frame.saturated[..., None].astype(np.float32), 3, axis=2),
+                                  umap, name=name)
+    sky = SkyMap(radiance=latlong, valid=valid, saturated=sat_map[..., 0] > 0, time=frame.time)
+    path = write_sky_map(ctx.workdir.unwrap(item.key), sky)
     finite = lambda v: None if math.isnan(v) else float(v)  # noqa: E731
     return ItemResult(output_path=path, values={
         "centre_x": calibration.centre_x, "centre_y": calibration.centre_y,
