@@ -6,11 +6,12 @@ One work directory per site (``paths.work`` in the config)::
       catalog.sqlite            the site's catalog (captures, stage status, pairs, runs, field)
       locks/pipeline.lock       flock held by run / ingest / watch (one writer at a time)
       logs/run-<id>.log         one log file per run
-      hdr/<camera>/<key>.exr    HDR radiance of each capture (bracket merge or checked pass-through)
-      unwrap/<key>.exr          sky lat-long map, RGBA: A = 1 where the sphere shows the direction
-      fill/<key>.exr            filled sky lat-long map, RGBA: A = 1 where a pixel was filled
+      hdr/<camera>/<key>.exr    HDR radiance of each capture (pipeline.artefacts.HdrFrame)
+      unwrap/<key>.exr          sky lat-long map (pipeline.artefacts.SkyMap)
+      fill/<key>.exr            filled sky lat-long map (pipeline.artefacts.SkyMap)
       field/field.npz ...       the reflectance field (pipeline.fieldstore) and its tile checkpoints
-      render/<sequence>/        float EXR frames of each rendered sequence
+      render/<sequence>/        float EXR frames of each rendered sequence and frames.json
+                                (pipeline.artefacts.RenderedSequence)
       export/                   MP4s, contact sheets, report (HTML + JSON)
 
 ``<key>`` is a capture's catalog key, ``<camera>-<first 16 hex digits of its content

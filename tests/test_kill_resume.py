@@ -9,6 +9,7 @@ and clock offset. Lost items (in the reference, missing after the rerun) and
 duplicated ones (extra rows or a capture cataloged twice) must both be zero.
 """
 
+import json
 import os
 import shutil
 import signal
@@ -75,7 +76,10 @@ def _snapshot(work: Path) -> dict:
                                 "ORDER BY key")]
         stages = con.execute("SELECT stage, item, status, reason, input_hash, params_hash, output_hash "
                              "FROM stage_status ORDER BY stage, item").fetchall()
-        classes = con.execute("SELECT key, label, measures FROM classification ORDER BY key").fetchall()
+        classes = [(k, v["label"], json.dumps(v["measures"], sort_keys=True)) for k, v in
+                   ((k, json.loads(vals)) for k, vals in con.execute(
+                       "SELECT item, vals FROM stage_status WHERE stage = 'classify' AND status = 'done' "
+                       "ORDER BY item"))]
         pid, offset = con.execute("SELECT id, offset_s FROM pairings ORDER BY id DESC LIMIT 1").fetchone()
         pairs = con.execute("SELECT sky_key, city_key, dt_s FROM pairs WHERE pairing_id = ? ORDER BY sky_key",
                             (pid,)).fetchall()
