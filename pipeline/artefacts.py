@@ -141,7 +141,7 @@ def read_hdr_frame(path: str | os.PathLike) -> HdrFrame:
     """
     pixels, info = _read(path, "HdrFrame", (*RGB, SATURATED))
     return HdrFrame(radiance=np.ascontiguousarray(pixels[..., :3]), saturated=pixels[..., 3] > 0.5,
-                    time=_time(info), camera=str(info.attributes.get(_CAMERA, "")))
+                    time=_time(info), camera=info.attributes[_CAMERA])
 
 
 def write_sky_map(path: str | os.PathLike, sky: SkyMap) -> Path:
@@ -207,10 +207,10 @@ def _read(path: str | os.PathLike, kind: str, channels: tuple[str, ...]) -> tupl
     pixels, info = read_channels(path, channels)
     got_kind, got_format = info.attributes.get(_KIND), info.attributes.get(_FORMAT)
     if got_kind != kind or got_format != FORMAT:
-        raise ImageFileError(
-            f"{info.path}: expected a relume {kind} of format {FORMAT}, the file says "
-            f"{got_kind or 'no artefact'} format {got_format or 1} (an older relume's layout?); "
-            "`relume run CONFIG` redoes the stage that writes it")
+        says = ("has no relume:artefact or relume:format attribute (an older relume's layout?)"
+                if got_kind is None and got_format is None else f"is a {got_kind} of format {got_format}")
+        raise ImageFileError(f"{info.path}: expected a relume {kind} of format {FORMAT}, the file "
+                             f"{says}; `relume run CONFIG` redoes the stage that writes it")
     return pixels, info
 
 
@@ -225,13 +225,15 @@ def _time(info: ImageInfo) -> dt.datetime | None:
 def _check_pixels(what: str, radiance: np.ndarray, **masks: np.ndarray) -> None:
     if not (isinstance(radiance, np.ndarray) and radiance.ndim == 3 and radiance.shape[2] == 3
             and radiance.dtype == np.float32):
-        raise InputError(f"{what}.radiance: expected (H, W, 3) float32, got "
-                         f"{getattr(radiance, 'dtype', type(radiance).__name__)} "
-                         f"{getattr(radiance, 'shape', '')}")
+        raise InputError(f"{what}.radiance: expected (H, W, 3) float32, got {_describe(radiance)}")
     for name, mask in masks.items():
         if not (isinstance(mask, np.ndarray) and mask.dtype == bool and mask.shape == radiance.shape[:2]):
-            raise InputError(f"{what}.{name}: expected a bool mask of shape {radiance.shape[:2]}, got "
-                             f"{getattr(mask, 'dtype', type(mask).__name__)} {getattr(mask, 'shape', '')}")
+            raise InputError(f"{what}.{name}: expected a bool mask of shape {radiance.shape[:2]}, "
+                             f"got {_describe(mask)}")
+
+
+def _describe(a: Any) -> str:
+    return f"{a.dtype} {a.shape}" if isinstance(a, np.ndarray) else type(a).__name__
 
 
 def _check_time(what: str, time: dt.datetime | None) -> None:

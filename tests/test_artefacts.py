@@ -73,14 +73,16 @@ def test_a_file_of_another_layout_is_refused_not_misread(tmp_path, rng):
     renamed = write_latlong_exr(tmp_path / "renamed.exr", np.zeros((4, 8, 5), np.float32),
                                 channels=("R", "G", "B", "valid", "saturated"))
     with pytest.raises(ImageFileError, match=r"renamed\.exr: expected a relume SkyMap of format "
-                                             rf"{FORMAT}, the file says no artefact format 1"):
+                                             rf"{FORMAT}, the file has no relume:artefact or "
+                                             r"relume:format attribute"):
         read_sky_map(renamed)
     frame = write_hdr_frame(tmp_path / "frame.exr", HdrFrame(
         radiance=_radiance(rng, 4, 8), saturated=np.zeros((4, 8), bool), time=None, camera="sky"))
     write_image(tmp_path / "frame5.exr", np.zeros((4, 8, 5), np.float32),
                 channels=("R", "G", "B", "valid", "saturated"),
                 attributes={"relume:artefact": "HdrFrame", "relume:format": FORMAT})
-    with pytest.raises(ImageFileError, match="expected a relume SkyMap .* says HdrFrame"):
+    with pytest.raises(ImageFileError, match=f"expected a relume SkyMap .* is a HdrFrame of format "
+                                             f"{FORMAT}"):
         read_sky_map(tmp_path / "frame5.exr")
     with pytest.raises(ImageFileError, match="no channel"):
         read_sky_map(frame)

@@ -22,12 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.artefacts import RenderedSequence, read_rendered_sequence
 from pipeline.export import (error_map, export_sequence, write_comparison_sheet, write_component_energy,
                              write_kernel_count_map, write_kernel_pictures, write_transport_pictures)
 from pipeline.fieldstore import FieldStore, load_field
 from pipeline.graph import STAGE_NAMES
 from pipeline.jit import warm_up_fit
-from pipeline.artefacts import RenderedSequence, read_rendered_sequence
 from pipeline.report import build_report
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)

@@ -39,9 +39,9 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.artefacts import read_hdr_frame, read_sky_map
 from pipeline.distributed import fit_smooth_tiled, fit_tiled
 from pipeline.fieldstore import HEADER_NAME, FieldStore
-from pipeline.artefacts import read_hdr_frame, read_sky_map
 from pipeline.imageio import read_image
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, file_hash, hash_json,
                               run_items, upstream)
@@ -69,7 +69,7 @@ def usable_pairs(ctx: RunContext) -> tuple[list[tuple[str, str]], dict[str, list
     """
     pairing = ctx.catalog.latest_pairing()
     if pairing is None:
-        return [], {}
+        return [], {"clipped_sky": [], "odd_city_size": []}
     classes = ctx.catalog.classifications()
     fills, hdrs = upstream(ctx, "fill"), upstream(ctx, "hdr")
     pairs = [(s, c) for s, c, _ in pairing.pairs
