@@ -25,6 +25,7 @@ from matplotlib.cm import ScalarMappable
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 
+from pipeline.atomic import atomic_path
 from pipeline.errors import ImageFileError
 from pipeline.imageio import read_image, write_image
 from stages.errors import InputError, check_array
@@ -91,10 +92,6 @@ def frame_metrics(actual: np.ndarray, predicted: np.ndarray, *,
 
 
 # --------------------------------------------------------------------------- helpers
-
-def _temp_path(dest: Path) -> Path:
-    return dest.with_name(f".{dest.stem}.tmp{os.getpid()}{dest.suffix}")
-
 
 def prepare_destination(path: str | os.PathLike) -> Path:
     """Create the folder of an output file, or raise :class:`ImageFileError` naming it."""
@@ -248,56 +245,64 @@ def write_mp4(path: str | os.PathLike, frames: Iterable[np.ndarray], *, fps: flo
             raise InputError(f"size: expected an even (width, height) of at least 2, got {size}")
     check_codec(codec, dest)
     prepare_destination(dest)
-    tmp = _temp_path(dest)
     count = 0
-    try:
-        container = av.open(str(tmp), mode="w", format="mp4")
-    except (OSError, av.error.FFmpegError) as exc:
-        raise ImageFileError(f"{dest}: cannot open for writing ({exc})") from exc
-    try:
-        stream = container.add_stream(codec, rate=Fraction(fps).limit_denominator(1001))
-        stream.pix_fmt = "yuv420p"
-        context = stream.codec_context
-        context.color_primaries, context.color_trc = ColorPrimaries.BT709, ColorTrc.BT709
-        context.colorspace, context.color_range = MP4_MATRIX, MP4_RANGE
-        stream.options = {"crf": str(int(crf)), "preset": preset}
-        for frame in frames:
-            arr = check_array(f"frame {count}", frame, ndim=3, last=3)
-            if arr.dtype != np.uint8:
-                raise InputError(f"frame {count}: expected uint8 sRGB pixels, got {arr.dtype}")
-            arr = _even_frame(arr, size)
+    with atomic_path(dest) as tmp:
+        try:
+            container = av.open(str(tmp), mode="w", format="mp4")
+        except (OSError, av.error.FFmpegError) as exc:
+            raise ImageFileError(f"{dest}: cannot open for writing ({exc})") from exc
+        try:
+            count = _encode(container, frames, codec=codec, fps=fps, crf=crf, size=size,
+                            preset=preset)
             if count == 0:
-                stream.width, stream.height = arr.shape[1], arr.shape[0]
-            elif (arr.shape[1], arr.shape[0]) != (stream.width, stream.height):
-                raise InputError(f"frame {count}: size {arr.shape[1]}x{arr.shape[0]} differs from "
-                                 f"the first frame's {stream.width}x{stream.height}")
-            rgb = av.VideoFrame.from_ndarray(arr, format="rgb24")
-            yuv = rgb.reformat(format="yuv420p", dst_colorspace=MP4_MATRIX, dst_color_range=MP4_RANGE)
-            for packet in stream.encode(yuv):
-                container.mux(packet)
-            count += 1
-        if count == 0:
-            raise InputError(f"{dest}: no frames to encode")
-        for packet in stream.encode():
-            container.mux(packet)
-        container.close()
-        os.replace(tmp, dest)
-    except av.error.FFmpegError as exc:
-        _abandon(container, tmp)
-        raise ImageFileError(f"{dest}: encoding failed ({exc})") from exc
-    except BaseException:
-        _abandon(container, tmp)
-        raise
+                raise InputError(f"{dest}: no frames to encode")
+            container.close()
+        except av.error.FFmpegError as exc:
+            _close_quietly(container)
+            raise ImageFileError(f"{dest}: encoding failed ({exc})") from exc
+        except BaseException:
+            _close_quietly(container)
+            raise
     log.info("wrote %s (%d frames, %g fps, crf %d)", dest, count, fps, crf)
     return dest
 
 
-def _abandon(container, tmp: Path) -> None:
+def _encode(container, frames: Iterable[np.ndarray], *, codec: str, fps: float, crf: int,
+            size: tuple[int, int] | None, preset: str) -> int:
+    """Encode ``frames`` into an open container's new stream (BT.709 tags); returns the count."""
+    stream = container.add_stream(codec, rate=Fraction(fps).limit_denominator(1001))
+    stream.pix_fmt = "yuv420p"
+    context = stream.codec_context
+    context.color_primaries, context.color_trc = ColorPrimaries.BT709, ColorTrc.BT709
+    context.colorspace, context.color_range = MP4_MATRIX, MP4_RANGE
+    stream.options = {"crf": str(int(crf)), "preset": preset}
+    count = 0
+    for frame in frames:
+        arr = check_array(f"frame {count}", frame, ndim=3, last=3)
+        if arr.dtype != np.uint8:
+            raise InputError(f"frame {count}: expected uint8 sRGB pixels, got {arr.dtype}")
+        arr = _even_frame(arr, size)
+        if count == 0:
+            stream.width, stream.height = arr.shape[1], arr.shape[0]
+        elif (arr.shape[1], arr.shape[0]) != (stream.width, stream.height):
+            raise InputError(f"frame {count}: size {arr.shape[1]}x{arr.shape[0]} differs from "
+                             f"the first frame's {stream.width}x{stream.height}")
+        rgb = av.VideoFrame.from_ndarray(arr, format="rgb24")
+        yuv = rgb.reformat(format="yuv420p", dst_colorspace=MP4_MATRIX, dst_color_range=MP4_RANGE)
+        for packet in stream.encode(yuv):
+            container.mux(packet)
+        count += 1
+    if count:
+        for packet in stream.encode():
+            container.mux(packet)
+    return count
+
+
+def _close_quietly(container) -> None:
     try:
         container.close()
     except Exception:  # the container may be unusable after a failed write
         pass
-    tmp.unlink(missing_ok=True)
 
 
 # --------------------------------------------------------------------------- EXR

@@ -41,7 +41,6 @@ import io
 import json
 import logging
 import os
-import shutil
 import zipfile
 from dataclasses import dataclass, field as dc_field
 from datetime import datetime, timezone
@@ -51,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.atomic import atomic_write_bytes, atomic_write_text
+from pipeline.atomic import atomic_directory, atomic_write_bytes, atomic_write_text
 from pipeline.errors import FieldFormatError
 from stages.errors import InputError
 from stages.field import KernelField, assemble_tiles, crop_field
@@ -772,22 +771,11 @@ def save_field(path: str | os.PathLike, field: KernelField, meta: FieldMeta, *,
         raise InputError(f"error: shape {np.shape(error)}, expected {(field.height, field.width)}")
     if path.exists() and not overwrite:
         raise FieldFormatError(f"{path}: already exists; pass overwrite=True or choose another path")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
+    with atomic_directory(path) as tmp:
         store = FieldStore.create(tmp, meta)
         for key in store.keys():
             r0, r1, c0, c1 = store.bounds(key)
             store.write_tile(key, crop_field(field, r0, r1, c0, c1), error[r0:r1, c0:c1])
-        old = path.with_name(f".{path.name}.old{os.getpid()}")
-        if path.exists():
-            os.replace(path, old)
-        os.replace(tmp, path)
-        shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return FieldStore(path, meta)
 
 

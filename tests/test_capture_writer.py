@@ -147,9 +147,9 @@ def test_clear_partials_removes_only_this_cameras_temporaries(tmp_path, rng):
 
     kept = write_bracket(tmp_path, "sky", _frames(rng, n=1))
     day = kept.parent
-    stale = [day / ".sky_20260601_120200_e0.partial.tif", day / "..sky_20260601_120200_e1.partial.tmp9.tif",
-             day / ".sky_20260601_120200.bracket.json.partial"]
-    others = [day / ".city_20260601_120200_e0.partial.tif", day / ".sky_notes.txt"]
+    stale = [day / ".sky_20260601_120200_e0.tmp41.tif", day / "..sky_20260601_120200_e1.tmp41.tmp9.tif",
+             day / ".sky_20260601_120200.bracket.tmp41.json"]
+    others = [day / ".city_20260601_120200_e0.tmp41.tif", day / ".sky_notes.txt", day / ".sky_a.tmpl"]
     for p in stale + others:
         p.write_bytes(b"x")
     assert clear_partials(tmp_path, "sky") == 3

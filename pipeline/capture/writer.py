@@ -2,9 +2,9 @@
 
 Layout: ``<folder>/<YYYY-MM-DD>/<camera>_<YYYYmmdd_HHMMSS>_e<i>.tif`` (or ``.exr``) and
 ``<camera>_<YYYYmmdd_HHMMSS>.bracket.json`` (format ``relume-bracket/1``, notes/FORMATS.md),
-dates in UTC. Frames are written under hidden temporary names (``.<name>.partial.tif``),
-renamed when every frame of the bracket is on disk, and the sidecar is written last,
-so ingestion never sees half a bracket.
+dates in UTC. Frames and sidecar are written under hidden temporary names
+(:func:`pipeline.atomic.atomic_paths`: ``.<stem>.tmp<pid><suffix>``), renamed when every
+file of the bracket is on disk, the sidecar last, so ingestion never sees half a bracket.
 
 Each frame carries its capture facts: ``DateTime``/``Exif:DateTimeOriginal`` (the host
 clock in the camera's configured time zone, as notes/FORMATS.md has ingest read it, with
@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 from collections.abc import Sequence
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
@@ -26,6 +27,7 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 
+from pipeline.atomic import atomic_paths
 from pipeline.capture.sources import Frame
 from pipeline.errors import ImageFileError
 from pipeline.imageio import write_image
@@ -37,6 +39,8 @@ __all__ = ["BRACKET_FORMAT", "SIDECAR_SUFFIX", "FRAME_SUFFIX", "bracket_stem", "
 log = logging.getLogger(__name__)
 
 BRACKET_FORMAT = "relume-bracket/1"
+#: What :func:`pipeline.atomic.temporary_name` makes of a name (possibly twice, OpenImageIO's own).
+_TEMP_NAME = re.compile(r"\.tmp\d+")
 SIDECAR_SUFFIX = ".bracket.json"
 FRAME_SUFFIX = {"tiff16": ".tif", "exr": ".exr"}
 
@@ -129,26 +133,19 @@ def write_bracket(folder: str | os.PathLike, camera: str, frames: Sequence[Frame
     day.mkdir(parents=True, exist_ok=True)
     stem = _free_stem(day, bracket_stem(camera, when), suffix, len(frames))
     names = [f"{stem}_e{i}{suffix}" for i in range(len(frames))]
-    temps = [day / f".{name}.partial{suffix}" for name in names]
-    done: list[Path] = []
-    try:
+    sidecar = day / f"{stem}{SIDECAR_SUFFIX}"
+    with atomic_paths([*(day / name for name in names), sidecar]) as temps:
         for (pixels, meta), name, tmp in zip(frames, names, temps):
             write_image(tmp, _stored_pixels(pixels, file_format, name),
                         attributes=frame_attributes(meta, file_format, zone),
                         pixel_type="float" if file_format == "exr" else "uint16")
-        for name, tmp in zip(names, temps):
-            os.replace(tmp, day / name)
-            done.append(day / name)
-        sidecar = _write_sidecar(day / f"{stem}{SIDECAR_SUFFIX}", camera, frames, names)
-    except BaseException:
-        for path in (*temps, *done):
-            path.unlink(missing_ok=True)
-        raise
+        _write_sidecar(temps[-1], sidecar, camera, frames, names)
     log.debug("wrote bracket %s (%d frames)", sidecar, len(frames))
     return sidecar
 
 
-def _write_sidecar(path: Path, camera: str, frames: Sequence[Frame], names: list[str]) -> Path:
+def _write_sidecar(tmp: Path, path: Path, camera: str, frames: Sequence[Frame], names: list[str]) -> None:
+    """Write the sidecar of ``path`` to its temporary ``tmp`` (renamed last, by the caller)."""
     first = frames[0][1]
     doc = {
         "format": BRACKET_FORMAT, "camera": camera, "device_id": first["device_id"],
@@ -157,27 +154,23 @@ def _write_sidecar(path: Path, camera: str, frames: Sequence[Frame], names: list
         "frames": [{"file": name, "exposure_time_s": float(meta["exposure_time_s"]), "iso": int(meta["iso"])}
                    for name, (_, meta) in zip(names, frames)],
     }
-    tmp = path.with_name(f".{path.name}.partial")
     try:
         tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
-        os.replace(tmp, path)
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
         raise ImageFileError(f"{path}: cannot write bracket sidecar ({exc})") from exc
-    return path
 
 
 def clear_partials(folder: str | os.PathLike, camera: str) -> int:
     """Delete temporaries a killed capture of ``camera`` left under ``folder``; return how many.
 
-    Only this module's hidden ``.<camera>_*.partial*`` names (and OpenImageIO
-    temporaries of them) are touched; frames and sidecars under final names never are.
+    Only the hidden temporaries of this camera's brackets (``.<camera>_*.tmp<pid>*``, and
+    OpenImageIO temporaries of them) are touched; frames and sidecars under final names never are.
     """
     root = Path(folder)
     if not root.is_dir():
         return 0
-    stale = [p for p in root.rglob(f".*{camera}_*.partial*")
-             if p.is_file() and p.name.lstrip(".").startswith(f"{camera}_")]
+    stale = [p for p in root.rglob(f".*{camera}_*.tmp*")
+             if p.is_file() and p.name.lstrip(".").startswith(f"{camera}_") and _TEMP_NAME.search(p.name)]
     for path in stale:
         path.unlink(missing_ok=True)
         log.warning("removed %s, left by an interrupted capture", path)

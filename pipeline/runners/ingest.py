@@ -42,6 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline import captures
+from pipeline.atomic import atomic_directory
 from pipeline.catalog import CaptureRecord
 from pipeline.errors import CatalogError, ConfigError, ImageFileError
 from pipeline.runners import ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items
@@ -295,16 +296,12 @@ def ensure_demo_inbox(ctx: RunContext) -> None:
         return
     from pipeline.demo_site import write_demo_site
 
-    for stale in inbox.parent.glob(f".{inbox.name}.writing*"):  # we hold the lock: a killed run's
+    for stale in inbox.parent.glob(f".{inbox.name}.tmp*"):  # we hold the lock: a killed run's
         shutil.rmtree(stale, ignore_errors=True)
-    staging = inbox.with_name(f".{inbox.name}.writing{os.getpid()}")
     log.info("demo: writing the synthetic site into %s", inbox)
     try:
-        write_demo_site(staging, seed=demo.seed, **demo.options)
+        with atomic_directory(inbox) as staging:  # replaces the empty inbox checked above
+            write_demo_site(staging, seed=demo.seed, **demo.options)
     except (TypeError, ValueError) as exc:
-        shutil.rmtree(staging, ignore_errors=True)
         raise ConfigError(f"demo.options: {exc}") from None
-    if inbox.exists():
-        inbox.rmdir()  # empty (checked above)
-    os.replace(staging, inbox)
 
