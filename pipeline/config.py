@@ -22,7 +22,6 @@ from __future__ import annotations
 import dataclasses
 import re
 import typing
-from datetime import time as time_of_day
 from datetime import timedelta
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -34,6 +33,7 @@ from pydantic import (BaseModel, ConfigDict, Field, ValidationError, create_mode
 
 from pipeline.capture.settings import CaptureSettings, Duration
 from pipeline.errors import ConfigError
+from pipeline.jsonable import jsonable
 from stages.classify import ClassifyThresholds
 from stages.errors import RelumeError
 from stages.fit import FitParams
@@ -433,21 +433,7 @@ class Config(_Strict):
     def resolved(self) -> dict[str, Any]:
         """The config as plain JSON data (written into each run's record; durations in
         seconds, so ``Config.model_validate(config.resolved())`` gives the config back)."""
-        return _jsonable(self.model_dump(mode="python"))
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, timedelta):
-        return value.total_seconds()
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, time_of_day):
-        return value.isoformat()
-    return value
+        return jsonable(self.model_dump(mode="python"))
 
 
 def load_config(path: str | Path) -> Config:

@@ -45,7 +45,8 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline.errors import FieldFormatError
-from pipeline.fieldstore import FieldStore, TileKey, array_digest, load_field, new_meta
+from pipeline.digests import array_digest
+from pipeline.fieldstore import FieldStore, TileKey, load_field, new_meta
 from pipeline.jit import warm_up_fit
 from pipeline.logs import orderly_close
 from stages.errors import InputError, RelumeError, check_array

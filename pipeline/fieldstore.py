@@ -36,7 +36,6 @@ be written by several processes at once.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import io
 import json
 import logging
@@ -51,7 +50,9 @@ from typing import Any
 import numpy as np
 
 from pipeline.atomic import atomic_directory, atomic_write_bytes, atomic_write_text
+from pipeline.digests import text_digest
 from pipeline.errors import FieldFormatError
+from pipeline.jsonable import jsonable
 from stages.errors import InputError
 from stages.field import KernelField, assemble_tiles, crop_field
 from stages.smooth import CellGrid, SmoothBasis, SmoothField
@@ -145,8 +146,7 @@ class FieldMeta:
         }
         if self.model != "kernels":  # absent for kernels, so version-1 fingerprints still verify
             key["model"] = self.model
-        text = json.dumps(_jsonable(key), sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(text.encode()).hexdigest()
+        return text_digest(json.dumps(jsonable(key), sort_keys=True, separators=(",", ":")))
 
 
 def new_meta(height: int, width: int, map_height: int, map_width: int, *,
@@ -178,7 +178,7 @@ def new_meta(height: int, width: int, map_height: int, map_width: int, *,
     prov.update(provenance or {})
     return FieldMeta(height=height, width=width, map_height=map_height, map_width=map_width,
                      tile_height=th, tile_width=tw, halo=halo, weights_dtype=weights_dtype,
-                     fit_params=_jsonable(params_dict(fit_params)), provenance=_jsonable(prov),
+                     fit_params=jsonable(params_dict(fit_params)), provenance=jsonable(prov),
                      model=model)
 
 
@@ -197,48 +197,6 @@ def code_version() -> str:
         return f"relume {metadata.version('relume')}"
     except metadata.PackageNotFoundError:
         return "relume (not installed)"
-
-
-def array_digest(*arrays: np.ndarray | None) -> str:
-    """SHA-256 of arrays' shapes, dtypes and bytes (``None`` hashes as absent)."""
-    h = hashlib.sha256()
-    for a in arrays:
-        if a is None:
-            h.update(b"none;")
-            continue
-        a = np.ascontiguousarray(a)
-        h.update(f"{a.dtype.str}{a.shape};".encode())
-        h.update(memoryview(a).cast("B"))
-    return h.hexdigest()
-
-
-def text_digest(text: str) -> str:
-    """SHA-256 of a text (UTF-8)."""
-    return hashlib.sha256(text.encode()).hexdigest()
-
-
-def file_digest(path: str | os.PathLike) -> str:
-    """SHA-256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def _jsonable(value: Any) -> Any:
-    """The value as JSON would give it back (tuples -> lists, numpy scalars -> Python)."""
-    return json.loads(json.dumps(value, default=_json_default))
-
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
 
 
 # --------------------------------------------------------------------------- header
@@ -606,7 +564,7 @@ class FieldStore:
                   "component_energy": np.asarray(basis.component_energy, np.float64),
                   "frame_weights": np.asarray(basis.frame_weights, np.float64),
                   "lam": np.float64(basis.lam),
-                  "cv_curve": np.array(json.dumps(_jsonable(basis.cv_curve)))}
+                  "cv_curve": np.array(json.dumps(jsonable(basis.cv_curve)))}
         buffer = io.BytesIO()
         np.savez(buffer, **arrays)
         return atomic_write_bytes(self.path / BASIS_NAME, buffer.getvalue())

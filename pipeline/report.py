@@ -28,6 +28,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from pipeline.atomic import atomic_write_text
+from pipeline.jsonable import jsonable
 from pipeline.errors import ImageFileError
 from pipeline.export import comparison_figure, figure_to_rgb, frame_metrics, png_bytes, prepare_destination
 from pipeline.imageio import read_image
@@ -118,27 +119,6 @@ def _note(text: str) -> str:
 def _quartiles(stats: Mapping[str, Any]) -> str | None:
     q1, q3 = stats.get("q1"), stats.get("q3")
     return None if q1 is None or q3 is None else f"{q1:.4g} - {q3:.4g}"
-
-
-def _jsonable(value: Any) -> Any:
-    """Plain JSON types; numpy scalars/arrays converted, non-finite floats -> None."""
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, Path):
-        return str(value)
-    if value is None or isinstance(value, str):
-        return value
-    raise InputError(f"report: cannot store a value of type {type(value).__name__} as JSON")
 
 
 def _check_curve(curve: Mapping[str, Any]) -> dict[str, Any]:
@@ -261,7 +241,7 @@ def _table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str] | None = No
 def _kv_table(d: Mapping[str, Any]) -> str:
     rows = []
     for k, v in d.items():
-        rows.append({"": k, "value": json.dumps(_jsonable(v)) if isinstance(v, (Mapping, list, tuple))
+        rows.append({"": k, "value": json.dumps(jsonable(v)) if isinstance(v, (Mapping, list, tuple))
                      else v})
     return _table(rows, ["", "value"])
 
@@ -418,7 +398,7 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
     created = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
     doc = {"format": REPORT_FORMAT, "title": title, "created_utc": created,
            "meta": dict(meta or {}), "sections": numbers}
-    json_text = json.dumps(_jsonable(doc), indent=2, allow_nan=False)
+    json_text = json.dumps(jsonable(doc), indent=2, allow_nan=False)
     embedded = json_text.replace("</", "<\\/")  # keep the JSON from closing the script tag
     toc = "".join(f'<li><a href="#{k}">{html.escape(v)}</a></li>' for k, v in SECTIONS.items())
     sections = "".join(_section(k, html_parts.get(k, '<p class="none">not provided</p>'))

@@ -25,7 +25,7 @@ import yaml
 
 from pipeline.cli import main
 from pipeline.demo_site import write_demo_site
-from pipeline.runners import file_hash
+from pipeline.digests import file_digest
 
 REPO = Path(__file__).resolve().parents[1]
 TRIALS = 3
@@ -85,7 +85,7 @@ def _snapshot(work: Path) -> dict:
                             (pid,)).fetchall()
     finally:
         con.close()
-    files = {str(p.relative_to(work)): file_hash(p) for sub in ("hdr", "unwrap", "fill")
+    files = {str(p.relative_to(work)): file_digest(p) for sub in ("hdr", "unwrap", "fill")
              for p in sorted((work / sub).rglob("*.exr"))}
     return {"captures": captures, "stages": stages, "classes": classes, "offset": offset,
             "pairs": pairs, "files": files}

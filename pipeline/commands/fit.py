@@ -235,7 +235,8 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     """Handler of ``relume fit``."""
     from pipeline.distributed import fit_smooth_tiled, fit_tiled
-    from pipeline.fieldstore import FieldStore, file_digest, text_digest
+    from pipeline.digests import file_digest, text_digest
+    from pipeline.fieldstore import FieldStore
     from pipeline.runners.fit import split_holdout
     from stages.fit import FitParams, auto_mask
     from stages.metrics import relit_errors, spread

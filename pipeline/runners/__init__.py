@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import errno
-import hashlib
 import json
 import logging
 import time
@@ -34,6 +33,7 @@ from tqdm import tqdm
 
 from pipeline.catalog import Catalog
 from pipeline.config import Config
+from pipeline.digests import file_digest, text_digest
 from pipeline.workdir import WorkDir
 from stages.errors import RelumeError
 
@@ -106,13 +106,7 @@ class StageSummary:
 
 def hash_json(obj: Any) -> str:
     """sha256 of a JSON-able object (dataclasses and pydantic models included), key order fixed."""
-    return hashlib.sha256(json.dumps(_plain(obj), sort_keys=True, default=str).encode()).hexdigest()
-
-
-def file_hash(path: str | Path) -> str:
-    """sha256 of a file's bytes."""
-    with open(path, "rb") as fh:
-        return hashlib.file_digest(fh, "sha256").hexdigest()
+    return text_digest(json.dumps(_plain(obj), sort_keys=True, default=str))
 
 
 def _plain(obj: Any) -> Any:
@@ -199,7 +193,7 @@ def record(ctx: RunContext, stage: str, item: WorkItem, params_hash: str, result
     values = dict(result.values)
     if seconds is not None:
         values["seconds"] = round(seconds, 4)
-    out_hash = file_hash(result.output_path) if result.output_path is not None else None
+    out_hash = file_digest(result.output_path) if result.output_path is not None else None
     with ctx.catalog.transaction():
         if result.commit is not None:
             result.commit()

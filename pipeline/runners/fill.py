@@ -15,9 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.artefacts import FORMAT, SkyMap, read_sky_map, write_sky_map
+from pipeline.digests import file_digest
 from pipeline.errors import ImageFileError
 from pipeline.imageio import read_image
-from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, file_hash, run_items,
+from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, run_items,
                               upstream)
 from stages.fill import detect_camera_reflection, fill_latlong
 
@@ -31,7 +32,7 @@ def run(ctx: RunContext) -> StageSummary:
     mask_path = probe.occlusion_mask
     params = {"method": probe.fill_method, "heading_deg": probe.heading_deg,
               "tilt_deg": probe.tilt_deg,
-              "occlusion_mask": None if mask_path is None else file_hash(mask_path), "format": FORMAT}
+              "occlusion_mask": None if mask_path is None else file_digest(mask_path), "format": FORMAT}
     camera_mask = None if mask_path is None else _read_mask(mask_path, probe.latlong_height)
     items = [WorkItem(key=k, input_hash=r.output_hash, payload=r.output_path)
              for k, r in upstream(ctx, PREVIOUS).items()]

@@ -40,10 +40,11 @@ from typing import Any
 import numpy as np
 
 from pipeline.artefacts import read_hdr_frame, read_sky_map
+from pipeline.digests import file_digest
 from pipeline.distributed import fit_smooth_tiled, fit_tiled
 from pipeline.fieldstore import HEADER_NAME, FieldStore
 from pipeline.imageio import read_image
-from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, file_hash, hash_json,
+from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json,
                               run_items, upstream)
 from stages.errors import InputError
 from stages.fit import auto_mask
@@ -114,7 +115,7 @@ def fit_params(ctx: RunContext) -> dict:
     fit = ctx.config.fit
     return {"model": fit.model, "params": fit.model_params(), "tile_size": fit.tile_size,
             "holdout_fraction": fit.holdout_fraction, "holdout_pairs": fit.holdout_pairs,
-            "mask": file_hash(fit.mask) if fit.mask is not None else None}
+            "mask": file_digest(fit.mask) if fit.mask is not None else None}
 
 
 def run(ctx: RunContext) -> StageSummary:

@@ -14,8 +14,9 @@ import numpy as np
 
 from pipeline.artefacts import FORMAT, HdrFrame, utc_time, write_hdr_frame
 from pipeline.captures import load_response, read_capture
+from pipeline.digests import file_digest
 from pipeline.errors import ImageFileError
-from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, file_hash, hash_json,
+from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json,
                               run_items, upstream)
 
 STAGE = "hdr"
@@ -30,7 +31,7 @@ def run(ctx: RunContext) -> StageSummary:
         cam = getattr(cams, name)
         responses[name] = load_response(cam.response, key=f"cameras.{name}.response")
         params[name] = {"bracket": cam.bracket.model_dump(mode="json"),
-                        "response": "linear" if responses[name] is None else file_hash(cam.response)}
+                        "response": "linear" if responses[name] is None else file_digest(cam.response)}
     items = []
     for key in upstream(ctx, PREVIOUS):
         cap = ctx.catalog.capture(key)

@@ -32,7 +32,6 @@ Raw captures are only ever read.
 from __future__ import annotations
 
 import errno
-import hashlib
 import logging
 import os
 import shutil
@@ -44,6 +43,7 @@ from pathlib import Path
 from pipeline import captures
 from pipeline.atomic import atomic_directory
 from pipeline.catalog import CaptureRecord
+from pipeline.digests import files_digest
 from pipeline.errors import CatalogError, ConfigError, ImageFileError
 from pipeline.runners import ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items
 
@@ -240,11 +240,7 @@ def _settled(stats: list[tuple[int, int]], settle_s: float) -> bool:
 def _content_hash(files: tuple[Path, ...]) -> str:
     """sha256 over the files' bytes, in the capture's own order (sidecar first); only regular
     files within :data:`pipeline.captures.MAX_FILE_BYTES` are opened."""
-    h = hashlib.sha256()
-    for f in files:
-        with captures.open_regular(f) as fh:
-            h.update(hashlib.file_digest(fh, "sha256").digest())
-    return h.hexdigest()
+    return files_digest(files, opener=captures.open_regular)
 
 
 # -- timestamps ----------------------------------------------------------------------

@@ -23,9 +23,10 @@ import numpy as np
 import stages
 from pipeline.artefacts import RenderedSequence, write_rendered_sequence
 from pipeline.config import SHIPPED_MAPS, BarsSequence, HeldoutSequence, RotationSequence
+from pipeline.digests import array_digest, file_digest
 from pipeline.export import load_light, write_exr_sequence
-from pipeline.fieldstore import FieldStore, array_digest, load_field
-from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, file_hash, hash_json,
+from pipeline.fieldstore import FieldStore, load_field
+from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json,
                               run_items, upstream)
 from pipeline.runners.fit import sky_radiance
 from stages.lights import azimuth_sweep, sliding_bars
@@ -52,7 +53,7 @@ def run(ctx: RunContext) -> StageSummary:
         if isinstance(seq, HeldoutSequence):
             inputs.append([[s, fills[s].output_hash] for s, _ in held_out])
         elif isinstance(seq, RotationSequence) and seq.map not in SHIPPED_MAPS:
-            inputs.append(file_hash(seq.map))
+            inputs.append(file_digest(seq.map))
         items.append(WorkItem(key=seq.name, input_hash=hash_json(inputs), payload=seq))
     cache: dict = {}  # the field, loaded once per run when some sequence needs rendering
 
