@@ -44,8 +44,8 @@ import dask
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.errors import FieldFormatError
 from pipeline.digests import array_digest
+from pipeline.errors import FieldFormatError
 from pipeline.fieldstore import FieldStore, TileKey, load_field, new_meta
 from pipeline.jit import warm_up_fit
 from pipeline.logs import orderly_close

@@ -28,10 +28,10 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from pipeline.atomic import atomic_write_text
-from pipeline.jsonable import jsonable
 from pipeline.errors import ImageFileError
 from pipeline.export import comparison_figure, figure_to_rgb, frame_metrics, png_bytes, prepare_destination
 from pipeline.imageio import read_image
+from pipeline.jsonable import jsonable
 from stages.errors import InputError
 from stages.metrics import pooled_psnr_db
 from stages.tonemap import tonemap

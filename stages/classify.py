@@ -50,10 +50,10 @@ import numpy as np
 from scipy import ndimage
 
 from stages import latlong
+from stages.colour import luminance
 from stages.errors import InputError, check_array
 
 LABELS = ("ok", "sun_only", "too_dark", "broken")
-_LUMA = np.array([0.2126, 0.7152, 0.0722])
 
 
 @dataclass(frozen=True)
@@ -189,7 +189,7 @@ def sky_measures(latlong_map: np.ndarray, valid: np.ndarray | None = None, *,
     omega = np.broadcast_to(latlong.solid_angles(h)[:, None], (h, w))
     finite = np.isfinite(sky).all(axis=-1)
     good = mask & finite
-    lum = np.where(good, np.nan_to_num(sky.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0) @ _LUMA, 0.0)
+    lum = np.where(good, luminance(np.nan_to_num(sky.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)), 0.0)
     lum = np.maximum(lum, 0.0)
     dirs = latlong.directions(h)
     energy = lum * omega

@@ -26,12 +26,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from stages.colour import luminance
 from stages.errors import InputError, check_array
 from stages.latlong import check_latlong_shape, direction_to_pixel, directions, solid_angles
 
 FILL_METHODS = ("telea", "ns", "pushpull")
 FILL_DOMAINS = ("linear", "log")
-_LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 # Log-domain floor relative to the median valid luminance (zeros become this).
 _LOG_FLOOR = 1e-6
 # Linear domain: source highlights above this percentile of valid luminance are capped.
@@ -92,7 +92,7 @@ def detect_camera_reflection(latlong: np.ndarray, valid: np.ndarray, toward_came
     t = t / np.linalg.norm(t)
     h, w = valid.shape
     angle = np.degrees(np.arccos(np.clip(directions(h) @ t, -1, 1)))
-    lum = latlong @ _LUMINANCE.astype(np.float32)
+    lum = luminance(latlong, np.float32)
     ring = valid & (angle >= search_deg) & (angle < 1.8 * search_deg)
     reference = float(np.median(lum[ring])) if ring.any() else float(np.median(lum[valid]))
     dark = valid & (angle < search_deg) & (lum < darkness * reference)
@@ -218,13 +218,13 @@ def fill_latlong(latlong: np.ndarray, valid: np.ndarray, *, camera_mask: np.ndar
     if holes.all():
         raise InputError("valid: no valid pixel to fill from (the whole map is masked)")
     if domain == "log":
-        lum = latlong[~holes] @ _LUMINANCE
+        lum = luminance(latlong[~holes])
         floor = max(float(np.median(lum)) * _LOG_FLOOR, 1e-30)
         work = np.log(np.maximum(latlong, floor))
     else:
         # A sun next to a hole must not bleed into it: highlights are capped (colour
         # kept) at a high percentile of the valid luminance for the fill's source.
-        lum = latlong @ _LUMINANCE
+        lum = luminance(latlong)
         cap = float(np.percentile(lum[~holes], _HIGHLIGHT_PERCENTILE))
         scale = np.where(lum > cap, cap / np.maximum(lum, 1e-30), 1.0)
         work = latlong.astype(np.float64) * scale[..., None]

@@ -12,17 +12,11 @@ from collections.abc import Callable
 
 import numpy as np
 
+from stages.colour import luminance
 from stages.errors import InputError, check_array
 
-#: Rec. 709 / sRGB luminance weights of linear RGB.
-LUMINANCE_WEIGHTS = np.array([0.2126, 0.7152, 0.0722])
 #: Reinhard et al. (2002) "key": the display value the log-average luminance maps to.
 DEFAULT_KEY = 0.18
-
-
-def luminance(rgb: np.ndarray) -> np.ndarray:
-    """Relative luminance Y of linear sRGB / Rec. 709 values, shape ``(...,)`` float64."""
-    return np.asarray(rgb, dtype=np.float64) @ LUMINANCE_WEIGHTS
 
 
 def _exposure_key(y: np.ndarray, key: float, percentile: float) -> float:

@@ -38,9 +38,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from stages.colour import luminance
 from stages.errors import InputError, check_array
 
-_LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
 N_RAYS = 360
 _EDGE_PIXELS = 6000          # strongest edge pixels that vote for centres
 _CANDIDATES = 6              # accumulator peaks refined
@@ -150,7 +150,7 @@ class FrameCheck:
 
 def _relative_luminance(image: np.ndarray, name: str) -> np.ndarray:
     image = check_array(name, image, ndim=3, last=3)
-    lum = np.nan_to_num(image.astype(np.float32, copy=False), nan=0.0, posinf=0.0) @ _LUMA
+    lum = luminance(np.nan_to_num(image.astype(np.float32, copy=False), nan=0.0, posinf=0.0), np.float32)
     lum = np.maximum(lum, 0.0)
     scale = float(np.median(lum))
     if not scale > 0:

@@ -7,6 +7,7 @@ import pytest
 
 from stages import latlong
 from stages.classify import LABELS, ClassifyThresholds, classify_sky, site_reference_energy, sky_measures
+from stages.colour import luminance
 from stages.errors import InputError
 from stages.synthetic.sky import sky_sequence, sun_solid_angle
 
@@ -63,7 +64,7 @@ def test_energy_against_an_independent_integral():
 
 def test_sun_fraction_matches_the_generator_truth(skies):
     m = sky_measures(skies.maps[0])
-    sun_energy = float(skies.sun_disk_radiance[0] @ [0.2126, 0.7152, 0.0722]) * sun_solid_angle(0.533)
+    sun_energy = float(luminance(skies.sun_disk_radiance[0])) * sun_solid_angle(0.533)
     assert m["sun_fraction"] >= sun_energy / m["total_energy"] * 0.999
 
 

@@ -34,6 +34,7 @@ import numpy as np
 
 from pipeline.bench import description
 from pipeline.imageio import read_image
+from stages.colour import luminance
 from stages.errors import RelumeError
 from stages.latlong import directions, solid_angles
 from stages.synthetic.probe import render_probe, sample_latlong_bilinear
@@ -171,7 +172,7 @@ def _median_ms(fn, reps: int) -> float:
 
 def _capped(sky: np.ndarray) -> np.ndarray:
     """The map with its own sun capped (colour kept): the analytic sun replaces it."""
-    lum = sky @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    lum = luminance(sky, np.float32)
     cap = 20 * float(np.percentile(lum, 99))
     return (sky * np.minimum(1, cap / np.maximum(lum, 1e-12))[..., None]).astype(np.float64)
 

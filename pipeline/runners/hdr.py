@@ -18,10 +18,10 @@ from pipeline.digests import file_digest
 from pipeline.errors import ImageFileError
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json,
                               run_items, upstream)
+from stages.colour import luminance
 
 STAGE = "hdr"
 PREVIOUS = "ingest"
-_LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
 
 
 def run(ctx: RunContext) -> StageSummary:
@@ -57,7 +57,7 @@ def _merge(ctx: RunContext, item: WorkItem, responses: dict) -> ItemResult:
     frame = HdrFrame(radiance=loaded.radiance, saturated=loaded.saturated,
                      time=utc_time(cap.timestamp_utc), camera=cap.camera)
     path = write_hdr_frame(ctx.workdir.hdr(cap.camera, cap.key), frame)
-    mean_lum = float((loaded.radiance @ _LUMA).mean())
+    mean_lum = float(luminance(loaded.radiance, np.float32).mean())
     return ItemResult(output_path=path, values={
         "n_saturated": loaded.n_saturated, "saturated_fraction": loaded.n_saturated / loaded.saturated.size,
         "mean_luminance": mean_lum, "height": int(loaded.radiance.shape[0]),
