@@ -34,6 +34,7 @@ from pydantic import (BaseModel, ConfigDict, Field, ValidationError, create_mode
 from pipeline.capture.settings import CaptureSettings, Duration
 from pipeline.errors import ConfigError
 from pipeline.jsonable import jsonable
+from pipeline.shipped import SHIPPED_MAPS
 from stages.classify import ClassifyThresholds
 from stages.errors import RelumeError
 from stages.fit import FitParams
@@ -296,10 +297,6 @@ class BarsSequence(_Strict):
     positions: int = Field(32, ge=1)
     value: float = Field(1.0, gt=0)
     soft_edge_px: float = Field(0.0, ge=0)
-
-
-#: HDR maps shipped in stages/data/hdri, usable by name in rotation sequences.
-SHIPPED_MAPS = ("city", "courtyard", "forest", "sunset")
 
 
 class RotationSequence(_Strict):

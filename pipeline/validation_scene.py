@@ -13,15 +13,14 @@ image's own noise, the floor under any relit error measured on it.
 from __future__ import annotations
 
 import json
-from contextlib import ExitStack
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.errors import ImageFileError
 from pipeline.imageio import read_channels, read_image
+from pipeline.shipped import shipped_path
 
 #: Groups of the test lights, in the manifest's words.
 TEST_GROUPS = ("heldout_sky", "hdri", "bar_v", "bar_h")
@@ -75,7 +74,7 @@ def load_validation_scene(folder: str | Path | None = None) -> ValidationScene:
     ----------
     folder : path, optional
         A folder written by ``tools/render_validation.py``; default: the copy shipped
-        in the package (``stages/data/validation``, found with importlib.resources).
+        in the package (``stages/data/validation``, :func:`pipeline.shipped.shipped_path`).
 
     Returns
     -------
@@ -87,11 +86,7 @@ def load_validation_scene(folder: str | Path | None = None) -> ValidationScene:
         If the manifest or an image is missing or unreadable, or an image's shape
         differs from the manifest's settings, naming the file.
     """
-    with ExitStack() as stack:
-        if folder is None:
-            folder = stack.enter_context(
-                resources.as_file(resources.files("stages") / "data" / "validation"))
-        return _load(Path(folder))
+    return _load(shipped_path("validation") if folder is None else Path(folder))
 
 
 def _load(folder: Path) -> ValidationScene:

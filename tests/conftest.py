@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-HDRI_DIR = Path(__file__).resolve().parents[1] / "stages" / "data" / "hdri"
+from pipeline.shipped import shipped_path
 
 
 @pytest.fixture
@@ -17,4 +17,4 @@ def rng() -> np.random.Generator:
 @pytest.fixture(scope="session")
 def hdri_dir() -> Path:
     """Folder of the four CC0 HDR maps shipped with the package."""
-    return HDRI_DIR
+    return shipped_path("hdri")

@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.imageio import read_channels, read_image, write_image, write_latlong_exr
+from pipeline.shipped import SHIPPED_MAPS, shipped_map
 from stages.latlong import directions, solid_angles
 from stages.lights import resample_latlong, rotate_azimuth, sliding_bars
 from stages.solar import solar_position
@@ -95,7 +96,6 @@ HELDOUT_SKIES = ((0.10, 0.0), (0.35, 0.05), (0.60, 0.0), (0.85, 0.1),
 MIN_SUN_ELEVATION_DEG = 3.0
 #: Compass azimuths (degrees, clockwise from north) given to each real map's sun.
 HDRI_SUN_AZIMUTHS = (150.0, 215.0)
-HDRI_DIR = Path(__file__).resolve().parents[1] / "stages" / "data" / "hdri"
 #: Cone (degrees) around a real map's brightest pixel counted as its sun.
 HDRI_SUN_CONE_DEG = 5.0
 BAR_V_POSITIONS = 8
@@ -297,7 +297,7 @@ def _hdri_lights(map_height: int) -> list[Light]:
     out = []
     dirs = directions(map_height)
     omega = solid_angles(map_height)[:, None]
-    for path in sorted(HDRI_DIR.glob("*.exr")):
+    for path in map(shipped_map, SHIPPED_MAPS):
         latlong, _ = read_image(path)
         small = resample_latlong(latlong, map_height)
         peak = np.unravel_index(np.argmax(small.mean(-1) * (dirs[..., 1] > 0)), small.shape[:2])

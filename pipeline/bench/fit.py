@@ -48,6 +48,7 @@ import numpy as np
 
 from pipeline.bench import description
 from pipeline.imageio import read_image
+from pipeline.shipped import SHIPPED_MAPS, shipped_map
 from pipeline.validation_scene import TEST_GROUPS, ValidationScene, load_validation_scene
 from stages.field import KernelField
 from stages.fit import FitParams, fit_field
@@ -75,7 +76,6 @@ NNLS_GRIDS = ((16, 8), (32, 8))   # fixed cell grids (columns x rows, upper hemi
 SMOOTH_RANKS = (10, 25, 50, 100)  # r of the speed-against-error sweep
 PT_LAMBDAS = (0.01, 0.1, 1.0)     # fixed lambdas of the smooth model on the path-traced scene
 RENDER_FRAMES = 32    # frames of the batched render-speed measurement
-HDRI_DIR = Path(__file__).resolve().parents[2] / "stages" / "data" / "hdri"
 REFERENCE = Path(__file__).resolve().parents[2] / "tests" / "reference_fit.py"
 
 
@@ -102,8 +102,8 @@ def _test_lights(map_height: int, n_sky: int, seed: int):
     sky = sky_sequence(_daylight_times(n_sky, (60, 80), seed + 1), *SITE, map_height, seed=seed + 1)
     natural = []
     rng = np.random.default_rng(seed)
-    for path in sorted(HDRI_DIR.glob("*.exr")):
-        latlong, _ = read_image(path)
+    for name in SHIPPED_MAPS:
+        latlong, _ = read_image(shipped_map(name))
         natural.append(rotate_azimuth(resample_latlong(latlong, map_height), rng.uniform(0, 360)))
     lights = np.concatenate([sky.maps, np.stack(natural)]).astype(np.float32)
     share = _sun_share(sky)

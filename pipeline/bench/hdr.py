@@ -17,16 +17,15 @@ import argparse
 import statistics
 import time
 import warnings
-from pathlib import Path
 
 import numpy as np
 
 from pipeline.bench import description
 from pipeline.imageio import read_image
+from pipeline.shipped import shipped_map
 from stages.hdr import merge_brackets
 from stages.synthetic.captures import BracketCamera, expose_bracket, inverse_gamma_response
 
-HDRI_DIR = Path(__file__).resolve().parents[2] / "stages" / "data" / "hdri"
 TIMES = (1 / 4000, 1 / 1000, 1 / 250, 1 / 60)
 SIZE = 256
 LOW, HIGH = 0.01, 0.95
@@ -37,7 +36,7 @@ def truth_images(names: tuple[str, ...]) -> dict[str, np.ndarray]:
     """256x256 crops of the CC0 maps, scaled so the brightest 0.1% reach full scale at 1/4000 s."""
     out = {}
     for name in names:
-        hdr, _ = read_image(HDRI_DIR / f"{name}.exr")
+        hdr, _ = read_image(shipped_map(name))
         h, w = hdr.shape[:2]
         crop = np.maximum(hdr[h // 2 - SIZE // 2:h // 2 + SIZE // 2, w // 2 - SIZE // 2:w // 2 + SIZE // 2], 0)
         out[name] = (crop * (1.0 / TIMES[0] / np.percentile(crop, 99.9))).astype(np.float32)

@@ -27,13 +27,13 @@ import math
 import statistics
 import time
 import warnings
-from pathlib import Path
 
 import cv2
 import numpy as np
 
 from pipeline.bench import description
 from pipeline.imageio import read_image
+from pipeline.shipped import shipped_map
 from stages.colour import luminance
 from stages.errors import RelumeError
 from stages.latlong import directions, solid_angles
@@ -41,7 +41,6 @@ from stages.synthetic.probe import render_probe, sample_latlong_bilinear
 from stages.synthetic.sky import procedural_sky
 from stages.unwrap import ProbeGeometry, apply_unwrap_map, direction_to_sphere_pixel, make_unwrap_map
 
-HDRI_DIR = Path(__file__).resolve().parents[2] / "stages" / "data" / "hdri"
 PROBE_SIZE = 256
 OUT_HEIGHT = 128
 SUN_SIGMA_DEG = 0.35
@@ -184,7 +183,7 @@ def _scenes(quick: bool):
               lambda sun, c=c: procedural_sky(512, sun, cover=c, seed=int(10 * c)))
              for c in covers]
     names = HDRI_SCENES[:1] if quick else HDRI_SCENES
-    hdris = [(name, "hdri", lambda sun, name=name: read_image(HDRI_DIR / f"{name}.exr")[0])
+    hdris = [(name, "hdri", lambda sun, name=name: read_image(shipped_map(name))[0])
              for name in names]
     return skies + hdris
 

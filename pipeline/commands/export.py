@@ -24,14 +24,11 @@ from pipeline.errors import ImageFileError
 from pipeline.export import export_sequence, load_light
 from pipeline.imageio import HDR_SUFFIXES, read_image
 from pipeline.logs import say
+from pipeline.shipped import SHIPPED_MAPS, shipped_map
 from stages.errors import InputError
 from stages.tonemap import OPERATORS
 
 log = logging.getLogger(__name__)
-
-#: The HDR maps shipped with the package, usable by name with ``--rotate``.
-SHIPPED_MAPS_DIR = Path(__file__).resolve().parents[2] / "stages" / "data" / "hdri"
-
 
 def parse_size(text: str) -> tuple[int, int]:
     """``"WIDTHxHEIGHT"`` -> (width, height)."""
@@ -101,13 +98,11 @@ def _hdr_files(path: Path, option: str) -> list[Path]:
 
 
 def _map_path(name: str) -> Path:
-    shipped = SHIPPED_MAPS_DIR / f"{name}.exr"
-    if shipped.is_file():
-        return shipped
+    if name in SHIPPED_MAPS:
+        return shipped_map(name)
     path = Path(name)
     if not path.is_file():
-        names = sorted(f.stem for f in SHIPPED_MAPS_DIR.glob("*.exr"))
-        raise ImageFileError(f"--rotate {name}: neither a shipped map ({', '.join(names)}) nor a file")
+        raise ImageFileError(f"--rotate {name}: neither a shipped map ({', '.join(SHIPPED_MAPS)}) nor a file")
     return path
 
 

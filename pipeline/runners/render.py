@@ -20,21 +20,20 @@ from pathlib import Path
 
 import numpy as np
 
-import stages
 from pipeline.artefacts import RenderedSequence, write_rendered_sequence
-from pipeline.config import SHIPPED_MAPS, BarsSequence, HeldoutSequence, RotationSequence
+from pipeline.config import BarsSequence, HeldoutSequence, RotationSequence
 from pipeline.digests import array_digest, file_digest
 from pipeline.export import load_light, write_exr_sequence
 from pipeline.fieldstore import FieldStore, load_field
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json,
                               run_items, upstream)
 from pipeline.runners.fit import sky_radiance
+from pipeline.shipped import SHIPPED_MAPS, shipped_map
 from stages.lights import azimuth_sweep, sliding_bars
 from stages.relight import relighter
 
 STAGE = "render"
 MANIFEST = "frames.json"
-HDRI_DIR = Path(stages.__file__).resolve().parent / "data" / "hdri"  # the shipped maps
 
 
 def run(ctx: RunContext) -> StageSummary:
@@ -75,7 +74,7 @@ def _lights(ctx: RunContext, seq, height: int, held_out: list[tuple[str, str]]) 
         return sliding_bars(height, orientation=seq.orientation, width_deg=seq.width_deg,
                             positions=seq.positions, value=seq.value, soft_edge_px=seq.soft_edge_px)
     if isinstance(seq, RotationSequence):
-        path = HDRI_DIR / f"{seq.map}.exr" if seq.map in SHIPPED_MAPS else Path(seq.map)
+        path = shipped_map(seq.map) if seq.map in SHIPPED_MAPS else Path(seq.map)
         return azimuth_sweep(seq.scale * load_light(path, height), seq.steps)
     if not held_out:
         raise ValueError("no held-out pairs (fit.holdout_pairs is 0 or too few usable pairs)")
