@@ -8,8 +8,11 @@ from stages.errors import InputError, RelumeError
 
 __all__ = [
     "RelumeError", "InputError", "ConfigError", "ImageFileError", "FieldFormatError",
-    "CatalogError", "DeviceError",
+    "CatalogError", "DeviceError", "listed",
 ]
+
+#: Items (bad files, names) one message lists before "... and N more".
+MAX_LISTED = 10
 
 
 class ConfigError(RelumeError):
@@ -30,3 +33,9 @@ class CatalogError(RelumeError):
 
 class DeviceError(RelumeError):
     """A capture device cannot be found or stopped answering."""
+
+
+def listed(items: list[str], sep: str = ", ") -> str:
+    """The first :data:`MAX_LISTED` items joined by ``sep``, then "... and N more"."""
+    head = sep.join(items[:MAX_LISTED])
+    return head + (f" ... and {len(items) - MAX_LISTED} more" if len(items) > MAX_LISTED else "")

@@ -16,7 +16,7 @@ import numpy as np
 import OpenImageIO as oiio
 
 from pipeline.atomic import atomic_path
-from pipeline.errors import ImageFileError
+from pipeline.errors import ImageFileError, listed
 
 HDR_SUFFIXES = (".exr", ".hdr")
 #: OpenImageIO's ``textureformat`` of a latitude-longitude environment map (OpenEXR ``envmap``).
@@ -248,3 +248,60 @@ def write_latlong_exr(path: str | os.PathLike, latlong: np.ndarray, *,
     attrs: dict[str, Any] = {"textureformat": LATLONG_TEXTUREFORMAT}
     attrs.update(attributes or {})
     return write_image(path, latlong, attributes=attrs, pixel_type=pixel_type, channels=channels)
+
+
+def read_hdr_stack(paths: list[Path], role: str, *, latlong: bool = False,
+                   shape: tuple[int, int, int] | None = None) -> np.ndarray:
+    """Read HDR RGB files of one size into an ``(N, H, W, 3)`` float32 stack.
+
+    Every file is checked (float pixels, finite, lat-long 2:1 when ``latlong``, the
+    ``shape`` given or else the first good file's) and all problems are reported
+    together, by file name.
+
+    Parameters
+    ----------
+    paths : the files, in stack order.
+    role : what they are, for the message (e.g. "lights").
+    latlong : each must be a lat-long map (width = 2 x height).
+    shape : (H, W, 3) each must have, optional.
+
+    Raises
+    ------
+    ImageFileError
+        ``"<role>: <n> bad file(s): <file>: <why>; ..."``.
+    """
+    stack = None if shape is None else np.empty((len(paths), *shape), dtype=np.float32)
+    against = "expected"  # or the first good file's name
+    problems = []
+    for i, p in enumerate(paths):
+        try:
+            pixels, info = read_image(p)
+        except ImageFileError as exc:
+            problems.append(str(exc))
+            continue
+        problem = hdr_problem(p, pixels, info, latlong=latlong)
+        if problem is None and stack is not None and pixels.shape != stack.shape[1:]:
+            problem = (f"{p}: {pixels.shape[1]}x{pixels.shape[0]}, but {against} "
+                       f"{stack.shape[2]}x{stack.shape[1]}")
+        if problem is not None:
+            problems.append(problem)
+            continue
+        if stack is None:
+            stack, against = np.empty((len(paths),) + pixels.shape, dtype=np.float32), f"{p.name} is"
+        stack[i] = pixels
+    if problems:
+        raise ImageFileError(f"{role}: {len(problems)} bad file(s): {listed(problems, '; ')}")
+    return stack
+
+
+def hdr_problem(path: Path, pixels: np.ndarray, info: ImageInfo, *, latlong: bool) -> str | None:
+    """Why an image read from ``path`` is no usable HDR (lat-long) image, or None."""
+    h, w = pixels.shape[:2]
+    if not info.is_float:
+        return f"{path}: {info.pixel_type} pixels ({info.format}), expected HDR float data"
+    if latlong and w != 2 * h:
+        return f"{path}: {w}x{h} is not a lat-long map (width must be 2 x height)"
+    bad = int((~np.isfinite(pixels)).any(axis=2).sum())
+    if bad:
+        return f"{path}: {bad} NaN/inf pixels"
+    return None

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import ImageFileError
-from pipeline.imageio import read_channels, read_image
+from pipeline.imageio import read_channels, read_hdr_stack
 from pipeline.shipped import shipped_path
 
 #: Groups of the test lights, in the manifest's words.
@@ -144,13 +144,8 @@ def _check_shape(path: Path, got: tuple[int, ...], expected: tuple[int, ...]) ->
 
 def _read_stack(folder: Path, entries: list[dict], shape: tuple[int, int, int]) -> np.ndarray:
     """(n, *shape) float32 of the RGB images ``folder/<name>.exr``."""
-    out = np.empty((len(entries), *shape), dtype=np.float32)
-    for i, entry in enumerate(entries):
-        path = folder / f"{entry['name']}.exr"
-        pixels, _ = read_image(path)
-        _check_shape(path, pixels.shape, shape)
-        out[i] = pixels
-    return out
+    return read_hdr_stack([folder / f"{e['name']}.exr" for e in entries], f"validation {folder.name}",
+                          shape=shape)
 
 
 def _read_halves(path: Path, shape: tuple[int, int, int]) -> np.ndarray:

@@ -40,3 +40,17 @@ def test_bad_files_name_the_file(tmp_path, rng):
     with pytest.raises(ImageFileError, match="no such file"):
         read_image(tmp_path / "missing.exr")
     assert not list(tmp_path.glob(".*tmp*")), "atomic writes leave no temporaries"
+
+
+def test_hdr_stack_checks_every_file_against_the_expected_shape(tmp_path):
+    from pipeline.imageio import read_hdr_stack
+
+    good = np.ones((4, 8, 3), np.float32)
+    write_image(tmp_path / "a.exr", good)
+    write_image(tmp_path / "b.exr", np.ones((2, 4, 3), np.float32))
+    write_image(tmp_path / "c.exr", np.full((4, 8, 3), np.nan, np.float32))
+    stack = read_hdr_stack([tmp_path / "a.exr"] * 2, "lights", latlong=True, shape=good.shape)
+    assert stack.shape == (2, 4, 8, 3) and stack.dtype == np.float32
+    with pytest.raises(ImageFileError, match=r"lights: 2 bad file\(s\): .*b.exr: 4x2, but expected 8x4; "
+                                             r".*c.exr: 32 NaN/inf pixels"):
+        read_hdr_stack([tmp_path / f"{n}.exr" for n in "abc"], "lights", shape=good.shape)

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.commands import SUMMARIES, add_json_flag
-from pipeline.errors import FieldFormatError, ImageFileError
-from pipeline.imageio import HDR_SUFFIXES, read_image
+from pipeline.errors import FieldFormatError, ImageFileError, listed
+from pipeline.imageio import HDR_SUFFIXES, read_hdr_stack, read_image
 from pipeline.logs import say
 from stages.errors import InputError
 
@@ -29,8 +29,6 @@ LDR_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
 KERNEL_OPTIONS = ("kernels", "tolerance", "split", "no_spatial_correction", "frame_weighting",
                   "halo", "weights")
 SMOOTH_OPTIONS = ("rank", "cells", "coverage", "lam")
-#: Bad files listed by name in one error message before "... and N more".
-_MAX_LISTED = 10
 
 
 def hdr_files(folder: Path, role: str) -> dict[str, Path]:
@@ -57,56 +55,10 @@ def hdr_files(folder: Path, role: str) -> dict[str, Path]:
             found[p.stem] = p
     if ldr:
         raise ImageFileError(f"--{role} {folder}: LDR files where HDR (EXR/HDR) is expected: "
-                             f"{_listed(ldr)}")
+                             f"{listed(ldr)}")
     if dupes:
-        raise ImageFileError(f"--{role} {folder}: several files with the same stem: {_listed(dupes)}")
+        raise ImageFileError(f"--{role} {folder}: several files with the same stem: {listed(dupes)}")
     return found
-
-
-def _listed(items: list[str], sep: str = ", ") -> str:
-    head = sep.join(items[:_MAX_LISTED])
-    return head + (f" ... and {len(items) - _MAX_LISTED} more" if len(items) > _MAX_LISTED else "")
-
-
-def read_hdr_stack(paths: list[Path], role: str, *, latlong: bool) -> np.ndarray:
-    """Read HDR files of one size into an ``(N, H, W, 3)`` float32 stack.
-
-    Every file is checked (float pixels, finite, lat-long 2:1 when ``latlong``, the
-    first good file's size) and all problems are reported together, by file name.
-    """
-    stack, first, problems = None, None, []
-    for i, p in enumerate(paths):
-        try:
-            pixels, info = read_image(p)
-        except ImageFileError as exc:
-            problems.append(str(exc))
-            continue
-        problem = hdr_problem(p, pixels, info, latlong=latlong)
-        if problem is None and first is not None and pixels.shape != stack.shape[1:]:
-            problem = (f"{p}: {pixels.shape[1]}x{pixels.shape[0]}, but {first.name} is "
-                       f"{stack.shape[2]}x{stack.shape[1]}")
-        if problem is not None:
-            problems.append(problem)
-            continue
-        if stack is None:
-            stack, first = np.empty((len(paths),) + pixels.shape, dtype=np.float32), p
-        stack[i] = pixels
-    if problems:
-        raise ImageFileError(f"{role}: {len(problems)} bad file(s): {_listed(problems, '; ')}")
-    return stack
-
-
-def hdr_problem(path: Path, pixels: np.ndarray, info, *, latlong: bool) -> str | None:
-    """Why an image read from ``path`` is no usable HDR (lat-long) image, or None."""
-    h, w = pixels.shape[:2]
-    if not info.is_float:
-        return f"{path}: {info.pixel_type} pixels ({info.format}), expected HDR float data"
-    if latlong and w != 2 * h:
-        return f"{path}: {w}x{h} is not a lat-long map (width must be 2 x height)"
-    bad = int((~np.isfinite(pixels)).any(axis=2).sum())
-    if bad:
-        return f"{path}: {bad} NaN/inf pixels"
-    return None
 
 
 def pair_stems(lights: dict[str, Path], images: dict[str, Path]) -> list[str]:
@@ -115,9 +67,9 @@ def pair_stems(lights: dict[str, Path], images: dict[str, Path]) -> list[str]:
     only_lights = sorted(lights.keys() - images.keys())
     only_images = sorted(images.keys() - lights.keys())
     if only_lights:
-        log.warning("%d light(s) without an image, skipped: %s", len(only_lights), _listed(only_lights))
+        log.warning("%d light(s) without an image, skipped: %s", len(only_lights), listed(only_lights))
     if only_images:
-        log.warning("%d image(s) without a light, skipped: %s", len(only_images), _listed(only_images))
+        log.warning("%d image(s) without a light, skipped: %s", len(only_images), listed(only_images))
     if not stems:
         raise ImageFileError("no light and image share a file stem; pairs need the same name in "
                              "--lights and --images (e.g. lights/f001.exr and images/f001.exr)")

@@ -18,10 +18,10 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline.commands import SUMMARIES
-from pipeline.commands.fit import hdr_files, positive_int, read_hdr_stack
+from pipeline.commands.fit import hdr_files, positive_int
 from pipeline.captures import capture_stem, is_sidecar
 from pipeline.errors import ConfigError, ImageFileError
-from pipeline.imageio import HDR_SUFFIXES, write_image
+from pipeline.imageio import HDR_SUFFIXES, read_hdr_stack, write_image
 from pipeline.logs import say
 
 log = logging.getLogger(__name__)
