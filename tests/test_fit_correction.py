@@ -4,9 +4,17 @@ import numpy as np
 
 from stages.field import KernelField
 from stages.fit import FitParams, fit_field
+from stages.fit.correction import correct_dense
+from stages.fit.reference import reference_correct, solve_layout
+from stages.fit.subdivision import prepare, subdivide
+from stages.sat import corner_major_sat
 
 #: A repaired pixel comes within this factor of its neighbours' error.
 REPAIR_FACTOR = 1.5
+#: Engine against the slow reference: relative difference of per-pixel errors, and of
+#: weights (relative to the largest weight); both store float32.
+REFERENCE_ERROR_RTOL = 1e-5
+REFERENCE_WEIGHT_RTOL = 1e-4
 
 
 def _smooth_scene(rng, th=5, tw=5, h=8, frames=30):
@@ -60,3 +68,30 @@ def test_position_refinement_lowers_error(rng):
     moved = fit_field(lights, obs, FitParams(refine_positions=True, **base))
     assert (moved.error <= plain.error + 1e-7).all()
     assert moved.error.mean() < plain.error.mean()
+
+
+def test_correction_matches_the_slow_reference(rng):
+    """Neighbour layouts and position moves, engine (numba) against the plain
+    scipy transcription (stages.fit.reference.reference_correct), on a tile where the
+    subdivision left two planted bad layouts and many improvable pixels."""
+    lights, obs = _smooth_scene(rng, th=6, tw=6)
+    params = FitParams(kernels=6, correction_threshold=0.0, refine_passes=2)
+    prob = prepare(corner_major_sat(lights), obs, None, params)
+    rects, weights, counts, err = subdivide(prob, params)
+    for p in (14, 21):
+        y, x = divmod(p, 6)
+        rects[p] = [[7, 8, c, c + 1] for c in range(10, 16)]
+        counts[p] = 6
+        b = obs[:, y, x, :].astype(np.float64) * prob.fw[:, None]
+        weights[p], rss = solve_layout(prob.sat, [tuple(r) for r in rects[p]], prob.fw, prob.thr, b)
+        err[p] = np.sqrt(rss / (b ** 2).sum())
+    ref_rects, ref_weights, ref_counts, ref_err = reference_correct(prob, params, rects, weights,
+                                                                    counts, err)
+    assert (ref_err < err).sum() > 10  # the reference did work: adopted and moved layouts
+    correct_dense(prob, params, rects, weights, counts, err)
+    np.testing.assert_array_equal(counts, ref_counts)
+    for p in range(len(counts)):
+        np.testing.assert_array_equal(rects[p, :counts[p]], ref_rects[p, :counts[p]], err_msg=f"pixel {p}")
+    np.testing.assert_allclose(err, ref_err, rtol=REFERENCE_ERROR_RTOL)
+    np.testing.assert_allclose(weights, ref_weights, rtol=0,
+                               atol=REFERENCE_WEIGHT_RTOL * np.abs(ref_weights).max())

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from reference_fit import random_problem, reference_fit_tile, solve_layout
+from stages.fit.reference import random_problem, reference_fit_tile, solve_layout
 from stages.fit import FitParams, fit_tile
 from stages.fit.subdivision import prepare
 from stages.sat import corner_major_sat

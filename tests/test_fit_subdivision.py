@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from reference_fit import random_problem
+from stages.fit.reference import random_problem
 from stages.errors import InputError
 from stages.field import KernelField
 from stages.fit import FitParams, fit_field, fit_tile

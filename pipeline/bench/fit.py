@@ -11,7 +11,7 @@ exact relit truth, per frame, averaged over the frames of a group.
 Rows:
 - fit settings on the whole image (time: median of ``--repeats``; us/pixel wall;
   peak: the fit's traced allocations, process peak RSS at the end);
-- the direct transcription (``tests/reference_fit.py``: Python loop, dense A,
+- the direct transcription (``stages.fit.reference``: Python loop, dense A,
   scipy NNLS per candidate and channel) against the engine on the same pixels in
   the same run, both on one thread: the per-core speed ratio and layout agreement;
 - ``exhaustive`` against ``energy`` on a crop (exhaustive is O(K^2));
@@ -32,16 +32,13 @@ Rows:
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import resource
 import statistics
-import sys
 import time
 import tracemalloc
 from collections.abc import Iterator
 from dataclasses import replace
-from pathlib import Path
 
 import numba
 import numpy as np
@@ -52,6 +49,7 @@ from pipeline.shipped import SHIPPED_MAPS, shipped_map
 from pipeline.validation_scene import TEST_GROUPS, ValidationScene, load_validation_scene
 from stages.field import KernelField
 from stages.fit import FitParams, fit_field
+from stages.fit.reference import reference_fit_prepared
 from stages.fit.subdivision import dense_to_field, fit_tile, prepare, subdivide
 from stages.fit.weighting import frame_weights
 from stages.latlong import solid_angles
@@ -76,7 +74,6 @@ NNLS_GRIDS = ((16, 8), (32, 8))   # fixed cell grids (columns x rows, upper hemi
 SMOOTH_RANKS = (10, 25, 50, 100)  # r of the speed-against-error sweep
 PT_LAMBDAS = (0.01, 0.1, 1.0)     # fixed lambdas of the smooth model on the path-traced scene
 RENDER_FRAMES = 32    # frames of the batched render-speed measurement
-REFERENCE = Path(__file__).resolve().parents[2] / "tests" / "reference_fit.py"
 
 
 def _daylight_times(n: int, days: tuple[int, int], seed: int) -> np.ndarray:
@@ -171,18 +168,9 @@ def _timed_fit(fn, repeats: int):
     return result, statistics.median(walls), peak
 
 
-def _load_reference():
-    spec = importlib.util.spec_from_file_location("reference_fit", REFERENCE)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["reference_fit"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
 def _speed_ratio(lights, images, params: FitParams, n_pixels: int, seed: int):
     """Per-core speed of the engine against the transcription on the same pixels and
     the same prepared problem (the shared SAT set-up is timed by neither)."""
-    ref = _load_reference()
     rng = np.random.default_rng(seed)
     flat = images.reshape(images.shape[0], -1, 3)
     lit = np.flatnonzero((flat.max(axis=(0, 2)) > 0))
@@ -200,7 +188,7 @@ def _speed_ratio(lights, images, params: FitParams, n_pixels: int, seed: int):
     finally:
         numba.set_num_threads(threads)
     t = time.perf_counter()
-    slow = ref.reference_fit_prepared(prob, params)
+    slow = reference_fit_prepared(prob, params)
     slow_s = time.perf_counter() - t
     f = dense_to_field(prob, rects, weights, counts)
     same = np.array([[tuple(r) for r in f.rects[f.offsets[p]:f.offsets[p + 1]]]
