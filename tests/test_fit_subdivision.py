@@ -3,16 +3,19 @@
 import numpy as np
 import pytest
 
-from stages.fit.reference import random_problem
 from stages.errors import InputError
 from stages.field import KernelField
 from stages.fit import FitParams, fit_field, fit_tile
+from stages.fit.reference import random_problem, reference_fit_tile
 from stages.sat import corner_major_sat, summed_area_table
 
 #: Exact transports are recovered to this relative accuracy (float32 weights).
 EXACT_RTOL = 1e-5
 #: Residual of an exactly representable transport (normal-equation rounding).
 EXACT_ERROR = 1e-6
+#: Against the slow reference: weights (stored float32) and relative errors (absolute).
+REFERENCE_WEIGHT_RTOL = 1e-5
+REFERENCE_ERROR_ATOL = 1e-6
 
 PLAIN = dict(spatial_correction=False)
 
@@ -138,12 +141,24 @@ def test_validation_holdout_stops_on_noise(rng):
     assert np.isfinite(held.error).all() and (held.field.weights >= 0).all()
 
 
-def test_fit_tile_matches_fit_field(rng):
-    lights, _, obs = random_problem(rng, tile=(2, 2))
-    params = FitParams(kernels=4, **PLAIN)
-    a = fit_field(lights, obs, params)
-    b = fit_tile(corner_major_sat(lights), obs, None, params)
-    assert (a.field.rects == b.field.rects).all() and (a.error == b.error).all()
+def test_fit_field_matches_the_slow_reference(rng):
+    """fit_field (SATs and frame weights of its own) against the direct transcription
+    given the plain formulas: SATs by cumulative sums, weights 1 / energy at RMS 1."""
+    lights, _, obs = random_problem(rng, tile=(2, 3))
+    params = FitParams(kernels=5, frame_weighting="energy", **PLAIN)
+    fit = fit_field(lights, obs, params)
+    energy = lights.sum(axis=(1, 2)).mean(axis=-1)
+    fw = (1 / energy) / np.sqrt(np.mean((1 / energy) ** 2))
+    sat = np.zeros((lights.shape[1] + 1, lights.shape[2] + 1, lights.shape[0], 3))
+    sat[1:, 1:] = lights.cumsum(axis=1).cumsum(axis=2).transpose(1, 2, 0, 3)
+    ref = reference_fit_tile(sat, obs, None, params, frame_weights=fw)
+    f = fit.field
+    for p, (rects, weights, err) in enumerate(ref):
+        o0, o1 = f.offsets[p], f.offsets[p + 1]
+        assert [tuple(r) for r in f.rects[o0:o1]] == [tuple(r) for r in rects], f"pixel {p}"
+        np.testing.assert_allclose(f.weights[o0:o1], weights, rtol=REFERENCE_WEIGHT_RTOL,
+                                   atol=REFERENCE_WEIGHT_RTOL * np.abs(weights).max())
+        assert abs(fit.error.flat[p] - err) <= REFERENCE_ERROR_ATOL
 
 
 def test_rejects_bad_arguments(rng):
