@@ -7,7 +7,8 @@ kept so that format-sniffing writers (OpenImageIO, FFmpeg) see the right extensi
 
 Every writer in relume goes through this module: one file (:func:`atomic_path`,
 :func:`atomic_write_bytes`, :func:`atomic_write_text`), several files committed together
-in order (:func:`atomic_paths`), or a whole folder (:func:`atomic_directory`).
+in order (:func:`atomic_paths`), or a whole folder (:func:`atomic_directory`);
+:func:`prepare_destination` makes an output's folder, or says why it cannot.
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ import shutil
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+
+from pipeline.errors import ImageFileError
 
 
 def temporary_name(dest: Path) -> Path:
@@ -96,3 +99,18 @@ def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     shutil.rmtree(old, ignore_errors=True)
+
+
+def prepare_destination(path: str | os.PathLike) -> Path:
+    """Create the folder of an output file, or raise :class:`ImageFileError` naming it."""
+    dest = Path(path)
+    blocker = next((p for p in dest.parents if p.exists()), None)
+    if blocker is not None and not blocker.is_dir():
+        raise ImageFileError(f"{dest}: cannot create the output folder, {blocker} is a file")
+    try:
+        dest.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ImageFileError(f"{dest}: cannot create the output folder ({exc.strerror or exc})") from exc
+    if not os.access(dest.parent, os.W_OK):
+        raise ImageFileError(f"{dest}: output folder {dest.parent} is not writable")
+    return dest

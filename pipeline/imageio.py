@@ -8,6 +8,7 @@ then a rename, so a reader never sees half a file under the final name.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -15,8 +16,10 @@ from typing import Any
 import numpy as np
 import OpenImageIO as oiio
 
-from pipeline.atomic import atomic_path
+from pipeline.atomic import atomic_path, prepare_destination
 from pipeline.errors import ImageFileError, listed
+from stages.errors import check_array
+from stages.lights import check_latlong, resample_latlong, rotate_azimuth
 
 HDR_SUFFIXES = (".exr", ".hdr")
 #: OpenImageIO's ``textureformat`` of a latitude-longitude environment map (OpenEXR ``envmap``).
@@ -305,3 +308,53 @@ def hdr_problem(path: Path, pixels: np.ndarray, info: ImageInfo, *, latlong: boo
     if bad:
         return f"{path}: {bad} NaN/inf pixels"
     return None
+
+
+def write_exr_sequence(folder: str | os.PathLike, frames: Iterable[np.ndarray], *,
+                       stem: str = "frame", start: int = 0, pixel_type: str = "float",
+                       attributes: dict[str, Any] | None = None) -> list[Path]:
+    """Write frames as ``<folder>/<stem>_0000.exr, ...`` for compositing tools.
+
+    Parameters
+    ----------
+    frames : iterable of (H, W, 3) linear radiance (streamed).
+    start : number of the first frame.
+    pixel_type : "float" (exact) or "half".
+    attributes : EXR header attributes for every frame.
+
+    Returns
+    -------
+    list of the written paths, in order (each written atomically).
+    """
+    out = Path(folder)
+    paths = []
+    for i, frame in enumerate(frames, start=start):
+        arr = check_array(f"frame {i}", frame, ndim=3, last=3)
+        dest = prepare_destination(out / f"{stem}_{i:04d}.exr")
+        paths.append(write_image(dest, np.asarray(arr, dtype=np.float32),
+                                 attributes=attributes, pixel_type=pixel_type))
+    return paths
+
+def load_light(path: str | os.PathLike, height: int, *, azimuth_deg: float = 0.0) -> np.ndarray:
+    """Read a lat-long map from a file at the field's resolution, optionally rotated.
+
+    Parameters
+    ----------
+    path : EXR/HDR lat-long map (DESIGN.md orientation).
+    height : map height the field uses; other sizes are resampled with energy
+        preserved (:func:`stages.lights.resample_latlong`).
+    azimuth_deg : rotation about +y (:func:`stages.lights.rotate_azimuth`).
+
+    Returns
+    -------
+    (height, 2 height, 3) float32.
+
+    Raises
+    ------
+    InputError
+        Naming the file, for a map that is not 2:1 or holds NaN/inf.
+    """
+    pixels, _ = read_image(path)
+    light = check_latlong(f"light map {path}", pixels)
+    light = resample_latlong(light, height)
+    return rotate_azimuth(light, azimuth_deg) if azimuth_deg else light

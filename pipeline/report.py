@@ -27,13 +27,13 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from pipeline.atomic import atomic_write_text
+from pipeline.atomic import atomic_write_text, prepare_destination
 from pipeline.errors import ImageFileError
-from pipeline.export import comparison_figure, figure_to_rgb, frame_metrics, png_bytes, prepare_destination
+from pipeline.figures import comparison_figure, figure_to_rgb, png_bytes
 from pipeline.imageio import read_image
 from pipeline.jsonable import jsonable
 from stages.errors import InputError
-from stages.metrics import pooled_psnr_db
+from stages.metrics import frame_metrics, pooled_psnr_db
 from stages.tonemap import tonemap
 
 REPORT_FORMAT = "relume-report/1"
@@ -70,7 +70,7 @@ def held_out_numbers(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     ----------
     frames : sequence of dicts, each with ``name`` and either ``actual`` and
         ``predicted`` (H, W, 3) arrays (optionally ``mask`` (H, W) bool), from which
-        :func:`pipeline.export.frame_metrics` computes the errors, or the numbers
+        :func:`stages.metrics.frame_metrics` computes the errors, or the numbers
         ``relative_rms`` and ``psnr_db`` themselves (None = not finite, as report.json
         stores an infinite PSNR). Optional ``label`` (e.g. "sun", "overcast") groups the
         summaries.

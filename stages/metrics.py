@@ -166,3 +166,55 @@ def error_line(values: dict) -> str:
         return text + ", no held-out frames"
     return (text + f", held-out {fmt(held)} [{held['q1']:.3g}-{held['q3']:.3g}] over "
             f"{held['count']} frames (image relative RMS over fitted pixels, median [quartiles])")
+
+
+def frame_metrics(actual: np.ndarray, predicted: np.ndarray, *,
+                  mask: np.ndarray | None = None) -> dict[str, float]:
+    """Error of a predicted (relit) frame against the actual photograph.
+
+    ``relative_rms = ||predicted - actual|| / ||actual||`` over the (masked) pixels and
+    the three channels; ``psnr_db = 10 log10(peak^2 / MSE)`` with ``peak`` the
+    actual frame's maximum (an HDR frame has no fixed white).
+
+    Parameters
+    ----------
+    actual, predicted : (H, W, 3) linear radiance, finite.
+    mask : (H, W) bool, optional; True = pixel counts.
+
+    Returns
+    -------
+    dict with ``relative_rms``, ``psnr_db`` (inf for a perfect prediction), ``rmse``,
+    ``peak`` and ``pixels`` (number of pixels compared).
+    """
+    a = check_array("actual", actual, ndim=3, last=3, finite=True).astype(np.float64)
+    p = check_array("predicted", predicted, ndim=3, last=3, finite=True).astype(np.float64)
+    if a.shape != p.shape:
+        raise InputError(f"predicted: expected shape {a.shape} like actual, got {p.shape}")
+    if mask is not None:
+        m = check_array("mask", mask, ndim=2)
+        if m.shape != a.shape[:2]:
+            raise InputError(f"mask: expected shape {a.shape[:2]}, got {m.shape}")
+        a, p = a[m.astype(bool)], p[m.astype(bool)]
+    if a.size == 0:
+        raise InputError("mask: no pixel left to compare")
+    diff2 = float(np.sum((p - a) ** 2))
+    ref2 = float(np.sum(a ** 2))
+    mse = diff2 / a.size
+    peak = float(a.max())
+    return {
+        "relative_rms": math.sqrt(diff2 / ref2) if ref2 > 0 else (0.0 if diff2 == 0 else math.inf),
+        "psnr_db": 10 * math.log10(peak ** 2 / mse) if mse > 0 and peak > 0 else math.inf,
+        "rmse": math.sqrt(mse),
+        "peak": peak,
+        "pixels": int(a.size // 3),
+    }
+
+def error_map(actual: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+    """Per-pixel error ``||predicted - actual||_RGB / RMS(actual)``, shape (H, W) float64.
+
+    The mean of its square is ``relative_rms ** 2`` of :func:`frame_metrics` (unmasked).
+    """
+    a = np.asarray(actual, dtype=np.float64)
+    p = np.asarray(predicted, dtype=np.float64)
+    ref = math.sqrt(float(np.mean(np.sum(a ** 2, axis=-1))))
+    return np.sqrt(np.sum((p - a) ** 2, axis=-1)) / (ref if ref > 0 else 1.0)

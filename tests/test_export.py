@@ -1,4 +1,5 @@
-"""Export (pipeline.export): MP4 read back with PyAV, EXR sequences, sheets, atomic writes."""
+"""Export (pipeline.export, .video, .figures, .kernel_figures): MP4 read back with PyAV, EXR
+sequences, sheets, atomic writes."""
 
 import math
 from fractions import Fraction
@@ -7,11 +8,11 @@ import av
 import numpy as np
 import pytest
 
-from pipeline import export
+from pipeline import export, figures, imageio, kernel_figures, video
 from pipeline.cli import main
 from pipeline.errors import ImageFileError
 from pipeline.imageio import read_image, write_image, write_latlong_exr
-from stages import lights, tonemap
+from stages import lights, metrics, tonemap
 from stages.errors import InputError
 from stages.field import KernelField
 from stages.latlong import solid_angles
@@ -53,7 +54,7 @@ def decode(path):
 
 def test_mp4_decodes_with_expected_count_size_and_rate(tmp_path, rng):
     frames = [np.full((37, 51, 3), 20 * i, dtype=np.uint8) for i in range(9)]
-    path = export.write_mp4(tmp_path / "seq.mp4", frames, fps=12.5, crf=10)
+    path = video.write_mp4(tmp_path / "seq.mp4", frames, fps=12.5, crf=10)
     info, decoded = decode(path)
     assert info["codec"] == "h264" and info["pix_fmt"] == "yuv420p"
     assert (info["width"], info["height"]) == (52, 38)  # odd sides padded to even
@@ -66,7 +67,7 @@ def test_mp4_decodes_with_expected_count_size_and_rate(tmp_path, rng):
 
 def test_mp4_size_option_scales_frames(tmp_path, rng):
     frames = ((rng.random((5, 30, 40, 3)) * 255).astype(np.uint8))
-    info, decoded = decode(export.write_mp4(tmp_path / "s.mp4", iter(frames), fps=30, size=(64, 48)))
+    info, decoded = decode(video.write_mp4(tmp_path / "s.mp4", iter(frames), fps=30, size=(64, 48)))
     assert (info["width"], info["height"]) == (64, 48) and len(decoded) == 5
     assert info["rate"] == 30
 
@@ -74,10 +75,10 @@ def test_mp4_size_option_scales_frames(tmp_path, rng):
 def test_mp4_missing_codec_and_unwritable_path_leave_nothing(tmp_path):
     frames = [np.zeros((8, 8, 3), np.uint8)] * 2
     with pytest.raises(ImageFileError, match="codec 'nope'"):
-        export.write_mp4(tmp_path / "a.mp4", frames, codec="nope")
+        video.write_mp4(tmp_path / "a.mp4", frames, codec="nope")
     (tmp_path / "blocker").write_text("a file, not a folder")
     with pytest.raises(ImageFileError, match="blocker"):
-        export.write_mp4(tmp_path / "blocker" / "a.mp4", frames)
+        video.write_mp4(tmp_path / "blocker" / "a.mp4", frames)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["blocker"]
 
 
@@ -88,21 +89,21 @@ def test_mp4_failing_midway_leaves_no_file(tmp_path):
         yield np.zeros((8, 8, 3), np.float32)  # not display pixels
 
     with pytest.raises(InputError, match="frame 2"):
-        export.write_mp4(tmp_path / "a.mp4", frames())
+        video.write_mp4(tmp_path / "a.mp4", frames())
     assert list(tmp_path.iterdir()) == []
 
 
 @pytest.mark.parametrize("kwargs", [dict(fps=0), dict(crf=60), dict(size=(63, 48))])
 def test_mp4_bad_settings(tmp_path, kwargs):
     with pytest.raises(InputError):
-        export.write_mp4(tmp_path / "a.mp4", [np.zeros((8, 8, 3), np.uint8)], **kwargs)
+        video.write_mp4(tmp_path / "a.mp4", [np.zeros((8, 8, 3), np.uint8)], **kwargs)
 
 
 def test_exr_frames_read_back_equal_the_render(tmp_path, rng):
     field = random_field(rng)
     bars = lights.sliding_bars(field.map_height, positions=4, width_px=8, value=3.0)
     relit = render_batch(field, bars)
-    paths = export.write_exr_sequence(tmp_path / "exr", relit, stem="bars")
+    paths = imageio.write_exr_sequence(tmp_path / "exr", relit, stem="bars")
     assert [p.name for p in paths] == [f"bars_{i:04d}.exr" for i in range(4)]
     for p, frame in zip(paths, relit):
         back, info = read_image(p)
@@ -123,27 +124,35 @@ def test_bar_sequence_is_linear(rng):
 def test_frame_metrics_match_their_definitions(rng):
     a = rng.lognormal(size=(10, 12, 3))
     p = a * (1 + 0.1 * rng.standard_normal(a.shape))
-    m = export.frame_metrics(a, p)
+    m = metrics.frame_metrics(a, p)
     assert m["relative_rms"] == pytest.approx(np.linalg.norm(p - a) / np.linalg.norm(a), rel=METRIC_RTOL)
     assert m["psnr_db"] == pytest.approx(10 * np.log10(a.max() ** 2 / np.mean((p - a) ** 2)),
                                          rel=METRIC_RTOL)
     mask = np.zeros((10, 12), bool)
     mask[2:5, 3:9] = True
-    mm = export.frame_metrics(a, p, mask=mask)
+    mm = metrics.frame_metrics(a, p, mask=mask)
     sub_a, sub_p = a[2:5, 3:9], p[2:5, 3:9]
     assert mm["relative_rms"] == pytest.approx(np.linalg.norm(sub_p - sub_a) / np.linalg.norm(sub_a),
                                                rel=METRIC_RTOL)
     assert mm["pixels"] == 18
-    assert math.isinf(export.frame_metrics(a, a)["psnr_db"])
-    # the heat-map's mean square is the relative RMS squared
-    assert np.mean(export.error_map(a, p) ** 2) == pytest.approx(m["relative_rms"] ** 2, rel=1e-9)
+    assert math.isinf(metrics.frame_metrics(a, a)["psnr_db"])
+    # the heat-map is the per-pixel RGB error over the frame's RMS; its mean square the relative RMS squared
+    np.testing.assert_allclose(metrics.error_map(a, p),
+                               np.linalg.norm(p - a, axis=-1) / np.sqrt(np.mean(np.sum(a ** 2, axis=-1))),
+                               rtol=METRIC_RTOL)
+    assert np.mean(metrics.error_map(a, p) ** 2) == pytest.approx(m["relative_rms"] ** 2, rel=1e-9)
 
 
 def test_comparison_sheet_is_written_with_its_metrics(tmp_path, rng):
     a = rng.lognormal(size=(24, 32, 3)).astype(np.float32)
     p = a * 1.1
-    path, metrics = export.write_comparison_sheet(tmp_path / "cmp.png", a, p, title="frame 7")
-    assert metrics == export.frame_metrics(a, p)
+    path, printed = figures.write_comparison_sheet(tmp_path / "cmp.png", a, p, title="frame 7")
+    a64, p64 = a.astype(np.float64), p.astype(np.float64)
+    assert printed["relative_rms"] == pytest.approx(np.linalg.norm(p64 - a64) / np.linalg.norm(a64),
+                                                    rel=METRIC_RTOL)
+    assert printed["psnr_db"] == pytest.approx(
+        10 * np.log10(a64.max() ** 2 / np.mean((p64 - a64) ** 2)), rel=METRIC_RTOL)
+    assert printed["pixels"] == 24 * 32
     sheet, info = read_image(path)
     assert info.format == "png" and sheet.shape[1] > 3 * 32 and sheet.std() > 0
 
@@ -164,17 +173,17 @@ def test_contact_sheet_and_sequence_export(tmp_path, rng):
 def test_load_light_resamples_with_energy_and_names_bad_files(tmp_path, rng):
     m = rng.lognormal(size=(32, 64, 3)).astype(np.float32)
     write_latlong_exr(tmp_path / "sky.exr", m)
-    light = export.load_light(tmp_path / "sky.exr", 16, azimuth_deg=90)
+    light = imageio.load_light(tmp_path / "sky.exr", 16, azimuth_deg=90)
     assert light.shape == (16, 32, 3)
     np.testing.assert_allclose(power(light), power(m), rtol=ENERGY_RTOL)
     write_image(tmp_path / "square.exr", np.ones((8, 8, 3), np.float32))
     with pytest.raises(InputError, match="square.exr.*twice as wide"):
-        export.load_light(tmp_path / "square.exr", 8)
+        imageio.load_light(tmp_path / "square.exr", 8)
     bad = m.copy()
     bad[3, 3, 0] = np.nan
     write_latlong_exr(tmp_path / "nan.exr", bad)
     with pytest.raises(InputError, match="nan.exr.*NaN"):
-        export.load_light(tmp_path / "nan.exr", 8)
+        imageio.load_light(tmp_path / "nan.exr", 8)
 
 
 def test_sequence_from_a_render_callable_streams_in_batches(tmp_path, rng):
@@ -199,7 +208,7 @@ def test_sequence_from_a_render_callable_streams_in_batches(tmp_path, rng):
 
 def test_cli_exports_a_folder_of_frames(tmp_path, rng):
     frames = rng.random((6, 10, 14, 3)).astype(np.float32)
-    export.write_exr_sequence(tmp_path / "in", frames, stem="f")
+    imageio.write_exr_sequence(tmp_path / "in", frames, stem="f")
     code = main(["-q", "export", "--frames", str(tmp_path / "in"), "--out", str(tmp_path / "out"),
                  "--name", "seq", "--fps", "6", "--no-exr", "--size", "28x20"])
     assert code == 0
@@ -239,12 +248,12 @@ def test_kernel_pictures_and_kernel_count_map(tmp_path, rng):
     transport[:, 2:, 5:, :] = 0.1
     images = np.einsum("nrcx,ijrc->nijx", maps.astype(np.float64), transport).astype(np.float32)
     params = FitParams(spatial_correction=False)
-    path = export.write_kernel_pictures(tmp_path / "k.png", maps, images, [(0, 0), (2, 3)], params,
+    path = kernel_figures.write_kernel_pictures(tmp_path / "k.png", maps, images, [(0, 0), (2, 3)], params,
                                         steps=(1, 2, 4), city=images[0])
     sheet, info = read_image(path)
     assert info.format == "png" and sheet.shape[1] > sheet.shape[0]
     with pytest.raises(InputError, match="pixels\\[1\\]"):
-        export.kernel_pictures_figure(maps, images, [(0, 0), (3, 0)], params)
+        kernel_figures.kernel_pictures_figure(maps, images, [(0, 0), (3, 0)], params)
     field = fit_field(maps, images, FitParams(kernels=4, spatial_correction=False)).field
-    count_map, _ = read_image(export.write_kernel_count_map(tmp_path / "kc.png", field, images[0]))
+    count_map, _ = read_image(kernel_figures.write_kernel_count_map(tmp_path / "kc.png", field, images[0]))
     assert count_map.ndim == 3 and count_map.std() > 0

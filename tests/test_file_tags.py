@@ -7,8 +7,8 @@ import av
 import numpy as np
 from av.video.reformatter import ColorPrimaries, ColorRange, Colorspace, ColorTrc
 
-from pipeline.export import write_mp4
 from pipeline.imageio import LATLONG_TEXTUREFORMAT, read_image, write_latlong_exr
+from pipeline.video import write_mp4
 
 #: OpenEXR's Envmap enum value of a latitude-longitude map (ImfEnvmap.h: ENVMAP_LATLONG).
 ENVMAP_LATLONG = 0

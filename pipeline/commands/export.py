@@ -21,8 +21,8 @@ import numpy as np
 
 from pipeline.commands import SUMMARIES
 from pipeline.errors import ImageFileError
-from pipeline.export import export_sequence, load_light
-from pipeline.imageio import HDR_SUFFIXES, read_image
+from pipeline.export import export_sequence
+from pipeline.imageio import HDR_SUFFIXES, load_light, read_image
 from pipeline.logs import say
 from pipeline.shipped import SHIPPED_MAPS, shipped_map
 from stages.errors import InputError

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from pipeline.commands import SUMMARIES
 from pipeline.errors import ConfigError
-from pipeline.export import to_display
+from pipeline.figures import to_display
 from pipeline.logs import say
 from pipeline.report import SECTIONS, build_report
 

@@ -23,11 +23,13 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.artefacts import RenderedSequence, read_rendered_sequence
-from pipeline.export import (error_map, export_sequence, write_comparison_sheet, write_component_energy,
-                             write_kernel_count_map, write_kernel_pictures, write_transport_pictures)
+from pipeline.export import export_sequence
 from pipeline.fieldstore import FieldStore, load_field
+from pipeline.figures import write_comparison_sheet
 from pipeline.graph import STAGE_NAMES
 from pipeline.jit import warm_up_fit
+from pipeline.kernel_figures import (write_component_energy, write_kernel_count_map, write_kernel_pictures,
+                                    write_transport_pictures)
 from pipeline.report import build_report
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
@@ -36,6 +38,7 @@ from pipeline.study import crop_study_data, model_comparison, run_study
 from pipeline.atomic import atomic_write_bytes
 from stages.field import KernelField
 from stages.kernelviz import kernel_statistics
+from stages.metrics import error_map
 from stages.tonemap import exposure_from_statistics
 from stages.smooth.diagnostics import transport_concentration, transport_map
 

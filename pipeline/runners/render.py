@@ -4,7 +4,7 @@ One item per ``render.sequences`` entry:
 
 - ``bars``: a bar of light sliding across the sky (:func:`stages.lights.sliding_bars`);
 - ``rotation``: a shipped or given HDR map turned through a full circle
-  (:func:`pipeline.export.load_light` + :func:`stages.lights.azimuth_sweep`);
+  (:func:`pipeline.imageio.load_light` + :func:`stages.lights.azimuth_sweep`);
 - ``heldout``: the filled sky maps of the pairs the fit held out.
 
 Frames are rendered ``render.batch_size`` at a time (:func:`stages.relight.relighter`:
@@ -23,8 +23,8 @@ import numpy as np
 from pipeline.artefacts import RenderedSequence, write_rendered_sequence
 from pipeline.config import BarsSequence, HeldoutSequence, RotationSequence
 from pipeline.digests import array_digest, file_digest
-from pipeline.export import load_light, write_exr_sequence
 from pipeline.fieldstore import FieldStore, load_field
+from pipeline.imageio import load_light, write_exr_sequence
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json,
                               run_items, upstream)
 from pipeline.runners.fit import sky_radiance
