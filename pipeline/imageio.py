@@ -19,7 +19,7 @@ import OpenImageIO as oiio
 from pipeline.atomic import atomic_path, prepare_destination
 from pipeline.errors import ImageFileError, listed
 from stages.errors import check_array
-from stages.lights import check_latlong, resample_latlong, rotate_azimuth
+from stages.latlong import check_latlong, resample_latlong, rotate_azimuth
 
 HDR_SUFFIXES = (".exr", ".hdr")
 #: OpenImageIO's ``textureformat`` of a latitude-longitude environment map (OpenEXR ``envmap``).
@@ -342,8 +342,8 @@ def load_light(path: str | os.PathLike, height: int, *, azimuth_deg: float = 0.0
     ----------
     path : EXR/HDR lat-long map (DESIGN.md orientation).
     height : map height the field uses; other sizes are resampled with energy
-        preserved (:func:`stages.lights.resample_latlong`).
-    azimuth_deg : rotation about +y (:func:`stages.lights.rotate_azimuth`).
+        preserved (:func:`stages.latlong.resample_latlong`).
+    azimuth_deg : rotation about +y (:func:`stages.latlong.rotate_azimuth`).
 
     Returns
     -------

@@ -1,4 +1,8 @@
-"""The lat-long (equirectangular) convention every stage shares.
+"""The lat-long (equirectangular) convention every stage shares, and operations on such maps.
+
+Convention: pixel angles, directions, solid angles, direction -> pixel. Operations:
+:func:`check_latlong`, :func:`rotate_azimuth` (about +y) and :func:`resample_latlong`
+(energy-preserving area resampling).
 
 Orientation is OpenEXR's ``LatLongMap`` (see DESIGN.md): width = 2 x height, the
 top row is +y (zenith), the bottom row -y, the image centre is +z, and longitude
@@ -10,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.errors import InputError
+from stages.errors import InputError, check_array
 
 
 def check_latlong_shape(name: str, shape: tuple[int, ...]) -> tuple[int, int]:
@@ -101,3 +105,96 @@ def solid_angles(height: int) -> np.ndarray:
     """
     edges = np.pi / 2 - np.pi * np.arange(height + 1) / height
     return (2 * np.pi / (2 * height)) * (np.sin(edges[:-1]) - np.sin(edges[1:]))
+
+
+def check_latlong(name: str, latlong: np.ndarray) -> np.ndarray:
+    """Validate one lat-long map: ``(H, 2H, 3)``, finite; return it as float32.
+
+    Raises
+    ------
+    InputError
+        Naming ``name``, for a wrong shape/aspect ratio or NaN/inf values.
+    """
+    arr = check_array(name, latlong, ndim=3, last=3)
+    check_latlong_shape(name, arr.shape)
+    check_array(name, arr, finite=True)
+    return np.asarray(arr, dtype=np.float32)
+
+def check_height(height: int) -> int:
+    """A map height given as an argument, as int; raises InputError unless a positive integer."""
+    if isinstance(height, bool) or not isinstance(height, (int, np.integer)) or height < 1:
+        raise InputError(f"height: expected a positive integer map height, got {height!r}")
+    return int(height)
+
+def rotate_azimuth(latlong: np.ndarray, degrees: float) -> np.ndarray:
+    """Rotate a map about the world's +y axis (right-handed) by ``degrees``.
+
+    Content at longitude phi moves to phi + degrees, i.e. to the left in the image
+    (longitude decreases left to right). Fractional shifts interpolate linearly with
+    wrap-around, which keeps every row's sum exactly; 360 degrees is the identity.
+
+    Parameters
+    ----------
+    latlong : (H, 2H, 3) or (N, H, 2H, 3) array.
+    degrees : float
+
+    Returns
+    -------
+    Same shape, float32.
+    """
+    arr = check_array("latlong", latlong, finite=True)
+    if arr.ndim not in (3, 4) or arr.shape[-1] != 3:
+        raise InputError(f"latlong: expected (H, 2H, 3) or (N, H, 2H, 3), got shape {arr.shape}")
+    _, w = check_latlong_shape("latlong", arr.shape)
+    shift = (float(degrees) / 360.0 * w) % w  # new[c] = old[c + shift]
+    whole = int(np.floor(shift))
+    frac = shift - whole
+    a = np.roll(arr, -whole, axis=-2)
+    if frac:
+        a = (1.0 - frac) * a + frac * np.roll(a, -1, axis=-2)
+    return np.asarray(a, dtype=np.float32)
+
+def _overlap_matrix(src_edges: np.ndarray, dst_edges: np.ndarray) -> np.ndarray:
+    """(n_dst, n_src) share of each destination cell covered by each source cell.
+
+    Edges are increasing coordinates in a measure (longitude, or sin(elevation));
+    rows sum to 1 (each destination value is the measure-weighted mean of sources).
+    """
+    lo = np.maximum(dst_edges[:-1, None], src_edges[None, :-1])
+    hi = np.minimum(dst_edges[1:, None], src_edges[None, 1:])
+    overlap = np.clip(hi - lo, 0.0, None)
+    return overlap / np.diff(dst_edges)[:, None]
+
+def resample_latlong(latlong: np.ndarray, height: int) -> np.ndarray:
+    """Resample a lat-long map (or stack) to height ``height``, preserving energy.
+
+    Area resampling in solid-angle measure: every output pixel holds the solid-angle
+    weighted mean radiance of the input over the output pixel's footprint, so the
+    power ``sum(L * solid_angle)`` of the map (of every row band, every column band)
+    is unchanged, for up- and down-sampling by any factor.
+
+    Parameters
+    ----------
+    latlong : (H, 2H, 3) or (N, H, 2H, 3) finite array.
+    height : int
+        Output height h (width 2h).
+
+    Returns
+    -------
+    (h, 2h, 3) or (N, h, 2h, 3) float32.
+    """
+    arr = check_array("latlong", latlong, finite=True)
+    if arr.ndim not in (3, 4) or arr.shape[-1] != 3:
+        raise InputError(f"latlong: expected (H, 2H, 3) or (N, H, 2H, 3), got shape {arr.shape}")
+    hin, win = check_latlong_shape("latlong", arr.shape)
+    h = check_height(height)
+    if h == hin:
+        return np.asarray(arr, dtype=np.float32).copy()
+
+    def sin_edges(n):  # top to bottom: increasing in -sin(elevation)
+        return -np.sin(np.pi / 2 - np.pi * np.arange(n + 1) / n)
+
+    rows = _overlap_matrix(sin_edges(hin), sin_edges(h))
+    cols = _overlap_matrix(np.arange(win + 1) / win, np.arange(2 * h + 1) / (2 * h))
+    out = np.einsum("ir,...rcx,jc->...ijx", rows, arr.astype(np.float64), cols, optimize=True)
+    return out.astype(np.float32)

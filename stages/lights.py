@@ -1,4 +1,4 @@
-"""Illuminations for relighting: sliding bars, small lights, rotated and blended maps (paper §7).
+"""Illuminations for relighting: sliding bars, small lights, azimuth sweeps and blends (paper §7).
 
 Every map is a lat-long map in the convention of :mod:`stages.latlong` (width = 2 x
 height, top row = zenith, longitude decreasing left to right), ``float32`` linear
@@ -15,32 +15,13 @@ from collections.abc import Sequence
 import numpy as np
 
 from stages.errors import InputError, check_array
-from stages.latlong import check_latlong_shape, direction_to_pixel, pixel_angles, solid_angles
+from stages.latlong import (check_height, check_latlong, direction_to_pixel, pixel_angles, rotate_azimuth,
+                            solid_angles)
 
 #: The paper's bar: 100 pixels of a 1024-pixel-wide map (Figures 6 and 9).
 PAPER_BAR_FRACTION = 100 / 1024
 #: Supersampling per axis used to anti-alias the edge of a small disc light.
 _DISC_SUPERSAMPLING = 4
-
-
-def check_latlong(name: str, latlong: np.ndarray) -> np.ndarray:
-    """Validate one lat-long map: ``(H, 2H, 3)``, finite; return it as float32.
-
-    Raises
-    ------
-    InputError
-        Naming ``name``, for a wrong shape/aspect ratio or NaN/inf values.
-    """
-    arr = check_array(name, latlong, ndim=3, last=3)
-    check_latlong_shape(name, arr.shape)
-    check_array(name, arr, finite=True)
-    return np.asarray(arr, dtype=np.float32)
-
-
-def _check_height(height: int) -> int:
-    if isinstance(height, bool) or not isinstance(height, (int, np.integer)) or height < 1:
-        raise InputError(f"height: expected a positive integer map height, got {height!r}")
-    return int(height)
 
 
 def _box_profile(n: int, start: float, width: float, soft: float) -> np.ndarray:
@@ -109,7 +90,7 @@ def sliding_bars(height: int, *, orientation: str = "vertical", width_px: float 
     -------
     (F, H, 2H, 3) float32, F = ``positions`` (or the selected frames).
     """
-    h = _check_height(height)
+    h = check_height(height)
     w = 2 * h
     if orientation not in ("vertical", "horizontal"):
         raise InputError(f"orientation: expected 'vertical' or 'horizontal', got {orientation!r}")
@@ -181,7 +162,7 @@ def point_light(height: int, direction: Sequence[float], size_deg: float,
     -------
     (H, 2H, 3) float32.
     """
-    h = _check_height(height)
+    h = check_height(height)
     d = check_array("direction", direction, ndim=1, last=3, finite=True).astype(np.float64)
     norm = np.linalg.norm(d)
     if norm == 0:
@@ -222,35 +203,6 @@ def _nearest_pixel(d: np.ndarray, h: int) -> tuple[int, int]:
     return int(min(col, 2 * h - 1)), int(min(row, h - 1))
 
 
-def rotate_azimuth(latlong: np.ndarray, degrees: float) -> np.ndarray:
-    """Rotate a map about the world's +y axis (right-handed) by ``degrees``.
-
-    Content at longitude phi moves to phi + degrees, i.e. to the left in the image
-    (longitude decreases left to right). Fractional shifts interpolate linearly with
-    wrap-around, which keeps every row's sum exactly; 360 degrees is the identity.
-
-    Parameters
-    ----------
-    latlong : (H, 2H, 3) or (N, H, 2H, 3) array.
-    degrees : float
-
-    Returns
-    -------
-    Same shape, float32.
-    """
-    arr = check_array("latlong", latlong, finite=True)
-    if arr.ndim not in (3, 4) or arr.shape[-1] != 3:
-        raise InputError(f"latlong: expected (H, 2H, 3) or (N, H, 2H, 3), got shape {arr.shape}")
-    _, w = check_latlong_shape("latlong", arr.shape)
-    shift = (float(degrees) / 360.0 * w) % w  # new[c] = old[c + shift]
-    whole = int(np.floor(shift))
-    frac = shift - whole
-    a = np.roll(arr, -whole, axis=-2)
-    if frac:
-        a = (1.0 - frac) * a + frac * np.roll(a, -1, axis=-2)
-    return np.asarray(a, dtype=np.float32)
-
-
 def azimuth_sweep(latlong: np.ndarray, steps: int) -> np.ndarray:
     """The map rotated through a full turn: ``steps`` rotations by ``k * 360 / steps`` degrees.
 
@@ -289,49 +241,3 @@ def blend(a: np.ndarray, b: np.ndarray, t: float | Sequence[float] | np.ndarray)
         return (1 - tt) * a + tt * b
     return (1 - tt)[:, None, None, None] * a + tt[:, None, None, None] * b
 
-
-def _overlap_matrix(src_edges: np.ndarray, dst_edges: np.ndarray) -> np.ndarray:
-    """(n_dst, n_src) share of each destination cell covered by each source cell.
-
-    Edges are increasing coordinates in a measure (longitude, or sin(elevation));
-    rows sum to 1 (each destination value is the measure-weighted mean of sources).
-    """
-    lo = np.maximum(dst_edges[:-1, None], src_edges[None, :-1])
-    hi = np.minimum(dst_edges[1:, None], src_edges[None, 1:])
-    overlap = np.clip(hi - lo, 0.0, None)
-    return overlap / np.diff(dst_edges)[:, None]
-
-
-def resample_latlong(latlong: np.ndarray, height: int) -> np.ndarray:
-    """Resample a lat-long map (or stack) to height ``height``, preserving energy.
-
-    Area resampling in solid-angle measure: every output pixel holds the solid-angle
-    weighted mean radiance of the input over the output pixel's footprint, so the
-    power ``sum(L * solid_angle)`` of the map (of every row band, every column band)
-    is unchanged, for up- and down-sampling by any factor.
-
-    Parameters
-    ----------
-    latlong : (H, 2H, 3) or (N, H, 2H, 3) finite array.
-    height : int
-        Output height h (width 2h).
-
-    Returns
-    -------
-    (h, 2h, 3) or (N, h, 2h, 3) float32.
-    """
-    arr = check_array("latlong", latlong, finite=True)
-    if arr.ndim not in (3, 4) or arr.shape[-1] != 3:
-        raise InputError(f"latlong: expected (H, 2H, 3) or (N, H, 2H, 3), got shape {arr.shape}")
-    hin, win = check_latlong_shape("latlong", arr.shape)
-    h = _check_height(height)
-    if h == hin:
-        return np.asarray(arr, dtype=np.float32).copy()
-
-    def sin_edges(n):  # top to bottom: increasing in -sin(elevation)
-        return -np.sin(np.pi / 2 - np.pi * np.arange(n + 1) / n)
-
-    rows = _overlap_matrix(sin_edges(hin), sin_edges(h))
-    cols = _overlap_matrix(np.arange(win + 1) / win, np.arange(2 * h + 1) / (2 * h))
-    out = np.einsum("ir,...rcx,jc->...ijx", rows, arr.astype(np.float64), cols, optimize=True)
-    return out.astype(np.float32)

@@ -13,7 +13,7 @@ from pipeline.distributed import local_cluster
 from pipeline.fieldstore import FieldStore, load_field
 from pipeline.imageio import read_image, write_image, write_latlong_exr
 from stages.fit import FitParams, fit_field
-from stages.lights import resample_latlong
+from stages.latlong import resample_latlong
 from stages.sat import rect_sums, summed_area_table
 
 #: Relit pixels against the float64 rectangle-sum reference (float32 field and output).

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from stages import lights
+from stages import latlong, lights
 from stages.errors import InputError
 from stages.latlong import directions, solid_angles
 
@@ -95,12 +95,12 @@ def test_point_light_bad_input():
 
 def test_rotation_by_360_is_identity_and_quarter_turn_is_a_roll(rng):
     m = rng.random((16, 32, 3)).astype(np.float32)
-    np.testing.assert_array_equal(lights.rotate_azimuth(m, 360.0), m)
-    np.testing.assert_array_equal(lights.rotate_azimuth(m, 0.0), m)
-    np.testing.assert_array_equal(lights.rotate_azimuth(m, 90.0), np.roll(m, -8, axis=1))
-    half_pixel = lights.rotate_azimuth(m, 360 / 64)
+    np.testing.assert_array_equal(latlong.rotate_azimuth(m, 360.0), m)
+    np.testing.assert_array_equal(latlong.rotate_azimuth(m, 0.0), m)
+    np.testing.assert_array_equal(latlong.rotate_azimuth(m, 90.0), np.roll(m, -8, axis=1))
+    half_pixel = latlong.rotate_azimuth(m, 360 / 64)
     np.testing.assert_allclose(half_pixel, 0.5 * (m + np.roll(m, -1, axis=1)), atol=EXACT_ATOL)
-    np.testing.assert_allclose(power(lights.rotate_azimuth(m, 37.3)), power(m), rtol=ENERGY_RTOL)
+    np.testing.assert_allclose(power(latlong.rotate_azimuth(m, 37.3)), power(m), rtol=ENERGY_RTOL)
 
 
 def test_rotation_direction_is_right_handed_about_up():
@@ -108,7 +108,7 @@ def test_rotation_direction_is_right_handed_about_up():
     h = 32
     at_z = lights.point_light(h, [0, 0, 1], 8, 1.0)
     at_x = lights.point_light(h, [1, 0, 0], 8, 1.0)
-    np.testing.assert_allclose(lights.rotate_azimuth(at_z, 90.0), at_x, atol=1e-4)
+    np.testing.assert_allclose(latlong.rotate_azimuth(at_z, 90.0), at_x, atol=1e-4)
 
 
 def test_azimuth_sweep_frames_are_rotations(rng):
@@ -134,7 +134,7 @@ def test_blend(rng):
 @pytest.mark.parametrize("src, dst", [(32, 16), (16, 32), (30, 7), (7, 30)])
 def test_resampling_preserves_energy(rng, src, dst):
     m = rng.lognormal(size=(src, 2 * src, 3)).astype(np.float32)
-    out = lights.resample_latlong(m, dst)
+    out = latlong.resample_latlong(m, dst)
     assert out.shape == (dst, 2 * dst, 3)
     np.testing.assert_allclose(power(out), power(m), rtol=ENERGY_RTOL)
 
@@ -150,20 +150,20 @@ def test_resampling_by_two_is_the_solid_angle_weighted_block_mean(rng):
             block = m[2 * r:2 * r + 2, 2 * c:2 * c + 2]
             w = np.repeat(om[2 * r:2 * r + 2, None], 2, axis=1)[..., None]
             ref[r, c] = (block * w).sum(axis=(0, 1)) / w.sum()
-    np.testing.assert_allclose(lights.resample_latlong(m, h), ref, rtol=ENERGY_RTOL)
+    np.testing.assert_allclose(latlong.resample_latlong(m, h), ref, rtol=ENERGY_RTOL)
 
 
 def test_resampling_a_stack_and_a_constant_map():
     const = np.full((2, 12, 24, 3), 3.0, dtype=np.float32)
-    np.testing.assert_allclose(lights.resample_latlong(const, 5), 3.0, rtol=ENERGY_RTOL)
+    np.testing.assert_allclose(latlong.resample_latlong(const, 5), 3.0, rtol=ENERGY_RTOL)
 
 
 def test_wrong_aspect_and_nan_are_named():
     with pytest.raises(InputError, match="latlong.*twice as wide"):
-        lights.resample_latlong(np.zeros((10, 10, 3)), 4)
+        latlong.resample_latlong(np.zeros((10, 10, 3)), 4)
     bad = np.zeros((8, 16, 3))
     bad[2, 3, 1] = np.nan
     with pytest.raises(InputError, match="latlong.*NaN"):
-        lights.rotate_azimuth(bad, 10)
+        latlong.rotate_azimuth(bad, 10)
     with pytest.raises(InputError, match="^a: .*NaN"):
         lights.blend(bad, np.zeros((8, 16, 3)), 0.5)

@@ -12,7 +12,8 @@ import pytest
 from stages import latlong
 from stages.errors import InputError
 from stages.fit import FitParams, fit_field
-from stages.lights import resample_latlong, sliding_bars
+from stages.latlong import resample_latlong
+from stages.lights import sliding_bars
 from stages.relight import render_batch
 from stages.smooth import (CellGrid, SmoothField, SmoothParams, cell_grid, cell_integrals, fit_basis,
                            fit_smooth, frame_weights, image_gram, pixel_coefficients,

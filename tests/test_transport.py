@@ -7,7 +7,8 @@ import pytest
 from pipeline.imageio import read_image
 from stages import latlong
 from stages.errors import InputError
-from stages.lights import paper_bar_sweep, rotate_azimuth
+from stages.latlong import rotate_azimuth
+from stages.lights import paper_bar_sweep
 from stages.synthetic.sky import sky_sequence
 from stages.synthetic.transport import KIND_NAMES, make_scene
 

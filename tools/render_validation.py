@@ -47,8 +47,8 @@ import numpy as np
 
 from pipeline.imageio import read_channels, read_image, write_image, write_latlong_exr
 from pipeline.shipped import SHIPPED_MAPS, shipped_map
-from stages.latlong import directions, solid_angles
-from stages.lights import resample_latlong, rotate_azimuth, sliding_bars
+from stages.latlong import directions, resample_latlong, rotate_azimuth, solid_angles
+from stages.lights import sliding_bars
 from stages.solar import solar_position
 from stages.synthetic.sky import SkyParams, sky_sequence, sun_solid_angle
 

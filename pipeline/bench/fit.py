@@ -52,8 +52,8 @@ from stages.fit import FitParams, fit_field
 from stages.fit.reference import reference_fit_prepared
 from stages.fit.subdivision import dense_to_field, fit_tile, prepare, subdivide
 from stages.fit.weighting import frame_weights
-from stages.latlong import solid_angles
-from stages.lights import resample_latlong, rotate_azimuth, sliding_bars
+from stages.latlong import resample_latlong, rotate_azimuth, solid_angles
+from stages.lights import sliding_bars
 from stages.relight import relighter, render_batch
 from stages.sat import corner_major_sat
 from stages.solar import solar_position

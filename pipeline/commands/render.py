@@ -3,7 +3,7 @@
 Writes one relit EXR per light, named with the light's stem, rendering the lights
 in batches through :func:`stages.relight.relighter` (either model; the field is read once per
 batch). A light of another size than the field's map is resampled to it with its
-energy preserved (:func:`stages.lights.resample_latlong`). ``--probe`` takes new
+energy preserved (:func:`stages.latlong.resample_latlong`). ``--probe`` takes new
 chrome-sphere photographs instead of maps: each is unwrapped and filled with the
 site's probe calibration (``--config``; :func:`pipeline.runners.unwrap.probe_photo_reader`).
 """
@@ -44,7 +44,7 @@ def light_files(path: Path, option: str = "--lights") -> dict[str, Path]:
 def _light_for(field, path: Path, probe=None) -> np.ndarray:
     """One light read and checked (``probe``: a sphere photo -> lat-long reader), resampled to
     the field's map size if it differs."""
-    from stages.lights import resample_latlong
+    from stages.latlong import resample_latlong
 
     light = read_hdr_stack([path], "lights", latlong=True)[0] if probe is None else probe(path)
     if light.shape[0] != field.map_height:

@@ -7,7 +7,7 @@ product per channel. The field's float16 coefficients are widened to float32 onc
 field (:func:`prepare_smooth_render`, pass ``plan=``), not once per frame.
 
 Lights of another lat-long size than the training maps are resampled to the grid's
-size with :func:`stages.lights.resample_latlong` (area resampling in solid-angle
+size with :func:`stages.latlong.resample_latlong` (area resampling in solid-angle
 measure, which keeps the power of every row and column band, hence of every cell),
 so a 1024x512 map relights a field fitted on 512x256 maps.
 """
@@ -21,7 +21,7 @@ import numpy as np
 
 from stages.errors import InputError, check_array
 from stages.latlong import check_latlong_shape
-from stages.lights import resample_latlong
+from stages.latlong import resample_latlong
 from stages.smooth._half import from_half
 from stages.smooth.grid import cell_integrals
 from stages.smooth.model import SmoothBasis, SmoothField

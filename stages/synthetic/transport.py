@@ -34,7 +34,7 @@ about three float32 copies of a chunk of lights besides its output.
 
 Natural test lights: the shipped CC0 maps (``stages/data/hdri``, Poly Haven) are in
 this convention as read, without mirroring (see ``tests/test_transport.py``); turn
-them with :func:`stages.lights.rotate_azimuth`.
+them with :func:`stages.latlong.rotate_azimuth`.
 """
 
 from __future__ import annotations
