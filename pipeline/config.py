@@ -40,8 +40,8 @@ from stages.errors import RelumeError
 from stages.fit import FitParams
 from stages.smooth import SmoothParams
 from stages.tonemap import OPERATORS
-from stages.unwrap import ProbeGeometry
 from stages.unwrap_detect import DetectParams
+from stages.unwrap_geometry import ProbeGeometry
 
 __all__ = ["Config", "load_config", "deep_merge", "CameraConfig", "ProbeConfig", "PairingConfig",
            "FitConfig", "RenderConfig", "StudyConfig", "StudySetting", "ExportConfig", "IngestConfig",
@@ -186,7 +186,7 @@ class _ProbeExtra(_Strict):
         "telea", description="hole filling: OpenCV inpainting (telea, ns) or push-pull")
 
     def geometry(self, centre_x: float, centre_y: float, radius: float) -> ProbeGeometry:
-        """The section as :class:`stages.unwrap.ProbeGeometry` for a sphere at (cx, cy, r) px."""
+        """The section as :class:`stages.unwrap_geometry.ProbeGeometry` for a sphere at (cx, cy, r) px."""
         own = {k: getattr(self, k) for k in type(self).model_fields if k not in _ProbeExtra.model_fields}
         return ProbeGeometry(centre_x=centre_x, centre_y=centre_y, radius=radius, **own)
 
@@ -205,7 +205,7 @@ class _ProbeExtra(_Strict):
 
 ProbeConfig = create_model(
     "ProbeConfig", __base__=_ProbeExtra,
-    __doc__="The light probe: sphere geometry, probe camera model (stages.unwrap.ProbeGeometry), "
+    __doc__="The light probe: sphere geometry, probe camera model (stages.unwrap_geometry.ProbeGeometry), "
             "lat-long output and occlusion fill.",
     **{k: v for k, v in _dataclass_fields(ProbeGeometry).items()
        if k not in ("centre_x", "centre_y", "radius")})

@@ -42,7 +42,7 @@ from stages.synthetic.captures import BracketCamera, expose_bracket, to_integer,
 from stages.synthetic.probe import render_probe
 from stages.synthetic.sky import cloud_cover_series, sky_sequence
 from stages.synthetic.transport import make_scene
-from stages.unwrap import ProbeGeometry
+from stages.unwrap_geometry import ProbeGeometry
 
 log = logging.getLogger(__name__)
 

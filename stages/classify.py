@@ -189,7 +189,8 @@ def sky_measures(latlong_map: np.ndarray, valid: np.ndarray | None = None, *,
     omega = np.broadcast_to(latlong.solid_angles(h)[:, None], (h, w))
     finite = np.isfinite(sky).all(axis=-1)
     good = mask & finite
-    lum = np.where(good, luminance(np.nan_to_num(sky.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)), 0.0)
+    clean = np.nan_to_num(sky.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    lum = np.where(good, luminance(clean), 0.0)
     lum = np.maximum(lum, 0.0)
     dirs = latlong.directions(h)
     energy = lum * omega

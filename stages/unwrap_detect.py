@@ -26,7 +26,7 @@ fixed edges (the rim, fixed scenery) stay. On its logarithm:
 calibrated circle (a bumped camera): the rim is located near the circle in that one
 frame and the centre's shift measured.
 
-Pixel coordinates follow :mod:`stages.unwrap` (OpenCV: pixel centres at integers).
+Pixel coordinates follow :mod:`stages.unwrap_geometry` (OpenCV: pixel centres at integers).
 """
 
 from __future__ import annotations
@@ -552,3 +552,42 @@ def pinned_calibration(circle: tuple[float, float, float], image_shape: tuple[in
                              scores={}, support=float("nan"), residual_px=float("nan"),
                              spread_px=float("nan"), rim_step=step,
                              image_shape=tuple(image_shape), n_frames=len(frames))
+
+
+def detect_sphere(image: np.ndarray, *, radius_range: tuple[float, float] | None = None,
+                  name: str = "image") -> tuple[float, float, float]:
+    """Find the chrome sphere's outline in one photograph (:mod:`stages.unwrap_detect` on a
+    single frame; a site calibrates from many frames with
+    :func:`stages.unwrap_detect.calibrate_sphere`).
+
+    Parameters
+    ----------
+    image : (H, W, 3) float array, linear radiance (any scale).
+    radius_range : (min, max) radius in pixels, optional (default 15%-50% of the
+        shorter side).
+    name : str
+        Name of the image (file) for error messages.
+
+    Returns
+    -------
+    (cx, cy, r) : float pixels, OpenCV convention (pixel centres at integers).
+
+    Raises
+    ------
+    InputError
+        "no sphere found in <name>" when no circle is found or the one found is doubtful
+        (confidence below the default ``min_confidence``), or bad pixels.
+    """
+    image = check_array(name, image, ndim=3, last=3, finite=True)
+    side = min(image.shape[:2])
+    lo, hi = radius_range or (0.15 * side, 0.5 * side)
+    params = DetectParams(min_radius_frac=lo / side, max_radius_frac=min(hi / side, 1.0))
+    try:
+        found = calibrate_sphere([image], params)
+    except InputError as exc:
+        raise InputError(f"no sphere found in {name}: {str(exc).removeprefix('no sphere found: ')}") from None
+    if found.confidence < params.min_confidence:
+        raise InputError(f"no sphere found in {name}: the best circle (centre {found.centre_x:.1f}, "
+                         f"{found.centre_y:.1f}, radius {found.radius:.1f} px) is doubtful, confidence "
+                         f"{found.confidence:.2f} ({found.reason})")
+    return found.circle

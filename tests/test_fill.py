@@ -12,7 +12,8 @@ from stages.errors import InputError
 from stages.fill import FILL_METHODS, detect_camera_reflection, fill_latlong
 from stages.latlong import directions, solid_angles
 from stages.synthetic.probe import render_probe
-from stages.unwrap import ProbeGeometry, unwrap_probe
+from stages.unwrap import unwrap_probe
+from stages.unwrap_geometry import ProbeGeometry
 
 # A smooth field varying 4x over the sphere, holes as on a rooftop probe: the camera
 # blob (7 degrees radius) and the blind spot with the grazing band (27 degrees radius).

@@ -8,7 +8,8 @@ import pytest
 from stages.errors import InputError
 from stages.latlong import directions, solid_angles
 from stages.synthetic.probe import render_probe, sample_latlong_bilinear
-from stages.unwrap import ProbeGeometry, unwrap_probe
+from stages.unwrap import unwrap_probe
+from stages.unwrap_geometry import ProbeGeometry
 
 CONSTANT_TOL = 1e-6
 ENERGY_TOL = 0.005

@@ -9,7 +9,7 @@ from pipeline.fieldstore import new_meta, save_field
 from pipeline.imageio import read_image, write_image
 from stages.field import KernelField
 from stages.synthetic.probe import render_probe
-from stages.unwrap import ProbeGeometry
+from stages.unwrap_geometry import ProbeGeometry
 
 RELIT_RTOL = 1e-3  # a uniform sky's unwrap, fill and energy-preserving resampling are exact
 RADIANCE = 2.0

@@ -1,4 +1,5 @@
-"""Chrome sphere -> lat-long (stages.unwrap): known-answer geometry, energy, round trips.
+"""Chrome sphere -> lat-long (stages.unwrap, stages.unwrap_geometry, detect_sphere): known-answer
+geometry, energy, round trips.
 
 The reference probes here are traced by this file's own plain code (scalar or
 per-sub-sample loops), not by stages.synthetic.probe, so unwrap is never only
@@ -12,9 +13,9 @@ import pytest
 
 from stages.errors import InputError
 from stages.latlong import directions, solid_angles
-from stages.unwrap import (ProbeGeometry, apply_unwrap_map, camera_basis, detect_sphere,
-                           direction_to_sphere_pixel, make_unwrap_map, reflection_angle,
-                           unwrap_probe)
+from stages.unwrap import apply_unwrap_map, make_unwrap_map, unwrap_probe
+from stages.unwrap_detect import detect_sphere
+from stages.unwrap_geometry import ProbeGeometry, camera_basis, direction_to_sphere_pixel, reflection_angle
 
 ANGLE_TOL_RAD = 1e-9          # exact inverse map vs a scalar forward trace
 SUN_DIRECTION_TOL_DEG = 0.5   # issue target

@@ -12,8 +12,8 @@ import pytest
 
 from stages.errors import InputError
 from stages.synthetic.probe import _smooth_noise, probe_site_frames, rooftop_geometry
-from stages.unwrap import ProbeGeometry
 from stages.unwrap_detect import DetectParams, calibrate_sphere, check_frame
+from stages.unwrap_geometry import ProbeGeometry
 
 CIRCLE_TOL_PX = 0.5      # issue 11: centre and radius within half a pixel
 FRAME_SHIFT_TOL_PX = 0.5  # an unmoved frame's rim measures within this of the calibration

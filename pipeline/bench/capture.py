@@ -36,8 +36,9 @@ from stages.fill import detect_camera_reflection, fill_latlong
 from stages.pair import estimate_clock_offset, pair_by_time
 from stages.solar import solar_position, sun_direction
 from stages.synthetic.probe import probe_site_frames, rooftop_geometry
-from stages.unwrap import ProbeGeometry, apply_unwrap_map, make_unwrap_map
+from stages.unwrap import apply_unwrap_map, make_unwrap_map
 from stages.unwrap_detect import DetectParams, calibrate_sphere
+from stages.unwrap_geometry import ProbeGeometry
 
 LATLONG_HEIGHT = 32
 PAIR_TOLERANCE_S = 30.0

@@ -39,7 +39,8 @@ from stages.errors import RelumeError
 from stages.latlong import directions, solid_angles
 from stages.synthetic.probe import render_probe, sample_latlong_bilinear
 from stages.synthetic.sky import procedural_sky
-from stages.unwrap import ProbeGeometry, apply_unwrap_map, direction_to_sphere_pixel, make_unwrap_map
+from stages.unwrap import apply_unwrap_map, make_unwrap_map
+from stages.unwrap_geometry import ProbeGeometry, direction_to_sphere_pixel
 
 PROBE_SIZE = 256
 OUT_HEIGHT = 128

@@ -34,8 +34,8 @@ from pipeline.runners.unwrap import (frames_named, probe_to_latlong, require_con
                                     sky_frames)
 from pipeline.workdir import WorkDir
 from stages.latlong import directions
-from stages.unwrap import cutoff_beta, direction_to_sphere_pixel
 from stages.unwrap_detect import SphereCalibration
+from stages.unwrap_geometry import cutoff_beta, direction_to_sphere_pixel
 
 _CUTOFF_POINTS = 720
 

@@ -7,7 +7,7 @@ radiance function); the S x S samples are box-averaged (pixel area filter). This
 is deliberately a different code path from :mod:`stages.unwrap`, which solves the
 inverse map, so round trips between the two are a real check.
 
-The probe camera follows :class:`stages.unwrap.ProbeGeometry` (perspective camera
+The probe camera follows :class:`stages.unwrap_geometry.ProbeGeometry` (perspective camera
 at ``D`` sphere radii, or orthographic). The camera body is modelled as a dark
 sphere around the camera's centre of projection, seen from the probe at angular
 radius ``camera_blob_deg``: reflected rays that hit it show the body's radiance
@@ -28,7 +28,7 @@ import numpy as np
 
 from stages.errors import InputError, check_array
 from stages.latlong import check_latlong_shape
-from stages.unwrap import ProbeGeometry
+from stages.unwrap_geometry import ProbeGeometry
 
 Environment = np.ndarray | Callable[[np.ndarray], np.ndarray]
 _CHUNK_ROWS = 16
