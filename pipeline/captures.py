@@ -1,6 +1,6 @@
 """Captures in an inbox: find them, read their timestamps, load them as HDR radiance.
 
-A capture (FORMATS.md) is either a single HDR file (``.exr`` / ``.hdr``, linear
+A capture (docs/FORMATS.md) is either a single HDR file (``.exr`` / ``.hdr``, linear
 float) or an exposure bracket: frames plus a sidecar ``<stem>.bracket.json`` written
 last (the commit marker; frames without a sidecar are never looked at)::
 

@@ -1,7 +1,7 @@
 """The built-in synthetic site: a rooftop chrome-sphere camera and a city camera (issue 3, item 6).
 
 :func:`write_demo_site` writes an inbox exactly as two real cameras would leave it
-(FORMATS.md), with a known truth:
+(docs/FORMATS.md), with a known truth:
 
 - ``<root>/sky/<date>/sky_<stamp>.bracket.json`` + ``sky_<stamp>_e<k>.tif``: 16-bit TIFF
   exposure brackets (photon and read noise, clipping, quantisation) of a perspective

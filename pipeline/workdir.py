@@ -9,15 +9,15 @@ One work directory per site (``paths.work`` in the config)::
       hdr/<camera>/<key>.exr    HDR radiance of each capture (pipeline.artefacts.HdrFrame)
       unwrap/<key>.exr          sky lat-long map (pipeline.artefacts.SkyMap)
       fill/<key>.exr            filled sky lat-long map (pipeline.artefacts.SkyMap)
-      field/field.npz ...       the reflectance field (pipeline.fieldstore) and its tile checkpoints
+      field/field-<id>.relume/  the reflectance field store (pipeline.fieldstore), tile by tile
       render/<sequence>/        float EXR frames of each rendered sequence and frames.json
                                 (pipeline.artefacts.RenderedSequence)
       export/                   MP4s, contact sheets, report (HTML + JSON)
 
-``<key>`` is a capture's catalog key, ``<camera>-<first 16 hex digits of its content
-hash>``: stable across reruns and independent of arrival order. Raw captures stay in
-the inbox and are never moved, deleted or rewritten. Every file is written
-atomically (temporary name ``.<name>.tmp<pid>`` in the same folder, then rename); a
+Channel layouts and the field store's format: docs/FORMATS.md. ``<key>`` is a
+capture's catalog key, ``<camera>-<first 16 hex digits of its content hash>``: stable
+across reruns and independent of arrival order. Raw captures stay in the inbox and are
+never moved, deleted or rewritten. Every file is written atomically (temporary name ``.<name>.tmp<pid>`` in the same folder, then rename); a
 run removes the temporaries a killed run left behind before it starts.
 """
 

@@ -129,7 +129,7 @@ def test_file_source_without_images_is_a_device_error(tmp_path):
 
 @pytest.mark.parametrize("file_format", ["tiff16", "exr"])
 def test_datetime_is_written_in_the_cameras_zone(tmp_path, rng, file_format):
-    """Ingest reads DateTime in the camera's configured zone (notes/FORMATS.md): 12:00 UTC is 14:00 CEST."""
+    """Ingest reads DateTime in the camera's configured zone (docs/FORMATS.md): 12:00 UTC is 14:00 CEST."""
     sidecar = write_bracket(tmp_path, "sky", _frames(rng, n=1), file_format=file_format, zone="Europe/Zurich")
     assert sidecar.name == "sky_20260601_120000.bracket.json"  # names stay UTC
     doc = json.loads(sidecar.read_text())

@@ -1,13 +1,13 @@
 """Write one bracket into the camera's inbox: frames first, then the sidecar (the commit marker).
 
 Layout: ``<folder>/<YYYY-MM-DD>/<camera>_<YYYYmmdd_HHMMSS>_e<i>.tif`` (or ``.exr``) and
-``<camera>_<YYYYmmdd_HHMMSS>.bracket.json`` (format ``relume-bracket/1``, notes/FORMATS.md),
+``<camera>_<YYYYmmdd_HHMMSS>.bracket.json`` (format ``relume-bracket/1``, docs/FORMATS.md),
 dates in UTC. Frames and sidecar are written under hidden temporary names
 (:func:`pipeline.atomic.atomic_paths`: ``.<stem>.tmp<pid><suffix>``), renamed when every
 file of the bracket is on disk, the sidecar last, so ingestion never sees half a bracket.
 
 Each frame carries its capture facts: ``DateTime``/``Exif:DateTimeOriginal`` (the host
-clock in the camera's configured time zone, as notes/FORMATS.md has ingest read it, with
+clock in the camera's configured time zone, as docs/FORMATS.md has ingest read it, with
 ``Exif:OffsetTime`` and, in EXR, ``utcOffset``), ``ExposureTime``, the ISO
 (``Exif:ISOSpeed``; ``isoSpeed`` in EXR), the device id (``Exif:BodySerialNumber``) and,
 in ``ImageDescription``, all of them as JSON including the device timestamp.
