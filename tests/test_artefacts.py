@@ -10,8 +10,8 @@ from pipeline.artefacts import (FORMAT, HdrFrame, RenderedSequence, SkyMap, read
                                 read_rendered_sequence, read_sky_map, utc_time, write_hdr_frame,
                                 write_rendered_sequence, write_sky_map)
 from pipeline.errors import ImageFileError
-from pipeline.export import write_exr_sequence
-from pipeline.imageio import LATLONG_TEXTUREFORMAT, read_image, write_image, write_latlong_exr
+from pipeline.imageio import (LATLONG_TEXTUREFORMAT, read_image, write_exr_sequence, write_image,
+                              write_latlong_exr)
 from stages.errors import InputError
 
 WHEN = dt.datetime(2024, 6, 1, 12, 30, 5, tzinfo=dt.UTC)
