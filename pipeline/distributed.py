@@ -294,16 +294,12 @@ def fit_tiled(lights: np.ndarray, images: np.ndarray, params: Any, store_path: s
     return store.assemble()
 
 
-def _smooth_tile_task(shared: tuple, observations: np.ndarray, mask: np.ndarray | None
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One tile of the smooth model: its pixels' coefficients (one matrix product) and
-    per-pixel training error."""
-    from stages.smooth import pixel_coefficients
-    from stages.smooth.diagnostics import pixel_error
+def _smooth_tile_task(shared, observations: np.ndarray, mask: np.ndarray | None):
+    """One tile of the smooth model (:func:`stages.smooth.fit_pixels`): coefficients,
+    training error and sharp pixels."""
+    from stages.smooth import fit_pixels
 
-    basis, cells = shared
-    coeffs, scale = pixel_coefficients(basis, observations, mask)
-    return coeffs, scale, pixel_error(basis, cells, observations, coeffs, scale, mask)
+    return fit_pixels(shared, observations, mask)
 
 
 def fit_smooth_tiled(lights: np.ndarray, images: np.ndarray, params: Any,
@@ -339,7 +335,7 @@ def fit_smooth_tiled(lights: np.ndarray, images: np.ndarray, params: Any,
     -------
     stages.smooth.SmoothField, assembled from the store.
     """
-    from stages.smooth import cell_grid, cell_integrals, fit_basis, image_gram
+    from stages.smooth import fit_shared
 
     if client is not None and scheduler is not None:
         raise InputError(f"client and scheduler={scheduler!r}: give one of them, not both")
@@ -354,13 +350,12 @@ def fit_smooth_tiled(lights: np.ndarray, images: np.ndarray, params: Any,
     meta = new_meta(height, width, map_height, 2 * map_height, tile=(th, tw), fit_params=params,
                     input_hashes=hashes, provenance=dict(provenance or {}, frames=n), model="smooth")
     store = FieldStore.create(store_path, meta, exist_ok=True)
-    grid = cell_grid(map_height, params)
-    cells = cell_integrals(lights, grid)
     if store.has_basis():
-        basis = store.read_basis()
+        shared = fit_shared(lights, images, params, groups=groups, basis=store.read_basis())
         log.info("%s: shared basis found, resuming the tiles", store.path)
     else:
-        basis = fit_basis(cells, image_gram(images, mask), params, grid=grid, groups=groups)
+        shared = fit_shared(lights, images, params, mask=mask, groups=groups)
+        basis = shared.basis
         store.write_basis(basis)
         log.info("smooth fit: lambda %.3g chosen by cross-validation (%s), rank %d", basis.lam,
                  ", ".join(f"{k}: {v:.4f}" for k, v in basis.cv_curve.items()), basis.basis.shape[1])
@@ -378,14 +373,14 @@ def fit_smooth_tiled(lights: np.ndarray, images: np.ndarray, params: Any,
         store.write_smooth_tile(key, *result)
 
     if todo and (client is not None or scheduler is not None):
-        _map_tiles(store, todo, _smooth_tile_task, (basis, cells), task_args, handle,
+        _map_tiles(store, todo, _smooth_tile_task, shared, task_args, handle,
                    payload=th * tw * n * 3 * images.itemsize, client=client, scheduler=scheduler,
                    workers=workers, threads_per_worker=threads_per_worker, progress=progress,
                    resubmits=resubmits, desc="smooth tiles")
     else:
         for key in tqdm(todo, desc="smooth tiles", unit="tile", disable=not progress or not todo,
                         dynamic_ncols=True):
-            handle(key, _smooth_tile_task((basis, cells), *task_args(key)))
+            handle(key, _smooth_tile_task(shared, *task_args(key)))
     return store.assemble()
 
 

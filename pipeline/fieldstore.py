@@ -25,8 +25,12 @@ float32 ``weight_scale``), ``error`` (th, tw) float32 per-pixel fit error, plus
 shared part: the cell grid (``row_edges``, ``col_edges``), the basis ``V`` (cells, r)
 float32, the projector (3, r, N) float64 that gives a pixel's coefficients from its
 observations (so a resumed fit computes the missing tiles), the chosen ``lam``, the
-cross-validation curve and each component's energy share. Each tile file holds
-``coeffs`` (th*tw, 3, r) float16, their per-pixel float32 ``scale`` and ``error``.
+cross-validation curve, each component's energy share and (version 3) the residual
+cut of the sharp refinement. Each tile file holds ``coeffs`` (th*tw, 3, r) float16,
+their per-pixel float32 ``scale`` and ``error``, and (version 3) the tile's sharp pixels
+(:class:`stages.smooth.SharpPixels`, tile-local indices): ``sharp_pixels`` (k,) int64,
+``sharp_origin`` (k, 2) int32, ``sharp_weights`` (k, 3, w*w) float32, ``sharp_gain``
+(k, 3) float32 and ``sharp_window``. Version 2 stores (no sharp pixels) still load.
 
 Every write is atomic (temporary name, then rename), so a tile is
 done exactly when its file exists and matches the header; tiles of one store can
@@ -55,12 +59,12 @@ from pipeline.errors import FieldFormatError
 from pipeline.jsonable import jsonable
 from stages.errors import InputError
 from stages.field import KernelField, assemble_tiles, crop_field
-from stages.smooth import CellGrid, SmoothBasis, SmoothField
+from stages.smooth import CellGrid, SharpPixels, SmoothBasis, SmoothField, assemble_field
 
 log = logging.getLogger(__name__)
 
 FORMAT_NAME = "relume-field"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 HEADER_NAME = "header.json"
 BASIS_NAME = "basis.npz"
 TILE_DIR = "tiles"
@@ -538,10 +542,10 @@ class FieldStore:
     def assemble_error(self) -> np.ndarray:
         """(height, width) float32 per-pixel fit error from every tile."""
         out = np.empty((self.meta.height, self.meta.width), dtype=np.float32)
-        read = self.read_tile if self.meta.model == "kernels" else self.read_smooth_tile
         for key in self.keys():
             r0, r1, c0, c1 = self.bounds(key)
-            out[r0:r1, c0:c1] = read(key)[-1]
+            out[r0:r1, c0:c1] = (self.read_tile(key)[-1] if self.meta.model == "kernels"
+                                 else self.read_smooth_tile(key)[2])
         return out
 
     # ---- the smooth model's shared basis and coefficient tiles
@@ -563,7 +567,7 @@ class FieldStore:
                   "projector": np.asarray(basis.projector, np.float64),
                   "component_energy": np.asarray(basis.component_energy, np.float64),
                   "frame_weights": np.asarray(basis.frame_weights, np.float64),
-                  "lam": np.float64(basis.lam),
+                  "lam": np.float64(basis.lam), "sharp_cut": np.float64(basis.sharp_cut),
                   "cv_curve": np.array(json.dumps(jsonable(basis.cv_curve)))}
         buffer = io.BytesIO()
         np.savez(buffer, **arrays)
@@ -594,7 +598,8 @@ class FieldStore:
             basis = SmoothBasis(grid=grid, basis=d["basis"], projector=d["projector"],
                                 lam=float(d["lam"]), cv_curve=_cv_curve(str(d["cv_curve"])),
                                 component_energy=d["component_energy"],
-                                frame_weights=d["frame_weights"])
+                                frame_weights=d["frame_weights"],
+                                sharp_cut=float(d["sharp_cut"]) if "sharp_cut" in d else float("inf"))
         except (_NPZ_ERRORS + (json.JSONDecodeError, InputError, TypeError)) as exc:
             raise FieldFormatError(f"{path}: unreadable basis ({type(exc).__name__}: {exc})") from None
         if basis.basis.dtype != np.float32 or basis.basis.ndim != 2 or \
@@ -604,7 +609,7 @@ class FieldStore:
         return basis
 
     def write_smooth_tile(self, key: TileKey, coeffs: np.ndarray, scale: np.ndarray,
-                          error: np.ndarray) -> Path:
+                          error: np.ndarray, sharp: SharpPixels) -> Path:
         """Write one tile of smooth-model coefficients atomically.
 
         Parameters
@@ -613,6 +618,7 @@ class FieldStore:
         coeffs : (th*tw, 3, r) float16, per pixel and channel the coefficients on the basis.
         scale : (th*tw,) float32, per-pixel scale (coefficient = coeffs * scale).
         error : (th, tw) per-pixel fit error (stored float32).
+        sharp : SharpPixels of the tile, tile-local indices.
         """
         self._check_model("smooth")
         r0, r1, c0, c1 = self.bounds(key)
@@ -626,15 +632,22 @@ class FieldStore:
         err = np.asarray(error, dtype=np.float32)
         if err.shape != (r1 - r0, c1 - c0):
             raise InputError(f"tile {key}: error of shape {err.shape}, expected {(r1 - r0, c1 - c0)}")
+        if not isinstance(sharp, SharpPixels) or (sharp.count and sharp.pixels.max() >= n):
+            raise InputError(f"tile {key}: sharp pixels must be SharpPixels with tile-local indices "
+                             f"below {n}")
         arrays = {"format_version": np.int64(FORMAT_VERSION), "fingerprint": np.array(self._fingerprint),
                   "bounds": np.array([r0, r1, c0, c1], dtype=np.int64), "coeffs": coeffs,
-                  "scale": scale, "error": err}
+                  "scale": scale, "error": err, "sharp_pixels": sharp.pixels,
+                  "sharp_origin": sharp.origin, "sharp_weights": sharp.weights,
+                  "sharp_gain": sharp.gain, "sharp_window": np.int64(sharp.window)}
         buffer = io.BytesIO()
         np.savez(buffer, **arrays)
         return atomic_write_bytes(self.tile_path(key), buffer.getvalue())
 
-    def read_smooth_tile(self, key: TileKey) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(coeffs (th*tw, 3, r) float16, scale (th*tw,) float32, error (th, tw) float32)``."""
+    def read_smooth_tile(self, key: TileKey
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, SharpPixels]:
+        """``(coeffs (th*tw, 3, r) float16, scale (th*tw,) float32, error (th, tw) float32,
+        sharp pixels (tile-local indices; none in a version 2 tile))``."""
         self._check_model("smooth")
         path = self.tile_path(key)
         r0, r1, c0, c1 = self.bounds(key)
@@ -656,7 +669,7 @@ class FieldStore:
                                    f"for a {r1 - r0}x{c1 - c0} tile)")
         if not (np.isfinite(coeffs).all() and np.isfinite(scale).all()):
             raise FieldFormatError(f"{path}: non-finite coefficients")
-        return coeffs, scale, error
+        return coeffs, scale, error, _tile_sharp(path, data, n)
 
     def _assemble_smooth(self) -> SmoothField:
         basis = self.read_basis()
@@ -665,18 +678,21 @@ class FieldStore:
         coeffs = np.zeros((n, 3, r), dtype=np.float16)
         scale = np.zeros(n, dtype=np.float32)
         pixel = np.arange(n).reshape(self.meta.height, self.meta.width)
+        sharp = []
         for key in self.keys():
             r0, r1, c0, c1 = self.bounds(key)
-            c, s, _ = self.read_smooth_tile(key)
+            c, s, _, tile_sharp = self.read_smooth_tile(key)
             if c.shape[2] != r:
                 raise FieldFormatError(f"{self.tile_path(key)}: rank {c.shape[2]}, the basis has {r}")
             idx = pixel[r0:r1, c0:c1].ravel()
             coeffs[idx] = c
             scale[idx] = s
-        return SmoothField(height=self.meta.height, width=self.meta.width,
-                           map_height=self.meta.map_height, map_width=self.meta.map_width,
-                           grid=basis.grid, basis=basis.basis, coeffs=coeffs, scale=scale,
-                           lam=basis.lam)
+            sharp.append(dataclasses.replace(tile_sharp, pixels=idx[tile_sharp.pixels]))
+        windows = {p.window for p in sharp if p.count}
+        if len(windows) > 1:
+            raise FieldFormatError(f"{self.path}: tiles hold sharp windows of sizes {sorted(windows)}")
+        return assemble_field(basis, self.meta.height, self.meta.width, coeffs, scale, sharp,
+                              windows.pop() if windows else 0)
 
     def covered(self) -> np.ndarray:
         """(height, width) bool: pixels the field models (own kernels, or a non-zero
@@ -735,6 +751,27 @@ def save_field(path: str | os.PathLike, field: KernelField, meta: FieldMeta, *,
             r0, r1, c0, c1 = store.bounds(key)
             store.write_tile(key, crop_field(field, r0, r1, c0, c1), error[r0:r1, c0:c1])
     return FieldStore(path, meta)
+
+
+def _tile_sharp(path: Path, data: dict[str, np.ndarray], n: int) -> SharpPixels:
+    """The sharp pixels of a smooth tile's arrays (none in a version 2 tile), checked."""
+    from stages.smooth.sharp import no_sharp_pixels
+
+    if "sharp_pixels" not in data:
+        return no_sharp_pixels(0)
+    try:
+        sharp = SharpPixels(data["sharp_pixels"], data["sharp_origin"], data["sharp_weights"],
+                            data["sharp_gain"], int(data["sharp_window"]))
+    except KeyError as exc:
+        raise FieldFormatError(f"{path}: tile lacks {exc.args[0]}") from None
+    k, w = sharp.count, sharp.window
+    if (sharp.pixels.dtype != np.int64 or sharp.origin.shape != (k, 2) or sharp.origin.dtype != np.int32
+            or sharp.weights.shape != (k, 3, w * w) or sharp.weights.dtype != np.float32
+            or sharp.gain.shape != (k, 3) or sharp.gain.dtype != np.float32
+            or (k and (sharp.pixels.min() < 0 or sharp.pixels.max() >= n))
+            or not (np.isfinite(sharp.weights).all() and np.isfinite(sharp.gain).all())):
+        raise FieldFormatError(f"{path}: sharp pixel arrays do not match ({k} pixels, window {w})")
+    return sharp
 
 
 def load_field(path: str | os.PathLike) -> tuple[KernelField | SmoothField, FieldMeta]:

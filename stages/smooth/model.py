@@ -23,13 +23,15 @@ float16 with a per-pixel float32 scale. Rendering a light l is then ``max(0, C_c
 
 Everything per pixel is one matrix product against N x r or N x N matrices, so the
 image side parallelises by tiles: :func:`image_gram` of disjoint tiles add up, and
-:func:`pixel_coefficients` runs per tile with the shared :class:`SmoothBasis`.
+:func:`pixel_coefficients` runs per tile with the shared :class:`SmoothBasis`
+(:mod:`stages.smooth.fit` puts the whole fit together).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -38,6 +40,9 @@ from stages.latlong import check_latlong_shape
 from stages.smooth._half import to_half
 from stages.smooth.grid import CellGrid, cell_grid, cell_integrals
 from stages.smooth.params import SmoothParams
+
+if TYPE_CHECKING:
+    from stages.smooth.sharp import SharpPixels  # noqa: F401 (annotation only: sharp imports this module)
 
 _PIXEL_CHUNK = 8192  # pixels per matrix product (bounds the float64 temporaries)
 
@@ -58,6 +63,8 @@ class SmoothBasis:
     component_energy : (r,) float64, share of the weighted transport energy (trace of
         the compressed Gram) each component holds, descending.
     frame_weights : (N,) float64, the frame weights f used.
+    sharp_cut : float, training residual above which a pixel is a candidate for the
+        sharp refinement (:func:`stages.smooth.sharp.sharp_cut`); inf: none is.
     """
 
     grid: CellGrid
@@ -67,6 +74,7 @@ class SmoothBasis:
     cv_curve: dict
     component_energy: np.ndarray
     frame_weights: np.ndarray
+    sharp_cut: float = float("inf")
 
     @property
     def rank(self) -> int:
@@ -88,6 +96,8 @@ class SmoothField:
         (masked pixels zero); pixels row-major.
     scale : (height * width,) float32, per-pixel scale: coefficients = ``coeffs * scale``.
     lam : float, the smoothness weight of the fit.
+    sharp : SharpPixels or None, the pixels refined at texel resolution
+        (:mod:`stages.smooth.sharp`, image indices); None: none.
     """
 
     height: int
@@ -99,6 +109,7 @@ class SmoothField:
     coeffs: np.ndarray
     scale: np.ndarray
     lam: float
+    sharp: SharpPixels | None = None
 
     @property
     def rank(self) -> int:
@@ -106,9 +117,10 @@ class SmoothField:
         return int(self.basis.shape[1])
 
     def nbytes(self) -> int:
-        """Bytes of the field's arrays (coefficients, scales, basis, cell edges)."""
+        """Bytes of the field's arrays (coefficients, scales, basis, cell edges, sharp pixels)."""
         return int(self.coeffs.nbytes + self.scale.nbytes + self.basis.nbytes
-                   + self.grid.row_edges.nbytes + self.grid.col_edges.nbytes)
+                   + self.grid.row_edges.nbytes + self.grid.col_edges.nbytes
+                   + (0 if self.sharp is None else self.sharp.nbytes()))
 
 
 def _progress(progress: Callable[[str], None] | None, message: str) -> None:
@@ -280,6 +292,15 @@ def _folds(n: int, groups: np.ndarray | None, blocks: int) -> list[np.ndarray]:
     return [np.flatnonzero(g == label) for label in labels]
 
 
+def fold_labels(n: int, groups: np.ndarray | None, blocks: int) -> np.ndarray:
+    """(n,) int64 cross-validation block of each frame, 0 .. n_blocks - 1: one per group
+    (day), or ``blocks`` contiguous blocks in frame order (as the choice of lambda)."""
+    labels = np.empty(n, np.int64)
+    for k, held in enumerate(_folds(n, groups, blocks)):
+        labels[held] = k
+    return labels
+
+
 def _held_out_errors(aq, evals, f, gram, lambdas, train, held) -> dict:
     """Per lambda, (len(held),) image relative RMS of the held-out frames of the fit on ``train``.
 
@@ -364,7 +385,7 @@ def _principal(Y: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fit_basis(cells: np.ndarray, gram: np.ndarray, params: SmoothParams, *, grid: CellGrid,
-              groups: np.ndarray | None = None,
+              groups: np.ndarray | None = None, cv_gram: np.ndarray | None = None,
               progress: Callable[[str], None] | None = None) -> SmoothBasis:
     """The shared part of the smooth fit: frame weights, lambda, transport operator, basis.
 
@@ -379,6 +400,8 @@ def fit_basis(cells: np.ndarray, gram: np.ndarray, params: SmoothParams, *, grid
     groups : (N,) int, optional, time block (e.g. day) of each frame for
         leave-one-group-out cross-validation; None: ``params.cv_blocks`` contiguous
         blocks in frame order. Unused when ``params.lam`` is set.
+    cv_gram : (3, N, N) float64, optional, the Grams that score the cross-validation
+        (default ``gram``): e.g. those of the pixels the smooth model is meant for.
     progress : callable(str), optional, receives one line per lambda tried.
 
     Returns
@@ -404,7 +427,7 @@ def fit_basis(cells: np.ndarray, gram: np.ndarray, params: SmoothParams, *, grid
         raise InputError("cells/gram: every weighted training light is black (or every frame "
                          "of the fitted pixels is); nothing to fit")
     if params.lam is None:
-        curve = _cv_curve(aq, evals, f, gram, params.lambdas,
+        curve = _cv_curve(aq, evals, f, gram if cv_gram is None else cv_gram, params.lambdas,
                           _folds(n, groups, params.cv_blocks), progress)
         lam = min(curve, key=curve.get)
         _progress(progress, f"smooth fit: chose lambda {lam:g}")
@@ -465,38 +488,3 @@ def pixel_coefficients(basis: SmoothBasis, images: np.ndarray, mask: np.ndarray 
         coeffs[sel] = to_half(C)
         scale[sel] = top
     return coeffs, scale
-
-
-def fit_smooth(lights: np.ndarray, images: np.ndarray, params: SmoothParams, *,
-               mask: np.ndarray | None = None, groups: np.ndarray | None = None,
-               progress: Callable[[str], None] | None = None) -> tuple[SmoothField, SmoothBasis]:
-    """The whole smooth fit in one process.
-
-    Parameters
-    ----------
-    lights : (N, h, 2h, 3) finite float, linear radiance lat-long training maps.
-    images : (N, H, W, 3) float, the scene under each light.
-    params : SmoothParams
-    mask : (H, W) bool, optional, True = fit this pixel.
-    groups : (N,) int, optional, time block (day) of each frame for cross-validation.
-    progress : callable(str), optional.
-
-    Returns
-    -------
-    (SmoothField of the H x W image, its SmoothBasis).
-    """
-    lights = check_array("lights", lights, ndim=4, last=3, finite=True)
-    h, _ = check_latlong_shape("lights", lights.shape)
-    images = _check_images(images)
-    if images.shape[0] != lights.shape[0]:
-        raise InputError(f"images: expected {lights.shape[0]} frames to match lights, "
-                         f"got {images.shape[0]}")
-    grid = cell_grid(h, params)
-    cells = cell_integrals(lights, grid)
-    gram = image_gram(images, mask)
-    basis = fit_basis(cells, gram, params, grid=grid, groups=groups, progress=progress)
-    coeffs, scale = pixel_coefficients(basis, images, mask)
-    field = SmoothField(height=images.shape[1], width=images.shape[2], map_height=grid.map_height,
-                        map_width=grid.map_width, grid=grid, basis=basis.basis, coeffs=coeffs,
-                        scale=scale, lam=basis.lam)
-    return field, basis

@@ -53,6 +53,14 @@ class SmoothParams:
     cv_blocks : int
         Contiguous blocks of frames (in frame order) for cross-validation when no
         groups (days) are given; >= 2.
+    sharp_window : int
+        Side in texels of the window in which pixels sharper than a cell (mirror-like) are
+        refined at the training maps' resolution (:mod:`stages.smooth.sharp`); 0: no
+        refinement.
+    sharp_factor : float
+        A pixel is a candidate for that refinement when its training residual exceeds
+        this many times the median fitted pixel's (> 0); it keeps the refinement only
+        if its held-out error drops.
     seed : int
         Seed (the fit is deterministic; kept for the config's record).
     """
@@ -66,6 +74,8 @@ class SmoothParams:
     frame_weighting: str = "median_norm"
     ridge: float = 1e-6
     cv_blocks: int = 5
+    sharp_window: int = 5
+    sharp_factor: float = 2.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -84,4 +94,6 @@ class SmoothParams:
         validate_method("frame_weighting", self.frame_weighting, SMOOTH_FRAME_WEIGHTINGS)
         _check_positive("ridge", self.ridge)
         _check_int("cv_blocks", self.cv_blocks, 2)
+        _check_int("sharp_window", self.sharp_window, 0)
+        _check_positive("sharp_factor", self.sharp_factor)
         _check_int("seed", self.seed, 0)

@@ -20,11 +20,11 @@ import numba
 import numpy as np
 
 from stages.errors import InputError, check_array
-from stages.latlong import check_latlong_shape
-from stages.latlong import resample_latlong
+from stages.latlong import check_latlong_shape, resample_latlong
 from stages.smooth._half import from_half
-from stages.smooth.grid import cell_integrals
+from stages.smooth.grid import CellGrid, cell_integrals
 from stages.smooth.model import SmoothBasis, SmoothField
+from stages.smooth.sharp import apply_sharp, texel_powers
 
 _PIXEL_CHUNK = 16384   # pixels whose float16 coefficients are widened at once
 _RENDER_CHUNK = 4096   # pixels per parallel work item of the fused render
@@ -69,15 +69,21 @@ def project_lights(model: SmoothField | SmoothBasis, lights: np.ndarray) -> np.n
     """
     if not isinstance(model, (SmoothField, SmoothBasis)):
         raise InputError(f"model: expected a SmoothField or SmoothBasis, got {type(model).__name__}")
+    return _project(model, _on_grid(model.grid, lights))
+
+
+def _on_grid(grid: CellGrid, lights: np.ndarray) -> np.ndarray:
+    """(F, h, 2h, 3) the lights at the grid's map size (resampled when needed)."""
     arr = check_array("lights", lights, finite=True)
     if arr.ndim not in (3, 4) or arr.shape[-1] != 3:
         raise InputError(f"lights: expected (h, 2h, 3) or (F, h, 2h, 3), got shape {arr.shape}")
     stack = arr[None] if arr.ndim == 3 else arr
     h, _ = check_latlong_shape("lights", stack.shape)
-    grid = model.grid
-    if h != grid.map_height:
-        stack = resample_latlong(stack, grid.map_height)
-    cells = cell_integrals(stack, grid)                              # (F, n_cells, 3) float64
+    return stack if h == grid.map_height else resample_latlong(stack, grid.map_height)
+
+
+def _project(model: SmoothField | SmoothBasis, stack: np.ndarray) -> np.ndarray:
+    cells = cell_integrals(stack, model.grid)                        # (F, n_cells, 3) float64
     return np.einsum("fmc,mk->fck", cells, model.basis.astype(np.float64)).astype(np.float32)
 
 
@@ -138,7 +144,8 @@ def render_smooth_batch(field: SmoothField, lights: np.ndarray, *, batch: int = 
 
     Returns
     -------
-    (F, H, W, 3) float32, ``max(0, C_p . v)``; masked pixels 0.
+    (F, H, W, 3) float32, ``max(0, C_p . v)``, refined where the field has sharp pixels
+    (:func:`stages.smooth.sharp.apply_sharp`); masked pixels 0.
     """
     if not isinstance(field, SmoothField):
         raise InputError(f"field: expected a SmoothField, got {type(field).__name__}")
@@ -152,7 +159,8 @@ def render_smooth_batch(field: SmoothField, lights: np.ndarray, *, batch: int = 
                          f"{getattr(negatives, 'dtype', type(negatives).__name__)} "
                          f"{getattr(negatives, 'shape', '')}")
     coeffs = _plan_for(field, plan).coeffs
-    v = np.ascontiguousarray(project_lights(field, arr))             # (F, 3, r)
+    stack = _on_grid(field.grid, arr)
+    v = np.ascontiguousarray(_project(field, stack))                 # (F, 3, r)
     n_pix = field.height * field.width
     out = np.empty((n_frames, n_pix, 3), dtype=np.float32)
     counts = np.zeros(n_frames, dtype=np.int64)
@@ -171,6 +179,10 @@ def render_smooth_batch(field: SmoothField, lights: np.ndarray, *, batch: int = 
                 counts[f0:f1] += np.count_nonzero(values < 0, axis=1)
                 np.maximum(values, 0.0, out=values)
                 out[f0:f1, p0:p1, c] = values
+    if field.sharp is not None and field.sharp.count:
+        for f0 in range(0, n_frames, batch):
+            f1 = min(f0 + batch, n_frames)
+            apply_sharp(field.sharp, texel_powers(stack[f0:f1], field.grid), out[f0:f1])
     if negatives is not None:
         negatives[:] = counts
     return out.reshape(n_frames, field.height, field.width, 3)

@@ -1,0 +1,193 @@
+"""The whole smooth fit (issue 10): the shared part once, then every tile of pixels.
+
+:func:`fit_shared` computes what every pixel shares (lambda, the basis, the residual cut
+of the sharp refinement) from the lights, the image Grams and a fixed sample of pixels;
+:func:`fit_pixels` then fits one tile (coefficients, training error, sharp pixels) with
+nothing but the shared part and the tile's own observations, so tiles may run anywhere
+(:func:`pipeline.distributed.fit_smooth_tiled`). :func:`fit_smooth` is both in one process.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from stages.errors import InputError, check_array
+from stages.latlong import check_latlong_shape
+from stages.smooth.diagnostics import pixel_error
+from stages.smooth.grid import CellGrid, cell_grid, cell_integrals
+from stages.smooth.model import (SmoothBasis, SmoothField, fit_basis, fold_labels, image_gram,
+                                 pixel_coefficients)
+from stages.smooth.params import SmoothParams
+from stages.smooth.sharp import (SharpPixels, concatenate_sharp, no_sharp_pixels, refine_sharp,
+                                 sharp_cut, texel_powers)
+
+
+@dataclass(frozen=True)
+class SharedFit:
+    """What every tile of a smooth fit needs besides its own observations.
+
+    Attributes
+    ----------
+    basis : SmoothBasis (with its ``sharp_cut``).
+    cells : (N, n_cells, 3) float64 cell integrals of the training lights.
+    texels : (N, band, 2h, 3) float32 texel powers of the training lights (empty when
+        the sharp refinement is off).
+    folds : (N,) int64 cross-validation block of each frame.
+    params : SmoothParams
+    """
+
+    basis: SmoothBasis
+    cells: np.ndarray
+    texels: np.ndarray
+    folds: np.ndarray
+    params: SmoothParams
+
+
+def fit_shared(lights: np.ndarray, images: np.ndarray, params: SmoothParams, *,
+               gram: np.ndarray | None = None, mask: np.ndarray | None = None,
+               groups: np.ndarray | None = None, basis: SmoothBasis | None = None,
+               progress: Callable[[str], None] | None = None) -> SharedFit:
+    """The shared part of a smooth fit.
+
+    With the sharp refinement on and lambda cross-validated, lambda is chosen twice:
+    first on every fitted pixel, then (once the residual cut is known) on the pixels the
+    smooth model is meant for: a fixed sample of fitted pixels less the sharp
+    candidates, whose held-out error would otherwise decide lambda (mirror pixels
+    dominate it); the basis itself always comes from the Grams of every fitted pixel.
+
+    Parameters
+    ----------
+    lights : (N, h, 2h, 3) finite float, the training maps.
+    images : (N, H, W, 3) float, the training images.
+    params : SmoothParams
+    gram : (3, N, N) float64 image Grams of the fitted pixels (:func:`image_gram`),
+        computed here when None.
+    mask : (H, W) bool, optional, True = fitted pixel.
+    groups : (N,) int, optional, time block (day) of each frame.
+    basis : SmoothBasis, optional, a basis already fitted (a resumed fit): only the
+        lights' tables are rebuilt.
+    progress : callable(str), optional.
+
+    Returns
+    -------
+    SharedFit
+    """
+    lights = check_array("lights", lights, ndim=4, last=3, finite=True)
+    h, _ = check_latlong_shape("lights", lights.shape)
+    grid = cell_grid(h, params)
+    cells = cell_integrals(lights, grid)
+    texels = texel_powers(lights, grid) if params.sharp_window else np.zeros((len(lights), 0, 0, 3),
+                                                                               np.float32)
+    folds = fold_labels(len(lights), groups, params.cv_blocks)
+    if basis is None:
+        basis = _shared_basis(cells, images, params, grid, gram, mask, groups, progress)
+    return SharedFit(basis, cells, texels, folds, params)
+
+
+def _shared_basis(cells, images, params, grid, gram, mask, groups, progress) -> SmoothBasis:
+    gram = image_gram(images, mask) if gram is None else gram
+    basis = fit_basis(cells, gram, params, grid=grid, groups=groups, progress=progress)
+    if not params.sharp_window:
+        return basis
+    sample = _pixel_sample(images, mask)
+    cut = sharp_cut(basis, cells, sample, None, params)
+    if params.lam is None and np.isfinite(cut):
+        coeffs, scale = pixel_coefficients(basis, sample)
+        smooth_pixels = pixel_error(basis, cells, sample, coeffs, scale)[0] <= cut
+        if smooth_pixels.any():
+            _say(progress, f"smooth fit: lambda again without the {int((~smooth_pixels).sum())} of "
+                           f"{smooth_pixels.size} sampled pixels that are sharp candidates")
+            basis = fit_basis(cells, gram, params, grid=grid, groups=groups, progress=progress,
+                              cv_gram=image_gram(sample, smooth_pixels[None]))
+            cut = sharp_cut(basis, cells, sample, None, params)
+    return replace(basis, sharp_cut=cut)
+
+
+def _say(progress, message: str) -> None:
+    if progress is not None:
+        progress(message)
+
+
+def _pixel_sample(images: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+    """(N, 1, k, 3) up to :data:`stages.smooth.sharp.CUT_SAMPLE` fitted pixels, evenly in raster order."""
+    from stages.smooth.sharp import CUT_SAMPLE
+
+    n, h, w, _ = images.shape
+    fitted = np.flatnonzero(np.ones(h * w, bool) if mask is None else np.asarray(mask, bool).ravel())
+    if len(fitted) > CUT_SAMPLE:
+        fitted = np.unique(fitted[np.linspace(0, len(fitted) - 1, CUT_SAMPLE).astype(np.int64)])
+    return np.ascontiguousarray(images.reshape(n, h * w, 3)[:, fitted][:, None])
+
+
+def fit_pixels(shared: SharedFit, images: np.ndarray, mask: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, SharpPixels]:
+    """One tile of a smooth fit.
+
+    Parameters
+    ----------
+    shared : SharedFit
+    images : (N, h, w, 3) float, the tile under the N training lights.
+    mask : (h, w) bool, optional, True = fitted pixel.
+
+    Returns
+    -------
+    coeffs : (h*w, 3, r) float16, scale : (h*w,) float32 (:func:`pixel_coefficients`),
+    error : (h, w) float32 training residual (:func:`pixel_error`; of the refined
+        prediction at sharp pixels),
+    sharp : SharpPixels with tile-local indices.
+    """
+    if not isinstance(shared, SharedFit):
+        raise InputError(f"shared: expected a SharedFit, got {type(shared).__name__}")
+    coeffs, scale = pixel_coefficients(shared.basis, images, mask)
+    error = pixel_error(shared.basis, shared.cells, images, coeffs, scale, mask)
+    if not shared.params.sharp_window:
+        return coeffs, scale, error, no_sharp_pixels(0)
+    sharp, refined = refine_sharp(shared.basis, shared.cells, shared.texels, shared.folds, images,
+                                  coeffs, scale, error, shared.params)
+    error.reshape(-1)[sharp.pixels] = refined
+    return coeffs, scale, error, sharp
+
+
+def fit_smooth(lights: np.ndarray, images: np.ndarray, params: SmoothParams, *,
+               mask: np.ndarray | None = None, groups: np.ndarray | None = None,
+               progress: Callable[[str], None] | None = None) -> tuple[SmoothField, SmoothBasis]:
+    """The whole smooth fit in one process.
+
+    Parameters
+    ----------
+    lights : (N, h, 2h, 3) finite float, linear radiance lat-long training maps.
+    images : (N, H, W, 3) float, the scene under each light.
+    params : SmoothParams
+    mask : (H, W) bool, optional, True = fit this pixel.
+    groups : (N,) int, optional, time block (day) of each frame for cross-validation.
+    progress : callable(str), optional.
+
+    Returns
+    -------
+    (SmoothField of the H x W image, its SmoothBasis).
+    """
+    lights = check_array("lights", lights, ndim=4, last=3, finite=True)
+    images = check_array("images", images, ndim=4, last=3)
+    if images.shape[0] != lights.shape[0]:
+        raise InputError(f"images: expected {lights.shape[0]} frames to match lights, "
+                         f"got {images.shape[0]}")
+    shared = fit_shared(lights, images, params, mask=mask, groups=groups, progress=progress)
+    coeffs, scale, _, sharp = fit_pixels(shared, images, mask)
+    if params.sharp_window:
+        _say(progress, f"smooth fit: {sharp.count} pixels refined at texel resolution")
+    return assemble_field(shared.basis, images.shape[1], images.shape[2], coeffs, scale,
+                          [sharp], params.sharp_window), shared.basis
+
+
+def assemble_field(basis: SmoothBasis, height: int, width: int, coeffs: np.ndarray,
+                   scale: np.ndarray, sharp: list[SharpPixels], window: int) -> SmoothField:
+    """A SmoothField from its basis, every pixel's coefficients and the sharp pixels of
+    its tiles (image indices) refined in windows of ``window`` texels (0: refinement off)."""
+    grid: CellGrid = basis.grid
+    return SmoothField(height=height, width=width, map_height=grid.map_height,
+                       map_width=grid.map_width, grid=grid, basis=basis.basis, coeffs=coeffs,
+                       scale=scale, lam=basis.lam,
+                       sharp=concatenate_sharp(sharp, window) if window else None)

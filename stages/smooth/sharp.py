@@ -1,0 +1,379 @@
+"""Sharp pixels: a texel-resolution refinement where a pixel's response is sharper than a cell
+(issue 10, item 7).
+
+A mirror-like pixel sees the sky through a solid angle far smaller than a 5.6-degree cell:
+its value is the radiance of one texel, and no smooth transport over cells reproduces a
+cloud's edge passing through it. For those pixels alone the smooth prediction is refined:
+
+1. **Candidates**: fitted pixels whose training residual under the smooth model
+   (:func:`stages.smooth.diagnostics.pixel_error`) exceeds ``sharp_factor`` times the
+   median fitted pixel's (:func:`sharp_cut`, from a fixed sample of pixels, so every tile
+   uses the same cut).
+2. **Window**: the texel whose power ``L omega`` correlates best over the training frames
+   with the pixel's value (luminance: sum of channels), found coarse to fine (the best
+   cell, then the texels of the 3 x 3 cells round it); a ``w x w`` window of texels
+   centred on it (rows clamped to the covered band, columns wrapping in longitude).
+3. **Fit**: per channel, non-negative least squares (:mod:`stages.nnls`) of the pixel's
+   weighted observations on the window's texel powers and the smooth model's own
+   (clipped) prediction: ``b ~ g s + sum_t w_t (L omega)_t`` with ``g, w >= 0``, so the
+   refinement can always fall back to the smooth model (``g = 1, w = 0``).
+4. **Kept only if held-out error drops**: each time block (day) is predicted by the fit on
+   the others; the pixel keeps its refinement only when the sum over blocks and channels
+   of those errors is below the smooth model's error on the same frames. The smooth
+   model saw those frames, so the test favours it: a refinement is kept only where it
+   clearly generalises.
+
+Rendering (:func:`apply_sharp`) replaces a refined pixel's value ``s`` (the smooth
+render, already clipped at 0) by ``g s + sum_t w_t (L omega)_t``: non-negative by
+construction, a few texel reads per pixel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numba
+import numpy as np
+
+from stages.errors import InputError, check_array
+from stages.latlong import check_latlong_shape, solid_angles
+from stages.nnls import _nnls_gram
+from stages.smooth._half import from_half
+from stages.smooth.diagnostics import pixel_error
+from stages.smooth.grid import CellGrid
+from stages.smooth.model import SmoothBasis, pixel_coefficients
+from stages.smooth.params import SmoothParams
+
+#: Pixels sampled (evenly over the fitted ones) for the cut and for the choice of lambda.
+CUT_SAMPLE = 20000
+
+
+@dataclass(frozen=True)
+class SharpPixels:
+    """The refined pixels of a smooth field (or of one tile of it).
+
+    Attributes
+    ----------
+    pixels : (k,) int64, flat row-major indices of the refined pixels, ascending.
+    origin : (k, 2) int32, each window's first texel (row, column) on the training map.
+    weights : (k, 3, window * window) float32, per channel the window texels' weights
+        (applied to texel power: radiance x sr), row-major in the window; >= 0.
+    gain : (k, 3) float32, per channel the weight of the smooth prediction; >= 0.
+    window : int, the window's side in texels.
+    """
+
+    pixels: np.ndarray
+    origin: np.ndarray
+    weights: np.ndarray
+    gain: np.ndarray
+    window: int
+
+    @property
+    def count(self) -> int:
+        """k, the number of refined pixels."""
+        return int(self.pixels.shape[0])
+
+    def nbytes(self) -> int:
+        """Bytes of the arrays."""
+        return int(self.pixels.nbytes + self.origin.nbytes + self.weights.nbytes + self.gain.nbytes)
+
+
+def no_sharp_pixels(window: int) -> SharpPixels:
+    """An empty refinement (no pixel refined)."""
+    return SharpPixels(np.zeros(0, np.int64), np.zeros((0, 2), np.int32),
+                       np.zeros((0, 3, window * window), np.float32), np.zeros((0, 3), np.float32),
+                       int(window))
+
+
+def concatenate_sharp(parts: list[SharpPixels], window: int) -> SharpPixels:
+    """One refinement from disjoint parts (e.g. tiles with image indices), sorted by pixel."""
+    parts = [p for p in parts if p.count]
+    if not parts:
+        return no_sharp_pixels(window)
+    pixels = np.concatenate([p.pixels for p in parts])
+    order = np.argsort(pixels, kind="stable")
+    return SharpPixels(pixels[order], np.concatenate([p.origin for p in parts])[order],
+                       np.concatenate([p.weights for p in parts])[order],
+                       np.concatenate([p.gain for p in parts])[order], int(window))
+
+
+def texel_powers(lights: np.ndarray, grid: CellGrid) -> np.ndarray:
+    """Power of every texel of the grid's covered band: radiance x texel solid angle.
+
+    Parameters
+    ----------
+    lights : (N, h, 2h, 3) finite float lat-long maps of the grid's size.
+    grid : CellGrid
+
+    Returns
+    -------
+    (N, band, 2h, 3) float32, radiance x sr (band = the covered rows).
+    """
+    arr = check_array("lights", lights, ndim=4, last=3, finite=True)
+    h, w = check_latlong_shape("lights", arr.shape)
+    if (h, w) != (grid.map_height, grid.map_width):
+        raise InputError(f"lights: the cell grid is on {grid.map_width}x{grid.map_height} maps, "
+                         f"got {w}x{h} (shape {arr.shape})")
+    band = int(grid.row_edges[-1])
+    omega = solid_angles(h)[:band, None, None].astype(np.float32)
+    return np.ascontiguousarray(arr[:, :band].astype(np.float32) * omega)
+
+
+def _smooth_prediction(basis: SmoothBasis, cells: np.ndarray, coeffs: np.ndarray,
+                       scale: np.ndarray) -> np.ndarray:
+    """(N, k, 3) float64 ``max(0, A_c V C_c)`` of k pixels (their float16 coefficients, as rendered)."""
+    c = from_half(coeffs, scale[:, None, None]).astype(np.float64)     # (k, 3, r)
+    v = basis.basis.astype(np.float64)
+    out = np.empty((cells.shape[0], len(scale), 3))
+    for ch in range(3):
+        out[:, :, ch] = (cells[:, :, ch] @ v) @ c[:, ch, :].T
+    return np.maximum(out, 0.0)
+
+
+def sharp_cut(basis: SmoothBasis, cells: np.ndarray, images: np.ndarray,
+              mask: np.ndarray | None, params: SmoothParams) -> float:
+    """The residual above which a pixel is a candidate for refinement (step 1).
+
+    Parameters
+    ----------
+    basis : SmoothBasis of the fit.
+    cells : (N, n_cells, 3) float64 cell integrals of the training lights.
+    images : (N, h, w, 3) float, training observations of the pixels the cut is taken
+        from (e.g. a sample of the fitted pixels, :func:`stages.smooth.fit.fit_shared`).
+    mask : (h, w) bool, optional, the fitted pixels among them.
+    params : SmoothParams (``sharp_factor``; ``sharp_window`` 0 disables refinement).
+
+    Returns
+    -------
+    float: ``sharp_factor`` x the median training residual of the lit fitted pixels;
+    ``inf`` when refinement is off or no fitted pixel is lit.
+    """
+    if params.sharp_window == 0:
+        return float("inf")
+    coeffs, scale = pixel_coefficients(basis, images, mask)
+    error = pixel_error(basis, cells, images, coeffs, scale, mask).ravel()
+    lit = error[scale > 0]
+    return float(params.sharp_factor * np.median(lit)) if len(lit) else float("inf")
+
+
+@numba.njit(parallel=True, cache=True)
+def _best_texels(lum, centred, row_lo, row_hi, col_lo, col_n, out):
+    """out[p] = (row, col) of the texel in rows [row_lo, row_hi) x columns col_lo + [0, col_n)
+    (wrapping) whose centred, normalised luminance ``lum`` (N, band, W) best correlates
+    with ``centred[:, p]``."""
+    n, _, width = lum.shape
+    for p in numba.prange(out.shape[0]):
+        best = -np.inf
+        for r in range(row_lo[p], row_hi[p]):
+            for j in range(col_n[p]):
+                c = (col_lo[p] + j) % width
+                acc = 0.0
+                for i in range(n):
+                    acc += lum[i, r, c] * centred[i, p]
+                if acc > best:
+                    best = acc
+                    out[p, 0] = r
+                    out[p, 1] = c
+
+
+@numba.njit(parallel=True, cache=True)
+def _fit_windows(texels, smooth, obs, f, fold, n_folds, origin, window, weights, cv_sharp, cv_smooth):
+    """Per pixel p and channel: NNLS of ``f b`` on ``f [window texels, smooth]`` (weights[p, c]),
+    and the summed held-out errors of the per-fold fits (cv_sharp[p]) and of the smooth
+    prediction on the same frames (cv_smooth[p])."""
+    n = obs.shape[0]
+    width = texels.shape[2]
+    m = window * window + 1
+    for p in numba.prange(obs.shape[1]):
+        X = np.empty((n, m))
+        G = np.empty((m, m))
+        Gt = np.empty((m, m))
+        h = np.empty(m)
+        ht = np.empty(m)
+        x = np.empty(m)
+        d = np.empty(m)
+        passive = np.empty(m, np.bool_)
+        idx = np.empty(m, np.int64)
+        L = np.empty((m, m))
+        y = np.empty(m)
+        blocked = np.empty(m, np.bool_)
+        for c in range(3):
+            for i in range(n):
+                k = 0
+                for a in range(window):
+                    for b in range(window):
+                        X[i, k] = f[i] * texels[i, origin[p, 0] + a, (origin[p, 1] + b) % width, c]
+                        k += 1
+                X[i, m - 1] = f[i] * smooth[i, p, c]
+            for j in range(m):
+                for k in range(j + 1):
+                    acc = 0.0
+                    for i in range(n):
+                        acc += X[i, j] * X[i, k]
+                    G[j, k] = acc
+                    G[k, j] = acc
+                acc = 0.0
+                for i in range(n):
+                    acc += X[i, j] * f[i] * obs[i, p, c]
+                h[j] = acc
+            bb = 0.0
+            for i in range(n):
+                bb += (f[i] * obs[i, p, c]) ** 2
+            for g in range(n_folds):
+                for j in range(m):
+                    ht[j] = h[j]
+                    for k in range(m):
+                        Gt[j, k] = G[j, k]
+                bbt = bb
+                for i in range(n):
+                    if fold[i] != g:
+                        continue
+                    fb = f[i] * obs[i, p, c]
+                    bbt -= fb * fb
+                    for j in range(m):
+                        ht[j] -= X[i, j] * fb
+                        for k in range(m):
+                            Gt[j, k] -= X[i, j] * X[i, k]
+                x[:] = 0.0
+                x[m - 1] = 1.0  # warm start: the smooth prediction
+                _nnls_gram(Gt, ht, bbt, m, x, d, passive, idx, L, y, blocked)
+                for i in range(n):
+                    if fold[i] != g:
+                        continue
+                    fb = f[i] * obs[i, p, c]
+                    acc = 0.0
+                    for j in range(m):
+                        acc += X[i, j] * x[j]
+                    cv_sharp[p] += (acc - fb) ** 2
+                    cv_smooth[p] += (X[i, m - 1] - fb) ** 2
+            x[:] = 0.0
+            x[m - 1] = 1.0
+            _nnls_gram(G, h, bb, m, x, d, passive, idx, L, y, blocked)
+            for j in range(m):
+                weights[p, c, j] = x[j]
+
+
+def _centred_unit(values: np.ndarray) -> np.ndarray:
+    """Columns (axis 0 = frames) centred and scaled to unit norm (zero columns stay 0)."""
+    out = values - values.mean(axis=0)
+    norm = np.sqrt((out ** 2).sum(axis=0))
+    out /= np.where(norm > 0, norm, 1.0)
+    return out
+
+
+def _windows(basis: SmoothBasis, cells: np.ndarray, texels: np.ndarray, obs: np.ndarray,
+             window: int) -> np.ndarray:
+    """(k, 2) int32 first texel (row, column) of each pixel's window (step 2)."""
+    grid = basis.grid
+    band, width = texels.shape[1], texels.shape[2]
+    centred = _centred_unit(obs.sum(axis=2))                                  # (N, k)
+    best_cell = (_centred_unit(cells.sum(axis=2)).T @ centred).argmax(axis=0)  # (k,)
+    rows, cols = best_cell // grid.cols, best_cell % grid.cols
+    re, ce = np.asarray(grid.row_edges), np.asarray(grid.col_edges)
+    row_lo = re[np.maximum(rows - 1, 0)]
+    row_hi = re[np.minimum(rows + 2, grid.rows)]
+    col_lo = ce[(cols - 1) % grid.cols]
+    col_n = np.where(grid.cols >= 3, (ce[(cols + 2) % grid.cols] - col_lo) % width, width)
+    col_n = np.where(col_n == 0, width, col_n)
+    lum = _centred_unit(texels.sum(axis=3).reshape(len(texels), -1).astype(np.float64))
+    best = np.zeros((obs.shape[1], 2), np.int64)
+    _best_texels(lum.reshape(len(texels), band, width), centred, row_lo.astype(np.int64),
+                 row_hi.astype(np.int64), col_lo.astype(np.int64), col_n.astype(np.int64), best)
+    origin = np.empty_like(best)
+    origin[:, 0] = np.clip(best[:, 0] - window // 2, 0, band - window)
+    origin[:, 1] = (best[:, 1] - window // 2) % width
+    return origin.astype(np.int32)
+
+
+def refine_sharp(basis: SmoothBasis, cells: np.ndarray, texels: np.ndarray, folds: np.ndarray,
+                 images: np.ndarray, coeffs: np.ndarray, scale: np.ndarray, error: np.ndarray,
+                 params: SmoothParams) -> SharpPixels:
+    """Refine the pixels of a tile whose response is sharper than a cell (steps 2-4).
+
+    Parameters
+    ----------
+    basis : SmoothBasis, with ``sharp_cut`` set (:func:`sharp_cut`).
+    cells : (N, n_cells, 3) float64 cell integrals of the training lights.
+    texels : (N, band, 2h, 3) float32 texel powers of the training lights (:func:`texel_powers`).
+    folds : (N,) int64 time block of each frame, 0 .. n_folds - 1
+        (:func:`stages.smooth.model.fold_labels`).
+    images : (N, h, w, 3) float, the tile's training observations.
+    coeffs, scale : (h*w, 3, r) float16 and (h*w,) float32, the tile's smooth coefficients.
+    error : (h, w) float, the tile's training residual (masked pixels 0).
+    params : SmoothParams (``sharp_window``).
+
+    Returns
+    -------
+    sharp : SharpPixels of the kept pixels, indices local to the tile (row-major).
+    error : (k,) float64 their training residual after refinement (as ``error``).
+    """
+    window = min(int(params.sharp_window), int(texels.shape[1]))
+    obs_all = check_array("images", images, ndim=4, last=3, finite=True)
+    n, h, w, _ = obs_all.shape
+    if texels.shape[0] != n or cells.shape[0] != n or folds.shape != (n,):
+        raise InputError(f"texels/cells/folds: expected {n} frames, got {texels.shape[0]}, "
+                         f"{cells.shape[0]}, {folds.shape}")
+    if window < 1:
+        return no_sharp_pixels(max(window, 0)), np.zeros(0)
+    cand = np.flatnonzero(np.asarray(error).ravel() > basis.sharp_cut)
+    if not len(cand):
+        return no_sharp_pixels(window), np.zeros(0)
+    obs = obs_all.reshape(n, h * w, 3)[:, cand].astype(np.float64)
+    smooth = _smooth_prediction(basis, cells, coeffs[cand], scale[cand])
+    origin = _windows(basis, cells, texels, obs, window)
+    m = window * window + 1
+    weights = np.zeros((len(cand), 3, m))
+    cv_sharp = np.zeros(len(cand))
+    cv_smooth = np.zeros(len(cand))
+    f = np.asarray(basis.frame_weights, np.float64)
+    _fit_windows(texels, smooth, obs, f, np.asarray(folds, np.int64), int(folds.max()) + 1,
+                 origin, window, weights, cv_sharp, cv_smooth)
+    keep = cv_sharp < cv_smooth
+    sharp = SharpPixels(cand[keep].astype(np.int64), origin[keep],
+                        weights[keep, :, :-1].astype(np.float32),
+                        weights[keep, :, -1].astype(np.float32), window)
+    predicted = smooth[:, keep].astype(np.float32)
+    apply_sharp(replace(sharp, pixels=np.arange(sharp.count)), texels, predicted)
+    b = obs[:, keep]
+    return sharp, np.sqrt(((predicted - b) ** 2).sum(axis=(0, 2))
+                          / np.maximum((b ** 2).sum(axis=(0, 2)), np.finfo(float).tiny))
+
+
+@numba.njit(parallel=True, cache=True)
+def _apply(pixels, origin, weights, gain, window, texels, out):
+    width = texels.shape[2]
+    for q in numba.prange(pixels.shape[0]):
+        p = pixels[q]
+        for fr in range(out.shape[0]):
+            for c in range(3):
+                acc = gain[q, c] * out[fr, p, c]
+                k = 0
+                for a in range(window):
+                    for b in range(window):
+                        acc += weights[q, c, k] * texels[fr, origin[q, 0] + a, (origin[q, 1] + b) % width, c]
+                        k += 1
+                out[fr, p, c] = acc
+
+
+def apply_sharp(sharp: SharpPixels, texels: np.ndarray, out: np.ndarray) -> None:
+    """Refine a smooth render in place (step 4's render).
+
+    Parameters
+    ----------
+    sharp : SharpPixels with image indices.
+    texels : (F, band, 2h, 3) float32 texel powers of the F lights (:func:`texel_powers`).
+    out : (F, P, 3) float32, the smooth render of the F lights (clipped at 0), P pixels;
+        each refined pixel becomes ``gain * out + sum weights * texels`` (>= 0).
+    """
+    if not isinstance(sharp, SharpPixels):
+        raise InputError(f"sharp: expected SharpPixels, got {type(sharp).__name__}")
+    if out.ndim != 3 or out.dtype != np.float32 or texels.shape[0] != out.shape[0]:
+        raise InputError(f"out/texels: expected (F, P, 3) float32 and (F, band, w, 3), got "
+                         f"{out.shape} {out.dtype} and {texels.shape}")
+    if not sharp.count:
+        return
+    if sharp.pixels.max() >= out.shape[1] or sharp.origin[:, 0].max() + sharp.window > texels.shape[1]:
+        raise InputError(f"sharp: pixels or windows outside the render ({out.shape[1]} pixels, "
+                         f"{texels.shape[1]} texel rows)")
+    _apply(sharp.pixels, sharp.origin, sharp.weights, sharp.gain, sharp.window,
+           np.ascontiguousarray(texels, np.float32), out)
