@@ -386,8 +386,11 @@ def pathtraced_rows(scene: ValidationScene, *, kernel_params: FitParams = FitPar
 
     fit_smooth(lights, images[:, :2, :2], SmoothParams(lam=1.0))            # warm: cache load
     (field, basis), wall, peak = smooth(SmoothParams(), scene.groups)
-    yield row(f"smooth 64x16 cells, r={basis.rank}, lambda {basis.lam:g} (CV by day)", wall, peak,
+    sharp = 0 if field.sharp is None else field.sharp.count
+    yield row(f"smooth r={basis.rank}, lambda {basis.lam:g} (CV), {sharp} sharp px", wall, peak,
               field, basis)
+    (f_c, b_c), wall_c, peak_c = smooth(SmoothParams(sharp_window=0), scene.groups)
+    yield row(f"  cells only (no sharp px), lambda {b_c.lam:g} (CV)", wall_c, peak_c, f_c, b_c)
     if not only_smooth:
         fit_field(lights[:, :2, :4], images[:, :2, :2], kernel_params)      # warm: cache load
         for name, params in ((f"paper kernels K={kernel_params.kernels} + spatial correction",

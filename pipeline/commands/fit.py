@@ -267,7 +267,8 @@ def run(args: argparse.Namespace) -> int:
     if args.model == "smooth":
         basis = store.read_basis()
         summary.update(rank=basis.rank, cells=basis.grid.n_cells, lam=basis.lam,
-                       cv_curve={str(k): v for k, v in basis.cv_curve.items()})
+                       cv_curve={str(k): v for k, v in basis.cv_curve.items()},
+                       sharp_pixels=0 if field.sharp is None else field.sharp.count)
     else:
         counts = field.kernels_per_pixel()
         has = counts > 0
@@ -287,7 +288,8 @@ def summary_lines(s: dict) -> list[str]:
     if s["model"] == "smooth":
         lines.append(f"smooth: rank {s['rank']} over {s['cells']} sky cells, lambda {s['lam']:.3g} "
                      "(cross-validated: " + (", ".join(f"{k} {v:.4g}" for k, v in s["cv_curve"].items())
-                                             or "fixed") + ")")
+                                             or "fixed") + f"); {s['sharp_pixels']} sharp pixels "
+                     "refined at texel resolution")
     else:
         lines.append(f"kernels: {s['kernels']} total, {s['kernels_per_fitted_pixel']:.2f} per fitted "
                      f"pixel (max {s['max_kernels']})")

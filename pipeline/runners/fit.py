@@ -283,7 +283,8 @@ def _fit(ctx: RunContext, item: WorkItem, params: dict, previous) -> ItemResult:
               "mode": "refine" if init else "refit" if refit else "fit"}
     if cfg.model == "smooth":
         basis = opened.read_basis()
-        values.update(lam=basis.lam, cv_curve=basis.cv_curve, rank=int(basis.basis.shape[1]))
+        values.update(lam=basis.lam, cv_curve=basis.cv_curve, rank=int(basis.basis.shape[1]),
+                      sharp_pixels=0 if field.sharp is None else field.sharp.count)
     else:
         values.update(kernels=field.n_kernels,
                       kernels_per_pixel=field.n_kernels / max(1, int(mask.sum())))

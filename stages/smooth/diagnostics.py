@@ -65,7 +65,9 @@ def transport_map(field: SmoothField, pixel: int) -> np.ndarray:
 
     Returns
     -------
-    (map_height, map_width, 3) float32, RGB transport per steradian of each cell.
+    (map_height, map_width, 3) float32, RGB transport per steradian of each cell; for a
+    sharp pixel (:mod:`stages.smooth.sharp`) the cells' scaled by its gain plus its
+    window's texel weights.
     """
     if not 0 <= pixel < field.height * field.width:
         raise InputError(f"pixel: expected 0..{field.height * field.width - 1}, got {pixel}")
@@ -73,6 +75,14 @@ def transport_map(field: SmoothField, pixel: int) -> np.ndarray:
     out = np.zeros((field.map_height, field.map_width, 3), dtype=np.float32)
     for k, (r0, r1, c0, c1) in enumerate(field.grid.rects()):
         out[r0:r1, c0:c1] = t[k]
+    sharp = field.sharp
+    if sharp is not None and pixel in sharp.pixels:
+        q = int(np.searchsorted(sharp.pixels, pixel))
+        w = sharp.window
+        out *= sharp.gain[q]
+        rows = sharp.origin[q, 0] + np.arange(w)
+        cols = (sharp.origin[q, 1] + np.arange(w)) % field.map_width
+        out[np.ix_(rows, cols)] += sharp.weights[q].T.reshape(w, w, 3)
     return out
 
 

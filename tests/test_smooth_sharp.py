@@ -1,0 +1,189 @@
+"""Sharp pixels of the smooth model (issue 10, item 7): mirror-like pixels refined at texel
+resolution, checked against scipy's NNLS, a float64 render reference, held-out lights and
+the field store.
+
+The scene: lights with cloud-like texture at texel scale (so a texel's radiance is not
+predictable from its cell's), a mirror pixel that sees one texel, a diffuse pixel (a
+cosine lobe over the whole sky) and a noisy diffuse pixel whose high residual is noise
+only (a candidate that must not keep a refinement).
+"""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+from scipy.ndimage import gaussian_filter
+from scipy.optimize import nnls as scipy_nnls
+
+from pipeline.distributed import fit_smooth_tiled
+from pipeline.fieldstore import BASIS_NAME, HEADER_NAME, FieldStore, _header_json, load_field
+from stages import latlong
+from stages.smooth import SmoothParams, cell_integrals, fit_smooth, render_smooth_batch
+from stages.smooth.diagnostics import pixel_error
+from stages.smooth.sharp import texel_powers
+
+MAP_H = 16                                  # 32x16 maps, upper band of 8 rows
+MIRROR_TEXEL = (3, 11)                      # the texel the mirror pixel sees
+PARAMS = SmoothParams(cell_rows=4, cell_cols=16, rank=24, lam=0.1, sharp_window=3)
+#: The mirror pixel relit under new skies (relative RMS over the lights): the refined model
+#: must be within MIRROR_TOLERANCE of the truth and MIRROR_GAIN times closer than the cell
+#: model alone (measured 0.090 against 0.454; what is left is the faint second texel,
+#: outside the window).
+MIRROR_TOLERANCE = 0.12
+MIRROR_GAIN = 4.0
+#: Our Lawson-Hanson against scipy's on the same weighted window system (residual norms).
+NNLS_RTOL = 1e-6
+#: Render with sharp pixels (float32) against a float64 evaluation of the stored model.
+RENDER_RTOL = 1e-5
+
+
+def _lights(rng, n):
+    """(n, 16, 32, 3) skies: a smooth gradient plus clouds with texel-scale structure."""
+    rows = np.linspace(0, 1, MAP_H)[:, None, None]
+    base = 0.3 + 0.7 * (1 - rows) * np.ones((MAP_H, 2 * MAP_H, 3))
+    out = np.empty((n, MAP_H, 2 * MAP_H, 3), np.float32)
+    for i in range(n):
+        clouds = gaussian_filter(rng.random((MAP_H, 2 * MAP_H)), 0.7, mode="wrap")
+        clouds = (clouds - clouds.mean()) / clouds.std()
+        tint = rng.uniform(0.6, 1.4, 3)
+        out[i] = np.maximum(base * tint * (1 + 0.6 * clouds[..., None]), 0.01)
+    return out
+
+
+def _scene(rng, n):
+    lights = _lights(rng, n)
+    omega = latlong.solid_angles(MAP_H)[:, None, None]
+    band = MAP_H // 2
+    theta = (np.arange(band) + 0.5) / MAP_H * np.pi
+    lobe = np.cos(theta)[:, None] * np.ones((band, 2 * MAP_H))            # diffuse, upward
+    power = lights[:, :band].astype(np.float64) * omega[:band]
+    diffuse = np.einsum("rc,nrcx->nx", lobe, power)
+    # the mirror sees one texel; a faint second one elsewhere keeps its fit inexact
+    mirror = (0.8 * lights[:, MIRROR_TEXEL[0], MIRROR_TEXEL[1]]
+              + 0.15 * lights[:, 6, 27]).astype(np.float64)
+    images = np.zeros((n, 1, 8, 3))
+    images[:, 0, 0] = mirror
+    for k in range(1, 7):                                      # diffuse pixels of several albedos
+        images[:, 0, k] = diffuse * (0.2 + 0.15 * k)
+    noise = np.random.default_rng(7).normal(0, 0.25, (n, 3))
+    images[:, 0, 7] = np.maximum(diffuse * (1 + noise), 0)
+    return lights, images.astype(np.float32)
+
+
+def _relative(pred, truth):
+    return float(np.sqrt(((pred - truth) ** 2).sum() / (truth ** 2).sum()))
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    rng = np.random.default_rng(3)
+    lights, images = _scene(rng, 72)
+    groups = np.repeat(np.arange(6), 12)
+    field, basis = fit_smooth(lights, images, PARAMS, groups=groups)
+    test_lights, test_images = _scene(np.random.default_rng(11), 24)
+    return lights, images, groups, field, basis, test_lights, test_images
+
+
+def test_the_mirror_pixel_is_refined_and_relights_new_skies(fitted):
+    lights, images, groups, field, basis, test_lights, test_images = fitted
+    sharp = field.sharp
+    assert 0 in sharp.pixels.tolist()
+    q = sharp.pixels.tolist().index(0)
+    r0, c0 = sharp.origin[q]
+    assert r0 <= MIRROR_TEXEL[0] < r0 + sharp.window
+    assert (MIRROR_TEXEL[1] - c0) % lights.shape[2] < sharp.window
+    refined = _relative(render_smooth_batch(field, test_lights)[:, 0, 0], test_images[:, 0, 0])
+    plain, _ = fit_smooth(lights, images, SmoothParams(**{**PARAMS.__dict__, "sharp_window": 0}),
+                          groups=groups)
+    assert plain.sharp is None
+    cells_only = _relative(render_smooth_batch(plain, test_lights)[:, 0, 0], test_images[:, 0, 0])
+    assert refined < MIRROR_TOLERANCE and MIRROR_GAIN * refined < cells_only
+
+
+def test_smooth_and_noisy_pixels_keep_the_cell_model(fitted):
+    lights, images, groups, field, basis, _, _ = fitted
+    assert not set(range(1, 8)) & set(field.sharp.pixels.tolist())
+    # the noisy pixel is a candidate (its residual is high) but its refinement would not
+    # generalise: held out, it loses to the smooth model
+    plain, _ = fit_smooth(lights, images, SmoothParams(**{**PARAMS.__dict__, "sharp_window": 0}),
+                          groups=groups)
+    cells = cell_integrals(lights, field.grid)
+    error = pixel_error(basis, cells, images, plain.coeffs, plain.scale)
+    assert error[0, 7] > basis.sharp_cut
+
+
+def test_window_weights_are_the_nnls_solution(fitted):
+    lights, images, groups, field, basis, _, _ = fitted
+    sharp = field.sharp
+    q = sharp.pixels.tolist().index(0)
+    texels = texel_powers(lights, field.grid).astype(np.float64)
+    w = sharp.window
+    r0, c0 = sharp.origin[q]
+    cols = (c0 + np.arange(w)) % lights.shape[2]
+    window = texels[:, r0:r0 + w][:, :, cols].reshape(len(lights), w * w, 3)
+    smooth_only = field.__class__(**{**field.__dict__, "sharp": None})
+    smooth = render_smooth_batch(smooth_only, lights).astype(np.float64)[:, 0, 0]
+    f = basis.frame_weights
+    for c in range(3):
+        X = np.c_[window[:, :, c], smooth[:, c]] * f[:, None]
+        y = images[:, 0, 0, c].astype(np.float64) * f
+        ref, ref_norm = scipy_nnls(X, y)
+        ours = np.r_[sharp.weights[q, c], sharp.gain[q, c]].astype(np.float64)
+        assert (ours >= 0).all()
+        assert ref_norm > 1e-3 * np.linalg.norm(y)            # an inexact fit: constraints matter
+        assert np.linalg.norm(X @ ours - y) == pytest.approx(ref_norm, rel=NNLS_RTOL)
+
+
+def test_render_with_sharp_pixels_equals_a_float64_reference(fitted):
+    lights, _, _, field, _, test_lights, _ = fitted
+    relit = render_smooth_batch(field, test_lights).astype(np.float64).reshape(len(test_lights), -1, 3)
+    cells = np.einsum("fmc,mk->fck", cell_integrals(test_lights, field.grid),
+                      field.basis.astype(np.float64))
+    coeffs = field.coeffs.astype(np.float64) * field.scale[:, None, None]
+    expected = np.maximum(np.einsum("fck,pck->fpc", cells, coeffs), 0)
+    texels = texel_powers(test_lights, field.grid).astype(np.float64)
+    s = field.sharp
+    for q, p in enumerate(s.pixels):
+        r0, c0 = s.origin[q]
+        cols = (c0 + np.arange(s.window)) % test_lights.shape[2]
+        win = texels[:, r0:r0 + s.window][:, :, cols].reshape(len(test_lights), -1, 3)
+        expected[:, p] = s.gain[q] * expected[:, p] + np.einsum("ftc,ct->fc", win, s.weights[q])
+    np.testing.assert_allclose(relit, expected, rtol=RENDER_RTOL, atol=RENDER_RTOL * expected.max())
+
+
+def test_tiled_fit_stores_the_same_sharp_pixels_and_old_stores_load(fitted, tmp_path):
+    lights, images, groups, field, _, test_lights, _ = fitted
+    path = tmp_path / "s.relume"
+    tiled = fit_smooth_tiled(lights, images, PARAMS, path, groups=groups, tile=(1, 2), progress=False)
+    np.testing.assert_array_equal(tiled.sharp.pixels, field.sharp.pixels)
+    np.testing.assert_array_equal(tiled.sharp.origin, field.sharp.origin)
+    np.testing.assert_allclose(tiled.sharp.weights, field.sharp.weights, rtol=1e-5, atol=1e-6)
+    again, _ = load_field(path)
+    np.testing.assert_array_equal(again.sharp.weights, tiled.sharp.weights)
+    # a format-2 store (no sharp arrays, no cut) still loads, as the cell model alone
+    store = FieldStore.open(path)
+    v2 = dataclasses.replace(store.meta, format_version=2)
+    (path / HEADER_NAME).write_text(json.dumps(_header_json(v2)))
+    for npz in [store.tile_path(k) for k in store.keys()] + [path / BASIS_NAME]:
+        with np.load(npz) as data:
+            kept = {k: data[k] for k in data.files if not k.startswith("sharp_")}
+        kept.update(format_version=np.int64(2), fingerprint=np.array(v2.fingerprint()))
+        np.savez(npz, **kept)
+    old, meta = load_field(path)
+    assert meta.format_version == 2 and old.sharp is None
+    np.testing.assert_array_equal(old.coeffs, tiled.coeffs)
+
+
+def test_transport_map_of_a_sharp_pixel_shows_its_texels(fitted):
+    *_, field, _, _, _ = fitted
+    from stages.smooth.diagnostics import transport_map
+
+    s = field.sharp
+    q = s.pixels.tolist().index(0)
+    picture = transport_map(field, 0)
+    r0, c0 = s.origin[q]
+    k = int(np.argmax(s.weights[q].sum(axis=0)))
+    row, col = r0 + k // s.window, (c0 + k % s.window) % field.map_width
+    assert (row, col) == MIRROR_TEXEL
+    assert picture[row, col].sum() == pytest.approx(picture.sum(axis=2).max())
