@@ -38,7 +38,7 @@ import numpy as np
 from pipeline.errors import ConfigError, ImageFileError
 from pipeline.imageio import HDR_SUFFIXES, ImageInfo, read_image, read_info
 from stages.errors import InputError
-from stages.hdr import HdrMerge, merge_brackets
+from stages.hdr import BracketParams, HdrMerge, merge_brackets
 
 SIDECAR_SUFFIX = ".bracket.json"
 SIDECAR_FORMAT = "relume-bracket/1"
@@ -536,14 +536,14 @@ def load_response(spec: str | os.PathLike | None, *, key: str = "response") -> n
 
 
 def read_capture(path: str | os.PathLike, *, response: np.ndarray | None = None,
-                 merge_options: dict[str, Any] | None = None) -> LoadedCapture:
+                 bracket: BracketParams = BracketParams()) -> LoadedCapture:
     """Load a capture as linear radiance: an HDR file as is, a bracket merged.
 
     Parameters
     ----------
     path : HDR file (``.exr``/``.hdr``) or bracket sidecar.
     response : inverse camera response for brackets (:func:`stages.hdr.merge_brackets`).
-    merge_options : other keyword arguments of ``merge_brackets`` (low, high, read_noise, ...).
+    bracket : settings of ``merge_brackets`` (the camera's ``bracket`` section).
 
     Raises
     ------
@@ -575,7 +575,7 @@ def read_capture(path: str | os.PathLike, *, response: np.ndarray | None = None,
         times.append(frame.exposure_time_s)
     try:
         merged: HdrMerge = merge_brackets(np.stack(frames), np.asarray(times), response=response,
-                                          **(merge_options or {}))
+                                          params=bracket)
     except InputError as exc:
         raise ImageFileError(f"{p}: cannot merge the bracket ({exc})") from None
     return LoadedCapture(path=p, kind="bracket", radiance=merged.radiance, saturated=merged.saturated,

@@ -51,8 +51,10 @@ from pipeline.jit import warm_up_fit
 from pipeline.logs import orderly_close
 from stages.errors import InputError, RelumeError, check_array
 from stages.field import KernelField, crop_field
+from stages.fit.params import TILE_SIZE, FitParams
 from stages.latlong import check_latlong_shape
 from stages.sat import corner_major_sat
+from stages.smooth.params import SmoothParams
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +80,7 @@ def _lost_with_worker_errors() -> tuple[type[BaseException], ...]:
 
 
 def _fit_tile_task(sat_cm: np.ndarray, observations: np.ndarray, mask: np.ndarray | None,
-                   params: Any, init: KernelField | None, frame_weights: np.ndarray | None,
+                   params: FitParams, init: KernelField | None, frame_weights: np.ndarray | None,
                    crop: tuple[int, int, int, int]) -> tuple[KernelField, np.ndarray]:
     """One Dask task: fit a (haloed) tile and crop it to the stored window.
 
@@ -204,8 +206,9 @@ def _load_init(init_store: str | os.PathLike, height: int, width: int, map_heigh
     return init
 
 
-def fit_tiled(lights: np.ndarray, images: np.ndarray, params: Any, store_path: str | os.PathLike, *,
-              mask: np.ndarray | None = None, tile: tuple[int, int] = (64, 64),
+def fit_tiled(lights: np.ndarray, images: np.ndarray, params: FitParams,
+              store_path: str | os.PathLike, *,
+              mask: np.ndarray | None = None, tile: tuple[int, int] = (TILE_SIZE, TILE_SIZE),
               halo: int | None = None, client=None, scheduler: str | None = None,
               workers: int = 2, threads_per_worker: int = 1,
               init_store: str | os.PathLike | None = None, progress: bool = True,
@@ -302,9 +305,9 @@ def _smooth_tile_task(shared, observations: np.ndarray, mask: np.ndarray | None)
     return fit_pixels(shared, observations, mask)
 
 
-def fit_smooth_tiled(lights: np.ndarray, images: np.ndarray, params: Any,
+def fit_smooth_tiled(lights: np.ndarray, images: np.ndarray, params: SmoothParams,
                      store_path: str | os.PathLike, *, mask: np.ndarray | None = None,
-                     groups: np.ndarray | None = None, tile: tuple[int, int] = (64, 64),
+                     groups: np.ndarray | None = None, tile: tuple[int, int] = (TILE_SIZE, TILE_SIZE),
                      client=None, scheduler: str | None = None, workers: int = 2,
                      threads_per_worker: int = 1, progress: bool = True,
                      provenance: dict[str, Any] | None = None,
@@ -384,7 +387,8 @@ def fit_smooth_tiled(lights: np.ndarray, images: np.ndarray, params: Any,
     return store.assemble()
 
 
-def _run_tiles(store: FieldStore, todo: list[TileKey], lights, images, mask, params, init, halo, *,
+def _run_tiles(store: FieldStore, todo: list[TileKey], lights, images, mask, params: FitParams, init,
+               halo, *,
                client, scheduler, workers, threads_per_worker, progress, resubmits) -> None:
     from stages.fit import frame_weights
 

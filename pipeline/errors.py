@@ -8,7 +8,7 @@ from stages.errors import InputError, RelumeError
 
 __all__ = [
     "RelumeError", "InputError", "ConfigError", "ImageFileError", "FieldFormatError",
-    "CatalogError", "DeviceError", "listed",
+    "CatalogError", "DeviceError", "GraphError", "listed",
 ]
 
 #: Items (bad files, names) one message lists before "... and N more".
@@ -39,3 +39,7 @@ def listed(items: list[str], sep: str = ", ") -> str:
     """The first :data:`MAX_LISTED` items joined by ``sep``, then "... and N more"."""
     head = sep.join(items[:MAX_LISTED])
     return head + (f" ... and {len(items) - MAX_LISTED} more" if len(items) > MAX_LISTED else "")
+
+
+class GraphError(RelumeError):
+    """A stage selection or a stage's reads do not fit the declared graph (:mod:`pipeline.graph`)."""

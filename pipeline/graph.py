@@ -1,36 +1,64 @@
-"""The stage graph, declared once: ingest -> hdr -> unwrap -> fill -> classify -> pair -> fit -> render -> export.
+"""The stage graph, declared once: each stage's runner, what it reads, what it writes, its parameters.
 
 Each stage's runner is the module ``pipeline.runners.<name>`` (``run(ctx) -> StageSummary``).
-The graph is a chain: every stage reads only what the stages before it recorded, so
-``--from``/``--to``/``--only`` pick a contiguous part of it and each stage's own
-input hashes decide what is redone.
+A runner reads the records of exactly the stages its declaration names
+(:func:`pipeline.runners.upstream` refuses any other), so the dependencies below are
+the real ones; ``--from``/``--to``/``--only`` select by them (:func:`select`) and each
+stage's own input and parameter hashes decide what is redone::
 
-::
+    ingest ─▶ hdr ─▶ unwrap ─▶ fill ─▶ classify
+               │                │          │
+               ├────────────────┼──────────┴─▶ pair
+               │                │               │
+               └────────────────┴───────────────┴─▶ fit ─▶ render ─▶ export (reads every stage:
+                                └──────────────────────────▶ ┘        the report shows them all)
 
-    inbox ─▶ ingest ─▶ hdr ─▶ unwrap ─▶ fill ─▶ classify ─▶ pair ─▶ fit ─▶ render ─▶ export
-    (files)  catalog   radiance  sky       sky     sky        sky↔city  field  sequences  MP4,
-             hashes,   (sky and  lat-long  filled  ok /       pairs,           (EXR)      sheets,
-             times     city)     + valid   map     sun_only…  offset                      report
+(``classify`` also reads unwrap's rim checks; ``render`` reads fill for the held-out skies.)
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import logging
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-from pipeline.errors import ConfigError
-from pipeline.runners import RunContext, StageSummary
+from pipeline.errors import ConfigError, GraphError
+from stages.classify import ClassifyThresholds
+from stages.fit import FitParams
+from stages.hdr import BracketParams
+from stages.pair import PairParams
+from stages.relight import RenderParams
+from stages.smooth import SmoothParams
+from stages.unwrap import ProbeGeometry
+from stages.unwrap_detect import DetectParams
+from stages.video import VideoParams
+
+if TYPE_CHECKING:
+    from pipeline.runners import RunContext, StageSummary
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class Stage:
-    """One node of the graph."""
+    """One node of the graph.
+
+    Attributes
+    ----------
+    name : the stage's name (catalog key, CLI name, runner module).
+    summary : one line for the log and ``--help``.
+    reads : stages whose records this stage's runner reads (its dependencies).
+    writes : what it writes (work directory paths, catalog tables).
+    params : the frozen parameter types (in ``stages/``) its config section(s) are built from.
+    """
 
     name: str
     summary: str
+    reads: tuple[str, ...]
+    writes: str
+    params: tuple[type, ...] = ()
 
     @property
     def module(self) -> str:
@@ -38,18 +66,55 @@ class Stage:
 
 
 GRAPH: tuple[Stage, ...] = (
-    Stage("ingest", "catalog new captures in the inbox (hash, camera, timestamp)"),
-    Stage("hdr", "exposure brackets -> HDR radiance; HDR files checked and passed through"),
-    Stage("unwrap", "chrome-sphere images -> lat-long sky maps + validity masks"),
-    Stage("fill", "fill the camera's reflection and the blind spot from neighbours"),
-    Stage("classify", "ok / sun_only / too_dark / broken, with the measured values"),
-    Stage("pair", "estimate the clock offset, pair sky and city frames one to one"),
-    Stage("fit", "light transport of the usable pairs (fit.model: smooth or the paper's kernels), tiled, resumable"),
-    Stage("render", "relight: sliding bars, rotated maps, held-out skies (EXR frames)"),
-    Stage("export", "tone-mapped MP4s, contact sheets, comparison sheet, report"),
+    Stage("ingest", "catalog new captures in the inbox (hash, camera, timestamp)", (),
+          "catalog: captures (hash, camera, time)"),
+    Stage("hdr", "exposure brackets -> HDR radiance; HDR files checked and passed through",
+          ("ingest",), "hdr/<camera>/<key>.exr (R, G, B, S)", (BracketParams,)),
+    Stage("unwrap", "chrome-sphere images -> lat-long sky maps + validity masks", ("hdr",),
+          "unwrap/<key>.exr (R, G, B, V, S); catalog: probe calibration",
+          (ProbeGeometry, DetectParams)),
+    Stage("fill", "fill the camera's reflection and the blind spot from neighbours", ("unwrap",),
+          "fill/<key>.exr (R, G, B, F, S)", (ProbeGeometry,)),
+    Stage("classify", "ok / sun_only / too_dark / broken, with the measured values",
+          ("unwrap", "fill"), "catalog: classification", (ClassifyThresholds,)),
+    Stage("pair", "estimate the clock offset, pair sky and city frames one to one",
+          ("hdr", "classify"), "catalog: pairing", (PairParams,)),
+    Stage("fit", "light transport of the usable pairs (fit.model: smooth or the paper's kernels), "
+                 "tiled, resumable", ("hdr", "fill", "classify", "pair"),
+          "field/field-<hash>.relume; catalog: field state", (FitParams, SmoothParams)),
+    Stage("render", "relight: sliding bars, rotated maps, held-out skies (EXR frames)",
+          ("fill", "fit"), "render/<sequence>/*.exr + frames.json", (RenderParams,)),
+    Stage("export", "tone-mapped MP4s, contact sheets, comparison sheet, report",
+          ("ingest", "hdr", "unwrap", "fill", "classify", "pair", "fit", "render"),
+          "export/<sequence>/ (MP4, contact sheet), report/", (VideoParams, FitParams, SmoothParams)),
 )
 
 STAGE_NAMES: tuple[str, ...] = tuple(s.name for s in GRAPH)
+
+
+def declared(name: str) -> Stage:
+    """The declaration of stage ``name``."""
+    for stage in GRAPH:
+        if stage.name == name:
+            return stage
+    raise GraphError(f"{name}: unknown stage; expected one of {', '.join(STAGE_NAMES)}")
+
+
+def ancestors(name: str) -> set[str]:
+    """Every stage ``name`` depends on, directly or through others (not ``name`` itself)."""
+    out: set[str] = set()
+    todo = list(declared(name).reads)
+    while todo:
+        s = todo.pop()
+        if s not in out:
+            out.add(s)
+            todo.extend(declared(s).reads)
+    return out
+
+
+def descendants(name: str) -> set[str]:
+    """Every stage that depends on ``name``, directly or through others (not ``name`` itself)."""
+    return {s.name for s in GRAPH if name in ancestors(s.name)}
 
 
 def select(start: str | None = None, stop: str | None = None,
@@ -58,8 +123,13 @@ def select(start: str | None = None, stop: str | None = None,
 
     Parameters
     ----------
-    start, stop : first and last stage (inclusive); default the whole graph.
-    only : exactly one stage (excludes ``start``/``stop``).
+    start : ``--from``: this stage and every stage that depends on it.
+    stop : ``--to``: this stage and every stage it depends on.
+    only : ``--only``: exactly one stage (excludes ``start``/``stop``); its inputs must
+        have been recorded before (:func:`check_inputs`).
+
+    With both ``start`` and ``stop``: the stages that depend on ``start`` and that
+    ``stop`` depends on. Default: the whole graph.
 
     Raises
     ------
@@ -72,22 +142,58 @@ def select(start: str | None = None, stop: str | None = None,
     if only is not None:
         if start is not None or stop is not None:
             raise ConfigError("--only cannot be combined with --from/--to")
-        return [GRAPH[STAGE_NAMES.index(only)]]
-    i = STAGE_NAMES.index(start) if start else 0
-    j = STAGE_NAMES.index(stop) if stop else len(GRAPH) - 1
-    if i > j:
-        raise ConfigError(f"--from {start} comes after --to {stop} in the graph "
-                          f"({' -> '.join(STAGE_NAMES)})")
-    return list(GRAPH[i:j + 1])
+        return [declared(only)]
+    chosen = set(STAGE_NAMES)
+    if start is not None:
+        chosen &= {start} | descendants(start)
+    if stop is not None:
+        chosen &= {stop} | ancestors(stop)
+    if not chosen:
+        order = ("comes after" if STAGE_NAMES.index(start) > STAGE_NAMES.index(stop)
+                 else "is not a dependency of")
+        raise ConfigError(f"--from {start} {order} --to {stop}: nothing to run "
+                          f"(dependencies: {_edges()})")
+    return [s for s in GRAPH if s.name in chosen]
+
+
+def _edges() -> str:
+    return "; ".join(f"{s.name} <- {', '.join(s.reads)}" for s in GRAPH if s.reads)
+
+
+def check_inputs(ctx: RunContext, stages: list[Stage]) -> None:
+    """Every stage read by a selected stage is selected too or has recorded outputs.
+
+    Raises
+    ------
+    GraphError
+        Naming the selected stage, the missing inputs and how to make them.
+    """
+    chosen = {s.name for s in stages}
+    for stage in stages:
+        missing = [r for r in stage.reads if r not in chosen
+                   and not any(rec.status == "done" for rec in ctx.catalog.stage_records(r).values())]
+        if missing:
+            raise GraphError(f"{stage.name} reads the outputs of {', '.join(missing)}, and none are "
+                             f"recorded yet; run them first (relume run CONFIG --to {missing[-1]}) "
+                             f"or select them too")
 
 
 def run_stages(ctx: RunContext, stages: list[Stage]) -> list[StageSummary]:
-    """Run ``stages`` in order; each stage's summary is logged as it finishes."""
+    """Run ``stages`` in order, each with ``ctx.stage`` set to it; each stage's summary is
+    logged as it finishes.
+
+    Raises
+    ------
+    GraphError
+        Before any stage runs, when a selected stage's inputs are neither selected nor
+        recorded (:func:`check_inputs`).
+    """
+    check_inputs(ctx, stages)
     summaries = []
     for stage in stages:
         runner = importlib.import_module(stage.module)
         log.info("stage %s: %s", stage.name, stage.summary)
-        summary = runner.run(ctx)
+        summary = runner.run(dataclasses.replace(ctx, stage=stage.name))
         log.info("%s", summary.line())
         summaries.append(summary)
     return summaries

@@ -17,7 +17,7 @@ import numpy as np
 import OpenImageIO as oiio
 
 from pipeline.atomic import atomic_path, prepare_destination
-from pipeline.errors import ImageFileError, listed
+from pipeline.errors import ImageFileError, InputError, listed
 from stages.errors import check_array
 from stages.latlong import check_latlong, resample_latlong, rotate_azimuth
 
@@ -134,6 +134,27 @@ def read_info(path: str | os.PathLike) -> tuple[ImageInfo, tuple[int, int]]:
         return _info(p, inp, spec), (spec.height, spec.width)
     finally:
         inp.close()
+
+
+def read_mask(path: str | os.PathLike, shape: tuple[int, int], what: str) -> np.ndarray:
+    """A painted mask image as ``(H, W)`` bool: True where a colour channel is non-zero.
+
+    Parameters
+    ----------
+    path : the mask image (any format :func:`read_image` reads; alpha is ignored).
+    shape : the ``(H, W)`` it must have.
+    what : the config key or option that named it, for messages (e.g. ``fit.mask``).
+
+    Raises
+    ------
+    InputError
+        If the mask is of another size (naming ``what``, both sizes).
+    """
+    pixels, _ = read_image(path)
+    if pixels.shape[:2] != tuple(shape):
+        raise InputError(f"{path}: {what} is {pixels.shape[1]}x{pixels.shape[0]}, expected "
+                         f"{shape[1]}x{shape[0]}")
+    return (pixels != 0).any(axis=2)
 
 
 def _open(p: Path):

@@ -36,7 +36,10 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from stages.fit import FitParams
 
 from numba.core import event
 
@@ -88,7 +91,7 @@ def warm_up(what: str, calls: Callable[[], Any], *, estimate_s: float) -> WarmUp
     return WarmUp(seconds=seconds, compiled=listener.compiled)
 
 
-def warm_up_fit(params: Any) -> WarmUp:
+def warm_up_fit(params: FitParams) -> WarmUp:
     """Compile or load every kernel a fit worker runs (:func:`stages.fit.fit_tile`).
 
     Fits a random 2 x 2-pixel tile over a 4 x 2 map twice, from scratch and then
@@ -172,7 +175,7 @@ class BackgroundWarmUp:
     level.
     """
 
-    def __init__(self, params: Any):
+    def __init__(self, params: FitParams):
         quiet = logging.getLogger().getEffectiveLevel() > logging.INFO
         self._args = [sys.executable, "-m", "pipeline.jit", json.dumps(dataclasses.asdict(params)),
                       "quiet" if quiet else "info"]

@@ -36,6 +36,42 @@ FitKind = Literal["origin", "line"]
 
 
 @dataclass(frozen=True)
+class BracketParams:
+    """Settings of :func:`merge_brackets` (one camera's ``bracket`` config section).
+
+    Attributes
+    ----------
+    low : float
+        Raw values <= low are below the noise floor (normalised camera values, [0, 1)).
+    high : float
+        Raw values >= high are clipped ((low, 1]).
+    read_noise : float
+        Read-noise standard deviation, in full-scale units (quantisation included).
+    shot_noise : float
+        Photon-noise variance per unit linear value (``var = shot_noise * x``).
+    fit : {"origin", "line"}
+        Line through the origin, or with an intercept (black offset) where >= 2
+        exposures are usable.
+    """
+
+    low: float = 0.01
+    high: float = 0.95
+    read_noise: float = 0.002
+    shot_noise: float = 0.002
+    fit: FitKind = "origin"
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.low < self.high <= 1.0:
+            raise InputError(f"low/high: expected 0 <= low < high <= 1, got low={self.low}, "
+                             f"high={self.high}")
+        if not (self.read_noise >= 0.0 and self.shot_noise >= 0.0):
+            raise InputError(f"read_noise/shot_noise: expected >= 0, got {self.read_noise}, "
+                             f"{self.shot_noise}")
+        if self.fit not in ("origin", "line"):
+            raise InputError(f"fit: expected 'origin' or 'line', got {self.fit!r}")
+
+
+@dataclass(frozen=True)
 class HdrMerge:
     """Result of :func:`merge_brackets`.
 
@@ -99,8 +135,7 @@ def linearise(values: np.ndarray, response: np.ndarray) -> np.ndarray:
 
 
 def merge_brackets(images: np.ndarray, exposure_times, *, response: np.ndarray | None = None,
-                   low: float = 0.01, high: float = 0.95, read_noise: float = 0.002,
-                   shot_noise: float = 0.002, fit: FitKind = "origin") -> HdrMerge:
+                   params: BracketParams = BracketParams()) -> HdrMerge:
     """Merge an exposure bracket into linear radiance (weighted least-squares slope).
 
     Parameters
@@ -110,16 +145,10 @@ def merge_brackets(images: np.ndarray, exposure_times, *, response: np.ndarray |
     exposure_times : (E,) float, seconds, all > 0.
     response : (K,) or (K, 3) array, optional
         Inverse camera response (see :func:`linearise`); None = linear sensor (paper's case).
-    low, high : float
-        Usable raw values lie strictly between ``low`` (noise floor) and ``high``
-        (clipping); compared before the response is applied.
-    read_noise : float
-        Read-noise standard deviation, in full-scale units (quantisation included).
-    shot_noise : float
-        Photon-noise variance per unit linear value (``var = shot_noise * x``).
-    fit : "origin" or "line"
-        Line through the origin, or with an intercept (black offset) where >= 2
-        exposures are usable.
+    params : BracketParams
+        Usable raw values lie strictly between ``params.low`` (noise floor) and
+        ``params.high`` (clipping), compared before the response is applied; the noise
+        model and the line (through the origin or with an intercept).
 
     Returns
     -------
@@ -132,10 +161,6 @@ def merge_brackets(images: np.ndarray, exposure_times, *, response: np.ndarray |
                          f"got {times.shape}")
     if not np.all(np.isfinite(times) & (times > 0)):
         raise InputError(f"exposure_times: must be finite and > 0 seconds, got {times.tolist()}")
-    if not 0.0 <= low < high <= 1.0:
-        raise InputError(f"low/high: expected 0 <= low < high <= 1, got low={low}, high={high}")
-    if fit not in ("origin", "line"):
-        raise InputError(f"fit: expected 'origin' or 'line', got {fit!r}")
     if stack.dtype.kind != "f":
         raise InputError(f"images: expected normalised float values in [0, 1], got dtype {stack.dtype}")
 
@@ -143,8 +168,9 @@ def merge_brackets(images: np.ndarray, exposure_times, *, response: np.ndarray |
     curve = np.zeros((2, 3)) if response is None else _check_response(response)
     e, h, w, _ = raw.shape
     radiance, clipped_all, usable, nonfinite_samples = _merge(
-        raw.reshape(e, h * w * 3), times, curve, response is not None, float(low), float(high),
-        float(read_noise) ** 2, float(shot_noise), fit == "line")
+        raw.reshape(e, h * w * 3), times, curve, response is not None, float(params.low),
+        float(params.high), float(params.read_noise) ** 2, float(params.shot_noise),
+        params.fit == "line")
     radiance = radiance.reshape(h, w, 3)
     saturated = clipped_all.reshape(h, w, 3).any(axis=-1)
     nonfinite = ~np.isfinite(radiance).all(axis=-1)

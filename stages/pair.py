@@ -28,6 +28,52 @@ from stages.errors import InputError
 
 
 @dataclass(frozen=True)
+class PairParams:
+    """Settings of the pair stage (the ``pairing`` config section).
+
+    Attributes
+    ----------
+    tolerance_s : float
+        Largest time difference of a pair after the offset is applied, seconds (> 0).
+    search_s : (lo, hi) float
+        Range of clock offsets (city clock minus sky clock) searched, seconds.
+    offset_override_s : float or None
+        A known offset: skips the estimate.
+    step_s : float
+        Offset search grid step, seconds (> 0).
+    trend_window_s : float
+        Slow trend removed before correlating (Gaussian sigma), seconds (> 0).
+    refine : {"pairs", "peak"}
+        ``pairs``: cameras shoot together, refine from matched stamps; ``peak``:
+        independent schedules, keep the correlation peak.
+    n_bootstrap : int
+        Bootstrap resamples for the offset's uncertainty (0: the grid step).
+    seed : int
+        Seed of the bootstrap of the offset's uncertainty.
+    """
+
+    tolerance_s: float = 30.0
+    search_s: tuple[float, float] = (-900.0, 900.0)
+    offset_override_s: float | None = None
+    step_s: float = 1.0
+    trend_window_s: float = 1800.0
+    refine: str = "pairs"
+    n_bootstrap: int = 50
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if len(self.search_s) != 2 or not self.search_s[0] < self.search_s[1]:
+            raise InputError(f"search_s: expected [low, high] with low < high, got {list(self.search_s)}")
+        for name in ("tolerance_s", "step_s", "trend_window_s"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"{name}: expected > 0, got {getattr(self, name)!r}")
+        if self.refine not in ("pairs", "peak"):
+            raise InputError(f"refine: expected 'pairs' or 'peak', got {self.refine!r}")
+        if int(self.n_bootstrap) != self.n_bootstrap or self.n_bootstrap < 0:
+            raise InputError(f"n_bootstrap: expected an integer >= 0, got {self.n_bootstrap!r}")
+
+
+@dataclass(frozen=True)
 class OffsetEstimate:
     """Result of :func:`estimate_clock_offset`.
 

@@ -34,6 +34,24 @@ _SIDE_MASK = (1 << _SIDE_BITS) - 1
 
 
 @dataclass(frozen=True)
+class RenderParams:
+    """Settings of the render stage (the ``render`` config section, ``relume render``/``export``).
+
+    Attributes
+    ----------
+    batch_size : int
+        Frames relit per read of the field (>= 1; :func:`render_batch`'s ``batch``).
+    """
+
+    batch_size: int = 16
+
+    def __post_init__(self) -> None:
+        if isinstance(self.batch_size, bool) or int(self.batch_size) != self.batch_size \
+                or self.batch_size < 1:
+            raise InputError(f"batch_size: expected an integer >= 1, got {self.batch_size!r}")
+
+
+@dataclass(frozen=True)
 class RenderPlan:
     """A field's kernels laid out for relighting (built by :func:`prepare_render`).
 

@@ -24,7 +24,7 @@ SITE = {
     "paths": {"inbox": "inbox", "work": "work"},
     "cameras": {"sky": {}, "city": {}},
     "probe": {"camera": "orthographic"},
-    "pairing": {"offset_search_s": [-900, 900], "n_bootstrap": 0},
+    "pairing": {"search_s": [-900, 900], "n_bootstrap": 0},
 }
 TRUE_OFFSET_S = 47.0
 OFFSET_TOLERANCE_S = 2.0  # issue 3: a known offset recovered within 2 s

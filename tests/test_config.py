@@ -62,7 +62,7 @@ def test_bad_timezone_shows_key_value_and_expectation(tmp_path):
     ({"fit": {"kernels": "many"}}, "fit.kernels"),
     ({"fit": {"tile_size": 0}}, "fit.tile_size"),
     ({"site": {"latitude_deg": 123}}, "site.latitude_deg"),
-    ({"pairing": {"offset_search_s": [60, -60]}}, "pairing.offset_search_s"),
+    ({"pairing": {"search_s": [60, -60]}}, "pairing.search_s"),
     ({"probe": {"sphere": {"centre_x": 10, "centre_y": 10}}}, "probe.sphere.radius"),
     ({"render": {"sequences": [{"kind": "bars", "name": "a"}, {"kind": "bars", "name": "a"}]}},
      "render.sequences"),

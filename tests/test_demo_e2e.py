@@ -35,7 +35,7 @@ def _tiny(folder: Path, refine_min_new_pairs: int = 50) -> Path:
         "include": str(REPO / "configs" / "demo.yaml"),
         "paths": {"inbox": "site/inbox", "work": "site/work"},
         "probe": {"latlong_height": 8, "sphere": {"centre_x": 23.5, "centre_y": 23.5, "radius": 21.6}},
-        "pairing": {"n_bootstrap": 5, "offset_search_s": [-300, 300], "step_s": 2.0},
+        "pairing": {"n_bootstrap": 5, "search_s": [-300, 300], "step_s": 2.0},
         "fit": {"kernels": 6, "tile_size": 8, "workers": 2, "holdout_pairs": 2,
                 "refine_min_new_pairs": refine_min_new_pairs},
         "render": {"batch_size": 4, "sequences": [

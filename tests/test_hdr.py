@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from stages.errors import InputError
-from stages.hdr import OVERDETERMINATION, debevec_samples, linearise, merge_brackets, recover_response
+from stages.hdr import (OVERDETERMINATION, BracketParams, debevec_samples, linearise, merge_brackets,
+                        recover_response)
 from stages.synthetic.captures import BracketCamera, expose_bracket, inverse_gamma_response
 
 EXACT_RTOL = 1e-5          # noiseless linear brackets: float32 round-off only
@@ -58,7 +59,7 @@ def test_matches_slow_reference(rng, fit):
     radiance = _radiance(rng, (9, 7))
     frames = expose_bracket(radiance, BracketCamera(exposure_times=TIMES, bits=8), seed=3)
     kw = dict(low=0.01, high=0.95, read_noise=0.003, shot_noise=0.002, fit=fit)
-    merged = merge_brackets(frames, TIMES, **kw)
+    merged = merge_brackets(frames, TIMES, params=BracketParams(**kw))
     expected = _reference(frames, np.asarray(TIMES), **kw)
     np.testing.assert_allclose(merged.radiance, expected, rtol=REFERENCE_RTOL)
 
@@ -115,7 +116,7 @@ def test_dark_pixels_use_all_unclipped_exposures():
     times = np.asarray(TIMES)
     radiance = np.full((2, 2, 3), 0.3)       # below the noise floor even at 1/60 s
     frames = (radiance[None] * times[:, None, None, None]).astype(np.float32)
-    merged = merge_brackets(frames, times, low=0.01)
+    merged = merge_brackets(frames, times, params=BracketParams(low=0.01))
     np.testing.assert_allclose(merged.radiance, 0.3, rtol=EXACT_RTOL)
     assert (merged.usable_count == 0).all()
 
@@ -124,8 +125,8 @@ def test_intercept_fit_removes_a_black_offset(rng):
     times = np.asarray(TIMES)
     radiance = np.exp(rng.uniform(np.log(40), np.log(200), (6, 6, 3)))
     frames = (radiance[None] * times[:, None, None, None] + 0.02).astype(np.float32)
-    line = merge_brackets(frames, times, fit="line", low=0.0)
-    origin = merge_brackets(frames, times, fit="origin", low=0.0)
+    line = merge_brackets(frames, times, params=BracketParams(fit="line", low=0.0))
+    origin = merge_brackets(frames, times, params=BracketParams(fit="origin", low=0.0))
     np.testing.assert_allclose(line.radiance, radiance, rtol=1e-3)
     assert np.median(np.abs(origin.radiance / radiance - 1)) > 0.05
 

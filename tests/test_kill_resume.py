@@ -49,7 +49,7 @@ def _site(folder: Path, inbox: Path, **sections) -> Path:
         "include": str(REPO / "configs" / "demo.yaml"),
         "paths": {"inbox": "inbox", "work": "work"},
         "probe": {"latlong_height": 8, "sphere": {"centre_x": 23.5, "centre_y": 23.5, "radius": 21.6}},
-        "pairing": {"n_bootstrap": 5, "offset_search_s": [-300, 300], "step_s": 2.0},
+        "pairing": {"n_bootstrap": 5, "search_s": [-300, 300], "step_s": 2.0},
         "demo": None,
         **sections,
     }

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.config import ExportConfig, StudyConfig, load_config
+from pipeline.config import load_config
+from pipeline.schema import ExportConfig, StudyConfig
 from pipeline.errors import ConfigError
 from pipeline.report import build_report
 from pipeline.study import (centre_crop, crop_study_data, run_study, training_counts,

@@ -23,7 +23,7 @@ import numpy as np
 from pipeline.bench import description
 from pipeline.imageio import read_image
 from pipeline.shipped import shipped_map
-from stages.hdr import merge_brackets
+from stages.hdr import BracketParams, merge_brackets
 from stages.synthetic.captures import BracketCamera, expose_bracket, inverse_gamma_response
 
 TIMES = (1 / 4000, 1 / 1000, 1 / 250, 1 / 60)
@@ -102,7 +102,8 @@ def run(quick: bool = False) -> list[dict]:
                 curve = None if gamma == 1.0 else inverse_gamma_response(gamma, 1024)
                 codes8 = [np.ascontiguousarray(np.rint(f * 255).astype(np.uint8)) for f in frames]
                 runs = {
-                    "ours": lambda: merge_brackets(frames, TIMES, response=curve, low=LOW, high=HIGH).radiance,
+                    "ours": lambda: merge_brackets(frames, TIMES, response=curve,
+                                                   params=BracketParams(low=LOW, high=HIGH)).radiance,
                     "colour-hdri": lambda: _colour(frames, TIMES, curve),
                     "opencv": lambda: _opencv(codes8, TIMES, _opencv_response(curve)),
                 }

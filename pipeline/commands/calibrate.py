@@ -24,7 +24,8 @@ import numpy as np
 from pipeline.artefacts import read_hdr_frame
 from pipeline.catalog import Catalog
 from pipeline.commands.run import add_progress_flag, run_pipeline
-from pipeline.config import Config, SphereConfig, load_config
+from pipeline.config import Config, load_config
+from pipeline.schema import SphereConfig
 from pipeline.errors import CatalogError
 from pipeline.graph import select
 from pipeline.imageio import write_image

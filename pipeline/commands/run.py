@@ -146,11 +146,12 @@ def run_pipeline(config: Config, stages: list[Stage], *, command: str, force: bo
         # the paper's kernel fit (fit.model: kernels, and the report's comparison) compiles
         # on the other core while the early stages run
         wants_kernels = any(s.name in ("fit", "export") for s in stages)
-        background = BackgroundWarmUp(config.fit.params()) if wants_kernels else None
         ctx = RunContext(config=config, workdir=workdir, catalog=catalog, run_id=run_id,
                          force=force, retry_failed=retry_failed,
                          scheduler=scheduler or config.fit.scheduler, progress=progress,
-                         refine_only=refine_only, background_warm_up=background)
+                         refine_only=refine_only)
+        background = BackgroundWarmUp(ctx.params.kernels) if wants_kernels else None
+        ctx.background_warm_up = background
         with run_log(log_path), (background or contextlib.nullcontext()):
             log.info("run %d: %s (site %s, work %s)", run_id, command, config.site.name,
                      workdir.root)

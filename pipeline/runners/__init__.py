@@ -1,9 +1,13 @@
 """Stage runners: the I/O around each pure stage function, one module per stage.
 
-The contract every runner module follows: it exposes ``run(ctx: RunContext) -> StageSummary``
-and usually does its work through :func:`run_items`, which for each
-:class:`WorkItem` compares the item's input hash and the stage's parameter hash with
-the catalog's record and
+The contract every runner module follows: it exposes ``run(ctx: RunContext) -> StageSummary``,
+is declared once in :data:`pipeline.graph.GRAPH` (what it reads, what it writes, its
+parameter types), reads earlier stages' records only through :func:`upstream` (a stage
+its declaration does not name is an error) and takes its parameters from
+``ctx.params`` (:class:`StageParams`, built once per run from the config). It usually
+does its work through :func:`run_items`, which for each :class:`WorkItem` compares the
+item's input hash and its parameter hash (the stage's parameters and the item's own,
+e.g. its camera's settings) with the catalog's record and
 
 - skips the item when both are unchanged and its output still exists (or it failed
   before and ``--retry-failed`` was not given: the failure stays recorded);
@@ -32,7 +36,7 @@ from typing import Any
 from tqdm import tqdm
 
 from pipeline.catalog import Catalog
-from pipeline.config import Config
+from pipeline.schema import Config
 from pipeline.digests import file_digest, text_digest
 from pipeline.workdir import WorkDir
 from stages.errors import RelumeError
@@ -43,9 +47,56 @@ log = logging.getLogger(__name__)
 _STOP_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS)
 
 
+@dataclass(frozen=True)
+class StageParams:
+    """Every stage's parameters as their own types, built once per run from the config.
+
+    Attributes
+    ----------
+    bracket : camera name -> :class:`~stages.hdr.BracketParams` (hdr)
+    detect : :class:`~stages.unwrap_detect.DetectParams` (unwrap)
+    classify : :class:`~stages.classify.ClassifyThresholds`
+    pair : :class:`~stages.pair.PairParams`
+    model : ``fit.model``, "smooth" or "kernels"
+    kernels : :class:`~stages.fit.FitParams` (fit with the kernels; the report's study)
+    smooth : :class:`~stages.smooth.SmoothParams` (fit with the smooth model)
+    render : :class:`~stages.relight.RenderParams`
+    video : :class:`~stages.video.VideoParams` (export)
+    """
+
+    bracket: dict[str, BracketParams]
+    detect: DetectParams
+    classify: ClassifyThresholds
+    pair: PairParams
+    model: str
+    kernels: FitParams
+    smooth: SmoothParams
+    render: RenderParams
+    video: VideoParams
+
+    @classmethod
+    def of(cls, config: Config) -> StageParams:
+        """Each config section's ``params()``."""
+        return cls(bracket={c: getattr(config.cameras, c).bracket.params() for c in ("sky", "city")},
+                   detect=config.probe.detect.params(), classify=config.classify.params(),
+                   pair=config.pairing.params(), model=config.fit.model,
+                   kernels=config.fit.params(), smooth=config.fit.smooth.params(),
+                   render=config.render.params(), video=config.export.params())
+
+    @property
+    def fit(self) -> FitParams | SmoothParams:
+        """The parameters of the configured fit model."""
+        return self.smooth if self.model == "smooth" else self.kernels
+
+
 @dataclass
 class RunContext:
-    """What every runner gets: settings, where to write, the catalog, the run's flags."""
+    """What every runner gets: settings, where to write, the catalog, the run's flags.
+
+    ``params`` is built from ``config`` once, with the context; ``stage`` is the stage
+    running now (set by :func:`pipeline.graph.run_stages`), whose declared reads
+    :func:`upstream` enforces.
+    """
 
     config: Config
     workdir: WorkDir
@@ -58,6 +109,12 @@ class RunContext:
     refine_only: bool = False  # ingest/watch: refit only when fit.refine_min_new_pairs new pairs arrived
     #: the fit kernels compiling in a child process since the run started (pipeline.jit)
     background_warm_up: Any = None
+    stage: str | None = None
+    params: StageParams | None = None  # built from config when not given (a stage's copy shares it)
+
+    def __post_init__(self) -> None:
+        if self.params is None:
+            self.params = StageParams.of(self.config)
 
     def fit_kernels_ready(self) -> None:
         """Wait for the background compile of the kernel fit, if one is running."""
@@ -67,11 +124,13 @@ class RunContext:
 
 @dataclass(frozen=True)
 class WorkItem:
-    """One unit of a stage's work: a catalog key, the hash of its inputs, runner data."""
+    """One unit of a stage's work: a catalog key, the hash of its inputs, runner data, and the
+    item's own parameters beside the stage's (e.g. the settings of its capture's camera)."""
 
     key: str
     input_hash: str
     payload: Any = None
+    params: Any = None
 
 
 @dataclass(frozen=True)
@@ -123,6 +182,12 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
+def params_hash(params: Any, item: WorkItem) -> str:
+    """The hash of what decides ``item``'s output besides its inputs: the stage's parameters
+    and the item's own."""
+    return hash_json(params if item.params is None else [params, item.params])
+
+
 def is_unchanged(ctx: RunContext, stage: str, item: WorkItem, params_hash: str) -> bool:
     """True when ``item`` needs no work: same inputs and parameters as the recorded outcome."""
     if ctx.force:
@@ -144,13 +209,14 @@ def run_items(ctx: RunContext, stage: str, items: Iterable[WorkItem], params: An
     ctx : the run's context.
     stage : stage name (catalog key).
     items : the stage's current work items (all of them; unchanged ones are skipped).
-    params : the stage's parameters (hashed; a change redoes every item).
+    params : the stage's parameters (hashed with each item's own ``params``; a change redoes
+        every item).
     process : reads, computes, writes atomically; raises on a failed item.
     """
-    params_hash = hash_json(params)
     items = list(items)
+    hashes = {it.key: params_hash(params, it) for it in items}
     summary = StageSummary(stage)
-    todo = [it for it in items if not is_unchanged(ctx, stage, it, params_hash)]
+    todo = [it for it in items if not is_unchanged(ctx, stage, it, hashes[it.key])]
     summary.unchanged = len(items) - len(todo)
     for item in tqdm(todo, desc=stage, unit="item", disable=not ctx.progress or not todo,
                      leave=False):
@@ -162,12 +228,12 @@ def run_items(ctx: RunContext, stage: str, items: Iterable[WorkItem], params: An
                 where = exc.filename or ctx.workdir.root
                 raise RelumeError(f"{stage} {item.key}: {exc.strerror} ({where}); fix it and run "
                                   "again, finished items are kept") from exc
-            _record_failure(ctx, stage, item, params_hash, exc, summary)
+            _record_failure(ctx, stage, item, hashes[item.key], exc, summary)
             continue
         except Exception as exc:  # noqa: BLE001 - a failing item is recorded and the batch goes on
-            _record_failure(ctx, stage, item, params_hash, exc, summary)
+            _record_failure(ctx, stage, item, hashes[item.key], exc, summary)
             continue
-        record(ctx, stage, item, params_hash, result, seconds=time.perf_counter() - start)
+        record(ctx, stage, item, hashes[item.key], result, seconds=time.perf_counter() - start)
         if result.status == "skipped":
             summary.skipped += 1
         else:
@@ -204,5 +270,20 @@ def record(ctx: RunContext, stage: str, item: WorkItem, params_hash: str, result
 
 
 def upstream(ctx: RunContext, stage: str) -> dict[str, Any]:
-    """``{item: StageRecord}`` of the ``done`` items of an earlier stage."""
+    """``{item: StageRecord}`` of the ``done`` items of ``stage``.
+
+    Raises
+    ------
+    GraphError
+        When a stage is running (``ctx.stage``) and neither is ``stage`` itself nor one of
+        the stages its declaration in :data:`pipeline.graph.GRAPH` reads.
+    """
+    if ctx.stage is not None and stage != ctx.stage:
+        from pipeline.graph import declared
+
+        reads = declared(ctx.stage).reads
+        if stage not in reads:
+            raise GraphError(f"stage {ctx.stage} read the records of {stage}, which its declaration "
+                             f"in pipeline.graph does not name (reads: {', '.join(reads) or 'none'}); "
+                             "declare the dependency")
     return {k: r for k, r in ctx.catalog.stage_records(stage).items() if r.status == "done"}

@@ -29,7 +29,7 @@ PREVIOUS = "fill"
 def run(ctx: RunContext) -> StageSummary:
     cfg = ctx.config
     items = []
-    unwraps = ctx.catalog.stage_records("unwrap")
+    unwraps = upstream(ctx, "unwrap")
     for key, rec in upstream(ctx, PREVIOUS).items():
         cap = ctx.catalog.capture(key)
         shift = unwraps[key].values.get("rim_shift_px") if key in unwraps else None
@@ -39,8 +39,8 @@ def run(ctx: RunContext) -> StageSummary:
     known = ctx.catalog.classifications()
     energies = [measured[i.key]["total_energy"] if i.key in measured else known[i.key][2]["total_energy"]
                 for i in items if i.key in measured or i.key in known]
-    reference = _two_digits(site_reference_energy(energies, cfg.classify.thresholds().lit_fraction))
-    params = {"classify": cfg.classify.model_dump(mode="json"), "site": cfg.site.model_dump(mode="json"),
+    reference = _two_digits(site_reference_energy(energies, ctx.params.classify.lit_fraction))
+    params = {"classify": ctx.params.classify, "site": cfg.site.model_dump(mode="json"),
               "reference_energy": reference}
     summary = run_items(ctx, STAGE, items, params,
                         lambda item: _classify(ctx, item, params, measured.get(item.key)))
@@ -79,7 +79,7 @@ def _measures(ctx: RunContext, item: WorkItem) -> dict:
     path, when, shift = item.payload
     sky = read_sky_map(path)
     sun = None
-    thresholds = cfg.classify.thresholds()
+    thresholds = ctx.params.classify
     if thresholds.check_sun and when is not None:
         elevation, azimuth = solar_position([when], cfg.site.latitude_deg, cfg.site.longitude_deg)
         sun = sun_direction(elevation, azimuth, cfg.site.north_heading_deg)[0]
@@ -91,6 +91,6 @@ def _measures(ctx: RunContext, item: WorkItem) -> dict:
 
 def _classify(ctx: RunContext, item: WorkItem, params: dict, measures: dict | None) -> ItemResult:
     measures = measures if measures is not None else _measures(ctx, item)
-    label, reason = classify_sky(measures, ctx.config.classify.thresholds(),
+    label, reason = classify_sky(measures, ctx.params.classify,
                                  reference_energy=params["reference_energy"])
     return ItemResult(values={"label": label, "measures": measures}, reason=reason)

@@ -51,7 +51,7 @@ REPORT = "report"
 def run(ctx: RunContext) -> StageSummary:
     renders = upstream(ctx, "render")
     wanted = [s.name for s in ctx.config.render.sequences if s.name in renders]
-    params = ctx.config.export.model_dump(mode="json", exclude={"study"})
+    params = ctx.params.video
     items = [WorkItem(key=name, input_hash=renders[name].output_hash, payload=renders[name].output_path)
              for name in wanted]
     summary = run_items(ctx, STAGE, items, params, lambda item: _export(ctx, item))
@@ -73,10 +73,10 @@ def run(ctx: RunContext) -> StageSummary:
 
 
 def _export(ctx: RunContext, item: WorkItem) -> ItemResult:
-    cfg = ctx.config.export
+    video = ctx.params.video
     rendered, frames = read_rendered_sequence(item.payload)
-    out = export_sequence(frames, ctx.workdir.export, name=item.key, fps=cfg.fps, crf=cfg.quality,
-                          operator=cfg.tonemap, exposure=cfg.exposure, exr=False, mp4=True,
+    out = export_sequence(frames, ctx.workdir.export, name=item.key, fps=video.fps, crf=video.crf,
+                          operator=video.operator, exposure=video.exposure, exr=False, mp4=True,
                           contact=True)
     record = {"sequence": item.key, "frames": int(out["frames"]), "exposure": float(out["exposure"]),
               "mp4": str(out["mp4"]), "contact": str(out["contact"])}
@@ -102,7 +102,7 @@ def _comparisons(ctx: RunContext, name: str, rendered: RenderedSequence, predict
     for i, ((sky, city), a, pred) in enumerate(zip(pairs, actual, predicted)):
         when = _capture_time(times.get(sky))
         sheet, metrics = write_comparison_sheet(ctx.workdir.export / f"{name}_compare_{i:02d}.png",
-                                                a, pred, operator=ctx.config.export.tonemap,
+                                                a, pred, operator=ctx.params.video.operator,
                                                 mask=mask, error_max=error_max, exposure=exposure,
                                                 title=f"held out, {when}")
         rows.append({"name": when, "sky": sky, "city": city, "sheet": str(sheet),
@@ -161,11 +161,12 @@ def _study(ctx: RunContext, latest, pairs, lights: np.ndarray, images: np.ndarra
         return None
     data = crop_study_data(lights, images, held_lights, held_images, cfg.crop_px)
     ctx.fit_kernels_ready()
-    warm_up_fit(ctx.config.fit.params())  # the paper's kernels are fitted here: say so when cold
-    study = run_study(data, ctx.config.fit.params(), training_frames=cfg.training_frames,
+    params = ctx.params
+    warm_up_fit(params.kernels)  # the paper's kernels are fitted here: say so when cold
+    study = run_study(data, params.kernels, training_frames=cfg.training_frames,
                       settings=[s.model_dump() for s in cfg.settings], seed=cfg.seed,
-                      smooth_params=ctx.config.fit.smooth.params())
-    study["models"] = model_comparison(data, ctx.config.fit.params(), ctx.config.fit.smooth.params(),
+                      smooth_params=params.smooth)
+    study["models"] = model_comparison(data, params.kernels, params.smooth,
                                        groups=day_groups(ctx, pairs))
     return study
 
@@ -207,7 +208,7 @@ def _report(ctx: RunContext, exports: dict) -> ItemResult:
                         else None,
                         stage_timings=timings or None, classification=facts["classification"],
                         pairing=facts["pairing"], clock_offset=facts["clock_offset"],
-                        figures=figures, operator=ctx.config.export.tonemap,
+                        figures=figures, operator=ctx.params.video.operator,
                         meta={"site": ctx.config.site.name, "run_id": ctx.run_id,
                               "field": facts["field"], "study": study and study["facts"]})
     values = {"held_out_frames": len(held_out)}
@@ -240,7 +241,7 @@ def _kernel_figures(ctx: RunContext, field, lights: np.ndarray, images: np.ndarr
                               counts > 0)
     city = images.mean(axis=0)
     pictures = write_kernel_pictures(out_dir / "kernel_pictures.png", lights, images, pixels,
-                                     ctx.config.fit.params(), city=city)
+                                     ctx.params.kernels, city=city)
     count_map = write_kernel_count_map(out_dir / "kernels_per_pixel.png", field, city)
     return {"kernel layouts after 1..24 subdivisions (Figure 8) of the pixel with the most "
             "kernels, the one with the largest fit error and a typical one": str(pictures),

@@ -10,14 +10,11 @@ every other pixel is filled), its saturation mask unchanged.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from pipeline.artefacts import FORMAT, SkyMap, read_sky_map, write_sky_map
 from pipeline.digests import file_digest
-from pipeline.errors import ImageFileError
-from pipeline.imageio import read_image
+from pipeline.imageio import read_mask
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, run_items,
                               upstream)
 from stages.fill import detect_camera_reflection, fill_latlong
@@ -33,18 +30,12 @@ def run(ctx: RunContext) -> StageSummary:
     params = {"method": probe.fill_method, "heading_deg": probe.heading_deg,
               "tilt_deg": probe.tilt_deg,
               "occlusion_mask": None if mask_path is None else file_digest(mask_path), "format": FORMAT}
-    camera_mask = None if mask_path is None else _read_mask(mask_path, probe.latlong_height)
+    height = probe.latlong_height
+    camera_mask = None if mask_path is None else read_mask(mask_path, (height, 2 * height),
+                                                           "probe.occlusion_mask")
     items = [WorkItem(key=k, input_hash=r.output_hash, payload=r.output_path)
              for k, r in upstream(ctx, PREVIOUS).items()]
     return run_items(ctx, STAGE, items, params, lambda item: _fill(ctx, item, camera_mask))
-
-
-def _read_mask(path: Path, height: int) -> np.ndarray:
-    pixels, _ = read_image(path, rgb=False)
-    if pixels.shape[:2] != (height, 2 * height):
-        raise ImageFileError(f"{path}: probe.occlusion_mask is {pixels.shape[1]}x{pixels.shape[0]}, "
-                             f"expected the lat-long size {2 * height}x{height}")
-    return (pixels != 0).any(axis=2)
 
 
 def _fill(ctx: RunContext, item: WorkItem, camera_mask: np.ndarray | None) -> ItemResult:

@@ -43,7 +43,7 @@ from pipeline.artefacts import read_hdr_frame, read_sky_map
 from pipeline.digests import file_digest
 from pipeline.distributed import fit_smooth_tiled, fit_tiled
 from pipeline.fieldstore import HEADER_NAME, FieldStore
-from pipeline.imageio import read_image
+from pipeline.imageio import read_mask
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json,
                               run_items, upstream)
 from stages.errors import InputError
@@ -113,7 +113,7 @@ def split_holdout(pairs: list[tuple[str, str]], n: int) -> tuple[list, list]:
 def fit_params(ctx: RunContext) -> dict:
     """What decides the field's content (not where it runs: workers, scheduler)."""
     fit = ctx.config.fit
-    return {"model": fit.model, "params": fit.model_params(), "tile_size": fit.tile_size,
+    return {"model": ctx.params.model, "params": ctx.params.fit, "tile_size": fit.tile_size,
             "holdout_fraction": fit.holdout_fraction, "holdout_pairs": fit.holdout_pairs,
             "mask": file_digest(fit.mask) if fit.mask is not None else None}
 
@@ -133,9 +133,9 @@ def run(ctx: RunContext) -> StageSummary:
         return summary
     if ctx.refine_only and previous is not None and previous.input_hash != input_hash:
         new = len(set(map(tuple, train)) - set(map(tuple, previous.pair_keys)))
-        if new < ctx.config.fit.refine_min_new_pairs:
+        if new < cfg.refine_min_new_pairs:
             summary.note = (f"{new} new usable pair(s); refining at "
-                            f"{ctx.config.fit.refine_min_new_pairs} (fit.refine_min_new_pairs)")
+                            f"{cfg.refine_min_new_pairs} (fit.refine_min_new_pairs)")
             return summary
     item = WorkItem(key=ITEM, input_hash=input_hash, payload=(train, held_out, left_out))
     summary = run_items(ctx, STAGE, [item], params, lambda it: _fit(ctx, it, params, previous))
@@ -182,11 +182,7 @@ def _fit_mask(images: np.ndarray, saturated: np.ndarray, mask_path: Path | None
     if mask_path is None:
         mask = auto_mask(images)
     else:
-        pixels, _ = read_image(mask_path)
-        if pixels.shape[:2] != images.shape[1:3]:
-            raise InputError(f"{mask_path}: fit.mask is {pixels.shape[1]}x{pixels.shape[0]}, the city "
-                             f"images are {images.shape[2]}x{images.shape[1]}")
-        mask = (pixels != 0).any(axis=2)
+        mask = read_mask(mask_path, images.shape[1:3], "fit.mask")
     clipped = saturated.any(axis=0) & mask
     if clipped.any():
         log.warning("fit: %d city pixels are clipped in at least one training frame; they get no "
@@ -260,14 +256,14 @@ def _fit(ctx: RunContext, item: WorkItem, params: dict, previous) -> ItemResult:
     start = time.perf_counter()
     provenance = {"pairs": [list(p) for p in train], "run_id": ctx.run_id}
     if cfg.model == "smooth":
-        field = fit_smooth_tiled(lights, images, cfg.smooth.params(), store, mask=mask,
+        field = fit_smooth_tiled(lights, images, ctx.params.smooth, store, mask=mask,
                                  groups=day_groups(ctx, train), tile=(cfg.tile_size, cfg.tile_size),
                                  scheduler=ctx.scheduler, workers=cfg.workers,
                                  threads_per_worker=cfg.threads_per_worker, progress=ctx.progress,
                                  provenance=provenance)
     else:
         ctx.fit_kernels_ready()
-        field = fit_tiled(lights, images, cfg.params(), store, mask=mask,
+        field = fit_tiled(lights, images, ctx.params.kernels, store, mask=mask,
                           tile=(cfg.tile_size, cfg.tile_size), scheduler=ctx.scheduler,
                           workers=cfg.workers, threads_per_worker=cfg.threads_per_worker,
                           init_store=init, progress=ctx.progress, provenance=provenance)

@@ -16,8 +16,8 @@ from pipeline.artefacts import FORMAT, HdrFrame, utc_time, write_hdr_frame
 from pipeline.captures import load_response, read_capture
 from pipeline.digests import file_digest
 from pipeline.errors import ImageFileError
-from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json,
-                              run_items, upstream)
+from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, run_items,
+                              upstream)
 from stages.colour import luminance
 
 STAGE = "hdr"
@@ -30,27 +30,22 @@ def run(ctx: RunContext) -> StageSummary:
     for name in ("sky", "city"):
         cam = getattr(cams, name)
         responses[name] = load_response(cam.response, key=f"cameras.{name}.response")
-        params[name] = {"bracket": cam.bracket.model_dump(mode="json"),
+        params[name] = {"bracket": ctx.params.bracket[name],
                         "response": "linear" if responses[name] is None else file_digest(cam.response)}
     items = []
     for key in upstream(ctx, PREVIOUS):
         cap = ctx.catalog.capture(key)
-        # The camera's own settings are part of the input, so a sky setting leaves city frames be.
-        items.append(WorkItem(key=key, input_hash=f"{cap.content_hash}:{_short(params[cap.camera])}",
-                              payload=cap))
+        # Each item's parameters are its own camera's, so a sky setting leaves city frames be.
+        items.append(WorkItem(key=key, input_hash=cap.content_hash, payload=cap,
+                              params=params[cap.camera]))
     return run_items(ctx, STAGE, items, {"stage": STAGE, "format": FORMAT},
                      lambda item: _merge(ctx, item, responses))
 
 
-def _short(obj) -> str:
-    return hash_json(obj)[:16]
-
-
 def _merge(ctx: RunContext, item: WorkItem, responses: dict) -> ItemResult:
     cap = item.payload
-    cam = getattr(ctx.config.cameras, cap.camera)
     loaded = read_capture(cap.path, response=responses[cap.camera],
-                          merge_options=cam.bracket.model_dump())
+                          bracket=ctx.params.bracket[cap.camera])
     if loaded.n_nonfinite:
         raise ImageFileError(f"{cap.path}: {loaded.n_nonfinite} pixels are NaN/inf after the "
                              "merge; the capture is not used")

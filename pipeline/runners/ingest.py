@@ -45,7 +45,7 @@ from pipeline.atomic import atomic_directory
 from pipeline.catalog import CaptureRecord
 from pipeline.digests import files_digest
 from pipeline.errors import CatalogError, ConfigError, ImageFileError
-from pipeline.runners import ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items
+from pipeline.runners import ItemResult, RunContext, StageSummary, WorkItem, run_items
 
 log = logging.getLogger(__name__)
 
@@ -255,8 +255,8 @@ def _time_params(ctx: RunContext) -> dict:
 def _timestamp_items(ctx: RunContext) -> list[WorkItem]:
     # Changing the sky's time zone re-reads only the sky captures.
     settings = _time_params(ctx)
-    return [WorkItem(key=c.key, input_hash=hash_json([c.content_hash, settings[c.camera]]),
-                     payload=c) for c in ctx.catalog.captures()]
+    return [WorkItem(key=c.key, input_hash=c.content_hash, payload=c, params=settings[c.camera])
+            for c in ctx.catalog.captures()]
 
 
 def _timestamp(ctx: RunContext, item: WorkItem) -> ItemResult:

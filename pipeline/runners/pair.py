@@ -3,7 +3,7 @@
 One item, ``pairing``, whose inputs are every classified sky frame that is not
 ``broken`` (camera time, upper-hemisphere irradiance) and every city frame with an
 HDR image (camera time, mean luminance). The offset (city clock minus sky clock) is
-estimated by correlating the two brightness series over ``pairing.offset_search_s``
+estimated by correlating the two brightness series over ``pairing.search_s``
 (with and without the ``too_dark`` sky frames, keeping the stronger correlation peak: at
 night cameras may record only their noise floors, which drowns the daylight signal),
 unless ``pairing.offset_override_s`` gives it; frames are then paired within
@@ -19,7 +19,7 @@ import numpy as np
 
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
-from stages.pair import estimate_clock_offset, pair_by_time
+from stages.pair import PairParams, estimate_clock_offset, pair_by_time
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +48,7 @@ def series(ctx: RunContext) -> tuple[list[tuple[str, float, float, str]], list[t
 
 def run(ctx: RunContext) -> StageSummary:
     sky, city = series(ctx)
-    params = ctx.config.pairing.model_dump(mode="json")
+    params = ctx.params.pair
     item = WorkItem(key=ITEM, input_hash=hash_json([sky, city]), payload=(sky, city))
     summary = run_items(ctx, STAGE, [item] if sky and city else [], params,
                         lambda it: _pair(ctx, it, params))
@@ -60,8 +60,8 @@ def run(ctx: RunContext) -> StageSummary:
     return summary
 
 
-def _pair(ctx: RunContext, item: WorkItem, params: dict) -> ItemResult:
-    cfg = ctx.config.pairing
+def _pair(ctx: RunContext, item: WorkItem, params: PairParams) -> ItemResult:
+    cfg = params
     sky, city = item.payload
     st = np.array([s[1] for s in sky])
     ct = np.array([t for _, t, _ in city])
@@ -75,7 +75,7 @@ def _pair(ctx: RunContext, item: WorkItem, params: dict) -> ItemResult:
         subsets = [sky] + ([lit] if MIN_SIGNAL_FRAMES <= len(lit) < len(sky) else [])
         est = max((estimate_clock_offset(np.array([s[1] for s in used]), [s[2] for s in used], ct,
                                          [v for *_, v in city],
-                                         search_s=cfg.offset_search_s, step_s=cfg.step_s,
+                                         search_s=cfg.search_s, step_s=cfg.step_s,
                                          trend_window_s=cfg.trend_window_s, refine=cfg.refine,
                                          n_bootstrap=cfg.n_bootstrap, seed=cfg.seed)
                    for used in subsets), key=lambda e: e.peak_correlation)
@@ -83,9 +83,9 @@ def _pair(ctx: RunContext, item: WorkItem, params: dict) -> ItemResult:
         details = {"method": est.method, "peak_offset_s": est.peak_offset_s,
                    "peak_correlation": est.peak_correlation,
                    "second_correlation": est.second_correlation, "n_overlap": est.n_overlap}
-        lo, hi = cfg.offset_search_s
+        lo, hi = cfg.search_s
         if min(est.peak_offset_s - lo, hi - est.peak_offset_s) <= cfg.step_s:
-            log.warning("pair: the correlation peaks at %+.1f s, the edge of pairing.offset_search_s "
+            log.warning("pair: the correlation peaks at %+.1f s, the edge of pairing.search_s "
                         "[%g, %g]: the true offset may lie outside; widen the range or set "
                         "pairing.offset_override_s", est.peak_offset_s, lo, hi)
     pairing = pair_by_time(st, ct, offset, cfg.tolerance_s)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.artefacts import RenderedSequence, write_rendered_sequence
-from pipeline.config import BarsSequence, HeldoutSequence, RotationSequence
+from pipeline.schema import BarsSequence, HeldoutSequence, RotationSequence
 from pipeline.digests import array_digest, file_digest
 from pipeline.fieldstore import FieldStore, load_field
 from pipeline.imageio import load_light, write_exr_sequence
@@ -38,8 +38,8 @@ MANIFEST = "frames.json"
 
 def run(ctx: RunContext) -> StageSummary:
     latest = ctx.catalog.latest_field()
-    fit = ctx.catalog.stage_record("fit", "field")
-    if latest is None or fit is None or fit.status != "done":
+    fit = upstream(ctx, "fit").get("field")
+    if latest is None or fit is None:
         summary = StageSummary(STAGE)
         summary.note = "no field yet"
         return summary
@@ -61,7 +61,7 @@ def run(ctx: RunContext) -> StageSummary:
             cache["field"] = load_field(latest.path)[0]
         return cache["field"]
 
-    summary = run_items(ctx, STAGE, items, {"batch_size": ctx.config.render.batch_size},
+    summary = run_items(ctx, STAGE, items, ctx.params.render,
                         lambda item: _render(ctx, item, field, held_out))
     for seq in ctx.config.render.sequences:
         summary.outputs[f"render {seq.name}"] = ctx.workdir.render(seq.name)
@@ -86,7 +86,7 @@ def _render(ctx: RunContext, item: WorkItem, field, held_out: list[tuple[str, st
     kf = field()
     lights = _lights(ctx, seq, kf.map_height, held_out)
     folder = ctx.workdir.render(seq.name)
-    batch = ctx.config.render.batch_size
+    batch = ctx.params.render.batch_size
     frames, digests = [], []
     relight = relighter(kf, batch=batch)
     for start in range(0, len(lights), batch):

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.artefacts import FORMAT, SkyMap, read_hdr_frame, write_sky_map
-from pipeline.config import SphereConfig
+from pipeline.schema import SphereConfig
 from pipeline.errors import CatalogError, ImageFileError
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
@@ -81,7 +81,7 @@ def site_calibration(ctx: RunContext, *, force: bool = False, check: bool = True
     files, shape = sky_frames(ctx)
     if shape is None:
         return None
-    params = probe.detect.params()
+    params = ctx.params.detect
     if isinstance(probe.sphere, SphereConfig):
         circle = (probe.sphere.centre_x, probe.sphere.centre_y, probe.sphere.radius)
         return pinned_calibration(circle, shape, _read_frames(files, _PINNED_STEP_FRAMES)[1])
@@ -220,7 +220,7 @@ def probe_to_latlong(config, image: np.ndarray, calibration: SphereCalibration, 
                              f"calibration is for {calibration.image_shape[1]}x"
                              f"{calibration.image_shape[0]}")
     check = check_frame(image, calibration, probe.detect.params(), name=name)
-    if check.shift_px > config.classify.thresholds().max_rim_shift_px:
+    if check.shift_px > config.classify.params().max_rim_shift_px:
         log.warning("%s: %s; the probe camera may have moved since the site was calibrated", name,
                     check.reason)
     geometry = probe.geometry(*calibration.circle)
@@ -264,7 +264,7 @@ def probe_photo_reader(config) -> Callable[[Path], np.ndarray]:
     response = load_response(cam.response, key="cameras.sky.response")
 
     def read(path: Path) -> np.ndarray:
-        loaded = read_capture(path, response=response, merge_options=cam.bracket.model_dump())
+        loaded = read_capture(path, response=response, bracket=cam.bracket.params())
         if loaded.n_nonfinite:
             raise ImageFileError(f"{path}: {loaded.n_nonfinite} NaN/inf pixels; not a usable probe photo")
         cal = stored or pinned_calibration((probe.sphere.centre_x, probe.sphere.centre_y,

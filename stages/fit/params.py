@@ -16,6 +16,8 @@ SPLIT_METHODS = ("energy", "exhaustive")
 #: uniformly lit ground region span the same space) go to the first candidate in
 #: the order kernel, then rows before columns, whatever the rounding.
 SPLIT_TIE = 1e-10
+#: Tile edge in city pixels of a tiled fit, either model (the unit of work and of checkpointing).
+TILE_SIZE = 32
 #: Frame weightings, by name (see :func:`stages.fit.frame_weights`).
 FRAME_WEIGHTINGS = ("none", "energy", "sqrt_energy")
 
