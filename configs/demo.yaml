@@ -33,7 +33,7 @@ probe:
 
 pairing:
   tolerance_s: 30
-  offset_search_s: [-600, 600]
+  search_s: [-600, 600]
 
 fit:
   model: smooth                 # the shared smooth transport; kernels: the paper's (the keys below)
@@ -53,8 +53,8 @@ render:
 
 export:
   fps: 12
-  quality: 23
-  tonemap: filmic
+  crf: 23
+  operator: filmic
 
 ingest:
   settle: 0s                 # the demo writer finishes before ingest looks

@@ -81,7 +81,7 @@ classify:                        # stages.classify.ClassifyThresholds (+ measure
 
 pairing:                         # stages.pair
   tolerance_s: 30                # largest time difference of a pair after the offset correction, s
-  offset_search_s: [-900, 900]   # city clock minus sky clock, searched range, s
+  search_s: [-900, 900]          # city clock minus sky clock, searched range, s
   offset_override_s: null        # a known offset (s) skips the estimate
   step_s: 1.0                    # search grid step, s
   trend_window_s: 1800           # slow brightness trend removed before correlating, s
@@ -109,7 +109,7 @@ fit:                             # which model, its settings, and distribution
   refine_positions: true         # then move kernels of still-bad pixels while the error drops
   refine_passes: 1               # most sweeps of that position refinement
   seed: 0                        # seed of the validation split
-  tile_size: 64                  # city pixels per tile edge (unit of work and checkpoint)
+  tile_size: 32                  # city pixels per tile edge (unit of work and checkpoint)
   workers: 2                     # LocalCluster worker processes
   threads_per_worker: 1
   scheduler: null                # tcp://host:8786 to use an existing Dask cluster
@@ -127,8 +127,8 @@ render:
 
 export:
   fps: 24
-  quality: 18                    # H.264 CRF, lower = better
-  tonemap: filmic                # linear | reinhard | reinhard2004 | filmic
+  crf: 18                        # H.264 CRF, lower = better
+  operator: filmic               # linear | reinhard | reinhard2004 | filmic
   exposure: null                 # null: from each sequence's statistics
   report: true
   study:                         # the report's validation studies (pipeline.study), on a crop

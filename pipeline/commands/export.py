@@ -26,7 +26,6 @@ from pipeline.imageio import HDR_SUFFIXES, load_light, read_image
 from pipeline.logs import say
 from pipeline.shipped import SHIPPED_MAPS, shipped_map
 from stages.errors import InputError
-from stages.tonemap import OPERATORS
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +39,10 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def register(subparsers) -> None:
+    from pipeline.commands.params import add_param_flags
+    from stages.relight import RenderParams
+    from stages.video import VideoParams
+
     p = subparsers.add_parser(
         "export", help=SUMMARIES["export"],
         description="Render a relit sequence from a field (--bars, --paper-bars, --rotate, --lights) "
@@ -68,20 +71,14 @@ def register(subparsers) -> None:
                    help="rotation steps for --rotate (default %(default)s)")
     p.add_argument("--scale", type=float, default=1.0,
                    help="radiance multiplier for --rotate/--lights (default %(default)s)")
-    video = p.add_argument_group("video")
-    video.add_argument("--fps", type=float, default=12.0, help="frame rate (default %(default)s)")
-    video.add_argument("--crf", type=int, default=20,
-                       help="H.264 quality, 0 (lossless)..51 (default %(default)s)")
+    video = p.add_argument_group("video (the export config section, stages.video.VideoParams)")
+    add_param_flags(video, VideoParams)
     video.add_argument("--size", type=parse_size, metavar="WxH", help="scale frames to this size")
-    video.add_argument("--operator", choices=sorted(OPERATORS), default="filmic",
-                       help="tone-mapping operator (default %(default)s)")
-    video.add_argument("--exposure", type=float, help="fixed exposure (default: from the sequence)")
     p.add_argument("--no-exr", action="store_true", help="no EXR frames")
     p.add_argument("--no-mp4", action="store_true", help="no MP4")
     p.add_argument("--no-contact", action="store_true", help="no contact sheet")
     p.add_argument("--half", action="store_true", help="half-float EXR frames (default float)")
-    p.add_argument("--batch", type=int, default=16, metavar="N",
-                   help="frames rendered per pass (default %(default)s)")
+    add_param_flags(p, RenderParams, aliases={"batch_size": ("--batch",)})
     p.set_defaults(func=run)
 
 
@@ -140,6 +137,11 @@ def _light_source(args: argparse.Namespace, map_height: int):
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``relume export``."""
+    from pipeline.commands.params import given_params
+    from stages.relight import RenderParams
+    from stages.video import VideoParams
+
+    video, batch = given_params(VideoParams, args), given_params(RenderParams, args).batch_size
     if args.frames is not None:
         files = _hdr_files(args.frames, "--frames")
         name = args.name or args.frames.name
@@ -160,9 +162,9 @@ def run(args: argparse.Namespace) -> int:
 
         def render(idx):
             return relight(make(idx))
-    result = export_sequence(render, args.out, name=name, n_frames=n, batch_size=args.batch,
-                             fps=args.fps, crf=args.crf, size=args.size, operator=args.operator,
-                             exposure=args.exposure, exr=not args.no_exr, mp4=not args.no_mp4,
+    result = export_sequence(render, args.out, name=name, n_frames=n, batch_size=batch,
+                             fps=video.fps, crf=video.crf, size=args.size, operator=video.operator,
+                             exposure=video.exposure, exr=not args.no_exr, mp4=not args.no_mp4,
                              contact=not args.no_contact,
                              exr_pixel_type="half" if args.half else "float")
     written = [str(result[k]) for k in ("mp4", "contact") if k in result]

@@ -17,7 +17,7 @@ import numpy as np
 
 from pipeline.commands import SUMMARIES, add_json_flag
 from pipeline.errors import FieldFormatError, ImageFileError, listed
-from pipeline.imageio import HDR_SUFFIXES, read_hdr_stack, read_image
+from pipeline.imageio import HDR_SUFFIXES, read_hdr_stack, read_mask
 from pipeline.logs import say
 from stages.errors import InputError
 
@@ -25,10 +25,8 @@ log = logging.getLogger(__name__)
 
 #: Image files that cannot hold HDR radiance (8/16-bit camera or display formats).
 LDR_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
-#: Options of one model only (argparse destinations); naming one with the other model is an error.
-KERNEL_OPTIONS = ("kernels", "tolerance", "split", "no_spatial_correction", "frame_weighting",
-                  "halo", "weights")
-SMOOTH_OPTIONS = ("rank", "cells", "coverage", "lam")
+#: Options of the kernel fit that are not FitParams fields (how the tiles are cut and stored).
+KERNEL_STORAGE_OPTIONS = ("halo", "weights")
 
 
 def hdr_files(folder: Path, role: str) -> dict[str, Path]:
@@ -76,26 +74,6 @@ def pair_stems(lights: dict[str, Path], images: dict[str, Path]) -> list[str]:
     return stems
 
 
-def read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
-    """A mask image as (H, W) bool: True where any channel is > 0.5 (fit this pixel)."""
-    pixels, _ = read_image(path)
-    if pixels.shape[:2] != shape:
-        raise ImageFileError(f"--mask {path}: {pixels.shape[1]}x{pixels.shape[0]}, expected the "
-                             f"images' {shape[1]}x{shape[0]}")
-    return (pixels > 0.5).any(axis=2)
-
-
-def cell_counts(text: str) -> tuple[int, int]:
-    """argparse type: ``ROWSxCOLS``, two integers >= 1."""
-    try:
-        rows, cols = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected ROWSxCOLS such as 16x64, got {text!r}") from None
-    if rows < 1 or cols < 1:
-        raise argparse.ArgumentTypeError(f"expected counts >= 1, got {text!r}")
-    return rows, cols
-
-
 def positive_int(text: str) -> int:
     """argparse type: an integer >= 1."""
     try:
@@ -118,35 +96,38 @@ def holdout_fraction(text: str) -> float:
     return value
 
 
-def register(subparsers) -> None:
+def model_params(model: str) -> type:
+    """The parameter type of ``--model`` (the config's ``fit`` or ``fit.smooth`` section)."""
     from stages.fit import FitParams
-    from stages.fit.params import FRAME_WEIGHTINGS, SPLIT_METHODS
     from stages.smooth import SmoothParams
 
-    d, sd = FitParams(), SmoothParams()
+    return SmoothParams if model == "smooth" else FitParams
+
+
+def register(subparsers) -> None:
+    from pipeline.commands.params import add_param_flags
+    from pipeline.schema import FitConfig
+    from stages.fit import FitParams
+    from stages.smooth import SmoothParams
+
+    defaults = FitConfig.model_fields
     p = subparsers.add_parser(
         "fit", help=SUMMARIES["fit"],
         description="Fit the light transport from HDR lights (lat-long maps) and HDR images with "
                     "the same file stems and write a field store: the shared smooth transport "
                     "model (default) or the paper's per-pixel kernels (Matusik et al. 2004, §5, "
                     "tile by tile on Dask). A share of the pairs is held out and the held-out "
-                    "error printed beside the training error. A killed fit continues with --resume.")
-    p.add_argument("--model", choices=("smooth", "kernels"), default="smooth",
+                    "error printed beside the training error. A killed fit continues with --resume. "
+                    "Each model's flags are the fields of its config section (fit.smooth: "
+                    "stages.smooth.SmoothParams; fit: stages.fit.FitParams); a flag both have "
+                    "(--frame-weighting, --seed) sets the chosen model's.")
+    p.add_argument("--model", choices=("smooth", "kernels"), default=defaults["model"].default,
                    help="smooth: shared smooth transport over sky cells; kernels: the paper's "
                         "per-pixel kernels (default %(default)s)")
-    p.add_argument("--holdout", type=holdout_fraction, default=0.15, metavar="SHARE",
+    p.add_argument("--holdout", type=holdout_fraction, default=defaults["holdout_fraction"].default,
+                   metavar="SHARE",
                    help="share of the pairs (evenly spaced by stem) kept out of the fit and scored "
                         "(default %(default)s)")
-    sm = p.add_argument_group("smooth model (--model smooth)")
-    sm.add_argument("--rank", type=positive_int, default=argparse.SUPPRESS, metavar="R",
-                    help=f"components of the shared basis (default {sd.rank})")
-    sm.add_argument("--cells", type=cell_counts, default=argparse.SUPPRESS, metavar="ROWSxCOLS",
-                    help=f"sky cells in latitude x longitude (default {sd.cell_rows}x{sd.cell_cols})")
-    sm.add_argument("--coverage", choices=("upper", "full"), default=argparse.SUPPRESS,
-                    help=f"cells over the upper hemisphere or the full sphere (default {sd.coverage})")
-    sm.add_argument("--lam", type=float, default=argparse.SUPPRESS, metavar="L",
-                    help="fixed smoothness weight (default: cross-validated over "
-                         f"{', '.join(map(str, sd.lambdas))})")
     p.add_argument("--lights", type=Path, required=True, metavar="DIR",
                    help="folder of lat-long HDR maps (EXR/HDR)")
     p.add_argument("--images", type=Path, required=True, metavar="DIR",
@@ -154,34 +135,49 @@ def register(subparsers) -> None:
     p.add_argument("--out", type=Path, required=True, metavar="FIELD",
                    help="field store to write (a directory, e.g. scene.relume)")
     p.add_argument("--mask", type=Path, metavar="FILE",
-                   help="image of the images' size: pixels > 0.5 are fitted, the rest get no kernels")
+                   help="image of the images' size: non-zero pixels are fitted, the rest get no "
+                        "kernels (as fit.mask)")
     p.add_argument("--auto-mask", action="store_true",
                    help="also leave out pixels that are never lit or never vary")
-    kp = p.add_argument_group("the paper's kernels (--model kernels)")
-    kp.add_argument("--kernels", type=positive_int, default=argparse.SUPPRESS, metavar="K",
-                    help=f"most kernels per pixel, K (default {d.kernels})")
-    kp.add_argument("--tolerance", type=float, default=argparse.SUPPRESS, metavar="T",
-                    help=f"stop splitting a pixel at this relative residual (default {d.tolerance})")
-    kp.add_argument("--split", choices=SPLIT_METHODS, default=argparse.SUPPRESS,
-                    help=f"split selection, §5.2 (default {d.split})")
-    kp.add_argument("--no-spatial-correction", action="store_true", default=argparse.SUPPRESS,
-                    help="skip the neighbour-layout and position refinement step (§5.3)")
-    kp.add_argument("--frame-weighting", choices=FRAME_WEIGHTINGS, default=argparse.SUPPRESS,
-                    help="rows of each frame pair divided by its illumination energy (energy), by "
-                         "its square root (sqrt_energy) or left as measured (none) (default "
-                         f"{d.frame_weighting})")
-    p.add_argument("--tile", type=positive_int, default=32, metavar="N", help="tile edge in pixels (default %(default)s)")
+    kernels = add_param_flags(p.add_argument_group("the paper's kernels (--model kernels; "
+                                                   "stages.fit.FitParams)"), FitParams)
+    add_param_flags(p.add_argument_group("smooth model (--model smooth; stages.smooth.SmoothParams)"),
+                    SmoothParams, skip=tuple(kernels))
+    kp = p.add_argument_group("kernel storage (--model kernels)")
+    p.add_argument("--tile", type=positive_int, default=defaults["tile_size"].default, metavar="N",
+                   help="tile edge in pixels, as fit.tile_size (default %(default)s)")
     kp.add_argument("--halo", type=int, default=argparse.SUPPRESS, metavar="N",
                     help="pixels fitted around each tile and cropped (default 2 with spatial "
                          "correction, else 0)")
     kp.add_argument("--weights", choices=("float32", "float16"), default=argparse.SUPPRESS,
                     help="storage type of the weights (default float32)")
-    p.add_argument("--workers", type=positive_int, default=2, metavar="N", help="LocalCluster worker processes (default %(default)s)")
+    p.add_argument("--workers", type=positive_int, default=defaults["workers"].default, metavar="N",
+                   help="LocalCluster worker processes (default %(default)s)")
     p.add_argument("--scheduler", metavar="ADDR", help="existing Dask scheduler (tcp://host:8786)")
     p.add_argument("--resume", action="store_true",
                    help="continue the fit in an existing FIELD (same inputs and parameters)")
     add_json_flag(p)
     p.set_defaults(func=run)
+
+
+def _model_flags(args: argparse.Namespace):
+    """The chosen model's parameters from the flags given; a flag of the other model only is
+    an error naming it."""
+    import dataclasses
+
+    from pipeline.commands.params import given_params
+
+    chosen, other = model_params(args.model), model_params(
+        "kernels" if args.model == "smooth" else "smooth")
+    own = {f.name for f in dataclasses.fields(chosen)}
+    foreign = [f.name for f in dataclasses.fields(other) if f.name not in own]
+    if args.model == "smooth":
+        foreign += KERNEL_STORAGE_OPTIONS
+    wrong = [f"--{k.replace('_', '-')}" for k in foreign if hasattr(args, k)]
+    if wrong:
+        raise InputError(f"{', '.join(wrong)}: not an option of --model {args.model} (it belongs to "
+                         f"--model {'kernels' if args.model == 'smooth' else 'smooth'})")
+    return given_params(chosen, args)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -190,9 +186,8 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.digests import file_digest, text_digest
     from pipeline.fieldstore import FieldStore
     from pipeline.runners.fit import split_holdout
-    from stages.fit import FitParams, auto_mask
+    from stages.fit import auto_mask
     from stages.metrics import relit_errors, spread
-    from stages.smooth import SmoothParams
 
     if not args.verbose:  # Dask's cluster start/stop chatter is not news to the user
         import distributed  # noqa: F401  (importing it sets its loggers' levels, so set ours after)
@@ -202,24 +197,7 @@ def run(args: argparse.Namespace) -> int:
         raise FieldFormatError(f"--out {args.out}: already exists; pass --resume to continue that "
                                "fit or choose another path")
     given = vars(args)
-    other = KERNEL_OPTIONS if args.model == "smooth" else SMOOTH_OPTIONS
-    wrong = [f"--{k.replace('_', '-')}" for k in other if k in given]
-    if wrong:
-        raise InputError(f"{', '.join(wrong)}: not an option of --model {args.model} (it belongs to "
-                         f"--model {'kernels' if args.model == 'smooth' else 'smooth'})")
-    if args.model == "smooth":
-        sd = SmoothParams()
-        rows, cols = given.get("cells", (sd.cell_rows, sd.cell_cols))
-        params = SmoothParams(cell_rows=rows, cell_cols=cols,
-                              coverage=given.get("coverage", sd.coverage),
-                              rank=given.get("rank", sd.rank), lam=given.get("lam"))
-    else:
-        d = FitParams()
-        params = FitParams(kernels=given.get("kernels", d.kernels),
-                           tolerance=given.get("tolerance", d.tolerance),
-                           split=given.get("split", d.split),
-                           spatial_correction=not given.get("no_spatial_correction", False),
-                           frame_weighting=given.get("frame_weighting", d.frame_weighting))
+    params = _model_flags(args)
     light_files = hdr_files(args.lights, "lights")
     image_files = hdr_files(args.images, "images")
     stems = pair_stems(light_files, image_files)
@@ -229,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
     images_all = read_hdr_stack([image_files[s] for s in stems], "images", latlong=False)
     lights, images = lights_all[train_idx], images_all[train_idx]
     train = [stems[i] for i in train_idx]
-    mask = read_mask(args.mask, images.shape[1:3]) if args.mask else None
+    mask = read_mask(args.mask, images.shape[1:3], "--mask") if args.mask else None
     if args.auto_mask:
         mask = auto_mask(images) if mask is None else mask & auto_mask(images)
     log.info("%d pairs (%d held out): lights %dx%d, images %dx%d", len(stems), len(held_idx),

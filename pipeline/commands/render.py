@@ -18,7 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline.commands import SUMMARIES
-from pipeline.commands.fit import hdr_files, positive_int
+from pipeline.commands.fit import hdr_files
 from pipeline.captures import capture_stem, is_sidecar
 from pipeline.errors import ConfigError, ImageFileError
 from pipeline.imageio import HDR_SUFFIXES, read_hdr_stack, write_image
@@ -55,6 +55,9 @@ def _light_for(field, path: Path, probe=None) -> np.ndarray:
 
 
 def register(subparsers) -> None:
+    from pipeline.commands.params import add_param_flags
+    from stages.relight import RenderParams
+
     p = subparsers.add_parser(
         "render", help=SUMMARIES["render"],
         description="Render a stored reflectance field under each light (a lat-long HDR map, or a "
@@ -68,15 +71,16 @@ def register(subparsers) -> None:
                             "unwrapped and filled with the site's calibration (needs --config)")
     p.add_argument("--config", type=Path, metavar="SITE_YAML", help="site config for --probe")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder for the relit EXRs")
-    p.add_argument("--batch", type=positive_int, default=16, metavar="N", help="lights rendered per pass (default %(default)s)")
+    add_param_flags(p, RenderParams, aliases={"batch_size": ("--batch",)})
     p.add_argument("--half", action="store_true", help="write half-float EXRs (default float)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``relume render``."""
+    from pipeline.commands.params import given_params
     from pipeline.fieldstore import load_field
-    from stages.relight import relighter
+    from stages.relight import RenderParams, relighter
 
     probe = None
     if args.probe is not None:
@@ -92,16 +96,17 @@ def run(args: argparse.Namespace) -> int:
     stems = sorted(files)
     args.out.mkdir(parents=True, exist_ok=True)
     pixel_type = "half" if args.half else "float"
-    relight = relighter(field, batch=args.batch)
+    batch = given_params(RenderParams, args).batch_size
+    relight = relighter(field, batch=batch)
     with tqdm(total=len(stems), desc="render", unit="frame", disable=args.quiet,
               dynamic_ncols=True) as bar:
-        for start in range(0, len(stems), args.batch):
-            batch = stems[start:start + args.batch]
-            lights = np.stack([_light_for(field, files[s], probe) for s in batch])
+        for start in range(0, len(stems), batch):
+            chunk = stems[start:start + batch]
+            lights = np.stack([_light_for(field, files[s], probe) for s in chunk])
             relit = relight(lights)
-            for stem, image in zip(batch, relit):
+            for stem, image in zip(chunk, relit):
                 write_image(args.out / f"{stem}.exr", image, pixel_type=pixel_type)
-            bar.update(len(batch))
+            bar.update(len(chunk))
     say([f"rendered {len(stems)} frame(s) of {field.width}x{field.height} into {args.out}"],
         quiet=args.quiet)
     return 0

@@ -36,10 +36,19 @@ from typing import Any
 from tqdm import tqdm
 
 from pipeline.catalog import Catalog
+from pipeline.errors import GraphError
 from pipeline.schema import Config
 from pipeline.digests import file_digest, text_digest
 from pipeline.workdir import WorkDir
+from stages.classify import ClassifyThresholds
 from stages.errors import RelumeError
+from stages.fit import FitParams
+from stages.hdr import BracketParams
+from stages.pair import PairParams
+from stages.relight import RenderParams
+from stages.smooth import SmoothParams
+from stages.unwrap_detect import DetectParams
+from stages.video import VideoParams
 
 log = logging.getLogger(__name__)
 
