@@ -211,7 +211,7 @@ def probe_to_latlong(config, image: np.ndarray, calibration: SphereCalibration, 
     latlong : (h, 2h, 3) float32 filled radiance; valid : (h, 2h) bool (measured, not
     filled); camera : (h, 2h) bool, the camera's reflection.
     """
-    from pipeline.runners.fill import _read_mask
+    from pipeline.imageio import read_mask
     from stages.fill import detect_camera_reflection, fill_latlong
 
     probe = config.probe
@@ -227,7 +227,8 @@ def probe_to_latlong(config, image: np.ndarray, calibration: SphereCalibration, 
     umap = make_unwrap_map(geometry, image.shape, probe.latlong_height, supersample=probe.supersample)
     latlong, valid = apply_unwrap_map(image, umap, reflectance=probe.reflectance, name=name)
     if probe.occlusion_mask is not None:
-        camera = _read_mask(probe.occlusion_mask, probe.latlong_height)
+        height = probe.latlong_height
+        camera = read_mask(probe.occlusion_mask, (height, 2 * height), "probe.occlusion_mask")
     else:
         camera = detect_camera_reflection(latlong, valid, -geometry.basis()[2])
     filled = fill_latlong(latlong, valid, camera_mask=camera, method=probe.fill_method)
