@@ -130,7 +130,7 @@ def test_run_and_status_json_parse(tmp_path, capsys):
 
 def test_outputs_that_were_not_written_are_not_printed(tmp_path, capsys):
     config = _site(tmp_path)
-    assert main(["run", str(config), "--only", "export", "--json"]) == 0
+    assert main(["run", str(config), "--json"]) == 0  # no usable pair: no field, nothing to export
     outputs = json.loads(capsys.readouterr().out)["outputs"]
     assert all(Path(p).exists() for p in outputs.values())
     assert "report" not in outputs  # nothing to export: no report was written
