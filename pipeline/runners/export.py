@@ -1,7 +1,7 @@
 """Runner of the ``export`` stage: MP4s, contact sheets, comparison sheets, kernel pictures, report.
 
 One item per rendered sequence: its EXR frames (``render/<name>/frames.json``) are
-tone-mapped (``export.tonemap``, one exposure per sequence unless ``export.exposure``)
+tone-mapped (``export.operator``, one exposure per sequence unless ``export.exposure``)
 into ``export/<name>.mp4`` and ``export/<name>_contact.png``
 (:func:`pipeline.export.export_sequence`); held-out frames also get an
 actual | predicted | error sheet each. Then one item ``report``: kernel pictures
