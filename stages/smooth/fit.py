@@ -21,8 +21,8 @@ from stages.smooth.grid import CellGrid, cell_grid, cell_integrals
 from stages.smooth.model import (SmoothBasis, SmoothField, fit_basis, fold_labels, image_gram,
                                  pixel_coefficients)
 from stages.smooth.params import SmoothParams
-from stages.smooth.sharp import (SharpPixels, concatenate_sharp, no_sharp_pixels, refine_sharp,
-                                 sharp_cut, texel_powers)
+from stages.smooth.sharp import (SharpPixels, TrainingTexels, concatenate_sharp, no_sharp_pixels,
+                                 refine_sharp, sharp_cut, training_texels)
 
 
 @dataclass(frozen=True)
@@ -33,16 +33,13 @@ class SharedFit:
     ----------
     basis : SmoothBasis (with its ``sharp_cut``).
     cells : (N, n_cells, 3) float64 cell integrals of the training lights.
-    texels : (N, band, 2h, 3) float32 texel powers of the training lights (empty when
-        the sharp refinement is off).
-    folds : (N,) int64 cross-validation block of each frame.
+    texels : TrainingTexels of the training lights, or None when the sharp refinement is off.
     params : SmoothParams
     """
 
     basis: SmoothBasis
     cells: np.ndarray
-    texels: np.ndarray
-    folds: np.ndarray
+    texels: TrainingTexels | None
     params: SmoothParams
 
 
@@ -79,12 +76,11 @@ def fit_shared(lights: np.ndarray, images: np.ndarray, params: SmoothParams, *,
     h, _ = check_latlong_shape("lights", lights.shape)
     grid = cell_grid(h, params)
     cells = cell_integrals(lights, grid)
-    texels = texel_powers(lights, grid) if params.sharp_window else np.zeros((len(lights), 0, 0, 3),
-                                                                               np.float32)
-    folds = fold_labels(len(lights), groups, params.cv_blocks)
+    texels = (training_texels(lights, grid, fold_labels(len(lights), groups, params.cv_blocks))
+              if params.sharp_window else None)
     if basis is None:
         basis = _shared_basis(cells, images, params, grid, gram, mask, groups, progress)
-    return SharedFit(basis, cells, texels, folds, params)
+    return SharedFit(basis, cells, texels, params)
 
 
 def _shared_basis(cells, images, params, grid, gram, mask, groups, progress) -> SmoothBasis:
@@ -145,8 +141,8 @@ def fit_pixels(shared: SharedFit, images: np.ndarray, mask: np.ndarray | None = 
     error = pixel_error(shared.basis, shared.cells, images, coeffs, scale, mask)
     if not shared.params.sharp_window:
         return coeffs, scale, error, no_sharp_pixels(0)
-    sharp, refined = refine_sharp(shared.basis, shared.cells, shared.texels, shared.folds, images,
-                                  coeffs, scale, error, shared.params)
+    sharp, refined = refine_sharp(shared.basis, shared.cells, shared.texels, images, coeffs, scale,
+                                  error, shared.params)
     error.reshape(-1)[sharp.pixels] = refined
     return coeffs, scale, error, sharp
 

@@ -61,6 +61,10 @@ class SmoothParams:
         A pixel is a candidate for that refinement when its training residual exceeds
         this many times the median fitted pixel's (> 0); it keeps the refinement only
         if its held-out error drops.
+    sharp_max_fraction : float
+        At most this share (0 < x <= 1) of the fitted pixels, those of largest residual,
+        are candidates: it bounds the refinement's cost (about 0.1 ms of CPU per
+        candidate at 180 frames).
     seed : int
         Seed (the fit is deterministic; kept for the config's record).
     """
@@ -74,8 +78,9 @@ class SmoothParams:
     frame_weighting: str = "median_norm"
     ridge: float = 1e-6
     cv_blocks: int = 5
-    sharp_window: int = 5
+    sharp_window: int = 3
     sharp_factor: float = 2.0
+    sharp_max_fraction: float = 0.25
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -96,4 +101,7 @@ class SmoothParams:
         _check_int("cv_blocks", self.cv_blocks, 2)
         _check_int("sharp_window", self.sharp_window, 0)
         _check_positive("sharp_factor", self.sharp_factor)
+        _check_positive("sharp_max_fraction", self.sharp_max_fraction)
+        if self.sharp_max_fraction > 1:
+            raise InputError(f"sharp_max_fraction: expected a share in (0, 1], got {self.sharp_max_fraction!r}")
         _check_int("seed", self.seed, 0)

@@ -7,8 +7,8 @@ cloud's edge passing through it. For those pixels alone the smooth prediction is
 
 1. **Candidates**: fitted pixels whose training residual under the smooth model
    (:func:`stages.smooth.diagnostics.pixel_error`) exceeds ``sharp_factor`` times the
-   median fitted pixel's (:func:`sharp_cut`, from a fixed sample of pixels, so every tile
-   uses the same cut).
+   median fitted pixel's, at most the ``sharp_max_fraction`` worst (:func:`sharp_cut`,
+   from a fixed sample of pixels, so every tile uses the same cut).
 2. **Window**: the texel whose power ``L omega`` correlates best over the training frames
    with the pixel's value (luminance: sum of channels), found coarse to fine (the best
    cell, then the texels of the 3 x 3 cells round it); a ``w x w`` window of texels
@@ -30,7 +30,7 @@ construction, a few texel reads per pixel.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numba
 import numpy as np
@@ -145,112 +145,169 @@ def sharp_cut(basis: SmoothBasis, cells: np.ndarray, images: np.ndarray,
 
     Returns
     -------
-    float: ``sharp_factor`` x the median training residual of the lit fitted pixels;
-    ``inf`` when refinement is off or no fitted pixel is lit.
+    float: ``sharp_factor`` x the median training residual of the lit fitted pixels, or
+    more, so that at most ``sharp_max_fraction`` of them lie above it (the refinement's
+    cost is bounded); ``inf`` when refinement is off or no fitted pixel is lit.
     """
     if params.sharp_window == 0:
         return float("inf")
     coeffs, scale = pixel_coefficients(basis, images, mask)
     error = pixel_error(basis, cells, images, coeffs, scale, mask).ravel()
     lit = error[scale > 0]
-    return float(params.sharp_factor * np.median(lit)) if len(lit) else float("inf")
+    if not len(lit):
+        return float("inf")
+    return float(max(params.sharp_factor * np.median(lit),
+                     np.quantile(lit, 1.0 - params.sharp_max_fraction)))
 
 
-@numba.njit(parallel=True, cache=True)
+@dataclass(frozen=True)
+class TrainingTexels:
+    """The training lights at texel resolution, laid out for the refinement's loops:
+    frames last and grouped by cross-validation block (so each block is a contiguous run).
+
+    Attributes
+    ----------
+    order : (N,) int64, the frames in block order (indices into the training frames).
+    starts : (n_blocks + 1,) int64, block b is ``order[starts[b]:starts[b + 1]]``.
+    power : (band, 2h, 3, N) float32, texel powers (radiance x sr), frames in ``order``.
+    lum : (band, 2h, N) float32, each texel's luminance (sum of channels) over the frames,
+        centred and scaled to unit norm (0 for a constant texel), frames in ``order``.
+    """
+
+    order: np.ndarray
+    starts: np.ndarray
+    power: np.ndarray
+    lum: np.ndarray
+
+
+def training_texels(lights: np.ndarray, grid: CellGrid, folds: np.ndarray) -> TrainingTexels:
+    """:class:`TrainingTexels` of the training lights.
+
+    Parameters
+    ----------
+    lights : (N, h, 2h, 3) finite float lat-long maps of the grid's size.
+    grid : CellGrid
+    folds : (N,) int64 cross-validation block of each frame, 0 .. n_blocks - 1
+        (:func:`stages.smooth.model.fold_labels`).
+    """
+    folds = np.asarray(folds, np.int64)
+    order = np.argsort(folds, kind="stable")
+    starts = np.searchsorted(folds[order], np.arange(int(folds.max()) + 2)).astype(np.int64)
+    power = np.ascontiguousarray(texel_powers(lights, grid)[order].transpose(1, 2, 3, 0))
+    lum = power.sum(axis=2, dtype=np.float64)
+    lum -= lum.mean(axis=2, keepdims=True)
+    norm = np.sqrt((lum ** 2).sum(axis=2, keepdims=True))
+    lum /= np.where(norm > 0, norm, 1.0)
+    return TrainingTexels(order, starts, power, np.ascontiguousarray(lum, np.float32))
+
+
+@numba.njit(parallel=True, cache=True, fastmath=True)
 def _best_texels(lum, centred, row_lo, row_hi, col_lo, col_n, out):
     """out[p] = (row, col) of the texel in rows [row_lo, row_hi) x columns col_lo + [0, col_n)
-    (wrapping) whose centred, normalised luminance ``lum`` (N, band, W) best correlates
-    with ``centred[:, p]``."""
-    n, _, width = lum.shape
+    (wrapping) whose luminance ``lum`` (band, W, N) best correlates with ``centred[p]``."""
+    width, n = lum.shape[1], lum.shape[2]
     for p in numba.prange(out.shape[0]):
         best = -np.inf
         for r in range(row_lo[p], row_hi[p]):
             for j in range(col_n[p]):
                 c = (col_lo[p] + j) % width
-                acc = 0.0
+                acc = np.float32(0.0)
                 for i in range(n):
-                    acc += lum[i, r, c] * centred[i, p]
+                    acc += lum[r, c, i] * centred[p, i]
                 if acc > best:
                     best = acc
                     out[p, 0] = r
                     out[p, 1] = c
 
 
-@numba.njit(parallel=True, cache=True)
-def _fit_windows(texels, smooth, obs, f, fold, n_folds, origin, window, weights, cv_sharp, cv_smooth):
-    """Per pixel p and channel: NNLS of ``f b`` on ``f [window texels, smooth]`` (weights[p, c]),
-    and the summed held-out errors of the per-fold fits (cv_sharp[p]) and of the smooth
-    prediction on the same frames (cv_smooth[p])."""
-    n = obs.shape[0]
-    width = texels.shape[2]
+@numba.njit(parallel=True, cache=True, fastmath=True)
+def _fit_windows(power, smooth, obs, f, starts, origin, window, weights, cv_sharp, cv_smooth,
+                 residual):
+    """Per pixel p and channel c: NNLS of ``f b`` on ``f [window texels, smooth]``
+    (weights[p, c]), and the held-out errors, summed over blocks and channels, of the fits
+    on the other blocks (cv_sharp[p]) and of the smooth prediction (cv_smooth[p]);
+    residual[p] = the unweighted training ``||prediction - b||^2`` of the fit on every frame.
+    Frames are last in every array and grouped by block (``starts``)."""
+    n = obs.shape[2]
+    width = power.shape[1]
     m = window * window + 1
-    for p in numba.prange(obs.shape[1]):
-        X = np.empty((n, m))
+    n_blocks = starts.shape[0] - 1
+    for p in numba.prange(obs.shape[0]):
+        X = np.empty((m, n))
+        y = np.empty(n)
+        Gb = np.empty((n_blocks, m, m))
+        hb = np.empty((n_blocks, m))
+        bbb = np.empty(n_blocks)
         G = np.empty((m, m))
-        Gt = np.empty((m, m))
         h = np.empty(m)
-        ht = np.empty(m)
         x = np.empty(m)
         d = np.empty(m)
         passive = np.empty(m, np.bool_)
         idx = np.empty(m, np.int64)
         L = np.empty((m, m))
-        y = np.empty(m)
+        scratch = np.empty(m)
         blocked = np.empty(m, np.bool_)
         for c in range(3):
-            for i in range(n):
-                k = 0
-                for a in range(window):
-                    for b in range(window):
-                        X[i, k] = f[i] * texels[i, origin[p, 0] + a, (origin[p, 1] + b) % width, c]
-                        k += 1
-                X[i, m - 1] = f[i] * smooth[i, p, c]
-            for j in range(m):
-                for k in range(j + 1):
-                    acc = 0.0
+            k = 0
+            for a in range(window):
+                for b in range(window):
+                    row, col = origin[p, 0] + a, (origin[p, 1] + b) % width
                     for i in range(n):
-                        acc += X[i, j] * X[i, k]
-                    G[j, k] = acc
-                    G[k, j] = acc
-                acc = 0.0
-                for i in range(n):
-                    acc += X[i, j] * f[i] * obs[i, p, c]
-                h[j] = acc
-            bb = 0.0
+                        X[k, i] = f[i] * power[row, col, c, i]
+                    k += 1
             for i in range(n):
-                bb += (f[i] * obs[i, p, c]) ** 2
-            for g in range(n_folds):
+                X[m - 1, i] = f[i] * smooth[p, c, i]
+                y[i] = f[i] * obs[p, c, i]
+            for g in range(n_blocks):                  # each block's Gram terms
+                i0, i1 = starts[g], starts[g + 1]
                 for j in range(m):
-                    ht[j] = h[j]
-                    for k in range(m):
-                        Gt[j, k] = G[j, k]
-                bbt = bb
-                for i in range(n):
-                    if fold[i] != g:
-                        continue
-                    fb = f[i] * obs[i, p, c]
-                    bbt -= fb * fb
+                    for k in range(j + 1):
+                        acc = 0.0
+                        for i in range(i0, i1):
+                            acc += X[j, i] * X[k, i]
+                        Gb[g, j, k] = acc
+                        Gb[g, k, j] = acc
+                    acc = 0.0
+                    for i in range(i0, i1):
+                        acc += X[j, i] * y[i]
+                    hb[g, j] = acc
+                acc = 0.0
+                for i in range(i0, i1):
+                    acc += y[i] * y[i]
+                bbb[g] = acc
+            for held in range(-1, n_blocks):           # -1: the fit on every frame
+                G[:, :] = 0.0
+                h[:] = 0.0
+                bb = 0.0
+                for g in range(n_blocks):
+                    if g != held:
+                        G += Gb[g]
+                        h += hb[g]
+                        bb += bbb[g]
+                if held < 0:
+                    x[:] = 0.0
+                    x[m - 1] = 1.0                     # warm start: the smooth prediction
+                else:
+                    x[:] = weights[p, c]               # warm start: the fit on every frame
+                _nnls_gram(G, h, bb, m, x, d, passive, idx, L, scratch, blocked)
+                if held < 0:
                     for j in range(m):
-                        ht[j] -= X[i, j] * fb
-                        for k in range(m):
-                            Gt[j, k] -= X[i, j] * X[i, k]
-                x[:] = 0.0
-                x[m - 1] = 1.0  # warm start: the smooth prediction
-                _nnls_gram(Gt, ht, bbt, m, x, d, passive, idx, L, y, blocked)
-                for i in range(n):
-                    if fold[i] != g:
-                        continue
-                    fb = f[i] * obs[i, p, c]
+                        weights[p, c, j] = x[j]
+                    for i in range(n):
+                        acc = x[m - 1] * smooth[p, c, i] - obs[p, c, i]
+                        k = 0
+                        for a in range(window):
+                            for b in range(window):
+                                acc += x[k] * power[origin[p, 0] + a, (origin[p, 1] + b) % width, c, i]
+                                k += 1
+                        residual[p] += acc * acc
+                    continue
+                for i in range(starts[held], starts[held + 1]):
                     acc = 0.0
                     for j in range(m):
-                        acc += X[i, j] * x[j]
-                    cv_sharp[p] += (acc - fb) ** 2
-                    cv_smooth[p] += (X[i, m - 1] - fb) ** 2
-            x[:] = 0.0
-            x[m - 1] = 1.0
-            _nnls_gram(G, h, bb, m, x, d, passive, idx, L, y, blocked)
-            for j in range(m):
-                weights[p, c, j] = x[j]
+                        acc += X[j, i] * x[j]
+                    cv_sharp[p] += (acc - y[i]) ** 2
+                    cv_smooth[p] += (X[m - 1, i] - y[i]) ** 2
 
 
 def _centred_unit(values: np.ndarray) -> np.ndarray:
@@ -261,12 +318,12 @@ def _centred_unit(values: np.ndarray) -> np.ndarray:
     return out
 
 
-def _windows(basis: SmoothBasis, cells: np.ndarray, texels: np.ndarray, obs: np.ndarray,
+def _windows(grid: CellGrid, cells: np.ndarray, tables: TrainingTexels, obs: np.ndarray,
              window: int) -> np.ndarray:
-    """(k, 2) int32 first texel (row, column) of each pixel's window (step 2)."""
-    grid = basis.grid
-    band, width = texels.shape[1], texels.shape[2]
-    centred = _centred_unit(obs.sum(axis=2))                                  # (N, k)
+    """(k, 2) int32 first texel (row, column) of each pixel's window (step 2); ``cells``
+    (N, n_cells, 3) and ``obs`` (k, 3, N) with frames in ``tables.order``."""
+    band, width = tables.lum.shape[:2]
+    centred = _centred_unit(obs.sum(axis=1).T)                                # (N, k)
     best_cell = (_centred_unit(cells.sum(axis=2)).T @ centred).argmax(axis=0)  # (k,)
     rows, cols = best_cell // grid.cols, best_cell % grid.cols
     re, ce = np.asarray(grid.row_edges), np.asarray(grid.col_edges)
@@ -275,9 +332,8 @@ def _windows(basis: SmoothBasis, cells: np.ndarray, texels: np.ndarray, obs: np.
     col_lo = ce[(cols - 1) % grid.cols]
     col_n = np.where(grid.cols >= 3, (ce[(cols + 2) % grid.cols] - col_lo) % width, width)
     col_n = np.where(col_n == 0, width, col_n)
-    lum = _centred_unit(texels.sum(axis=3).reshape(len(texels), -1).astype(np.float64))
-    best = np.zeros((obs.shape[1], 2), np.int64)
-    _best_texels(lum.reshape(len(texels), band, width), centred, row_lo.astype(np.int64),
+    best = np.zeros((obs.shape[0], 2), np.int64)
+    _best_texels(tables.lum, np.ascontiguousarray(centred.T, np.float32), row_lo.astype(np.int64),
                  row_hi.astype(np.int64), col_lo.astype(np.int64), col_n.astype(np.int64), best)
     origin = np.empty_like(best)
     origin[:, 0] = np.clip(best[:, 0] - window // 2, 0, band - window)
@@ -285,18 +341,16 @@ def _windows(basis: SmoothBasis, cells: np.ndarray, texels: np.ndarray, obs: np.
     return origin.astype(np.int32)
 
 
-def refine_sharp(basis: SmoothBasis, cells: np.ndarray, texels: np.ndarray, folds: np.ndarray,
+def refine_sharp(basis: SmoothBasis, cells: np.ndarray, tables: TrainingTexels,
                  images: np.ndarray, coeffs: np.ndarray, scale: np.ndarray, error: np.ndarray,
-                 params: SmoothParams) -> SharpPixels:
+                 params: SmoothParams) -> tuple[SharpPixels, np.ndarray]:
     """Refine the pixels of a tile whose response is sharper than a cell (steps 2-4).
 
     Parameters
     ----------
     basis : SmoothBasis, with ``sharp_cut`` set (:func:`sharp_cut`).
     cells : (N, n_cells, 3) float64 cell integrals of the training lights.
-    texels : (N, band, 2h, 3) float32 texel powers of the training lights (:func:`texel_powers`).
-    folds : (N,) int64 time block of each frame, 0 .. n_folds - 1
-        (:func:`stages.smooth.model.fold_labels`).
+    tables : TrainingTexels of the training lights (:func:`training_texels`).
     images : (N, h, w, 3) float, the tile's training observations.
     coeffs, scale : (h*w, 3, r) float16 and (h*w,) float32, the tile's smooth coefficients.
     error : (h, w) float, the tile's training residual (masked pixels 0).
@@ -307,36 +361,37 @@ def refine_sharp(basis: SmoothBasis, cells: np.ndarray, texels: np.ndarray, fold
     sharp : SharpPixels of the kept pixels, indices local to the tile (row-major).
     error : (k,) float64 their training residual after refinement (as ``error``).
     """
-    window = min(int(params.sharp_window), int(texels.shape[1]))
+    window = min(int(params.sharp_window), int(tables.power.shape[0]))
     obs_all = check_array("images", images, ndim=4, last=3, finite=True)
     n, h, w, _ = obs_all.shape
-    if texels.shape[0] != n or cells.shape[0] != n or folds.shape != (n,):
-        raise InputError(f"texels/cells/folds: expected {n} frames, got {texels.shape[0]}, "
-                         f"{cells.shape[0]}, {folds.shape}")
+    if tables.order.shape != (n,) or cells.shape[0] != n:
+        raise InputError(f"tables/cells: expected {n} frames, got {tables.order.shape[0]} and "
+                         f"{cells.shape[0]}")
     if window < 1:
         return no_sharp_pixels(max(window, 0)), np.zeros(0)
     cand = np.flatnonzero(np.asarray(error).ravel() > basis.sharp_cut)
     if not len(cand):
         return no_sharp_pixels(window), np.zeros(0)
-    obs = obs_all.reshape(n, h * w, 3)[:, cand].astype(np.float64)
-    smooth = _smooth_prediction(basis, cells, coeffs[cand], scale[cand])
-    origin = _windows(basis, cells, texels, obs, window)
+    order = tables.order
+    obs = np.ascontiguousarray(obs_all.reshape(n, h * w, 3)[order][:, cand].transpose(1, 2, 0),
+                               dtype=np.float64)                               # (k, 3, N)
+    smooth = np.ascontiguousarray(
+        _smooth_prediction(basis, cells, coeffs[cand], scale[cand])[order].transpose(1, 2, 0))
+    origin = _windows(basis.grid, cells[order], tables, obs, window)
     m = window * window + 1
     weights = np.zeros((len(cand), 3, m))
     cv_sharp = np.zeros(len(cand))
     cv_smooth = np.zeros(len(cand))
-    f = np.asarray(basis.frame_weights, np.float64)
-    _fit_windows(texels, smooth, obs, f, np.asarray(folds, np.int64), int(folds.max()) + 1,
-                 origin, window, weights, cv_sharp, cv_smooth)
+    residual = np.zeros(len(cand))
+    f = np.ascontiguousarray(np.asarray(basis.frame_weights, np.float64)[order])
+    _fit_windows(tables.power, smooth, obs, f, tables.starts, origin, window, weights,
+                 cv_sharp, cv_smooth, residual)
     keep = cv_sharp < cv_smooth
     sharp = SharpPixels(cand[keep].astype(np.int64), origin[keep],
                         weights[keep, :, :-1].astype(np.float32),
                         weights[keep, :, -1].astype(np.float32), window)
-    predicted = smooth[:, keep].astype(np.float32)
-    apply_sharp(replace(sharp, pixels=np.arange(sharp.count)), texels, predicted)
-    b = obs[:, keep]
-    return sharp, np.sqrt(((predicted - b) ** 2).sum(axis=(0, 2))
-                          / np.maximum((b ** 2).sum(axis=(0, 2)), np.finfo(float).tiny))
+    reference = (obs[keep] ** 2).sum(axis=(1, 2))
+    return sharp, np.sqrt(residual[keep] / np.maximum(reference, np.finfo(float).tiny))
 
 
 @numba.njit(parallel=True, cache=True)
