@@ -96,16 +96,20 @@ def warm_up_fit(params: FitParams) -> WarmUp:
 
     Fits a random 2 x 2-pixel tile over a 4 x 2 map twice, from scratch and then
     refining the first result, with ``params`` (a :class:`stages.fit.FitParams`;
-    spatial correction forced on, 3 kernels). The kernels' argument types do not
-    depend on the sizes or the parameter values, so this compiles the signatures
-    the real tiles use.
+    spatial correction forced on, 3 kernels); then the smooth model's sharp-pixel
+    refinement and its render on a 2 x 2 image with every pixel a candidate. The
+    kernels' argument types do not depend on the sizes or the parameter values, so
+    this compiles the signatures the real tiles use.
     """
     import numpy as np
 
     from stages.fit import fit_tile
     from stages.sat import corner_major_sat
+    from stages.smooth import SmoothParams, fit_smooth, render_smooth_batch
 
     tiny = dataclasses.replace(params, kernels=3, spatial_correction=True)
+    sharp = SmoothParams(cell_rows=2, cell_cols=4, rank=2, lam=1.0, sharp_window=1,
+                         sharp_factor=1e-9, sharp_max_fraction=1.0)
 
     def calls() -> None:
         rng = np.random.default_rng(0)
@@ -114,6 +118,11 @@ def warm_up_fit(params: FitParams) -> WarmUp:
         mask = np.ones((2, 2), dtype=bool)
         first = fit_tile(sat_cm, observations, mask, tiny)
         fit_tile(sat_cm, observations, mask, tiny, init=first.field)
+        lights = rng.random((10, 4, 8, 3)).astype(np.float32)
+        images = np.repeat(lights.sum(axis=(1, 2))[:, None, None], 2, axis=1).repeat(2, axis=2)
+        images[:, 0, 0] = 40 * lights[:, 0, 3]               # a mirror: refined, so rendered
+        field, _ = fit_smooth(lights, images, sharp)
+        render_smooth_batch(field, lights[:2])
 
     return warm_up("fit", calls, estimate_s=FIT_COMPILE_ESTIMATE_S)
 
