@@ -142,6 +142,18 @@ def cell_grid(map_height: int, params: SmoothParams) -> CellGrid:
     return CellGrid(h, w, row_edges, col_edges)
 
 
+def check_grid_maps(lights, grid: CellGrid) -> np.ndarray:
+    """``lights`` as an (N, h, 2h, 3) finite array of the grid's map size, or InputError."""
+    if not isinstance(grid, CellGrid):
+        raise InputError(f"grid: expected a CellGrid, got {type(grid).__name__}")
+    arr = check_array("lights", lights, ndim=4, last=3, finite=True)
+    h, w = check_latlong_shape("lights", arr.shape)
+    if (h, w) != (grid.map_height, grid.map_width):
+        raise InputError(f"lights: the cell grid is on {grid.map_width}x{grid.map_height} maps, "
+                         f"got {w}x{h} (shape {arr.shape})")
+    return arr
+
+
 def cell_integrals(lights: np.ndarray, grid: CellGrid) -> np.ndarray:
     """Power of every cell of every map: sum of radiance x pixel solid angle.
 
@@ -155,15 +167,9 @@ def cell_integrals(lights: np.ndarray, grid: CellGrid) -> np.ndarray:
     (N, n_cells, 3) float64, radiance x sr, cells row-major; from float64
     summed-area tables of ``L * solid angle`` over the covered rows.
     """
-    if not isinstance(grid, CellGrid):
-        raise InputError(f"grid: expected a CellGrid, got {type(grid).__name__}")
-    arr = check_array("lights", lights, ndim=4, last=3, finite=True)
-    h, w = check_latlong_shape("lights", arr.shape)
-    if (h, w) != (grid.map_height, grid.map_width):
-        raise InputError(f"lights: the cell grid is on {grid.map_width}x{grid.map_height} maps, "
-                         f"got {w}x{h} (shape {arr.shape})")
+    arr = check_grid_maps(lights, grid)
     band = int(grid.row_edges[-1])
-    omega = solid_angles(h)[:band, None, None]
+    omega = solid_angles(grid.map_height)[:band, None, None]
     rects = grid.rects()
     out = np.empty((arr.shape[0], grid.n_cells, 3))
     for i0 in range(0, arr.shape[0], _FRAME_CHUNK):

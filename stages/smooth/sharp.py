@@ -36,11 +36,11 @@ import numba
 import numpy as np
 
 from stages.errors import InputError, check_array
-from stages.latlong import check_latlong_shape, solid_angles
+from stages.latlong import solid_angles
 from stages.nnls import _nnls_gram
 from stages.smooth._half import from_half
 from stages.smooth.diagnostics import pixel_error
-from stages.smooth.grid import CellGrid
+from stages.smooth.grid import CellGrid, check_grid_maps
 from stages.smooth.model import SmoothBasis, pixel_coefficients
 from stages.smooth.params import SmoothParams
 
@@ -109,13 +109,9 @@ def texel_powers(lights: np.ndarray, grid: CellGrid) -> np.ndarray:
     -------
     (N, band, 2h, 3) float32, radiance x sr (band = the covered rows).
     """
-    arr = check_array("lights", lights, ndim=4, last=3, finite=True)
-    h, w = check_latlong_shape("lights", arr.shape)
-    if (h, w) != (grid.map_height, grid.map_width):
-        raise InputError(f"lights: the cell grid is on {grid.map_width}x{grid.map_height} maps, "
-                         f"got {w}x{h} (shape {arr.shape})")
+    arr = check_grid_maps(lights, grid)
     band = int(grid.row_edges[-1])
-    omega = solid_angles(h)[:band, None, None].astype(np.float32)
+    omega = solid_angles(grid.map_height)[:band, None, None].astype(np.float32)
     return np.ascontiguousarray(arr[:, :band].astype(np.float32) * omega)
 
 
