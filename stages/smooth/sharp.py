@@ -46,6 +46,8 @@ from stages.smooth.params import SmoothParams
 
 #: Pixels sampled (evenly over the fitted ones) for the cut and for the choice of lambda.
 CUT_SAMPLE = 20000
+#: Candidates refined at once (bounds the (k, 3, N) float64 temporaries: 35 MB at 180 frames).
+_CANDIDATE_CHUNK = 8192
 
 
 @dataclass(frozen=True)
@@ -368,9 +370,18 @@ def refine_sharp(basis: SmoothBasis, cells: np.ndarray, tables: TrainingTexels,
     cand = np.flatnonzero(np.asarray(error).ravel() > basis.sharp_cut)
     if not len(cand):
         return no_sharp_pixels(window), np.zeros(0)
+    parts = [_refine_chunk(basis, cells, tables, obs_all.reshape(n, h * w, 3), coeffs, scale,
+                           cand[k0:k0 + _CANDIDATE_CHUNK], window)
+             for k0 in range(0, len(cand), _CANDIDATE_CHUNK)]
+    return (concatenate_sharp([p[0] for p in parts], window),
+            np.concatenate([p[1] for p in parts]))
+
+
+def _refine_chunk(basis, cells, tables, obs_all, coeffs, scale, cand, window):
+    """:func:`refine_sharp` of the candidate pixels ``cand`` (flat indices of ``obs_all``,
+    (N, P, 3)): their SharpPixels (kept ones) and refined training residual."""
     order = tables.order
-    obs = np.ascontiguousarray(obs_all.reshape(n, h * w, 3)[order][:, cand].transpose(1, 2, 0),
-                               dtype=np.float64)                               # (k, 3, N)
+    obs = np.ascontiguousarray(obs_all[:, cand][order].transpose(1, 2, 0), dtype=np.float64)  # (k, 3, N)
     smooth = np.ascontiguousarray(
         _smooth_prediction(basis, cells, coeffs[cand], scale[cand])[order].transpose(1, 2, 0))
     origin = _windows(basis.grid, cells[order], tables, obs, window)
@@ -393,9 +404,9 @@ def refine_sharp(basis: SmoothBasis, cells: np.ndarray, tables: TrainingTexels,
 @numba.njit(parallel=True, cache=True)
 def _apply(pixels, origin, weights, gain, window, texels, out):
     width = texels.shape[2]
-    for q in numba.prange(pixels.shape[0]):
-        p = pixels[q]
-        for fr in range(out.shape[0]):
+    for fr in range(out.shape[0]):  # frame by frame: the frame's texels stay in cache
+        for q in numba.prange(pixels.shape[0]):
+            p = pixels[q]
             for c in range(3):
                 acc = gain[q, c] * out[fr, p, c]
                 k = 0
