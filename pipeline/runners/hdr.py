@@ -3,9 +3,11 @@
 A bracket is merged with the camera's ``bracket`` settings and ``response`` curve; an HDR
 file is checked (linear float) and passed through (:func:`pipeline.captures.read_capture`).
 Output ``hdr/<camera>/<key>.exr``: a :class:`pipeline.artefacts.HdrFrame` (radiance and the
-mask of pixels clipped in every exposure). A capture with non-finite pixels fails here with
-their count, so no NaN ever reaches the unwrap or the fit. Values recorded: saturation
-counts and the mean luminance (the city's brightness series for the clock-offset estimate).
+mask of pixels clipped in every exposure) stamped with the capture's time, so an item's
+input hash covers the capture's content and its timestamp. A capture with non-finite
+pixels fails here with their count, so no NaN ever reaches the unwrap or the fit. Values
+recorded: saturation counts and the mean luminance (the city's brightness series for the
+clock-offset estimate).
 """
 
 from __future__ import annotations
@@ -16,8 +18,8 @@ from pipeline.artefacts import FORMAT, HdrFrame, utc_time, write_hdr_frame
 from pipeline.captures import load_response, read_capture
 from pipeline.digests import file_digest
 from pipeline.errors import ImageFileError
-from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, run_items,
-                              upstream)
+from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json,
+                              run_items, upstream)
 from stages.colour import luminance
 
 STAGE = "hdr"
@@ -36,8 +38,10 @@ def run(ctx: RunContext) -> StageSummary:
     for key in upstream(ctx, PREVIOUS):
         cap = ctx.catalog.capture(key)
         # Each item's parameters are its own camera's, so a sky setting leaves city frames be.
-        items.append(WorkItem(key=key, input_hash=cap.content_hash, payload=cap,
-                              params=params[cap.camera]))
+        # The time is an input: the frame carries it, so a re-timed capture (a new time zone)
+        # is merged again and the new output hash redoes the stages after.
+        items.append(WorkItem(key=key, input_hash=hash_json([cap.content_hash, cap.timestamp_utc]),
+                              payload=cap, params=params[cap.camera]))
     return run_items(ctx, STAGE, items, {"stage": STAGE, "format": FORMAT},
                      lambda item: _merge(ctx, item, responses))
 

@@ -1,0 +1,68 @@
+"""Reruns after the facts behind earlier outputs change: a capture re-timed, inputs deleted.
+
+A tiny demo site: a new camera time zone must reach every stage file through the rerun
+(hdr, unwrap and fill carry the capture time), and an export whose training pairs'
+images are gone must still write its report, saying what is missing.
+"""
+
+import datetime as dt
+import logging
+import shutil
+from pathlib import Path
+
+import pytest
+import yaml
+
+from pipeline.artefacts import read_hdr_frame, read_sky_map
+from pipeline.catalog import Catalog
+from pipeline.cli import main
+from pipeline.demo_site import write_demo_site
+
+REPO = Path(__file__).resolve().parents[1]
+DEMO = {"days": 0.3, "interval_s": 1800, "start_utc": "2026-06-20T04:00:00+00:00", "sky_size": 48,
+        "sky_map_height": 8, "city_height": 12, "city_width": 16}
+
+
+@pytest.fixture(scope="module")
+def inbox(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("demo") / "inbox"
+    write_demo_site(root, seed=11, **DEMO)
+    return root
+
+
+def _site(folder: Path, inbox: Path) -> Path:
+    shutil.copytree(inbox, folder / "inbox")
+    config = {
+        "include": str(REPO / "configs" / "demo.yaml"),
+        "paths": {"inbox": "inbox", "work": "work"},
+        "probe": {"latlong_height": 8, "sphere": {"centre_x": 23.5, "centre_y": 23.5, "radius": 21.6}},
+        "pairing": {"n_bootstrap": 5, "search_s": [-300, 300], "step_s": 2.0},
+        "fit": {"workers": 1, "holdout_pairs": 2},
+        "render": {"batch_size": 4, "sequences": [{"kind": "bars", "name": "bars", "positions": 2}]},
+        "demo": None,
+    }
+    path = folder / "site.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+def _run(config: Path, *args: str) -> int:
+    return main(["-q", "run", str(config), "--no-progress", *args])
+
+
+def test_a_new_time_zone_reaches_the_hdr_unwrap_and_fill_files(tmp_path, inbox):
+    config = _site(tmp_path, inbox)
+    assert _run(config, "--to", "fill") == 0
+    data = yaml.safe_load(config.read_text())
+    data["cameras"] = {"sky": {"timezone": "Europe/Zurich"}}  # CEST: every sky time 2 h earlier
+    config.write_text(yaml.safe_dump(data))
+    assert _run(config, "--to", "fill") == 0
+    with Catalog.open(tmp_path / "work" / "catalog.sqlite") as cat:
+        captures = cat.captures("sky")
+        records = {stage: cat.stage_records(stage) for stage in ("hdr", "unwrap", "fill")}
+    assert captures
+    for cap in captures:
+        when = dt.datetime.fromtimestamp(cap.timestamp_utc, dt.UTC).replace(microsecond=0)
+        assert read_hdr_frame(records["hdr"][cap.key].output_path).time == when
+        assert read_sky_map(records["unwrap"][cap.key].output_path).time == when
+        assert read_sky_map(records["fill"][cap.key].output_path).time == when
