@@ -6,7 +6,7 @@ images are gone must still write its report, saying what is missing.
 """
 
 import datetime as dt
-import logging
+import json
 import shutil
 from pathlib import Path
 
@@ -30,14 +30,14 @@ def inbox(tmp_path_factory) -> Path:
     return root
 
 
-def _site(folder: Path, inbox: Path) -> Path:
+def _site(folder: Path, inbox: Path, model: str = "smooth") -> Path:
     shutil.copytree(inbox, folder / "inbox")
     config = {
         "include": str(REPO / "configs" / "demo.yaml"),
         "paths": {"inbox": "inbox", "work": "work"},
         "probe": {"latlong_height": 8, "sphere": {"centre_x": 23.5, "centre_y": 23.5, "radius": 21.6}},
         "pairing": {"n_bootstrap": 5, "search_s": [-300, 300], "step_s": 2.0},
-        "fit": {"workers": 1, "holdout_pairs": 2},
+        "fit": {"model": model, "kernels": 6, "tile_size": 8, "workers": 1, "holdout_pairs": 2},
         "render": {"batch_size": 4, "sequences": [{"kind": "bars", "name": "bars", "positions": 2}]},
         "demo": None,
     }
@@ -66,3 +66,24 @@ def test_a_new_time_zone_reaches_the_hdr_unwrap_and_fill_files(tmp_path, inbox):
         assert read_hdr_frame(records["hdr"][cap.key].output_path).time == when
         assert read_sky_map(records["unwrap"][cap.key].output_path).time == when
         assert read_sky_map(records["fill"][cap.key].output_path).time == when
+
+
+@pytest.mark.parametrize("model, kept, dropped", [("smooth", "light energy", "transport"),
+                                                  ("kernels", "kernels per pixel", "Figure 8")])
+def test_an_export_whose_training_images_are_gone_still_writes_its_report(tmp_path, inbox, model,
+                                                                          kept, dropped):
+    config = _site(tmp_path, inbox, model)
+    assert _run(config) == 0
+    work = tmp_path / "work"
+    for path in (work / "fill").glob("*.exr"):  # the records stay: `--only export` may run
+        path.unlink()
+    shutil.rmtree(work / "export" / "report")
+    assert _run(config, "--only", "export") == 0
+    assert (work / "export" / "report" / "report.html").is_file()
+    sections = json.loads((work / "export" / "report" / "report.json").read_text())["sections"]
+    figures = " | ".join(sections["figures"])  # no pictures of single pixels, no study
+    assert kept in figures and dropped not in figures
+    assert "training_curve" not in sections and sections["held_out"]["frames"]
+    with Catalog.open(work / "catalog.sqlite") as cat:
+        log = Path(cat.runs(limit=1)[0]["log_path"]).read_text()
+    assert "none of the field's" in log and "training pairs" in log and str(work / "fill") in log

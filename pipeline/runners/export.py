@@ -11,6 +11,9 @@ Table 1's kernel statistics, the classification, pairing and clock offset, and, 
 ``export.study.enabled``, the validation studies of :mod:`pipeline.study` (error against
 training frames, speed against error) on a crop, from the field's own training and
 held-out pairs. ``export.study`` is a parameter of the report only, not of the videos.
+The report leaves out, with a warning naming the files, the field's pairs whose filled sky
+map or city image is gone; with none left it goes without the figures of single pixels
+and the study.
 """
 
 from __future__ import annotations
@@ -141,24 +144,56 @@ def _catalog_facts(ctx: RunContext) -> dict:
     }
 
 
-def _pair_stacks(ctx: RunContext, pairs) -> tuple[list[tuple[str, str]], np.ndarray, np.ndarray]:
-    """The pairs whose filled sky map and city image exist, their maps (N, h, 2h, 3) and images
-    (N, H, W, 3); None and None when there is none."""
+def _usable_pairs(ctx: RunContext, pairs, what: str, needed_by: str) -> list[tuple[str, str]]:
+    """The ``pairs`` whose filled sky map and city image are recorded and on disk.
+
+    A warning names what the others lack (``what``: which of the field's pairs they are;
+    ``needed_by``: what the report goes without when none is left).
+    """
     fills, hdrs = upstream(ctx, "fill"), upstream(ctx, "hdr")
-    pairs = [(s, c) for s, c in pairs if s in fills and c in hdrs]
-    if not pairs:
-        return pairs, None, None
-    return pairs, sky_radiance(ctx, pairs), city_frames(ctx, pairs)[0]
+    usable, missing = [], []
+    for sky, city in pairs:
+        lacks = [m for m in (_missing(fills, "fill", sky), _missing(hdrs, "hdr", city)) if m]
+        missing += lacks
+        if not lacks:
+            usable.append((sky, city))
+    if missing:
+        which = (f"{len(pairs) - len(usable)} of the field's {len(pairs)} {what} pairs lack their"
+                 if usable else f"none of the field's {len(pairs)} {what} pairs has its")
+        outcome = (f"the report uses the other {len(usable)}" if usable else
+                   f"the report goes without {needed_by}")
+        log.warning("export: %s filled sky map and city image (missing: %s); %s; rerun hdr and "
+                    "fill (relume run --to fill) to write them again", which,
+                    ", ".join(missing[:3]) + (", ..." if len(missing) > 3 else ""), outcome)
+    return usable
+
+
+def _missing(records: dict, stage: str, key: str) -> str | None:
+    """What ``stage``'s output of ``key`` lacks: the file's path, "<stage> <key> (no record)",
+    or None when it is there."""
+    if key not in records:
+        return f"{stage} {key} (no record)"
+    path = records[key].output_path
+    return None if Path(path).exists() else path
+
+
+def _pair_stacks(ctx: RunContext, pairs: list[tuple[str, str]]) -> tuple[np.ndarray, np.ndarray]:
+    """The maps (N, h, 2h, 3) and images (N, H, W, 3) of usable pairs (:func:`_usable_pairs`)."""
+    return sky_radiance(ctx, pairs), city_frames(ctx, pairs)[0]
 
 
 def _study(ctx: RunContext, latest, pairs, lights: np.ndarray, images: np.ndarray) -> dict | None:
     """:func:`pipeline.study.run_study` on the field's training and held-out pairs (None: no
     held-out pair to score)."""
     cfg = ctx.config.export.study
-    held, held_lights, held_images = _pair_stacks(ctx, latest.values.get("held_out", []))
-    if not held:
+    held_out = latest.values.get("held_out", [])
+    if not held_out:
         log.info("export: no held-out pairs (fit.holdout_pairs), the report has no study")
         return None
+    held = _usable_pairs(ctx, held_out, "held-out", "the study")
+    if not held:
+        return None
+    held_lights, held_images = _pair_stacks(ctx, held)
     data = crop_study_data(lights, images, held_lights, held_images, cfg.crop_px)
     ctx.fit_kernels_ready()
     params = ctx.params
@@ -176,12 +211,15 @@ def _report(ctx: RunContext, exports: dict) -> ItemResult:
     latest = ctx.catalog.latest_field()
     field, _ = load_field(latest.path)
     out_dir = ctx.workdir.export / REPORT
-    pairs, lights, images = _pair_stacks(ctx, latest.pair_keys)
+    pairs = _usable_pairs(ctx, latest.pair_keys, "training",
+                          "the pictures of single pixels and the study")
+    stacks = _pair_stacks(ctx, pairs) if pairs else None
     if isinstance(field, KernelField):
-        figures = _kernel_figures(ctx, field, lights, images, out_dir)
+        figures = _kernel_figures(ctx, field, stacks, out_dir)
     else:
-        figures = _transport_figures(field, latest.path, images, out_dir)
-    study = _study(ctx, latest, pairs, lights, images) if ctx.config.export.study.enabled else None
+        figures = _transport_figures(field, latest.path, stacks, out_dir)
+    study = (_study(ctx, latest, pairs, *stacks)
+             if ctx.config.export.study.enabled and stacks is not None else None)
     times = {c.key: c.timestamp_utc for c in ctx.catalog.captures("sky")}
     held_out = [{"name": _capture_time(times.get(r["sky"])), "label": r["group"],
                  "relative_rms": r["relative_rms"], "psnr_db": None, "mse": r["mse"],
@@ -230,10 +268,18 @@ def _distinct_pixels(scores: list[np.ndarray], mask: np.ndarray) -> list[tuple[i
     return chosen
 
 
-def _kernel_figures(ctx: RunContext, field, lights: np.ndarray, images: np.ndarray,
+def _kernel_figures(ctx: RunContext, field, stacks: tuple[np.ndarray, np.ndarray] | None,
                     out_dir: Path) -> dict[str, str]:
     """Kernel pictures (Figure 8) of the pixel with the most kernels (ties: the larger error),
-    the one with the largest fit error and a typical one (median error); the kernel-count map."""
+    the one with the largest fit error and a typical one (median error); the kernel-count map.
+
+    ``stacks``: the training pairs' maps and images (:func:`_pair_stacks`); None when none is
+    left, and only the kernel-count map is drawn, without the city behind it.
+    """
+    if stacks is None:
+        count_map = write_kernel_count_map(out_dir / "kernels_per_pixel.png", field)
+        return {"kernels per pixel": str(count_map)}
+    lights, images = stacks
     counts = field.kernels_per_pixel()
     error = np.nan_to_num(FieldStore.open(ctx.catalog.latest_field().path).assemble_error(), nan=0.0)
     median = np.median(error[counts > 0]) if (counts > 0).any() else 0.0
@@ -248,24 +294,32 @@ def _kernel_figures(ctx: RunContext, field, lights: np.ndarray, images: np.ndarr
             "kernels per pixel": str(count_map)}
 
 
-def _transport_figures(field, store_path: str, images: np.ndarray, out_dir: Path) -> dict[str, str]:
+def _transport_figures(field, store_path: str, stacks: tuple[np.ndarray, np.ndarray] | None,
+                       out_dir: Path) -> dict[str, str]:
     """The smooth model's pictures: the transport of a specular, a diffuse and the worst-fitted
-    pixel as lat-long maps, and the light energy each basis component holds."""
+    pixel as lat-long maps, and the light energy each basis component holds.
+
+    ``stacks``: the training pairs' maps and images (:func:`_pair_stacks`); None when none is
+    left, and only the component energy is drawn.
+    """
     store = FieldStore.open(store_path)
+    energy = write_component_energy(out_dir / "component_energy.png",
+                                    store.read_basis().component_energy)
+    energy_caption = "light energy held by the basis components (in place of Table 1)"
+    if stacks is None:
+        return {energy_caption: str(energy)}
     error = np.nan_to_num(store.assemble_error(), nan=0.0)
     concentration = transport_concentration(field)
     fitted = field.scale.reshape(field.height, field.width) > 0
     pixels = _distinct_pixels([concentration, -concentration, error], fitted)
     labels = ["specular", "diffuse", "worst fit"]
-    city = images.mean(axis=0)
+    city = stacks[1].mean(axis=0)
     maps = [transport_map(field, r * field.width + c) for r, c in pixels]
     pictures = write_transport_pictures(out_dir / "transport_pictures.png", city, pixels, maps,
                                         labels[:len(pixels)])
-    energy = write_component_energy(out_dir / "component_energy.png",
-                                    store.read_basis().component_energy)
     return {"transport over the sky of three city pixels (smooth model): the most concentrated "
             "(specular), the least (diffuse) and the one with the largest fit error": str(pictures),
-            "light energy held by the basis components (in place of Table 1)": str(energy)}
+            energy_caption: str(energy)}
 
 
 def _study_note(study: dict | None) -> str:
