@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 from stages.errors import InputError, check_array
-from stages.smooth.model import SmoothBasis, SmoothField
+from stages.smooth._half import from_half
+from stages.smooth.model import SmoothBasis, SmoothField, _channel_blocks, _chunks, _pixel_index
 
 
 def pixel_error(basis: SmoothBasis, cells: np.ndarray, images: np.ndarray, coeffs: np.ndarray,
@@ -25,27 +26,29 @@ def pixel_error(basis: SmoothBasis, cells: np.ndarray, images: np.ndarray, coeff
     Returns
     -------
     (h, w) float32 relative residual without the render's clipping at 0 (0 for black
-    or masked pixels). Frames are unweighted.
+    or masked pixels). Frames are unweighted; float32 products by chunks of pixels,
+    float64 sums.
     """
     obs = check_array("images", images, ndim=4, last=3, finite=True)
     n, h, w = obs.shape[:3]
     if cells.shape[0] != n or coeffs.shape[0] != h * w:
         raise InputError(f"cells/coeffs: {cells.shape[0]} frames and {coeffs.shape[0]} pixels for a "
                          f"{n}-frame {h}x{w} tile")
-    flat = obs.reshape(n, h * w, 3).astype(np.float64)
-    c = coeffs.astype(np.float64) * scale[:, None, None]
-    resid = np.zeros(h * w)
-    ref = np.zeros(h * w)
-    v = basis.basis.astype(np.float64)
-    for ch in range(3):
-        light = cells[:, :, ch] @ v                       # (N, r)
-        predicted = light @ c[:, ch, :].T                 # (N, P)
-        resid += np.sum((predicted - flat[:, :, ch]) ** 2, axis=0)
-        ref += np.sum(flat[:, :, ch] ** 2, axis=0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        err = np.where(ref > 0, np.sqrt(resid / np.where(ref > 0, ref, 1.0)), 0.0)
-    if mask is not None:
-        err[~np.asarray(mask, dtype=bool).reshape(-1)] = 0.0
+    flat = obs.reshape(n, h * w, 3)
+    lights = [(cells[:, :, ch] @ basis.basis.astype(np.float64)).astype(np.float32)   # (N, r)
+              for ch in range(3)]
+    err = np.zeros(h * w)
+    for sel in _chunks(h * w, _pixel_index((h, w), mask)):
+        c = from_half(coeffs[sel], scale[sel, None, None])            # (k, 3, r) float32
+        resid = np.zeros(c.shape[0])
+        ref = np.zeros(c.shape[0])
+        for ch, block in enumerate(_channel_blocks(flat, sel, "images")):
+            b = block.astype(np.float32, copy=False)
+            d = lights[ch] @ c[:, ch, :].T - b                        # (N, k) float32
+            resid += np.einsum("nk,nk->k", d, d, dtype=np.float64)
+            ref += np.einsum("nk,nk->k", b, b, dtype=np.float64)
+        lit = ref > 0
+        err[sel] = np.where(lit, np.sqrt(resid / np.where(lit, ref, 1.0)), 0.0)
     return err.reshape(h, w).astype(np.float32)
 
 

@@ -80,7 +80,7 @@ class SmoothParams:
     cv_blocks: int = 5
     sharp_window: int = 3
     sharp_factor: float = 2.0
-    sharp_max_fraction: float = 0.25
+    sharp_max_fraction: float = 0.15
     seed: int = 0
 
     def __post_init__(self) -> None:

@@ -321,8 +321,9 @@ def _windows(grid: CellGrid, cells: np.ndarray, tables: TrainingTexels, obs: np.
     """(k, 2) int32 first texel (row, column) of each pixel's window (step 2); ``cells``
     (N, n_cells, 3) and ``obs`` (k, 3, N) with frames in ``tables.order``."""
     band, width = tables.lum.shape[:2]
-    centred = _centred_unit(obs.sum(axis=1).T)                                # (N, k)
-    best_cell = (_centred_unit(cells.sum(axis=2)).T @ centred).argmax(axis=0)  # (k,)
+    centred = _centred_unit(obs.sum(axis=1).T).astype(np.float32)           # (N, k)
+    cell_lum = _centred_unit(cells.sum(axis=2)).astype(np.float32)           # (N, n_cells)
+    best_cell = (centred.T @ cell_lum).argmax(axis=1)                        # (k,)
     rows, cols = best_cell // grid.cols, best_cell % grid.cols
     re, ce = np.asarray(grid.row_edges), np.asarray(grid.col_edges)
     row_lo = re[np.maximum(rows - 1, 0)]
@@ -331,7 +332,7 @@ def _windows(grid: CellGrid, cells: np.ndarray, tables: TrainingTexels, obs: np.
     col_n = np.where(grid.cols >= 3, (ce[(cols + 2) % grid.cols] - col_lo) % width, width)
     col_n = np.where(col_n == 0, width, col_n)
     best = np.zeros((obs.shape[0], 2), np.int64)
-    _best_texels(tables.lum, np.ascontiguousarray(centred.T, np.float32), row_lo.astype(np.int64),
+    _best_texels(tables.lum, np.ascontiguousarray(centred.T), row_lo.astype(np.int64),
                  row_hi.astype(np.int64), col_lo.astype(np.int64), col_n.astype(np.int64), best)
     origin = np.empty_like(best)
     origin[:, 0] = np.clip(best[:, 0] - window // 2, 0, band - window)
