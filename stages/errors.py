@@ -4,6 +4,8 @@ Stages raise :class:`InputError` for bad arrays or arguments; :mod:`pipeline.err
 adds the I/O, configuration and catalog errors under the same root.
 """
 
+from collections.abc import Callable
+
 
 class RelumeError(Exception):
     """Base of every error relume raises on purpose.
@@ -47,3 +49,16 @@ def check_array(name: str, array, *, ndim: int | None = None, last: int | None =
         bad = int(arr.size - np.count_nonzero(np.isfinite(arr)))
         raise InputError(f"{name}: {bad} NaN/inf values; mask or repair them first")
     return arr
+
+
+def plan_for(field, plan, plan_type: type, prepare: Callable):
+    """A render plan of ``field``: ``plan`` itself, checked to be the ``plan_type`` that
+    ``prepare`` built from this very field (its ``field`` attribute), or ``prepare(field)``
+    when ``plan`` is None. InputError otherwise."""
+    if plan is None:
+        return prepare(field)
+    if not isinstance(plan, plan_type) or plan.field is not field:
+        got = type(plan).__name__ if not isinstance(plan, plan_type) else "one of another field"
+        raise InputError(f"plan: expected the {plan_type.__name__} that {prepare.__name__} built "
+                         f"from this field, got {got}")
+    return plan

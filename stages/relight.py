@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from stages.errors import InputError, check_array
+from stages.errors import InputError, check_array, plan_for
 from stages.field import KernelField
 
 _PIXEL_CHUNK = 256  # pixels per parallel work item of a batch (amortises the accumulator)
@@ -110,16 +110,6 @@ def prepare_render(field: KernelField) -> RenderPlan:
             "row0 > row1 / col0 > col1; expected 0 <= row0 <= row1 <= map_height and "
             "0 <= col0 <= col1 <= map_width")
     return RenderPlan(field, corners)
-
-
-def _plan_for(field: KernelField, plan: RenderPlan | None) -> RenderPlan:
-    if plan is None:
-        return prepare_render(field)
-    if not isinstance(plan, RenderPlan) or plan.field is not field:
-        raise InputError("plan: expected the RenderPlan that prepare_render built from this field, got "
-                         + (type(plan).__name__ if not isinstance(plan, RenderPlan) else
-                            "one of another field"))
-    return plan
 
 
 def _check_lights(field: KernelField, lights, ndim: int) -> np.ndarray:
@@ -294,7 +284,7 @@ def render_sat(field: KernelField, sat: np.ndarray, *, out: np.ndarray | None = 
     if arr.shape[:2] != (field.map_height + 1, field.map_width + 1):
         raise InputError(f"sat: expected ({field.map_height + 1}, {field.map_width + 1}, 3) for the "
                          f"field's {field.map_width}x{field.map_height} maps, got {arr.shape}")
-    plan = _plan_for(field, plan)
+    plan = plan_for(field, plan, RenderPlan, prepare_render)
     table = _padded_table(field)
     table[:, :, :3, 0] = arr
     return _render_padded(plan, table, out)
@@ -317,7 +307,7 @@ def render(field: KernelField, light: np.ndarray, *, out: np.ndarray | None = No
     (H, W, 3) float32 linear radiance (``out`` if given).
     """
     arr = _as_float(_check_lights(field, light, 3))
-    plan = _plan_for(field, plan)
+    plan = plan_for(field, plan, RenderPlan, prepare_render)
     table = _padded_table(field)
     _sat_stack(arr[None], table)
     return _render_padded(plan, table, out)
@@ -348,7 +338,7 @@ def render_batch(field: KernelField, lights: np.ndarray, *, batch: int = 16,
     if isinstance(batch, bool) or int(batch) != batch or batch < 1:
         raise InputError(f"batch: expected a positive integer, got {batch!r}")
     arr = _as_float(arr)
-    plan = _plan_for(field, plan)
+    plan = plan_for(field, plan, RenderPlan, prepare_render)
     n, batch = arr.shape[0], int(batch)
     result = _output("out", out, (n, field.height, field.width, 3))
     flat = result.reshape(n, field.height * field.width, 3)

@@ -11,7 +11,6 @@ duplicated ones (extra rows or a capture cataloged twice) must both be zero.
 
 import json
 import os
-import shutil
 import signal
 import sqlite3
 import subprocess
@@ -21,41 +20,24 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from pipeline.cli import main
-from pipeline.demo_site import write_demo_site
 from pipeline.digests import file_digest
+from tiny_site import site_config, write_inbox
 
-REPO = Path(__file__).resolve().parents[1]
 TRIALS = 3
 #: Through pair: every per-capture stage plus the whole-set pairing (the fit's own
 #: kill/resume is tested with fit_tiled in test_distributed.py).
 LAST_STAGE = "pair"
-DEMO = {"days": 0.3, "interval_s": 1800, "start_utc": "2026-06-20T04:00:00+00:00", "sky_size": 48, "sky_map_height": 8,
-        "city_height": 12, "city_width": 16}
 
 
 @pytest.fixture(scope="module")
 def inbox(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("demo") / "inbox"
-    write_demo_site(root, seed=11, **DEMO)
-    return root
+    return write_inbox(tmp_path_factory.mktemp("demo") / "inbox")
 
 
 def _site(folder: Path, inbox: Path, **sections) -> Path:
-    shutil.copytree(inbox, folder / "inbox")
-    config = {
-        "include": str(REPO / "configs" / "demo.yaml"),
-        "paths": {"inbox": "inbox", "work": "work"},
-        "probe": {"latlong_height": 8, "sphere": {"centre_x": 23.5, "centre_y": 23.5, "radius": 21.6}},
-        "pairing": {"n_bootstrap": 5, "search_s": [-300, 300], "step_s": 2.0},
-        "demo": None,
-        **sections,
-    }
-    path = folder / "site.yaml"
-    path.write_text(yaml.safe_dump(config))
-    return path
+    return site_config(folder, inbox, **sections)
 
 
 def _args(config: Path) -> list[str]:

@@ -16,34 +16,18 @@ import yaml
 from pipeline.artefacts import read_hdr_frame, read_sky_map
 from pipeline.catalog import Catalog
 from pipeline.cli import main
-from pipeline.demo_site import write_demo_site
-
-REPO = Path(__file__).resolve().parents[1]
-DEMO = {"days": 0.3, "interval_s": 1800, "start_utc": "2026-06-20T04:00:00+00:00", "sky_size": 48,
-        "sky_map_height": 8, "city_height": 12, "city_width": 16}
-
+from tiny_site import site_config, write_inbox
 
 @pytest.fixture(scope="module")
 def inbox(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("demo") / "inbox"
-    write_demo_site(root, seed=11, **DEMO)
-    return root
+    return write_inbox(tmp_path_factory.mktemp("demo") / "inbox")
 
 
 def _site(folder: Path, inbox: Path, model: str = "smooth") -> Path:
-    shutil.copytree(inbox, folder / "inbox")
-    config = {
-        "include": str(REPO / "configs" / "demo.yaml"),
-        "paths": {"inbox": "inbox", "work": "work"},
-        "probe": {"latlong_height": 8, "sphere": {"centre_x": 23.5, "centre_y": 23.5, "radius": 21.6}},
-        "pairing": {"n_bootstrap": 5, "search_s": [-300, 300], "step_s": 2.0},
-        "fit": {"model": model, "kernels": 6, "tile_size": 8, "workers": 1, "holdout_pairs": 2},
-        "render": {"batch_size": 4, "sequences": [{"kind": "bars", "name": "bars", "positions": 2}]},
-        "demo": None,
-    }
-    path = folder / "site.yaml"
-    path.write_text(yaml.safe_dump(config))
-    return path
+    return site_config(
+        folder, inbox,
+        fit={"model": model, "kernels": 6, "tile_size": 8, "workers": 1, "holdout_pairs": 2},
+        render={"batch_size": 4, "sequences": [{"kind": "bars", "name": "bars", "positions": 2}]})
 
 
 def _run(config: Path, *args: str) -> int:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from stages.errors import InputError, check_array
+from stages.errors import InputError, check_array, plan_for
 from stages.latlong import check_latlong_shape, resample_latlong
 from stages.smooth._half import from_half
 from stages.smooth.grid import CellGrid, cell_integrals
@@ -117,16 +117,6 @@ def prepare_smooth_render(field: SmoothField) -> SmoothRenderPlan:
     return SmoothRenderPlan(field, out)
 
 
-def _plan_for(field: SmoothField, plan: SmoothRenderPlan | None) -> SmoothRenderPlan:
-    if plan is None:
-        return prepare_smooth_render(field)
-    if not isinstance(plan, SmoothRenderPlan) or plan.field is not field:
-        raise InputError("plan: expected the SmoothRenderPlan that prepare_smooth_render built from "
-                         "this field, got " + (type(plan).__name__ if not isinstance(plan, SmoothRenderPlan)
-                                               else "one of another field"))
-    return plan
-
-
 def render_smooth_batch(field: SmoothField, lights: np.ndarray, *, batch: int = 16,
                         negatives: np.ndarray | None = None,
                         plan: SmoothRenderPlan | None = None) -> np.ndarray:
@@ -158,7 +148,7 @@ def render_smooth_batch(field: SmoothField, lights: np.ndarray, *, batch: int = 
         raise InputError(f"negatives: expected a ({n_frames},) int64 array, got "
                          f"{getattr(negatives, 'dtype', type(negatives).__name__)} "
                          f"{getattr(negatives, 'shape', '')}")
-    coeffs = _plan_for(field, plan).coeffs
+    coeffs = plan_for(field, plan, SmoothRenderPlan, prepare_smooth_render).coeffs
     stack = _on_grid(field.grid, arr)
     v = np.ascontiguousarray(_project(field, stack))                 # (F, 3, r)
     n_pix = field.height * field.width
