@@ -402,20 +402,30 @@ def _refine_chunk(basis, cells, tables, obs_all, coeffs, scale, cand, window):
     return sharp, np.sqrt(residual[keep] / np.maximum(reference, np.finfo(float).tiny))
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(parallel=True, cache=True, fastmath=True)
 def _apply(pixels, origin, weights, gain, window, texels, out):
     width = texels.shape[2]
     for fr in range(out.shape[0]):  # frame by frame: the frame's texels stay in cache
         for q in numba.prange(pixels.shape[0]):
             p = pixels[q]
-            for c in range(3):
-                acc = gain[q, c] * out[fr, p, c]
-                k = 0
-                for a in range(window):
-                    for b in range(window):
-                        acc += weights[q, c, k] * texels[fr, origin[q, 0] + a, (origin[q, 1] + b) % width, c]
-                        k += 1
-                out[fr, p, c] = acc
+            acc0 = gain[q, 0] * out[fr, p, 0]
+            acc1 = gain[q, 1] * out[fr, p, 1]
+            acc2 = gain[q, 2] * out[fr, p, 2]
+            k = 0
+            for a in range(window):
+                row = origin[q, 0] + a
+                col = origin[q, 1]
+                for _ in range(window):
+                    acc0 += weights[q, 0, k] * texels[fr, row, col, 0]
+                    acc1 += weights[q, 1, k] * texels[fr, row, col, 1]
+                    acc2 += weights[q, 2, k] * texels[fr, row, col, 2]
+                    k += 1
+                    col += 1
+                    if col == width:  # wrap in longitude (no integer division in the loop)
+                        col = 0
+            out[fr, p, 0] = acc0
+            out[fr, p, 1] = acc1
+            out[fr, p, 2] = acc2
 
 
 def apply_sharp(sharp: SharpPixels, texels: np.ndarray, out: np.ndarray) -> None:
