@@ -17,9 +17,10 @@ cloud's edge passing through it. For those pixels alone the smooth prediction is
    weighted observations on the window's texel powers and the smooth model's own
    (clipped) prediction: ``b ~ g s + sum_t w_t (L omega)_t`` with ``g, w >= 0``, so the
    refinement can always fall back to the smooth model (``g = 1, w = 0``).
-4. **Kept only if held-out error drops**: each time block (day) is predicted by the fit on
-   the others; the pixel keeps its refinement only when the sum over blocks and channels
-   of those errors is below the smooth model's error on the same frames. The smooth
+4. **Kept only if held-out error drops**: a candidate whose refinement lowers its
+   training error by at least :data:`MIN_TRAINING_GAIN` has each time block (day)
+   predicted by the fit on the others; it keeps its refinement only when the sum over
+   blocks and channels of those errors is below the smooth model's error on the same frames. The smooth
    model saw those frames, so the test favours it: a refinement is kept only where it
    clearly generalises.
 
@@ -46,6 +47,10 @@ from stages.smooth.params import SmoothParams
 
 #: Pixels sampled (evenly over the fitted ones) for the cut and for the choice of lambda.
 CUT_SAMPLE = 20000
+#: A candidate is cross-validated only when its refinement lowers the weighted training
+#: residual energy by at least this share: a smaller gain would not beat the smooth
+#: model's own training error held out, and skipping its fold solves saves most of the cost.
+MIN_TRAINING_GAIN = 0.1
 #: Candidates refined at once (bounds the (k, 3, N) float64 temporaries: 35 MB at 180 frames).
 _CANDIDATE_CHUNK = 8192
 
@@ -219,23 +224,25 @@ def _best_texels(lum, centred, row_lo, row_hi, col_lo, col_n, out):
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)
-def _fit_windows(power, smooth, obs, f, starts, origin, window, weights, cv_sharp, cv_smooth,
-                 residual):
+def _fit_windows(power, smooth, obs, f, starts, origin, window, min_gain, weights, cv_sharp,
+                 cv_smooth, residual):
     """Per pixel p and channel c: NNLS of ``f b`` on ``f [window texels, smooth]``
-    (weights[p, c]), and the held-out errors, summed over blocks and channels, of the fits
-    on the other blocks (cv_sharp[p]) and of the smooth prediction (cv_smooth[p]);
-    residual[p] = the unweighted training ``||prediction - b||^2`` of the fit on every frame.
-    Frames are last in every array and grouped by block (``starts``)."""
+    (weights[p, c]); residual[p] = the unweighted training ``||prediction - b||^2`` of
+    that fit. When it lowers the weighted training error (all channels) by at least the
+    share ``min_gain``, the held-out errors summed over blocks and channels of the fits on
+    the other blocks (cv_sharp[p]) and of the smooth prediction (cv_smooth[p]); else
+    cv_sharp[p] = inf (not worth a cross-validation). Frames are last in every array and
+    grouped by block (``starts``)."""
     n = obs.shape[2]
     width = power.shape[1]
     m = window * window + 1
     n_blocks = starts.shape[0] - 1
     for p in numba.prange(obs.shape[0]):
-        X = np.empty((m, n))
-        y = np.empty(n)
-        Gb = np.empty((n_blocks, m, m))
-        hb = np.empty((n_blocks, m))
-        bbb = np.empty(n_blocks)
+        X = np.empty((3, m, n))
+        y = np.empty((3, n))
+        Gb = np.empty((3, n_blocks, m, m))
+        hb = np.empty((3, n_blocks, m))
+        bbb = np.empty((3, n_blocks))
         G = np.empty((m, m))
         h = np.empty(m)
         x = np.empty(m)
@@ -245,67 +252,77 @@ def _fit_windows(power, smooth, obs, f, starts, origin, window, weights, cv_shar
         L = np.empty((m, m))
         scratch = np.empty(m)
         blocked = np.empty(m, np.bool_)
-        for c in range(3):
+        rss_sharp = 0.0
+        rss_smooth = 0.0
+        for c in range(3):                             # the fit on every frame
             k = 0
             for a in range(window):
                 for b in range(window):
                     row, col = origin[p, 0] + a, (origin[p, 1] + b) % width
                     for i in range(n):
-                        X[k, i] = f[i] * power[row, col, c, i]
+                        X[c, k, i] = f[i] * power[row, col, c, i]
                     k += 1
             for i in range(n):
-                X[m - 1, i] = f[i] * smooth[p, c, i]
-                y[i] = f[i] * obs[p, c, i]
+                X[c, m - 1, i] = f[i] * smooth[p, c, i]
+                y[c, i] = f[i] * obs[p, c, i]
+                rss_smooth += (X[c, m - 1, i] - y[c, i]) ** 2
+            G[:, :] = 0.0
+            h[:] = 0.0
+            bb = 0.0
             for g in range(n_blocks):                  # each block's Gram terms
                 i0, i1 = starts[g], starts[g + 1]
                 for j in range(m):
                     for k in range(j + 1):
                         acc = 0.0
                         for i in range(i0, i1):
-                            acc += X[j, i] * X[k, i]
-                        Gb[g, j, k] = acc
-                        Gb[g, k, j] = acc
+                            acc += X[c, j, i] * X[c, k, i]
+                        Gb[c, g, j, k] = acc
+                        Gb[c, g, k, j] = acc
                     acc = 0.0
                     for i in range(i0, i1):
-                        acc += X[j, i] * y[i]
-                    hb[g, j] = acc
+                        acc += X[c, j, i] * y[c, i]
+                    hb[c, g, j] = acc
                 acc = 0.0
                 for i in range(i0, i1):
-                    acc += y[i] * y[i]
-                bbb[g] = acc
-            for held in range(-1, n_blocks):           # -1: the fit on every frame
+                    acc += y[c, i] * y[c, i]
+                bbb[c, g] = acc
+                G += Gb[c, g]
+                h += hb[c, g]
+                bb += bbb[c, g]
+            x[:] = 0.0
+            x[m - 1] = 1.0                             # warm start: the smooth prediction
+            rss_sharp += _nnls_gram(G, h, bb, m, x, d, passive, idx, L, scratch, blocked)
+            for j in range(m):
+                weights[p, c, j] = x[j]
+            for i in range(n):
+                acc = x[m - 1] * smooth[p, c, i] - obs[p, c, i]
+                k = 0
+                for a in range(window):
+                    for b in range(window):
+                        acc += x[k] * power[origin[p, 0] + a, (origin[p, 1] + b) % width, c, i]
+                        k += 1
+                residual[p] += acc * acc
+        if rss_sharp > (1.0 - min_gain) * rss_smooth:
+            cv_sharp[p] = np.inf
+            continue
+        for c in range(3):                             # the fits without each block
+            for held in range(n_blocks):
                 G[:, :] = 0.0
                 h[:] = 0.0
                 bb = 0.0
                 for g in range(n_blocks):
                     if g != held:
-                        G += Gb[g]
-                        h += hb[g]
-                        bb += bbb[g]
-                if held < 0:
-                    x[:] = 0.0
-                    x[m - 1] = 1.0                     # warm start: the smooth prediction
-                else:
-                    x[:] = weights[p, c]               # warm start: the fit on every frame
+                        G += Gb[c, g]
+                        h += hb[c, g]
+                        bb += bbb[c, g]
+                x[:] = weights[p, c]                   # warm start: the fit on every frame
                 _nnls_gram(G, h, bb, m, x, d, passive, idx, L, scratch, blocked)
-                if held < 0:
-                    for j in range(m):
-                        weights[p, c, j] = x[j]
-                    for i in range(n):
-                        acc = x[m - 1] * smooth[p, c, i] - obs[p, c, i]
-                        k = 0
-                        for a in range(window):
-                            for b in range(window):
-                                acc += x[k] * power[origin[p, 0] + a, (origin[p, 1] + b) % width, c, i]
-                                k += 1
-                        residual[p] += acc * acc
-                    continue
                 for i in range(starts[held], starts[held + 1]):
                     acc = 0.0
                     for j in range(m):
-                        acc += X[j, i] * x[j]
-                    cv_sharp[p] += (acc - y[i]) ** 2
-                    cv_smooth[p] += (X[m - 1, i] - y[i]) ** 2
+                        acc += X[c, j, i] * x[j]
+                    cv_sharp[p] += (acc - y[c, i]) ** 2
+                    cv_smooth[p] += (X[c, m - 1, i] - y[c, i]) ** 2
 
 
 def _centred_unit(values: np.ndarray) -> np.ndarray:
@@ -392,8 +409,8 @@ def _refine_chunk(basis, cells, tables, obs_all, coeffs, scale, cand, window):
     cv_smooth = np.zeros(len(cand))
     residual = np.zeros(len(cand))
     f = np.ascontiguousarray(np.asarray(basis.frame_weights, np.float64)[order])
-    _fit_windows(tables.power, smooth, obs, f, tables.starts, origin, window, weights,
-                 cv_sharp, cv_smooth, residual)
+    _fit_windows(tables.power, smooth, obs, f, tables.starts, origin, window, MIN_TRAINING_GAIN,
+                 weights, cv_sharp, cv_smooth, residual)
     keep = cv_sharp < cv_smooth
     sharp = SharpPixels(cand[keep].astype(np.int64), origin[keep],
                         weights[keep, :, :-1].astype(np.float32),
