@@ -37,6 +37,8 @@ fit_tiled(data["lights"], data["images"], FitParams(kernels=16, split="exhaustiv
 """
 #: Sentinel error written into tiles that a resumed fit must not recompute.
 UNTOUCHED = 7.0
+#: One step of float16 near 1 (the smooth model's stored coefficients, divided by their scale).
+FLOAT16_ULP = 2.0 ** -10
 
 
 @pytest.fixture(scope="module")
@@ -220,3 +222,27 @@ def test_worker_killed_mid_fit(client, slow_problem, tmp_path):
     assert_fields_equal(result["field"], ref.field)
     client.wait_for_workers(2, timeout=60)
     assert pids_before[victim] not in client.run(os.getpid).values()
+
+
+def test_smooth_fit_with_sharp_pixels_on_the_cluster_equals_one_process(client, tmp_path):
+    """The smooth model's shared part (basis, texel tables) travels to the workers once and
+    every tile's coefficients and sharp pixels come back equal to the in-process fit."""
+    from pipeline.distributed import fit_smooth_tiled
+    from stages.smooth import SmoothParams, fit_smooth
+
+    lights, _ = make_problem(3, n=24)
+    albedo = np.random.default_rng(4).uniform(0.2, 1.0, (11, 13, 1)).astype(np.float32)
+    images = albedo * lights.mean(axis=(1, 2))[:, None, None]  # diffuse: the cells fit them
+    images[:, 2, 3] = 5 * lights[:, 1, 7]                      # a mirror pixel: refined
+    params = SmoothParams(cell_rows=2, cell_cols=8, rank=8, lam=0.1, sharp_window=3)
+    groups = np.repeat(np.arange(4), 6)
+    single, _ = fit_smooth(lights, images, params, groups=groups)
+    tiled = fit_smooth_tiled(lights, images, params, tmp_path / "s.relume", groups=groups,
+                             tile=(4, 5), client=client, progress=False)
+    assert single.sharp.count and 2 * images.shape[2] + 3 in single.sharp.pixels
+    np.testing.assert_array_equal(tiled.sharp.pixels, single.sharp.pixels)
+    np.testing.assert_array_equal(tiled.sharp.origin, single.sharp.origin)
+    np.testing.assert_allclose(tiled.sharp.weights, single.sharp.weights, rtol=1e-5, atol=1e-6)
+    # float32 products over other pixel blocks may round to the neighbouring float16
+    np.testing.assert_allclose(tiled.coeffs.astype(np.float64), single.coeffs.astype(np.float64),
+                               rtol=FLOAT16_ULP, atol=FLOAT16_ULP)
