@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from datetime import date, time, timedelta
@@ -14,7 +15,8 @@ import numpy as np
 def jsonable(value: Any) -> Any:
     """``value`` as plain JSON types, the form ``json.loads`` would give it back.
 
-    Mappings become dicts with string keys, tuples and arrays lists, numpy scalars
+    Mappings and dataclass instances become dicts with string keys (a dataclass: its
+    fields), pydantic models their JSON dump, tuples and arrays lists, numpy scalars
     Python numbers, non-finite floats ``None`` (strict JSON has no NaN), durations
     seconds, paths strings, dates and times ISO 8601.
 
@@ -25,6 +27,10 @@ def jsonable(value: Any) -> Any:
     """
     if isinstance(value, Mapping):
         return {str(k): jsonable(v) for k, v in value.items()}
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if hasattr(value, "model_dump"):  # a pydantic model (a config section)
+        return jsonable(value.model_dump(mode="json"))
     if isinstance(value, np.ndarray):
         return jsonable(value.tolist())
     if isinstance(value, (list, tuple)):

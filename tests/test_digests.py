@@ -34,3 +34,22 @@ def test_jsonable_gives_what_json_gives_back():
     assert jsonable([math.inf, np.float64("nan")]) == [None, None]
     with pytest.raises(TypeError, match="object"):
         jsonable(object())
+
+
+def test_parameter_hashes_use_the_one_encoder():
+    """Stage parameters (frozen dataclasses, config sections) hash through jsonable: a
+    dataclass as its fields, a pydantic model as its JSON dump, and an object with no JSON
+    form refused instead of hashed by its repr."""
+    from pipeline.runners import hash_json
+    from pipeline.schema import Config
+    from stages.smooth import SmoothParams
+
+    params = SmoothParams(lam=0.3, lambdas=(0.1, 1.0))
+    fields = jsonable(params)
+    assert fields["lambdas"] == [0.1, 1.0] and fields["lam"] == 0.3 and "sharp_window" in fields
+    assert hash_json(params) == text_digest(json.dumps(fields, sort_keys=True))
+    assert hash_json(params) != hash_json(SmoothParams(lam=0.1, lambdas=(0.1, 1.0)))
+    section = Config.model_fields["fit"].default_factory()
+    assert jsonable(section) == json.loads(section.model_dump_json())
+    with pytest.raises(TypeError, match="object"):
+        hash_json({"stage": object()})

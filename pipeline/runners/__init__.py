@@ -23,7 +23,6 @@ reason and the batch goes on.
 
 from __future__ import annotations
 
-import dataclasses
 import errno
 import json
 import logging
@@ -39,6 +38,7 @@ from pipeline.catalog import Catalog
 from pipeline.errors import GraphError
 from pipeline.schema import Config
 from pipeline.digests import file_digest, text_digest
+from pipeline.jsonable import jsonable
 from pipeline.workdir import WorkDir
 from stages.classify import ClassifyThresholds
 from stages.errors import RelumeError
@@ -173,22 +173,9 @@ class StageSummary:
 
 
 def hash_json(obj: Any) -> str:
-    """sha256 of a JSON-able object (dataclasses and pydantic models included), key order fixed."""
-    return text_digest(json.dumps(_plain(obj), sort_keys=True, default=str))
-
-
-def _plain(obj: Any) -> Any:
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if hasattr(obj, "model_dump"):
-        return obj.model_dump(mode="json")
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
+    """sha256 of a JSON-able object (dataclasses and pydantic models included) in the one
+    JSON form of :func:`pipeline.jsonable.jsonable`, key order fixed."""
+    return text_digest(json.dumps(jsonable(obj), sort_keys=True))
 
 
 def params_hash(params: Any, item: WorkItem) -> str:
