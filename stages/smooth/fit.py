@@ -21,8 +21,8 @@ from stages.smooth.grid import CellGrid, cell_grid, cell_integrals
 from stages.smooth.model import (SmoothBasis, SmoothField, fit_basis, fold_labels, image_gram,
                                  pixel_coefficients)
 from stages.smooth.params import SmoothParams
-from stages.smooth.sharp import (SharpPixels, TrainingTexels, concatenate_sharp, no_sharp_pixels,
-                                 refine_sharp, sharp_cut, training_texels)
+from stages.smooth.sharp import (CUT_SAMPLE, SharpPixels, TrainingTexels, concatenate_sharp,
+                                 no_sharp_pixels, refine_sharp, sharp_cut, training_texels)
 
 
 @dataclass(frozen=True)
@@ -89,17 +89,25 @@ def _shared_basis(cells, images, params, grid, gram, mask, groups, progress) -> 
     if not params.sharp_window:
         return basis
     sample = _pixel_sample(images, mask)
-    cut = sharp_cut(basis, cells, sample, None, params)
+    error, lit = _sample_error(basis, cells, sample)
+    cut = sharp_cut(error[lit], params)
     if params.lam is None and np.isfinite(cut):
-        coeffs, scale = pixel_coefficients(basis, sample)
-        smooth_pixels = pixel_error(basis, cells, sample, coeffs, scale)[0] <= cut
+        smooth_pixels = error <= cut
         if smooth_pixels.any():
             _say(progress, f"smooth fit: lambda again without the {int((~smooth_pixels).sum())} of "
                            f"{smooth_pixels.size} sampled pixels that are sharp candidates")
             basis = fit_basis(cells, gram, params, grid=grid, groups=groups, progress=progress,
                               cv_gram=image_gram(sample, smooth_pixels[None]))
-            cut = sharp_cut(basis, cells, sample, None, params)
+            error, lit = _sample_error(basis, cells, sample)
+            cut = sharp_cut(error[lit], params)
     return replace(basis, sharp_cut=cut)
+
+
+def _sample_error(basis: SmoothBasis, cells: np.ndarray, sample: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(k,) training residual of each sampled pixel, and (k,) bool whether it is lit."""
+    coeffs, scale = pixel_coefficients(basis, sample)
+    return pixel_error(basis, cells, sample, coeffs, scale)[0], scale > 0
 
 
 def _say(progress, message: str) -> None:
@@ -109,8 +117,6 @@ def _say(progress, message: str) -> None:
 
 def _pixel_sample(images: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
     """(N, 1, k, 3) up to :data:`stages.smooth.sharp.CUT_SAMPLE` fitted pixels, evenly in raster order."""
-    from stages.smooth.sharp import CUT_SAMPLE
-
     n, h, w, _ = images.shape
     fitted = np.flatnonzero(np.ones(h * w, bool) if mask is None else np.asarray(mask, bool).ravel())
     if len(fitted) > CUT_SAMPLE:

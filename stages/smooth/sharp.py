@@ -40,9 +40,8 @@ from stages.errors import InputError, check_array
 from stages.latlong import solid_angles
 from stages.nnls import _nnls_gram
 from stages.smooth._half import from_half
-from stages.smooth.diagnostics import pixel_error
 from stages.smooth.grid import CellGrid, check_grid_maps
-from stages.smooth.model import SmoothBasis, pixel_coefficients
+from stages.smooth.model import SmoothBasis
 from stages.smooth.params import SmoothParams
 
 #: Pixels sampled (evenly over the fitted ones) for the cut and for the choice of lambda.
@@ -133,34 +132,27 @@ def _smooth_prediction(basis: SmoothBasis, cells: np.ndarray, coeffs: np.ndarray
     return np.maximum(out, 0.0)
 
 
-def sharp_cut(basis: SmoothBasis, cells: np.ndarray, images: np.ndarray,
-              mask: np.ndarray | None, params: SmoothParams) -> float:
+def sharp_cut(error: np.ndarray, params: SmoothParams) -> float:
     """The residual above which a pixel is a candidate for refinement (step 1).
 
     Parameters
     ----------
-    basis : SmoothBasis of the fit.
-    cells : (N, n_cells, 3) float64 cell integrals of the training lights.
-    images : (N, h, w, 3) float, training observations of the pixels the cut is taken
-        from (e.g. a sample of the fitted pixels, :func:`stages.smooth.fit.fit_shared`).
-    mask : (h, w) bool, optional, the fitted pixels among them.
-    params : SmoothParams (``sharp_factor``; ``sharp_window`` 0 disables refinement).
+    error : (k,) training residuals (:func:`stages.smooth.diagnostics.pixel_error`) of the
+        lit fitted pixels the cut is taken from (e.g. a sample of them,
+        :func:`stages.smooth.fit.fit_shared`).
+    params : SmoothParams (``sharp_factor``, ``sharp_max_fraction``; ``sharp_window`` 0
+        disables refinement).
 
     Returns
     -------
-    float: ``sharp_factor`` x the median training residual of the lit fitted pixels, or
-    more, so that at most ``sharp_max_fraction`` of them lie above it (the refinement's
-    cost is bounded); ``inf`` when refinement is off or no fitted pixel is lit.
+    float: ``sharp_factor`` x their median, or more, so that at most
+    ``sharp_max_fraction`` of them lie above it (the refinement's cost is bounded);
+    ``inf`` when refinement is off or ``error`` is empty.
     """
-    if params.sharp_window == 0:
+    if params.sharp_window == 0 or not len(error):
         return float("inf")
-    coeffs, scale = pixel_coefficients(basis, images, mask)
-    error = pixel_error(basis, cells, images, coeffs, scale, mask).ravel()
-    lit = error[scale > 0]
-    if not len(lit):
-        return float("inf")
-    return float(max(params.sharp_factor * np.median(lit),
-                     np.quantile(lit, 1.0 - params.sharp_max_fraction)))
+    return float(max(params.sharp_factor * np.median(error),
+                     np.quantile(error, 1.0 - params.sharp_max_fraction)))
 
 
 @dataclass(frozen=True)
