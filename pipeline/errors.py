@@ -8,7 +8,7 @@ from stages.errors import InputError, RelumeError
 
 __all__ = [
     "RelumeError", "InputError", "ConfigError", "ImageFileError", "FieldFormatError",
-    "CatalogError", "DeviceError", "GraphError", "listed",
+    "CatalogError", "DeviceError", "GraphError", "StackError", "listed",
 ]
 
 #: Items (bad files, names) one message lists before "... and N more".
@@ -25,6 +25,10 @@ class ImageFileError(RelumeError):
 
 class FieldFormatError(RelumeError):
     """A reflectance-field store is missing, corrupt, or of an unsupported version."""
+
+
+class StackError(RelumeError):
+    """A training stack (:mod:`pipeline.trainstack`) is missing, corrupt or of another version."""
 
 
 class CatalogError(RelumeError):

@@ -91,7 +91,7 @@ def warm_up(what: str, calls: Callable[[], Any], *, estimate_s: float) -> WarmUp
     return WarmUp(seconds=seconds, compiled=listener.compiled)
 
 
-def warm_up_fit(params: FitParams) -> WarmUp:
+def warm_up_fit(params: FitParams | None = None) -> WarmUp:
     """Compile or load every kernel a fit worker runs (:func:`stages.fit.fit_tile`).
 
     Fits a random 2 x 2-pixel tile over a 4 x 2 map twice, from scratch and then
@@ -103,11 +103,11 @@ def warm_up_fit(params: FitParams) -> WarmUp:
     """
     import numpy as np
 
-    from stages.fit import fit_tile
+    from stages.fit import FitParams, fit_tile
     from stages.sat import corner_major_sat
     from stages.smooth import SmoothParams, fit_smooth, render_smooth_batch
 
-    tiny = dataclasses.replace(params, kernels=3, spatial_correction=True)
+    tiny = dataclasses.replace(params or FitParams(), kernels=3, spatial_correction=True)
     sharp = SmoothParams(cell_rows=2, cell_cols=4, rank=2, lam=1.0, sharp_window=1,
                          sharp_factor=1e-9, sharp_max_fraction=1.0)
 

@@ -55,13 +55,26 @@ def relative_rms(actual: np.ndarray, predicted: np.ndarray, mask: np.ndarray | N
     (F,) float64; inf where a frame's actual pixels are all zero and the prediction is not.
     """
     a, p = _paired(actual, predicted, mask)
-    diff = np.sum((p - a) ** 2, axis=1)
-    ref = np.sum(a ** 2, axis=1)
+    return relative_rms_from_sums(np.sum((p - a) ** 2, axis=1), np.sum(a ** 2, axis=1))
+
+
+def relative_rms_from_sums(diff: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """:func:`relative_rms` from per-frame sums over the pixels: ``sqrt(diff / ref)`` with
+    ``diff`` (F,) the squared residuals and ``ref`` (F,) the squared actual values (sums
+    over disjoint tiles add up, so a field scored tile by tile gives the same numbers)."""
+    diff, ref = np.asarray(diff, np.float64), np.asarray(ref, np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         out = np.sqrt(diff / ref)
     out[(ref == 0) & (diff == 0)] = 0.0
     out[(ref == 0) & (diff > 0)] = np.inf
     return out
+
+
+def errors_from_sums(diff: np.ndarray, ref: np.ndarray, values: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(relative RMS, MSE)`` per frame, as :func:`relit_errors`, from the per-frame sums
+    of :func:`relative_rms_from_sums` over ``values`` compared values (pixels x channels)."""
+    mse = np.asarray(diff, np.float64) / values if values else np.full(len(diff), np.nan)
+    return relative_rms_from_sums(diff, ref), mse
 
 
 def mean_squared_error(actual: np.ndarray, predicted: np.ndarray, mask: np.ndarray | None = None

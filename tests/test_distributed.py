@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 from distributed import Client
 
-from pipeline.distributed import fit_tiled, local_cluster
+from fitted import tiled_field
+from pipeline.distributed import local_cluster
 from pipeline.errors import FieldFormatError
 from pipeline.fieldstore import FieldStore, new_meta, save_field
 from stages.errors import InputError
@@ -29,11 +30,11 @@ FIELD_WEIGHT_RTOL = 0.0
 #: A fit in its own process (the client), killed with SIGKILL by the test.
 FIT_SCRIPT = """
 import sys, numpy as np
-from pipeline.distributed import fit_tiled
+from pipeline.fitting import fit_arrays
 from stages.fit import FitParams
 data = np.load(sys.argv[1])
-fit_tiled(data["lights"], data["images"], FitParams(kernels=16, split="exhaustive",
-          spatial_correction=False), sys.argv[2], tile=(8, 8), scheduler=sys.argv[3], progress=False)
+fit_arrays(data["lights"], data["images"], FitParams(kernels=16, split="exhaustive",
+           spatial_correction=False), sys.argv[2], tile=(8, 8), scheduler=sys.argv[3], progress=False)
 """
 #: Sentinel error written into tiles that a resumed fit must not recompute.
 UNTOUCHED = 7.0
@@ -70,7 +71,7 @@ def assert_fields_equal(a, b):
 
 def test_tiled_equals_single_process(client, problem, tmp_path):
     lights, images, params, ref = problem
-    field = fit_tiled(lights, images, params, tmp_path / "f.relume", tile=(4, 4), client=client,
+    field = tiled_field(lights, images, params, tmp_path / "f.relume", tile=(4, 4), client=client,
                       progress=False)
     assert_fields_equal(field, ref.field)
     store = FieldStore.open(tmp_path / "f.relume")
@@ -83,7 +84,7 @@ def test_halo_and_mask_equal_single_process(client, problem, tmp_path):
     lights, images, params, _ = problem
     mask = np.random.default_rng(2).random(images.shape[1:3]) > 0.3
     ref = fit_field(lights, images, params, mask=mask)
-    field = fit_tiled(lights, images, params, tmp_path / "h.relume", mask=mask, tile=(5, 3),
+    field = tiled_field(lights, images, params, tmp_path / "h.relume", mask=mask, tile=(5, 3),
                       halo=2, client=client, progress=False)
     assert_fields_equal(field, ref.field)
     assert (field.kernels_per_pixel()[~mask] == 0).all()
@@ -94,10 +95,10 @@ def test_spatial_correction_with_halo_equals_single_process(client, problem, tmp
     params = FitParams(kernels=4, spatial_correction=True, correction_iterations=2)
     ref = fit_field(lights, images, params)
     # each neighbour pass looks one pixel further: a halo of correction_iterations suffices
-    field = fit_tiled(lights, images, params, tmp_path / "c.relume", tile=(4, 4),
+    field = tiled_field(lights, images, params, tmp_path / "c.relume", tile=(4, 4),
                       halo=params.correction_iterations, client=client, progress=False)
     assert_fields_equal(field, ref.field)
-    cut = fit_tiled(lights, images, params, tmp_path / "c0.relume", tile=(4, 4), halo=0,
+    cut = tiled_field(lights, images, params, tmp_path / "c0.relume", tile=(4, 4), halo=0,
                     client=client, progress=False)
     assert not np.array_equal(cut.rects, ref.field.rects)  # without halo the borders differ
 
@@ -108,7 +109,7 @@ def test_progressive_refinement_from_init_store(client, problem, tmp_path):
                new_meta(*images.shape[1:3], *lights.shape[1:3], tile=(4, 4)), error=ref.error)
     more = FitParams(kernels=6, spatial_correction=False)
     expect = fit_field(lights, images, more, init=ref.field)
-    field = fit_tiled(lights, images, more, tmp_path / "r.relume", tile=(4, 5), client=client,
+    field = tiled_field(lights, images, more, tmp_path / "r.relume", tile=(4, 5), client=client,
                       init_store=tmp_path / "init.relume", progress=False)
     assert_fields_equal(field, expect.field)
     assert FieldStore.open(tmp_path / "r.relume").meta.provenance["input_hashes"]["init"]
@@ -117,7 +118,7 @@ def test_progressive_refinement_from_init_store(client, problem, tmp_path):
 def test_resume_fits_only_missing_tiles(client, problem, tmp_path):
     lights, images, params, ref = problem
     path = tmp_path / "f.relume"
-    fit_tiled(lights, images, params, path, tile=(4, 4), client=client, progress=False)
+    tiled_field(lights, images, params, path, tile=(4, 4), client=client, progress=False)
     store = FieldStore.open(path)
     keys = store.keys()
     kept, dropped = keys[::2], keys[1::2]
@@ -129,7 +130,7 @@ def test_resume_fits_only_missing_tiles(client, problem, tmp_path):
     truncated = kept[0]
     data = store.tile_path(truncated).read_bytes()
     store.tile_path(truncated).write_bytes(data[:100])
-    field = fit_tiled(lights, images, params, path, tile=(4, 4), client=client, progress=False)
+    field = tiled_field(lights, images, params, path, tile=(4, 4), client=client, progress=False)
     assert_fields_equal(field, ref.field)
     for key in keys:
         r0, r1, c0, c1 = store.bounds(key)
@@ -143,13 +144,13 @@ def test_resume_fits_only_missing_tiles(client, problem, tmp_path):
 def test_bad_arguments_refused_before_any_work(client, problem, tmp_path):
     lights, images, params, _ = problem
     with pytest.raises(InputError, match="not both"):
-        fit_tiled(lights, images, params, tmp_path / "a", client=client, scheduler="tcp://x:1")
+        tiled_field(lights, images, params, tmp_path / "a", client=client, scheduler="tcp://x:1")
     with pytest.raises(InputError, match="images: 11 frames"):
-        fit_tiled(lights, images[:11], params, tmp_path / "a", client=client)
+        tiled_field(lights, images[:11], params, tmp_path / "a", client=client)
     with pytest.raises(InputError, match="mask"):
-        fit_tiled(lights, images, params, tmp_path / "a", client=client, mask=np.ones((2, 2), bool))
+        tiled_field(lights, images, params, tmp_path / "a", client=client, mask=np.ones((2, 2), bool))
     with pytest.raises(InputError, match="NaN"):
-        fit_tiled(lights, np.where(images > 0.99, np.nan, images), params, tmp_path / "a",
+        tiled_field(lights, np.where(images > 0.99, np.nan, images), params, tmp_path / "a",
                   client=client)
     assert not (tmp_path / "a").exists()
 
@@ -157,11 +158,11 @@ def test_bad_arguments_refused_before_any_work(client, problem, tmp_path):
 def test_resume_refuses_other_inputs(client, problem, tmp_path):
     lights, images, params, _ = problem
     path = tmp_path / "f.relume"
-    fit_tiled(lights, images, params, path, tile=(6, 6), client=client, progress=False)
+    tiled_field(lights, images, params, path, tile=(6, 6), client=client, progress=False)
     with pytest.raises(FieldFormatError, match="input_hashes"):
-        fit_tiled(lights, images * 2, params, path, tile=(6, 6), client=client, progress=False)
+        tiled_field(lights, images * 2, params, path, tile=(6, 6), client=client, progress=False)
     with pytest.raises(FieldFormatError, match="fit_params"):
-        fit_tiled(lights, images, FitParams(kernels=5, spatial_correction=False), path,
+        tiled_field(lights, images, FitParams(kernels=5, spatial_correction=False), path,
                   tile=(6, 6), client=client, progress=False)
 
 
@@ -186,7 +187,7 @@ def test_fit_process_killed_then_resumed(client, slow_problem, tmp_path):
     proc.wait()
     assert proc.returncode == -signal.SIGKILL, "the fit ended before it could be killed"
     assert 0 < len(FieldStore.open(path).done_tiles()) < 16
-    field = fit_tiled(lights, images, params, path, tile=(8, 8), client=client, progress=False)
+    field = tiled_field(lights, images, params, path, tile=(8, 8), client=client, progress=False)
     assert_fields_equal(field, ref.field)
 
 
@@ -197,7 +198,7 @@ def test_worker_killed_mid_fit(client, slow_problem, tmp_path):
 
     def run():
         try:
-            result["field"] = fit_tiled(lights, images, params, path, tile=(8, 8), client=client,
+            result["field"] = tiled_field(lights, images, params, path, tile=(8, 8), client=client,
                                         progress=False)
         except BaseException as exc:  # surfaced by the main thread
             failure.append(exc)
@@ -227,7 +228,6 @@ def test_worker_killed_mid_fit(client, slow_problem, tmp_path):
 def test_smooth_fit_with_sharp_pixels_on_the_cluster_equals_one_process(client, tmp_path):
     """The smooth model's shared part (basis, texel tables) travels to the workers once and
     every tile's coefficients and sharp pixels come back equal to the in-process fit."""
-    from pipeline.distributed import fit_smooth_tiled
     from stages.smooth import SmoothParams, fit_smooth
 
     lights, _ = make_problem(3, n=24)
@@ -237,7 +237,7 @@ def test_smooth_fit_with_sharp_pixels_on_the_cluster_equals_one_process(client, 
     params = SmoothParams(cell_rows=2, cell_cols=8, rank=8, lam=0.1, sharp_window=3)
     groups = np.repeat(np.arange(4), 6)
     single, _ = fit_smooth(lights, images, params, groups=groups)
-    tiled = fit_smooth_tiled(lights, images, params, tmp_path / "s.relume", groups=groups,
+    tiled = tiled_field(lights, images, params, tmp_path / "s.relume", groups=groups,
                              tile=(4, 5), client=client, progress=False)
     assert single.sharp.count and 2 * images.shape[2] + 3 in single.sharp.pixels
     np.testing.assert_array_equal(tiled.sharp.pixels, single.sharp.pixels)

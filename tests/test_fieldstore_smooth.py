@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.distributed import fit_smooth_tiled
+from fitted import tiled_field
 from pipeline.errors import FieldFormatError
 from pipeline.fieldstore import HEADER_NAME, FieldStore, _header_json, load_field, new_meta
 from stages.field import empty_field
@@ -30,7 +30,7 @@ PARAMS = SmoothParams(cell_rows=4, cell_cols=8, rank=6, lambdas=(0.1, 1.0))
 def test_tiled_fit_round_trips_and_matches_the_single_process_fit(rng, tmp_path):
     lights, images = _scene(rng)
     groups = np.repeat(np.arange(4), 6)
-    tiled = fit_smooth_tiled(lights, images, PARAMS, tmp_path / "s.relume", tile=(4, 3),
+    tiled = tiled_field(lights, images, PARAMS, tmp_path / "s.relume", tile=(4, 3),
                              groups=groups, progress=False)
     single, basis = fit_smooth(lights, images, PARAMS, groups=groups)
     assert isinstance(tiled, SmoothField)
@@ -50,12 +50,12 @@ def test_tiled_fit_round_trips_and_matches_the_single_process_fit(rng, tmp_path)
 def test_a_resumed_fit_reuses_its_basis_and_writes_only_missing_tiles(rng, tmp_path):
     lights, images = _scene(rng)
     path = tmp_path / "s.relume"
-    first = fit_smooth_tiled(lights, images, PARAMS, path, tile=(3, 3), progress=False)
+    first = tiled_field(lights, images, PARAMS, path, tile=(3, 3), progress=False)
     store = FieldStore.open(path)
     victim = store.tile_path((1, 1))
     victim.unlink()
     before = {k: store.tile_path(k).stat().st_mtime_ns for k in store.keys() if k != (1, 1)}
-    again = fit_smooth_tiled(lights, images, PARAMS, path, tile=(3, 3), progress=False)
+    again = tiled_field(lights, images, PARAMS, path, tile=(3, 3), progress=False)
     assert victim.is_file()
     assert {k: store.tile_path(k).stat().st_mtime_ns for k in before} == before
     np.testing.assert_array_equal(again.coeffs, first.coeffs)
@@ -63,14 +63,14 @@ def test_a_resumed_fit_reuses_its_basis_and_writes_only_missing_tiles(rng, tmp_p
 
 def test_other_inputs_in_an_existing_store_are_refused(rng, tmp_path):
     lights, images = _scene(rng)
-    fit_smooth_tiled(lights, images, PARAMS, tmp_path / "s.relume", progress=False)
+    tiled_field(lights, images, PARAMS, tmp_path / "s.relume", progress=False)
     with pytest.raises(FieldFormatError, match="another fit"):
-        fit_smooth_tiled(lights, images * 2, PARAMS, tmp_path / "s.relume", progress=False)
+        tiled_field(lights, images * 2, PARAMS, tmp_path / "s.relume", progress=False)
 
 
 def test_a_corrupt_coefficient_tile_names_its_file(rng, tmp_path):
     lights, images = _scene(rng)
-    fit_smooth_tiled(lights, images, PARAMS, tmp_path / "s.relume", tile=(3, 4), progress=False)
+    tiled_field(lights, images, PARAMS, tmp_path / "s.relume", tile=(3, 4), progress=False)
     store = FieldStore.open(tmp_path / "s.relume")
     store.tile_path((0, 1)).write_bytes(b"not a zip")
     with pytest.raises(FieldFormatError, match="t0000_0001.npz"):
@@ -119,7 +119,7 @@ def test_covered_pixels_come_from_the_tiles_small_arrays(rng, tmp_path):
     lights, images = _scene(rng)
     mask = np.ones((6, 7), bool)
     mask[2, 3] = mask[5, 0] = False
-    fit_smooth_tiled(lights, images, PARAMS, tmp_path / "s.relume", mask=mask, tile=(4, 3),
+    tiled_field(lights, images, PARAMS, tmp_path / "s.relume", mask=mask, tile=(4, 3),
                      progress=False)
     np.testing.assert_array_equal(FieldStore.open(tmp_path / "s.relume").covered(), mask)
     kernels = empty_field(3, 4, 4, 8)

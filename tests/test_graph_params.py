@@ -14,7 +14,7 @@ from pipeline import schema
 from pipeline.catalog import Catalog
 from pipeline.cli import build_parser
 from pipeline.config import load_config
-from pipeline.distributed import fit_smooth_tiled, fit_tiled
+from pipeline.fitting import fit_stack
 from pipeline.errors import ConfigError, GraphError, InputError
 from pipeline.graph import GRAPH, STAGE_NAMES, declared, run_stages, select
 from pipeline.imageio import read_mask, write_image
@@ -125,19 +125,20 @@ def test_every_parameter_field_has_a_flag(command, types):
 
 def test_fit_flags_build_the_chosen_models_params():
     from pipeline.commands.fit import _model_flags
+    from stages.transport import model_named
 
     args = build_parser(["fit"]).parse_args(
         ["fit", "--lights", "l", "--images", "i", "--out", "o", "--model", "kernels",
          "--kernels", "7", "--no-refine-positions", "--correction-threshold", "0.1", "--seed", "3"])
-    assert _model_flags(args) == FitParams(kernels=7, refine_positions=False,
+    assert _model_flags(args, model_named(args.model)) == FitParams(kernels=7, refine_positions=False,
                                            correction_threshold=0.1, seed=3)
     args = build_parser(["fit"]).parse_args(
         ["fit", "--lights", "l", "--images", "i", "--out", "o", "--lambdas", "0.1", "1", "--seed", "2"])
-    assert _model_flags(args) == SmoothParams(lambdas=(0.1, 1.0), seed=2)
+    assert _model_flags(args, model_named(args.model)) == SmoothParams(lambdas=(0.1, 1.0), seed=2)
     args = build_parser(["fit"]).parse_args(
         ["fit", "--lights", "l", "--images", "i", "--out", "o", "--rank", "4", "--model", "kernels"])
     with pytest.raises(InputError, match="--rank: not an option of --model kernels"):
-        _model_flags(args)
+        _model_flags(args, model_named(args.model))
 
 
 # -- one tile size, one mask reading --------------------------------------------------
@@ -149,8 +150,7 @@ def test_tile_size_defaults_agree():
     defaults = {
         "config": schema.FitConfig().tile_size,
         "relume fit --tile": args.tile,
-        "fit_tiled": inspect.signature(fit_tiled).parameters["tile"].default,
-        "fit_smooth_tiled": inspect.signature(fit_smooth_tiled).parameters["tile"].default,
+        "fit_stack": inspect.signature(fit_stack).parameters["tile"].default,
         "site-example.yaml": example["fit"]["tile_size"],
     }
     as_edge = {k: v[0] if isinstance(v, tuple) else v for k, v in defaults.items()}

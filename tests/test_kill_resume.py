@@ -27,7 +27,7 @@ from tiny_site import site_config, write_inbox
 
 TRIALS = 3
 #: Through pair: every per-capture stage plus the whole-set pairing (the fit's own
-#: kill/resume is tested with fit_tiled in test_distributed.py).
+#: kill/resume is tested with pipeline.fitting in test_distributed.py).
 LAST_STAGE = "pair"
 
 

@@ -172,12 +172,12 @@ def test_relume_report_embeds_the_stored_figures_again(tmp_path, rng):
 
 
 def test_cli_refuses_table_1_for_a_smooth_field(tmp_path, rng, capsys):
-    from pipeline.distributed import fit_smooth_tiled
+    from fitted import tiled_field
     from stages.smooth import SmoothParams
 
     lights = rng.exponential(1.0, (6, 4, 8, 3)).astype(np.float32)
     images = rng.exponential(1.0, (6, 2, 3, 3)).astype(np.float32)
-    fit_smooth_tiled(lights, images, SmoothParams(cell_rows=2, cell_cols=4, rank=4, lam=0.1),
-                     tmp_path / "s.relume", progress=False)
+    tiled_field(lights, images, SmoothParams(cell_rows=2, cell_cols=4, rank=4, lam=0.1),
+                tmp_path / "s.relume", progress=False)
     assert main(["report", "--field", str(tmp_path / "s.relume"), "--out", str(tmp_path / "r")]) == 1
     assert "'smooth' field has no kernels" in capsys.readouterr().err

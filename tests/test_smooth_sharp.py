@@ -16,7 +16,7 @@ import pytest
 from scipy.ndimage import gaussian_filter
 from scipy.optimize import nnls as scipy_nnls
 
-from pipeline.distributed import fit_smooth_tiled
+from fitted import tiled_field
 from pipeline.fieldstore import BASIS_NAME, HEADER_NAME, FieldStore, _header_json, load_field
 from stages import latlong
 from stages.smooth import SmoothParams, cell_integrals, fit_smooth, render_smooth_batch
@@ -155,7 +155,7 @@ def test_render_with_sharp_pixels_equals_a_float64_reference(fitted):
 def test_tiled_fit_stores_the_same_sharp_pixels_and_old_stores_load(fitted, tmp_path):
     lights, images, groups, field, _, test_lights, _ = fitted
     path = tmp_path / "s.relume"
-    tiled = fit_smooth_tiled(lights, images, PARAMS, path, groups=groups, tile=(1, 2), progress=False)
+    tiled = tiled_field(lights, images, PARAMS, path, groups=groups, tile=(1, 2), progress=False)
     np.testing.assert_array_equal(tiled.sharp.pixels, field.sharp.pixels)
     np.testing.assert_array_equal(tiled.sharp.origin, field.sharp.origin)
     np.testing.assert_allclose(tiled.sharp.weights, field.sharp.weights, rtol=1e-5, atol=1e-6)

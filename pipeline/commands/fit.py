@@ -14,10 +14,13 @@ import logging
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from pipeline.commands import SUMMARIES, add_json_flag
+from pipeline.digests import file_digest, text_digest
 from pipeline.errors import FieldFormatError, ImageFileError, listed
-from pipeline.imageio import HDR_SUFFIXES, read_hdr_stack, read_mask
+from pipeline.fieldstore import FieldStore
+from pipeline.imageio import HDR_SUFFIXES, read_mask
 from pipeline.logs import say
 from stages.errors import InputError
 
@@ -96,19 +99,10 @@ def holdout_fraction(text: str) -> float:
     return value
 
 
-def model_params(model: str) -> type:
-    """The parameter type of ``--model`` (the config's ``fit`` or ``fit.smooth`` section)."""
-    from stages.fit import FitParams
-    from stages.smooth import SmoothParams
-
-    return SmoothParams if model == "smooth" else FitParams
-
-
 def register(subparsers) -> None:
     from pipeline.commands.params import add_param_flags
     from pipeline.schema import FitConfig
-    from stages.fit import FitParams
-    from stages.smooth import SmoothParams
+    from stages.transport import MODEL_NAMES, models
 
     defaults = FitConfig.model_fields
     p = subparsers.add_parser(
@@ -121,7 +115,7 @@ def register(subparsers) -> None:
                     "Each model's flags are the fields of its config section (fit.smooth: "
                     "stages.smooth.SmoothParams; fit: stages.fit.FitParams); a flag both have "
                     "(--frame-weighting, --seed) sets the chosen model's.")
-    p.add_argument("--model", choices=("smooth", "kernels"), default=defaults["model"].default,
+    p.add_argument("--model", choices=MODEL_NAMES, default=defaults["model"].default,
                    help="smooth: shared smooth transport over sky cells; kernels: the paper's "
                         "per-pixel kernels (default %(default)s)")
     p.add_argument("--holdout", type=holdout_fraction, default=defaults["holdout_fraction"].default,
@@ -139,10 +133,11 @@ def register(subparsers) -> None:
                         "kernels (as fit.mask)")
     p.add_argument("--auto-mask", action="store_true",
                    help="also leave out pixels that are never lit or never vary")
-    kernels = add_param_flags(p.add_argument_group("the paper's kernels (--model kernels; "
-                                                   "stages.fit.FitParams)"), FitParams)
-    add_param_flags(p.add_argument_group("smooth model (--model smooth; stages.smooth.SmoothParams)"),
-                    SmoothParams, skip=tuple(kernels))
+    added: tuple[str, ...] = ()
+    for model in sorted(models().values(), key=lambda m: m.name):  # kernels first: its help
+        added += tuple(add_param_flags(p.add_argument_group(               # text for shared flags
+            f"--model {model.name} ({model.config_section}: {model.params_type.__module__}."
+            f"{model.params_type.__name__})"), model.params_type, skip=added))
     kp = p.add_argument_group("kernel storage (--model kernels)")
     p.add_argument("--tile", type=positive_int, default=defaults["tile_size"].default, metavar="N",
                    help="tile edge in pixels, as fit.tile_size (default %(default)s)")
@@ -156,38 +151,38 @@ def register(subparsers) -> None:
     p.add_argument("--scheduler", metavar="ADDR", help="existing Dask scheduler (tcp://host:8786)")
     p.add_argument("--resume", action="store_true",
                    help="continue the fit in an existing FIELD (same inputs and parameters)")
+    p.add_argument("--stack", type=Path, metavar="DIR",
+                   help="training stack the frames are written into for the fit (default "
+                        "FIELD.stack beside the field; kept, so a refit with more frames "
+                        "writes only the new ones)")
     add_json_flag(p)
     p.set_defaults(func=run)
 
 
-def _model_flags(args: argparse.Namespace):
-    """The chosen model's parameters from the flags given; a flag of the other model only is
+def _model_flags(args: argparse.Namespace, model):
+    """The chosen model's parameters from the flags given; a flag of another model only is
     an error naming it."""
     import dataclasses
 
     from pipeline.commands.params import given_params
+    from stages.transport import models
 
-    chosen, other = model_params(args.model), model_params(
-        "kernels" if args.model == "smooth" else "smooth")
-    own = {f.name for f in dataclasses.fields(chosen)}
-    foreign = [f.name for f in dataclasses.fields(other) if f.name not in own]
-    if args.model == "smooth":
-        foreign += KERNEL_STORAGE_OPTIONS
-    wrong = [f"--{k.replace('_', '-')}" for k in foreign if hasattr(args, k)]
+    own = {f.name for f in dataclasses.fields(model.params_type)}
+    foreign = {f.name: other.name for other in models().values() if other is not model
+               for f in dataclasses.fields(other.params_type) if f.name not in own}
+    if model.name != "kernels":
+        foreign.update({k: "kernels" for k in KERNEL_STORAGE_OPTIONS})
+    wrong = [(f"--{k.replace('_', '-')}", owner) for k, owner in foreign.items() if hasattr(args, k)]
     if wrong:
-        raise InputError(f"{', '.join(wrong)}: not an option of --model {args.model} (it belongs to "
-                         f"--model {'kernels' if args.model == 'smooth' else 'smooth'})")
-    return given_params(chosen, args)
+        raise InputError(f"{', '.join(w for w, _ in wrong)}: not an option of --model {model.name} "
+                         f"(it belongs to --model {wrong[0][1]})")
+    return given_params(model.params_type, args)
 
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``relume fit``."""
-    from pipeline.distributed import fit_smooth_tiled, fit_tiled
-    from pipeline.digests import file_digest, text_digest
-    from pipeline.fieldstore import FieldStore
-    from pipeline.runners.fit import split_holdout
-    from stages.fit import auto_mask
-    from stages.metrics import relit_errors, spread
+    from pipeline.fitting import fit_stack, fit_values, holdout_count, split_holdout
+    from stages.transport import model_named
 
     if not args.verbose:  # Dask's cluster start/stop chatter is not news to the user
         import distributed  # noqa: F401  (importing it sets its loggers' levels, so set ours after)
@@ -196,62 +191,38 @@ def run(args: argparse.Namespace) -> int:
     if args.out.exists() and not args.resume:
         raise FieldFormatError(f"--out {args.out}: already exists; pass --resume to continue that "
                                "fit or choose another path")
+    model = model_named(args.model)
     given = vars(args)
-    params = _model_flags(args)
+    params = _model_flags(args, model)
     light_files = hdr_files(args.lights, "lights")
     image_files = hdr_files(args.images, "images")
     stems = pair_stems(light_files, image_files)
-    n_held = min(int(np.ceil(args.holdout * len(stems))), len(stems) - 1)
-    train_idx, held_idx = split_holdout(list(range(len(stems))), n_held)
-    lights_all = read_hdr_stack([light_files[s] for s in stems], "lights", latlong=True)
-    images_all = read_hdr_stack([image_files[s] for s in stems], "images", latlong=False)
-    lights, images = lights_all[train_idx], images_all[train_idx]
-    train = [stems[i] for i in train_idx]
-    mask = read_mask(args.mask, images.shape[1:3], "--mask") if args.mask else None
-    if args.auto_mask:
-        mask = auto_mask(images) if mask is None else mask & auto_mask(images)
-    log.info("%d pairs (%d held out): lights %dx%d, images %dx%d", len(stems), len(held_idx),
-             lights.shape[2], lights.shape[1], images.shape[2], images.shape[1])
+    train, held = split_holdout(stems, holdout_count(len(stems), args.holdout))
+    stack_path = args.stack or args.out.with_name(args.out.name + ".stack")
+    height, width = _write_stack(stack_path, stems, light_files, image_files, progress=not args.quiet)
+    mask = read_mask(args.mask, (height, width), "--mask") if args.mask else None
     files = {s: {"light": file_digest(light_files[s]), "image": file_digest(image_files[s])}
-             for s in train}
+             for s in stems}
     provenance = {"lights_dir": str(args.lights.resolve()), "images_dir": str(args.images.resolve()),
-                  "mask_file": str(args.mask.resolve()) if args.mask else None, "files": files,
-                  "held_out": [stems[i] for i in held_idx]}
+                  "mask_file": str(args.mask.resolve()) if args.mask else None,
+                  "files": {s: files[s] for s in train}, "held_out": held}
     # the files' digests identify the inputs (hashing the decoded arrays again would cost as much)
     input_hashes = {role: text_digest("\n".join(f"{s}:{files[s][role]}" for s in train))
                     for role in ("light", "image")}
     input_hashes["mask"] = file_digest(args.mask) if args.mask else "none"
-    common = dict(mask=mask, tile=(args.tile, args.tile), scheduler=args.scheduler,
-                  workers=args.workers, progress=not args.quiet, provenance=provenance,
-                  input_hashes=input_hashes)
-    if args.model == "smooth":
-        field = fit_smooth_tiled(lights, images, params, args.out, **common)
-    else:
-        field = fit_tiled(lights, images, params, args.out, halo=given.get("halo"),
-                          weights_dtype=given.get("weights", "float32"), **common)
+    input_hashes["auto_mask"] = str(bool(args.auto_mask))
+    result = fit_stack(stack_path, train, held, model, params, args.out, mask=mask,
+                       auto=args.auto_mask, tile=(args.tile, args.tile), halo=given.get("halo"),
+                       weights_dtype=given.get("weights", "float32"), scheduler=args.scheduler,
+                       workers=args.workers, progress=not args.quiet, provenance=provenance,
+                       input_hashes=input_hashes)
+    values = fit_values(result, model, [{"stem": s} for s in held])
     store = FieldStore.open(args.out)
-    fitted = mask if mask is not None else np.ones(images.shape[1:3], dtype=bool)
-    train_err = spread(relit_errors(field, lights, images, fitted)[0])
-    held_err = spread(relit_errors(field, lights_all[held_idx], images_all[held_idx], fitted)[0]
-                      if held_idx else [])
-    pixels = field.height * field.width
-    summary = {"field": str(args.out), "model": args.model, "width": field.width,
-               "height": field.height, "pairs": len(stems), "training_pairs": len(train),
-               "held_out_pairs": len(held_idx), "map_width": field.map_width,
-               "map_height": field.map_height, "fitted_pixels": int(fitted.sum()), "pixels": pixels,
-               "bytes_per_pixel_disk": store.bytes_per_pixel(),
-               "bytes_per_pixel_memory": field.nbytes() / pixels,
-               "training_error": train_err, "held_out_error": held_err}
-    if args.model == "smooth":
-        basis = store.read_basis()
-        summary.update(rank=basis.rank, cells=basis.grid.n_cells, lam=basis.lam,
-                       cv_curve={str(k): v for k, v in basis.cv_curve.items()},
-                       sharp_pixels=0 if field.sharp is None else field.sharp.count)
-    else:
-        counts = field.kernels_per_pixel()
-        has = counts > 0
-        summary.update(kernels=field.n_kernels, max_kernels=int(counts.max()),
-                       kernels_per_fitted_pixel=float(counts[has].mean()) if has.any() else 0.0)
+    summary = {"field": str(args.out), "model": model.name, "width": width, "height": height,
+               "pairs": len(stems), "training_pairs": len(train), "held_out_pairs": len(held),
+               "map_width": store.meta.map_width, "map_height": store.meta.map_height,
+               "pixels": width * height, "stack": str(stack_path),
+               "bytes_per_pixel_disk": store.bytes_per_pixel(), **values}
     if args.json:
         print(json.dumps(summary))
     else:
@@ -259,23 +230,102 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_stack(stack_path: Path, stems: list[str], lights: dict[str, Path],
+                 images: dict[str, Path], *, progress: bool) -> tuple[int, int]:
+    """Write every pair into the training stack (only new or changed ones); ``(H, W)``.
+
+    The headers are checked first, so every file of the wrong kind or size is named in
+    one message; a file whose pixels are unusable (NaN/inf) stops the write, naming it.
+    """
+    from pipeline.trainstack import StackSource, TrainingStack, chunk_edge
+    from stages.fit.params import TILE_SIZE
+
+    light_size = _common_size([lights[s] for s in stems], "lights", latlong=True)
+    image_size = _common_size([images[s] for s in stems], "images", latlong=False)
+    sources = [StackSource(s, text_digest(f"{file_digest(lights[s])}:{file_digest(images[s])}"))
+               for s in stems]
+    stack = TrainingStack.open_for(stack_path, *image_size, light_size[0], chunk_edge(TILE_SIZE))
+    none = np.zeros(image_size, bool)
+
+    problems: dict[str, list[str]] = {"lights": [], "images": []}
+
+    def read(source):
+        light = _read_hdr(lights[source.key], latlong=True, problems=problems["lights"])
+        image = _read_hdr(images[source.key], latlong=False, problems=problems["images"])
+        if light is None or image is None:
+            raise ImageFileError(f"pair {source.key}: unusable")
+        return light, image, none
+
+    with tqdm(desc="training stack", unit="frame", disable=not progress, dynamic_ncols=True) as bar:
+        def step(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(1)
+
+        report = stack.sync(sources, read, progress=step, failed=[])
+    bad = [f"{role}: {len(found)} bad file(s): {listed(found, '; ')}"
+           for role, found in problems.items() if found]
+    if bad:
+        raise ImageFileError("; ".join(bad))
+    log.info("training stack %s: %d frames written, %d reused", stack_path, report.written,
+             report.reused)
+    return image_size
+
+
+def _common_size(paths: list[Path], role: str, *, latlong: bool) -> tuple[int, int]:
+    """The ``(height, width)`` every file's header gives; every one that differs, is not
+    float or (``latlong``) not 2:1 is named in one error."""
+    from pipeline.imageio import read_info
+
+    sizes, problems = {}, []
+    for p in paths:
+        try:
+            info, size = read_info(p)
+        except ImageFileError as exc:
+            problems.append(str(exc))
+            continue
+        if not info.is_float:
+            problems.append(f"{p}: {info.pixel_type} pixels ({info.format}), expected HDR float data")
+        elif latlong and size[1] != 2 * size[0]:
+            problems.append(f"{p}: {size[1]}x{size[0]} is not a lat-long map (width must be 2 x height)")
+        else:
+            sizes.setdefault(size, p)
+    if len(sizes) > 1:
+        (first, p0), *others = sizes.items()
+        problems += [f"{p}: {s[1]}x{s[0]}, but {p0.name} is {first[1]}x{first[0]}" for s, p in others]
+    if problems:
+        raise ImageFileError(f"{role}: {len(problems)} bad file(s): {listed(problems, '; ')}")
+    return next(iter(sizes))
+
+
+def _read_hdr(path: Path, *, latlong: bool, problems: list[str]) -> np.ndarray | None:
+    """One HDR file's (H, W, 3) float32 pixels; None, with the reason naming the file added
+    to ``problems``, when unusable."""
+    from pipeline.imageio import hdr_problem, read_image
+
+    try:
+        pixels, info = read_image(path)
+    except ImageFileError as exc:
+        problems.append(str(exc))
+        return None
+    problem = hdr_problem(path, pixels, info, latlong=latlong)
+    if problem is not None:
+        problems.append(problem)
+        return None
+    return pixels
+
+
 def summary_lines(s: dict) -> list[str]:
     """The text report of a fit's summary (the ``--json`` object)."""
+    from stages.transport import model_named
+
     lines = [f"field: {s['field']} ({s['model']} model, {s['width']}x{s['height']} pixels, "
-             f"{s['training_pairs']} training pairs, map {s['map_width']}x{s['map_height']})"]
-    if s["model"] == "smooth":
-        lines.append(f"smooth: rank {s['rank']} over {s['cells']} sky cells, lambda {s['lam']:.3g} "
-                     "(cross-validated: " + (", ".join(f"{k} {v:.4g}" for k, v in s["cv_curve"].items())
-                                             or "fixed") + f"); {s['sharp_pixels']} sharp pixels "
-                     "refined at texel resolution")
-    else:
-        lines.append(f"kernels: {s['kernels']} total, {s['kernels_per_fitted_pixel']:.2f} per fitted "
-                     f"pixel (max {s['max_kernels']})")
-    lines.append(f"storage: {s['bytes_per_pixel_disk']:.1f} bytes/pixel on disk "
-                 f"({s['bytes_per_pixel_memory']:.1f} in memory)")
-    lines.append(f"error (image relative RMS over {s['fitted_pixels']} of {s['pixels']} pixels, "
-                 f"median [quartiles]): training {_spread_text(s['training_error'])}; held-out "
-                 f"{_spread_text(s['held_out_error'])} over {s['held_out_pairs']} pair(s)")
+             f"{s['training_pairs']} training pairs, map {s['map_width']}x{s['map_height']})",
+             model_named(s["model"]).summary_line(s),
+             f"storage: {s['bytes_per_pixel_disk']:.1f} bytes/pixel on disk; training stack "
+             f"{s['stack']}",
+             f"error (image relative RMS over {s['fitted_pixels']} of {s['pixels']} pixels, "
+             f"median [quartiles]): training {_spread_text(s['training_error'])}; held-out "
+             f"{_spread_text(s['held_out_error'])} over {s['held_out_pairs']} pair(s)"]
     return lines
 
 

@@ -39,21 +39,26 @@ from typing import Any
 
 import numpy as np
 
+from tqdm import tqdm
+
 from pipeline.artefacts import read_hdr_frame, read_sky_map
 from pipeline.digests import file_digest
-from pipeline.distributed import fit_smooth_tiled, fit_tiled
-from pipeline.fieldstore import HEADER_NAME, FieldStore
+from pipeline.fieldstore import HEADER_NAME
+from pipeline.fitting import fit_stack, fit_values, holdout_count, split_holdout
 from pipeline.imageio import read_mask
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json,
                               run_items, upstream)
+from pipeline.trainstack import StackSource, TrainingStack, chunk_edge
 from stages.errors import InputError
-from stages.fit import auto_mask
-from stages.metrics import error_line, pooled_psnr_db, relit_errors, spread, sun_groups, sun_share
+from stages.metrics import error_line
+from stages.transport import model_named
 
 log = logging.getLogger(__name__)
 
 STAGE = "fit"
 ITEM = "field"
+#: The site's training stack in the field folder (every usable pair's frames, appended to).
+STACK_NAME = "training.stack"
 #: Warn when the held-out error's median exceeds the training error's by this factor.
 OVERFIT_RATIO = 3.0  # the demo's healthy smooth fit sits at 2.2 (new days, noise); K=25 kernels at 4
 
@@ -92,22 +97,6 @@ def usable_pairs(ctx: RunContext) -> tuple[list[tuple[str, str]], dict[str, list
     times = {c.key: c.timestamp_utc for c in ctx.catalog.captures("sky")}
     left_out = {"clipped_sky": [list(p) for p in clipped], "odd_city_size": [list(p) for p in odd]}
     return sorted(pairs, key=lambda p: (times[p[0]], p[0])), left_out
-
-
-def holdout_count(n_pairs: int, fraction: float, count: int | None) -> int:
-    """Pairs to hold out: ``count`` if given, else ``ceil(fraction * n_pairs)``, and at
-    least one pair for training."""
-    n = count if count is not None else int(np.ceil(fraction * n_pairs))
-    return max(0, min(n, n_pairs - 1))
-
-
-def split_holdout(pairs: list[tuple[str, str]], n: int) -> tuple[list, list]:
-    """``(train, held_out)``: ``n`` pairs evenly spaced over the sequence are held out."""
-    if n <= 0 or len(pairs) <= n:
-        return list(pairs), []
-    picks = set(np.linspace(0, len(pairs) - 1, n + 2)[1:-1].round().astype(int).tolist())
-    return ([p for i, p in enumerate(pairs) if i not in picks],
-            [p for i, p in enumerate(pairs) if i in picks])
 
 
 def fit_params(ctx: RunContext) -> dict:
@@ -175,21 +164,6 @@ def city_frames(ctx: RunContext, pairs: list[tuple[str, str]]) -> tuple[np.ndarr
     return np.stack([f.radiance for f in frames]), np.stack([f.saturated for f in frames])
 
 
-def _fit_mask(images: np.ndarray, saturated: np.ndarray, mask_path: Path | None
-              ) -> tuple[np.ndarray, int]:
-    """Pixels to fit: the configured mask (or those that vary), less any pixel clipped
-    in a training frame (a clipped value is no measurement: DESIGN.md)."""
-    if mask_path is None:
-        mask = auto_mask(images)
-    else:
-        mask = read_mask(mask_path, images.shape[1:3], "fit.mask")
-    clipped = saturated.any(axis=0) & mask
-    if clipped.any():
-        log.warning("fit: %d city pixels are clipped in at least one training frame; they get no "
-                    "kernels", int(clipped.sum()))
-    return mask & ~clipped, int(clipped.sum())
-
-
 def overfit_warning(values: dict) -> str | None:
     """Why a fit record looks overfitted (held-out error above :data:`OVERFIT_RATIO` x the
     training error), with what to try; None when it does not."""
@@ -217,74 +191,35 @@ def day_groups(ctx: RunContext, train: list[tuple[str, str]]) -> np.ndarray | No
     return days
 
 
-def _held_out_values(ctx: RunContext, field, held_out, mask: np.ndarray) -> dict:
-    """Held-out frames' errors over the fitted pixels, split by sun share."""
-    if not held_out or not mask.any():
-        return {"held_out_error": spread([]), "held_out_frames": []}
-    lights = sky_radiance(ctx, held_out)
-    images, _ = city_frames(ctx, held_out)
-    err, mse = relit_errors(field, lights, images, mask)
-    peak = images[:, mask].max(axis=(1, 2))
-    share = sun_share(lights)
-    groups = sun_groups(share)
-    frames = [{"sky": s, "city": c, "relative_rms": float(e), "mse": float(m), "peak": float(p),
-               "sun_share": round(float(f), 4), "group": g}
-              for (s, c), e, m, p, f, g in zip(held_out, err, mse, peak, share, groups)]
-    by_group = {g: spread([r["relative_rms"] for r in frames if r["group"] == g])
-                for g in ("sun", "mixed", "overcast")}
-    return {"held_out_error": spread(err), "held_out_by_sun": by_group, "held_out_frames": frames,
-            "held_out_psnr_db": pooled_psnr_db(mse, peak)}
-
-
 def _fit(ctx: RunContext, item: WorkItem, params: dict, previous) -> ItemResult:
     cfg = ctx.config.fit
+    model = model_named(ctx.params.model)
     train, held_out, left_out = item.payload
     init = None
     params_hash = hash_json(params)
-    if (cfg.model == "kernels" and previous is not None and not ctx.force
+    if (model.refines and previous is not None and not ctx.force
             and previous.params_hash == params_hash and Path(previous.path, HEADER_NAME).exists()):
         init = previous.path
     store = ctx.workdir.field_dir / f"field-{hash_json([item.input_hash, params_hash, init])[:16]}.relume"
-    lights = sky_radiance(ctx, train)
-    images, saturated = city_frames(ctx, train)
-    mask, n_saturated = _fit_mask(images, saturated, cfg.mask)
-    refit = cfg.model == "smooth" and previous is not None and previous.input_hash != item.input_hash
-    log.info("fit: %s model, %d pairs, city %dx%d (%d pixels fitted), sky maps %dx%d, %s", cfg.model,
-             len(train), images.shape[2], images.shape[1], int(mask.sum()), lights.shape[2],
-             lights.shape[1], f"refining {init}" if init else
+    stack_path = ctx.workdir.field_dir / STACK_NAME
+    height, width = _write_stack(ctx, stack_path, train + held_out)
+    mask = read_mask(cfg.mask, (height, width), "fit.mask") if cfg.mask is not None else None
+    refit = not model.refines and previous is not None and previous.input_hash != item.input_hash
+    log.info("fit: %s", f"refining {init}" if init else
              "refitting from scratch with the new frames (closed form)" if refit else "from scratch")
+    ctx.fit_kernels_ready()
     start = time.perf_counter()
-    provenance = {"pairs": [list(p) for p in train], "run_id": ctx.run_id}
-    if cfg.model == "smooth":
-        field = fit_smooth_tiled(lights, images, ctx.params.smooth, store, mask=mask,
-                                 groups=day_groups(ctx, train), tile=(cfg.tile_size, cfg.tile_size),
-                                 scheduler=ctx.scheduler, workers=cfg.workers,
-                                 threads_per_worker=cfg.threads_per_worker, progress=ctx.progress,
-                                 provenance=provenance)
-    else:
-        ctx.fit_kernels_ready()
-        field = fit_tiled(lights, images, ctx.params.kernels, store, mask=mask,
-                          tile=(cfg.tile_size, cfg.tile_size), scheduler=ctx.scheduler,
-                          workers=cfg.workers, threads_per_worker=cfg.threads_per_worker,
-                          init_store=init, progress=ctx.progress, provenance=provenance)
-    seconds = time.perf_counter() - start
-    opened = FieldStore.open(store)
-    values = {"model": cfg.model, "training_pairs": len(train), "held_out": [list(p) for p in held_out],
-              "left_out": left_out,
-              "saturated_pixels": n_saturated, "fitted_pixels": int(mask.sum()),
-              "masked_pixels": int(mask.size - mask.sum()),
-              "bytes_per_pixel": round(opened.bytes_per_pixel(), 1),
-              "fit_seconds": round(seconds, 3),
-              "training_error": spread(relit_errors(field, lights, images, mask)[0] if mask.any() else []),
-              "mode": "refine" if init else "refit" if refit else "fit"}
-    if cfg.model == "smooth":
-        basis = opened.read_basis()
-        values.update(lam=basis.lam, cv_curve=basis.cv_curve, rank=int(basis.basis.shape[1]),
-                      sharp_pixels=0 if field.sharp is None else field.sharp.count)
-    else:
-        values.update(kernels=field.n_kernels,
-                      kernels_per_pixel=field.n_kernels / max(1, int(mask.sum())))
-    values.update(_held_out_values(ctx, field, held_out, mask))
+    result = fit_stack(stack_path, [_stack_key(p) for p in train], [_stack_key(p) for p in held_out],
+                       model, ctx.params.fit, store, mask=mask, auto=cfg.mask is None,
+                       groups=day_groups(ctx, train), tile=(cfg.tile_size, cfg.tile_size),
+                       init_store=init, scheduler=ctx.scheduler, workers=cfg.workers,
+                       threads_per_worker=cfg.threads_per_worker, progress=ctx.progress,
+                       provenance={"pairs": [list(p) for p in train], "run_id": ctx.run_id},
+                       input_hashes={"pairs": item.input_hash, "mask": params["mask"] or "none"})
+    values = fit_values(result, model, [{"sky": s, "city": c} for s, c in held_out])
+    values.update(held_out=[list(p) for p in held_out], left_out=left_out,
+                  fit_seconds=round(time.perf_counter() - start, 3),
+                  mode="refine" if init else "refit" if refit else "fit")
     warning = overfit_warning(values)
     if warning:
         log.warning("fit: %s", warning)
@@ -295,3 +230,36 @@ def _fit(ctx: RunContext, item: WorkItem, params: dict, previous) -> ItemResult:
                                      values=values, run_id=ctx.run_id)
 
     return ItemResult(output_path=store / HEADER_NAME, values=values, commit=commit)
+
+
+def _stack_key(pair: tuple[str, str]) -> str:
+    return f"{pair[0]}|{pair[1]}"
+
+
+def _write_stack(ctx: RunContext, stack_path: Path, pairs: list[tuple[str, str]]) -> tuple[int, int]:
+    """Write the pairs' filled sky maps and city frames into the site's training stack
+    (only new or changed ones: the stack keeps every pair it was given); ``(H, W)``."""
+    fills, hdrs = upstream(ctx, "fill"), upstream(ctx, "hdr")
+    first_sky, first_city = pairs[0]
+    height, width = (int(hdrs[first_city].values["height"]), int(hdrs[first_city].values["width"]))
+    map_height = read_sky_map(fills[first_sky].output_path).radiance.shape[0]
+    stack = TrainingStack.open_for(stack_path, height, width, map_height, chunk_edge(ctx.config.fit.tile_size))
+    sources = [StackSource(_stack_key((s, c)), hash_json([fills[s].output_hash, hdrs[c].output_hash]))
+               for s, c in pairs]
+    paths = {_stack_key((s, c)): (fills[s].output_path, hdrs[c].output_path) for s, c in pairs}
+
+    def read(source: StackSource):
+        sky_path, city_path = paths[source.key]
+        city = read_hdr_frame(city_path)
+        return read_sky_map(sky_path).radiance, city.radiance, city.saturated
+
+    with tqdm(desc="fit: training stack", unit="frame", disable=not ctx.progress,
+              dynamic_ncols=True) as bar:
+        def step(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(1)
+
+        report = stack.sync(sources, read, progress=step)
+    log.info("fit: training stack %s: %d frame(s) written, %d reused", stack_path, report.written,
+             report.reused)
+    return height, width

@@ -9,7 +9,7 @@ nothing but the shared part and the tile's own observations, so tiles may run an
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -43,17 +43,88 @@ class SharedFit:
     params: SmoothParams
 
 
+@dataclass(frozen=True)
+class SkyTables:
+    """What the smooth fit needs of the training skies (nothing else of them is held).
+
+    Attributes
+    ----------
+    grid : CellGrid of the maps' size.
+    cells : (N, n_cells, 3) float64 cell integrals.
+    texels : TrainingTexels, or None when the sharp refinement is off.
+    """
+
+    grid: CellGrid
+    cells: np.ndarray
+    texels: TrainingTexels | None
+
+
+#: Bytes the pixel sample of :func:`sample_index` may take (it holds every training frame).
+SAMPLE_BYTES = 256 * 2 ** 20
+
+
+def sky_tables(lights: Iterable[np.ndarray], n: int, map_height: int, params: SmoothParams,
+               groups: np.ndarray | None = None) -> SkyTables:
+    """Cell integrals and texel tables of the training lights, in one pass, a map at a time.
+
+    Parameters
+    ----------
+    lights : N finite (h, 2h, 3) float lat-long maps (an (N, h, 2h, 3) array, or maps
+        streamed from disk).
+    n : N.
+    map_height : h.
+    params : SmoothParams
+    groups : (N,) int, optional, time block (day) of each frame: the texel tables' folds.
+    """
+    grid = cell_grid(map_height, params)
+    cells = np.empty((n, grid.n_cells, 3))
+    count = 0
+
+    def checked() -> Iterator[np.ndarray]:
+        nonlocal count
+        for i, light in enumerate(lights):
+            if i >= n:
+                raise InputError(f"lights: more than the {n} maps expected")
+            light = check_array(f"lights[{i}]", light, ndim=3, last=3, finite=True)
+            cells[i] = cell_integrals(light[None], grid)[0]
+            count += 1
+            yield light
+
+    texels = None
+    if params.sharp_window:
+        texels = training_texels(checked(), grid, fold_labels(n, groups, params.cv_blocks))
+    else:
+        for _ in checked():
+            pass
+    if count != n:
+        raise InputError(f"lights: {count} maps, expected {n}")
+    return SkyTables(grid, cells, texels)
+
+
+def sample_index(mask: np.ndarray | None, shape: tuple[int, int], n_frames: int) -> np.ndarray:
+    """Flat indices of the pixels sampled for the sharp cut and lambda's second choice.
+
+    Up to :data:`stages.smooth.sharp.CUT_SAMPLE` fitted pixels, evenly in raster order,
+    fewer when their ``n_frames`` values would pass :data:`SAMPLE_BYTES` (float32 RGB).
+
+    Returns
+    -------
+    (k,) int64, increasing.
+    """
+    h, w = shape
+    fitted = np.flatnonzero(np.ones(h * w, bool) if mask is None else np.asarray(mask, bool).ravel())
+    k = max(1, min(CUT_SAMPLE, SAMPLE_BYTES // (12 * max(n_frames, 1))))
+    if len(fitted) > k:
+        fitted = np.unique(fitted[np.linspace(0, len(fitted) - 1, k).astype(np.int64)])
+    return fitted.astype(np.int64)
+
+
 def fit_shared(lights: np.ndarray, images: np.ndarray, params: SmoothParams, *,
                gram: np.ndarray | None = None, mask: np.ndarray | None = None,
                groups: np.ndarray | None = None, basis: SmoothBasis | None = None,
                progress: Callable[[str], None] | None = None) -> SharedFit:
-    """The shared part of a smooth fit.
-
-    With the sharp refinement on and lambda cross-validated, lambda is chosen twice:
-    first on every fitted pixel, then (once the residual cut is known) on the pixels the
-    smooth model is meant for: a fixed sample of fitted pixels less the sharp
-    candidates, whose held-out error would otherwise decide lambda (mirror pixels
-    dominate it); the basis itself always comes from the Grams of every fitted pixel.
+    """The shared part of a smooth fit from stacks in memory (:func:`shared_fit` of their
+    :func:`sky_tables`, image Grams and pixel sample).
 
     Parameters
     ----------
@@ -67,38 +138,57 @@ def fit_shared(lights: np.ndarray, images: np.ndarray, params: SmoothParams, *,
     basis : SmoothBasis, optional, a basis already fitted (a resumed fit): only the
         lights' tables are rebuilt.
     progress : callable(str), optional.
-
-    Returns
-    -------
-    SharedFit
     """
     lights = check_array("lights", lights, ndim=4, last=3, finite=True)
     h, _ = check_latlong_shape("lights", lights.shape)
-    grid = cell_grid(h, params)
-    cells = cell_integrals(lights, grid)
-    texels = (training_texels(lights, grid, fold_labels(len(lights), groups, params.cv_blocks))
-              if params.sharp_window else None)
-    if basis is None:
-        basis = _shared_basis(cells, images, params, grid, gram, mask, groups, progress)
-    return SharedFit(basis, cells, texels, params)
-
-
-def _shared_basis(cells, images, params, grid, gram, mask, groups, progress) -> SmoothBasis:
+    tables = sky_tables(lights, len(lights), h, params, groups)
+    if basis is not None:
+        return SharedFit(basis, tables.cells, tables.texels, params)
     gram = image_gram(images, mask) if gram is None else gram
-    basis = fit_basis(cells, gram, params, grid=grid, groups=groups, progress=progress)
-    if not params.sharp_window:
-        return basis
-    sample = _pixel_sample(images, mask)
-    error, lit = _sample_error(basis, cells, sample)
+    n = images.shape[0]
+    index = sample_index(mask, images.shape[1:3], n)
+    sample = np.ascontiguousarray(images.reshape(n, -1, 3)[:, index][:, None])
+    return shared_fit(tables, gram, sample, params, groups=groups, progress=progress)
+
+
+def shared_fit(tables: SkyTables, gram: np.ndarray, sample: np.ndarray, params: SmoothParams, *,
+               groups: np.ndarray | None = None,
+               progress: Callable[[str], None] | None = None) -> SharedFit:
+    """The shared part of a smooth fit (lambda, basis, the sharp refinement's cut).
+
+    With the sharp refinement on and lambda cross-validated, lambda is chosen twice:
+    first on every fitted pixel, then (once the residual cut is known) on the pixels the
+    smooth model is meant for: the sampled pixels less the sharp candidates, whose
+    held-out error would otherwise decide lambda (mirror pixels dominate it); the basis
+    itself always comes from the Grams of every fitted pixel.
+
+    Parameters
+    ----------
+    tables : SkyTables of the N training lights (:func:`sky_tables`).
+    gram : (3, N, N) float64 image Grams of the fitted pixels (:func:`image_gram`, summed
+        over tiles).
+    sample : (N, 1, k, 3) float, the fitted pixels of :func:`sample_index`.
+    params : SmoothParams
+    groups : (N,) int, optional, time block (day) of each frame.
+    progress : callable(str), optional.
+    """
+    basis = fit_basis(tables.cells, gram, params, grid=tables.grid, groups=groups, progress=progress)
+    if params.sharp_window:
+        basis = _with_sharp_cut(basis, tables, gram, sample, params, groups, progress)
+    return SharedFit(basis, tables.cells, tables.texels, params)
+
+
+def _with_sharp_cut(basis, tables, gram, sample, params, groups, progress) -> SmoothBasis:
+    error, lit = _sample_error(basis, tables.cells, sample)
     cut = sharp_cut(error[lit], params)
     if params.lam is None and np.isfinite(cut):
         smooth_pixels = error <= cut
         if smooth_pixels.any():
             _say(progress, f"smooth fit: lambda again without the {int((~smooth_pixels).sum())} of "
                            f"{smooth_pixels.size} sampled pixels that are sharp candidates")
-            basis = fit_basis(cells, gram, params, grid=grid, groups=groups, progress=progress,
-                              cv_gram=image_gram(sample, smooth_pixels[None]))
-            error, lit = _sample_error(basis, cells, sample)
+            basis = fit_basis(tables.cells, gram, params, grid=tables.grid, groups=groups,
+                              progress=progress, cv_gram=image_gram(sample, smooth_pixels[None]))
+            error, lit = _sample_error(basis, tables.cells, sample)
             cut = sharp_cut(error[lit], params)
     return replace(basis, sharp_cut=cut)
 
@@ -113,15 +203,6 @@ def _sample_error(basis: SmoothBasis, cells: np.ndarray, sample: np.ndarray
 def _say(progress, message: str) -> None:
     if progress is not None:
         progress(message)
-
-
-def _pixel_sample(images: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
-    """(N, 1, k, 3) up to :data:`stages.smooth.sharp.CUT_SAMPLE` fitted pixels, evenly in raster order."""
-    n, h, w, _ = images.shape
-    fitted = np.flatnonzero(np.ones(h * w, bool) if mask is None else np.asarray(mask, bool).ravel())
-    if len(fitted) > CUT_SAMPLE:
-        fitted = np.unique(fitted[np.linspace(0, len(fitted) - 1, CUT_SAMPLE).astype(np.int64)])
-    return np.ascontiguousarray(images.reshape(n, h * w, 3)[:, fitted][:, None])
 
 
 def fit_pixels(shared: SharedFit, images: np.ndarray, mask: np.ndarray | None = None

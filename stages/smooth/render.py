@@ -14,6 +14,7 @@ so a 1024x512 map relights a field fitted on 512x256 maps.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numba
@@ -83,7 +84,12 @@ def _on_grid(grid: CellGrid, lights: np.ndarray) -> np.ndarray:
 
 
 def _project(model: SmoothField | SmoothBasis, stack: np.ndarray) -> np.ndarray:
-    cells = cell_integrals(stack, model.grid)                        # (F, n_cells, 3) float64
+    return project_cells(model, cell_integrals(stack, model.grid))
+
+
+def project_cells(model: SmoothField | SmoothBasis, cells: np.ndarray) -> np.ndarray:
+    """(F, 3, r) float32 coordinates ``V' l_c`` of lights given by their (F, n_cells, 3)
+    float64 cell integrals (:func:`stages.smooth.grid.cell_integrals`)."""
     return np.einsum("fmc,mk->fck", cells, model.basis.astype(np.float64)).astype(np.float32)
 
 
@@ -148,34 +154,60 @@ def render_smooth_batch(field: SmoothField, lights: np.ndarray, *, batch: int = 
         raise InputError(f"negatives: expected a ({n_frames},) int64 array, got "
                          f"{getattr(negatives, 'dtype', type(negatives).__name__)} "
                          f"{getattr(negatives, 'shape', '')}")
-    coeffs = plan_for(field, plan, SmoothRenderPlan, prepare_smooth_render).coeffs
     stack = _on_grid(field.grid, arr)
-    v = np.ascontiguousarray(_project(field, stack))                 # (F, 3, r)
+    out = render_projected(field, np.ascontiguousarray(_project(field, stack)),
+                           lambda f0, f1: texel_powers(stack[f0:f1], field.grid),
+                           batch=batch, plan=plan, counts=negatives)
+    return out.reshape(n_frames, field.height, field.width, 3)
+
+
+def render_projected(field: SmoothField, v: np.ndarray, texels: Callable[[int, int], np.ndarray],
+                     *, batch: int = 16, plan: SmoothRenderPlan | None = None,
+                     counts: np.ndarray | None = None) -> np.ndarray:
+    """Relight a smooth field under lights already projected on its basis.
+
+    Parameters
+    ----------
+    field : SmoothField
+    v : (F, 3, r) float32, the lights' coordinates (:func:`project_lights`).
+    texels : ``texels(f0, f1)`` gives the (f1 - f0, band, 2h, 3) float32 texel powers of
+        lights f0..f1 (:func:`stages.smooth.sharp.texel_powers`); called only when the
+        field has sharp pixels, a batch at a time.
+    batch : frames per pass.
+    plan : SmoothRenderPlan of this field, optional.
+    counts : (F,) int64, optional, receives the values clipped at 0 per frame.
+
+    Returns
+    -------
+    (F, H * W, 3) float32.
+    """
+    coeffs = plan_for(field, plan, SmoothRenderPlan, prepare_smooth_render).coeffs
+    n_frames = v.shape[0]
     n_pix = field.height * field.width
     out = np.empty((n_frames, n_pix, 3), dtype=np.float32)
-    counts = np.zeros(n_frames, dtype=np.int64)
+    clipped = np.zeros(n_frames, dtype=np.int64)
     chunk_counts = np.zeros((-(-n_pix // _RENDER_CHUNK), _FUSED_FRAMES), np.int64)
     for f0 in range(0, n_frames, batch):
         f1 = min(f0 + batch, n_frames)
         if f1 - f0 <= _FUSED_FRAMES:  # one pass, no temporaries: reading the coefficients is the cost
             chunk_counts[:] = 0
             _render(coeffs, v[f0:f1], out[f0:f1], chunk_counts[:, :f1 - f0], _RENDER_CHUNK)
-            counts[f0:f1] = chunk_counts[:, :f1 - f0].sum(axis=0)
+            clipped[f0:f1] = chunk_counts[:, :f1 - f0].sum(axis=0)
             continue
         for p0 in range(0, n_pix, _PRODUCT_CHUNK):  # many frames: BLAS products win
             p1 = min(p0 + _PRODUCT_CHUNK, n_pix)
             for c in range(3):
                 values = v[f0:f1, c] @ coeffs[c, p0:p1].T                # (frames, pixels)
-                counts[f0:f1] += np.count_nonzero(values < 0, axis=1)
+                clipped[f0:f1] += np.count_nonzero(values < 0, axis=1)
                 np.maximum(values, 0.0, out=values)
                 out[f0:f1, p0:p1, c] = values
     if field.sharp is not None and field.sharp.count:
         for f0 in range(0, n_frames, batch):
             f1 = min(f0 + batch, n_frames)
-            apply_sharp(field.sharp, texel_powers(stack[f0:f1], field.grid), out[f0:f1])
-    if negatives is not None:
-        negatives[:] = counts
-    return out.reshape(n_frames, field.height, field.width, 3)
+            apply_sharp(field.sharp, texels(f0, f1), out[f0:f1])
+    if counts is not None:
+        counts[:] = clipped
+    return out
 
 
 def render_smooth(field: SmoothField, light: np.ndarray, *,

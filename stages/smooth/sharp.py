@@ -175,25 +175,46 @@ class TrainingTexels:
     lum: np.ndarray
 
 
-def training_texels(lights: np.ndarray, grid: CellGrid, folds: np.ndarray) -> TrainingTexels:
-    """:class:`TrainingTexels` of the training lights.
+def training_texels(lights, grid: CellGrid, folds: np.ndarray) -> TrainingTexels:
+    """:class:`TrainingTexels` of the training lights, built one map at a time.
 
     Parameters
     ----------
-    lights : (N, h, 2h, 3) finite float lat-long maps of the grid's size.
+    lights : (N, h, 2h, 3) finite float lat-long maps of the grid's size, or an iterable
+        of N such (h, 2h, 3) maps (a stack streamed from disk: only the table is held).
     grid : CellGrid
     folds : (N,) int64 cross-validation block of each frame, 0 .. n_blocks - 1
         (:func:`stages.smooth.model.fold_labels`).
     """
     folds = np.asarray(folds, np.int64)
+    n = len(folds)
     order = np.argsort(folds, kind="stable")
     starts = np.searchsorted(folds[order], np.arange(int(folds.max()) + 2)).astype(np.int64)
-    power = np.ascontiguousarray(texel_powers(lights, grid)[order].transpose(1, 2, 3, 0))
-    lum = power.sum(axis=2, dtype=np.float64)
-    lum -= lum.mean(axis=2, keepdims=True)
-    norm = np.sqrt((lum ** 2).sum(axis=2, keepdims=True))
-    lum /= np.where(norm > 0, norm, 1.0)
-    return TrainingTexels(order, starts, power, np.ascontiguousarray(lum, np.float32))
+    slot = np.empty(n, np.int64)
+    slot[order] = np.arange(n)
+    band = int(grid.row_edges[-1])
+    power = np.empty((band, grid.map_width, 3, n), np.float32)
+    count = 0
+    for i, light in enumerate(lights):
+        if i >= n:
+            raise InputError(f"lights: more maps than the {n} folds given")
+        power[..., slot[i]] = texel_powers(np.asarray(light)[None], grid)[0]
+        count += 1
+    if count != n:
+        raise InputError(f"lights: {count} maps for {n} folds")
+    return TrainingTexels(order, starts, power, _unit_luminance(power))
+
+
+def _unit_luminance(power: np.ndarray) -> np.ndarray:
+    """(band, 2h, N) float32 each texel's luminance over the frames, centred and scaled to
+    unit norm (0 for a constant texel); computed a band row at a time in float64."""
+    lum = np.empty((power.shape[0], power.shape[1], power.shape[3]), np.float32)
+    for r in range(power.shape[0]):
+        row = power[r].sum(axis=1, dtype=np.float64)
+        row -= row.mean(axis=1, keepdims=True)
+        norm = np.sqrt((row ** 2).sum(axis=1, keepdims=True))
+        lum[r] = row / np.where(norm > 0, norm, 1.0)
+    return lum
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True)

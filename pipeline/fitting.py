@@ -1,0 +1,599 @@
+"""One fit orchestration for every transport model, streaming from the training stack (issue 17).
+
+Used by ``relume fit`` and by the pipeline's ``fit`` stage alike: the same holdout
+rule (:func:`holdout_count`, :func:`split_holdout`), the same mask rule
+(:func:`fit_mask`), the same passes, progress and record. Nothing holds frames x
+pixels in memory: the city frames are read from the training stack
+(:mod:`pipeline.trainstack`) a block of pixels at a time, and the sky maps one at a
+time into what the model keeps of them (:meth:`stages.transport.TransportModel.sky_tables`).
+
+The passes (see :mod:`stages.transport`):
+
+1. **mask**: per block, the pixels to fit: the configured mask, less the pixels never
+   lit or never varying (when asked), less every pixel clipped in a training frame;
+2. **skies**: the model's tables of the training and held-out maps;
+3. **images** (models with a shared part): the block sums of the image pass, and the
+   pixel sample; the shared part is fitted and written to the store first, so a
+   resumed fit skips passes 3's work;
+4. **tiles**: every tile fitted (or, when already in the store, read back) and relit
+   under the training and held-out skies, so the per-frame errors are sums over tiles.
+
+Blocks are groups of tiles aligned with the stack's chunks, shrunk so that one block's
+frames stay under :data:`BLOCK_BYTES`; each is one task, in this process or on Dask
+(workers open the stack themselves: only the block's bounds travel, and the model's
+shared part once per worker). Finished tiles are written as they arrive, so an
+interrupted fit resumes with the missing ones.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field as dc_field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from pipeline.distributed import map_tasks, uses_cluster, warm_workers
+from pipeline.fieldstore import FieldStore, TileKey, load_field, new_meta
+from pipeline.trainstack import StackSource, TrainingStack, chunk_edge
+from stages.errors import InputError, check_array
+from stages.fit.params import TILE_SIZE
+from stages.fit.weighting import auto_mask
+from stages.latlong import check_latlong_shape
+from stages.metrics import errors_from_sums, sun_share
+from stages.transport import TransportModel
+
+log = logging.getLogger(__name__)
+
+#: Bytes of city frames one block task reads at most (its observations, float32 RGB).
+BLOCK_BYTES = 192 * 2 ** 20
+#: Blocks a fit is cut into at least (while a block holds more than one tile).
+MIN_BLOCKS = 8
+
+
+# --------------------------------------------------------------------------- the rules
+
+def holdout_count(n_pairs: int, fraction: float, count: int | None = None) -> int:
+    """Pairs to hold out: ``count`` if given, else ``ceil(fraction * n_pairs)``, and at
+    least one pair for training."""
+    n = count if count is not None else int(np.ceil(fraction * n_pairs))
+    return max(0, min(n, n_pairs - 1))
+
+
+def split_holdout(pairs: list, n: int) -> tuple[list, list]:
+    """``(train, held_out)``: ``n`` pairs evenly spaced over the sequence are held out."""
+    if n <= 0 or len(pairs) <= n:
+        return list(pairs), []
+    picks = set(np.linspace(0, len(pairs) - 1, n + 2)[1:-1].round().astype(int).tolist())
+    return ([p for i, p in enumerate(pairs) if i not in picks],
+            [p for i, p in enumerate(pairs) if i in picks])
+
+
+def fit_mask(observations: np.ndarray, clipped: np.ndarray, configured: np.ndarray | None,
+             auto: bool) -> np.ndarray:
+    """The pixels a fit fits (one block of them): the ``configured`` mask (or every pixel),
+    and with ``auto`` only those lit and varying (:func:`stages.fit.auto_mask`), less
+    any pixel clipped in a training frame (a clipped value is no measurement).
+
+    Parameters
+    ----------
+    observations : (N, h, w, 3) float32 training values.
+    clipped : (N, h, w) bool.
+    configured : (h, w) bool or None.
+    auto : bool
+    """
+    mask = np.ones(observations.shape[1:3], bool) if configured is None else configured.copy()
+    if auto:
+        mask &= auto_mask(observations)
+    return mask & ~clipped.any(axis=0)
+
+
+# --------------------------------------------------------------------------- blocks
+
+@dataclass(frozen=True)
+class Block:
+    """A group of tiles fitted by one task.
+
+    Attributes
+    ----------
+    bounds : (row0, row1, col0, col1) of the tiles' union.
+    window : the same grown by the halo (clipped to the image): what the task reads.
+    tiles : the store's tile keys inside, with their bounds.
+    """
+
+    bounds: tuple[int, int, int, int]
+    window: tuple[int, int, int, int]
+    tiles: tuple[tuple[TileKey, tuple[int, int, int, int]], ...]
+
+
+def plan_blocks(store: FieldStore, chunk: int, n_frames: int, halo: int) -> list[Block]:
+    """The store's tiles grouped into blocks of about one stack chunk, fewer tiles when
+    ``n_frames`` frames of a block would pass :data:`BLOCK_BYTES` or when there would be
+    fewer than :data:`MIN_BLOCKS` blocks (small images: enough tasks for every worker)."""
+    meta = store.meta
+    th, tw = meta.tile_height, meta.tile_width
+    rows, cols = meta.grid
+    per_row, per_col = max(1, chunk // th), max(1, chunk // tw)
+
+    def too_big() -> bool:
+        read = n_frames * 12 * (per_row * th + 2 * halo) * (per_col * tw + 2 * halo)
+        count = -(-rows // per_row) * -(-cols // per_col)
+        return read > BLOCK_BYTES or count < MIN_BLOCKS
+
+    while per_row * per_col > 1 and too_big():
+        if per_row >= per_col:
+            per_row = max(1, per_row // 2)
+        else:
+            per_col = max(1, per_col // 2)
+    blocks = []
+    for i0 in range(0, rows, per_row):
+        for j0 in range(0, cols, per_col):
+            keys = [(i, j) for i in range(i0, min(i0 + per_row, rows))
+                    for j in range(j0, min(j0 + per_col, cols))]
+            tiles = tuple((k, store.bounds(k)) for k in keys)
+            r0, c0 = tiles[0][1][0], tiles[0][1][2]
+            r1, c1 = tiles[-1][1][1], tiles[-1][1][3]
+            window = (max(r0 - halo, 0), min(r1 + halo, meta.height),
+                      max(c0 - halo, 0), min(c1 + halo, meta.width))
+            blocks.append(Block((r0, r1, c0, c1), window, tiles))
+    return blocks
+
+
+# --------------------------------------------------------------------------- the result
+
+@dataclass
+class FitResult:
+    """What a fit did, for the record and the CLI summary.
+
+    Attributes
+    ----------
+    store : the field store written.
+    mask : (H, W) bool, the fitted pixels.
+    clipped_pixels : pixels left out because a training frame clipped them.
+    facts : the model's facts (:meth:`stages.transport.TransportModel.describe`).
+    train_error, train_mse : (N,) float64 per training frame (relative RMS, MSE) over the mask.
+    held_error, held_mse, held_peak, held_sun_share : (F,) float64 per held-out frame.
+    reused_tiles : tiles found in the store (a resumed fit), not fitted again.
+    """
+
+    store: Path
+    mask: np.ndarray
+    clipped_pixels: int
+    facts: dict[str, Any]
+    train_error: np.ndarray
+    train_mse: np.ndarray
+    held_error: np.ndarray
+    held_mse: np.ndarray
+    held_peak: np.ndarray
+    held_sun_share: np.ndarray
+    reused_tiles: int = 0
+    notes: list[str] = dc_field(default_factory=list)
+
+
+# --------------------------------------------------------------------------- the fit
+
+def fit_stack(stack_path: str | os.PathLike, train_keys: list[str], held_keys: list[str],
+              model: TransportModel, params: Any, store_path: str | os.PathLike, *,
+              mask: np.ndarray | None = None, auto: bool = False,
+              groups: np.ndarray | None = None, tile: tuple[int, int] = (TILE_SIZE, TILE_SIZE),
+              halo: int | None = None, weights_dtype: str = "float32",
+              init_store: str | os.PathLike | None = None, client=None,
+              scheduler: str | None = None, workers: int = 2, threads_per_worker: int = 1,
+              progress: bool = True, provenance: dict[str, Any] | None = None,
+              input_hashes: dict[str, str] | None = None, resubmits: int = 3) -> FitResult:
+    """Fit a field from the training stack's ``train_keys`` and score it on ``held_keys``.
+
+    Parameters
+    ----------
+    stack_path : the training stack (:class:`pipeline.trainstack.TrainingStack`).
+    train_keys, held_keys : frame keys of the stack to fit on and to score on.
+    model : the transport model; ``params`` its parameters (``model.params_type``).
+    store_path : the field store, created, or resumed when it holds this same fit.
+    mask : (H, W) bool, optional, the configured pixels (True = fit).
+    auto : also leave out pixels never lit or never varying.
+    groups : (N,) int, optional, time block (day) of each training frame.
+    tile : (tile_height, tile_width), the store's tiles.
+    halo : pixels fitted round each tile; default ``model.halo(params)``.
+    weights_dtype : storage of kernel weights ("float32" or "float16").
+    init_store : a previous field of the same sizes to start from (models that refine).
+    client, scheduler, workers, threads_per_worker : where the tasks run: the caller's
+        Dask client, an existing scheduler, or (for models whose tiles pay for one) a
+        LocalCluster of ``workers`` processes; else this process.
+    progress : tqdm bars per pass.
+    provenance, input_hashes : recorded in the store's header (a resumed fit must
+        present the same input hashes).
+    resubmits : times a task lost with its worker is sent again.
+    """
+    if client is not None and scheduler is not None:
+        raise InputError(f"client and scheduler={scheduler!r}: give one of them, not both")
+    if not isinstance(params, model.params_type):
+        raise InputError(f"params: the {model.name} model takes {model.params_type.__name__}, "
+                         f"got {type(params).__name__}")
+    stack = TrainingStack.open(stack_path)
+    train, held = stack.positions(train_keys), stack.positions(held_keys)
+    if not len(train):
+        raise InputError("train_keys: a fit needs at least one training frame")
+    height, width, map_height, chunk = stack.shape
+    if mask is not None:
+        mask = check_array("mask", mask, ndim=2)
+        if mask.shape != (height, width) or mask.dtype != bool:
+            raise InputError(f"mask: expected ({height}, {width}) bool, got {mask.shape} {mask.dtype}")
+    if groups is not None and np.shape(groups) != (len(train),):
+        raise InputError(f"groups: expected ({len(train)},), got {np.shape(groups)}")
+    halo = model.halo(params) if halo is None else int(halo)
+    hashes = dict(input_hashes or {"frames": _keys_digest(stack, train)})
+    if init_store is not None:
+        hashes["init"] = FieldStore.open(init_store).meta.fingerprint()
+    meta = new_meta(height, width, map_height, 2 * map_height, tile=tile, halo=halo,
+                    weights_dtype=weights_dtype, fit_params=params, input_hashes=hashes,
+                    provenance=dict(provenance or {}, frames=len(train)), model=model.name)
+    store = FieldStore.create(store_path, meta, exist_ok=True)
+    run = _Runner(client, scheduler, workers, threads_per_worker, progress, resubmits,
+                  cluster=uses_cluster(model, client, scheduler))
+    with run:
+        return _fit(run, stack, train, held, model, params, store, mask, auto, groups, halo,
+                    init_store)
+
+
+def _fit(run, stack, train, held, model, params, store, configured, auto, groups, halo,
+         init_store) -> FitResult:
+    height, width, map_height, chunk = stack.shape
+    blocks = plan_blocks(store, chunk, len(train) + len(held), halo)
+    log.info("fit: %s model, %d training and %d held-out frames, city %dx%d, sky maps %dx%d, "
+             "%d blocks of tiles", model.name, len(train), len(held), width, height,
+             2 * map_height, map_height, len(blocks))
+    mask, clipped = _mask_pass(run, stack, train, blocks, configured, auto)
+    if clipped:
+        log.warning("fit: %d city pixels are clipped in at least one training frame; they are "
+                    "not fitted", clipped)
+    shares: list[float] = []
+    tables = model.sky_tables(params, stack.iter_sky(train), len(train),
+                              _with_sun_share(stack.iter_sky(held), shares), len(held),
+                              map_height, groups)
+    shared = model.resume(params, tables, store)
+    if shared is not None:
+        log.info("%s: shared part found, resuming the tiles", store.path)
+    else:
+        image_sum, sample = (_image_pass(run, stack, train, blocks, mask, model, params)
+                             if model.needs_image_pass(params) else (None, None))
+        init = None
+        if init_store is not None:
+            init = _load_init(init_store, height, width, map_height)
+        shared = model.shared(params, tables, image_sum, sample, groups,
+                              lambda message: log.info("%s", message), init=init)
+        model.save_shared(store, shared)
+    return _tile_pass(run, stack, train, held, blocks, mask, clipped, model, shared, tables,
+                      store, np.asarray(shares))
+
+
+def _with_sun_share(maps: Iterator[np.ndarray], shares: list[float]) -> Iterator[np.ndarray]:
+    for light in maps:
+        shares.append(float(sun_share(light[None])[0]))
+        yield light
+
+
+def _keys_digest(stack: TrainingStack, frames: np.ndarray) -> str:
+    from pipeline.digests import text_digest
+
+    entries = stack.digests
+    return text_digest("\n".join(f"{stack.keys[i]}:{entries[i]}" for i in frames))
+
+
+def _load_init(init_store, height: int, width: int, map_height: int):
+    from pipeline.errors import FieldFormatError
+
+    init, _ = load_field(init_store)
+    if (init.height, init.width, init.map_height) != (height, width, map_height):
+        raise FieldFormatError(
+            f"{init_store}: field of {init.height}x{init.width} pixels over a {init.map_width}x"
+            f"{init.map_height} map; this fit needs {height}x{width} over {2 * map_height}x{map_height}")
+    return init
+
+
+# --------------------------------------------------------------------------- passes
+
+def _mask_pass(run, stack, train, blocks, configured, auto) -> tuple[np.ndarray, int]:
+    height, width = stack.shape[:2]
+    mask = np.zeros((height, width), bool)
+    clipped_total = 0
+
+    def args(block: Block):
+        r0, r1, c0, c1 = block.bounds
+        return (block.bounds, None if configured is None else configured[r0:r1, c0:c1])
+
+    def handle(block: Block, result) -> None:
+        nonlocal clipped_total
+        r0, r1, c0, c1 = block.bounds
+        mask[r0:r1, c0:c1], clipped = result
+        clipped_total += clipped
+
+    run.map(blocks, _mask_task, (stack.path, train, auto), args, handle, "fit: mask")
+    return mask, clipped_total
+
+
+def _mask_task(common, bounds, configured):
+    stack_path, train, auto = common
+    r0, r1, c0, c1 = bounds
+    obs, clipped = _open_stack(stack_path).read_city(train, (r0, r1), (c0, c1))
+    base = np.ones((r1 - r0, c1 - c0), bool) if configured is None else configured
+    mask = fit_mask(obs, clipped, configured, auto)
+    return mask, int((base & clipped.any(axis=0)).sum())
+
+
+def _image_pass(run, stack, train, blocks, mask, model, params):
+    height, width = stack.shape[:2]
+    index = model.sample_index(params, mask, len(train))
+    sample = np.empty((len(train), 1, len(index), 3), np.float32)
+    total = [None]
+
+    def args(block: Block):
+        r0, r1, c0, c1 = block.bounds
+        return (block.bounds, mask[r0:r1, c0:c1], _local_index(index, width, block.bounds))
+
+    def handle(block: Block, result) -> None:
+        partial, where, values = result
+        total[0] = partial if total[0] is None else total[0] + partial
+        sample[:, 0, where] = values
+
+    run.map(blocks, _image_task, (stack.path, train, model, params), args, handle,
+            "fit: image pass")
+    return total[0], sample
+
+
+def _local_index(index: np.ndarray, width: int, bounds) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Positions in the sample, and rows and columns inside the block, of the sampled
+    pixels that lie in the block."""
+    r0, r1, c0, c1 = bounds
+    rows, cols = index // width, index % width
+    inside = np.flatnonzero((rows >= r0) & (rows < r1) & (cols >= c0) & (cols < c1))
+    return inside, rows[inside] - r0, cols[inside] - c0
+
+
+def _image_task(common, bounds, mask, local):
+    stack_path, train, model, params = common
+    r0, r1, c0, c1 = bounds
+    obs, _ = _open_stack(stack_path).read_city(train, (r0, r1), (c0, c1))
+    where, rows, cols = local
+    return model.image_partial(params, obs, mask), where, obs[:, rows, cols]
+
+
+def _tile_pass(run, stack, train, held, blocks, mask, clipped, model, shared, tables, store,
+               held_share) -> FitResult:
+    done = store.done_tiles()
+    sums = {name: np.zeros(n) for name, n in (("train_diff", len(train)), ("train_ref", len(train)),
+                                              ("held_diff", len(held)), ("held_ref", len(held)),
+                                              ("held_peak", len(held)))}
+    counts: dict[str, int] = {}
+
+    def args(block: Block):
+        w0, w1, v0, v1 = block.window
+        todo = tuple(k for k, _ in block.tiles if k not in done)
+        return (block, mask[w0:w1, v0:v1], todo)
+
+    def handle(block: Block, result) -> None:
+        fitted, block_sums, block_counts = result
+        for key, tile_result in fitted:
+            model.write_tile(store, key, tile_result)
+        for name, values in block_sums.items():
+            if name == "held_peak":
+                np.maximum(sums[name], values, out=sums[name])
+            else:
+                sums[name] += values
+        for name, value in block_counts.items():
+            counts[name] = counts.get(name, 0) + value
+
+    common = (stack.path, train, held, model, shared, store.path)
+    run.map(blocks, _tile_task, common, args, handle, "fit: tiles")
+    fitted_pixels = int(mask.sum())
+    train_err, train_mse = errors_from_sums(sums["train_diff"], sums["train_ref"], 3 * fitted_pixels)
+    held_err, held_mse = errors_from_sums(sums["held_diff"], sums["held_ref"], 3 * fitted_pixels)
+    return FitResult(store=store.path, mask=mask, clipped_pixels=clipped,
+                     facts=model.describe(shared, counts, fitted_pixels),
+                     train_error=train_err, train_mse=train_mse,
+                     held_error=held_err, held_mse=held_mse, held_peak=sums["held_peak"],
+                     held_sun_share=held_share, reused_tiles=len(done))
+
+
+def _tile_task(common, block: Block, mask: np.ndarray, todo: tuple[TileKey, ...]):
+    """Fit the block's tiles in ``todo`` (read the others from the store) and score all."""
+    stack_path, train, held, model, shared, store_path = common
+    stack = _open_stack(stack_path)
+    w0, w1, v0, v1 = block.window
+    obs, _ = stack.read_city(train, (w0, w1), (v0, v1))
+    r0, r1, c0, c1 = block.bounds
+    held_obs, _ = stack.read_city(held, (r0, r1), (c0, c1))
+    store = None
+    fitted, counts = [], {}
+    sums = {"train_diff": np.zeros(len(train)), "train_ref": np.zeros(len(train)),
+            "held_diff": np.zeros(len(held)), "held_ref": np.zeros(len(held)),
+            "held_peak": np.zeros(len(held))}
+    for key, (t0, t1, u0, u1) in block.tiles:
+        crop = (t0 - w0, t1 - w0, u0 - v0, u1 - v0)
+        if key in todo:
+            result = model.fit_tile(shared, obs, mask, crop, block.window)
+            fitted.append((key, result))
+        else:
+            store = store or FieldStore.open(store_path)
+            result = model.read_tile(store, key)
+        for name, value in model.tile_counts(result).items():
+            counts[name] = counts.get(name, 0) + value
+        tile_mask = mask[crop[0]:crop[1], crop[2]:crop[3]]
+        _add_sums(sums, "train", obs[:, crop[0]:crop[1], crop[2]:crop[3]],
+                  model.render_tile(shared, result, scored=False), tile_mask)
+        if len(held):
+            h0, h1, g0, g1 = t0 - r0, t1 - r0, u0 - c0, u1 - c0
+            actual = held_obs[:, h0:h1, g0:g1]
+            _add_sums(sums, "held", actual, model.render_tile(shared, result, scored=True), tile_mask)
+            if tile_mask.any():
+                np.maximum(sums["held_peak"], actual[:, tile_mask].max(axis=(1, 2)),
+                           out=sums["held_peak"])
+    return fitted, sums, counts
+
+
+def _add_sums(sums: dict, prefix: str, actual: np.ndarray, predicted: np.ndarray,
+              mask: np.ndarray) -> None:
+    if not mask.any():
+        return
+    a = actual[:, mask].astype(np.float64)
+    p = predicted[:, mask].astype(np.float64)
+    sums[f"{prefix}_diff"] += ((p - a) ** 2).sum(axis=(1, 2))
+    sums[f"{prefix}_ref"] += (a ** 2).sum(axis=(1, 2))
+
+
+def _open_stack(path) -> TrainingStack:
+    return TrainingStack.open(path)
+
+
+# --------------------------------------------------------------------------- where tasks run
+
+class _Runner:
+    """Runs a pass's tasks in this process or on Dask, with one progress bar per pass."""
+
+    def __init__(self, client, scheduler, workers, threads_per_worker, progress, resubmits, *,
+                 cluster: bool):
+        self.options = dict(client=client, scheduler=scheduler, workers=workers,
+                            threads_per_worker=threads_per_worker, resubmits=resubmits)
+        self.progress = progress
+        self.cluster = cluster
+        self._context = None
+        self.client = None
+
+    def __enter__(self):
+        if self.cluster:
+            from pipeline.distributed import cluster_client
+
+            self._context = cluster_client(**{k: self.options[k] for k in
+                                              ("client", "scheduler", "workers", "threads_per_worker")})
+            self.client = self._context.__enter__()
+            warm_workers(self.client, self.options["scheduler"])
+        return self
+
+    def __exit__(self, *exc):
+        if self._context is not None:
+            return self._context.__exit__(*exc)
+        return False
+
+    def map(self, items: list, task: Callable, common: Any, args: Callable, handle: Callable,
+            desc: str) -> None:
+        with tqdm(total=len(items), desc=desc, unit="block", disable=not self.progress,
+                  dynamic_ncols=True) as bar:
+            def done(item, result):
+                handle(item, result)
+                bar.update(1)
+
+            if self.client is None:
+                for item in items:
+                    done(item, task(common, *args(item)))
+            else:
+                map_tasks(self.client, items, task, common, args, done,
+                          resubmits=self.options["resubmits"])
+
+
+# --------------------------------------------------------------------------- arrays in memory
+
+def write_stack(path: str | os.PathLike, lights: np.ndarray, images: np.ndarray, *,
+                clipped: np.ndarray | None = None, chunk: int = 128) -> list[str]:
+    """A training stack from stacks in memory (tests, benchmarks, synthetic scenes).
+
+    Parameters
+    ----------
+    path : the stack to write (replaced when it holds other sizes).
+    lights : (N, h, 2h, 3) finite float32 lat-long maps.
+    images : (N, H, W, 3) finite float32.
+    clipped : (N, H, W) bool, optional.
+    chunk : chunk edge in pixels.
+
+    Returns
+    -------
+    The frames' keys (``"f0000"``, ...), in order.
+    """
+    lights = check_array("lights", lights, ndim=4, last=3, finite=True)
+    h, _ = check_latlong_shape("lights", lights.shape)
+    images = check_array("images", images, ndim=4, last=3, finite=True)
+    if images.shape[0] != lights.shape[0]:
+        raise InputError(f"images: {images.shape[0]} frames, lights: {lights.shape[0]}; "
+                         "expected one image per light")
+    n, height, width = images.shape[:3]
+    none = np.zeros((height, width), bool)
+    from pipeline.digests import array_digest
+
+    sources = [StackSource(f"f{i:04d}", array_digest(lights[i], images[i],
+                                                     None if clipped is None else clipped[i]))
+               for i in range(n)]
+    index = {s.key: i for i, s in enumerate(sources)}
+    stack = TrainingStack.open_for(path, height, width, h, chunk)
+
+    def read(source: StackSource):
+        i = index[source.key]
+        return (lights[i].astype(np.float32), images[i].astype(np.float32),
+                none if clipped is None else clipped[i])
+
+    stack.sync(sources, read)
+    return [s.key for s in sources]
+
+
+def fit_arrays(lights: np.ndarray, images: np.ndarray, params: Any,
+               store_path: str | os.PathLike, *, held: int = 0, stack_path=None,
+               **options) -> FitResult:
+    """:func:`fit_stack` of stacks in memory: they are written to a training stack first
+    (``stack_path``, default beside the store), the last ``held`` frames held out.
+
+    Parameters
+    ----------
+    lights, images : as :func:`write_stack`.
+    params : the model's parameters (the model is the one whose ``params_type`` it is).
+    store_path : the field store.
+    options : :func:`fit_stack`'s keywords (``mask``, ``groups``, ``tile``, ``client``, ...).
+    """
+    from stages.transport import models
+
+    model = next((m for m in models().values() if isinstance(params, m.params_type)), None)
+    if model is None:
+        raise InputError(f"params: no transport model takes {type(params).__name__}")
+    stack_path = Path(stack_path if stack_path is not None else f"{store_path}.stack")
+    tile = options.get("tile", (TILE_SIZE, TILE_SIZE))
+    keys = write_stack(stack_path, lights, images, chunk=chunk_edge(max(tile)))
+    n_train = len(keys) - held
+    return fit_stack(stack_path, keys[:n_train], keys[n_train:], model, params, store_path,
+                     **options)
+
+
+# --------------------------------------------------------------------------- the record
+
+def fit_values(result: FitResult, model: TransportModel, held_labels: list[dict[str, Any]]
+               ) -> dict[str, Any]:
+    """The fit's record (JSON values): sizes, errors (training, held-out by sun share, per
+    held-out frame) and the model's facts; the same for ``relume fit`` and the fit stage.
+
+    Parameters
+    ----------
+    result : FitResult
+    model : the model fitted.
+    held_labels : per held-out frame what names it (e.g. ``{"sky": ..., "city": ...}``).
+    """
+    from stages.metrics import pooled_psnr_db, spread, sun_groups
+
+    store = FieldStore.open(result.store)
+    groups = sun_groups(result.held_sun_share)
+    frames = [dict(label, relative_rms=float(e), mse=float(m), peak=float(p),
+                   sun_share=round(float(f), 4), group=g)
+              for label, e, m, p, f, g in zip(held_labels, result.held_error, result.held_mse,
+                                              result.held_peak, result.held_sun_share, groups)]
+    fitted = int(result.mask.sum())
+    values = {"model": model.name, "training_pairs": len(result.train_error),
+              "fitted_pixels": fitted, "masked_pixels": int(result.mask.size - fitted),
+              "saturated_pixels": result.clipped_pixels,
+              "bytes_per_pixel": round(store.bytes_per_pixel(), 1),
+              "reused_tiles": result.reused_tiles,
+              "training_error": spread(result.train_error if fitted else []),
+              "held_out_error": spread(result.held_error if fitted else []),
+              "held_out_by_sun": {g: spread([r["relative_rms"] for r in frames if r["group"] == g])
+                                  for g in ("sun", "mixed", "overcast")},
+              "held_out_frames": frames,
+              "held_out_psnr_db": pooled_psnr_db(result.held_mse, result.held_peak) if fitted else None}
+    values.update(result.facts)
+    return values
