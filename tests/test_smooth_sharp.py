@@ -187,3 +187,55 @@ def test_transport_map_of_a_sharp_pixel_shows_its_texels(fitted):
     row, col = r0 + k // s.window, (c0 + k % s.window) % field.map_width
     assert (row, col) == MIRROR_TEXEL
     assert picture[row, col].sum() == pytest.approx(picture.sum(axis=2).max())
+
+
+# --- the kernels' floating-point semantics (issue 18, item 1) ---------------------------
+
+def _ieee_unsafe_flags(kernel):
+    from numba.core.cpu import FastMathOptions
+
+    return FastMathOptions(kernel.targetoptions.get("fastmath", False)).flags & {"nnan", "ninf", "fast"}
+
+
+def test_smooth_kernels_keep_nan_and_infinity_semantics():
+    from stages.smooth import render, sharp
+
+    for kernel in (sharp._best_texels, sharp._fit_windows, sharp._apply, render._render):
+        assert not _ieee_unsafe_flags(kernel), kernel.__name__
+
+
+def _reference_best_texel(lum, centred, row_lo, row_hi, col_lo, col_n):
+    """Plain loops in float64: the first texel (row-major in the region) of largest correlation."""
+    width = lum.shape[1]
+    best, where = None, None
+    for r in range(row_lo, row_hi):
+        for j in range(col_n):
+            c = (col_lo + j) % width
+            acc = float(lum[r, c].astype(np.float64) @ centred.astype(np.float64))
+            if best is None or acc > best:
+                best, where = acc, (r, c)
+    return where
+
+
+@pytest.mark.parametrize("case", ["random", "equal", "tiny"])
+def test_best_texel_search_matches_loops_and_never_falls_to_texel_0_0(case):
+    from stages.smooth.sharp import _best_texels
+
+    rng = np.random.default_rng(5)
+    lum = rng.standard_normal((8, 32, 20)).astype(np.float32)
+    centred = rng.standard_normal((6, 20)).astype(np.float32)
+    if case == "equal":        # a constant pixel: every candidate correlates 0
+        centred[:] = 0
+    elif case == "tiny":       # equal texels whose products underflow float32: all 0 too
+        lum[:] = np.float32(1e-30)
+        centred[:] = np.float32(1e-30)
+    row_lo, row_hi = np.array([2, 3, 0, 5, 1, 4]), np.array([5, 6, 3, 8, 4, 7])
+    col_lo, col_n = np.array([10, 30, 20, 0, 27, 8]), np.array([6, 5, 3, 4, 9, 2])
+    row_lo[3], col_lo[3] = 5, 3                  # no region holds texel (0, 0)
+    out = np.zeros((6, 2), np.int64)
+    _best_texels(lum, centred, row_lo, row_hi, col_lo, col_n, out)
+    for p in range(6):
+        assert tuple(out[p]) == _reference_best_texel(lum, centred[p], row_lo[p], row_hi[p],
+                                                      col_lo[p], col_n[p])
+    if case != "random":
+        np.testing.assert_array_equal(out, np.c_[row_lo, col_lo])

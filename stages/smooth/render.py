@@ -24,7 +24,7 @@ from stages.latlong import check_latlong_shape, resample_latlong
 from stages.smooth._half import from_half
 from stages.smooth.grid import CellGrid, cell_integrals
 from stages.smooth.model import SmoothBasis, SmoothField
-from stages.smooth.sharp import apply_sharp, texel_powers
+from stages.smooth.sharp import FASTMATH, apply_sharp, texel_powers
 
 _PIXEL_CHUNK = 16384   # pixels whose float16 coefficients are widened at once
 _RENDER_CHUNK = 4096   # pixels per parallel work item of the fused render
@@ -35,7 +35,7 @@ _PRODUCT_CHUNK = 16384  # pixels per BLAS product (keeps the (frames, pixels) bl
 _FUSED_FRAMES = 4
 
 
-@numba.njit(parallel=True, cache=True, fastmath=True)
+@numba.njit(parallel=True, cache=True, fastmath=FASTMATH)
 def _render(coeffs, v, out, counts, chunk):
     """out[f, p, c] = max(0, coeffs[c, p] . v[f, c]); counts[k, f] += the clipped values of
     frame f in pixel chunk k. One pass over the coefficients per batch of frames."""

@@ -52,6 +52,9 @@ CUT_SAMPLE = 20000
 MIN_TRAINING_GAIN = 0.1
 #: Candidates refined at once (bounds the (k, 3, N) float64 temporaries: 35 MB at 180 frames).
 _CANDIDATE_CHUNK = 8192
+#: LLVM fast-math flags of the smooth model's kernels: reassociation and contraction for
+#: speed, but not 'nnan'/'ninf', under which comparisons with NaN or infinity are undefined.
+FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
 
 
 @dataclass(frozen=True)
@@ -196,35 +199,38 @@ def training_texels(lights: np.ndarray, grid: CellGrid, folds: np.ndarray) -> Tr
     return TrainingTexels(order, starts, power, np.ascontiguousarray(lum, np.float32))
 
 
-@numba.njit(parallel=True, cache=True, fastmath=True)
+@numba.njit(parallel=True, cache=True, fastmath=FASTMATH)
 def _best_texels(lum, centred, row_lo, row_hi, col_lo, col_n, out):
     """out[p] = (row, col) of the texel in rows [row_lo, row_hi) x columns col_lo + [0, col_n)
-    (wrapping) whose luminance ``lum`` (band, W, N) best correlates with ``centred[p]``."""
+    (wrapping) whose luminance ``lum`` (band, W, N) best correlates with ``centred[p]``;
+    of equal ones the first in row-major order (no sentinel: the first candidate starts)."""
     width, n = lum.shape[1], lum.shape[2]
     for p in numba.prange(out.shape[0]):
-        best = -np.inf
+        best = np.float32(0.0)
+        found = False
         for r in range(row_lo[p], row_hi[p]):
             for j in range(col_n[p]):
                 c = (col_lo[p] + j) % width
                 acc = np.float32(0.0)
                 for i in range(n):
                     acc += lum[r, c, i] * centred[p, i]
-                if acc > best:
+                if not found or acc > best:
+                    found = True
                     best = acc
                     out[p, 0] = r
                     out[p, 1] = c
 
 
-@numba.njit(parallel=True, cache=True, fastmath=True)
+@numba.njit(parallel=True, cache=True, fastmath=FASTMATH)
 def _fit_windows(power, smooth, obs, f, starts, origin, window, min_gain, weights, cv_sharp,
                  cv_smooth, residual):
     """Per pixel p and channel c: NNLS of ``f b`` on ``f [window texels, smooth]``
     (weights[p, c]); residual[p] = the unweighted training ``||prediction - b||^2`` of
     that fit. When it lowers the weighted training error (all channels) by at least the
     share ``min_gain``, the held-out errors summed over blocks and channels of the fits on
-    the other blocks (cv_sharp[p]) and of the smooth prediction (cv_smooth[p]); else
-    cv_sharp[p] = inf (not worth a cross-validation). Frames are last in every array and
-    grouped by block (``starts``)."""
+    the other blocks (cv_sharp[p]) and of the smooth prediction (cv_smooth[p]); else both
+    stay 0 (not worth a cross-validation; not kept, as 0 < 0 is false). Frames are last in
+    every array and grouped by block (``starts``)."""
     n = obs.shape[2]
     width = power.shape[1]
     m = window * window + 1
@@ -295,7 +301,6 @@ def _fit_windows(power, smooth, obs, f, starts, origin, window, min_gain, weight
                         k += 1
                 residual[p] += acc * acc
         if rss_sharp > (1.0 - min_gain) * rss_smooth:
-            cv_sharp[p] = np.inf
             continue
         for c in range(3):                             # the fits without each block
             for held in range(n_blocks):
@@ -411,7 +416,7 @@ def _refine_chunk(basis, cells, tables, obs_all, coeffs, scale, cand, window):
     return sharp, np.sqrt(residual[keep] / np.maximum(reference, np.finfo(float).tiny))
 
 
-@numba.njit(parallel=True, cache=True, fastmath=True)
+@numba.njit(parallel=True, cache=True, fastmath=FASTMATH)
 def _apply(pixels, origin, weights, gain, window, texels, out):
     width = texels.shape[2]
     for fr in range(out.shape[0]):  # frame by frame: the frame's texels stay in cache
