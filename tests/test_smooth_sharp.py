@@ -204,38 +204,131 @@ def test_smooth_kernels_keep_nan_and_infinity_semantics():
         assert not _ieee_unsafe_flags(kernel), kernel.__name__
 
 
-def _reference_best_texel(lum, centred, row_lo, row_hi, col_lo, col_n):
-    """Plain loops in float64: the first texel (row-major in the region) of largest correlation."""
+def _reference_best_texel(lum, centred, row_lo, row_hi, col_lo, col_n, train):
+    """Plain loops in float64: the first texel (row-major in the region) of largest
+    correlation with ``centred`` over the ``train`` frames (a constant texel: 0)."""
     width = lum.shape[1]
+    y = centred[train].astype(np.float64)
     best, where = None, None
     for r in range(row_lo, row_hi):
         for j in range(col_n):
             c = (col_lo + j) % width
-            acc = float(lum[r, c].astype(np.float64) @ centred.astype(np.float64))
-            if best is None or acc > best:
-                best, where = acc, (r, c)
+            x = lum[r, c, train].astype(np.float64)
+            x = x - x.mean()
+            score = float(x @ y / np.linalg.norm(x)) if np.linalg.norm(x) > 1e-6 else 0.0
+            if best is None or score > best:
+                best, where = score, (r, c)
     return where
 
 
-@pytest.mark.parametrize("case", ["random", "equal", "tiny"])
+@pytest.mark.parametrize("case", ["random", "random_held", "equal", "tiny"])
 def test_best_texel_search_matches_loops_and_never_falls_to_texel_0_0(case):
     from stages.smooth.sharp import _best_texels
 
     rng = np.random.default_rng(5)
     lum = rng.standard_normal((8, 32, 20)).astype(np.float32)
-    centred = rng.standard_normal((6, 20)).astype(np.float32)
+    centred = rng.standard_normal((6, 20))
+    skip = (5, 9) if case == "random_held" else (0, 0)
+    train = np.ones(20, bool)
+    train[skip[0]:skip[1]] = False
+    centred[:, ~train] = 0
+    centred[:, train] -= centred[:, train].mean(axis=1, keepdims=True)
     if case == "equal":        # a constant pixel: every candidate correlates 0
         centred[:] = 0
-    elif case == "tiny":       # equal texels whose products underflow float32: all 0 too
+    elif case == "tiny":       # equal texels, constant over the frames: all correlate 0
         lum[:] = np.float32(1e-30)
-        centred[:] = np.float32(1e-30)
     row_lo, row_hi = np.array([2, 3, 0, 5, 1, 4]), np.array([5, 6, 3, 8, 4, 7])
-    col_lo, col_n = np.array([10, 30, 20, 0, 27, 8]), np.array([6, 5, 3, 4, 9, 2])
-    row_lo[3], col_lo[3] = 5, 3                  # no region holds texel (0, 0)
+    col_lo, col_n = np.array([10, 30, 20, 3, 27, 8]), np.array([6, 5, 3, 4, 9, 2])
     out = np.zeros((6, 2), np.int64)
-    _best_texels(lum, centred, row_lo, row_hi, col_lo, col_n, out)
+    _best_texels(lum, centred, row_lo, row_hi, col_lo, col_n, *skip, out)
     for p in range(6):
         assert tuple(out[p]) == _reference_best_texel(lum, centred[p], row_lo[p], row_hi[p],
-                                                      col_lo[p], col_n[p])
-    if case != "random":
+                                                      col_lo[p], col_n[p], train)
+    if case in ("equal", "tiny"):            # no region holds texel (0, 0): the first candidate
         np.testing.assert_array_equal(out, np.c_[row_lo, col_lo])
+
+
+# --- the leave-one-day-out check chooses each day's window without that day (item 2) -----
+
+def _noise_scene(n, n_noisy, sigma):
+    """Diffuse pixels, then ``n_noisy`` diffuse pixels with zero-mean noise: whatever texel
+    their luminance correlates with best is a fluke of the noise."""
+    lights = _lights(np.random.default_rng(3), n)
+    omega = latlong.solid_angles(MAP_H)[:MAP_H // 2, None, None]
+    theta = (np.arange(MAP_H // 2) + 0.5) / MAP_H * np.pi
+    diffuse = np.einsum("r,nrcx->nx", np.cos(theta), lights[:, :MAP_H // 2] * omega)
+    clean = diffuse[:, None] * np.linspace(0.2, 0.7, 4 * n_noisy)[None, :, None]
+    noise = np.random.default_rng(4).normal(0, sigma, (n, n_noisy, 1)) * diffuse.mean(axis=0)
+    return lights, np.concatenate([clean, 0.5 * diffuse[:, None] + noise], axis=1)[:, None]
+
+
+def _reference_window(grid, lights, lum, train, window):
+    """First texel (row, column) of the window of a pixel of luminance ``lum`` (N,), chosen
+    on the ``train`` frames by plain loops: the best correlating cell, then the best
+    texel of the 3 x 3 cells round it."""
+    def corr(x):
+        x, y = x[train] - x[train].mean(), lum[train] - lum[train].mean()
+        return float(x @ y / (np.linalg.norm(x) * np.linalg.norm(y))) if np.linalg.norm(x) > 1e-9 else 0.0
+
+    texel_lum = texel_powers(lights, grid).astype(np.float64).sum(axis=3)     # (N, band, W)
+    cells = cell_integrals(lights, grid).sum(axis=2)
+    cell = max(range(grid.n_cells), key=lambda k: corr(cells[:, k]))
+    row, col = divmod(cell, grid.cols)
+    rows = range(grid.row_edges[max(row - 1, 0)], grid.row_edges[min(row + 2, grid.rows)])
+    cols = [c % grid.map_width for k in (col - 1, col, col + 1)
+            for c in range(grid.col_edges[k % grid.cols], grid.col_edges[k % grid.cols + 1])]
+    r, c = max(((r, c) for r in rows for c in cols), key=lambda t: corr(texel_lum[:, t[0], t[1]]))
+    band = texel_lum.shape[1]
+    return min(max(r - window // 2, 0), band - window), (c - window // 2) % grid.map_width
+
+
+def _reference_keeps(field, basis, lights, obs, smooth, groups, *, leaky):
+    """Whether a pixel keeps its refinement, by scipy's NNLS per day held out: each day's
+    window chosen without that day, or (``leaky``) once on every frame."""
+    from stages.smooth.sharp import MIN_TRAINING_GAIN
+
+    f, w = basis.frame_weights, field.sharp.window
+    texels = texel_powers(lights, field.grid).astype(np.float64)
+    everything = np.ones(len(obs), bool)
+
+    def design(origin, c):
+        cols = (origin[1] + np.arange(w)) % lights.shape[2]
+        win = texels[:, origin[0]:origin[0] + w][:, :, cols, c].reshape(len(obs), -1)
+        return np.c_[win, smooth[:, c]] * f[:, None]
+
+    def fit(origin, c, train):
+        return scipy_nnls(design(origin, c)[train], (f * obs[:, c])[train])[0]
+
+    lum = obs.sum(axis=1)
+    origin = _reference_window(field.grid, lights, lum, everything, w)
+    rss = sum(np.sum((design(origin, c) @ fit(origin, c, everything) - f * obs[:, c]) ** 2)
+              for c in range(3))
+    if rss > (1 - MIN_TRAINING_GAIN) * np.sum((f[:, None] * (smooth - obs)) ** 2):
+        return False
+    cv_sharp = cv_smooth = 0.0
+    for day in np.unique(groups):
+        held = groups == day
+        fold = origin if leaky else _reference_window(field.grid, lights, lum, ~held, w)
+        for c in range(3):
+            cv_sharp += np.sum((design(fold, c)[held] @ fit(fold, c, ~held) - (f * obs[:, c])[held]) ** 2)
+            cv_smooth += np.sum((f * (smooth[:, c] - obs[:, c]))[held] ** 2)
+    return cv_sharp < cv_smooth
+
+
+def test_each_held_out_day_has_its_window_chosen_without_it():
+    lights, images = _noise_scene(18, 150, 0.3)
+    groups = np.repeat(np.arange(6), 3)
+    params = dataclasses.replace(PARAMS, sharp_max_fraction=1.0)
+    field, basis = fit_smooth(lights, images, params, groups=groups)
+    plain = dataclasses.replace(field, sharp=None)
+    smooth = render_smooth_batch(plain, lights).astype(np.float64)[:, 0]
+    error = pixel_error(basis, cell_integrals(lights, field.grid), images, plain.coeffs, plain.scale)
+    candidates = np.flatnonzero(error.ravel() > basis.sharp_cut)
+    honest, leaky = [], []
+    for p in candidates:
+        obs = images[:, 0, p].astype(np.float64)
+        args = (field, basis, lights, obs, smooth[:, p], groups)
+        honest += [p] if _reference_keeps(*args, leaky=False) else []
+        leaky += [p] if _reference_keeps(*args, leaky=True) else []
+    assert set(honest) < set(leaky)           # the scene leaks: flukes a leaky check keeps
+    assert field.sharp.pixels.tolist() == honest

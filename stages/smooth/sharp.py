@@ -19,7 +19,8 @@ cloud's edge passing through it. For those pixels alone the smooth prediction is
    refinement can always fall back to the smooth model (``g = 1, w = 0``).
 4. **Kept only if held-out error drops**: a candidate whose refinement lowers its
    training error by at least :data:`MIN_TRAINING_GAIN` has each time block (day)
-   predicted by the fit on the others; it keeps its refinement only when the sum over
+   predicted by the fit on the others, in a window chosen (step 2) on the others too, so
+   that a day's own frames never pick the window that predicts it; it keeps its refinement only when the sum over
    blocks and channels of those errors is below the smooth model's error on the same frames. The smooth
    model saw those frames, so the test favours it: a refinement is kept only where it
    clearly generalises.
@@ -55,6 +56,9 @@ _CANDIDATE_CHUNK = 8192
 #: LLVM fast-math flags of the smooth model's kernels: reassociation and contraction for
 #: speed, but not 'nnan'/'ninf', under which comparisons with NaN or infinity are undefined.
 FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
+#: A texel whose luminance's squared spread over a fold's training frames is below this
+#: share of its spread over every frame counts as constant there (it correlates 0).
+_FLAT_TEXEL = 1e-9
 
 
 @dataclass(frozen=True)
@@ -200,43 +204,97 @@ def training_texels(lights: np.ndarray, grid: CellGrid, folds: np.ndarray) -> Tr
 
 
 @numba.njit(parallel=True, cache=True, fastmath=FASTMATH)
-def _best_texels(lum, centred, row_lo, row_hi, col_lo, col_n, out):
+def _best_texels(lum, centred, row_lo, row_hi, col_lo, col_n, skip_lo, skip_hi, out):
     """out[p] = (row, col) of the texel in rows [row_lo, row_hi) x columns col_lo + [0, col_n)
-    (wrapping) whose luminance ``lum`` (band, W, N) best correlates with ``centred[p]``;
-    of equal ones the first in row-major order (no sentinel: the first candidate starts)."""
+    (wrapping) whose luminance ``lum`` (band, W, N) best correlates with ``centred[p]`` over
+    the frames outside [skip_lo, skip_hi) (``centred`` is centred there and 0 on the skipped
+    frames); of equal ones the first in row-major order (no sentinel: the first candidate
+    starts). A texel constant over those frames correlates 0."""
     width, n = lum.shape[1], lum.shape[2]
+    n_train = n - (skip_hi - skip_lo)
     for p in numba.prange(out.shape[0]):
-        best = np.float32(0.0)
+        best = 0.0
         found = False
         for r in range(row_lo[p], row_hi[p]):
             for j in range(col_n[p]):
                 c = (col_lo[p] + j) % width
-                acc = np.float32(0.0)
+                cross, total, square = 0.0, 0.0, 0.0
                 for i in range(n):
-                    acc += lum[r, c, i] * centred[p, i]
-                if not found or acc > best:
+                    x = np.float64(lum[r, c, i])
+                    cross += x * centred[p, i]
+                    total += x
+                    square += x * x
+                spread = square
+                for i in range(skip_lo, skip_hi):
+                    x = np.float64(lum[r, c, i])
+                    total -= x
+                    spread -= x * x
+                spread -= total * total / n_train
+                score = cross / np.sqrt(spread) if spread > _FLAT_TEXEL * square else 0.0
+                if not found or score > best:
                     found = True
-                    best = acc
+                    best = score
                     out[p, 0] = r
                     out[p, 1] = c
 
 
+@numba.njit(cache=True, fastmath=FASTMATH)
+def _window_rows(power, f, row0, col0, window, c, X):
+    """X[k, i] = f[i] x the power in channel c of window texel k (row-major from (row0, col0),
+    columns wrapping) in frame i, for the window's window * window texels."""
+    width = power.shape[1]
+    k = 0
+    for a in range(window):
+        for b in range(window):
+            row, col = row0 + a, (col0 + b) % width
+            for i in range(X.shape[1]):
+                X[k, i] = f[i] * power[row, col, c, i]
+            k += 1
+
+
+@numba.njit(cache=True, fastmath=FASTMATH)
+def _training_gram(X, y, skip_lo, skip_hi, G, h):
+    """G = X X' and h = X y over the frames (columns) outside [skip_lo, skip_hi); returns
+    y . y over them."""
+    m, n = X.shape
+    for j in range(m):
+        for k in range(j + 1):
+            acc = 0.0
+            for i in range(n):
+                if i < skip_lo or i >= skip_hi:
+                    acc += X[j, i] * X[k, i]
+            G[j, k] = acc
+            G[k, j] = acc
+        acc = 0.0
+        for i in range(n):
+            if i < skip_lo or i >= skip_hi:
+                acc += X[j, i] * y[i]
+        h[j] = acc
+    bb = 0.0
+    for i in range(n):
+        if i < skip_lo or i >= skip_hi:
+            bb += y[i] * y[i]
+    return bb
+
+
 @numba.njit(parallel=True, cache=True, fastmath=FASTMATH)
-def _fit_windows(power, smooth, obs, f, starts, origin, window, min_gain, weights, cv_sharp,
-                 cv_smooth, residual):
-    """Per pixel p and channel c: NNLS of ``f b`` on ``f [window texels, smooth]``
-    (weights[p, c]); residual[p] = the unweighted training ``||prediction - b||^2`` of
-    that fit. When it lowers the weighted training error (all channels) by at least the
-    share ``min_gain``, the held-out errors summed over blocks and channels of the fits on
-    the other blocks (cv_sharp[p]) and of the smooth prediction (cv_smooth[p]); else both
-    stay 0 (not worth a cross-validation; not kept, as 0 < 0 is false). Frames are last in
-    every array and grouped by block (``starts``)."""
+def _fit_windows(power, smooth, obs, f, starts, origin, fold_origin, window, min_gain, weights,
+                 cv_sharp, cv_smooth, residual):
+    """Per pixel p and channel c: NNLS of ``f b`` on ``f [window texels, smooth]`` with the
+    window at ``origin[p]`` (weights[p, c]); residual[p] = the unweighted training
+    ``||prediction - b||^2`` of that fit. When it lowers the weighted training error (all
+    channels) by at least the share ``min_gain``, the held-out errors summed over blocks and
+    channels of the fits on the other blocks, each in its own window ``fold_origin[p, block]``
+    chosen without the block (cv_sharp[p]), and of the smooth prediction (cv_smooth[p]);
+    else both stay 0 (not worth a cross-validation; not kept, as 0 < 0 is false). Frames
+    are last in every array and grouped by block (``starts``)."""
     n = obs.shape[2]
     width = power.shape[1]
     m = window * window + 1
     n_blocks = starts.shape[0] - 1
     for p in numba.prange(obs.shape[0]):
         X = np.empty((3, m, n))
+        Xf = np.empty((m, n))
         y = np.empty((3, n))
         Gb = np.empty((3, n_blocks, m, m))
         hb = np.empty((3, n_blocks, m))
@@ -253,13 +311,7 @@ def _fit_windows(power, smooth, obs, f, starts, origin, window, min_gain, weight
         rss_sharp = 0.0
         rss_smooth = 0.0
         for c in range(3):                             # the fit on every frame
-            k = 0
-            for a in range(window):
-                for b in range(window):
-                    row, col = origin[p, 0] + a, (origin[p, 1] + b) % width
-                    for i in range(n):
-                        X[c, k, i] = f[i] * power[row, col, c, i]
-                    k += 1
+            _window_rows(power, f, origin[p, 0], origin[p, 1], window, c, X[c])
             for i in range(n):
                 X[c, m - 1, i] = f[i] * smooth[p, c, i]
                 y[c, i] = f[i] * obs[p, c, i]
@@ -304,39 +356,60 @@ def _fit_windows(power, smooth, obs, f, starts, origin, window, min_gain, weight
             continue
         for c in range(3):                             # the fits without each block
             for held in range(n_blocks):
-                G[:, :] = 0.0
-                h[:] = 0.0
-                bb = 0.0
-                for g in range(n_blocks):
-                    if g != held:
-                        G += Gb[c, g]
-                        h += hb[c, g]
-                        bb += bbb[c, g]
-                x[:] = weights[p, c]                   # warm start: the fit on every frame
+                i0, i1 = starts[held], starts[held + 1]
+                if fold_origin[p, held, 0] == origin[p, 0] and fold_origin[p, held, 1] == origin[p, 1]:
+                    G[:, :] = 0.0                      # the same window: the blocks' Gram terms
+                    h[:] = 0.0
+                    bb = 0.0
+                    for g in range(n_blocks):
+                        if g != held:
+                            G += Gb[c, g]
+                            h += hb[c, g]
+                            bb += bbb[c, g]
+                    Xf[:, :] = X[c]
+                    x[:] = weights[p, c]               # warm start: the fit on every frame
+                else:
+                    _window_rows(power, f, fold_origin[p, held, 0], fold_origin[p, held, 1],
+                                 window, c, Xf)
+                    Xf[m - 1] = X[c, m - 1]
+                    bb = _training_gram(Xf, y[c], i0, i1, G, h)
+                    x[:] = 0.0
+                    x[m - 1] = 1.0
                 _nnls_gram(G, h, bb, m, x, d, passive, idx, L, scratch, blocked)
-                for i in range(starts[held], starts[held + 1]):
+                for i in range(i0, i1):
                     acc = 0.0
                     for j in range(m):
-                        acc += X[c, j, i] * x[j]
+                        acc += Xf[j, i] * x[j]
                     cv_sharp[p] += (acc - y[c, i]) ** 2
                     cv_smooth[p] += (X[c, m - 1, i] - y[c, i]) ** 2
 
 
-def _centred_unit(values: np.ndarray) -> np.ndarray:
-    """Columns (axis 0 = frames) centred and scaled to unit norm (zero columns stay 0)."""
-    out = values - values.mean(axis=0)
+def _training_frames(starts: np.ndarray, held: int) -> np.ndarray:
+    """(N,) bool, the frames outside block ``held`` (every frame for held = -1)."""
+    train = np.ones(int(starts[-1]), bool)
+    if held >= 0:
+        train[starts[held]:starts[held + 1]] = False
+    return train
+
+
+def _centred_unit(values: np.ndarray, train: np.ndarray) -> np.ndarray:
+    """Columns (axis 0 = frames) centred and scaled to unit norm over the ``train`` frames,
+    0 on the others (a column constant there stays 0)."""
+    out = np.where(train[:, None], values - values[train].mean(axis=0), 0.0)
     norm = np.sqrt((out ** 2).sum(axis=0))
     out /= np.where(norm > 0, norm, 1.0)
     return out
 
 
 def _windows(grid: CellGrid, cells: np.ndarray, tables: TrainingTexels, obs: np.ndarray,
-             window: int) -> np.ndarray:
-    """(k, 2) int32 first texel (row, column) of each pixel's window (step 2); ``cells``
-    (N, n_cells, 3) and ``obs`` (k, 3, N) with frames in ``tables.order``."""
+             window: int, held: int) -> np.ndarray:
+    """(k, 2) int32 first texel (row, column) of each pixel's window (step 2), chosen on the
+    frames outside block ``held`` alone (-1: every frame); ``cells`` (N, n_cells, 3) and
+    ``obs`` (k, 3, N) with frames in ``tables.order``."""
     band, width = tables.lum.shape[:2]
-    centred = _centred_unit(obs.sum(axis=1).T).astype(np.float32)           # (N, k)
-    cell_lum = _centred_unit(cells.sum(axis=2)).astype(np.float32)           # (N, n_cells)
+    train = _training_frames(tables.starts, held)
+    centred = _centred_unit(obs.sum(axis=1).T, train)                        # (N, k)
+    cell_lum = _centred_unit(cells.sum(axis=2), train)                       # (N, n_cells)
     best_cell = (centred.T @ cell_lum).argmax(axis=1)                        # (k,)
     rows, cols = best_cell // grid.cols, best_cell % grid.cols
     re, ce = np.asarray(grid.row_edges), np.asarray(grid.col_edges)
@@ -345,9 +418,11 @@ def _windows(grid: CellGrid, cells: np.ndarray, tables: TrainingTexels, obs: np.
     col_lo = ce[(cols - 1) % grid.cols]
     col_n = np.where(grid.cols >= 3, (ce[(cols + 2) % grid.cols] - col_lo) % width, width)
     col_n = np.where(col_n == 0, width, col_n)
+    skip = (0, 0) if held < 0 else (int(tables.starts[held]), int(tables.starts[held + 1]))
     best = np.zeros((obs.shape[0], 2), np.int64)
     _best_texels(tables.lum, np.ascontiguousarray(centred.T), row_lo.astype(np.int64),
-                 row_hi.astype(np.int64), col_lo.astype(np.int64), col_n.astype(np.int64), best)
+                 row_hi.astype(np.int64), col_lo.astype(np.int64), col_n.astype(np.int64),
+                 *skip, best)
     origin = np.empty_like(best)
     origin[:, 0] = np.clip(best[:, 0] - window // 2, 0, band - window)
     origin[:, 1] = (best[:, 1] - window // 2) % width
@@ -399,15 +474,18 @@ def _refine_chunk(basis, cells, tables, obs_all, coeffs, scale, cand, window):
     obs = np.ascontiguousarray(obs_all[:, cand][order].transpose(1, 2, 0), dtype=np.float64)  # (k, 3, N)
     smooth = np.ascontiguousarray(
         _smooth_prediction(basis, cells, coeffs[cand], scale[cand])[order].transpose(1, 2, 0))
-    origin = _windows(basis.grid, cells[order], tables, obs, window)
+    origin = _windows(basis.grid, cells[order], tables, obs, window, -1)
+    fold_origin = np.ascontiguousarray(np.stack(
+        [_windows(basis.grid, cells[order], tables, obs, window, held)
+         for held in range(len(tables.starts) - 1)], axis=1))                # (k, n_blocks, 2)
     m = window * window + 1
     weights = np.zeros((len(cand), 3, m))
     cv_sharp = np.zeros(len(cand))
     cv_smooth = np.zeros(len(cand))
     residual = np.zeros(len(cand))
     f = np.ascontiguousarray(np.asarray(basis.frame_weights, np.float64)[order])
-    _fit_windows(tables.power, smooth, obs, f, tables.starts, origin, window, MIN_TRAINING_GAIN,
-                 weights, cv_sharp, cv_smooth, residual)
+    _fit_windows(tables.power, smooth, obs, f, tables.starts, origin, fold_origin, window,
+                 MIN_TRAINING_GAIN, weights, cv_sharp, cv_smooth, residual)
     keep = cv_sharp < cv_smooth
     sharp = SharpPixels(cand[keep].astype(np.int64), origin[keep],
                         weights[keep, :, :-1].astype(np.float32),
