@@ -60,6 +60,7 @@ from pipeline.jsonable import jsonable
 from stages.errors import InputError
 from stages.field import KernelField, assemble_tiles, crop_field
 from stages.smooth import CellGrid, SharpPixels, SmoothBasis, SmoothField, assemble_field
+from stages.smooth.sharp import check_sharp
 
 log = logging.getLogger(__name__)
 
@@ -691,8 +692,14 @@ class FieldStore:
         windows = {p.window for p in sharp if p.count}
         if len(windows) > 1:
             raise FieldFormatError(f"{self.path}: tiles hold sharp windows of sizes {sorted(windows)}")
-        return assemble_field(basis, self.meta.height, self.meta.width, coeffs, scale, sharp,
-                              windows.pop() if windows else 0)
+        field = assemble_field(basis, self.meta.height, self.meta.width, coeffs, scale, sharp,
+                               windows.pop() if windows else 0)
+        if field.sharp is not None and field.sharp.count:
+            try:
+                check_sharp(field.sharp, n, int(field.grid.row_edges[-1]), field.grid.map_width)
+            except InputError as exc:
+                raise FieldFormatError(f"{self.path}: {exc}") from None
+        return field
 
     def covered(self) -> np.ndarray:
         """(height, width) bool: pixels the field models (own kernels, or a non-zero

@@ -332,3 +332,53 @@ def test_each_held_out_day_has_its_window_chosen_without_it():
         leaky += [p] if _reference_keeps(*args, leaky=True) else []
     assert set(honest) < set(leaky)           # the scene leaks: flukes a leaky check keeps
     assert field.sharp.pixels.tolist() == honest
+
+
+# --- the render's kernel has no bounds checks: its wrapper and the loader check (item 3) --
+
+def _one_sharp_pixel(**change):
+    from stages.smooth.sharp import SharpPixels
+
+    arrays = dict(pixels=np.array([2], np.int64), origin=np.array([[1, 30]], np.int32),
+                  weights=np.ones((1, 3, 9), np.float32), gain=np.ones((1, 3), np.float32), window=3)
+    return SharpPixels(**{**arrays, **change})
+
+
+@pytest.mark.parametrize("change, match", [
+    ({"pixels": np.array([5], np.int64)}, "sharp.pixels"),
+    ({"pixels": np.array([-1], np.int64)}, "sharp.pixels"),
+    ({"origin": np.array([[-1, 0]], np.int32)}, "sharp.origin rows"),
+    ({"origin": np.array([[6, 0]], np.int32)}, "sharp.origin rows"),
+    ({"origin": np.array([[0, 32]], np.int32)}, "sharp.origin columns"),
+    ({"origin": np.array([[0, -3]], np.int32)}, "sharp.origin columns"),
+    ({"origin": np.array([[0, 0]], np.int64)}, "sharp.origin"),
+    ({"pixels": np.array([2], np.int32)}, "sharp.pixels"),
+    ({"weights": np.ones((1, 3, 4), np.float32)}, "sharp.weights"),
+    ({"window": 9, "weights": np.ones((1, 3, 81), np.float32)}, "sharp.window"),
+])
+def test_apply_sharp_refuses_indices_outside_the_render_or_the_map(change, match):
+    from stages.errors import InputError
+    from stages.smooth.sharp import apply_sharp
+
+    texels = np.ones((2, 8, 32, 3), np.float32)             # 8 texel rows, 32 columns
+    out = np.zeros((2, 5, 3), np.float32)                   # 5 pixels
+    apply_sharp(_one_sharp_pixel(), texels, out)            # in range: fine (wraps in longitude)
+    np.testing.assert_array_equal(out[:, 2], 9.0)
+    with pytest.raises(InputError, match=match):
+        apply_sharp(_one_sharp_pixel(**change), texels, out)
+
+
+def test_a_store_with_a_window_outside_the_map_is_refused(fitted, tmp_path):
+    from pipeline.errors import FieldFormatError
+
+    lights, images, groups, *_ = fitted
+    path = tmp_path / "s.relume"
+    fit_smooth_tiled(lights, images, PARAMS, path, groups=groups, tile=(1, 8), progress=False)
+    store = FieldStore.open(path)
+    tile = store.tile_path(store.keys()[0])
+    with np.load(tile) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays["sharp_origin"][0, 0] = -1                       # a negative texel row
+    np.savez(tile, **arrays)
+    with pytest.raises(FieldFormatError, match="sharp.origin rows"):
+        load_field(path)

@@ -520,25 +520,69 @@ def _apply(pixels, origin, weights, gain, window, texels, out):
             out[fr, p, 2] = acc2
 
 
+def check_sharp(sharp: SharpPixels, n_pixels: int, band: int, width: int) -> None:
+    """Check that a refinement fits a render of ``n_pixels`` pixels and texel maps of
+    ``band`` rows x ``width`` columns (the render's kernel reads without bounds checks).
+
+    Raises
+    ------
+    InputError
+        Naming the first array of the wrong type or shape, or the first index outside
+        the render or a window outside the map.
+    """
+    if not isinstance(sharp, SharpPixels):
+        raise InputError(f"sharp: expected SharpPixels, got {type(sharp).__name__}")
+    k, w = sharp.count, sharp.window
+    expected = {"pixels": ((k,), np.int64), "origin": ((k, 2), np.int32),
+                "weights": ((k, 3, w * w), np.float32), "gain": ((k, 3), np.float32)}
+    for name, (shape, dtype) in expected.items():
+        arr = getattr(sharp, name)
+        if not isinstance(arr, np.ndarray) or arr.shape != shape or arr.dtype != dtype:
+            raise InputError(f"sharp.{name}: expected {shape} {np.dtype(dtype)}, got "
+                             f"{getattr(arr, 'shape', type(arr).__name__)} {getattr(arr, 'dtype', '')}")
+    if isinstance(w, bool) or not isinstance(w, int) or not 1 <= w <= min(band, width):
+        raise InputError(f"sharp.window: expected an integer in [1, {min(band, width)}] "
+                         f"(texel maps {band} x {width}), got {w!r}")
+    if not k:
+        return
+    _check_range("sharp.pixels", sharp.pixels, n_pixels, f"the render's {n_pixels} pixels")
+    _check_range("sharp.origin rows", sharp.origin[:, 0], band - w + 1,
+                 f"windows of {w} rows inside the {band} texel rows")
+    _check_range("sharp.origin columns", sharp.origin[:, 1], width, f"the {width} texel columns")
+
+
+def _check_range(name: str, values: np.ndarray, stop: int, what: str) -> None:
+    """Raise InputError unless every value lies in [0, stop)."""
+    bad = np.flatnonzero((values < 0) | (values >= stop))
+    if len(bad):
+        raise InputError(f"{name}: {len(bad)} outside [0, {stop}) ({what}); first: entry "
+                         f"{bad[0]} = {values[bad[0]]}")
+
+
 def apply_sharp(sharp: SharpPixels, texels: np.ndarray, out: np.ndarray) -> None:
     """Refine a smooth render in place (step 4's render).
 
     Parameters
     ----------
-    sharp : SharpPixels with image indices.
+    sharp : SharpPixels with image indices (checked by :func:`check_sharp`).
     texels : (F, band, 2h, 3) float32 texel powers of the F lights (:func:`texel_powers`).
     out : (F, P, 3) float32, the smooth render of the F lights (clipped at 0), P pixels;
         each refined pixel becomes ``gain * out + sum weights * texels`` (>= 0).
+
+    Raises
+    ------
+    InputError
+        On arrays of the wrong shape or type, or pixels or windows outside ``out`` or
+        ``texels``.
     """
-    if not isinstance(sharp, SharpPixels):
-        raise InputError(f"sharp: expected SharpPixels, got {type(sharp).__name__}")
-    if out.ndim != 3 or out.dtype != np.float32 or texels.shape[0] != out.shape[0]:
-        raise InputError(f"out/texels: expected (F, P, 3) float32 and (F, band, w, 3), got "
-                         f"{out.shape} {out.dtype} and {texels.shape}")
+    if not isinstance(out, np.ndarray) or out.ndim != 3 or out.shape[2] != 3 or out.dtype != np.float32:
+        raise InputError(f"out: expected an (F, P, 3) float32 array, got "
+                         f"{getattr(out, 'shape', type(out).__name__)} {getattr(out, 'dtype', '')}")
+    texels = check_array("texels", texels, ndim=4, last=3)
+    if texels.shape[0] != out.shape[0]:
+        raise InputError(f"texels: expected {out.shape[0]} frames to match out, got shape {texels.shape}")
+    check_sharp(sharp, out.shape[1], texels.shape[1], texels.shape[2])
     if not sharp.count:
         return
-    if sharp.pixels.max() >= out.shape[1] or sharp.origin[:, 0].max() + sharp.window > texels.shape[1]:
-        raise InputError(f"sharp: pixels or windows outside the render ({out.shape[1]} pixels, "
-                         f"{texels.shape[1]} texel rows)")
     _apply(sharp.pixels, sharp.origin, sharp.weights, sharp.gain, sharp.window,
            np.ascontiguousarray(texels, np.float32), out)
