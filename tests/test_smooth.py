@@ -475,3 +475,22 @@ def test_half_conversion_is_bit_exact_with_numpy(rng):
     np.testing.assert_array_equal(to_half(x).view(np.uint16), x.astype(np.float16).view(np.uint16))
     with pytest.raises(InputError, match="float16"):
         to_half(np.array([1e6], np.float32))
+
+
+@pytest.mark.parametrize("bits", [0x7C00, 0xFC00, 0x7E00, 0xFE01, 0x7C01])
+def test_half_decoding_refuses_infinities_and_nans(bits):
+    from stages.smooth._half import from_half
+    values = np.array([0x3C00, bits, 0x0001], np.uint16).view(np.float16)     # 1, bad, subnormal
+    with pytest.raises(InputError, match=f"flat index 1, bits {bits:#06x}"):
+        from_half(values)
+    with pytest.raises(InputError, match="infinities or NaNs"):
+        from_half(values.reshape(1, 3), np.float32(2.0))
+
+
+@pytest.mark.parametrize("value", [np.inf, -np.inf, np.nan, 65520.0, -1e5])
+def test_half_encoding_never_yields_infinities_or_nans(value):
+    from stages.smooth._half import to_half
+    with pytest.raises(InputError, match="float16"):
+        to_half(np.array([0.5, value], np.float32))
+    largest = to_half(np.array([65504.0, -65504.0], np.float32)).view(np.uint16)
+    np.testing.assert_array_equal(largest, [0x7BFF, 0xFBFF])   # the largest finite halves

@@ -42,15 +42,21 @@ def _encode(bits, out):
 
 @numba.njit(parallel=True, cache=True)
 def _decode(half, out):
-    """out[i] = float32 bits of the finite float16 whose bits are half[i], times 2**-112
-    (the caller rescales by 2**112 in floating point, which also handles subnormals)."""
+    """out[i] = float32 bits of the float16 whose bits are half[i], times 2**-112 (the caller
+    rescales by 2**112 in floating point, which also handles subnormals); returns how many
+    half[i] are infinities or NaNs (exponent bits all set), whose out[i] is meaningless."""
+    bad = 0
     for i in numba.prange(half.shape[0]):
         h = np.uint32(half[i])
+        if h & np.uint32(0x7C00) == np.uint32(0x7C00):
+            bad += 1
         out[i] = ((h & np.uint32(0x7FFF)) << np.uint32(13)) | ((h & np.uint32(0x8000)) << np.uint32(16))
+    return bad
 
 
 def to_half(values: np.ndarray) -> np.ndarray:
-    """float16 copy of a float32 array (same shape), bit-exact with ``astype(np.float16)``.
+    """float16 copy of a float32 array (same shape), bit-exact with ``astype(np.float16)``;
+    never an infinity or a NaN.
 
     Raises
     ------
@@ -67,10 +73,21 @@ def to_half(values: np.ndarray) -> np.ndarray:
 
 
 def from_half(values: np.ndarray, scale: float | np.ndarray = 1.0) -> np.ndarray:
-    """float32 copy of a finite float16 array times ``scale`` (broadcast), exact for scale 1."""
+    """float32 copy of a finite float16 array times ``scale`` (broadcast), exact for scale 1.
+
+    Raises
+    ------
+    InputError
+        When a value is an infinity or a NaN (a corrupt coefficient), naming the first.
+    """
     h = np.ascontiguousarray(values, dtype=np.float16)
     bits = np.empty(h.shape, dtype=np.uint32)
-    _decode(h.reshape(-1).view(np.uint16), bits.reshape(-1))
+    flat = h.reshape(-1).view(np.uint16)
+    bad = _decode(flat, bits.reshape(-1))
+    if bad:
+        first = int(np.flatnonzero((flat & 0x7C00) == 0x7C00)[0])
+        raise InputError(f"values: {bad} float16 infinities or NaNs (first: flat index {first}, "
+                         f"bits {int(flat[first]):#06x}); expected finite coefficients")
     out = bits.view(np.float32)
     out *= np.float32(2.0 ** 112)
     if not (np.isscalar(scale) and scale == 1.0):
