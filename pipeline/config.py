@@ -4,7 +4,8 @@
 relative to the including file; the included files are deep-merged first, the
 including file's keys override: mappings merge key by key, lists and scalars are
 replaced), renames deprecated keys (:data:`pipeline.schema.DEPRECATED_KEYS`, with a
-warning naming the new key), validates the result against :class:`Config` and
+warning naming the new key), drops removed ones (:data:`pipeline.schema.REMOVED_KEYS`,
+with a warning saying why), validates the result against :class:`Config` and
 resolves every relative path against **the folder of the config file named on the
 command line** (not the CWD), so a crontab entry works from any directory.
 
@@ -25,7 +26,7 @@ import yaml
 from pydantic import BaseModel, ValidationError
 
 from pipeline.errors import ConfigError
-from pipeline.schema import DEPRECATED_KEYS, Config, RotationSequence
+from pipeline.schema import DEPRECATED_KEYS, REMOVED_KEYS, Config, RotationSequence
 from pipeline.shipped import SHIPPED_MAPS
 from stages.errors import RelumeError
 
@@ -44,7 +45,7 @@ def load_config(path: str | Path) -> Config:
         (one line per problem: key path, value, what was expected).
     """
     top = Path(path).resolve()
-    data = _renamed_keys(top, _read_with_includes(top, ()))
+    data = _removed_keys(top, _renamed_keys(top, _read_with_includes(top, ())))
     try:
         config = Config.model_validate(data)
     except ValidationError as exc:
@@ -69,6 +70,20 @@ def _renamed_keys(top: Path, data: dict[str, Any]) -> dict[str, Any]:
                               f"{where}.{new} only")
         log.warning("%s: %s.%s is deprecated; use %s.%s", top, where, old, where, new)
         node[new] = node.pop(old)
+    return data
+
+
+def _removed_keys(top: Path, data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` without the keys that no longer exist (:data:`~pipeline.schema.REMOVED_KEYS`),
+    each dropped with a warning saying why."""
+    for (section, key), why in REMOVED_KEYS.items():
+        node = data
+        for part in section:
+            node = node.get(part) if isinstance(node, dict) else None
+        if isinstance(node, dict) and key in node:
+            log.warning("%s: %s.%s is no longer a setting and is ignored: %s", top,
+                        ".".join(section), key, why)
+            del node[key]
     return data
 
 

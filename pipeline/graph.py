@@ -1,4 +1,4 @@
-"""The stage graph, declared once: each stage's runner, what it reads, what it writes, its parameters.
+"""The stage graph, declared once: each stage's runner and the stages it reads.
 
 Each stage's runner is the module ``pipeline.runners.<name>`` (``run(ctx) -> StageSummary``).
 A runner reads the records of exactly the stages its declaration names
@@ -25,15 +25,6 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from pipeline.errors import ConfigError, GraphError
-from stages.classify import ClassifyThresholds
-from stages.fit import FitParams
-from stages.hdr import BracketParams
-from stages.pair import PairParams
-from stages.relight import RenderParams
-from stages.smooth import SmoothParams
-from stages.unwrap import ProbeGeometry
-from stages.unwrap_detect import DetectParams
-from stages.video import VideoParams
 
 if TYPE_CHECKING:
     from pipeline.runners import RunContext, StageSummary
@@ -50,15 +41,11 @@ class Stage:
     name : the stage's name (catalog key, CLI name, runner module).
     summary : one line for the log and ``--help``.
     reads : stages whose records this stage's runner reads (its dependencies).
-    writes : what it writes (work directory paths, catalog tables).
-    params : the frozen parameter types (in ``stages/``) its config section(s) are built from.
     """
 
     name: str
     summary: str
     reads: tuple[str, ...]
-    writes: str
-    params: tuple[type, ...] = ()
 
     @property
     def module(self) -> str:
@@ -66,27 +53,21 @@ class Stage:
 
 
 GRAPH: tuple[Stage, ...] = (
-    Stage("ingest", "catalog new captures in the inbox (hash, camera, timestamp)", (),
-          "catalog: captures (hash, camera, time)"),
+    Stage("ingest", "catalog new captures in the inbox (hash, camera, timestamp)", ()),
     Stage("hdr", "exposure brackets -> HDR radiance; HDR files checked and passed through",
-          ("ingest",), "hdr/<camera>/<key>.exr (R, G, B, S)", (BracketParams,)),
-    Stage("unwrap", "chrome-sphere images -> lat-long sky maps + validity masks", ("hdr",),
-          "unwrap/<key>.exr (R, G, B, V, S); catalog: probe calibration",
-          (ProbeGeometry, DetectParams)),
-    Stage("fill", "fill the camera's reflection and the blind spot from neighbours", ("unwrap",),
-          "fill/<key>.exr (R, G, B, F, S)", (ProbeGeometry,)),
+          ("ingest",)),
+    Stage("unwrap", "chrome-sphere images -> lat-long sky maps + validity masks", ("hdr",)),
+    Stage("fill", "fill the camera's reflection and the blind spot from neighbours", ("unwrap",)),
     Stage("classify", "ok / sun_only / too_dark / broken, with the measured values",
-          ("unwrap", "fill"), "catalog: classification", (ClassifyThresholds,)),
+          ("unwrap", "fill")),
     Stage("pair", "estimate the clock offset, pair sky and city frames one to one",
-          ("hdr", "classify"), "catalog: pairing", (PairParams,)),
+          ("hdr", "classify")),
     Stage("fit", "light transport of the usable pairs (fit.model: smooth or the paper's kernels), "
-                 "tiled, resumable", ("hdr", "fill", "classify", "pair"),
-          "field/field-<hash>.relume; catalog: field state", (FitParams, SmoothParams)),
+                 "tiled, resumable", ("hdr", "fill", "classify", "pair")),
     Stage("render", "relight: sliding bars, rotated maps, held-out skies (EXR frames)",
-          ("fill", "fit"), "render/<sequence>/*.exr + frames.json", (RenderParams,)),
+          ("fill", "fit")),
     Stage("export", "tone-mapped MP4s, contact sheets, comparison sheet, report",
-          ("ingest", "hdr", "unwrap", "fill", "classify", "pair", "fit", "render"),
-          "export/<sequence>/ (MP4, contact sheet), report/", (VideoParams, FitParams, SmoothParams)),
+          ("ingest", "hdr", "unwrap", "fill", "classify", "pair", "fit", "render")),
 )
 
 STAGE_NAMES: tuple[str, ...] = tuple(s.name for s in GRAPH)

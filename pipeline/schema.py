@@ -51,7 +51,7 @@ __all__ = ["Config", "CameraConfig", "ProbeConfig", "PairingConfig", "FitConfig"
            "StudyConfig", "StudySetting", "ExportConfig", "IngestConfig", "DemoConfig",
            "BarsSequence", "RotationSequence", "HeldoutSequence", "SphereConfig",
            "stage_section",
-           "DEPRECATED_KEYS"]
+           "DEPRECATED_KEYS", "REMOVED_KEYS"]
 
 #: Keys renamed to their parameter's name: (section path, old key) -> new key. The old key
 #: is still read, with a deprecation message naming the new one (:mod:`pipeline.config`).
@@ -59,6 +59,12 @@ DEPRECATED_KEYS: dict[tuple[tuple[str, ...], str], str] = {
     (("pairing",), "offset_search_s"): "search_s",
     (("export",), "quality"): "crf",
     (("export",), "tonemap"): "operator",
+}
+#: Keys that no longer exist: (section path, key) -> why. An old config holding one still
+#: loads: the key is dropped with a warning saying why (:mod:`pipeline.config`).
+REMOVED_KEYS: dict[tuple[tuple[str, ...], str], str] = {
+    (("fit", "smooth"), "seed"): "the smooth fit draws no random numbers (the key changed nothing "
+                                 "but the parameter hash)",
 }
 
 

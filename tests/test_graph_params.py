@@ -95,12 +95,22 @@ def test_renamed_keys_are_read_with_a_deprecation_message(tmp_path, caplog, sect
         _config(tmp_path, **{section: {old: value, new: value}})
 
 
+def test_the_smooth_model_takes_no_seed_and_old_configs_still_load(tmp_path, caplog):
+    assert "seed" not in _fields(SmoothParams)         # the fit is deterministic
+    with caplog.at_level(logging.WARNING, logger="pipeline.config"):
+        config = _config(tmp_path, fit={"smooth": {"seed": 3, "rank": 7}})
+    assert config.fit.smooth.params() == SmoothParams(rank=7)
+    assert "fit.smooth.seed is no longer a setting and is ignored" in caplog.text
+
+
 def test_example_config_uses_no_deprecated_key_and_loads(caplog):
     with caplog.at_level(logging.WARNING, logger="pipeline.config"):
         load_config(ROOT / "configs" / "demo.yaml")
     assert "deprecated" not in caplog.text
     text = (ROOT / "configs" / "site-example.yaml").read_text()
     assert not any(f" {old}:" in text for (_, old) in schema.DEPRECATED_KEYS)
+    smooth = yaml.safe_load(text)["fit"]["smooth"]
+    assert not any(key in smooth for (section, key) in schema.REMOVED_KEYS if section == ("fit", "smooth"))
 
 
 # -- CLI flags are the same fields ---------------------------------------------------
@@ -132,8 +142,13 @@ def test_fit_flags_build_the_chosen_models_params():
     assert _model_flags(args) == FitParams(kernels=7, refine_positions=False,
                                            correction_threshold=0.1, seed=3)
     args = build_parser(["fit"]).parse_args(
-        ["fit", "--lights", "l", "--images", "i", "--out", "o", "--lambdas", "0.1", "1", "--seed", "2"])
-    assert _model_flags(args) == SmoothParams(lambdas=(0.1, 1.0), seed=2)
+        ["fit", "--lights", "l", "--images", "i", "--out", "o", "--lambdas", "0.1", "1",
+         "--frame-weighting", "none"])
+    assert _model_flags(args) == SmoothParams(lambdas=(0.1, 1.0), frame_weighting="none")
+    args = build_parser(["fit"]).parse_args(
+        ["fit", "--lights", "l", "--images", "i", "--out", "o", "--seed", "2"])
+    with pytest.raises(InputError, match="--seed: not an option of --model smooth"):
+        _model_flags(args)
     args = build_parser(["fit"]).parse_args(
         ["fit", "--lights", "l", "--images", "i", "--out", "o", "--rank", "4", "--model", "kernels"])
     with pytest.raises(InputError, match="--rank: not an option of --model kernels"):
@@ -209,6 +224,7 @@ def test_params_are_built_once_per_run(ctx, monkeypatch):
 
 
 def test_every_stage_is_declared_once_in_dependency_order():
+    assert _fields(type(GRAPH[0])) == {"name", "summary", "reads"}   # no field nothing reads
     assert len(set(STAGE_NAMES)) == len(GRAPH)
     for i, stage in enumerate(GRAPH):
         assert set(stage.reads) <= set(STAGE_NAMES[:i]), stage.name

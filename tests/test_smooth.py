@@ -124,7 +124,7 @@ def rel_rms(pred, truth):
 @pytest.mark.parametrize("field, value", [
     ("cell_rows", 0), ("cell_cols", 1.5), ("coverage", "lower"), ("rank", 0), ("lambdas", ()),
     ("lambdas", (0.1, -1.0)), ("lam", 0.0), ("frame_weighting", "energy"), ("ridge", 0.0),
-    ("cv_blocks", 1), ("seed", -1)])
+    ("cv_blocks", 1), ("sharp_window", -1), ("sharp_max_fraction", 1.5)])
 def test_params_reject_bad_values_naming_the_field(field, value):
     with pytest.raises(InputError, match=field):
         SmoothParams(**{field: value})

@@ -120,7 +120,7 @@ def register(subparsers) -> None:
                     "error printed beside the training error. A killed fit continues with --resume. "
                     "Each model's flags are the fields of its config section (fit.smooth: "
                     "stages.smooth.SmoothParams; fit: stages.fit.FitParams); a flag both have "
-                    "(--frame-weighting, --seed) sets the chosen model's.")
+                    "(--frame-weighting) sets the chosen model's.")
     p.add_argument("--model", choices=("smooth", "kernels"), default=defaults["model"].default,
                    help="smooth: shared smooth transport over sky cells; kernels: the paper's "
                         "per-pixel kernels (default %(default)s)")

@@ -65,8 +65,8 @@ class SmoothParams:
         At most this share (0 < x <= 1) of the fitted pixels, those of largest residual,
         are candidates: it bounds the refinement's cost (about 0.1 ms of CPU per
         candidate at 180 frames).
-    seed : int
-        Seed (the fit is deterministic; kept for the config's record).
+
+    The fit is deterministic: it draws no random numbers, so it takes no seed.
     """
 
     cell_rows: int = 16
@@ -81,7 +81,6 @@ class SmoothParams:
     sharp_window: int = 3
     sharp_factor: float = 2.0
     sharp_max_fraction: float = 0.15
-    seed: int = 0
 
     def __post_init__(self) -> None:
         _check_int("cell_rows", self.cell_rows, 1)
@@ -104,4 +103,3 @@ class SmoothParams:
         _check_positive("sharp_max_fraction", self.sharp_max_fraction)
         if self.sharp_max_fraction > 1:
             raise InputError(f"sharp_max_fraction: expected a share in (0, 1], got {self.sharp_max_fraction!r}")
-        _check_int("seed", self.seed, 0)
