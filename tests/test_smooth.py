@@ -75,13 +75,15 @@ def reference_incidence(rows, cols):
     return D
 
 
-def reference_transport(cells, images, lam, rows, cols, weighting="median_norm"):
-    """(P, 3, n_cells) per-pixel regularised weighted least squares, one lstsq each."""
+def reference_transport(cells, images, lam, rows, cols, weighting="median_norm", f=None):
+    """(P, 3, n_cells) per-pixel regularised weighted least squares, one lstsq each (frame
+    weights ``f``, default from ``weighting``)."""
     n = images.shape[0]
     B = images.reshape(n, -1, 3).astype(np.float64)
     norms = np.sqrt((B ** 2).sum(axis=(1, 2)))
-    f = np.median(norms[norms > 0]) / np.where(norms > 0, norms, np.inf) \
-        if weighting == "median_norm" else np.ones(n)
+    if f is None:
+        f = np.median(norms[norms > 0]) / np.where(norms > 0, norms, np.inf) \
+            if weighting == "median_norm" else np.ones(n)
     D = reference_incidence(rows, cols)
     out = np.zeros((B.shape[1], 3, cells.shape[1]))
     for c in range(3):
@@ -210,6 +212,37 @@ def test_frame_weights_equalise_frame_norms(rng):
     lit = norms > 0
     np.testing.assert_allclose(f[lit] * norms[lit], np.median(norms[lit]), rtol=1e-12)
     np.testing.assert_array_equal(frame_weights(gram, "none"), np.ones(5))
+
+
+def test_a_dim_frame_keeps_its_large_weight_in_the_fit(rng):
+    """Frame weights have no upper bound, deliberately: capping them at 3x the median made
+    every held-out group worse. A frame 1000x dimmer than the others weighs 1000x more,
+    and the fit is the dense solve with that weight (a capped weight moves it far more
+    than REFERENCE_RTOL)."""
+    grid = cell_grid(MAP_H, PARAMS)
+    lights = random_lights(rng, 30)
+    images, cells = linear_images(rng, lights, grid)
+    other, _ = linear_images(rng, lights, grid)
+    dim = 7                      # a dark sky whose frame the cell model does not fit exactly
+    lights[dim] *= 1e-3
+    cells[dim] *= 1e-3
+    images[dim] = 1e-3 * other[dim]
+    gram = image_gram(images)
+    f = frame_weights(gram, "median_norm")
+    assert f[dim] > 300 * np.median(f)
+    lam = 0.1
+    params = SmoothParams(cell_rows=4, cell_cols=8, rank=grid.n_cells, lam=lam)
+    basis = fit_basis(cell_integrals(lights, grid), gram, params, grid=grid)
+    np.testing.assert_array_equal(basis.frame_weights, f)
+    test_cells = reference_cells(random_lights(rng, 4), grid)
+    C = np.einsum("ckn,npc->pck", basis.projector, images.reshape(30, -1, 3).astype(np.float64))
+    got = np.einsum("pck,fck->fpc", C, np.einsum("fmc,mk->fck", test_cells, basis.basis.astype(np.float64)))
+    ref = reference_values(reference_transport(cells, images, lam, grid.rows, grid.cols, f=f), test_cells)
+    capped = reference_values(reference_transport(cells, images, lam, grid.rows, grid.cols,
+                                                  f=np.minimum(f, 3 * np.median(f))), test_cells)
+    for k in range(len(test_cells)):
+        assert rel_rms(got[k], ref[k]) <= REFERENCE_RTOL
+        assert rel_rms(capped[k], ref[k]) > 100 * REFERENCE_RTOL
 
 
 # --- the fit against the dense reference -----------------------------------------------
