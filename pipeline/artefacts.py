@@ -15,7 +15,7 @@ artefact                    file                            channels
 
 Masks have one polarity everywhere, in memory and on disk: True (stored 1.0) means the
 named property holds. ``saturated``: clipped in every exposure of the bracket, the value
-is only a lower bound (DESIGN.md: never a measurement for a fit). ``valid``: the map holds
+is only a lower bound (docs/CONVENTIONS.md: never a measurement for a fit). ``valid``: the map holds
 the probe's measurement there (an unwrapped map: the directions the sphere shows; a filled
 map: those less the camera's reflection, every other pixel is filled from its neighbours).
 
@@ -76,7 +76,7 @@ class HdrFrame:
 
 @dataclass(frozen=True, eq=False)
 class SkyMap:
-    """A lat-long sky map (the ``unwrap`` and ``fill`` stages' output), DESIGN.md orientation.
+    """A lat-long sky map (the ``unwrap`` and ``fill`` stages' output), docs/CONVENTIONS.md orientation.
 
     Attributes
     ----------

@@ -8,7 +8,7 @@ last (the commit marker; frames without a sidecar are never looked at)::
      "time_utc": "2026-06-01T12:00:00.123+00:00" | null, "device_timestamp_s": 12.5 | null,
      "frames": [{"file": "<stem>_e0.tif", "exposure_time_s": 0.001, "iso": 100}, ...]}
 
-Timestamp order (DESIGN.md): file metadata ``DateTime`` / ``DateTimeOriginal`` /
+Timestamp order (docs/CONVENTIONS.md): file metadata ``DateTime`` / ``DateTimeOriginal`` /
 ``Exif:DateTimeOriginal`` ("YYYY:MM:DD HH:MM:SS" camera-local; OpenEXR's ``capDate``
 reads as ``DateTime``), in the offset the file states (OpenEXR ``utcOffset``, EXIF
 ``OffsetTimeOriginal``) or else the camera's configured time zone; then the sidecar's

@@ -219,7 +219,7 @@ def fit_tiled(lights: np.ndarray, images: np.ndarray, params: FitParams,
     Parameters
     ----------
     lights : (N, h, 2h, 3) float32, finite
-        Training illuminations, lat-long (DESIGN.md convention), linear radiance.
+        Training illuminations, lat-long (docs/CONVENTIONS.md convention), linear radiance.
     images : (N, H, W, 3) float32, finite
         The city photographed under each light.
     params : stages.fit.FitParams

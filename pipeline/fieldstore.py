@@ -13,7 +13,7 @@ A store is a directory (by convention ``NAME.relume``)::
 Two models share the layout; ``header.json``'s ``model`` names which (format
 version 1 stores have no ``model`` and hold kernels).
 
-``model: kernels`` (the paper's). Each tile file holds the tile's kernels as compressed sparse rows (DESIGN.md,
+``model: kernels`` (the paper's). Each tile file holds the tile's kernels as compressed sparse rows (docs/FORMATS.md,
 :class:`stages.field.KernelField`): ``offsets`` (th*tw+1,) int64 relative to the
 tile, ``rects`` (M, 4) int32 half-open ``(row0, row1, col0, col1)`` on the
 lat-long map, ``weights`` (M, 3) non-negative float32 (or float16 scaled by the

@@ -264,7 +264,7 @@ def write_latlong_exr(path: str | os.PathLike, latlong: np.ndarray, *,
 
     Parameters
     ----------
-    latlong : (H, 2H, C) float32, linear radiance (RGB first), DESIGN.md orientation.
+    latlong : (H, 2H, C) float32, linear radiance (RGB first), docs/CONVENTIONS.md orientation.
     """
     h, w = latlong.shape[:2]
     if w != 2 * h:
@@ -361,7 +361,7 @@ def load_light(path: str | os.PathLike, height: int, *, azimuth_deg: float = 0.0
 
     Parameters
     ----------
-    path : EXR/HDR lat-long map (DESIGN.md orientation).
+    path : EXR/HDR lat-long map (docs/CONVENTIONS.md orientation).
     height : map height the field uses; other sizes are resampled with energy
         preserved (:func:`stages.latlong.resample_latlong`).
     azimuth_deg : rotation about +y (:func:`stages.latlong.rotate_azimuth`).

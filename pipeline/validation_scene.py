@@ -33,7 +33,7 @@ class ValidationScene:
 
     Attributes
     ----------
-    train_lights : (N, h, 2h, 3) float32 lat-long radiance (DESIGN.md convention).
+    train_lights : (N, h, 2h, 3) float32 lat-long radiance (docs/CONVENTIONS.md convention).
     train_images : (N, H, W, 3) float32 linear radiance, mean of the two halves.
     groups : (N,) int64 index of each training frame's day (0 for the earliest
         day, one index per day): for cross-validation that leaves a day out.

@@ -1,4 +1,4 @@
-"""Colour of linear scene-referred RGB: sRGB / Rec. 709 primaries, D65 white (DESIGN.md)."""
+"""Colour of linear scene-referred RGB: sRGB / Rec. 709 primaries, D65 white (docs/CONVENTIONS.md)."""
 
 from __future__ import annotations
 

@@ -4,7 +4,7 @@ Convention: pixel angles, directions, solid angles, direction -> pixel. Operatio
 :func:`check_latlong`, :func:`rotate_azimuth` (about +y) and :func:`resample_latlong`
 (energy-preserving area resampling).
 
-Orientation is OpenEXR's ``LatLongMap`` (see DESIGN.md): width = 2 x height, the
+Orientation is OpenEXR's ``LatLongMap`` (see docs/CONVENTIONS.md): width = 2 x height, the
 top row is +y (zenith), the bottom row -y, the image centre is +z, and longitude
 ``atan2(x, z)`` decreases from left to right. Pixel (col, row) has its centre at
 ``((col + 0.5) / W, (row + 0.5) / H)`` of the image. World frame: +y up.

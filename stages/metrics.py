@@ -114,7 +114,7 @@ def sun_share(lights: np.ndarray) -> np.ndarray:
 
     Parameters
     ----------
-    lights : (F, h, 2h, 3) float lat-long maps (DESIGN.md convention), linear radiance.
+    lights : (F, h, 2h, 3) float lat-long maps (docs/CONVENTIONS.md convention), linear radiance.
 
     Returns
     -------

@@ -5,7 +5,7 @@
 active-set method. Working on the normal equations lets the fit engine keep ``G``
 and ``h`` up to date as kernels split, instead of rebuilding ``A``.
 
-Numerical care (the cases of DESIGN.md):
+Numerical care (the cases of docs/CONVENTIONS.md):
 
 - Jacobi scaling: every passive sub-system is solved on ``D G D`` with
   ``D = diag(G)^-1/2``, so columns whose norms differ by 1e5 (a kernel holding the

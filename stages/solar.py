@@ -6,7 +6,7 @@ low-precision solar coordinates): within 0.03 degree of NREL's SPA (pysolar) ove
 (no atmospheric refraction, which lifts the apparent sun by about 0.5 degree at the
 horizon and < 0.02 degree above 45).
 
-World frame (DESIGN.md): right-handed, +y up. By default +z points to true north
+World frame (docs/CONVENTIONS.md): right-handed, +y up. By default +z points to true north
 and therefore **+x points west** (x = y cross z). In a lat-long map
 (:mod:`stages.latlong`) north is the image centre, and because longitude
 ``atan2(x, z)`` decreases from left to right, west (+x) sits a quarter of the

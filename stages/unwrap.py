@@ -248,7 +248,7 @@ def unwrap_probe(image: np.ndarray, geometry: ProbeGeometry, out_height: int, *,
 
     Returns
     -------
-    latlong : (h, 2h, 3) float32, DESIGN.md orientation.
+    latlong : (h, 2h, 3) float32, docs/CONVENTIONS.md orientation.
     valid : (h, 2h) bool, False in the blind spot and beyond the grazing cutoff.
     """
     image = check_array(name, image, ndim=3, last=3, finite=True)

@@ -3,7 +3,7 @@ Geometry
 --------
 The sphere sits at the world origin with unit radius; the probe camera looks at it
 along the unit vector ``forward`` given by ``heading_deg`` (its longitude,
-``atan2(x, z)`` in the DESIGN.md lat-long convention) and ``tilt_deg`` (its
+``atan2(x, z)`` in the docs/CONVENTIONS.md lat-long convention) and ``tilt_deg`` (its
 elevation, positive = looking up). The camera has no roll: image right is the
 horizontal vector ``forward x (+y)`` and image up completes the frame, so with
 heading 0 and tilt 0 the camera looks along +z, image right is -x and image up +y.

@@ -1,4 +1,4 @@
-"""The lat-long convention of DESIGN.md: known directions, round trips, solid angle."""
+"""The lat-long convention of docs/CONVENTIONS.md: known directions, round trips, solid angle."""
 
 import numpy as np
 import pytest

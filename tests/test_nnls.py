@@ -1,4 +1,4 @@
-"""stages.nnls against scipy.optimize.nnls on the hard cases of DESIGN.md."""
+"""stages.nnls against scipy.optimize.nnls on the hard cases of docs/CONVENTIONS.md."""
 
 import numpy as np
 import pytest

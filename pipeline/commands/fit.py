@@ -3,7 +3,7 @@
 For users who already have paired, unwrapped data (the paper's indoor setup with
 lights shown on a monitor, or a 360-degree sky camera): a light and an image with
 the same file stem in the two folders are one training pair. Files are HDR (EXR
-or Radiance HDR); lights are lat-long maps (width = 2 x height, DESIGN.md).
+or Radiance HDR); lights are lat-long maps (width = 2 x height, docs/CONVENTIONS.md).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Usable pairs: the latest pairing's pairs whose sky frame is classified ``ok`` and whose
 filled sky map and city image exist, less those whose measured sky holds clipped pixels
 (classify's ``saturated_fraction`` > 0, from the sky map's saturation mask: a clipped sun's
-radiance is only a lower bound, so the light that lit the city is unknown; DESIGN.md keeps
+radiance is only a lower bound, so the light that lit the city is unknown; docs/CONVENTIONS.md keeps
 clipped values out of every fit) and those whose city frame has another size than most; the
 fit's record lists what was left out and why (``left_out``). ``fit.holdout_fraction`` of
 them (or ``fit.holdout_pairs``), evenly spaced in time, are kept out for validation (the
@@ -178,7 +178,7 @@ def city_frames(ctx: RunContext, pairs: list[tuple[str, str]]) -> tuple[np.ndarr
 def _fit_mask(images: np.ndarray, saturated: np.ndarray, mask_path: Path | None
               ) -> tuple[np.ndarray, int]:
     """Pixels to fit: the configured mask (or those that vary), less any pixel clipped
-    in a training frame (a clipped value is no measurement: DESIGN.md)."""
+    in a training frame (a clipped value is no measurement: docs/CONVENTIONS.md)."""
     if mask_path is None:
         mask = auto_mask(images)
     else:

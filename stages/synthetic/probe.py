@@ -39,7 +39,7 @@ def sample_latlong_bilinear(latlong: np.ndarray, d: np.ndarray) -> np.ndarray:
 
     Parameters
     ----------
-    latlong : (H, 2H, 3) float array, DESIGN.md orientation.
+    latlong : (H, 2H, 3) float array, docs/CONVENTIONS.md orientation.
     d : (N, 3) float64 unit directions.
 
     Returns
@@ -115,7 +115,7 @@ def render_probe(latlong: Environment, geometry: ProbeGeometry, size: int, *,
     Parameters
     ----------
     latlong : (H, 2H, 3) float array or callable
-        The environment: a lat-long radiance map (DESIGN.md orientation, bilinear
+        The environment: a lat-long radiance map (docs/CONVENTIONS.md orientation, bilinear
         lookups) or a function ``(N, 3) unit directions -> (N, 3) radiance``.
     geometry : ProbeGeometry
         Sphere position/radius in the ``size`` x ``size`` image and the camera.
