@@ -75,13 +75,15 @@ def reference_incidence(rows, cols):
     return D
 
 
-def reference_transport(cells, images, lam, rows, cols, weighting="median_norm"):
-    """(P, 3, n_cells) per-pixel regularised weighted least squares, one lstsq each."""
+def reference_transport(cells, images, lam, rows, cols, weighting="median_norm", f=None):
+    """(P, 3, n_cells) per-pixel regularised weighted least squares, one lstsq each (frame
+    weights ``f``, default from ``weighting``)."""
     n = images.shape[0]
     B = images.reshape(n, -1, 3).astype(np.float64)
     norms = np.sqrt((B ** 2).sum(axis=(1, 2)))
-    f = np.median(norms[norms > 0]) / np.where(norms > 0, norms, np.inf) \
-        if weighting == "median_norm" else np.ones(n)
+    if f is None:
+        f = np.median(norms[norms > 0]) / np.where(norms > 0, norms, np.inf) \
+            if weighting == "median_norm" else np.ones(n)
     D = reference_incidence(rows, cols)
     out = np.zeros((B.shape[1], 3, cells.shape[1]))
     for c in range(3):
@@ -124,7 +126,7 @@ def rel_rms(pred, truth):
 @pytest.mark.parametrize("field, value", [
     ("cell_rows", 0), ("cell_cols", 1.5), ("coverage", "lower"), ("rank", 0), ("lambdas", ()),
     ("lambdas", (0.1, -1.0)), ("lam", 0.0), ("frame_weighting", "energy"), ("ridge", 0.0),
-    ("cv_blocks", 1), ("seed", -1)])
+    ("cv_blocks", 1), ("sharp_window", -1), ("sharp_max_fraction", 1.5)])
 def test_params_reject_bad_values_naming_the_field(field, value):
     with pytest.raises(InputError, match=field):
         SmoothParams(**{field: value})
@@ -210,6 +212,37 @@ def test_frame_weights_equalise_frame_norms(rng):
     lit = norms > 0
     np.testing.assert_allclose(f[lit] * norms[lit], np.median(norms[lit]), rtol=1e-12)
     np.testing.assert_array_equal(frame_weights(gram, "none"), np.ones(5))
+
+
+def test_a_dim_frame_keeps_its_large_weight_in_the_fit(rng):
+    """Frame weights have no upper bound, deliberately: capping them at 3x the median made
+    every held-out group worse. A frame 1000x dimmer than the others weighs 1000x more,
+    and the fit is the dense solve with that weight (a capped weight moves it far more
+    than REFERENCE_RTOL)."""
+    grid = cell_grid(MAP_H, PARAMS)
+    lights = random_lights(rng, 30)
+    images, cells = linear_images(rng, lights, grid)
+    other, _ = linear_images(rng, lights, grid)
+    dim = 7                      # a dark sky whose frame the cell model does not fit exactly
+    lights[dim] *= 1e-3
+    cells[dim] *= 1e-3
+    images[dim] = 1e-3 * other[dim]
+    gram = image_gram(images)
+    f = frame_weights(gram, "median_norm")
+    assert f[dim] > 300 * np.median(f)
+    lam = 0.1
+    params = SmoothParams(cell_rows=4, cell_cols=8, rank=grid.n_cells, lam=lam)
+    basis = fit_basis(cell_integrals(lights, grid), gram, params, grid=grid)
+    np.testing.assert_array_equal(basis.frame_weights, f)
+    test_cells = reference_cells(random_lights(rng, 4), grid)
+    C = np.einsum("ckn,npc->pck", basis.projector, images.reshape(30, -1, 3).astype(np.float64))
+    got = np.einsum("pck,fck->fpc", C, np.einsum("fmc,mk->fck", test_cells, basis.basis.astype(np.float64)))
+    ref = reference_values(reference_transport(cells, images, lam, grid.rows, grid.cols, f=f), test_cells)
+    capped = reference_values(reference_transport(cells, images, lam, grid.rows, grid.cols,
+                                                  f=np.minimum(f, 3 * np.median(f))), test_cells)
+    for k in range(len(test_cells)):
+        assert rel_rms(got[k], ref[k]) <= REFERENCE_RTOL
+        assert rel_rms(capped[k], ref[k]) > 100 * REFERENCE_RTOL
 
 
 # --- the fit against the dense reference -----------------------------------------------
@@ -475,3 +508,22 @@ def test_half_conversion_is_bit_exact_with_numpy(rng):
     np.testing.assert_array_equal(to_half(x).view(np.uint16), x.astype(np.float16).view(np.uint16))
     with pytest.raises(InputError, match="float16"):
         to_half(np.array([1e6], np.float32))
+
+
+@pytest.mark.parametrize("bits", [0x7C00, 0xFC00, 0x7E00, 0xFE01, 0x7C01])
+def test_half_decoding_refuses_infinities_and_nans(bits):
+    from stages.smooth._half import from_half
+    values = np.array([0x3C00, bits, 0x0001], np.uint16).view(np.float16)     # 1, bad, subnormal
+    with pytest.raises(InputError, match=f"flat index 1, bits {bits:#06x}"):
+        from_half(values)
+    with pytest.raises(InputError, match="infinities or NaNs"):
+        from_half(values.reshape(1, 3), np.float32(2.0))
+
+
+@pytest.mark.parametrize("value", [np.inf, -np.inf, np.nan, 65520.0, -1e5])
+def test_half_encoding_never_yields_infinities_or_nans(value):
+    from stages.smooth._half import to_half
+    with pytest.raises(InputError, match="float16"):
+        to_half(np.array([0.5, value], np.float32))
+    largest = to_half(np.array([65504.0, -65504.0], np.float32)).view(np.uint16)
+    np.testing.assert_array_equal(largest, [0x7BFF, 0xFBFF])   # the largest finite halves

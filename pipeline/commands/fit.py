@@ -3,7 +3,7 @@
 For users who already have paired, unwrapped data (the paper's indoor setup with
 lights shown on a monitor, or a 360-degree sky camera): a light and an image with
 the same file stem in the two folders are one training pair. Files are HDR (EXR
-or Radiance HDR); lights are lat-long maps (width = 2 x height, DESIGN.md).
+or Radiance HDR); lights are lat-long maps (width = 2 x height, docs/CONVENTIONS.md).
 """
 
 from __future__ import annotations
@@ -114,7 +114,7 @@ def register(subparsers) -> None:
                     "error printed beside the training error. A killed fit continues with --resume. "
                     "Each model's flags are the fields of its config section (fit.smooth: "
                     "stages.smooth.SmoothParams; fit: stages.fit.FitParams); a flag both have "
-                    "(--frame-weighting, --seed) sets the chosen model's.")
+                    "(--frame-weighting) sets the chosen model's.")
     p.add_argument("--model", choices=MODEL_NAMES, default=defaults["model"].default,
                    help="smooth: shared smooth transport over sky cells; kernels: the paper's "
                         "per-pixel kernels (default %(default)s)")

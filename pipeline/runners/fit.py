@@ -3,15 +3,16 @@
 Usable pairs: the latest pairing's pairs whose sky frame is classified ``ok`` and whose
 filled sky map and city image exist, less those whose measured sky holds clipped pixels
 (classify's ``saturated_fraction`` > 0, from the sky map's saturation mask: a clipped sun's
-radiance is only a lower bound, so the light that lit the city is unknown; DESIGN.md keeps
+radiance is only a lower bound, so the light that lit the city is unknown; docs/CONVENTIONS.md keeps
 clipped values out of every fit) and those whose city frame has another size than most; the
 fit's record lists what was left out and why (``left_out``). ``fit.holdout_fraction`` of
 them (or ``fit.holdout_pairs``), evenly spaced in time, are kept out for validation (the
-``heldout`` render sequence); the rest train the field: ``fit.model: smooth`` with
-:func:`pipeline.distributed.fit_smooth_tiled` (the shared smooth transport, lambda
-cross-validated leaving one day out), ``kernels`` with :func:`pipeline.distributed.fit_tiled`
-(the paper's kernels, tiles on Dask). Either way every tile is checkpointed, so a killed fit
-resumes.
+``heldout`` render sequence); the rest train the field with ``fit.model``'s transport
+model (:mod:`stages.transport`) through the one fit orchestration,
+:func:`pipeline.fitting.fit_stack`, that ``relume fit`` also uses. Every usable pair's
+frames are first written into the site's training stack (``field/training.stack``,
+:mod:`pipeline.trainstack`), only the new or changed ones, and the fit streams from it;
+every tile is checkpointed, so a killed fit resumes.
 
 The fit's record holds the held-out error beside the training error, both as image
 relative RMS over the fitted pixels (median and quartiles over frames), the

@@ -1,10 +1,12 @@
 """The whole smooth fit (issue 10): the shared part once, then every tile of pixels.
 
-:func:`fit_shared` computes what every pixel shares (lambda, the basis, the residual cut
-of the sharp refinement) from the lights, the image Grams and a fixed sample of pixels;
-:func:`fit_pixels` then fits one tile (coefficients, training error, sharp pixels) with
-nothing but the shared part and the tile's own observations, so tiles may run anywhere
-(:func:`pipeline.distributed.fit_smooth_tiled`). :func:`fit_smooth` is both in one process.
+:func:`shared_fit` computes what every pixel shares (lambda, the basis, the residual cut
+of the sharp refinement) from the lights' :func:`sky_tables`, the image Grams and a fixed
+sample of pixels (:func:`sample_index`), none of which needs the training stack in
+memory; :func:`fit_pixels` then fits one tile (coefficients, training error, sharp
+pixels) with nothing but the shared part and the tile's own observations, so tiles may
+run anywhere (:mod:`pipeline.fitting`). :func:`fit_shared` and :func:`fit_smooth` do the
+same from stacks in memory.
 """
 
 from __future__ import annotations
