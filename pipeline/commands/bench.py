@@ -7,7 +7,7 @@ import importlib
 
 from pipeline.commands import SUMMARIES
 
-BENCH_MODULES = ("fit", "render", "capture", "hdr", "unwrap", "cli")
+BENCH_MODULES = ("fit", "scale", "render", "capture", "hdr", "unwrap", "cli")
 
 
 def register(subparsers) -> None:

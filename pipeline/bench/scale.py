@@ -1,0 +1,237 @@
+"""``relume bench scale``: fit time and peak memory against pixels and frames (issue 17).
+
+Each case writes a training stack of an exact-transport scene
+(:mod:`stages.synthetic.transport`) under procedural skies over a site, one frame at a
+time (the scene's image of each sky; nothing of frames x pixels is ever in memory),
+then fits it through :func:`pipeline.fitting.fit_stack`, the path ``relume fit`` and the
+fit stage take, in a child process. The parent samples the resident memory of the
+child and all its descendants (Dask workers included) every 20 ms: ``peak MiB`` is
+the largest sum seen, ``worker MiB`` the largest single worker. Beside each fit time:
+the time linear growth from the case's baseline (the first case of its sweep) would
+give, and the held-out error (image relative RMS, median over the held-out frames of
+the same scene, exact truth: no noise). Floors, measured in the same child: one read
+pass over the stack's city frames (``read s``) and writing the stack (``stack s``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from pipeline.bench import description
+
+SITE = (42.36, -71.06)
+DAY0 = 1717200000.0  # 2024-06-01 00:00 UTC
+HELD_EVERY = 8       # every 8th frame is held out
+#: Default sweeps: (label, height, width, frames).
+PIXEL_SWEEP = (("0.2 MP", 384, 512, 137), ("1.9 MP", 1200, 1600, 137), ("8.3 MP", 2160, 3840, 200))
+FRAME_SWEEP = (("137 fr", 192, 256, 137), ("500 fr", 192, 256, 500), ("2000 fr", 192, 256, 2000),
+               ("5000 fr", 192, 256, 5000))
+SAMPLE_S = 0.02
+
+
+def _case(spec: dict) -> dict:
+    """One case, in the child: write the stack, time a read pass, fit; a JSON-able record."""
+    import numpy as np
+
+    from pipeline.fitting import fit_stack
+    from pipeline.trainstack import StackSource, TrainingStack, chunk_edge
+    from stages.fit import FitParams
+    from stages.smooth import SmoothParams
+    from stages.solar import solar_position
+    from stages.synthetic.sky import sky_sequence
+    from stages.synthetic.transport import make_scene
+    from stages.transport import model_named
+
+    height, width, frames, map_height = spec["height"], spec["width"], spec["frames"], spec["map_height"]
+    scene = make_scene(height, width, map_height, seed=spec["seed"])
+    rng = np.random.default_rng(spec["seed"])
+    times = []
+    while len(times) < frames:  # daylight instants over 40 days
+        t = DAY0 + rng.uniform(0, 40, 4 * frames) * 86400.0
+        times += list(t[solar_position(t, *SITE)[0] > np.deg2rad(3.0)])
+    times = np.sort(np.array(times[:frames]))
+    work = Path(spec["work"])
+    stack_path = work / f"{height}x{width}x{frames}.stack"
+    sources = [StackSource(f"f{i:05d}", f"scene{spec['seed']}:{t:.0f}") for i, t in enumerate(times)]
+    chunk_skies: dict[int, np.ndarray] = {}
+
+    def read(source: StackSource):
+        i = int(source.key[1:])
+        block = i // 64
+        if block not in chunk_skies:  # skies 64 frames at a time
+            chunk_skies.clear()
+            chunk_skies[block] = sky_sequence(times[block * 64:(block + 1) * 64], *SITE, map_height,
+                                              seed=spec["seed"]).maps
+        sky = chunk_skies[block][i - block * 64]
+        return sky, scene.render(sky).astype(np.float32), np.zeros((height, width), bool)
+
+    start = time.perf_counter()
+    stack = TrainingStack.open_for(stack_path, height, width, map_height, chunk_edge(32))
+    stack.sync(sources, read)
+    stack_s = time.perf_counter() - start
+    keys = [s.key for s in sources]
+    held = keys[HELD_EVERY // 2::HELD_EVERY]
+    train = [k for k in keys if k not in set(held)]
+    start = time.perf_counter()
+    positions = stack.positions(train)
+    for r0 in range(0, height, stack.shape[3]):
+        for c0 in range(0, width, stack.shape[3]):
+            stack.read_city(positions, (r0, min(r0 + stack.shape[3], height)),
+                            (c0, min(c0 + stack.shape[3], width)))
+    read_s = time.perf_counter() - start
+    model = model_named(spec["model"])
+    params = SmoothParams() if model.name == "smooth" else FitParams(kernels=spec["kernels"])
+    days = ((times - DAY0) // 86400).astype(np.int64)
+    groups = days[[int(k[1:]) for k in train]]
+    store = work / f"{spec['name']}.relume"
+    start = time.perf_counter()
+    result = fit_stack(stack_path, train, held, model, params, store, tile=(32, 32), groups=groups,
+                       workers=spec["workers"], scheduler=None, progress=False,
+                       client=None if not spec["cluster"] else _local_client(spec["workers"]))
+    fit_s = time.perf_counter() - start
+    finite = result.held_error[np.isfinite(result.held_error)]
+    return {"stack_s": stack_s, "read_s": read_s, "fit_s": fit_s,
+            "held_median": float(np.median(finite)) if len(finite) else None,
+            "train_median": float(np.median(result.train_error)),
+            "stack_gib": sum(f.stat().st_size for f in stack_path.rglob("*") if f.is_file()) / 2 ** 30}
+
+
+def _local_client(workers: int):
+    from distributed import Client
+
+    from pipeline.distributed import local_cluster
+
+    return Client(local_cluster(workers, 1))
+
+
+def _tree_rss(pid: int) -> tuple[int, int]:
+    """(summed RSS of the process and its descendants, largest descendant's RSS), bytes."""
+    import psutil
+
+    try:
+        proc = psutil.Process(pid)
+        own = proc.memory_info().rss
+        children = []
+        for child in proc.children(recursive=True):
+            try:
+                children.append(child.memory_info().rss)
+            except psutil.Error:
+                pass
+    except psutil.Error:
+        return 0, 0
+    return own + sum(children), max(children, default=0)
+
+
+def run_case(spec: dict) -> dict:
+    """Run :func:`_case` in a child process and sample its tree's memory."""
+    code = ("import json, sys; from pipeline.bench.scale import _case; "
+            "print('RESULT ' + json.dumps(_case(json.loads(sys.argv[1]))), flush=True)")
+    proc = subprocess.Popen([sys.executable, "-c", code, json.dumps(spec)], stdout=subprocess.PIPE,
+                            text=True)
+    peak = [0, 0]
+    stop = threading.Event()
+
+    def sample() -> None:
+        while not stop.is_set():
+            total, worker = _tree_rss(proc.pid)
+            peak[0], peak[1] = max(peak[0], total), max(peak[1], worker)
+            stop.wait(SAMPLE_S)
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    out, _ = proc.communicate()
+    stop.set()
+    sampler.join()
+    if proc.returncode != 0:
+        raise RuntimeError(f"case {spec['name']} failed (exit {proc.returncode})")
+    result = json.loads(next(line for line in out.splitlines() if line.startswith("RESULT "))[7:])
+    return dict(result, peak_mib=peak[0] / 2 ** 20, worker_mib=peak[1] / 2 ** 20)
+
+
+def _header() -> str:
+    return (f"{'case':<30}{'stack s':>8}{'read s':>8}{'fit s':>8}{'linear s':>9}{'peak MiB':>9}"
+            f"{'worker':>8}{'held-out':>10}{'stack GiB':>10}")
+
+
+def _row(name: str, r: dict, linear: float | None) -> str:
+    lin = "-" if linear is None else f"{linear:.1f}"
+    held = "-" if r["held_median"] is None else f"{r['held_median']:.4f}"
+    worker = f"{r['worker_mib']:.0f}" if r["worker_mib"] else "-"
+    return (f"{name:<30}{r['stack_s']:>8.1f}{r['read_s']:>8.1f}{r['fit_s']:>8.1f}{lin:>9}"
+            f"{r['peak_mib']:>9.0f}{worker:>8}{held:>10}{r['stack_gib']:>10.2f}")
+
+
+def sweep(cases, *, models, cluster: bool, map_height: int, kernels: int, kernel_max_pixels: int,
+          seed: int, work: Path, measure) -> list[str]:
+    """Rows of one sweep: each model over the cases, linear growth from the first case
+    (pixels x frames)."""
+    lines = []
+    for model in models:
+        for on_cluster in (False, True) if cluster else (False,):
+            base = None
+            for label, height, width, frames in cases:
+                if model == "kernels" and height * width > kernel_max_pixels:
+                    continue
+                name = f"{model} {label} {width}x{height}x{frames}" + (" dask" if on_cluster else "")
+                spec = dict(name=name.replace(" ", "_"), model=model, height=height, width=width,
+                            frames=frames, map_height=map_height, kernels=kernels, seed=seed,
+                            work=str(work), workers=2, cluster=on_cluster)
+                r = measure(spec)
+                size = height * width * frames
+                linear = None if base is None else base[1] * size / base[0]
+                if base is None:
+                    base = (size, r["fit_s"])
+                lines.append(_row(name, r, linear))
+                print(lines[-1], flush=True)
+    return lines
+
+
+def _handler(args: argparse.Namespace) -> int:
+    import os as _os
+
+    work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="relume-scale-"))
+    work.mkdir(parents=True, exist_ok=True)
+    print(f"# relume bench scale: stacks and fields in {work}; load {_os.getloadavg()[0]:.1f}")
+    print(_header(), flush=True)
+    models = ("smooth", "kernels") if args.model == "both" else (args.model,)
+    pixels = [c for c in PIXEL_SWEEP if c[1] * c[2] <= args.max_pixels]
+    frames = [c for c in FRAME_SWEEP if c[3] <= args.max_frames]
+    options = dict(models=models, cluster=args.dask, map_height=args.map_height, kernels=args.kernels,
+                   kernel_max_pixels=args.kernel_max_pixels, seed=args.seed, work=work,
+                   measure=run_case)
+    if not args.only_frames:
+        sweep(pixels, **options)
+    if not args.only_pixels:
+        sweep(frames, **options)
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add ``relume bench scale``."""
+    parser = subparsers.add_parser("scale", help="fit time and peak memory against pixels and frames",
+                                   description=description(__doc__))
+    parser.add_argument("--model", choices=("smooth", "kernels", "both"), default="both")
+    parser.add_argument("--dask", action="store_true",
+                        help="also fit each case on a LocalCluster of 2 workers")
+    parser.add_argument("--map-height", type=int, default=256, help="lat-long height (width 2x)")
+    parser.add_argument("--max-pixels", type=int, default=9_000_000,
+                        help="leave out pixel-sweep cases above this many pixels")
+    parser.add_argument("--max-frames", type=int, default=5000,
+                        help="leave out frame-sweep cases above this many frames")
+    parser.add_argument("--kernel-max-pixels", type=int, default=60_000,
+                        help="the paper's kernels only on cases up to this many pixels (its fit "
+                             "costs milliseconds per pixel)")
+    parser.add_argument("--kernels", type=int, default=25, help="K of the kernel model")
+    parser.add_argument("--only-pixels", action="store_true", help="only the pixel sweep")
+    parser.add_argument("--only-frames", action="store_true", help="only the frame sweep")
+    parser.add_argument("--work", help="folder for the stacks and fields (default: a new temporary one)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.set_defaults(func=_handler)
