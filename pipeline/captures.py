@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import errno
 import fnmatch
-import json
 import math
 import os
 import stat
@@ -35,6 +34,7 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
 
+from pipeline import bounded
 from pipeline.errors import ConfigError, ImageFileError
 from pipeline.imageio import HDR_SUFFIXES, ImageInfo, read_image, read_info
 from stages.errors import InputError
@@ -140,10 +140,8 @@ def check_file(path: str | os.PathLike) -> Path:
 
 
 def open_regular(path: str | os.PathLike, max_bytes: int = MAX_FILE_BYTES):
-    """Open a regular file for binary reading without ever blocking on a FIFO or device.
-
-    The file is opened non-blocking and checked on the open descriptor (no race with
-    a file swapped after a check), so a FIFO or ``/dev/zero`` is refused, not read.
+    """Open a regular file for binary reading without ever blocking on a FIFO or device
+    (:func:`pipeline.bounded.open_regular`), saying first why a capture path is no file.
 
     Raises
     ------
@@ -154,16 +152,7 @@ def open_regular(path: str | os.PathLike, max_bytes: int = MAX_FILE_BYTES):
     problem = file_problem(p)
     if problem is not None:
         raise ImageFileError(f"{p}: {problem}")
-    try:
-        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
-    except OSError as exc:
-        raise ImageFileError(f"{p}: cannot open ({exc.strerror})") from None
-    st = os.fstat(fd)
-    if not stat.S_ISREG(st.st_mode) or st.st_size > max_bytes:
-        os.close(fd)
-        raise ImageFileError(f"{p}: not a regular file of at most {max_bytes} bytes")
-    os.set_blocking(fd, True)
-    return os.fdopen(fd, "rb")
+    return bounded.open_regular(p, max_bytes, ImageFileError)
 
 
 def display_path(path: str | os.PathLike) -> str:
@@ -299,24 +288,15 @@ def read_sidecar(path: str | os.PathLike) -> Sidecar:
         positive exposure time, or an unparsable ``time_utc``.
     """
     p = Path(path)
+    if file_problem(p) == "no such file":
+        raise ImageFileError(f"{p}: no such sidecar")
     try:
-        with open_regular(p, MAX_SIDECAR_BYTES) as fh:
-            raw = fh.read(MAX_SIDECAR_BYTES + 1)
+        data = bounded.read_json(p, MAX_SIDECAR_BYTES, MAX_JSON_DEPTH, ImageFileError)
     except ImageFileError as exc:
-        if file_problem(p) == "no such file":
-            raise ImageFileError(f"{p}: no such sidecar") from None
-        raise ImageFileError(f"{p}: unreadable bracket sidecar ({exc}; at most "
-                             f"{MAX_SIDECAR_BYTES} bytes)") from None
+        raise ImageFileError(f"{p}: unreadable bracket sidecar ({exc}; at most {MAX_SIDECAR_BYTES} "
+                             f"bytes, JSON nesting depth {MAX_JSON_DEPTH})") from None
     except OSError as exc:
         raise ImageFileError(f"{p}: unreadable bracket sidecar ({exc.strerror})") from None
-    try:
-        data = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ImageFileError(f"{p}: unreadable bracket sidecar ({exc})") from None
-    except RecursionError:
-        data = None
-    if data is None or _json_depth(data) > MAX_JSON_DEPTH:
-        raise ImageFileError(f"{p}: bracket sidecar nested deeper than {MAX_JSON_DEPTH} levels")
     if not isinstance(data, dict) or data.get("format") != SIDECAR_FORMAT:
         got = data.get("format") if isinstance(data, dict) else type(data).__name__
         raise ImageFileError(f"{p}: expected a sidecar with format {SIDECAR_FORMAT!r}, got {_short(got)}")
@@ -363,20 +343,6 @@ def read_sidecar(path: str | os.PathLike) -> Sidecar:
 def _short(value: Any, limit: int = 60) -> str:
     text = repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _json_depth(data: Any) -> int:
-    """Nesting depth of parsed JSON (iterative: no recursion limit)."""
-    deepest, stack = 0, [(data, 1)]
-    while stack:
-        value, depth = stack.pop()
-        if isinstance(value, (dict, list)):
-            deepest = max(deepest, depth)
-            if depth > MAX_JSON_DEPTH:
-                return depth
-            items = value.values() if isinstance(value, dict) else value
-            stack.extend((v, depth + 1) for v in items)
-    return deepest
 
 
 def _frame_path(sidecar: Path, i: int, name: str) -> Path:

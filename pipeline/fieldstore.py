@@ -44,7 +44,6 @@ import io
 import json
 import logging
 import os
-import zipfile
 from dataclasses import dataclass, field as dc_field
 from datetime import datetime, timezone
 from importlib import metadata
@@ -54,6 +53,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.atomic import atomic_directory, atomic_write_bytes, atomic_write_text
+from pipeline.bounded import NpzDeclared, parse_json, read_json, read_npz
 from pipeline.digests import text_digest
 from pipeline.errors import FieldFormatError
 from pipeline.jsonable import jsonable
@@ -76,6 +76,22 @@ LATLONG_CONVENTION = (
     "((col + 0.5) / W, (row + 0.5) / H); rects (row0, row1, col0, col1) half-open map pixels"
 )
 WEIGHT_DTYPES = ("float32", "float16")
+TILE_FILE = "t{row:04d}_{col:04d}.npz"
+#: Limits on what a store may make relume read: the header's bytes and JSON nesting, an
+#: image's or map's side, the tiles of one store, an ``.npz`` file's bytes (on disk and
+#: decompressed), the training frames a basis holds.
+MAX_HEADER_BYTES = 16 << 20
+MAX_HEADER_DEPTH = 16
+MAX_SIDE = 1 << 16
+MAX_TILES = 1 << 20
+MAX_NPZ_BYTES = 1 << 30
+MAX_FRAMES = 1 << 20
+#: The entries of ``header.json`` and of its sections; any other is refused.
+HEADER_KEYS = frozenset({"format", "version", "model", "image", "latlong", "tiles", "weights_dtype",
+                         "fit_params", "provenance", "fingerprint"})
+SECTION_KEYS = {"image": frozenset({"height", "width"}),
+                "latlong": frozenset({"height", "width", "convention"}),
+                "tiles": frozenset({"height", "width", "rows", "cols", "halo", "directory", "file"})}
 
 TileKey = tuple[int, int]
 
@@ -215,8 +231,7 @@ def _header_json(meta: FieldMeta) -> dict[str, Any]:
         "latlong": {"height": meta.map_height, "width": meta.map_width,
                     "convention": meta.convention},
         "tiles": {"height": meta.tile_height, "width": meta.tile_width, "rows": rows,
-                  "cols": cols, "halo": meta.halo, "directory": TILE_DIR,
-                  "file": "t{row:04d}_{col:04d}.npz"},
+                  "cols": cols, "halo": meta.halo, "directory": TILE_DIR, "file": TILE_FILE},
         "weights_dtype": meta.weights_dtype,
         "fit_params": meta.fit_params,
         "provenance": meta.provenance,
@@ -224,42 +239,100 @@ def _header_json(meta: FieldMeta) -> dict[str, Any]:
     }
 
 
+def _no_links(root: Path, path: Path) -> Path:
+    """``path`` (below the store ``root``) if no part of it below ``root`` is a symbolic link.
+
+    Every file of a store lies inside it: a link to elsewhere (another store's tile, a
+    device, a file of the user's) is refused, whatever it points to.
+    """
+    part = root
+    for name in path.relative_to(root).parts:
+        part = part / name
+        if part.is_symlink():
+            raise FieldFormatError(f"{part}: a symbolic link; every file of the field store {root} "
+                                   "must lie inside it")
+    return path
+
+
 def _read_header(path: Path) -> FieldMeta:
     hpath = path / HEADER_NAME
     if not path.is_dir():
         raise FieldFormatError(f"{path}: no field store here (expected a directory with {HEADER_NAME})")
-    try:
-        doc = json.loads(hpath.read_text())
-    except FileNotFoundError:
-        raise FieldFormatError(f"{hpath}: missing; {path} is not a complete field store") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise FieldFormatError(f"{hpath}: unreadable or not JSON ({exc})") from None
+    if not (hpath.exists() or hpath.is_symlink()):
+        raise FieldFormatError(f"{hpath}: missing; {path} is not a complete field store")
+    doc = read_json(_no_links(path, hpath), MAX_HEADER_BYTES, MAX_HEADER_DEPTH, FieldFormatError,
+                    follow_links=False)
     if not isinstance(doc, dict) or doc.get("format") != FORMAT_NAME:
         found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
         raise FieldFormatError(f"{hpath}: format {found!r}, expected {FORMAT_NAME!r}")
     version = doc.get("version")
-    if not isinstance(version, int) or version < 1:
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
         raise FieldFormatError(f"{hpath}: format version {version!r} is not a positive integer")
     if version > FORMAT_VERSION:
         raise FieldFormatError(
             f"{hpath}: format version {version} is newer than this relume supports "
             f"(up to {FORMAT_VERSION}); upgrade relume to read it")
-    try:
-        meta = FieldMeta(
-            height=int(doc["image"]["height"]), width=int(doc["image"]["width"]),
-            map_height=int(doc["latlong"]["height"]), map_width=int(doc["latlong"]["width"]),
-            tile_height=int(doc["tiles"]["height"]), tile_width=int(doc["tiles"]["width"]),
-            halo=int(doc["tiles"]["halo"]), weights_dtype=str(doc["weights_dtype"]),
-            fit_params=dict(doc["fit_params"]), provenance=dict(doc["provenance"]),
-            convention=str(doc["latlong"]["convention"]), format_version=version,
-            model=str(doc.get("model", "kernels")))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise FieldFormatError(f"{hpath}: missing or invalid entry ({type(exc).__name__}: {exc})") from None
-    except InputError as exc:
-        raise FieldFormatError(f"{hpath}: {exc}") from None
+    _check_header_keys(hpath, doc)
+    meta = _header_meta(hpath, doc, version)
+    tiles = doc["tiles"]
+    rows, cols = meta.grid
+    if (tiles["rows"], tiles["cols"]) != (rows, cols) or rows * cols > MAX_TILES:
+        raise FieldFormatError(f"{hpath}: tiles.rows/cols {tiles['rows']}x{tiles['cols']}, the sizes "
+                               f"give {rows}x{cols} (at most {MAX_TILES} tiles)")
+    if (tiles["directory"], tiles["file"]) != (TILE_DIR, TILE_FILE):
+        raise FieldFormatError(f"{hpath}: tiles.directory {tiles['directory']!r} and tiles.file "
+                               f"{tiles['file']!r}, expected {TILE_DIR!r} and {TILE_FILE!r} (tiles "
+                               "lie inside the store)")
     if doc.get("fingerprint") != meta.fingerprint():
         raise FieldFormatError(f"{hpath}: fingerprint does not match its content (edited by hand?)")
     return meta
+
+
+def _check_header_keys(hpath: Path, doc: dict[str, Any]) -> None:
+    """Refuse entries of ``header.json`` (or of its sections) this format does not have."""
+    required = HEADER_KEYS - ({"model"} if doc["version"] == 1 else set())
+    problems = [f"unknown entries {sorted(set(doc) - HEADER_KEYS)}"] if set(doc) - HEADER_KEYS else []
+    problems += [f"missing entries {sorted(required - set(doc))}"] if required - set(doc) else []
+    for name, keys in SECTION_KEYS.items():
+        section = doc.get(name)
+        if not isinstance(section, dict) or set(section) != keys:
+            got = sorted(section) if isinstance(section, dict) else type(section).__name__
+            problems.append(f"{name} holds {got}, expected {sorted(keys)}")
+    for name in ("fit_params", "provenance"):
+        if name in doc and not isinstance(doc[name], dict):
+            problems.append(f"{name} is {type(doc[name]).__name__}, expected an object")
+    if problems:
+        raise FieldFormatError(f"{hpath}: {'; '.join(problems)}")
+
+
+def _header_int(hpath: Path, doc: dict[str, Any], section: str, key: str, low: int) -> int:
+    """``doc[section][key]``, an integer in ``low`` .. :data:`MAX_SIDE`."""
+    value = doc[section][key]
+    if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= MAX_SIDE:
+        raise FieldFormatError(f"{hpath}: {section}.{key} is {value!r}, expected an integer in "
+                               f"{low}..{MAX_SIDE}")
+    return value
+
+
+def _header_meta(hpath: Path, doc: dict[str, Any], version: int) -> FieldMeta:
+    """The :class:`FieldMeta` of a header whose keys are checked."""
+    texts = {"weights_dtype": doc["weights_dtype"], "convention": doc["latlong"]["convention"],
+             "model": doc.get("model", "kernels")}
+    wrong = [k for k, v in texts.items() if not isinstance(v, str)]
+    if wrong:
+        raise FieldFormatError(f"{hpath}: {', '.join(wrong)} must be text")
+    try:
+        return FieldMeta(
+            height=_header_int(hpath, doc, "image", "height", 1),
+            width=_header_int(hpath, doc, "image", "width", 1),
+            map_height=_header_int(hpath, doc, "latlong", "height", 1),
+            map_width=_header_int(hpath, doc, "latlong", "width", 1),
+            tile_height=_header_int(hpath, doc, "tiles", "height", 1),
+            tile_width=_header_int(hpath, doc, "tiles", "width", 1),
+            halo=_header_int(hpath, doc, "tiles", "halo", 0), fit_params=doc["fit_params"],
+            provenance=doc["provenance"], format_version=version, **texts)
+    except InputError as exc:
+        raise FieldFormatError(f"{hpath}: {exc}") from None
 
 
 def _write_json_atomic(dest: Path, doc: dict[str, Any]) -> None:
@@ -287,18 +360,75 @@ def _diff_meta(a: FieldMeta, b: FieldMeta) -> list[str]:
 
 # --------------------------------------------------------------------------- store
 
-def _cv_curve(text: str) -> dict[float, float]:
-    """The cross-validation curve from its JSON text (JSON keys are strings)."""
-    return {float(k): float(v) for k, v in json.loads(text).items()}
+def _cv_curve(path: Path, text: str) -> dict[float, float]:
+    """The cross-validation curve from its JSON text (JSON keys are strings): finite errors
+    by lambda (none for a fixed lambda)."""
+    curve = parse_json(text, 1, FieldFormatError, f"{path}: cv_curve")
+    try:
+        out = {float(k): float(v) for k, v in curve.items()}
+    except (AttributeError, TypeError, ValueError):
+        out = None
+    if out is None or not np.isfinite([*out, *out.values()]).all():
+        raise FieldFormatError(f"{path}: cv_curve {text[:60]!r} is no map of lambdas to finite errors")
+    return out
 
 
-_NPZ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError)
+#: What an array of a store's ``.npz`` file must be: its dtype names ("str": any text) and
+#: its shape, each axis a size or a letter (the same letter is the same size in one file).
+ArraySpec = tuple[tuple[str, ...], tuple[int | str, ...]]
+_HEAD: dict[str, ArraySpec] = {"format_version": (("int64",), ()), "fingerprint": (("str",), ())}
 
 
-def _load_npz(path: Path, names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
-    """Arrays of an ``.npz`` file (all, or only ``names``), never unpickling."""
-    with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
-        return {name: z[name] for name in (z.files if names is None else names)}
+def _spec_text(spec: ArraySpec) -> str:
+    dtypes, shape = spec
+    return f"({', '.join(map(str, shape))}{',' if len(shape) == 1 else ''}) {' or '.join(dtypes)}"
+
+
+def _check_declared(path: Path, declared: NpzDeclared, spec: dict[str, ArraySpec],
+                    limits: dict[str, int]) -> None:
+    """Refuse an ``.npz`` whose arrays (their names, dtypes and shapes, as declared before
+    decompression) are not exactly ``spec``; ``limits`` bounds each letter's size."""
+    unknown, missing = sorted(set(declared) - set(spec)), sorted(set(spec) - set(declared))
+    if unknown or missing:
+        raise FieldFormatError(f"{path}: arrays {sorted(declared)}, expected {sorted(spec)} "
+                               f"(unexpected {unknown}, missing {missing})")
+    sizes: dict[str, int] = {}
+    for name, (dtype, shape) in declared.items():
+        dtypes, axes = spec[name]
+        dtype_ok = dtype.kind == "U" if dtypes == ("str",) else any(dtype == np.dtype(d) for d in dtypes)
+        shape_ok = len(shape) == len(axes) and all(
+            n == a if isinstance(a, int) else sizes.setdefault(a, n) == n and n <= limits[a]
+            for n, a in zip(shape, axes))
+        if not (dtype_ok and shape_ok):
+            bounds = ", ".join(f"{a} <= {limits[a]}" for a in axes if isinstance(a, str))
+            raise FieldFormatError(f"{path}: array {name!r} is {shape} {dtype}, expected "
+                                   f"{_spec_text(spec[name])}{f' with {bounds}' if bounds else ''}")
+
+
+def _read_arrays(root: Path, path: Path, spec: dict[str, ArraySpec], limits: dict[str, int],
+                 names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+    """Arrays (all, or ``names``) of the store ``root``'s file ``path``: a regular file inside
+    the store whose arrays, checked against ``spec`` before decompression, are read without
+    pickle (:func:`pipeline.bounded.read_npz`)."""
+    return read_npz(_no_links(root, path), MAX_NPZ_BYTES,
+                    lambda declared: _check_declared(path, declared, spec, limits), FieldFormatError,
+                    names=names, follow_links=False)
+
+
+def _check_error(path: Path, error: np.ndarray) -> None:
+    """A tile's per-pixel fit error: finite and >= 0, or all NaN (unknown)."""
+    if not (np.isnan(error).all() or (np.isfinite(error).all() and (error >= 0).all())):
+        raise FieldFormatError(f"{path}: error holds NaN, inf or negative values (expected finite "
+                               "errors >= 0, or all NaN when unknown)")
+
+
+def _check_offsets(path: Path, offsets: np.ndarray, kernels: int | None = None) -> None:
+    """CSR offsets: from 0, never decreasing, ending at ``kernels`` (when known)."""
+    end = int(offsets[-1]) if kernels is None else kernels
+    if offsets[0] != 0 or offsets[-1] != end or (np.diff(offsets) < 0).any():
+        raise FieldFormatError(f"{path}: offsets must rise monotonically from 0 to the {end} kernels "
+                               f"(got {offsets[0]} .. {offsets[-1]}, "
+                               f"{int((np.diff(offsets) < 0).sum())} decreasing)")
 
 
 class FieldStore:
@@ -369,7 +499,7 @@ class FieldStore:
 
     def tile_path(self, key: TileKey) -> Path:
         """File of tile ``key``."""
-        return self.path / TILE_DIR / f"t{key[0]:04d}_{key[1]:04d}.npz"
+        return self.path / TILE_DIR / TILE_FILE.format(row=key[0], col=key[1])
 
     # ---- tiles
     def write_tile(self, key: TileKey, tile_field: KernelField, error: np.ndarray) -> Path:
@@ -413,14 +543,44 @@ class FieldStore:
         np.savez(buffer, **arrays)
         return atomic_write_bytes(self.tile_path(key), buffer.getvalue())
 
+    def _tile_spec(self, key: TileKey) -> tuple[dict[str, ArraySpec], dict[str, int]]:
+        """The arrays tile ``key`` must hold (this store's model, version and weights dtype),
+        and the bounds of their free sizes."""
+        r0, r1, c0, c1 = self.bounds(key)
+        th, tw = r1 - r0, c1 - c0
+        n, texels = th * tw, self.meta.map_height * self.meta.map_width
+        spec = {**_HEAD, "bounds": (("int64",), (4,)), "error": (("float32",), (th, tw))}
+        if self.meta.model == "kernels":
+            spec.update(offsets=(("int64",), (n + 1,)), rects=(("int32",), ("M", 4)),
+                        weights=((self.meta.weights_dtype,), ("M", 3)))
+            if self.meta.weights_dtype == "float16":
+                spec["weight_scale"] = (("float32",), ())
+            return spec, {"M": n * texels}
+        spec.update(coeffs=(("float16",), (n, 3, "r")), scale=(("float32",), (n,)))
+        if self.meta.format_version >= 3:
+            spec.update(sharp_pixels=(("int64",), ("k",)), sharp_origin=(("int32",), ("k", 2)),
+                        sharp_weights=(("float32",), ("k", 3, "w2")), sharp_gain=(("float32",), ("k", 3)),
+                        sharp_window=(("int64",), ()))
+        return spec, {"r": texels, "k": n, "w2": texels}
+
     def _tile_arrays(self, key: TileKey, names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """Arrays of tile ``key`` (all, or ``names``), checked against :meth:`_tile_spec` before
+        they are read; ``fingerprint`` and ``bounds`` are checked against the header whenever
+        they are read."""
         path = self.tile_path(key)
-        if not path.is_file():
+        if not (path.exists() or path.is_symlink()):
             raise FieldFormatError(f"{path}: tile {key} missing (fit not finished? resume it)")
-        try:
-            return _load_npz(path, names)
-        except _NPZ_ERRORS as exc:
-            raise FieldFormatError(f"{path}: unreadable tile ({type(exc).__name__}: {exc})") from None
+        data = _read_arrays(self.path, path, *self._tile_spec(key), names=names)
+        if "fingerprint" in data and str(data["fingerprint"]) != self._fingerprint:
+            raise FieldFormatError(f"{path}: tile belongs to another fit (fingerprint differs from "
+                                   f"{self.path / HEADER_NAME})")
+        if "bounds" in data and data["bounds"].tolist() != list(self.bounds(key)):
+            raise FieldFormatError(f"{path}: tile bounds {data['bounds'].tolist()}, header expects "
+                                   f"{list(self.bounds(key))}")
+        if "format_version" in data and not 1 <= int(data["format_version"]) <= FORMAT_VERSION:
+            raise FieldFormatError(f"{path}: tile format version {int(data['format_version'])}, this "
+                                   f"relume reads 1 .. {FORMAT_VERSION}; upgrade relume")
+        return data
 
     def read_tile(self, key: TileKey) -> tuple[KernelField, np.ndarray]:
         """Read and check one tile: ``(KernelField of the tile, (th, tw) float32 error)``.
@@ -428,53 +588,35 @@ class FieldStore:
         Raises
         ------
         FieldFormatError
-            If the file is missing, truncated, holds other data than the header
-            announces, or needs pickle.
+            If the file is missing, not a regular file inside the store, truncated, holds
+            other arrays or values than the header announces, or needs pickle.
         """
+        self._check_model("kernels")
         path = self.tile_path(key)
         r0, r1, c0, c1 = self.bounds(key)
-        th, tw = r1 - r0, c1 - c0
         data = self._tile_arrays(key)
-        need = ("format_version", "fingerprint", "bounds", "offsets", "rects", "weights", "error")
-        missing = [n for n in need if n not in data]
-        if missing:
-            raise FieldFormatError(f"{path}: tile lacks {missing}")
-        version = int(data["format_version"])
-        if version > FORMAT_VERSION:
-            raise FieldFormatError(f"{path}: tile format version {version} is newer than supported "
-                                   f"({FORMAT_VERSION}); upgrade relume")
-        if str(data["fingerprint"]) != self._fingerprint:
-            raise FieldFormatError(f"{path}: tile belongs to another fit (fingerprint differs from "
-                                   f"{self.path / HEADER_NAME})")
-        if data["bounds"].tolist() != [r0, r1, c0, c1]:
-            raise FieldFormatError(f"{path}: tile bounds {data['bounds'].tolist()}, header expects "
-                                   f"{[r0, r1, c0, c1]}")
         weights = data["weights"]
         if self.meta.weights_dtype == "float16":
-            if weights.dtype != np.float16 or "weight_scale" not in data:
-                raise FieldFormatError(f"{path}: expected float16 weights with a weight_scale")
-            weights = weights.astype(np.float32) * np.float32(data["weight_scale"])
-        elif weights.dtype != np.float32:
-            raise FieldFormatError(f"{path}: weights are {weights.dtype}, header says float32")
+            scale = data["weight_scale"]
+            if not (np.isfinite(scale) and scale > 0):
+                raise FieldFormatError(f"{path}: weight_scale {scale}, expected a finite number > 0")
+            weights = weights.astype(np.float32) * scale
+        if not (np.isfinite(weights).all() and (weights >= 0).all()):
+            raise FieldFormatError(f"{path}: weights must be finite and non-negative")
+        rects = data["rects"]
+        mh, mw = self.meta.map_height, self.meta.map_width
+        if rects.size and ((rects[:, 0] < 0).any() or (rects[:, 1] > mh).any() or (rects[:, 2] < 0).any()
+                           or (rects[:, 3] > mw).any() or (rects[:, 1] <= rects[:, 0]).any()
+                           or (rects[:, 3] <= rects[:, 2]).any()):
+            raise FieldFormatError(f"{path}: rectangles outside the {mw}x{mh} map or empty")
+        _check_offsets(path, data["offsets"], len(rects))
+        _check_error(path, data["error"])
         try:
-            tf = KernelField(height=th, width=tw, map_height=self.meta.map_height,
-                             map_width=self.meta.map_width, offsets=data["offsets"],
-                             rects=data["rects"], weights=weights)
+            tf = KernelField(height=r1 - r0, width=c1 - c0, map_height=mh, map_width=mw,
+                             offsets=data["offsets"], rects=rects, weights=weights)
         except InputError as exc:
             raise FieldFormatError(f"{path}: {exc}") from None
-        rects = tf.rects
-        if rects.size and ((rects[:, 0] < 0).any() or (rects[:, 1] > tf.map_height).any()
-                           or (rects[:, 2] < 0).any() or (rects[:, 3] > tf.map_width).any()
-                           or (rects[:, 1] <= rects[:, 0]).any() or (rects[:, 3] <= rects[:, 2]).any()):
-            raise FieldFormatError(f"{path}: rectangles outside the {tf.map_width}x{tf.map_height} map "
-                                   "or empty")
-        if weights.size and not (np.isfinite(weights).all() and (weights >= 0).all()):
-            raise FieldFormatError(f"{path}: weights must be finite and non-negative")
-        error = data["error"]
-        if error.shape != (th, tw) or error.dtype != np.float32:
-            raise FieldFormatError(f"{path}: error is {error.shape} {error.dtype}, expected "
-                                   f"{(th, tw)} float32")
-        return tf, error
+        return tf, data["error"]
 
     def done_tiles(self) -> set[TileKey]:
         """Keys of the tiles whose file exists and matches the header.
@@ -485,19 +627,14 @@ class FieldStore:
         done = set()
         for key in self.keys():
             path = self.tile_path(key)
-            if not path.is_file():
+            if not (path.exists() or path.is_symlink()):
                 continue
             try:
-                data = _load_npz(path, ("fingerprint", "bounds"))
-                ok = (str(data["fingerprint"]) == self._fingerprint
-                      and data["bounds"].tolist() == list(self.bounds(key)))
-            except _NPZ_ERRORS as exc:
-                log.warning("%s: unreadable tile, it will be fitted again (%s)", path, exc)
+                self._tile_arrays(key, ("fingerprint", "bounds"))
+            except FieldFormatError as exc:
+                log.warning("%s; the tile will be fitted again", exc)
                 continue
-            if ok:
-                done.add(key)
-            else:
-                log.warning("%s: tile does not match %s, it will be fitted again", path, HEADER_NAME)
+            done.add(key)
         return done
 
     def missing_tiles(self) -> list[TileKey]:
@@ -521,11 +658,8 @@ class FieldStore:
         counts = np.zeros((self.meta.height, self.meta.width), dtype=np.int64)
         for key in self.keys():
             r0, r1, c0, c1 = self.bounds(key)
-            path = self.tile_path(key)
             offsets = self._tile_arrays(key, ("offsets",))["offsets"]
-            if offsets.shape != ((r1 - r0) * (c1 - c0) + 1,) or offsets.dtype != np.int64:
-                raise FieldFormatError(f"{path}: offsets {offsets.shape} {offsets.dtype}, expected "
-                                       f"({(r1 - r0) * (c1 - c0) + 1},) int64")
+            _check_offsets(self.tile_path(key), offsets)
             counts[r0:r1, c0:c1] = np.diff(offsets).reshape(r1 - r0, c1 - c0)
 
         def tiles():
@@ -573,40 +707,59 @@ class FieldStore:
         np.savez(buffer, **arrays)
         return atomic_write_bytes(self.path / BASIS_NAME, buffer.getvalue())
 
-    def has_basis(self) -> bool:
-        """True when ``basis.npz`` exists and belongs to this fit."""
-        path = self.path / BASIS_NAME
-        try:
-            return path.is_file() and str(_load_npz(path, ("fingerprint",))["fingerprint"]) == \
-                self._fingerprint
-        except _NPZ_ERRORS:
-            return False
-
-    def read_basis(self) -> SmoothBasis:
-        """The smooth model's shared part, checked against the header."""
+    def _basis_arrays(self, names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """Arrays of ``basis.npz`` (all, or ``names``), checked against what the header implies
+        before they are read, and its fingerprint against the header's."""
         self._check_model("smooth")
         path = self.path / BASIS_NAME
-        if not path.is_file():
+        if not (path.exists() or path.is_symlink()):
             raise FieldFormatError(f"{path}: missing (fit not finished? resume it)")
+        mh, mw = self.meta.map_height, self.meta.map_width
+        spec = {**_HEAD, "row_edges": (("int64",), ("rows",)), "col_edges": (("int64",), ("cols",)),
+                "basis": (("float32",), ("cells", "r")), "projector": (("float64",), (3, "r", "N")),
+                "component_energy": (("float64",), ("r",)), "frame_weights": (("float64",), ("N",)),
+                "lam": (("float64",), ()), "cv_curve": (("str",), ())}
+        if self.meta.format_version >= 3:
+            spec["sharp_cut"] = (("float64",), ())
+        limits = {"rows": mh + 1, "cols": mw + 1, "cells": mh * mw, "r": mh * mw, "N": MAX_FRAMES}
+        data = _read_arrays(self.path, path, spec, limits, names)
+        if str(data["fingerprint"]) != self._fingerprint:
+            raise FieldFormatError(f"{path}: belongs to another fit (fingerprint differs from "
+                                   f"{self.path / HEADER_NAME})")
+        return data
+
+    def has_basis(self) -> bool:
+        """True when ``basis.npz`` exists, is well formed and belongs to this fit."""
         try:
-            d = _load_npz(path)
-            if str(d["fingerprint"]) != self._fingerprint:
-                raise FieldFormatError(f"{path}: belongs to another fit (fingerprint differs from "
-                                       f"{self.path / HEADER_NAME})")
-            grid = CellGrid(map_height=self.meta.map_height, map_width=self.meta.map_width,
-                            row_edges=d["row_edges"], col_edges=d["col_edges"])
-            basis = SmoothBasis(grid=grid, basis=d["basis"], projector=d["projector"],
-                                lam=float(d["lam"]), cv_curve=_cv_curve(str(d["cv_curve"])),
-                                component_energy=d["component_energy"],
-                                frame_weights=d["frame_weights"],
-                                sharp_cut=float(d["sharp_cut"]) if "sharp_cut" in d else float("inf"))
-        except (_NPZ_ERRORS + (json.JSONDecodeError, InputError, TypeError)) as exc:
-            raise FieldFormatError(f"{path}: unreadable basis ({type(exc).__name__}: {exc})") from None
-        if basis.basis.dtype != np.float32 or basis.basis.ndim != 2 or \
-                basis.basis.shape[0] != grid.n_cells:
-            raise FieldFormatError(f"{path}: basis {basis.basis.shape} {basis.basis.dtype}, expected "
-                                   f"({grid.n_cells}, r) float32")
-        return basis
+            self._basis_arrays(("fingerprint",))
+        except FieldFormatError:
+            return False
+        return True
+
+    def read_basis(self) -> SmoothBasis:
+        """The smooth model's shared part, checked against the header: a cell grid on the
+        map, finite arrays of matching sizes."""
+        path = self.path / BASIS_NAME
+        d = self._basis_arrays()
+        rows, cols = d["row_edges"], d["col_edges"]
+        for edges, end in ((rows, self.meta.map_height), (cols, self.meta.map_width)):
+            if len(edges) < 2 or edges[0] != 0 or edges[-1] > end or (np.diff(edges) <= 0).any():
+                raise FieldFormatError(f"{path}: cell edges {edges.tolist()} do not rise from 0 "
+                                       f"within the map's {end}")
+        if d["basis"].shape[0] != (len(rows) - 1) * (len(cols) - 1):
+            raise FieldFormatError(f"{path}: basis of {d['basis'].shape[0]} cells, the grid has "
+                                   f"{(len(rows) - 1) * (len(cols) - 1)}")
+        arrays = ("basis", "projector", "component_energy", "frame_weights", "lam")
+        bad = [n for n in arrays if not np.isfinite(d[n]).all()]
+        cut = float(d["sharp_cut"]) if "sharp_cut" in d else float("inf")
+        if bad or np.isnan(cut) or cut < 0:
+            raise FieldFormatError(f"{path}: non-finite {bad} or sharp_cut {cut} (expected >= 0)")
+        grid = CellGrid(map_height=self.meta.map_height, map_width=self.meta.map_width,
+                        row_edges=rows, col_edges=cols)
+        return SmoothBasis(grid=grid, basis=d["basis"], projector=d["projector"], lam=float(d["lam"]),
+                           cv_curve=_cv_curve(path, str(d["cv_curve"])),
+                           component_energy=d["component_energy"], frame_weights=d["frame_weights"],
+                           sharp_cut=cut)
 
     def write_smooth_tile(self, key: TileKey, coeffs: np.ndarray, scale: np.ndarray,
                           error: np.ndarray, sharp: SharpPixels) -> Path:
@@ -650,26 +803,13 @@ class FieldStore:
         sharp pixels (tile-local indices; none in a version 2 tile))``."""
         self._check_model("smooth")
         path = self.tile_path(key)
-        r0, r1, c0, c1 = self.bounds(key)
-        n = (r1 - r0) * (c1 - c0)
         data = self._tile_arrays(key)
-        missing = [k for k in ("fingerprint", "bounds", "coeffs", "scale", "error") if k not in data]
-        if missing:
-            raise FieldFormatError(f"{path}: tile lacks {missing}")
-        if str(data["fingerprint"]) != self._fingerprint:
-            raise FieldFormatError(f"{path}: tile belongs to another fit (fingerprint differs from "
-                                   f"{self.path / HEADER_NAME})")
         coeffs, scale, error = data["coeffs"], data["scale"], data["error"]
-        if (data["bounds"].tolist() != [r0, r1, c0, c1] or coeffs.dtype != np.float16
-                or coeffs.ndim != 3 or coeffs.shape[:2] != (n, 3) or scale.shape != (n,)
-                or scale.dtype != np.float32 or error.shape != (r1 - r0, c1 - c0)
-                or error.dtype != np.float32):
-            raise FieldFormatError(f"{path}: tile arrays do not match the header ({coeffs.shape} "
-                                   f"{coeffs.dtype} coeffs, {scale.shape} scale, {error.shape} error "
-                                   f"for a {r1 - r0}x{c1 - c0} tile)")
         if not (np.isfinite(coeffs).all() and np.isfinite(scale).all()):
-            raise FieldFormatError(f"{path}: non-finite coefficients")
-        return coeffs, scale, error, _tile_sharp(path, data, n)
+            raise FieldFormatError(f"{path}: non-finite coefficients or scale")
+        _check_error(path, error)
+        return coeffs, scale, error, _tile_sharp(path, data, len(scale), self.meta.map_height,
+                                                 self.meta.map_width)
 
     def _assemble_smooth(self) -> SmoothField:
         basis = self.read_basis()
@@ -701,12 +841,11 @@ class FieldStore:
         for key in self.keys():
             r0, r1, c0, c1 = self.bounds(key)
             if self.meta.model == "kernels":
-                counts = np.diff(self._tile_arrays(key, ("offsets",))["offsets"])
+                offsets = self._tile_arrays(key, ("offsets",))["offsets"]
+                _check_offsets(self.tile_path(key), offsets)
+                counts = np.diff(offsets)
             else:
                 counts = self._tile_arrays(key, ("scale",))["scale"]
-            if counts.shape != ((r1 - r0) * (c1 - c0),):
-                raise FieldFormatError(f"{self.tile_path(key)}: {counts.shape[0]} pixels, expected "
-                                       f"{(r1 - r0) * (c1 - c0)}")
             out[r0:r1, c0:c1] = (counts > 0).reshape(r1 - r0, c1 - c0)
         return out
 
@@ -753,24 +892,26 @@ def save_field(path: str | os.PathLike, field: KernelField, meta: FieldMeta, *,
     return FieldStore(path, meta)
 
 
-def _tile_sharp(path: Path, data: dict[str, np.ndarray], n: int) -> SharpPixels:
-    """The sharp pixels of a smooth tile's arrays (none in a version 2 tile), checked."""
+def _tile_sharp(path: Path, data: dict[str, np.ndarray], n: int, map_height: int,
+                map_width: int) -> SharpPixels:
+    """The sharp pixels of a smooth tile's arrays (none in a version 2 tile), checked: ascending
+    pixels of the tile, windows on the map, finite non-negative weights and gains."""
     from stages.smooth.sharp import no_sharp_pixels
 
     if "sharp_pixels" not in data:
         return no_sharp_pixels(0)
-    try:
-        sharp = SharpPixels(data["sharp_pixels"], data["sharp_origin"], data["sharp_weights"],
-                            data["sharp_gain"], int(data["sharp_window"]))
-    except KeyError as exc:
-        raise FieldFormatError(f"{path}: tile lacks {exc.args[0]}") from None
-    k, w = sharp.count, sharp.window
-    if (sharp.pixels.dtype != np.int64 or sharp.origin.shape != (k, 2) or sharp.origin.dtype != np.int32
-            or sharp.weights.shape != (k, 3, w * w) or sharp.weights.dtype != np.float32
-            or sharp.gain.shape != (k, 3) or sharp.gain.dtype != np.float32
-            or (k and (sharp.pixels.min() < 0 or sharp.pixels.max() >= n))
-            or not (np.isfinite(sharp.weights).all() and np.isfinite(sharp.gain).all())):
-        raise FieldFormatError(f"{path}: sharp pixel arrays do not match ({k} pixels, window {w})")
+    sharp = SharpPixels(data["sharp_pixels"], data["sharp_origin"], data["sharp_weights"],
+                        data["sharp_gain"], int(data["sharp_window"]))
+    k, w, p, o = sharp.count, sharp.window, sharp.pixels, sharp.origin
+    if (sharp.weights.shape[2] != w * w or w < 0 or (k and (
+            w < 1 or p[0] < 0 or p[-1] >= n or (np.diff(p) <= 0).any()
+            or (o[:, 0] < 0).any() or (o[:, 0] > map_height - w).any()
+            or (o[:, 1] < 0).any() or (o[:, 1] >= map_width).any()))
+            or not (np.isfinite(sharp.weights).all() and np.isfinite(sharp.gain).all()
+                    and (sharp.weights >= 0).all() and (sharp.gain >= 0).all())):
+        raise FieldFormatError(f"{path}: sharp pixel arrays do not match ({k} pixels, window {w}): "
+                               f"expected ascending pixels below {n}, windows on the "
+                               f"{map_width}x{map_height} map, finite weights and gains >= 0")
     return sharp
 
 

@@ -203,7 +203,7 @@ def test_pickled_tile_is_refused(tmp_path, rng):
     arrays["weights"] = np.array([object()], dtype=object)
     with open(path, "wb") as fh:
         np.savez(fh, **arrays)
-    with pytest.raises(FieldFormatError, match="unreadable"):
+    with pytest.raises(FieldFormatError, match="needs pickle"):
         load_field(tmp_path / "f.relume")
 
 
