@@ -1,10 +1,12 @@
-"""SHA-256 digests of what relume records as inputs: files, texts and arrays (hex strings)."""
+"""SHA-256 digests of what relume records as inputs and outputs: files, folders, texts and
+arrays (hex strings)."""
 
 from __future__ import annotations
 
 import hashlib
 import os
 from collections.abc import Callable, Iterable
+from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
@@ -25,6 +27,38 @@ def files_digest(paths: Iterable[str | os.PathLike], *,
     h = hashlib.sha256()
     for path in paths:
         h.update(bytes.fromhex(file_digest(path, opener=opener)))
+    return h.hexdigest()
+
+
+def tree_digest(folder: str | os.PathLike) -> str:
+    """SHA-256 of a folder's tree (a field store): every entry's path relative to ``folder``,
+    in sorted order, with the SHA-256 of a regular file's bytes, the target of a symbolic link
+    (never followed) or the kind of anything else (a FIFO is never opened).
+
+    Raises
+    ------
+    OSError
+        A folder of the tree or a file cannot be read.
+    """
+    root = Path(folder)
+    h = hashlib.sha256()
+
+    def fail(exc: OSError) -> None:
+        raise exc
+
+    for top, folders, files in os.walk(root, onerror=fail):  # a linked folder is listed, not entered
+        folders.sort()
+        for name in sorted(folders + files):
+            path = Path(top, name)
+            if path.is_symlink():
+                entry = b"link " + os.fsencode(os.readlink(path))
+            elif path.is_dir():
+                entry = b"folder"
+            elif path.is_file():
+                entry = b"file " + file_digest(path).encode()
+            else:
+                entry = b"special"
+            h.update(os.fsencode(path.relative_to(root).as_posix()) + b"\0" + entry + b"\n")
     return h.hexdigest()
 
 

@@ -10,7 +10,9 @@ item's input hash and its parameter hash (the stage's parameters and the item's 
 e.g. its camera's settings) with the catalog's record and
 
 - skips the item when both are unchanged and its output still exists (or it failed
-  before and ``--retry-failed`` was not given: the failure stays recorded);
+  before and ``--retry-failed`` was not given: the failure stays recorded); an output
+  folder (a field store) must also still have the digest recorded for it, else the run
+  stops and says so (:func:`check_output`);
 - otherwise calls ``process(item)``, which reads the inputs, calls the stage function
   and writes the outputs atomically, and returns an :class:`ItemResult`; the result
   (status, hashes, output path and hash, values, and the runner's own catalog rows via
@@ -34,10 +36,10 @@ from typing import Any
 
 from tqdm import tqdm
 
-from pipeline.catalog import Catalog
+from pipeline.catalog import Catalog, StageRecord
 from pipeline.errors import GraphError
 from pipeline.schema import Config
-from pipeline.digests import file_digest, text_digest
+from pipeline.digests import file_digest, text_digest, tree_digest
 from pipeline.jsonable import jsonable
 from pipeline.workdir import WorkDir
 from stages.classify import ClassifyThresholds
@@ -184,11 +186,55 @@ def params_hash(params: Any, item: WorkItem) -> str:
     return hash_json(params if item.params is None else [params, item.params])
 
 
+def output_digest(path: Path) -> str:
+    """The digest recorded for an output: its bytes' for a file, its whole tree's for a
+    folder (a field store: :func:`pipeline.digests.tree_digest`)."""
+    return tree_digest(path) if path.is_dir() else file_digest(path)
+
+
+def check_output(stage: str, rec: StageRecord) -> None:
+    """Refuse an item's recorded output folder (a field store) that no longer holds what was
+    recorded: a file of it changed, was added or removed after the stage wrote it.
+
+    A folder is what users share and download, and its files are written by several
+    processes, so it is hashed again before it is trusted (once per run that reaches it);
+    output files are only checked to exist, as rehashing every frame on every run would
+    cost more than it guards.
+
+    Raises
+    ------
+    RelumeError
+        The folder's digest differs from the catalog's.
+    """
+    path = None if rec.output_path is None else Path(rec.output_path)
+    if path is None or not path.is_dir() or rec.status != "done":
+        return
+    try:
+        changed = output_digest(path) != rec.output_hash
+    except OSError as exc:
+        raise RelumeError(f"{stage} {rec.item}: {path} cannot be read to check it against the "
+                          f"catalog ({exc})") from None
+    if changed:
+        raise RelumeError(f"{stage} {rec.item}: {path} changed since the {stage} stage wrote it (its "
+                          "digest differs from the catalog's record): a file in it was modified, "
+                          "added or removed. Remove it (the next run redoes the stage from scratch) "
+                          "or restore it")
+
+
 def is_unchanged(ctx: RunContext, stage: str, item: WorkItem, params_hash: str) -> bool:
-    """True when ``item`` needs no work: same inputs and parameters as the recorded outcome."""
+    """True when ``item`` needs no work: same inputs and parameters as the recorded outcome.
+
+    Raises
+    ------
+    RelumeError
+        When the recorded output is a folder changed in place (:func:`check_output`), even
+        with ``--force``: redoing it would resume from the changed files.
+    """
+    prev = ctx.catalog.stage_record(stage, item.key)
+    if prev is not None:
+        check_output(stage, prev)
     if ctx.force:
         return False
-    prev = ctx.catalog.stage_record(stage, item.key)
     if prev is None or prev.input_hash != item.input_hash or prev.params_hash != params_hash:
         return False
     if prev.status == "failed":
@@ -255,7 +301,7 @@ def record(ctx: RunContext, stage: str, item: WorkItem, params_hash: str, result
     values = dict(result.values)
     if seconds is not None:
         values["seconds"] = round(seconds, 4)
-    out_hash = file_digest(result.output_path) if result.output_path is not None else None
+    out_hash = output_digest(result.output_path) if result.output_path is not None else None
     with ctx.catalog.transaction():
         if result.commit is not None:
             result.commit()

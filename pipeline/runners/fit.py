@@ -294,4 +294,4 @@ def _fit(ctx: RunContext, item: WorkItem, params: dict, previous) -> ItemResult:
                                      input_hash=item.input_hash, params_hash=params_hash,
                                      values=values, run_id=ctx.run_id)
 
-    return ItemResult(output_path=store / HEADER_NAME, values=values, commit=commit)
+    return ItemResult(output_path=store, values=values, commit=commit)

@@ -11,7 +11,9 @@ Frames are rendered ``render.batch_size`` at a time (:func:`stages.relight.relig
 either model reads the field once per batch) and written as float EXR into
 ``render/<name>/``; ``frames.json`` (written last;
 :class:`pipeline.artefacts.RenderedSequence`) lists them with digests of their pixels and,
-for ``heldout``, the pairs. A sequence is redone when the field or its settings change.
+for ``heldout``, the pairs. A sequence is redone when the field (the digest the fit recorded
+for its store) or its settings change; the store is checked against that digest before it
+is loaded (:func:`pipeline.runners.check_output`).
 """
 
 from __future__ import annotations
@@ -23,10 +25,10 @@ import numpy as np
 from pipeline.artefacts import RenderedSequence, write_rendered_sequence
 from pipeline.schema import BarsSequence, HeldoutSequence, RotationSequence
 from pipeline.digests import array_digest, file_digest
-from pipeline.fieldstore import FieldStore, load_field
+from pipeline.fieldstore import load_field
 from pipeline.imageio import load_light, write_exr_sequence
-from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json,
-                              run_items, upstream)
+from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, check_output,
+                              hash_json, run_items, upstream)
 from pipeline.runners.fit import sky_radiance
 from pipeline.shipped import SHIPPED_MAPS, shipped_map
 from stages.lights import azimuth_sweep, sliding_bars
@@ -43,12 +45,11 @@ def run(ctx: RunContext) -> StageSummary:
         summary = StageSummary(STAGE)
         summary.note = "no field yet"
         return summary
-    fingerprint = FieldStore.open(latest.path).meta.fingerprint()
     fills = upstream(ctx, "fill")
     held_out = [(s, c) for s, c in fit.values.get("held_out", []) if s in fills]
     items = []
     for seq in ctx.config.render.sequences:
-        inputs = [fingerprint, seq.model_dump(mode="json")]
+        inputs = [fit.output_hash, seq.model_dump(mode="json")]
         if isinstance(seq, HeldoutSequence):
             inputs.append([[s, fills[s].output_hash] for s, _ in held_out])
         elif isinstance(seq, RotationSequence) and seq.map not in SHIPPED_MAPS:
@@ -58,6 +59,7 @@ def run(ctx: RunContext) -> StageSummary:
 
     def field():
         if "field" not in cache:
+            check_output("fit", fit)
             cache["field"] = load_field(latest.path)[0]
         return cache["field"]
 
