@@ -32,6 +32,11 @@ their per-pixel float32 ``scale`` and ``error``, and (version 3) the tile's shar
 ``sharp_origin`` (k, 2) int32, ``sharp_weights`` (k, 3, w*w) float32, ``sharp_gain``
 (k, 3) float32 and ``sharp_window``. Version 2 stores (no sharp pixels) still load.
 
+Reading trusts nothing in a store (it may be downloaded or shared): every file is read
+through :mod:`pipeline.bounded` as a regular file inside the store, with size and JSON depth
+limits, every ``.npz`` member's dtype, shape and size checked against the header before it
+is decompressed, and the values checked as read (docs/FORMATS.md, "Reading a store").
+
 Every write is atomic (temporary name, then rename), so a tile is
 done exactly when its file exists and matches the header; tiles of one store can
 be written by several processes at once.
