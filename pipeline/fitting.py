@@ -356,7 +356,7 @@ def _local_index(index: np.ndarray, width: int, bounds) -> tuple[np.ndarray, np.
 def _image_task(common, bounds, mask, local):
     stack_path, train, model, params = common
     r0, r1, c0, c1 = bounds
-    obs, _ = _open_stack(stack_path).read_city(train, (r0, r1), (c0, c1))
+    obs, _ = _open_stack(stack_path).read_city(train, (r0, r1), (c0, c1), clipped=False)
     where, rows, cols = local
     return model.image_partial(params, obs, mask), where, obs[:, rows, cols]
 
@@ -403,9 +403,9 @@ def _tile_task(common, block: Block, mask: np.ndarray, todo: tuple[TileKey, ...]
     stack_path, train, held, model, shared, store_path = common
     stack = _open_stack(stack_path)
     w0, w1, v0, v1 = block.window
-    obs, _ = stack.read_city(train, (w0, w1), (v0, v1))
+    obs, _ = stack.read_city(train, (w0, w1), (v0, v1), clipped=False)
     r0, r1, c0, c1 = block.bounds
-    held_obs, _ = stack.read_city(held, (r0, r1), (c0, c1))
+    held_obs, _ = stack.read_city(held, (r0, r1), (c0, c1), clipped=False)
     store = None
     fitted, counts = [], {}
     sums = {"train_diff": np.zeros(len(train)), "train_ref": np.zeros(len(train)),
