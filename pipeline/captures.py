@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import errno
 import fnmatch
-import json
 import math
 import os
 import stat
@@ -35,6 +34,7 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
 
+from pipeline.bounded import parse_json
 from pipeline.errors import ConfigError, ImageFileError
 from pipeline.imageio import HDR_SUFFIXES, ImageInfo, read_image, read_info
 from stages.errors import InputError
@@ -53,6 +53,12 @@ MAX_SIDECAR_BYTES = 1 << 20
 MAX_JSON_DEPTH = 8
 #: Most exposures in one bracket.
 MAX_BRACKET_FRAMES = 64
+#: Largest exposure time (s), ISO and device timestamp (s, the OAK's clock since boot) of a sidecar.
+MAX_EXPOSURE_S = 1e6
+MAX_ISO = 1e7
+MAX_DEVICE_TIMESTAMP_S = 1e10
+#: The cameras a capture can belong to (config ``cameras``).
+CAMERAS = ("sky", "city")
 #: Radiance above this (any unit) is no measurement: a corrupt or uninitialised file.
 MAX_RADIANCE = 1e20
 #: Capture times before this year or more than :data:`MAX_FUTURE_S` ahead of the
@@ -289,6 +295,40 @@ def capture_files(path: str | os.PathLike) -> list[Path]:
         return [p]
 
 
+def read_json(path: str | os.PathLike, *, what: str, max_bytes: int,
+              max_depth: int = MAX_JSON_DEPTH) -> Any:
+    """A JSON file a user put there, read and parsed with every size bounded
+    (:func:`pipeline.bounded.parse_json`; only a regular file of at most ``max_bytes``).
+
+    Parameters
+    ----------
+    path : the file.
+    what : what the file is, for messages (e.g. "bracket sidecar").
+    max_bytes : largest file read.
+    max_depth : deepest nesting accepted.
+
+    Raises
+    ------
+    ImageFileError
+        Missing, not a regular file, too large, not UTF-8 JSON, a number too long or
+        nesting too deep, naming the file.
+    """
+    p = Path(path)
+    try:
+        with open_regular(p, max_bytes) as fh:
+            raw = fh.read(max_bytes + 1)
+    except ImageFileError as exc:
+        if file_problem(p) == "no such file":
+            raise ImageFileError(f"{p}: no such {what}") from None
+        raise ImageFileError(f"{p}: unreadable {what} ({exc}; at most {max_bytes} bytes)") from None
+    except OSError as exc:
+        raise ImageFileError(f"{p}: unreadable {what} ({exc.strerror})") from None
+    try:
+        return parse_json(raw, max_depth=max_depth)
+    except ValueError as exc:
+        raise ImageFileError(f"{display_path(p)}: unreadable {what} ({exc})") from None
+
+
 def read_sidecar(path: str | os.PathLike) -> Sidecar:
     """Parse and check a bracket sidecar.
 
@@ -299,24 +339,7 @@ def read_sidecar(path: str | os.PathLike) -> Sidecar:
         positive exposure time, or an unparsable ``time_utc``.
     """
     p = Path(path)
-    try:
-        with open_regular(p, MAX_SIDECAR_BYTES) as fh:
-            raw = fh.read(MAX_SIDECAR_BYTES + 1)
-    except ImageFileError as exc:
-        if file_problem(p) == "no such file":
-            raise ImageFileError(f"{p}: no such sidecar") from None
-        raise ImageFileError(f"{p}: unreadable bracket sidecar ({exc}; at most "
-                             f"{MAX_SIDECAR_BYTES} bytes)") from None
-    except OSError as exc:
-        raise ImageFileError(f"{p}: unreadable bracket sidecar ({exc.strerror})") from None
-    try:
-        data = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ImageFileError(f"{p}: unreadable bracket sidecar ({exc})") from None
-    except RecursionError:
-        data = None
-    if data is None or _json_depth(data) > MAX_JSON_DEPTH:
-        raise ImageFileError(f"{p}: bracket sidecar nested deeper than {MAX_JSON_DEPTH} levels")
+    data = read_json(p, what="bracket sidecar", max_bytes=MAX_SIDECAR_BYTES)
     if not isinstance(data, dict) or data.get("format") != SIDECAR_FORMAT:
         got = data.get("format") if isinstance(data, dict) else type(data).__name__
         raise ImageFileError(f"{p}: expected a sidecar with format {SIDECAR_FORMAT!r}, got {_short(got)}")
@@ -329,13 +352,11 @@ def read_sidecar(path: str | os.PathLike) -> Sidecar:
     for i, f in enumerate(frames_in):
         if not isinstance(f, dict) or not isinstance(f.get("file"), str):
             raise ImageFileError(f"{p}: frames[{i}] needs a 'file' name, got {_short(f)}")
-        t = f.get("exposure_time_s")
-        if (not isinstance(t, (int, float)) or isinstance(t, bool) or not math.isfinite(t) or t <= 0
-                or t > 1e6):
-            raise ImageFileError(f"{p}: frames[{i}].exposure_time_s must be > 0 seconds, got {_short(t)}")
-        iso = f.get("iso")
-        frames.append(BracketFrame(file=_frame_path(p, i, f["file"]), exposure_time_s=float(t),
-                                   iso=float(iso) if isinstance(iso, (int, float)) else None))
+        frames.append(BracketFrame(
+            file=_frame_path(p, i, f["file"]),
+            exposure_time_s=_number(p, f"frames[{i}].exposure_time_s", f.get("exposure_time_s"),
+                                    MAX_EXPOSURE_S),
+            iso=_number(p, f"frames[{i}].iso", f.get("iso"), MAX_ISO, optional=True)))
     times = [f.exposure_time_s for f in frames]
     repeated = sorted({t for t in times if times.count(t) > 1})
     if repeated:
@@ -354,29 +375,36 @@ def read_sidecar(path: str | os.PathLike) -> Sidecar:
         if when.tzinfo is None:
             raise ImageFileError(f"{p}: time_utc {time_utc!r} has no UTC offset (expected e.g. '+00:00')")
         when = when.astimezone(dt_timezone.utc)
-    device_ts = data.get("device_timestamp_s")
+    for key in ("camera", "device_id"):
+        if not isinstance(data.get(key), (str, type(None))):
+            raise ImageFileError(f"{p}: {key} must be a name (text) or null, got {_short(data[key])}")
+    if data.get("camera") not in (None, *CAMERAS):
+        raise ImageFileError(f"{p}: camera must be one of {', '.join(CAMERAS)} (or null), got "
+                             f"{_short(data['camera'])}")
     return Sidecar(path=p, camera=data.get("camera"), device_id=data.get("device_id"), time_utc=when,
-                   device_timestamp_s=float(device_ts) if isinstance(device_ts, (int, float)) else None,
+                   device_timestamp_s=_number(p, "device_timestamp_s", data.get("device_timestamp_s"),
+                                              MAX_DEVICE_TIMESTAMP_S, optional=True, zero=True),
                    frames=tuple(frames))
+
+
+def _number(path: Path, key: str, value: Any, high: float, *, optional: bool = False,
+            zero: bool = False) -> float | None:
+    """A sidecar's number at ``key``: finite, > 0 (>= 0 with ``zero``) and <= ``high``; None
+    when absent and ``optional``; else :class:`ImageFileError` naming the file and key."""
+    if value is None and optional:
+        return None
+    ok = (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+          and (value >= 0 if zero else value > 0) and value <= high)
+    if not ok:
+        low = ">= 0" if zero else "> 0"
+        raise ImageFileError(f"{path}: {key} must be a number {low} and at most {high:g}, got "
+                             f"{_short(value)}")
+    return float(value)
 
 
 def _short(value: Any, limit: int = 60) -> str:
     text = repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _json_depth(data: Any) -> int:
-    """Nesting depth of parsed JSON (iterative: no recursion limit)."""
-    deepest, stack = 0, [(data, 1)]
-    while stack:
-        value, depth = stack.pop()
-        if isinstance(value, (dict, list)):
-            deepest = max(deepest, depth)
-            if depth > MAX_JSON_DEPTH:
-                return depth
-            items = value.values() if isinstance(value, dict) else value
-            stack.extend((v, depth + 1) for v in items)
-    return deepest
 
 
 def _frame_path(sidecar: Path, i: int, name: str) -> Path:
@@ -463,7 +491,8 @@ def filename_time(path: str | os.PathLike, pattern: str, zone: ZoneInfo) -> date
 
 
 def capture_time(path: str | os.PathLike, *, timezone: str = "UTC",
-                 filename_pattern: str | None = None) -> tuple[datetime, str]:
+                 filename_pattern: str | None = None,
+                 camera: str | None = None) -> tuple[datetime, str]:
     """The camera-clock time of a capture, as an aware UTC datetime, and where it came from.
 
     Parameters
@@ -471,6 +500,7 @@ def capture_time(path: str | os.PathLike, *, timezone: str = "UTC",
     path : the capture's main file (HDR file or sidecar).
     timezone : IANA zone of the camera clock, for local times without an offset.
     filename_pattern : strptime pattern for the stem, tried last.
+    camera : the camera whose folder holds the capture; a sidecar naming another is refused.
 
     Returns
     -------
@@ -480,11 +510,15 @@ def capture_time(path: str | os.PathLike, *, timezone: str = "UTC",
     Raises
     ------
     ImageFileError
-        Unreadable file, unparsable metadata time, or no timestamp at all.
+        Unreadable file, unparsable metadata time, no timestamp at all, or a sidecar
+        of another camera.
     """
     p = Path(path)
     zone = _zone(timezone)
     sidecar = read_sidecar(p) if is_sidecar(p) else None
+    if sidecar is not None and camera is not None and sidecar.camera not in (None, camera):
+        raise ImageFileError(f"{p}: the sidecar says camera {sidecar.camera!r}, but it is in the "
+                             f"{camera} camera's folder; move it, or fix its camera")
     first = check_file(sidecar.frames[0].file if sidecar else p)
     info, _ = read_info(first)
     try:

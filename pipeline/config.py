@@ -16,6 +16,7 @@ before any work starts.
 from __future__ import annotations
 
 import logging
+import os
 import re
 import typing
 from pathlib import Path
@@ -24,6 +25,7 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, ValidationError
 
+from pipeline.bounded import number_text
 from pipeline.errors import ConfigError
 from pipeline.schema import DEPRECATED_KEYS, Config, RotationSequence
 from pipeline.shipped import SHIPPED_MAPS
@@ -43,7 +45,7 @@ def load_config(path: str | Path) -> Config:
         Missing/unreadable file, YAML syntax error, include cycle, or validation errors
         (one line per problem: key path, value, what was expected).
     """
-    top = Path(path).resolve()
+    top = _config_path(path)
     data = _renamed_keys(top, _read_with_includes(top, ()))
     try:
         config = Config.model_validate(data)
@@ -52,6 +54,24 @@ def load_config(path: str | Path) -> Config:
     config = _resolve_paths(config, top.parent)
     _check_input_files(top, config)
     return config
+
+
+def _config_path(path: str | Path) -> Path:
+    """The config file's absolute path, symlinks resolved; ConfigError for a looping link or a
+    name that is not UTF-8 (no log or catalog could name it)."""
+    from pipeline.captures import display_path, is_utf8_name
+
+    if not is_utf8_name(path):
+        raise ConfigError(f"{display_path(path)}: the config file's name is not UTF-8 text; rename it")
+    return _resolved(Path(path), "the config file")
+
+
+def _resolved(path: Path, what: str) -> Path:
+    """``path.resolve()``; ConfigError naming ``what`` for a symlink loop."""
+    try:
+        return path.resolve()
+    except (OSError, RuntimeError):
+        raise ConfigError(f"{path}: {what} is a symlink loop") from None
 
 
 def _renamed_keys(top: Path, data: dict[str, Any]) -> dict[str, Any]:
@@ -97,12 +117,29 @@ def _read_with_includes(path: Path, chain: tuple[Path, ...]) -> dict[str, Any]:
                           f"got {includes!r}")
     merged: dict[str, Any] = {}
     for inc in includes:
-        merged = deep_merge(merged, _read_with_includes((path.parent / inc).resolve(), chain + (path,)))
+        merged = deep_merge(merged, _read_with_includes(_resolved(path.parent / inc, "an included file"),
+                                                      chain + (path,)))
     return deep_merge(merged, data)
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):
-    """yaml.SafeLoader that refuses a key given twice in one mapping (the last would win silently)."""
+    """yaml.SafeLoader that refuses a key given twice in one mapping (the last would win silently),
+    aliases (``*name``: a few lines of them expand to billions of nodes) and number literals
+    over :data:`pipeline.bounded.MAX_NUMBER_CHARS` characters."""
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            raise yaml.composer.ComposerError(
+                None, None, "aliases (*name) are not allowed in a relume config; write the value "
+                "out", self.peek_event().start_mark)
+        return super().compose_node(parent, index)
+
+    def construct_bounded_number(self, node):
+        try:
+            number_text(node.value)
+        except ValueError as exc:
+            raise yaml.constructor.ConstructorError(None, None, str(exc), node.start_mark) from None
+        return (self.construct_yaml_int if node.tag.endswith(":int") else self.construct_yaml_float)(node)
 
     def construct_mapping(self, node, deep=False):
         seen: dict = {}
@@ -120,6 +157,9 @@ class _UniqueKeyLoader(yaml.SafeLoader):
                 seen[key] = key_node.start_mark.line
         return super().construct_mapping(node, deep=deep)
 
+
+for _tag in ("tag:yaml.org,2002:int", "tag:yaml.org,2002:float"):
+    _UniqueKeyLoader.add_constructor(_tag, _UniqueKeyLoader.construct_bounded_number)
 
 #: Largest config file read, bytes.
 _MAX_CONFIG_BYTES = 1 << 20
@@ -228,12 +268,29 @@ def _check_input_files(top: Path, config: Config) -> None:
                 for key, path in named if not path.is_file()]
     problems += [f"  {key}: {problem}" for key, path in named if path.is_file()
                  for problem in [_unreadable(key, path)] if problem]
-    for key in ("inbox", "work"):
-        path = getattr(config.paths, key)
-        if path.exists() and not path.is_dir():
-            problems.append(f"  paths.{key}: {path} is a file, expected a folder")
+    problems += [f"  {problem}" for problem in _folder_problems(config)]
     if problems:
         raise ConfigError("\n".join([f"{top}: {len(problems)} problem(s) in the config:", *problems]))
+
+
+def _folder_problems(config: Config) -> list[str]:
+    """What is wrong with the config's folders: the work folder must not be a file nor in the
+    inbox (relume would write among the captures, which are only ever read), and every camera
+    folder must be inside the inbox (a ``..`` folder would catalogue other files)."""
+    inbox, work = _resolved(config.paths.inbox, "paths.inbox"), _resolved(config.paths.work, "paths.work")
+    problems = [f"paths.{key}: {path} is not a folder (a file, or a link to one)"
+                for key, path in (("inbox", config.paths.inbox), ("work", config.paths.work))
+                if os.path.lexists(path) and not path.is_dir()]
+    if work == inbox or inbox in work.parents:
+        problems.append(f"paths.work: {config.paths.work} is inside paths.inbox {config.paths.inbox}; "
+                        "relume would write into the inbox: put the work folder beside it")
+    for camera in ("sky", "city"):
+        folder = _resolved(config.camera_folder(camera), f"cameras.{camera}.folder")
+        if folder != inbox and inbox not in folder.parents:
+            problems.append(f"cameras.{camera}.folder: {config.camera_folder(camera)} leads to "
+                            f"{folder}, outside paths.inbox {inbox}; a camera folder must be inside "
+                            "the inbox")
+    return problems
 
 
 def _unreadable(key: str, path: Path) -> str | None:
@@ -255,7 +312,7 @@ def _unreadable(key: str, path: Path) -> str | None:
 
 def _resolve_paths(config: Config, base: Path) -> Config:
     def absolute(p: Path) -> Path:
-        return p if p.is_absolute() else (base / p).resolve()
+        return p if p.is_absolute() else _resolved(base / p, "a path in the config")
 
     paths = config.paths.model_copy(update={"inbox": absolute(config.paths.inbox),
                                             "work": absolute(config.paths.work)})

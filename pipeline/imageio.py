@@ -34,7 +34,8 @@ class ImageInfo:
     ----------
     path : Path
     format : str            OpenImageIO format name ("openexr", "tiff", "png", ...).
-    pixel_type : str        Stored channel type ("half", "float", "uint8", "uint16", ...).
+    pixel_type : str        Stored channel type ("half", "float", "uint8", "uint16", ...;
+                            "mixed (R half, G float, ...)" when the channels differ).
     channels : int          Channels in the file (before any reduction to RGB).
     attributes : dict       Every metadata attribute OpenImageIO reports, by name.
     channel_names : tuple   Names of the stored channels, in file order.
@@ -170,9 +171,17 @@ def _open(p: Path):
 
 def _info(p: Path, inp, spec) -> ImageInfo:
     attributes = {a.name: a.value for a in spec.extra_attribs}
-    return ImageInfo(path=p, format=inp.format_name(), pixel_type=str(spec.format),
+    return ImageInfo(path=p, format=inp.format_name(), pixel_type=_pixel_type(spec),
                      channels=spec.nchannels, attributes=attributes,
                      channel_names=tuple(spec.channelnames))
+
+
+def _pixel_type(spec) -> str:
+    """The channels' stored type, or "mixed (R half, G float, ...)" when they differ."""
+    formats = [str(f) for f in spec.channelformats]
+    if len(set(formats)) <= 1:
+        return str(spec.format)
+    return "mixed (" + ", ".join(f"{n} {f}" for n, f in zip(spec.channelnames, formats)) + ")"
 
 
 def _one_line(message: str) -> str:

@@ -30,7 +30,6 @@ import contextvars
 import dataclasses
 import json
 import logging
-import signal
 import subprocess
 import sys
 import time
@@ -191,7 +190,11 @@ class BackgroundWarmUp:
         self._proc: subprocess.Popen | None = None
 
     def __enter__(self) -> "BackgroundWarmUp":
-        self._proc = subprocess.Popen(self._args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+        # its own process group: a Ctrl-C at the terminal reaches this process only (the child
+        # would otherwise be interrupted while still importing, before it can ignore SIGINT,
+        # and print a traceback); this process stops the child on exit
+        self._proc = subprocess.Popen(self._args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                      process_group=0)
         return self
 
     def wait(self) -> None:
@@ -218,7 +221,6 @@ def _main(argv: list[str]) -> int:
     from pipeline.logs import configure_logging
     from stages.fit import FitParams
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's; it stops this child
     configure_logging(quiet=argv[1] == "quiet")
     warm_up_fit(FitParams(**json.loads(argv[0])))
     return 0

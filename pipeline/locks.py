@@ -64,5 +64,5 @@ def exclusive_lock(path: str | os.PathLike, timeout_s: float) -> Iterator[Path]:
 def _read_holder(path: Path) -> str:
     try:
         return path.read_text().strip() or "unknown"
-    except OSError:
+    except (OSError, ValueError):  # ValueError: not UTF-8
         return "unknown"

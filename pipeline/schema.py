@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import typing
-from datetime import timedelta
+from datetime import datetime, timedelta, timezone as dt_timezone
 from pathlib import Path
 from typing import Annotated, Any, Literal
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
@@ -44,7 +44,7 @@ from stages.pair import PairParams
 from stages.relight import RenderParams
 from stages.smooth import SmoothParams
 from stages.unwrap_detect import DetectParams
-from stages.unwrap_geometry import ProbeGeometry
+from stages.unwrap_geometry import MAX_PROBE_PX, ProbeGeometry
 from stages.video import VideoParams
 
 __all__ = ["Config", "CameraConfig", "ProbeConfig", "PairingConfig", "FitConfig", "RenderConfig",
@@ -62,8 +62,33 @@ DEPRECATED_KEYS: dict[tuple[tuple[str, ...], str], str] = {
 }
 
 
+#: Largest magnitude of any number in the config: beyond it no setting means anything (the
+#: stages' own parameter types bound their fields more tightly where cost or sense demands).
+MAX_CONFIG_NUMBER = 1e10
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _bounded_numbers(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            for key, value in data.items():
+                if _too_large(value):
+                    raise ValueError(f"{key}: expected numbers of at most {MAX_CONFIG_NUMBER:g} in "
+                                     f"size, got {value!r}")
+        return data
+
+
+def _too_large(value: Any) -> bool:
+    """True when ``value`` is, or a list or mapping holds, a number over :data:`MAX_CONFIG_NUMBER`."""
+    if isinstance(value, dict):
+        return any(_too_large(v) for v in value.values())
+    if isinstance(value, (list, tuple)):
+        return any(_too_large(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and \
+        not abs(value) <= MAX_CONFIG_NUMBER
 
 
 class SiteConfig(_Strict):
@@ -159,6 +184,39 @@ class CameraConfig(_Strict):
             raise ValueError(f"unknown IANA time zone {value!r} (e.g. 'UTC', 'Europe/Zurich')") from None
         return value
 
+    @field_validator("patterns")
+    @classmethod
+    def _capture_patterns(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        useless = [p for p in value if "/" in p or not p.lower().endswith(("*", *CAPTURE_SUFFIXES))]
+        if useless:
+            raise ValueError(f"patterns {useless} match no capture: a pattern is matched against "
+                             f"file names (no '/') and must end in {', '.join(CAPTURE_SUFFIXES)} or '*'")
+        return value
+
+    @field_validator("filename_time_pattern")
+    @classmethod
+    def _full_time_pattern(cls, value: str | None) -> str | None:
+        if value is not None and not _round_trips(value):
+            raise ValueError(f"{value!r} cannot give a capture time: a strptime pattern of the file "
+                             "stem with the date and time to the minute (%Y or %y, %m, %d or %j, "
+                             "%H, %M), e.g. 'sky_%Y%m%d_%H%M%S'")
+        return value
+
+
+#: Names a capture file can end in (pipeline.captures: HDR files and bracket sidecars).
+CAPTURE_SUFFIXES = (".exr", ".hdr", ".bracket.json")
+#: A time every filename pattern must write and read back (to the minute).
+_SAMPLE_TIME = datetime(2026, 6, 1, 12, 34, 56, tzinfo=dt_timezone.utc)
+
+
+def _round_trips(pattern: str) -> bool:
+    """True when ``pattern`` writes a sample time into a file stem and reads it back to the minute."""
+    try:
+        parsed = datetime.strptime(_SAMPLE_TIME.strftime(pattern), pattern)
+    except ValueError:
+        return False
+    return "/" not in pattern and parsed.timetuple()[:5] == _SAMPLE_TIME.timetuple()[:5]
+
 
 class CamerasConfig(_Strict):
     sky: CameraConfig = Field(description="the camera filming the chrome sphere")
@@ -167,9 +225,9 @@ class CamerasConfig(_Strict):
 class SphereConfig(_Strict):
     """The chrome sphere's image position, in pixels of the sky capture."""
 
-    centre_x: float
-    centre_y: float
-    radius: float = Field(gt=0)
+    centre_x: float = Field(ge=0, le=MAX_PROBE_PX)
+    centre_y: float = Field(ge=0, le=MAX_PROBE_PX)
+    radius: float = Field(gt=1, le=MAX_PROBE_PX)
 
 DetectConfig = stage_section(DetectParams, "Site probe calibration (stages.unwrap_detect.DetectParams).")
 
@@ -221,17 +279,17 @@ class _FitExtra(_Strict):
                               "'kernels': the paper's per-pixel kernels (the other fit keys)")
     smooth: SmoothConfig = Field(default_factory=SmoothConfig,
                                  description="settings of the smooth model")
-    tile_size: int = Field(TILE_SIZE, ge=1, description="tile edge in city pixels (unit of work and "
+    tile_size: int = Field(TILE_SIZE, ge=1, le=4096, description="tile edge in city pixels (unit of work and "
                                                         "checkpoint)")
-    workers: int = Field(2, ge=1, description="LocalCluster worker processes")
-    threads_per_worker: int = Field(1, ge=1)
+    workers: int = Field(2, ge=1, le=256, description="LocalCluster worker processes")
+    threads_per_worker: int = Field(1, ge=1, le=256)
     scheduler: str | None = Field(None, description="address of an existing Dask scheduler "
                                                     "(tcp://host:8786); None: a LocalCluster")
     holdout_fraction: float = Field(0.15, ge=0, lt=1, description=(
         "share of the usable pairs kept out of the fit for validation (evenly spaced in time)"))
-    holdout_pairs: int | None = Field(None, ge=0, description="exact number of held-out pairs "
+    holdout_pairs: int | None = Field(None, ge=0, le=1_000_000, description="exact number of held-out pairs "
                                                               "(overrides holdout_fraction)")
-    refine_min_new_pairs: int = Field(10, ge=1, description="ingest refines the field when at least "
+    refine_min_new_pairs: int = Field(10, ge=1, le=1_000_000, description="ingest refines the field when at least "
                                                             "this many new usable pairs arrived")
     mask: Path | None = Field(None, description="city-sized mask image: non-zero = fit this pixel "
                                                 "(paper §6); None: pixels that vary")
@@ -247,9 +305,9 @@ class BarsSequence(_Strict):
     name: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
     orientation: Literal["vertical", "horizontal"] = "vertical"
     width_deg: float | None = Field(None, gt=0, le=360, description="default: the paper's 100/1024 turn")
-    positions: int = Field(32, ge=1)
+    positions: int = Field(32, ge=1, le=10_000)
     value: float = Field(1.0, gt=0)
-    soft_edge_px: float = Field(0.0, ge=0)
+    soft_edge_px: float = Field(0.0, ge=0, le=4096)
 
 
 class RotationSequence(_Strict):
@@ -258,7 +316,7 @@ class RotationSequence(_Strict):
     kind: Literal["rotation"]
     name: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
     map: str = Field(description="a shipped map (city, courtyard, forest, sunset) or an EXR path")
-    steps: int = Field(16, ge=1)
+    steps: int = Field(16, ge=1, le=10_000)
     scale: float = Field(1.0, gt=0, description="radiance multiplier")
 
 
@@ -310,9 +368,9 @@ class StudyConfig(_Strict):
     against the number of training frames (paper Figure 7) and speed against error."""
 
     enabled: bool = True
-    crop_px: int = Field(48, ge=1, description="edge of the centred square crop, city pixels "
+    crop_px: int = Field(48, ge=1, le=4096, description="edge of the centred square crop, city pixels "
                                                "(clipped to the image)")
-    training_frames: tuple[Annotated[int, Field(ge=1)], ...] = Field(
+    training_frames: tuple[Annotated[int, Field(ge=1, le=1_000_000)], ...] = Field(
         (25, 50, 75, 100, 150, 200), description="training-set sizes; sizes above the run's "
                                                  "training pairs are dropped, all of them are added")
     seed: int = Field(0, description="seed of the phase of the evenly spaced training subsets")

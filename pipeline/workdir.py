@@ -28,6 +28,8 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+from pipeline.errors import ConfigError
+
 
 _OUTPUT_FOLDERS = ("hdr", "unwrap", "fill", "field", "render", "export")
 _TEMP_NAME = re.compile(r"^\..+\.tmp\d+")
@@ -90,6 +92,19 @@ class WorkDir:
         return removed
 
     def ensure(self) -> None:
-        """Create the top-level folders (idempotent)."""
+        """Create the top-level folders (idempotent).
+
+        Raises
+        ------
+        ConfigError
+            A folder cannot be made (a file in its place, a read-only or virtual file
+            system such as /proc), naming ``paths.work`` and the folder.
+        """
         for sub in ("locks", "logs", *_OUTPUT_FOLDERS):
-            (self.root / sub).mkdir(parents=True, exist_ok=True)
+            folder = self.root / sub
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise ConfigError(f"paths.work: cannot create the folder {folder} ({exc.strerror}"
+                                  f"{': a file is in the way' if folder.exists() else ''}); fix "
+                                  "paths.work or what is in the way") from None

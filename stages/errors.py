@@ -51,6 +51,18 @@ def check_array(name: str, array, *, ndim: int | None = None, last: int | None =
     return arr
 
 
+def check_at_most(name: str, value, high: float) -> None:
+    """Raise :class:`InputError` naming ``name`` when ``value`` (a number, a tuple of numbers
+    or None) exceeds ``high`` in magnitude.
+
+    The upper bound of a setting: what the stage can do in a run (a bootstrap of 1e12
+    resamples would never finish), or what can be true (a sphere 1e30 pixels wide).
+    """
+    values = value if isinstance(value, (tuple, list)) else (value,)
+    if any(v is not None and not abs(v) <= high for v in values):
+        raise InputError(f"{name}: expected at most {high:g} in size, got {value!r}")
+
+
 def plan_for(field, plan, plan_type: type, prepare: Callable):
     """A render plan of ``field``: ``plan`` itself, checked to be the ``plan_type`` that
     ``prepare`` built from this very field (its ``field`` attribute), or ``prepare(field)``

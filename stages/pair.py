@@ -24,7 +24,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.errors import InputError
+from stages.errors import InputError, check_at_most
+
+
+#: Upper bounds of the pair settings: what the stage can do in a run (seconds, counts).
+PAIR_LIMITS = {"tolerance_s": 86400.0, "search_s": 7 * 86400.0, "offset_override_s": 7 * 86400.0,
+               "trend_window_s": 30 * 86400.0, "n_bootstrap": 10_000, "seed": 2**32 - 1}
+#: Most offsets on the search grid ((high - low) / step_s).
+MAX_SEARCH_STEPS = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -71,6 +78,12 @@ class PairParams:
             raise InputError(f"refine: expected 'pairs' or 'peak', got {self.refine!r}")
         if int(self.n_bootstrap) != self.n_bootstrap or self.n_bootstrap < 0:
             raise InputError(f"n_bootstrap: expected an integer >= 0, got {self.n_bootstrap!r}")
+        for name, high in PAIR_LIMITS.items():
+            check_at_most(name, getattr(self, name), high)
+        steps = (self.search_s[1] - self.search_s[0]) / self.step_s
+        if steps > MAX_SEARCH_STEPS:
+            raise InputError(f"step_s: {self.step_s!r} s makes {steps:.3g} offsets over search_s "
+                             f"{list(self.search_s)}, at most {MAX_SEARCH_STEPS} expected; use a coarser step")
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from stages.errors import InputError, check_array, plan_for
+from stages.errors import InputError, check_array, check_at_most, plan_for
 from stages.field import KernelField
 
 _PIXEL_CHUNK = 256  # pixels per parallel work item of a batch (amortises the accumulator)
@@ -49,6 +49,7 @@ class RenderParams:
         if isinstance(self.batch_size, bool) or int(self.batch_size) != self.batch_size \
                 or self.batch_size < 1:
             raise InputError(f"batch_size: expected an integer >= 1, got {self.batch_size!r}")
+        check_at_most("batch_size", self.batch_size, 4096)
 
 
 @dataclass(frozen=True)

@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 
 from stages.colour import luminance
-from stages.errors import InputError, check_array
+from stages.errors import InputError, check_array, check_at_most
 
 N_RAYS = 360
 _EDGE_PIXELS = 6000          # strongest edge pixels that vote for centres
@@ -86,6 +86,9 @@ class DetectParams:
             raise InputError(f"DetectParams.min_confidence: expected in [0, 1], got {self.min_confidence}")
         if not (math.isfinite(self.search_px) and self.search_px > 0):
             raise InputError(f"DetectParams.search_px: expected a finite number > 0, got {self.search_px}")
+        check_at_most("DetectParams.max_frames", self.max_frames, 10_000)
+        check_at_most("DetectParams.search_px", self.search_px, 1024.0)
+        check_at_most("DetectParams.seed", self.seed, 2**32 - 1)
 
 
 @dataclass(frozen=True)

@@ -38,12 +38,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.errors import InputError
+from stages.errors import InputError, check_at_most
 
 CAMERA_MODELS = ("orthographic", "perspective")
 # Newton iterations for the reflection angle: the residual falls below 1e-12 rad
 # after 5 from the orthographic start; 8 leaves a margin for D close to 1.
 _NEWTON_ITERATIONS = 8
+
+
+#: Largest probe image coordinate, radius and focal length, pixels (no camera is larger).
+MAX_PROBE_PX = 32768.0
 
 
 @dataclass(frozen=True)
@@ -93,6 +97,10 @@ class ProbeGeometry:
                 raise InputError(f"ProbeGeometry.{name}: must be finite, got {getattr(self, name)}")
         if self.radius <= 1:
             raise InputError(f"ProbeGeometry.radius: expected > 1 pixel, got {self.radius}")
+        for name in ("centre_x", "centre_y", "radius", "focal_px"):
+            check_at_most(f"ProbeGeometry.{name}", getattr(self, name), MAX_PROBE_PX)
+        for name in ("heading_deg", "tilt_deg"):
+            check_at_most(f"ProbeGeometry.{name}", getattr(self, name), 360.0)
         if not 0 < self.grazing_cutoff_deg <= 90:
             raise InputError("ProbeGeometry.grazing_cutoff_deg: expected in (0, 90], "
                              f"got {self.grazing_cutoff_deg}")

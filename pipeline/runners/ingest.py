@@ -45,20 +45,24 @@ from pipeline.atomic import atomic_directory
 from pipeline.catalog import CaptureRecord
 from pipeline.digests import files_digest
 from pipeline.errors import CatalogError, ConfigError, ImageFileError
-from pipeline.runners import ItemResult, RunContext, StageSummary, WorkItem, run_items
+from pipeline.runners import ItemResult, RunContext, StageSummary, WorkItem, params_hash, run_items
+from stages.errors import RelumeError
 
 log = logging.getLogger(__name__)
 
 STAGE = "ingest"
-CAMERAS = ("sky", "city")
+CAMERAS = captures.CAMERAS
 #: A bracket sidecar older than this with frames still missing is taken as it is, so that the
 #: hdr stage fails it naming the missing exposure (``relume status`` lists it; a frame that
 #: turns up later is used by ``relume run --retry-failed``).
 STUCK_BRACKET_S = 3600.0
 #: OS errors that stop the run instead of rejecting one file (as in :func:`run_items`).
 _STOP_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS)
-#: Two captures of one camera closer in time than this have "the same" timestamp.
-SAME_TIME_S = 1e-3
+#: Two captures of one camera closer in time than this have "the same" timestamp (EXIF times
+#: have whole seconds, so a bracket 0.5 s after a frame is the same moment).
+SAME_TIME_S = 0.999
+#: The stage's own parameters (hashed with each capture's camera settings).
+_PARAMS = {"stage": STAGE}
 
 
 @dataclass(frozen=True)
@@ -102,7 +106,7 @@ def run(ctx: RunContext) -> StageSummary:
         outcomes["unmatched"] += sum(scan.unmatched.values())
     _record_rejected(ctx, rejected)
     # Each camera's time settings are in its items' input hashes (see _timestamp_items).
-    summary = run_items(ctx, STAGE, _timestamp_items(ctx), {"stage": STAGE},
+    summary = run_items(ctx, STAGE, _timestamp_items(ctx), _PARAMS,
                         lambda item: _timestamp(ctx, item))
     summary.note = (f"{outcomes['new']} new, {outcomes['duplicate']} duplicate(s), "
                     f"{outcomes['pending']} still being written, {len(rejected)} rejected, "
@@ -260,21 +264,65 @@ def _timestamp_items(ctx: RunContext) -> list[WorkItem]:
 
 
 def _timestamp(ctx: RunContext, item: WorkItem) -> ItemResult:
+    """Time one capture; one capture per (camera, time): of two, the readable and complete one
+    is kept, and the loser is recorded as failed naming both files."""
     cap: CaptureRecord = item.payload
     cam = getattr(ctx.config.cameras, cap.camera)
     when, source = captures.capture_time(Path(cap.path), timezone=cam.timezone,
-                                         filename_pattern=cam.filename_time_pattern)
+                                         filename_pattern=cam.filename_time_pattern,
+                                         camera=cap.camera)
     posix = when.timestamp()
-    same = ctx.catalog.captures_near(cap.camera, posix, SAME_TIME_S, exclude=cap.key)
-    if same:
-        raise ImageFileError(f"{cap.path}: camera time {when.isoformat()} ({source}) is the same as "
-                             f"that of {same[0].path}; left out (which one is right is unknown, the "
-                             "first one catalogued is kept)")
+    rival = _rival(ctx, cap, posix)
+    lost = None
+    if rival is not None:
+        winner, loser, why = _same_time_winner(ctx, cap, rival)
+        lost = (loser, f"{loser.path}: camera time {when.isoformat()} ({source}) is that of "
+                       f"{winner.path}, which is kept: {why}")
+        if loser is cap:
+            raise ImageFileError(lost[1])
 
     def commit() -> None:
         ctx.catalog.set_capture_time(cap.key, posix, source)
+        if lost is not None:
+            loser, reason = lost
+            log.warning("%s: %s failed: %s", STAGE, loser.key, reason)
+            ctx.catalog.record_stage(STAGE, loser.key, "failed", input_hash=loser.content_hash,
+                                     params_hash=params_hash(_PARAMS, item), reason=reason,
+                                     run_id=ctx.run_id)
 
     return ItemResult(values={"timestamp_utc": posix, "time_source": source}, commit=commit)
+
+
+def _rival(ctx: RunContext, cap: CaptureRecord, posix: float) -> CaptureRecord | None:
+    """The timestamped capture of ``cap``'s camera at the same time (within :data:`SAME_TIME_S`)."""
+    for other in ctx.catalog.captures_near(cap.camera, posix, SAME_TIME_S, exclude=cap.key):
+        record = ctx.catalog.stage_record(STAGE, other.key)
+        if record is not None and record.status == "done":
+            return other
+    return None
+
+
+def _same_time_winner(ctx: RunContext, a: CaptureRecord,
+                      b: CaptureRecord) -> tuple[CaptureRecord, CaptureRecord, str]:
+    """``(winner, loser, why)`` of two captures of one camera at the same time: a capture that
+    reads whole beats one that does not; of two alike, the smaller key (never arrival order)."""
+    problems = {c.key: _unreadable(ctx, c) for c in (a, b)}
+    if (problems[a.key] is None) != (problems[b.key] is None):
+        winner, loser = (a, b) if problems[a.key] is None else (b, a)
+        return winner, loser, f"this file is unreadable ({problems[loser.key]})"
+    winner, loser = sorted((a, b), key=lambda c: c.key)
+    state = "both read whole" if problems[a.key] is None else "neither reads whole"
+    return winner, loser, (f"{state}; one capture per camera and time, the one of smaller "
+                           f"catalog key ({winner.key}) is kept")
+
+
+def _unreadable(ctx: RunContext, cap: CaptureRecord) -> str | None:
+    """Why a capture does not read as whole HDR radiance (None if it does)."""
+    try:
+        captures.read_capture(Path(cap.path), bracket=ctx.params.bracket[cap.camera])
+    except RelumeError as exc:
+        return str(exc)
+    return None
 
 
 # -- the demo site -------------------------------------------------------------------

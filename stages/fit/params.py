@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.errors import InputError
+from stages.errors import InputError, check_at_most
 from stages.field import KernelField
 
 #: Split-selection strategies of §5.2, by name.
@@ -27,6 +27,11 @@ def validate_method(name: str, value: str, allowed: tuple[str, ...]) -> str:
     if value not in allowed:
         raise InputError(f"{name}: unknown method {value!r}; expected one of {', '.join(allowed)}")
     return value
+
+
+#: Upper bounds of the fit settings (the paper uses 25 kernels and a few passes).
+FIT_LIMITS = {"kernels": 1024, "tolerance": 1.0, "correction_threshold": 1e3,
+              "correction_iterations": 100, "refine_passes": 100, "seed": 2**32 - 1}
 
 
 @dataclass(frozen=True)
@@ -103,6 +108,8 @@ class FitParams:
                 f"correction_iterations: expected an integer >= 0, got {self.correction_iterations!r}")
         if int(self.refine_passes) != self.refine_passes or self.refine_passes < 0:
             raise InputError(f"refine_passes: expected an integer >= 0, got {self.refine_passes!r}")
+        for name, high in FIT_LIMITS.items():
+            check_at_most(name, getattr(self, name), high)
 
 
 @dataclass(frozen=True)

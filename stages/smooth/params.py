@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.errors import InputError
+from stages.errors import InputError, check_at_most
 from stages.fit.params import validate_method
 
 #: Which part of the sphere the cells cover, by name.
@@ -24,6 +24,12 @@ def _check_positive(name: str, value) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
             or not np.isfinite(value) or value <= 0:
         raise InputError(f"{name}: expected a finite number > 0, got {value!r}")
+
+
+#: Upper bounds of the smooth model's settings (cells of a 4096-row map, a usable basis).
+SMOOTH_LIMITS = {"cell_rows": 1024, "cell_cols": 2048, "rank": 4096, "lambdas": 1e6, "lam": 1e6,
+                 "ridge": 1.0, "cv_blocks": 100, "sharp_window": 64, "sharp_factor": 1e6,
+                 "seed": 2**32 - 1}
 
 
 @dataclass(frozen=True)
@@ -105,3 +111,5 @@ class SmoothParams:
         if self.sharp_max_fraction > 1:
             raise InputError(f"sharp_max_fraction: expected a share in (0, 1], got {self.sharp_max_fraction!r}")
         _check_int("seed", self.seed, 0)
+        for name, high in SMOOTH_LIMITS.items():
+            check_at_most(name, getattr(self, name), high)
