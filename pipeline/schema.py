@@ -76,15 +76,13 @@ class _Strict(BaseModel):
         if isinstance(data, dict):
             for key, value in data.items():
                 if _too_large(value):
-                    raise ValueError(f"{key}: expected numbers of at most {MAX_CONFIG_NUMBER:g} in "
-                                     f"size, got {value!r}")
+                    raise ValueError(f"{key}: expected numbers of at most {MAX_CONFIG_NUMBER:g} in size")
         return data
 
 
 def _too_large(value: Any) -> bool:
-    """True when ``value`` is, or a list or mapping holds, a number over :data:`MAX_CONFIG_NUMBER`."""
-    if isinstance(value, dict):
-        return any(_too_large(v) for v in value.values())
+    """True when ``value`` is, or a list holds, a number over :data:`MAX_CONFIG_NUMBER` (a
+    mapping is a section: it checks its own)."""
     if isinstance(value, (list, tuple)):
         return any(_too_large(v) for v in value)
     return isinstance(value, (int, float)) and not isinstance(value, bool) and \

@@ -1,0 +1,90 @@
+"""Issue 18 items 1, 6 and 7: captures that stopped ingest, took a good frame's place or
+passed silently. One real ``relume run --to hdr`` (subprocess, real SQLite catalog) over
+good captures and each bad one: every bad file is named with its reason, every good
+capture is taken, nothing stops the batch.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import OpenImageIO as oiio
+
+from pipeline.catalog import Catalog
+from tests.test_bad_inputs import OLD, SIZE, _exr, _frames, _relume, _sidecar, _site, _tif
+
+
+def _mixed_exr(path):
+    spec = oiio.ImageSpec(SIZE[1], SIZE[0], 3, oiio.FLOAT)
+    spec.channelformats = (oiio.TypeDesc("half"), oiio.TypeDesc("float"), oiio.TypeDesc("uint"))
+    spec.attribute("DateTime", "2026:06:01 11:30:00")
+    out = oiio.ImageOutput.create(str(path))
+    out.open(str(path), spec)
+    out.write_image(np.ones((*SIZE, 3), np.float32))
+    out.close()
+    return path
+
+
+def _bracket(folder, stem, *, time_utc="2026-06-01T12:40:00+00:00", **extra):
+    for k in range(2):
+        _tif(folder / f"{stem}_e{k}.tif")
+    return _sidecar(folder / f"{stem}.bracket.json", _frames(stem), time_utc=time_utc, **extra)
+
+
+def test_bad_captures_are_named_and_good_ones_kept(tmp_path):
+    sky, city = tmp_path / "inbox" / "sky", tmp_path / "inbox" / "city"
+    for d in (sky, city):
+        d.mkdir(parents=True)
+    good = {"s0": _exr(sky / "s0.exr", when="2026:06:01 12:10:00"),
+            "c0": _exr(city / "c0.exr", when="2026:06:01 12:00:00"),
+            "c1": _exr(city / "c1.exr", np.random.default_rng(0).uniform(1, 2, (64, 96, 3)).astype(np.float32),
+                       when="2026:06:01 12:01:00"),  # large enough that a cut leaves the header whole
+            "br": _bracket(sky, "br")}
+    whole = good["c1"].read_bytes()
+    copy = city / "a_copy_of_c1.exr"  # its key may sort first: arrival or key order must not decide
+    copy.write_bytes(whole[: len(whole) * 2 // 3])
+    same_second = _bracket(sky, "same_second", time_utc="2026-06-01T12:40:00.400+00:00")
+    bad = {  # file -> what its reason must say
+        _bracket(sky, "bigint"): "5001 characters",
+        _bracket(sky, "iso_nan"): "iso",
+        _bracket(sky, "iso_neg"): "iso",
+        _bracket(sky, "devts_neg", device_timestamp_s=-5): "device_timestamp_s",
+        _bracket(sky, "cam_num", camera=3): "camera",
+        _bracket(sky, "cam_other", camera="city"): "city",
+        _mixed_exr(city / "mixed.exr"): "mixed",
+        copy: str(good["c1"]),
+    }
+    text = (sky / "bigint.bracket.json").read_text()
+    (sky / "bigint.bracket.json").write_text(text.replace('"iso": null', "").replace(
+        '"frames": [', '"iso": ' + "9" * 5001 + ', "frames": ['))
+    for stem, iso in (("iso_nan", "NaN"), ("iso_neg", "-100")):
+        doc = json.loads((sky / f"{stem}.bracket.json").read_text())
+        doc["frames"][0]["iso"] = 0
+        (sky / f"{stem}.bracket.json").write_text(json.dumps(doc).replace('"iso": 0', f'"iso": {iso}'))
+    for p in sky.iterdir():
+        os.utime(p, (OLD, OLD))
+    for p in city.iterdir():
+        os.utime(p, (OLD, OLD))
+
+    cfg = _site(tmp_path)
+    run = _relume("run", str(cfg), "--to", "hdr", "--no-progress")
+    status = _relume("status", str(cfg), "--all-failures")
+    assert run.returncode == 0 and status.returncode == 0, run.stderr[-3000:]
+    assert "Traceback" not in run.stderr + run.stdout + status.stdout
+    lines = status.stdout.splitlines()
+    for path, says in bad.items():
+        told = [ln for ln in lines if str(path) in ln]
+        assert told and any(says in ln for ln in told), (path, says, told)
+    with Catalog.open(tmp_path / "work" / "catalog.sqlite") as cat:
+        done = {cat.capture(k).path for k, r in cat.stage_records("hdr").items() if r.status == "done"}
+        ingest = {cat.capture(k).path: r for k, r in cat.stage_records("ingest").items()}
+    assert {str(p) for p in good.values()} - {str(good["br"])} <= done
+    # one capture per camera and time: of the two brackets in one second, one is kept, the
+    # other failed naming both
+    pair = [str(good["br"]), str(same_second)]
+    kept = [p for p in pair if p in done]
+    assert len(kept) == 1
+    lost = ingest[next(p for p in pair if p not in kept)]
+    assert lost.status == "failed" and all(p in lost.reason for p in pair), lost.reason
