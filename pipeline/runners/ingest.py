@@ -23,8 +23,11 @@ Two steps, each safe to interrupt:
    adds a capture twice; arrival order does not matter.
 2. **Timestamp** (through :func:`~pipeline.runners.run_items`): each capture's camera
    time from its metadata, sidecar or filename pattern (:mod:`pipeline.captures`), in
-   the camera's time zone; a capture without one fails with the reason. Changing a
-   camera's time settings re-reads every capture of that camera.
+   the camera's time zone; a capture without one fails with the reason. One capture per
+   camera and time (within :data:`SAME_TIME_S`): of two, the one that reads whole is kept
+   (of two alike, the smaller catalog key; never arrival order) and the other fails with a
+   reason naming both files. Changing a camera's time settings re-reads every capture of
+   that camera.
 
 Raw captures are only ever read.
 """
