@@ -1,8 +1,10 @@
-"""Bounded reads of files relume did not write itself: bracket sidecars, downloaded field stores.
+"""Bounded reads of files relume did not write itself: bracket sidecars, configs, downloaded
+field stores.
 
 Every read here is limited before it starts: regular files only (a FIFO or ``/dev/zero`` is
 refused on the open descriptor, never read), a size limit on the file, a nesting limit on
-JSON, and for a numpy ``.npz`` file the declared dtype, shape and uncompressed size of each
+JSON, number literals of at most :data:`MAX_NUMBER_CHARS` characters (a 5,000-digit
+integer would raise the interpreter's int-conversion limit), and for a numpy ``.npz`` file the declared dtype, shape and uncompressed size of each
 member checked against what the caller expects before any member is decompressed. Each
 function raises the error type its caller names (the file's kind: :class:`ImageFileError`
 for captures, :class:`FieldFormatError` for field stores), with the file in the message.
@@ -23,6 +25,9 @@ import numpy as np
 
 from stages.errors import RelumeError
 
+#: Longest number literal accepted (characters): a float64 needs at most 24, so a longer one
+#: is no measurement, only a way to make the parser work hard.
+MAX_NUMBER_CHARS = 40
 #: Declared (dtype, shape) of each member of an ``.npz`` file, by array name.
 NpzDeclared = dict[str, tuple[np.dtype, tuple[int, ...]]]
 #: Bytes of an ``.npy`` member's header read before its shape is known (numpy's own limit).
@@ -95,17 +100,33 @@ def _no_constant(name: str) -> None:
     raise ValueError(f"{name} is not JSON")
 
 
+def number_text(text: str) -> str:
+    """``text``, a number literal, if it is at most :data:`MAX_NUMBER_CHARS` long.
+
+    Raises
+    ------
+    ValueError
+        For a longer literal, naming its length.
+    """
+    if len(text) > MAX_NUMBER_CHARS:
+        raise ValueError(f"a number of {len(text)} characters (at most {MAX_NUMBER_CHARS} expected)")
+    return text
+
+
 def parse_json(text: str | bytes, max_depth: int, error: type[RelumeError], where: str) -> Any:
     """Parse standard JSON (no ``NaN`` or ``Infinity``) of at most ``max_depth`` levels of
-    nesting; ``where`` (a file, an array of a file) names it in the message.
+    nesting and number literals of at most :data:`MAX_NUMBER_CHARS` characters; ``where``
+    (a file, an array of a file) names it in the message.
 
     Raises
     ------
     error
-        Not UTF-8 JSON, or nested too deeply.
+        Not UTF-8 JSON, a number too long, or nested too deeply.
     """
     try:
-        data = json.loads(text, parse_constant=_no_constant)
+        data = json.loads(text, parse_constant=_no_constant,
+                          parse_int=lambda t: int(number_text(t)),
+                          parse_float=lambda t: float(number_text(t)))
     except (UnicodeDecodeError, ValueError) as exc:  # JSONDecodeError is a ValueError
         raise error(f"{where}: unreadable or not JSON ({exc})") from None
     except RecursionError:

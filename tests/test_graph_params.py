@@ -1,6 +1,7 @@
 """The declared stage graph and the one parameter route (issue 13): stage parameter types in
 stages/ -> config sections, CLI flags and hashes; reads checked against the declarations."""
 
+import copy
 import dataclasses
 import inspect
 import logging
@@ -92,7 +93,7 @@ def test_renamed_keys_are_read_with_a_deprecation_message(tmp_path, caplog, sect
     assert (list(got) if isinstance(got, tuple) else got) == value
     assert f"{section}.{old} is deprecated; use {section}.{new}" in caplog.text
     with pytest.raises(ConfigError, match=f"keep {section}.{new} only"):
-        _config(tmp_path, **{section: {old: value, new: value}})
+        _config(tmp_path, **{section: {old: value, new: copy.deepcopy(value)}})  # no YAML alias
 
 
 def test_the_smooth_model_takes_no_seed_and_old_configs_still_load(tmp_path, caplog):
