@@ -380,5 +380,5 @@ def test_a_store_with_a_window_outside_the_map_is_refused(fitted, tmp_path):
         arrays = {k: data[k] for k in data.files}
     arrays["sharp_origin"][0, 0] = -1                       # a negative texel row
     np.savez(tile, **arrays)
-    with pytest.raises(FieldFormatError, match="sharp.origin rows"):
+    with pytest.raises(FieldFormatError, match="windows on the 32x16 map|sharp.origin rows"):
         load_field(path)

@@ -259,6 +259,62 @@ def _best_texels(lum, centred, row_lo, row_hi, col_lo, col_n, skip_lo, skip_hi, 
                     out[p, 1] = c
 
 
+@numba.njit(parallel=True, cache=True, fastmath=FASTMATH)
+def _best_texels_by_block(lum, pix, starts, row_lo, row_hi, col_lo, col_n, same_cell, out, out_fold):
+    """:func:`_best_texels` for every frame set at once, from per-block sums: out[p] over all
+    frames, and out_fold[p, b] over the frames outside block b where ``same_cell[p, b]``
+    (the fold's search area is the all-frames one; others are left as they are).
+
+    ``pix`` (k, N) is each pixel's luminance (not centred); the correlation over a frame
+    set S is ``(A - P T / n) / sqrt(Q - T^2 / n)`` (up to the pixel's own positive norm,
+    which does not change the argmax) from sums over S of ``lum * pix`` (A), ``pix`` (P),
+    ``lum`` (T) and ``lum^2`` (Q), each the total less the held block's."""
+    width, n = lum.shape[1], lum.shape[2]
+    n_blocks = starts.shape[0] - 1
+    for p in numba.prange(out.shape[0]):
+        pb = np.zeros(n_blocks)
+        ab = np.empty(n_blocks)
+        tb = np.empty(n_blocks)
+        qb = np.empty(n_blocks)
+        best = np.zeros(n_blocks + 1)
+        found = np.zeros(n_blocks + 1, np.bool_)
+        for b in range(n_blocks):
+            for i in range(starts[b], starts[b + 1]):
+                pb[b] += pix[p, i]
+        p_tot = pb.sum()
+        for r in range(row_lo[p], row_hi[p]):
+            for j in range(col_n[p]):
+                c = (col_lo[p] + j) % width
+                for b in range(n_blocks):
+                    a, t, q = 0.0, 0.0, 0.0
+                    for i in range(starts[b], starts[b + 1]):
+                        x = np.float64(lum[r, c, i])
+                        a += x * pix[p, i]
+                        t += x
+                        q += x * x
+                    ab[b], tb[b], qb[b] = a, t, q
+                a_tot, t_tot, q_tot = ab.sum(), tb.sum(), qb.sum()
+                for b in range(-1, n_blocks):
+                    if b >= 0 and not same_cell[p, b]:
+                        continue
+                    m = n if b < 0 else n - (starts[b + 1] - starts[b])
+                    a_s = a_tot if b < 0 else a_tot - ab[b]
+                    t_s = t_tot if b < 0 else t_tot - tb[b]
+                    q_s = q_tot if b < 0 else q_tot - qb[b]
+                    p_s = p_tot if b < 0 else p_tot - pb[b]
+                    spread = q_s - t_s * t_s / m
+                    score = ((a_s - p_s * t_s / m) / np.sqrt(spread)
+                             if spread > _FLAT_TEXEL * q_tot else 0.0)
+                    k = b + 1
+                    if not found[k] or score > best[k]:
+                        found[k] = True
+                        best[k] = score
+                        if b < 0:
+                            out[p, 0], out[p, 1] = r, c
+                        else:
+                            out_fold[p, b, 0], out_fold[p, b, 1] = r, c
+
+
 @numba.njit(cache=True, fastmath=FASTMATH)
 def _window_rows(power, f, row0, col0, window, c, X):
     """X[k, i] = f[i] x the power in channel c of window texel k (row-major from (row0, col0),
@@ -422,16 +478,36 @@ def _centred_unit(values: np.ndarray, train: np.ndarray) -> np.ndarray:
     return out
 
 
-def _windows(grid: CellGrid, cells: np.ndarray, tables: TrainingTexels, obs: np.ndarray,
-             window: int, held: int) -> np.ndarray:
-    """(k, 2) int32 first texel (row, column) of each pixel's window (step 2), chosen on the
-    frames outside block ``held`` alone (-1: every frame); ``cells`` (N, n_cells, 3) and
-    ``obs`` (k, 3, N) with frames in ``tables.order``."""
-    band, width = tables.lum.shape[:2]
-    train = _training_frames(tables.starts, held)
-    centred = _centred_unit(obs.sum(axis=1).T, train)                        # (N, k)
-    cell_lum = _centred_unit(cells.sum(axis=2), train)                       # (N, n_cells)
-    best_cell = (centred.T @ cell_lum).argmax(axis=1)                        # (k,)
+def _best_cells(grid: CellGrid, cells: np.ndarray, pix: np.ndarray, starts: np.ndarray
+                ) -> np.ndarray:
+    """(k, n_blocks + 1) int64 each pixel's best-correlated cell over every frame (column 0)
+    and over the frames outside each block (column b + 1), from per-block products: one
+    pass over the frames in all (``pix`` (k, N) luminance, frames in block order)."""
+    lum = cells.sum(axis=2)                                                  # (N, n_cells)
+    n = lum.shape[0]
+    blocks = [slice(int(starts[b]), int(starts[b + 1])) for b in range(len(starts) - 1)]
+    a_b = [pix[:, s] @ lum[s] for s in blocks]                               # (k, n_cells) each
+    p_b = [pix[:, s].sum(axis=1) for s in blocks]
+    t_b = [lum[s].sum(axis=0) for s in blocks]
+    q_b = [(lum[s] ** 2).sum(axis=0) for s in blocks]
+    a_tot, p_tot, t_tot, q_tot = sum(a_b), sum(p_b), sum(t_b), sum(q_b)
+    out = np.empty((pix.shape[0], len(blocks) + 1), np.int64)
+    for k, b in enumerate([None, *range(len(blocks))]):
+        if b is None:
+            a, p, t, q, m = a_tot, p_tot, t_tot, q_tot, n
+        else:
+            a, p, t, q = a_tot - a_b[b], p_tot - p_b[b], t_tot - t_b[b], q_tot - q_b[b]
+            m = n - (blocks[b].stop - blocks[b].start)
+        spread = q - t * t / m
+        flat = ~(spread > _FLAT_TEXEL * np.maximum(q_tot, np.finfo(float).tiny))
+        score = (a - np.outer(p, t) / m) / np.sqrt(np.where(flat, 1.0, spread))
+        score[:, flat] = 0.0
+        out[:, k] = score.argmax(axis=1)
+    return out
+
+
+def _search_area(grid: CellGrid, best_cell: np.ndarray, width: int):
+    """Rows [lo, hi) and columns lo + [0, n) (wrapping) of the 3 x 3 cells round each best cell."""
     rows, cols = best_cell // grid.cols, best_cell % grid.cols
     re, ce = np.asarray(grid.row_edges), np.asarray(grid.col_edges)
     row_lo = re[np.maximum(rows - 1, 0)]
@@ -439,15 +515,54 @@ def _windows(grid: CellGrid, cells: np.ndarray, tables: TrainingTexels, obs: np.
     col_lo = ce[(cols - 1) % grid.cols]
     col_n = np.where(grid.cols >= 3, (ce[(cols + 2) % grid.cols] - col_lo) % width, width)
     col_n = np.where(col_n == 0, width, col_n)
-    skip = (0, 0) if held < 0 else (int(tables.starts[held]), int(tables.starts[held + 1]))
-    best = np.zeros((obs.shape[0], 2), np.int64)
-    _best_texels(tables.lum, np.ascontiguousarray(centred.T), row_lo.astype(np.int64),
-                 row_hi.astype(np.int64), col_lo.astype(np.int64), col_n.astype(np.int64),
-                 *skip, best)
+    return tuple(np.ascontiguousarray(a, np.int64) for a in (row_lo, row_hi, col_lo, col_n))
+
+
+def _origins(best: np.ndarray, window: int, band: int, width: int) -> np.ndarray:
+    """First texel (row, column) of the windows centred on ``best`` texels (..., 2)."""
     origin = np.empty_like(best)
-    origin[:, 0] = np.clip(best[:, 0] - window // 2, 0, band - window)
-    origin[:, 1] = (best[:, 1] - window // 2) % width
+    origin[..., 0] = np.clip(best[..., 0] - window // 2, 0, band - window)
+    origin[..., 1] = (best[..., 1] - window // 2) % width
     return origin.astype(np.int32)
+
+
+def _windows(grid: CellGrid, cells: np.ndarray, tables: TrainingTexels, obs: np.ndarray,
+             window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each pixel's window (step 2), chosen on every frame and, for its leave-one-block-out
+    check, on the frames outside each block alone; ``cells`` (N, n_cells, 3) and ``obs``
+    (k, 3, N) with frames in ``tables.order``.
+
+    Returns
+    -------
+    origin : (k, 2) int32 first texel (row, column) of the window chosen on every frame.
+    fold_origin : (k, n_blocks, 2) int32 the same chosen without block b.
+
+    Every frame set's sums come from one pass over the frames split by block
+    (:func:`_best_cells`, :func:`_best_texels_by_block`); a fold whose best cell differs
+    from the all-frames one has its texels searched again round its own cell.
+    """
+    band, width = tables.lum.shape[:2]
+    starts = tables.starts
+    n_blocks = len(starts) - 1
+    pix = np.ascontiguousarray(obs.sum(axis=1))                              # (k, N)
+    cell_of = _best_cells(grid, cells, pix, starts)                          # (k, B + 1)
+    same = np.ascontiguousarray(cell_of[:, 1:] == cell_of[:, :1])
+    best = np.zeros((len(pix), 2), np.int64)
+    fold_best = np.zeros((len(pix), n_blocks, 2), np.int64)
+    _best_texels_by_block(tables.lum, pix, starts, *_search_area(grid, cell_of[:, 0], width), same,
+                          best, fold_best)
+    for b in range(n_blocks):  # folds whose best cell moved: their own search area
+        moved = np.flatnonzero(~same[:, b])
+        if not len(moved):
+            continue
+        train = _training_frames(starts, b)
+        centred = _centred_unit(pix[moved].T, train)
+        found = np.zeros((len(moved), 2), np.int64)
+        _best_texels(tables.lum, np.ascontiguousarray(centred.T),
+                     *_search_area(grid, cell_of[moved, b + 1], width),
+                     int(starts[b]), int(starts[b + 1]), found)
+        fold_best[moved, b] = found
+    return _origins(best, window, band, width), np.ascontiguousarray(_origins(fold_best, window, band, width))
 
 
 def refine_sharp(basis: SmoothBasis, cells: np.ndarray, tables: TrainingTexels,
@@ -495,10 +610,7 @@ def _refine_chunk(basis, cells, tables, obs_all, coeffs, scale, cand, window):
     obs = np.ascontiguousarray(obs_all[:, cand][order].transpose(1, 2, 0), dtype=np.float64)  # (k, 3, N)
     smooth = np.ascontiguousarray(
         _smooth_prediction(basis, cells, coeffs[cand], scale[cand])[order].transpose(1, 2, 0))
-    origin = _windows(basis.grid, cells[order], tables, obs, window, -1)
-    fold_origin = np.ascontiguousarray(np.stack(
-        [_windows(basis.grid, cells[order], tables, obs, window, held)
-         for held in range(len(tables.starts) - 1)], axis=1))                # (k, n_blocks, 2)
+    origin, fold_origin = _windows(basis.grid, cells[order], tables, obs, window)
     m = window * window + 1
     weights = np.zeros((len(cand), 3, m))
     cv_sharp = np.zeros(len(cand))
