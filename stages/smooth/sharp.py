@@ -486,18 +486,17 @@ def _best_cells(grid: CellGrid, cells: np.ndarray, pix: np.ndarray, starts: np.n
     lum = cells.sum(axis=2)                                                  # (N, n_cells)
     n = lum.shape[0]
     blocks = [slice(int(starts[b]), int(starts[b + 1])) for b in range(len(starts) - 1)]
-    a_b = [pix[:, s] @ lum[s] for s in blocks]                               # (k, n_cells) each
-    p_b = [pix[:, s].sum(axis=1) for s in blocks]
-    t_b = [lum[s].sum(axis=0) for s in blocks]
-    q_b = [(lum[s] ** 2).sum(axis=0) for s in blocks]
-    a_tot, p_tot, t_tot, q_tot = sum(a_b), sum(p_b), sum(t_b), sum(q_b)
+    a_tot, p_tot = pix @ lum, pix.sum(axis=1)                                # (k, n_cells), (k,)
+    t_tot, q_tot = lum.sum(axis=0), (lum ** 2).sum(axis=0)
     out = np.empty((pix.shape[0], len(blocks) + 1), np.int64)
-    for k, b in enumerate([None, *range(len(blocks))]):
-        if b is None:
+    for k, held in enumerate([None, *blocks]):  # each block's product once: one pass in all
+        if held is None:
             a, p, t, q, m = a_tot, p_tot, t_tot, q_tot, n
         else:
-            a, p, t, q = a_tot - a_b[b], p_tot - p_b[b], t_tot - t_b[b], q_tot - q_b[b]
-            m = n - (blocks[b].stop - blocks[b].start)
+            a = a_tot - pix[:, held] @ lum[held]
+            p = p_tot - pix[:, held].sum(axis=1)
+            t, q = t_tot - lum[held].sum(axis=0), q_tot - (lum[held] ** 2).sum(axis=0)
+            m = n - (held.stop - held.start)
         spread = q - t * t / m
         flat = ~(spread > _FLAT_TEXEL * np.maximum(q_tot, np.finfo(float).tiny))
         score = (a - np.outer(p, t) / m) / np.sqrt(np.where(flat, 1.0, spread))
