@@ -697,7 +697,8 @@ def apply_sharp(sharp: SharpPixels, texels: np.ndarray, out: np.ndarray) -> None
     Parameters
     ----------
     sharp : SharpPixels with image indices (checked by :func:`check_sharp`).
-    texels : (F, band, 2h, 3) float32 texel powers of the F lights (:func:`texel_powers`).
+    texels : (F, band, 2h, 3) float32 texel powers of the F lights (:func:`texel_powers`),
+        any strides (e.g. a transposed view of :attr:`TrainingTexels.power`: not copied).
     out : (F, P, 3) float32, the smooth render of the F lights (clipped at 0), P pixels;
         each refined pixel becomes ``gain * out + sum weights * texels`` (>= 0).
 
@@ -711,10 +712,11 @@ def apply_sharp(sharp: SharpPixels, texels: np.ndarray, out: np.ndarray) -> None
         raise InputError(f"out: expected an (F, P, 3) float32 array, got "
                          f"{getattr(out, 'shape', type(out).__name__)} {getattr(out, 'dtype', '')}")
     texels = check_array("texels", texels, ndim=4, last=3)
+    if texels.dtype != np.float32:
+        texels = texels.astype(np.float32)
     if texels.shape[0] != out.shape[0]:
         raise InputError(f"texels: expected {out.shape[0]} frames to match out, got shape {texels.shape}")
     check_sharp(sharp, out.shape[1], texels.shape[1], texels.shape[2])
     if not sharp.count:
         return
-    _apply(sharp.pixels, sharp.origin, sharp.weights, sharp.gain, sharp.window,
-           np.ascontiguousarray(texels, np.float32), out)
+    _apply(sharp.pixels, sharp.origin, sharp.weights, sharp.gain, sharp.window, texels, out)

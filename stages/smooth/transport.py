@@ -31,15 +31,14 @@ class SmoothTables:
 
     Attributes
     ----------
-    sky : SkyTables of the training maps.
-    train_texels : (N, band, 2h, 3) float32 texel powers of the training maps (scoring
-        sharp pixels), or None with the sharp refinement off.
+    sky : SkyTables of the training maps (their texel powers, frames last in fold order,
+        also score the training frames: no second copy).
     scored_cells : (F, n_cells, 3) float64 cell integrals of the scored maps.
-    scored_texels : (F, band, 2h, 3) float32 or None, as ``train_texels``.
+    scored_texels : (F, band, 2h, 3) float32 texel powers of the scored maps, or None with
+        the sharp refinement off.
     """
 
     sky: SkyTables
-    train_texels: np.ndarray | None
     scored_cells: np.ndarray
     scored_texels: np.ndarray | None
 
@@ -78,14 +77,17 @@ class SmoothTransport(TransportModel):
     def sky_tables(self, params: SmoothParams, train: Iterable[np.ndarray], n_train: int,
                    scored: Iterable[np.ndarray], n_scored: int, map_height: int,
                    groups: np.ndarray | None) -> SmoothTables:
-        train_texels = _texel_stack(n_train, map_height, params)
-        kept = _keeping_texels(train, train_texels, params, map_height)
-        sky = sky_tables(kept, n_train, map_height, params, groups)
-        scored_texels = _texel_stack(n_scored, map_height, params)
+        sky = sky_tables(train, n_train, map_height, params, groups)
+        scored_texels = None
+        if params.sharp_window:
+            band = int(sky.grid.row_edges[-1])
+            scored_texels = np.empty((n_scored, band, 2 * map_height, 3), np.float32)
         scored_cells = np.empty((n_scored, sky.grid.n_cells, 3))
-        for i, light in enumerate(_keeping_texels(scored, scored_texels, params, map_height)):
+        for i, light in enumerate(scored):
             scored_cells[i] = cell_integrals(light[None], sky.grid)[0]
-        return SmoothTables(sky, train_texels, scored_cells, scored_texels)
+            if scored_texels is not None:
+                scored_texels[i] = texel_powers(light[None], sky.grid)[0]
+        return SmoothTables(sky, scored_cells, scored_texels)
 
     def needs_image_pass(self, params: SmoothParams) -> bool:
         return True
@@ -114,7 +116,9 @@ class SmoothTransport(TransportModel):
 
     @staticmethod
     def _with_scoring(fit: SharedFit, tables: SmoothTables) -> SmoothShared:
-        return SmoothShared(fit, tables, project_cells(fit.basis, tables.sky.cells),
+        texels = tables.sky.texels
+        order = np.arange(len(tables.sky.cells)) if texels is None else texels.order
+        return SmoothShared(fit, tables, project_cells(fit.basis, tables.sky.cells[order]),
                             project_cells(fit.basis, tables.scored_cells))
 
     def fit_tile(self, shared: SmoothShared, observations: np.ndarray, mask: np.ndarray,
@@ -128,10 +132,18 @@ class SmoothTransport(TransportModel):
         params = shared.fit.params
         field = assemble_field(shared.fit.basis, result.height, result.width, result.coeffs,
                                result.scale, [result.sharp], params.sharp_window)
-        v = shared.v_scored if scored else shared.v_train
-        texels = shared.tables.scored_texels if scored else shared.tables.train_texels
-        out = render_projected(field, v, lambda f0, f1: texels[f0:f1])
-        return out.reshape(len(v), result.height, result.width, 3)
+        if scored:
+            texels = shared.tables.scored_texels
+            out = render_projected(field, shared.v_scored, lambda f0, f1: texels[f0:f1])
+            return out.reshape(len(shared.v_scored), result.height, result.width, 3)
+        # training frames in the texel tables' fold order (a view of their frames-last
+        # table, not a copy), put back in training order
+        train = shared.tables.sky.texels
+        frames_first = None if train is None else train.power.transpose(3, 0, 1, 2)
+        out = render_projected(field, shared.v_train, lambda f0, f1: frames_first[f0:f1])
+        if train is not None:
+            out = out[np.argsort(train.order)]
+        return out.reshape(len(shared.v_train), result.height, result.width, 3)
 
     def write_tile(self, store, key: tuple[int, int], result: SmoothTile) -> None:
         store.write_smooth_tile(key, result.coeffs, result.scale, result.error, result.sharp)
@@ -155,27 +167,3 @@ class SmoothTransport(TransportModel):
         return (f"smooth: rank {facts['rank']} over {facts['cells']} sky cells, lambda "
                 f"{facts['lam']:.3g} (cross-validated: {curve}); {facts['sharp_pixels']} sharp "
                 "pixels refined at texel resolution")
-
-
-def _texel_stack(n: int, map_height: int, params: SmoothParams) -> np.ndarray | None:
-    """An empty (n, band, 2h, 3) float32 texel-power stack (None with refinement off)."""
-    if not params.sharp_window:
-        return None
-    from stages.smooth.grid import cell_grid
-
-    band = int(cell_grid(map_height, params).row_edges[-1])
-    return np.empty((n, band, 2 * map_height, 3), np.float32)
-
-
-def _keeping_texels(lights: Iterable[np.ndarray], out: np.ndarray | None, params: SmoothParams,
-                    map_height: int) -> Iterable[np.ndarray]:
-    """The maps as they come, their texel powers written into ``out`` on the way."""
-    if out is None:
-        yield from lights
-        return
-    from stages.smooth.grid import cell_grid
-
-    grid = cell_grid(map_height, params)
-    for i, light in enumerate(lights):
-        out[i] = texel_powers(np.asarray(light)[None], grid)[0]
-        yield light

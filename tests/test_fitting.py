@@ -1,0 +1,134 @@
+"""The one fit orchestration (pipeline.fitting): a fit streamed from the training stack equals
+the in-memory fit of the same frames, for both models; its training and held-out errors,
+summed tile by tile, equal the relit errors of the assembled field; new frames are appended
+to the stack and the refit equals a fresh one; a corrupt chunk stops the fit by name."""
+
+import numpy as np
+import pytest
+
+from pipeline.errors import StackError
+from pipeline.fieldstore import FieldStore
+from pipeline.fitting import fit_arrays, fit_stack, plan_blocks, write_stack
+from pipeline.trainstack import TrainingStack
+from stages.fit import FitParams, fit_field
+from stages.metrics import relit_errors
+from stages.smooth import SmoothParams, fit_smooth
+from stages.transport import model_named
+
+#: One float16 step near 1: coefficients are stored as float16 of their value / scale.
+FLOAT16_ULP = 2.0 ** -10
+#: Errors summed per tile against the whole field's relit errors (float64 sums, other order).
+ERROR_RTOL = 1e-6
+N, HELD, H, W, MAP_H = 30, 6, 13, 11, 8
+SMOOTH = SmoothParams(cell_rows=2, cell_cols=8, rank=8, lam=0.1, sharp_window=3)
+GROUPS = np.repeat(np.arange(6), 4)
+
+
+def _scene(seed: int = 3, n: int = N):
+    """Diffuse pixels (the cells fit them) and two mirror pixels (refined at texel resolution)."""
+    rng = np.random.default_rng(seed)
+    lights = rng.random((n, MAP_H, 2 * MAP_H, 3)).astype(np.float32)
+    lights[:, :2] *= 30
+    albedo = rng.uniform(0.2, 1.0, (H, W, 1)).astype(np.float32)
+    images = albedo * lights.mean(axis=(1, 2))[:, None, None]
+    images[:, 2, 3] = 5 * lights[:, 1, 7]
+    images[:, 9, 4] = 3 * lights[:, 2, 12]
+    return lights, np.ascontiguousarray(images, np.float32)
+
+
+def _assert_scores(result, field, lights, images):
+    train_err, train_mse = relit_errors(field, lights[:N - HELD], images[:N - HELD], result.mask)
+    held_err, held_mse = relit_errors(field, lights[N - HELD:], images[N - HELD:], result.mask)
+    np.testing.assert_allclose(result.train_error, train_err, rtol=ERROR_RTOL)
+    np.testing.assert_allclose(result.train_mse, train_mse, rtol=ERROR_RTOL)
+    np.testing.assert_allclose(result.held_error, held_err, rtol=ERROR_RTOL)
+    np.testing.assert_allclose(result.held_mse, held_mse, rtol=ERROR_RTOL)
+
+
+def test_smooth_fit_from_the_stack_equals_the_in_memory_fit(tmp_path):
+    lights, images = _scene()
+    result = fit_arrays(lights, images, SMOOTH, tmp_path / "s.relume", held=HELD, groups=GROUPS,
+                        tile=(4, 3), progress=False)
+    field = FieldStore.open(tmp_path / "s.relume").assemble()
+    single, _ = fit_smooth(lights[:N - HELD], images[:N - HELD], SMOOTH, groups=GROUPS)
+    assert single.sharp.count >= 2 and result.facts["sharp_pixels"] == single.sharp.count
+    np.testing.assert_array_equal(field.sharp.pixels, single.sharp.pixels)
+    np.testing.assert_array_equal(field.sharp.origin, single.sharp.origin)
+    np.testing.assert_allclose(field.sharp.weights, single.sharp.weights, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(field.coeffs.astype(np.float64), single.coeffs.astype(np.float64),
+                               rtol=FLOAT16_ULP, atol=FLOAT16_ULP)
+    _assert_scores(result, field, lights, images)
+
+
+def test_kernel_fit_from_the_stack_equals_the_in_memory_fit(tmp_path):
+    lights, images = _scene(4)
+    params = FitParams(kernels=4, spatial_correction=False)
+    result = fit_arrays(lights, images, params, tmp_path / "k.relume", held=HELD, tile=(4, 4),
+                        workers=1, progress=False)
+    field = FieldStore.open(tmp_path / "k.relume").assemble()
+    ref = fit_field(lights[:N - HELD], images[:N - HELD], params)
+    np.testing.assert_array_equal(field.offsets, ref.field.offsets)
+    np.testing.assert_array_equal(field.rects, ref.field.rects)
+    np.testing.assert_array_equal(field.weights, ref.field.weights)
+    assert result.facts["kernels"] == ref.field.n_kernels
+    _assert_scores(result, field, lights, images)
+
+
+def test_appended_frames_refit_as_a_fresh_fit(tmp_path):
+    lights, images = _scene(5)
+    stack = tmp_path / "site.stack"
+    first = write_stack(stack, lights[:20], images[:20], chunk=8)
+    keys = write_stack(stack, lights, images, chunk=8)           # 10 more pairs arrive
+    assert keys[:20] == first and len(TrainingStack.open(stack).keys) == N
+    params = SmoothParams(cell_rows=2, cell_cols=8, rank=8, lam=0.1, sharp_window=0)
+    model = model_named("smooth")
+    grown = fit_stack(stack, keys[:N - HELD], keys[N - HELD:], model, params, tmp_path / "a.relume",
+                      tile=(4, 4), progress=False)
+    fresh = fit_arrays(lights, images, params, tmp_path / "b.relume", held=HELD, tile=(4, 4),
+                       progress=False)
+    a = FieldStore.open(tmp_path / "a.relume").assemble()
+    b = FieldStore.open(tmp_path / "b.relume").assemble()
+    np.testing.assert_array_equal(a.coeffs, b.coeffs)
+    np.testing.assert_array_equal(grown.held_error, fresh.held_error)
+
+
+def test_a_resumed_fit_reuses_its_tiles_and_scores_them(tmp_path):
+    lights, images = _scene(6)
+    path = tmp_path / "s.relume"
+    first = fit_arrays(lights, images, SMOOTH, path, held=HELD, groups=GROUPS, tile=(4, 4),
+                       progress=False)
+    store = FieldStore.open(path)
+    for key in store.keys()[1::2]:
+        store.tile_path(key).unlink()
+    again = fit_arrays(lights, images, SMOOTH, path, held=HELD, groups=GROUPS, tile=(4, 4),
+                       progress=False)
+    assert again.reused_tiles == len(store.keys()) - len(store.keys()[1::2])
+    np.testing.assert_allclose(again.held_error, first.held_error, rtol=ERROR_RTOL)
+
+
+def test_a_corrupt_chunk_stops_the_fit_by_name(tmp_path):
+    lights, images = _scene(7)
+    keys = write_stack(tmp_path / "c.stack", lights, images, chunk=8)
+    chunk = next(p for p in sorted((tmp_path / "c.stack" / "city" / "c").rglob("*")) if p.is_file())
+    raw = bytearray(chunk.read_bytes())
+    raw[-3] ^= 0x55
+    chunk.write_bytes(bytes(raw))
+    with pytest.raises(StackError, match=r"city/c/0/0/0/0"):
+        fit_stack(tmp_path / "c.stack", keys[:-2], keys[-2:], model_named("smooth"), SMOOTH,
+                  tmp_path / "c.relume", groups=None, progress=False)
+
+
+def test_blocks_cover_every_tile_once_and_stay_under_the_budget(tmp_path):
+    from pipeline import fitting
+    from pipeline.fieldstore import new_meta
+
+    store = FieldStore.create(tmp_path / "p.relume", new_meta(300, 500, 8, 16, tile=(32, 32)))
+    for frames in (10, 5000):
+        blocks = plan_blocks(store, 128, frames, halo=2)
+        keys = [k for b in blocks for k, _ in b.tiles]
+        assert sorted(keys) == sorted(store.keys())
+        for b in blocks:
+            (r0, r1, c0, c1), (w0, w1, v0, v1) = b.bounds, b.window
+            assert w0 == max(r0 - 2, 0) and v1 == min(c1 + 2, 500)
+            assert len(b.tiles) == 1 or frames * 12 * (w1 - w0) * (v1 - v0) <= fitting.BLOCK_BYTES
+    assert len(plan_blocks(store, 128, 10, halo=0)) >= fitting.MIN_BLOCKS
