@@ -21,7 +21,7 @@ FLOAT16_ULP = 2.0 ** -10
 ERROR_RTOL = 1e-6
 N, HELD, H, W, MAP_H = 30, 6, 13, 11, 8
 SMOOTH = SmoothParams(cell_rows=2, cell_cols=8, rank=8, lam=0.1, sharp_window=3)
-GROUPS = np.repeat(np.arange(6), 4)
+GROUPS = np.tile(np.arange(6), 4)  # days interleaved: the texel tables reorder the frames
 
 
 def _scene(seed: int = 3, n: int = N):
