@@ -52,6 +52,10 @@ class TransportModel(ABC):
     cluster_by_default: ClassVar[bool] = False
     #: A fit can start from a previous field of the same parameters (progressive refinement).
     refines: ClassVar[bool] = False
+    #: ``relume fit`` options of this model's storage that are not parameter fields.
+    storage_options: ClassVar[tuple[str, ...]] = ()
+    #: What to try when a fit overfits (held-out error far above the training error).
+    overfit_hint: ClassVar[str] = "more training frames"
 
     def halo(self, params: Any) -> int:
         """Pixels fitted around each tile and cropped away (0: pixels are independent)."""

@@ -28,8 +28,6 @@ log = logging.getLogger(__name__)
 
 #: Image files that cannot hold HDR radiance (8/16-bit camera or display formats).
 LDR_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
-#: Options of the kernel fit that are not FitParams fields (how the tiles are cut and stored).
-KERNEL_STORAGE_OPTIONS = ("halo", "weights")
 
 
 def hdr_files(folder: Path, role: str) -> dict[str, Path]:
@@ -167,11 +165,10 @@ def _model_flags(args: argparse.Namespace, model):
     from pipeline.commands.params import given_params
     from stages.transport import models
 
-    own = {f.name for f in dataclasses.fields(model.params_type)}
-    foreign = {f.name: other.name for other in models().values() if other is not model
-               for f in dataclasses.fields(other.params_type) if f.name not in own}
-    if model.name != "kernels":
-        foreign.update({k: "kernels" for k in KERNEL_STORAGE_OPTIONS})
+    own = {f.name for f in dataclasses.fields(model.params_type)} | set(model.storage_options)
+    foreign = {name: other.name for other in models().values() if other is not model
+               for name in [f.name for f in dataclasses.fields(other.params_type)]
+               + list(other.storage_options) if name not in own}
     wrong = [(f"--{k.replace('_', '-')}", owner) for k, owner in foreign.items() if hasattr(args, k)]
     if wrong:
         raise InputError(f"{', '.join(w for w, _ in wrong)}: not an option of --model {model.name} "

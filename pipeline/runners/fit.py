@@ -171,8 +171,7 @@ def overfit_warning(values: dict) -> str | None:
     train, held = values["training_error"]["median"], values["held_out_error"]["median"]
     if train is None or held is None or held <= OVERFIT_RATIO * train:
         return None
-    hint = ("fewer kernels (fit.kernels) or more training frames" if values["model"] == "kernels"
-            else "a larger fit.smooth.lambdas grid or more training frames")
+    hint = model_named(values["model"]).overfit_hint
     return (f"held-out error {held:.3g} is {held / train:.1f}x the training error {train:.3g} over "
             f"{values['held_out_error']['count']} frames: the field overfits its "
             f"{values['training_pairs']} training frames; try {hint}")

@@ -63,6 +63,8 @@ class KernelTransport(TransportModel):
     config_section = "fit"
     cluster_by_default = True
     refines = True
+    storage_options = ("halo", "weights")
+    overfit_hint = "fewer kernels (fit.kernels) or more training frames"
 
     def halo(self, params: FitParams) -> int:
         return DEFAULT_HALO if params.spatial_correction else 0

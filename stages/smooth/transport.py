@@ -73,6 +73,7 @@ class SmoothTransport(TransportModel):
     name = "smooth"
     params_type = SmoothParams
     config_section = "fit.smooth"
+    overfit_hint = "a larger fit.smooth.lambdas grid or more training frames"
 
     def sky_tables(self, params: SmoothParams, train: Iterable[np.ndarray], n_train: int,
                    scored: Iterable[np.ndarray], n_scored: int, map_height: int,
