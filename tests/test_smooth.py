@@ -259,13 +259,15 @@ def _case(rng, name):
         lights[::3, 2, 7] = 1e5
     elif name == "fewer_frames_than_cells":
         lights = lights[:12]
+    elif name == "frames_outnumber_cells":   # the solve runs in cell space
+        lights = random_lights(rng, 8 * grid.n_cells)
     images, cells = linear_images(rng, lights, grid)
     images += 0.01 * images.mean() * rng.standard_normal(images.shape).astype(np.float32)  # noise
     return grid, lights, images, cells
 
 
 @pytest.mark.parametrize("name", ["plain", "near_duplicate", "energy_1e4", "sun_1e5",
-                                  "fewer_frames_than_cells"])
+                                  "fewer_frames_than_cells", "frames_outnumber_cells"])
 def test_full_rank_fit_matches_the_dense_reference(rng, name):
     grid, lights, images, cells = _case(rng, name)
     test = random_lights(rng, 6)

@@ -224,6 +224,22 @@ def _scaled(aq: np.ndarray, evals: np.ndarray) -> np.ndarray:
     return aq[:, 1:] / np.sqrt(evals[1:])
 
 
+def _thin_svd(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``S^2``, ``U`` and ``V S`` of the thin SVD ``z = U S V'`` of a (n, q) matrix, from the
+    eigen-decomposition of the smaller of ``z z'`` and ``z' z`` (far cheaper than an SVD
+    when n and q differ a lot); components with ``S^2 <= eps max(S^2)`` are dropped when
+    ``U`` has to be recovered by dividing by S (they carry nothing: ``V S`` vanishes)."""
+    n, q = z.shape
+    if n <= q:
+        s2, u = np.linalg.eigh(z @ z.T)
+        return np.maximum(s2, 0.0), u, z.T @ u
+    s2, v = np.linalg.eigh(z.T @ z)
+    keep = s2 > np.finfo(float).eps * max(float(s2.max()), np.finfo(float).tiny)
+    s2, v = s2[keep], v[:, keep]
+    sigma = np.sqrt(s2)
+    return s2, (z @ v) / sigma, v * sigma
+
+
 class _Solver:
     """Closed-form smooth least squares of one channel on a set of frames, for any lambda.
 
@@ -234,7 +250,10 @@ class _Solver:
     ``Zs = P F A Q+ e+^-1/2`` (P projects out ``x = F A u``) the minimiser is the ridge
     solution ``w = Zs' (Zs Zs' + lam s I)^-1 F b`` (push-through of the normal equations
     ``(G + lam s R) t = A' F^2 b``), and ``a = x' (F b - F A Q+ e+^-1/2 w) / x'x``; every
-    lambda then costs products with one eigen-decomposed N x N matrix. ``G + lam s R``
+    lambda then costs products with the thin SVD ``Zs = U S V'`` (p = min(N, m - 1)
+    components): ``Zs' (Zs Zs' + lam s I)^-1 = V S (S^2 + lam s)^-1 U'`` exactly; once the
+    frames outnumber the cells the SVD comes from the (m - 1) x (m - 1) cell-space matrix
+    ``Zs' Zs``, so the cost grows linearly in the frames (issue 17, item 4). ``G + lam s R``
     is positive definite for every lam > 0 as soon as some weighted light has non-zero
     power (``x != 0``); a channel whose every weighted light is black gets the zero transport.
 
@@ -256,13 +275,14 @@ class _Solver:
         self.s = trace_g / float(evals.sum()) if evals.sum() > 0 else 1.0
         faqs = _scaled(aq, evals) * f[:, None]
         self.xfaqs = self.x @ faqs
-        self.zs = faqs - np.outer(self.x, self.xfaqs) / self.xx
-        eta, self.E = np.linalg.eigh(self.zs @ self.zs.T)
-        self.eta = np.maximum(eta, 0.0)
+        zs = faqs - np.outer(self.x, self.xfaqs) / self.xx
+        self.sigma2, u, self.vs = _thin_svd(zs)
+        self.uf = u * f[:, None]                                     # F U, (n, p)
 
     def project(self, lefts: np.ndarray) -> np.ndarray:
-        """(k, n) ``lefts Zs'`` for rows ``lefts`` (k, m - 1) in the scaled coordinates."""
-        return lefts @ self.zs.T
+        """(k, p) ``lefts V S`` for rows ``lefts`` (k, m - 1) in the scaled coordinates
+        (``lefts Zs' = lefts V S U'``)."""
+        return lefts @ self.vs
 
     def operator(self, lam: float, left0: np.ndarray, projected: np.ndarray) -> np.ndarray:
         """(k, n) linear map from the frames' observations b (unweighted) to the values
@@ -270,9 +290,9 @@ class _Solver:
         in the coordinates ``(a, w)``; ``projected = project(lefts)``."""
         if self.black:
             return np.zeros((len(left0), len(self.f)))
-        core = ((self.E / (self.eta + lam * self.s)) @ self.E.T) * self.f[None, :]
-        aop = (self.x * self.f - (self.project(self.xfaqs[None, :])[0]) @ core) / self.xx
-        return np.outer(left0, aop) + projected @ core
+        core = 1.0 / (self.sigma2 + lam * self.s)                    # (p,)
+        aop = (self.x * self.f - self.uf @ (self.project(self.xfaqs[None, :])[0] * core)) / self.xx
+        return np.outer(left0, aop) + (projected * core) @ self.uf.T
 
 
 def _folds(n: int, groups: np.ndarray | None, blocks: int) -> list[np.ndarray]:
