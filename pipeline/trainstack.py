@@ -9,14 +9,15 @@ Zarr store laid out for the fit, and every pass of the fit reads chunks of it::
     NAME.stack/
       manifest.json        format, sizes, chunk edge, and one entry per frame slot:
                            the pair's key and the digest of its source files
-      city/                (N, H, W, 3) float32, chunks of (1, C, C, 3): one frame x one
-                           block of C x C pixels (C a multiple of the fit's tile)
-      clipped/             (N, H, W) bool, the city pixels clipped in each frame
+      city/                (N, H, W, 3) float32, chunks of (F, C, C, 3): F frames (at most
+                           16, fewer for big frames) x one block of C x C pixels (C a
+                           multiple of the fit's tile)
+      clipped/             (N, H, W) uint8, 1 where a city pixel is clipped, chunks (F, C, C)
       sky/                 (N, h, 2h, 3) float32, one chunk per frame: the filled sky map
 
-A frame is written once, chunk by chunk, with no read-modify-write, so appending frames
-(a capture campaign that keeps going) only writes the new ones; a slot enters the
-manifest only after all its chunks are written, so a killed write is redone by the
+Frames are written F at a time (a buffer of whole frames), so appending frames (a
+capture campaign that keeps going) only writes the new chunks of frames; a slot enters
+the manifest only after all its chunks are written, so a killed write is redone by the
 next sync. Every chunk carries a CRC-32C checksum and missing chunks read as NaN
 (never as zeros), so a corrupt, truncated or deleted chunk is refused by name
 (:class:`StackError`) instead of entering a fit.
