@@ -1,6 +1,7 @@
 """The validation report (pipeline.report): JSON numbers recomputed, every HTML section present."""
 
 import base64
+import os
 import json
 import re
 
@@ -181,3 +182,17 @@ def test_cli_refuses_table_1_for_a_smooth_field(tmp_path, rng, capsys):
                 tmp_path / "s.relume", progress=False)
     assert main(["report", "--field", str(tmp_path / "s.relume"), "--out", str(tmp_path / "r")]) == 1
     assert "'smooth' field has no kernels" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name, make", [
+    ("deep.json", lambda p: p.write_text("[" * 5000 + "]" * 5000)),
+    ("long.json", lambda p: p.write_text('{"held_out": ' + "9" * 5001 + "}")),
+    ("fifo.json", lambda p: os.mkfifo(p)),
+    ("bytes.json", lambda p: p.write_bytes(b'{"held_out": "\xff\xfe"}')),
+])
+def test_relume_report_refuses_unbounded_json_naming_the_file(tmp_path, capsys, name, make):
+    path = tmp_path / name
+    make(path)
+    assert main(["report", str(path), "--out", str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err
+    assert name in err and "Traceback" not in err

@@ -9,10 +9,10 @@ the kernel statistics of the paper's Table 1 and a kernels-per-pixel map are add
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 from pathlib import Path
 
+from pipeline.bounded import read_json
 from pipeline.commands import SUMMARIES
 from pipeline.errors import ConfigError
 from pipeline.figures import to_display
@@ -42,14 +42,17 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+#: A report.json is far smaller than this (its figures are files beside it).
+MAX_REPORT_BYTES = 64 * 2 ** 20
+MAX_REPORT_DEPTH = 64
+
+
 def read_numbers(path: Path) -> dict:
-    """The report sections held by a JSON file (a report.json or a plain sections object)."""
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError as exc:
-        raise ConfigError(f"{path}: no such file") from exc
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"{path}: not a JSON file ({exc})") from exc
+    """The report sections held by a JSON file (a report.json or a plain sections object),
+    read bounded (:func:`pipeline.bounded.read_json`)."""
+    if not path.exists():
+        raise ConfigError(f"{path}: no such file")
+    doc = read_json(path, MAX_REPORT_BYTES, MAX_REPORT_DEPTH, ConfigError)
     if not isinstance(doc, dict):
         raise ConfigError(f"{path}: expected a JSON object of report sections")
     sections = doc.get("sections", doc)
