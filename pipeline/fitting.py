@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from pipeline.disktables import DiskTables
 from pipeline.distributed import map_tasks, uses_cluster, warm_workers
 from pipeline.fieldstore import FieldStore, TileKey, load_field, new_meta
 from pipeline.trainstack import StackSource, TrainingStack, chunk_edge
@@ -49,6 +50,8 @@ from stages.transport import TransportModel
 
 log = logging.getLogger(__name__)
 
+#: The folder beside the store holding the fit's sky tables while it runs (:mod:`pipeline.disktables`).
+TABLES_SUFFIX = ".tables"
 #: Bytes of city frames one block task reads at most (its observations, float32 RGB).
 BLOCK_BYTES = 192 * 2 ** 20
 #: Blocks a fit is cut into at least (while a block holds more than one tile).
@@ -251,9 +254,20 @@ def _fit(run, stack, train, held, model, params, store, configured, auto, groups
         log.warning("fit: %d city pixels are clipped in at least one training frame; they are "
                     "not fitted", clipped)
     shares: list[float] = []
-    tables = model.sky_tables(params, stack.iter_sky(train), len(train),
-                              _with_sun_share(stack.iter_sky(held), shares), len(held),
-                              map_height, groups)
+    space = DiskTables(Path(f"{store.path}{TABLES_SUFFIX}"))
+    try:
+        tables = model.sky_tables(params, stack.iter_sky(train), len(train),
+                                  _with_sun_share(stack.iter_sky(held), shares), len(held),
+                                  map_height, groups, space)
+        return _fit_tables(run, stack, train, held, blocks, mask, clipped, model, params, store,
+                           tables, groups, init_store, shares)
+    finally:
+        space.remove()
+
+
+def _fit_tables(run, stack, train, held, blocks, mask, clipped, model, params, store, tables,
+                groups, init_store, shares) -> FitResult:
+    height, width, map_height, _ = stack.shape
     shared = model.resume(params, tables, store)
     if shared is not None:
         log.info("%s: shared part found, resuming the tiles", store.path)

@@ -33,6 +33,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from stages.errors import InputError
+from stages.tables import MEMORY, TableSpace
 
 
 class TransportModel(ABC):
@@ -64,7 +65,7 @@ class TransportModel(ABC):
     @abstractmethod
     def sky_tables(self, params: Any, train: Iterable[np.ndarray], n_train: int,
                    scored: Iterable[np.ndarray], n_scored: int, map_height: int,
-                   groups: np.ndarray | None) -> Any:
+                   groups: np.ndarray | None, space: TableSpace = MEMORY) -> Any:
         """What the fit keeps of the skies, from one pass over each sequence of maps.
 
         Parameters
@@ -74,6 +75,8 @@ class TransportModel(ABC):
         scored : the ``n_scored`` further maps the fit is scored on (held-out frames).
         map_height : h.
         groups : (n_train,) int time block (day) of each training frame, or None.
+        space : where tables that grow with the frames live (:mod:`stages.tables`): in
+            memory by default; the fit's orchestration keeps them on disk.
         """
 
     def needs_image_pass(self, params: Any) -> bool:

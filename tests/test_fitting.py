@@ -50,6 +50,7 @@ def test_smooth_fit_from_the_stack_equals_the_in_memory_fit(tmp_path):
     result = fit_arrays(lights, images, SMOOTH, tmp_path / "s.relume", held=HELD, groups=GROUPS,
                         tile=(4, 3), progress=False)
     field = FieldStore.open(tmp_path / "s.relume").assemble()
+    assert not (tmp_path / "s.relume.tables").exists()   # the sky tables on disk are gone
     single, _ = fit_smooth(lights[:N - HELD], images[:N - HELD], SMOOTH, groups=GROUPS)
     assert single.sharp.count >= 2 and result.facts["sharp_pixels"] == single.sharp.count
     np.testing.assert_array_equal(field.sharp.pixels, single.sharp.pixels)

@@ -6,7 +6,10 @@ time (the scene's image of each sky; nothing of frames x pixels is ever in memor
 then fits it through :func:`pipeline.fitting.fit_stack`, the path ``relume fit`` and the
 fit stage take, in a child process. The parent samples the resident memory of the
 child and all its descendants (Dask workers included) every 20 ms: ``peak MiB`` is
-the largest sum seen, ``worker MiB`` the largest single worker. Beside each fit time:
+the largest sum seen, ``anon`` the largest sum of anonymous memory (RSS less the
+file-backed pages: the fit's sky tables are files mapped read-only, whose pages are the
+page cache's, counted in RSS by every process that touches them), ``worker`` the largest
+single worker. Beside each fit time:
 the time linear growth from the case's baseline (the first case of its sweep) would
 give, and the held-out error (image relative RMS, median over the held-out frames of
 the same scene, exact truth: no noise). Floors, measured in the same child: one read
@@ -112,22 +115,25 @@ def _local_client(workers: int):
     return Client(local_cluster(workers, 1))
 
 
-def _tree_rss(pid: int) -> tuple[int, int]:
-    """(summed RSS of the process and its descendants, largest descendant's RSS), bytes."""
+def _tree_rss(pid: int) -> tuple[int, int, int]:
+    """(summed RSS of the process and its descendants, largest descendant's RSS, summed
+    anonymous RSS: RSS less file-backed and shared pages), bytes."""
     import psutil
 
     try:
-        proc = psutil.Process(pid)
-        own = proc.memory_info().rss
-        children = []
-        for child in proc.children(recursive=True):
-            try:
-                children.append(child.memory_info().rss)
-            except psutil.Error:
-                pass
+        procs = [psutil.Process(pid)]
+        procs += procs[0].children(recursive=True)
     except psutil.Error:
-        return 0, 0
-    return own + sum(children), max(children, default=0)
+        return 0, 0, 0
+    rss, anon = [], []
+    for proc in procs:
+        try:
+            info = proc.memory_info()
+        except psutil.Error:
+            continue
+        rss.append(info.rss)
+        anon.append(info.rss - info.shared)
+    return sum(rss), max(rss[1:], default=0), sum(anon)
 
 
 def run_case(spec: dict) -> dict:
@@ -136,13 +142,12 @@ def run_case(spec: dict) -> dict:
             "print('RESULT ' + json.dumps(_case(json.loads(sys.argv[1]))), flush=True)")
     proc = subprocess.Popen([sys.executable, "-c", code, json.dumps(spec)], stdout=subprocess.PIPE,
                             text=True)
-    peak = [0, 0]
+    peak = [0, 0, 0]
     stop = threading.Event()
 
     def sample() -> None:
         while not stop.is_set():
-            total, worker = _tree_rss(proc.pid)
-            peak[0], peak[1] = max(peak[0], total), max(peak[1], worker)
+            peak[:] = [max(p, v) for p, v in zip(peak, _tree_rss(proc.pid))]
             stop.wait(SAMPLE_S)
 
     sampler = threading.Thread(target=sample, daemon=True)
@@ -153,12 +158,13 @@ def run_case(spec: dict) -> dict:
     if proc.returncode != 0:
         raise RuntimeError(f"case {spec['name']} failed (exit {proc.returncode})")
     result = json.loads(next(line for line in out.splitlines() if line.startswith("RESULT "))[7:])
-    return dict(result, peak_mib=peak[0] / 2 ** 20, worker_mib=peak[1] / 2 ** 20)
+    return dict(result, peak_mib=peak[0] / 2 ** 20, worker_mib=peak[1] / 2 ** 20,
+                anon_mib=peak[2] / 2 ** 20)
 
 
 def _header() -> str:
     return (f"{'case':<30}{'stack s':>8}{'read s':>8}{'fit s':>8}{'linear s':>9}{'peak MiB':>9}"
-            f"{'worker':>8}{'held-out':>10}{'stack GiB':>10}")
+            f"{'anon':>7}{'worker':>8}{'held-out':>10}{'stack GiB':>10}")
 
 
 def _row(name: str, r: dict, linear: float | None) -> str:
@@ -166,7 +172,7 @@ def _row(name: str, r: dict, linear: float | None) -> str:
     held = "-" if r["held_median"] is None else f"{r['held_median']:.4f}"
     worker = f"{r['worker_mib']:.0f}" if r["worker_mib"] else "-"
     return (f"{name:<30}{r['stack_s']:>8.1f}{r['read_s']:>8.1f}{r['fit_s']:>8.1f}{lin:>9}"
-            f"{r['peak_mib']:>9.0f}{worker:>8}{held:>10}{r['stack_gib']:>10.2f}")
+            f"{r['peak_mib']:>9.0f}{r['anon_mib']:>7.0f}{worker:>8}{held:>10}{r['stack_gib']:>10.2f}")
 
 
 def sweep(cases, *, models, cluster: bool, map_height: int, kernels: int, kernel_max_pixels: int,

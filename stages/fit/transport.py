@@ -20,6 +20,7 @@ from stages.field import KernelField, crop_field
 from stages.fit.params import FitParams
 from stages.fit.subdivision import fit_tile
 from stages.fit.weighting import weights_from_energy
+from stages.tables import MEMORY, TableSpace, counted
 from stages.transport import TransportModel
 
 #: Halo (pixels) of each tile when spatial correction is on (see pipeline.fitting).
@@ -71,9 +72,10 @@ class KernelTransport(TransportModel):
 
     def sky_tables(self, params: FitParams, train: Iterable[np.ndarray], n_train: int,
                    scored: Iterable[np.ndarray], n_scored: int, map_height: int,
-                   groups: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        return (corner_major_sat_of(train, n_train, map_height),
-                corner_major_sat_of(scored, n_scored, map_height))
+                   groups: np.ndarray | None, space: TableSpace = MEMORY
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        return (corner_major_sat_of(train, n_train, map_height, space, "sat"),
+                corner_major_sat_of(scored, n_scored, map_height, space, "scored_sat"))
 
     def shared(self, params: FitParams, tables: tuple[np.ndarray, np.ndarray], image_sum: Any,
                sample: np.ndarray | None, groups: np.ndarray | None,
@@ -116,7 +118,8 @@ class KernelTransport(TransportModel):
                 "pixel")
 
 
-def corner_major_sat_of(maps: Iterable[np.ndarray], n: int, map_height: int) -> np.ndarray:
+def corner_major_sat_of(maps: Iterable[np.ndarray], n: int, map_height: int,
+                        space: TableSpace = MEMORY, name: str = "sat") -> np.ndarray:
     """Corner-major summed-area tables of ``n`` maps given one at a time.
 
     Parameters
@@ -124,6 +127,9 @@ def corner_major_sat_of(maps: Iterable[np.ndarray], n: int, map_height: int) -> 
     maps : n finite (h, 2h, 3) float lat-long maps.
     n : their number.
     map_height : h.
+    space : TableSpace, where the table lives (default in memory; a fit from the training
+        stack keeps it on disk).
+    name : the table's name in ``space``.
 
     Returns
     -------
@@ -131,19 +137,15 @@ def corner_major_sat_of(maps: Iterable[np.ndarray], n: int, map_height: int) -> 
     (the layout of :func:`stages.sat.corner_major_sat`, accumulated in float64).
     """
     h, w = map_height, 2 * map_height
-    out = np.zeros((h + 1, w + 1, n, 3))
-    count = 0
-    for i, light in enumerate(maps):
-        if i >= n:
-            raise InputError(f"maps: more than the {n} expected")
-        arr = check_array(f"maps[{i}]", light, ndim=3, last=3, finite=True)
-        if arr.shape != (h, w, 3):
-            raise InputError(f"maps[{i}]: expected ({h}, {w}, 3), got {arr.shape}")
-        out[1:, 1:, i] = arr.astype(np.float64).cumsum(axis=0).cumsum(axis=1)
-        count += 1
-    if count != n:
-        raise InputError(f"maps: {count} given, expected {n}")
-    return out
+
+    def tables():
+        for i, light in enumerate(counted(maps, n, (h, w, 3), "maps")):
+            arr = check_array(f"maps[{i}]", light, ndim=3, last=3, finite=True)
+            sat = np.zeros((h + 1, w + 1, 3))
+            sat[1:, 1:] = arr.astype(np.float64).cumsum(axis=0).cumsum(axis=1)
+            yield sat
+
+    return space.frames(name, tables(), n, (h + 1, w + 1, 3), 2, np.float64)
 
 
 def render_corner_major(field: KernelField, sat: np.ndarray) -> np.ndarray:

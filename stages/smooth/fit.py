@@ -23,6 +23,7 @@ from stages.smooth.grid import CellGrid, cell_grid, cell_integrals
 from stages.smooth.model import (SmoothBasis, SmoothField, fit_basis, fold_labels, image_gram,
                                  pixel_coefficients)
 from stages.smooth.params import SmoothParams
+from stages.tables import MEMORY, TableSpace
 from stages.smooth.sharp import (CUT_SAMPLE, SharpPixels, TrainingTexels, concatenate_sharp,
                                  no_sharp_pixels, refine_sharp, sharp_cut, training_texels)
 
@@ -66,7 +67,7 @@ SAMPLE_BYTES = 256 * 2 ** 20
 
 
 def sky_tables(lights: Iterable[np.ndarray], n: int, map_height: int, params: SmoothParams,
-               groups: np.ndarray | None = None) -> SkyTables:
+               groups: np.ndarray | None = None, space: TableSpace = MEMORY) -> SkyTables:
     """Cell integrals and texel tables of the training lights, in one pass, a map at a time.
 
     Parameters
@@ -77,6 +78,7 @@ def sky_tables(lights: Iterable[np.ndarray], n: int, map_height: int, params: Sm
     map_height : h.
     params : SmoothParams
     groups : (N,) int, optional, time block (day) of each frame: the texel tables' folds.
+    space : TableSpace, where the texel tables live (:func:`training_texels`).
     """
     grid = cell_grid(map_height, params)
     cells = np.empty((n, grid.n_cells, 3))
@@ -94,7 +96,7 @@ def sky_tables(lights: Iterable[np.ndarray], n: int, map_height: int, params: Sm
 
     texels = None
     if params.sharp_window:
-        texels = training_texels(checked(), grid, fold_labels(n, groups, params.cv_blocks))
+        texels = training_texels(checked(), grid, fold_labels(n, groups, params.cv_blocks), space)
     else:
         for _ in checked():
             pass

@@ -44,6 +44,7 @@ from stages.smooth._half import from_half
 from stages.smooth.grid import CellGrid, check_grid_maps
 from stages.smooth.model import SmoothBasis
 from stages.smooth.params import SmoothParams
+from stages.tables import MEMORY, TableSpace
 
 #: Pixels sampled (evenly over the fitted ones) for the cut and for the choice of lambda.
 CUT_SAMPLE = 20000
@@ -182,7 +183,8 @@ class TrainingTexels:
     lum: np.ndarray
 
 
-def training_texels(lights, grid: CellGrid, folds: np.ndarray) -> TrainingTexels:
+def training_texels(lights, grid: CellGrid, folds: np.ndarray,
+                    space: TableSpace = MEMORY) -> TrainingTexels:
     """:class:`TrainingTexels` of the training lights, built one map at a time.
 
     Parameters
@@ -192,6 +194,8 @@ def training_texels(lights, grid: CellGrid, folds: np.ndarray) -> TrainingTexels
     grid : CellGrid
     folds : (N,) int64 cross-validation block of each frame, 0 .. n_blocks - 1
         (:func:`stages.smooth.model.fold_labels`).
+    space : TableSpace, where the two tables live (default in memory; a fit from the
+        training stack keeps them on disk).
     """
     folds = np.asarray(folds, np.int64)
     n = len(folds)
@@ -200,28 +204,21 @@ def training_texels(lights, grid: CellGrid, folds: np.ndarray) -> TrainingTexels
     slot = np.empty(n, np.int64)
     slot[order] = np.arange(n)
     band = int(grid.row_edges[-1])
-    power = np.empty((band, grid.map_width, 3, n), np.float32)
-    count = 0
-    for i, light in enumerate(lights):
-        if i >= n:
-            raise InputError(f"lights: more maps than the {n} folds given")
-        power[..., slot[i]] = texel_powers(np.asarray(light)[None], grid)[0]
-        count += 1
-    if count != n:
-        raise InputError(f"lights: {count} maps for {n} folds")
-    return TrainingTexels(order, starts, power, _unit_luminance(power))
+    powers = (texel_powers(np.asarray(light)[None], grid)[0] for light in lights)
+    power = space.frames("texel_power", powers, n, (band, grid.map_width, 3), 3, np.float32, slot)
+    lum = space.rows("texel_luminance", _unit_luminance(power), (band, grid.map_width, n),
+                     np.float32)
+    return TrainingTexels(order, starts, power, lum)
 
 
-def _unit_luminance(power: np.ndarray) -> np.ndarray:
-    """(band, 2h, N) float32 each texel's luminance over the frames, centred and scaled to
-    unit norm (0 for a constant texel); computed a band row at a time in float64."""
-    lum = np.empty((power.shape[0], power.shape[1], power.shape[3]), np.float32)
+def _unit_luminance(power: np.ndarray):
+    """Each band row (2h, N) float64 of the texels' luminance over the frames, centred and
+    scaled to unit norm (0 for a constant texel), from (band, 2h, 3, N) ``power``."""
     for r in range(power.shape[0]):
         row = power[r].sum(axis=1, dtype=np.float64)
         row -= row.mean(axis=1, keepdims=True)
         norm = np.sqrt((row ** 2).sum(axis=1, keepdims=True))
-        lum[r] = row / np.where(norm > 0, norm, 1.0)
-    return lum
+        yield row / np.where(norm > 0, norm, 1.0)
 
 
 @numba.njit(parallel=True, cache=True, fastmath=FASTMATH)

@@ -22,6 +22,7 @@ from stages.smooth.model import image_gram
 from stages.smooth.params import SmoothParams
 from stages.smooth.render import project_cells, render_projected
 from stages.smooth.sharp import SharpPixels, texel_powers
+from stages.tables import MEMORY, TableSpace, counted
 from stages.transport import TransportModel
 
 
@@ -77,17 +78,23 @@ class SmoothTransport(TransportModel):
 
     def sky_tables(self, params: SmoothParams, train: Iterable[np.ndarray], n_train: int,
                    scored: Iterable[np.ndarray], n_scored: int, map_height: int,
-                   groups: np.ndarray | None) -> SmoothTables:
-        sky = sky_tables(train, n_train, map_height, params, groups)
-        scored_texels = None
-        if params.sharp_window:
-            band = int(sky.grid.row_edges[-1])
-            scored_texels = np.empty((n_scored, band, 2 * map_height, 3), np.float32)
+                   groups: np.ndarray | None, space: TableSpace = MEMORY) -> SmoothTables:
+        sky = sky_tables(train, n_train, map_height, params, groups, space)
         scored_cells = np.empty((n_scored, sky.grid.n_cells, 3))
-        for i, light in enumerate(scored):
-            scored_cells[i] = cell_integrals(light[None], sky.grid)[0]
-            if scored_texels is not None:
-                scored_texels[i] = texel_powers(light[None], sky.grid)[0]
+
+        def cells_of(maps):
+            for i, light in enumerate(maps):
+                scored_cells[i] = cell_integrals(light[None], sky.grid)[0]
+                yield light
+
+        if not params.sharp_window:
+            for _ in counted(cells_of(scored), n_scored, (map_height, 2 * map_height, 3), "scored maps"):
+                pass
+            return SmoothTables(sky, scored_cells, None)
+        band = int(sky.grid.row_edges[-1])
+        powers = (texel_powers(light[None], sky.grid)[0] for light in cells_of(scored))
+        scored_texels = space.frames("scored_texel_power", powers, n_scored,
+                                     (band, 2 * map_height, 3), 0, np.float32)
         return SmoothTables(sky, scored_cells, scored_texels)
 
     def needs_image_pass(self, params: SmoothParams) -> bool:
