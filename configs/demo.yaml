@@ -55,6 +55,9 @@ export:
   fps: 12
   crf: 23
   operator: filmic
+  study: {enabled: true}     # the report's crop study (error vs training frames, speed vs error,
+                             # both models side by side): on in the demo (about a minute here),
+                             # off by default for a real site, where it takes many minutes
 
 ingest:
   settle: 0s                 # the demo writer finishes before ingest looks
@@ -64,4 +67,12 @@ ingest:
 demo:                        # pipeline.demo_site.write_demo_site: 3 days, a frame every 20 min
   seed: 2004
   options: {days: 3.0, interval_s: 1200, sky_size: 128, sky_map_height: 64,
-            city_height: 120, city_width: 160}
+            city_height: 120, city_width: 160,
+            # partly cloudy days: the sun lights the city from many positions, which is what
+            # the fit learns directional light from (cover 0..1 has long overcast spells)
+            cover_range: [0.05, 0.7],
+            # 16 buildings, mostly diffuse with skyline shadows, glossy and subsurface; the
+            # hard part is one mirror window and one refracting block (about 14% of the
+            # pixels): they see single sky texels, so their sun glints are what the fit
+            # predicts worst (the report flags them)
+            scene_blocks: 16, scene_kind_weights: [0.45, 0.3, 0.0, 0.0, 0.25]}

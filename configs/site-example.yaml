@@ -132,7 +132,8 @@ export:
   exposure: null                 # null: from each sequence's statistics
   report: true
   study:                         # the report's validation studies (pipeline.study), on a crop
-    enabled: true                # refit a crop of the city with the run's training / held-out pairs
+    enabled: false               # off by default: refits a crop of the city a dozen times with the
+                                 #   run's training / held-out pairs (minutes); true adds the study
     crop_px: 48                  # edge of the centred square crop, city pixels (clipped to the image)
     training_frames: [25, 50, 75, 100, 150, 200]   # Figure 7 sizes (with / without spatial
                                  #   correction); larger than available: dropped; all pairs: added

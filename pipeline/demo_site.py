@@ -41,7 +41,7 @@ from pipeline.imageio import write_image
 from stages.synthetic.captures import BracketCamera, expose_bracket, to_integer, two_clocks
 from stages.synthetic.probe import render_probe
 from stages.synthetic.sky import cloud_cover_series, sky_sequence
-from stages.synthetic.transport import make_scene
+from stages.synthetic.transport import KIND_NAMES, make_scene
 from stages.unwrap_geometry import ProbeGeometry
 
 log = logging.getLogger(__name__)
@@ -73,6 +73,8 @@ class DemoTruth:
 
     ``offset_s`` is city clock - sky clock (:mod:`stages.pair` convention); file
     paths are relative to the inbox root; stamps are each camera's clock, POSIX seconds.
+    ``kind_share``: the share of the city's pixels of each transport kind
+    (:data:`stages.synthetic.transport.KIND_NAMES`; mirror and refraction are the hard part).
     """
 
     seed: int
@@ -91,6 +93,7 @@ class DemoTruth:
     sky_exposure_times_s: tuple[float, ...]
     frames: tuple[DemoFrame, ...]
     class_counts: dict[str, int] = field(default_factory=dict)
+    kind_share: dict[str, float] = field(default_factory=dict)
 
     def to_json(self) -> str:
         """The truth as indented JSON."""
@@ -136,6 +139,23 @@ def _write_bracket(folder: Path, stem: str, camera: str, frames: np.ndarray, tim
     return sidecar
 
 
+def _check_cover_range(cover_range) -> tuple[float, float]:
+    """``demo.options.cover_range`` as (low, high) with 0 <= low <= high <= 1."""
+    try:
+        low, high = (float(v) for v in cover_range)
+    except (TypeError, ValueError):
+        raise ConfigError(f"demo.options.cover_range: expected [low, high], got {cover_range!r}") from None
+    if not 0.0 <= low <= high <= 1.0:
+        raise ConfigError(f"demo.options.cover_range: expected 0 <= low <= high <= 1, got {cover_range!r}")
+    return low, high
+
+
+def _kind_share(kind: np.ndarray) -> dict[str, float]:
+    """Share of the pixels of each transport kind, by name."""
+    counts = np.bincount(kind.ravel(), minlength=len(KIND_NAMES))
+    return {name: round(float(c) / kind.size, 4) for name, c in zip(KIND_NAMES, counts)}
+
+
 def _labels(cover: np.ndarray, elevation_deg: np.ndarray, sun_visible: np.ndarray) -> list[str]:
     out = []
     for c, e, v in zip(cover, elevation_deg, sun_visible):
@@ -158,7 +178,9 @@ def write_demo_site(root: str | os.PathLike, *, days: float = 2.0, interval_s: f
                     jitter_s: float = 4.0, drop_fraction: float = 0.03,
                     clear_spans_h: tuple[tuple[float, float], ...] = ((28.0, 34.0),),
                     sky_timezone: str = "UTC", city_timezone: str = "UTC",
-                    city_noise: float = 0.01) -> DemoTruth:
+                    city_noise: float = 0.01, cover_range: tuple[float, float] = (0.0, 1.0),
+                    scene_blocks: int | None = None,
+                    scene_kind_weights: tuple[float, ...] | None = None) -> DemoTruth:
     """Write a synthetic site's inbox under ``root`` and return (and write) its truth.
 
     Parameters
@@ -179,6 +201,12 @@ def write_demo_site(root: str | os.PathLike, *, days: float = 2.0, interval_s: f
     clear_spans_h : (from, to) hours after the start forced cloudless (sun-only spells).
     sky_timezone, city_timezone : IANA zones the cameras' EXIF DateTime is written in.
     city_noise : relative Gaussian noise of the city images.
+    cover_range : (low, high) the weather's cloud cover (:func:`cloud_cover_series`, 0..1)
+        mapped linearly onto this range before the clear spans: (0.05, 0.7) gives partly
+        cloudy days whose sun lights the scene from many positions, which the fit needs to
+        learn directional light; (0, 1) has long overcast spells.
+    scene_blocks, scene_kind_weights : ``n_blocks`` and ``kind_weights`` of
+        :func:`stages.synthetic.transport.make_scene` (default: its own).
 
     Returns
     -------
@@ -193,14 +221,17 @@ def write_demo_site(root: str | os.PathLike, *, days: float = 2.0, interval_s: f
     t0 = datetime.fromisoformat(start_utc).astimezone(timezone.utc).timestamp()
     true = t0 + interval_s * np.arange(int(round(days * 86400 / interval_s)))
 
-    cover = cloud_cover_series(true, seed=seed)
+    low, high = _check_cover_range(cover_range)
+    cover = low + (high - low) * cloud_cover_series(true, seed=seed)
     hours = (true - t0) / 3600.0
     for lo, hi in clear_spans_h:
         cover[(hours >= lo) & (hours < hi)] = 0.0
     log.info("demo: rendering %d skies at %dx%d", true.size, 2 * sky_map_height, sky_map_height)
     skies = sky_sequence(true, latitude_deg, longitude_deg, sky_map_height, seed=seed, cover=cover,
                          north_heading_deg=north_heading_deg)
-    scene = make_scene(city_height, city_width, sky_map_height, seed=seed + 1)
+    scene_options = {k: v for k, v in (("n_blocks", scene_blocks),
+                                       ("kind_weights", scene_kind_weights)) if v is not None}
+    scene = make_scene(city_height, city_width, sky_map_height, seed=seed + 1, **scene_options)
     city_images = scene.render(skies.maps)
     clocks = two_clocks(true, sky_error_s=sky_clock_error_s, city_error_s=city_clock_error_s,
                         jitter_s=jitter_s, drop_fraction=drop_fraction, seed=seed + 2)
@@ -256,10 +287,11 @@ def write_demo_site(root: str | os.PathLike, *, days: float = 2.0, interval_s: f
         longitude_deg=longitude_deg, north_heading_deg=north_heading_deg, sky_timezone=sky_timezone,
         city_timezone=city_timezone, probe=asdict(geometry) | {"size": sky_size},
         sky_exposure_times_s=tuple(float(t) for t in sky_exposure_times_s), frames=frames_out,
-        class_counts=counts)
+        class_counts=counts, kind_share=_kind_share(scene.kind))
     atomic_write_text(root / TRUTH_FILE, truth.to_json())
-    log.info("demo: %d sky and %d city captures in %s (offset %.1f s; %s)", len(sky_files),
-             len(city_files), root, truth.offset_s, counts)
+    log.info("demo: %d sky and %d city captures in %s (offset %.1f s; %s; city pixels by "
+             "transport kind %s: mirror and refraction are the hard part)", len(sky_files),
+             len(city_files), root, truth.offset_s, counts, truth.kind_share)
     return truth
 
 

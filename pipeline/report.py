@@ -4,7 +4,9 @@
 never runs a fit) and writes ``report.html`` (plots and pictures embedded as base64
 PNG) and ``report.json`` (the same numbers, machine-readable) atomically.
 
-Sections, in order (:data:`SECTIONS`): held-out frames (relative RMS and PSNR per
+Sections, in order (:data:`SECTIONS`): checks (:func:`implausible_errors`: groups and
+models whose held-out error no working fit produces, training curves that rise, each with
+its likely cause; also logged by the export stage); held-out frames (relative RMS and PSNR per
 frame, summaries per label such as sun / overcast, comparison sheets of the worst
 frames); error against the number of training frames with and without spatial
 correction (the paper's Figure 7); speed against error; kernel statistics (Table 1);
@@ -18,6 +20,7 @@ import base64
 import datetime as dt
 import html
 import json
+import logging
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -33,12 +36,15 @@ from pipeline.figures import comparison_figure, figure_to_rgb, png_bytes
 from pipeline.imageio import read_image
 from pipeline.jsonable import jsonable
 from stages.errors import InputError
-from stages.metrics import frame_metrics, pooled_psnr_db
+from stages.metrics import frame_metrics, pooled_psnr_db, psnr_db
 from stages.tonemap import tonemap
+
+log = logging.getLogger(__name__)
 
 REPORT_FORMAT = "relume-report/1"
 #: Section keys and their headings, in page order.
 SECTIONS = {
+    "checks": "Checks: implausible held-out errors",
     "held_out": "Held-out frames",
     "models": "Models side by side: the paper kernels and the shared smooth transport",
     "training_curve": "Error against number of training frames (Figure 7)",
@@ -49,6 +55,31 @@ SECTIONS = {
     "pairing": "Sky / city pairing",
     "clock_offset": "Clock offset",
     "figures": "Figures",
+}
+#: Sections computed from the others (never given to :func:`build_report`).
+DERIVED_SECTIONS = ("checks",)
+#: A held-out median relative RMS above this is flagged: a prediction that far off is not a
+#: fit's honest error but a sign of light the training never had or of mismatched data.
+IMPLAUSIBLE_RMS = 0.5
+#: A training curve whose error at its largest training set exceeds the one at its smallest
+#: by more than this factor is flagged as rising.
+RISING_FACTOR = 1.1
+#: The likely cause shown beside a flag, by held-out group (sun share) or model.
+LIKELY_CAUSES = {
+    "sun": "frames lit mostly by the sun: its glints in glossy, mirror and refracting surfaces "
+           "are seen by few training frames (or the sun was clipped, or hidden in the probe's "
+           "blind spot, in those skies)",
+    "group": "light of a direction or balance the training skies never had (too few or too "
+             "similar training days), or sky maps that do not match their city frames (pairing, "
+             "clock offset, a hidden or clipped sun)",
+    "kernels": "the paper's kernels are fitted pixel by pixel from that pixel's values alone: with "
+               "this few, this similar training skies they over-fit; the smooth model shares one "
+               "fit over all pixels",
+    "model": "the model cannot represent this transport from these training skies (compare the "
+             "other model on the same frames)",
+    "rising": "more training frames made the held-out error worse: the added frames disagree with "
+              "the held-out ones (mis-paired frames, skies lacking light the city saw) or the "
+              "model over-fits a growing set of similar skies",
 }
 
 
@@ -72,8 +103,9 @@ def held_out_numbers(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         ``predicted`` (H, W, 3) arrays (optionally ``mask`` (H, W) bool), from which
         :func:`stages.metrics.frame_metrics` computes the errors, or the numbers
         ``relative_rms`` and ``psnr_db`` themselves (None = not finite, as report.json
-        stores an infinite PSNR). Optional ``label`` (e.g. "sun", "overcast") groups the
-        summaries.
+        stores an infinite PSNR); with ``mse`` and ``peak`` beside them, the frame's PSNR is
+        computed from those (:func:`stages.metrics.psnr_db`) and the groups' pooled PSNR
+        from their sum. Optional ``label`` (e.g. "sun", "overcast") groups the summaries.
 
     Returns
     -------
@@ -93,8 +125,9 @@ def held_out_numbers(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         else:
             raise InputError(f"held_out[{i}] ({f['name']}): expected 'actual' and 'predicted' arrays "
                              "or 'relative_rms' and 'psnr_db' numbers")
-        if "mse" in f and "peak" in f:
+        if "mse" in f and "peak" in f:  # the frame's PSNR from them, as its comparison sheet has it
             m.update(mse=float(f["mse"]), peak=float(f["peak"]))
+            m["psnr_db"] = _finite_or_none(psnr_db(m["mse"], m["peak"]))
         rows.append({"name": str(f["name"]), "label": f.get("label"),
                      "relative_rms": m["relative_rms"], "psnr_db": m["psnr_db"],
                      **({"mse": m["mse"], "peak": m["peak"]} if "mse" in m else {})})
@@ -110,6 +143,11 @@ def held_out_numbers(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             summary[g]["pooled_psnr_db"] = pooled_psnr_db([r["mse"] for r in rs],
                                                           [r["peak"] for r in rs])
     return {"frames": rows, "summary": summary}
+
+
+def _finite_or_none(x: float) -> float | None:
+    """``x``, or None where it is not finite (report.json is strict JSON)."""
+    return float(x) if math.isfinite(x) else None
 
 
 def _note(text: str) -> str:
@@ -129,6 +167,68 @@ def _check_curve(curve: Mapping[str, Any]) -> dict[str, Any]:
         if key != "frames" and len(values) != n:
             raise InputError(f"training_curve[{key!r}]: {len(values)} values for {n} frame counts")
     return dict(curve)
+
+
+def _flag(what: str, value: float, limit: str, cause: str) -> dict[str, Any]:
+    return {"what": what, "value": float(value), "limit": limit, "likely_cause": LIKELY_CAUSES[cause]}
+
+
+def _too_high(what: str, stats: Mapping[str, Any], cause: str) -> list[dict[str, Any]]:
+    median = stats.get("median")
+    if median is None or not median > IMPLAUSIBLE_RMS:
+        return []
+    return [_flag(f"{what}: held-out median relative RMS over {stats.get('count', '?')} frames",
+                  median, f"> {IMPLAUSIBLE_RMS}", cause)]
+
+
+def implausible_errors(numbers: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Flags of the report's numbers that no working fit produces, each with its likely cause.
+
+    Flagged: a held-out group (:func:`held_out_numbers` summary), a model or one of its sun
+    groups (:func:`pipeline.study.model_comparison` rows) whose median relative RMS exceeds
+    :data:`IMPLAUSIBLE_RMS`, and a training-curve series that ends more than
+    :data:`RISING_FACTOR` above where it starts.
+
+    Parameters
+    ----------
+    numbers : the report's sections as :func:`build_report` stores them in report.json.
+
+    Returns
+    -------
+    list of ``{"what", "value", "limit", "likely_cause"}``, in section order.
+    """
+    flags: list[dict[str, Any]] = []
+    for group, stats in numbers.get("held_out", {}).get("summary", {}).items():
+        flags += _too_high(f"held-out frames, group {group!r}", stats["relative_rms"],
+                           "sun" if group == "sun" else "group")
+    for row in numbers.get("models", []):
+        model = str(row["model"])
+        cause = "kernels" if model == "kernels" else "model"
+        flags += _too_high(f"model {model!r}", row["held_out"], cause)
+        for group in ("sun", "mixed", "overcast"):
+            flags += _too_high(f"model {model!r}, group {group!r}", row.get(group, {}),
+                               "sun" if group == "sun" else cause)
+    curve = numbers.get("training_curve", {})
+    for key, values in curve.items():
+        if key == "frames" or key.endswith(("_q1", "_q3")):
+            continue
+        ends = [v for v in values if v is not None and math.isfinite(v)]
+        if len(ends) >= 2 and ends[-1] > RISING_FACTOR * ends[0]:
+            flags.append(_flag(f"training curve {key!r}: held-out median from {ends[0]:.3g} at "
+                               f"{curve['frames'][0]} to {ends[-1]:.3g} at {curve['frames'][-1]} "
+                               "training frames", ends[-1], f"> {RISING_FACTOR} x {ends[0]:.3g}",
+                               "rising"))
+    return flags
+
+
+def _checks_html(flags: Sequence[Mapping[str, Any]]) -> str:
+    if not flags:
+        return (f"<p>No held-out error above {IMPLAUSIBLE_RMS} relative RMS (median of a group or "
+                "model) and no training curve rising with more frames.</p>")
+    return (f"<p><strong>{len(flags)} implausible number(s)</strong>: a fit that works does not "
+            "produce them; each with its likely cause.</p>"
+            + _table([{"what": f["what"], "value": f["value"], "limit": f["limit"],
+                       "likely cause": f["likely_cause"]} for f in flags]))
 
 
 # --------------------------------------------------------------------------- plots
@@ -395,6 +495,12 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
             f"<figure>{_img_tag(_figure_image_png(v, k, operator), k)}<figcaption>{html.escape(k)}"
             f"</figcaption></figure>" for k, v in figures.items())
 
+    numbers["checks"] = implausible_errors(numbers)
+    for f in numbers["checks"]:
+        log.warning("report: implausible %s = %.3g (%s); likely cause: %s", f["what"], f["value"],
+                    f["limit"], f["likely_cause"])
+    html_parts["checks"] = _checks_html(numbers["checks"])
+    numbers = {k: numbers[k] for k in SECTIONS if k in numbers}  # page order
     created = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
     doc = {"format": REPORT_FORMAT, "title": title, "created_utc": created,
            "meta": dict(meta or {}), "sections": numbers}

@@ -371,7 +371,8 @@ class StudyConfig(_Strict):
     """The report's validation studies on a crop of the city (pipeline.study): held-out error
     against the number of training frames (paper Figure 7) and speed against error."""
 
-    enabled: bool = True
+    enabled: bool = Field(False, description="off by default: the study refits the crop a dozen "
+                                             "times (minutes on a real site); the demo turns it on")
     crop_px: int = Field(48, ge=1, le=4096, description="edge of the centred square crop, city pixels "
                                                "(clipped to the image)")
     training_frames: tuple[Annotated[int, Field(ge=1, le=1_000_000)], ...] = Field(

@@ -24,13 +24,18 @@ A fit both studies need (the run's own settings on every training pair) runs onc
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from pipeline.atomic import atomic_write_text
+from pipeline.digests import array_digest, text_digest
 
 from stages.errors import InputError, check_array
 from stages.fit import FitParams, auto_mask, fit_field
@@ -145,30 +150,101 @@ class CropFits:
     :meth:`get` returns ``{"fit_s", "fit_ms_per_pixel", "relative_rms", "q1", "q3",
     "kernels_per_pixel"}`` (held-out median and quartiles over frames, fitted pixels only)
     for kernel settings, and the same without ``kernels_per_pixel`` for smooth ones.
+
+    Parameters
+    ----------
+    data : the crop's frames.
+    store : optional folder where every finished fit's numbers are kept (one JSON file per
+        fit, named by the digest of the crop's frames, the settings and the training frames),
+        so that a study stopped part way (Ctrl-C) reuses them when run again.
+    progress : a tqdm-like bar advanced by one per fit (fitted or reused), optional.
     """
 
-    def __init__(self, data: StudyData):
+    def __init__(self, data: StudyData, *, store: Path | None = None, progress=None):
         self.data = data
+        self.store = store
+        self.progress = progress
+        self.reused = 0
+        self._data_digest = array_digest(data.lights, data.images, data.held_lights,
+                                         data.held_images, data.mask) if store is not None else ""
         self._done: dict[tuple, dict[str, Any]] = {}
+
+    def __len__(self) -> int:
+        """Number of distinct fits asked for so far (fitted or reused)."""
+        return len(self._done)
 
     def get(self, params: FitParams | SmoothParams, idx: np.ndarray) -> dict[str, Any]:
         key = (params, idx.tobytes())
         if key not in self._done:
-            d = self.data
-            start = time.perf_counter()
-            if isinstance(params, SmoothParams):
-                field = fit_smooth(d.lights[idx], d.images[idx], params, mask=d.mask)[0]
+            kept = self._kept(params, idx)
+            if kept is None:
+                kept = self._fit(params, idx)
+                self._keep(params, idx, kept)
             else:
-                field = fit_field(d.lights[idx], d.images[idx], params, mask=d.mask).field
-            seconds = time.perf_counter() - start
-            pixels = int(d.mask.sum())
-            err = held_out_error(field, d.held_lights, d.held_images, d.mask)
-            self._done[key] = {
-                "fit_s": seconds, "fit_ms_per_pixel": 1e3 * seconds / max(1, pixels),
-                "relative_rms": err["median"], "q1": err["q1"], "q3": err["q3"]}
-            if isinstance(field, KernelField):
-                self._done[key]["kernels_per_pixel"] = field.n_kernels / max(1, pixels)
+                self.reused += 1
+            self._done[key] = kept
+            if self.progress is not None:
+                self.progress.update(1)
         return self._done[key]
+
+    def _fit(self, params: FitParams | SmoothParams, idx: np.ndarray) -> dict[str, Any]:
+        """Fit, time and score one setting on the training frames ``idx``; one log line."""
+        d = self.data
+        start = time.perf_counter()
+        if isinstance(params, SmoothParams):
+            field = fit_smooth(d.lights[idx], d.images[idx], params, mask=d.mask)[0]
+        else:
+            field = fit_field(d.lights[idx], d.images[idx], params, mask=d.mask).field
+        seconds = time.perf_counter() - start
+        pixels = int(d.mask.sum())
+        err = held_out_error(field, d.held_lights, d.held_images, d.mask)
+        got = {"fit_s": seconds, "fit_ms_per_pixel": 1e3 * seconds / max(1, pixels),
+               "relative_rms": err["median"], "q1": err["q1"], "q3": err["q3"]}
+        if isinstance(field, KernelField):
+            got["kernels_per_pixel"] = field.n_kernels / max(1, pixels)
+        log.info("study: %s on %d training frames: fitted in %.1f s, held-out median %.4g",
+                 _setting_name(params), len(idx), seconds, got["relative_rms"])
+        return got
+
+    def _path(self, params: FitParams | SmoothParams, idx: np.ndarray) -> Path | None:
+        if self.store is None:
+            return None
+        what = json.dumps([type(params).__name__, dataclasses.asdict(params)], sort_keys=True,
+                          default=str)
+        return self.store / f"{text_digest(self._data_digest + what + idx.tobytes().hex())[:24]}.json"
+
+    def _kept(self, params, idx) -> dict[str, Any] | None:
+        """The numbers of an earlier run of this fit (None: not kept, or unreadable)."""
+        path = self._path(params, idx)
+        if path is None or not path.is_file():
+            return None
+        try:
+            return json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            log.warning("study: %s unreadable, fitting again", path)
+            return None
+
+    def _keep(self, params, idx, got: dict[str, Any]) -> None:
+        path = self._path(params, idx)
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(path, json.dumps(got))
+
+    def forget_others(self) -> None:
+        """Delete the kept fits this study did not use (those of older crops or settings)."""
+        if self.store is None or not self.store.is_dir():
+            return
+        used = {self._path(p, np.frombuffer(i, dtype=np.int64)).name for p, i in self._done}
+        for path in self.store.glob("*.json"):
+            if path.name not in used:
+                path.unlink(missing_ok=True)
+
+
+def _setting_name(params: FitParams | SmoothParams) -> str:
+    """A fit setting in a few words, for log lines."""
+    if isinstance(params, SmoothParams):
+        return f"smooth rank {params.rank}"
+    return _label(params) + ("" if params.spatial_correction else " without correction")
 
 
 def training_curve(fits: CropFits, params: FitParams, counts: Sequence[int],
@@ -230,8 +306,17 @@ def speed_error(fits: CropFits, params: FitParams,
 
 def run_study(data: StudyData, params: FitParams, *, training_frames: Sequence[int],
               settings: Sequence[Mapping[str, Any]], seed: int = 0,
-              smooth_params: SmoothParams | None = None) -> dict[str, Any]:
+              smooth_params: SmoothParams | None = None, store: Path | None = None,
+              progress=None) -> dict[str, Any]:
     """Both studies on one crop.
+
+    Parameters
+    ----------
+    data : the crop's frames (:func:`crop_study_data`).
+    params : the run's kernel fit settings.
+    training_frames, settings, seed, smooth_params : see :func:`training_curve` and
+        :func:`speed_error`.
+    store, progress : see :class:`CropFits` (keep finished fits for a rerun; a bar).
 
     Returns
     -------
@@ -242,12 +327,14 @@ def run_study(data: StudyData, params: FitParams, *, training_frames: Sequence[i
     if data.held_images.shape[0] == 0:
         raise InputError("study: no held-out frames to score (fit.holdout_pairs is 0?)")
     start = time.perf_counter()
-    fits = CropFits(data)
+    fits = CropFits(data, store=store, progress=progress)
     curve = training_curve(fits, params, training_frames, seed, smooth_params)
     speed = speed_error(fits, params, settings)
+    fits.forget_others()
     facts = {"crop": list(data.window), "pixels_fitted": int(data.mask.sum()),
              "training_frames": int(data.lights.shape[0]),
              "held_out_frames": int(data.held_images.shape[0]), "seed": seed,
+             "fits": len(fits), "fits_reused": fits.reused,
              "seconds": round(time.perf_counter() - start, 3)}
     log.info("study on %s: %s; speed: %s", facts, curve,
              [(r["label"], round(r["fit_s"], 3), round(r["relative_rms"], 4)) for r in speed])
@@ -285,6 +372,7 @@ def model_comparison(data: StudyData, kernel_params: FitParams, smooth_params: S
     pixels = max(1, int(data.mask.sum()))
     rows = []
     for model in ("kernels", "smooth"):
+        log.info("study: fitting the %s model for the models side by side", model)
         start = time.perf_counter()
         if model == "kernels":
             field = fit_field(data.lights, data.images, kernel_params, mask=data.mask).field

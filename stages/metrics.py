@@ -86,14 +86,24 @@ def mean_squared_error(actual: np.ndarray, predicted: np.ndarray, mask: np.ndarr
     return np.mean((p - a) ** 2, axis=1)
 
 
+def psnr_db(mse: float, peak: float) -> float:
+    """PSNR in dB of one frame: ``10 log10(peak^2 / mse)`` (:func:`frame_metrics`); inf when exact."""
+    return 10 * math.log10(peak ** 2 / mse) if mse > 0 and peak > 0 else math.inf
+
+
 def pooled_psnr_db(mse, peak) -> float | None:
-    """PSNR in dB of frames of equal pixel count from their MSEs and peaks:
-    ``10 log10(max(peak)^2 / mean(mse))``; None when there is no frame, inf when exact."""
+    """PSNR in dB of frames of equal pixel count from their pooled squared error:
+    ``10 log10(mean(peak^2) / mean(mse))``, the ratio of the summed squared peaks to the
+    summed squared errors; None when there is no frame, inf when exact.
+
+    A pooled group's value lies between those of the parts it pools (a ratio of sums lies
+    between the parts' ratios), so "all" never reads better than every one of its groups;
+    with one peak for every frame it is ``10 log10(peak^2 / mean(mse))``.
+    """
     mse, peak = np.asarray(mse, dtype=np.float64), np.asarray(peak, dtype=np.float64)
     if mse.size == 0:
         return None
-    m, top = float(mse.mean()), float(peak.max())
-    return 10 * math.log10(top ** 2 / m) if m > 0 and top > 0 else math.inf
+    return psnr_db(float(mse.mean()), math.sqrt(float(np.mean(peak ** 2))))
 
 
 def relit_errors(field, lights: np.ndarray, images: np.ndarray, mask: np.ndarray | None = None, *,
@@ -216,7 +226,7 @@ def frame_metrics(actual: np.ndarray, predicted: np.ndarray, *,
     peak = float(a.max())
     return {
         "relative_rms": math.sqrt(diff2 / ref2) if ref2 > 0 else (0.0 if diff2 == 0 else math.inf),
-        "psnr_db": 10 * math.log10(peak ** 2 / mse) if mse > 0 and peak > 0 else math.inf,
+        "psnr_db": psnr_db(mse, peak),
         "rmse": math.sqrt(mse),
         "peak": peak,
         "pixels": int(a.size // 3),

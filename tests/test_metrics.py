@@ -43,7 +43,7 @@ def test_black_frames_and_bad_arguments():
 
 
 def test_pooled_psnr_is_one_number_from_the_pooled_error():
-    assert pooled_psnr_db([0.01, 0.03], [1.0, 2.0]) == pytest.approx(10 * math.log10(4 / 0.02))
+    assert pooled_psnr_db([0.01, 0.03], [1.0, 2.0]) == pytest.approx(10 * math.log10(2.5 / 0.02))
     assert pooled_psnr_db([], []) is None and pooled_psnr_db([0.0], [1.0]) == math.inf
 
 

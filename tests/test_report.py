@@ -11,7 +11,8 @@ import pytest
 from pipeline.cli import main
 from pipeline.errors import ImageFileError
 from pipeline.imageio import write_image
-from pipeline.report import SECTIONS, build_report, held_out_numbers
+from pipeline.report import (IMPLAUSIBLE_RMS, LIKELY_CAUSES, SECTIONS, build_report,
+                             held_out_numbers)
 from stages.metrics import pooled_psnr_db, spread
 from stages.errors import InputError
 
@@ -95,7 +96,7 @@ def test_html_holds_every_section_and_embedded_images(tmp_path, rng):
 def test_missing_sections_are_marked_and_json_is_strict(tmp_path):
     build_report(tmp_path, held_out=[{"name": "perfect", "relative_rms": 0.0, "psnr_db": float("inf")}])
     page = (tmp_path / "report.html").read_text()
-    assert page.count("not provided") == len(SECTIONS) - 1
+    assert page.count("not provided") == len(SECTIONS) - 2  # held-out given, checks derived
     doc = json.loads((tmp_path / "report.json").read_text(), parse_constant=pytest.fail)
     assert doc["sections"]["held_out"]["frames"][0]["psnr_db"] is None
 
@@ -152,7 +153,7 @@ def test_group_psnr_comes_from_the_pooled_squared_error(tmp_path):
             {"name": "b", "label": "sun", "relative_rms": 0.5, "psnr_db": None, "mse": 0.25,
              "peak": 1.0}]
     got = held_out_numbers(rows)["summary"]["sun"]
-    assert got["pooled_psnr_db"] == pytest.approx(10 * np.log10(2.0 ** 2 / ((1e-6 + 0.25) / 2)))
+    assert got["pooled_psnr_db"] == pytest.approx(10 * np.log10((2.0 ** 2 + 1.0) / (1e-6 + 0.25)))
     assert got["pooled_psnr_db"] == pytest.approx(pooled_psnr_db([1e-6, 0.25], [2.0, 1.0]))
     assert got["relative_rms"]["median"] == pytest.approx(0.3)
 
@@ -181,3 +182,71 @@ def test_cli_refuses_table_1_for_a_smooth_field(tmp_path, rng, capsys):
                 tmp_path / "s.relume", progress=False)
     assert main(["report", "--field", str(tmp_path / "s.relume"), "--out", str(tmp_path / "r")]) == 1
     assert "'smooth' field has no kernels" in capsys.readouterr().err
+
+
+def _frame_row(name, label, mse, peak):
+    return {"name": name, "label": label, "relative_rms": 0.1, "psnr_db": None, "mse": mse,
+            "peak": peak}
+
+
+def test_table_psnr_is_each_frames_own_and_all_lies_between_its_groups(tmp_path):
+    """The issue's report: PSNR "-" in the table beside a sheet that printed it, and "all" at
+    55.9 dB above both groups (37.8, 49.9): a bright-peaked group lifted the pooled peak."""
+    rows = [_frame_row("a", "sun", 4.0, 400.0), _frame_row("b", "sun", 9.0, 300.0),
+            _frame_row("c", "overcast", 1e-4, 1.0), _frame_row("d", "overcast", 4e-4, 2.0)]
+    build_report(tmp_path, held_out=rows)
+    doc = json.loads((tmp_path / "report.json").read_text())["sections"]["held_out"]
+    for row, got in zip(rows, doc["frames"]):  # what the frame's comparison sheet prints
+        assert got["psnr_db"] == pytest.approx(10 * np.log10(row["peak"] ** 2 / row["mse"]))
+    summary = doc["summary"]
+    sun, overcast, pooled = (summary[g]["pooled_psnr_db"] for g in ("sun", "overcast", "all"))
+    assert min(sun, overcast) <= pooled <= max(sun, overcast)
+    peaks2 = sum(r["peak"] ** 2 for r in rows)
+    assert pooled == pytest.approx(10 * np.log10(peaks2 / sum(r["mse"] for r in rows)))
+    page = (tmp_path / "report.html").read_text().split('id="held_out"')[1].split("</table>")[0]
+    assert f"{doc['frames'][0]['psnr_db']:.4g}" in page
+
+
+def _models(kernels_median):
+    return [{"model": "kernels", "held_out": spread([kernels_median] * 3),
+             "sun": spread([kernels_median]), "mixed": spread([0.1]), "overcast": spread([0.1]),
+             "fit_s": 1.0, "bytes_per_pixel": 300.0, "relight_ms_single": 2.0,
+             "relight_ms_batched": 0.5},
+            {"model": "smooth", "held_out": spread([0.05] * 3), "sun": spread([0.3]),
+             "mixed": spread([0.04]), "overcast": spread([0.02]), "fit_s": 1.0,
+             "bytes_per_pixel": 300.0, "relight_ms_single": 2.0, "relight_ms_batched": 0.5}]
+
+
+def test_implausible_errors_are_flagged_with_their_likely_cause(tmp_path):
+    """The issue's demo: kernels at 7.49 rising with more training frames, mixed frames at 1.0."""
+    held = [{"name": f"f{i}", "label": lab, "relative_rms": e, "psnr_db": 20.0}
+            for i, (lab, e) in enumerate([("mixed", 1.02), ("mixed", 0.9), ("overcast", 0.05),
+                                          ("sun", 0.2)])]
+    curve = {"frames": [25, 50, 88], "with_correction": [3.0, 5.0, 7.49],
+             "smooth": [0.2, 0.1, 0.05]}
+    build_report(tmp_path, held_out=held, models=_models(7.49), training_curve=curve)
+    doc = json.loads((tmp_path / "report.json").read_text())["sections"]
+    checks = doc["checks"]
+    whats = [c["what"] for c in checks]
+    assert any("group 'mixed'" in w for w in whats)
+    assert not any("'overcast'" in w or "'sun'" in w and "held-out frames" in w for w in whats)
+    kernels = [c for c in checks if c["what"].startswith("model 'kernels'")]
+    assert kernels and kernels[0]["value"] == pytest.approx(7.49)
+    assert kernels[0]["likely_cause"] == LIKELY_CAUSES["kernels"]
+    assert not any(w.startswith("model 'smooth'") for w in whats)
+    rising = [c for c in checks if "training curve" in c["what"]]
+    assert len(rising) == 1 and "'with_correction'" in rising[0]["what"]
+    assert rising[0]["likely_cause"] == LIKELY_CAUSES["rising"]
+    assert list(doc)[0] == "checks"
+    page = (tmp_path / "report.html").read_text()
+    assert page.index('id="checks"') < page.index('id="held_out"')
+    assert f"{len(checks)} implausible number(s)" in page
+
+
+def test_plausible_errors_raise_no_flag(tmp_path):
+    held = [{"name": "f", "label": "mixed", "relative_rms": IMPLAUSIBLE_RMS, "psnr_db": 20.0}]
+    build_report(tmp_path, held_out=held, models=_models(0.2),
+                 training_curve={"frames": [25, 50], "smooth": [0.1, 0.105]})
+    doc = json.loads((tmp_path / "report.json").read_text())["sections"]
+    assert doc["checks"] == []
+    assert "No held-out error above" in (tmp_path / "report.html").read_text()

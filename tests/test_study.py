@@ -121,7 +121,9 @@ def test_a_study_without_held_out_frames_is_an_error(data):
 
 
 def test_study_config_keys_are_checked_and_documented(tmp_path):
-    assert ExportConfig().study.enabled
+    assert not ExportConfig().study.enabled  # off for a real site
+    demo = load_config(REPO / "configs" / "demo.yaml")
+    assert demo.export.study.enabled  # on in the demo
     site = REPO / "configs" / "site-example.yaml"
     template = yaml.safe_load(site.read_text())["export"]["study"]
     assert set(StudyConfig.model_fields) <= set(template), set(StudyConfig.model_fields) - set(template)
@@ -133,3 +135,39 @@ def test_study_config_keys_are_checked_and_documented(tmp_path):
         load_config(bad)
     assert "export.study.crop: unknown key" in str(err.value)
     assert "export.study.settings.0.kernels" in str(err.value)
+
+
+class _CtrlCAfter:
+    """A progress bar that raises KeyboardInterrupt (as Ctrl-C does) at its n-th update."""
+
+    def __init__(self, n):
+        self.n, self.count = n, 0
+
+    def update(self, k):
+        self.count += k
+        if self.count == self.n:
+            raise KeyboardInterrupt
+
+
+def test_an_interrupted_study_resumes_from_its_finished_fits(tmp_path, data):
+    store = tmp_path / "fits"
+    args = dict(training_frames=(8, 16), settings=SETTINGS[:2], seed=1)
+    whole = run_study(data, PARAMS, **args)
+    assert whole["facts"]["fits_reused"] == 0
+    with pytest.raises(KeyboardInterrupt):
+        run_study(data, PARAMS, store=store, progress=_CtrlCAfter(3), **args)
+    assert len(list(store.glob("*.json"))) == 3
+    bar = _CtrlCAfter(-1)
+    resumed = run_study(data, PARAMS, store=store, progress=bar, **args)
+    assert resumed["facts"]["fits_reused"] == 3
+    assert bar.count == resumed["facts"]["fits"] == whole["facts"]["fits"]
+    for key in ("with_correction", "without_correction"):
+        assert resumed["training_curve"][key] == pytest.approx(whole["training_curve"][key],
+                                                               rel=DIRECT_TOLERANCE)
+    assert [r["relative_rms"] for r in resumed["speed_error"]] == pytest.approx(
+        [r["relative_rms"] for r in whole["speed_error"]], rel=DIRECT_TOLERANCE)
+    assert len(list(store.glob("*.json"))) == whole["facts"]["fits"]
+    other = run_study(data, PARAMS, store=store, training_frames=(8,), settings=[], seed=1)
+    # 8 and all 24 frames, with and without correction: kept; the K=2 setting's fit is not
+    assert other["facts"]["fits_reused"] == other["facts"]["fits"] == 4
+    assert len(list(store.glob("*.json"))) == 4  # the fit this study did not use is gone

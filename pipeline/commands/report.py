@@ -17,12 +17,12 @@ from pipeline.commands import SUMMARIES
 from pipeline.errors import ConfigError
 from pipeline.figures import to_display
 from pipeline.logs import say
-from pipeline.report import SECTIONS, build_report
+from pipeline.report import DERIVED_SECTIONS, SECTIONS, build_report
 
 log = logging.getLogger(__name__)
 
 #: Sections that can come from a numbers file (figures are images, given with --figure).
-NUMBER_SECTIONS = tuple(k for k in SECTIONS if k != "figures")
+NUMBER_SECTIONS = tuple(k for k in SECTIONS if k != "figures" and k not in DERIVED_SECTIONS)
 
 
 def register(subparsers) -> None:
@@ -57,7 +57,7 @@ def read_numbers(path: Path) -> dict:
     if unknown:
         raise ConfigError(f"{path}: unknown report section(s) {unknown}; expected some of "
                           f"{list(NUMBER_SECTIONS)}")
-    return sections
+    return {k: v for k, v in sections.items() if k not in DERIVED_SECTIONS}  # computed again
 
 
 def stored_figures(sections: dict) -> dict[str, Path]:

@@ -20,10 +20,12 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from pipeline.artefacts import RenderedSequence, read_rendered_sequence
 from pipeline.export import export_sequence
@@ -49,6 +51,8 @@ log = logging.getLogger(__name__)
 
 STAGE = "export"
 REPORT = "report"
+#: Folder under ``export/report`` of the crop study's finished fits (:class:`pipeline.study.CropFits`).
+STUDY_FITS = "study-fits"
 
 
 def run(ctx: RunContext) -> StageSummary:
@@ -198,9 +202,16 @@ def _study(ctx: RunContext, latest, pairs, lights: np.ndarray, images: np.ndarra
     ctx.fit_kernels_ready()
     params = ctx.params
     warm_up_fit(params.kernels)  # the paper's kernels are fitted here: say so when cold
-    study = run_study(data, params.kernels, training_frames=cfg.training_frames,
-                      settings=[s.model_dump() for s in cfg.settings], seed=cfg.seed,
-                      smooth_params=params.smooth)
+    store = ctx.workdir.export / REPORT / STUDY_FITS
+    r0, r1, c0, c1 = data.window
+    log.info("export: crop study on a %dx%d crop (%d training, %d held-out frames): a fit per "
+             "training-set size and setting, one log line each; finished fits are kept in %s, "
+             "so an interrupted study resumes (export.study.enabled: false turns it off)",
+             c1 - c0, r1 - r0, len(data.lights), len(data.held_lights), store)
+    with tqdm(desc="export: crop study", unit="fit", disable=not ctx.progress, leave=False) as bar:
+        study = run_study(data, params.kernels, training_frames=cfg.training_frames,
+                          settings=[s.model_dump() for s in cfg.settings], seed=cfg.seed,
+                          smooth_params=params.smooth, store=store, progress=bar)
     study["models"] = model_comparison(data, params.kernels, params.smooth,
                                        groups=day_groups(ctx, pairs))
     return study
@@ -218,13 +229,14 @@ def _report(ctx: RunContext, exports: dict) -> ItemResult:
         figures = _kernel_figures(ctx, field, stacks, out_dir)
     else:
         figures = _transport_figures(field, latest.path, stacks, out_dir)
+    study_start = time.perf_counter()
     study = (_study(ctx, latest, pairs, *stacks)
              if ctx.config.export.study.enabled and stacks is not None else None)
+    study_s = time.perf_counter() - study_start
     times = {c.key: c.timestamp_utc for c in ctx.catalog.captures("sky")}
     held_out = [{"name": _capture_time(times.get(r["sky"])), "label": r["group"],
                  "relative_rms": r["relative_rms"], "psnr_db": None, "mse": r["mse"],
                  "peak": r["peak"]} for r in latest.values.get("held_out_frames", [])]
-    timings = {}
     for name, rec in sorted(exports.items()):
         record = json.loads(Path(rec.output_path).read_text())
         figures[f"{name}: contact sheet"] = record["contact"]
@@ -233,10 +245,9 @@ def _report(ctx: RunContext, exports: dict) -> ItemResult:
             "the fit mask leaves out (never lit, constant, clipped in a training frame, or painted "
             "out) are predicted black and not counted. Groups by the share of the sky's light in "
             "the sun." if fitted is not None else "")
-    for stage in STAGE_NAMES:  # processing time of the items that made the current outputs
-        seconds = [r.values.get("seconds", 0.0) for r in upstream(ctx, stage).values()]
-        if seconds:
-            timings[stage] = round(sum(seconds), 3)
+    timings = _stage_timings(ctx)
+    if study:
+        timings["export: crop study and models (this report)"] = round(study_s, 3)
     path = build_report(out_dir, title=f"relume report: {ctx.config.site.name}",
                         held_out=held_out or None, held_out_note=note,
                         models=study and study.get("models"), study_note=_study_note(study),
@@ -253,6 +264,18 @@ def _report(ctx: RunContext, exports: dict) -> ItemResult:
     if study:
         values["study_seconds"] = study["facts"]["seconds"]
     return ItemResult(output_path=path, values=values)
+
+
+def _stage_timings(ctx: RunContext) -> dict[str, float]:
+    """Processing seconds of the items that made each stage's current outputs; the export's
+    without its report item (the one being made, whose crop study the caller adds)."""
+    timings = {}
+    for stage in STAGE_NAMES:
+        seconds = [r.values.get("seconds", 0.0) for key, r in upstream(ctx, stage).items()
+                   if not (stage == STAGE and key == REPORT)]
+        if seconds:
+            timings[stage] = round(sum(seconds), 3)
+    return timings
 
 
 def _distinct_pixels(scores: list[np.ndarray], mask: np.ndarray) -> list[tuple[int, int]]:

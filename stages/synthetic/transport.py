@@ -340,8 +340,18 @@ def _base_albedo(k: int, rng: np.random.Generator) -> np.ndarray:
     return rng.uniform(low, high, 3) * np.asarray(tint)
 
 
+def _kind_probabilities(kind_weights) -> np.ndarray:
+    """``kind_weights`` checked (one non-negative weight per kind, some positive) and normalised."""
+    w = np.asarray(kind_weights, dtype=np.float64)
+    if w.shape != (len(KIND_NAMES),) or not np.all(np.isfinite(w)) or (w < 0).any() or w.sum() <= 0:
+        raise InputError(f"kind_weights: expected {len(KIND_NAMES)} non-negative weights (for "
+                         f"{', '.join(KIND_NAMES)}), not all zero, got {kind_weights!r}")
+    return w / w.sum()
+
+
 def make_scene(height: int, width: int, map_height: int, *, seed: int,
-               n_blocks: int | None = None) -> TransportScene:
+               n_blocks: int | None = None,
+               kind_weights: tuple[float, ...] = _KIND_WEIGHTS) -> TransportScene:
     """Build a seeded exact-transport scene.
 
     Parameters
@@ -351,6 +361,10 @@ def make_scene(height: int, width: int, map_height: int, *, seed: int,
     seed : int
     n_blocks : int, optional, number of rectangular "buildings" (default grows with the
         image: 6 + H W / 20000, every kind present at least once).
+    kind_weights : (5,) non-negative float, the probabilities (normalised) of each kind
+        of :data:`KIND_NAMES` for the blocks beyond the first five (which hold one block
+        of every kind). A zero keeps a kind to its one block (e.g. the mirror and
+        refraction kinds, which see single sky texels: the hard part of the scene).
 
     Returns
     -------
@@ -360,6 +374,7 @@ def make_scene(height: int, width: int, map_height: int, *, seed: int,
         if int(value) != value or value < low:
             raise InputError(f"{name}: expected an integer >= {low}, got {value!r}")
     height, width, map_height = int(height), int(width), int(map_height)
+    weights = _kind_probabilities(kind_weights)
     map_width = 2 * map_height
     rng = np.random.default_rng(seed)
     skyline = _skyline(map_width, rng)
@@ -368,7 +383,7 @@ def make_scene(height: int, width: int, map_height: int, *, seed: int,
 
     n_blocks = n_blocks or 6 + height * width // 20000
     blocks = _blocks(height, width, max(n_blocks, len(KIND_NAMES)), rng)
-    extra = rng.choice(len(KIND_NAMES), len(blocks) - len(KIND_NAMES), p=_KIND_WEIGHTS)
+    extra = rng.choice(len(KIND_NAMES), len(blocks) - len(KIND_NAMES), p=weights)
     kinds = np.concatenate([rng.permutation(len(KIND_NAMES)), extra])
     rng.shuffle(blocks)
 
