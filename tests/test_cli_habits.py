@@ -165,3 +165,26 @@ def test_log_lines_go_through_tqdm_write(monkeypatch):
     finally:
         logger.removeHandler(handler)
     assert written == [("above the bars", sys.stderr)]
+
+
+def _option_helps(parser: argparse.ArgumentParser) -> dict[str, str]:
+    """Each option string of ``parser`` -> its help text (as written, before formatting)."""
+    return {action.option_strings[0]: action.help or "" for action in parser._actions
+            if action.option_strings and action.help != argparse.SUPPRESS}
+
+
+def test_every_fit_option_has_its_own_help_and_off_switches_say_so():
+    """Issue 20: --cell-rows/--cell-cols shared one text; --no-spatial-correction described
+    what it turns off as if it turned it on."""
+    for name, parser in _parsers(build_parser(["fit", "render", "export"])):
+        helps = _option_helps(parser)
+        texts = [h for h in helps.values() if h]
+        shared = sorted({h for h in texts if texts.count(h) > 1})
+        assert not shared, f"{name}: options share a help text: {shared}"
+        for option, text in helps.items():
+            if option.startswith("--no-") and name.endswith("fit"):
+                assert text.startswith("turn off (on by default): "), (name, option, text)
+    fit = dict(_parsers(build_parser(["fit"])))["relume fit"]
+    helps = _option_helps(fit)
+    assert "latitude" in helps["--cell-rows"] and "longitude" not in helps["--cell-rows"]
+    assert "longitude" in helps["--cell-cols"] and "latitude" not in helps["--cell-cols"]

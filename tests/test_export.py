@@ -2,6 +2,7 @@
 sequences, sheets, atomic writes."""
 
 import math
+from pathlib import Path
 from fractions import Fraction
 
 import av
@@ -17,6 +18,8 @@ from stages.errors import InputError
 from stages.field import KernelField
 from stages.latlong import solid_angles
 from stages.relight import render, render_batch
+
+REPO = Path(__file__).resolve().parents[1]
 
 #: Relit sums of float32 renders compared in float64.
 LINEARITY_RTOL = 1e-5
@@ -257,3 +260,27 @@ def test_kernel_pictures_and_kernel_count_map(tmp_path, rng):
     field = fit_field(maps, images, FitParams(kernels=4, spatial_correction=False)).field
     count_map, _ = read_image(kernel_figures.write_kernel_count_map(tmp_path / "kc.png", field, images[0]))
     assert count_map.ndim == 3 and count_map.std() > 0
+
+
+def test_cli_export_takes_the_video_settings_of_the_site_config(tmp_path, rng):
+    """Issue 20: relume export wrote 12 fps / crf 20 from its own defaults against the site's
+    24 / 18. The rate is read back from the MP4, the crf from x264's settings in its stream."""
+    import yaml
+
+    site = yaml.safe_load((REPO / "configs" / "site-example.yaml").read_text())
+    site["paths"] = {"inbox": str(tmp_path / "inbox"), "work": str(tmp_path / "work")}
+    site["export"].update(fps=7, crf=29)
+    (tmp_path / "inbox").mkdir()
+    config = tmp_path / "site.yaml"
+    config.write_text(yaml.safe_dump(site))
+    frames = rng.random((5, 10, 14, 3)).astype(np.float32)
+    imageio.write_exr_sequence(tmp_path / "in", frames, stem="f")
+    for extra, rate, crf in (([], 7, 29), (["--fps", "9"], 9, 29)):
+        out = tmp_path / f"out{rate}"
+        assert main(["-q", "export", "--frames", str(tmp_path / "in"), "--out", str(out), "--name",
+                     "seq", "--no-exr", "--config", str(config), *extra]) == 0
+        info, decoded = decode(out / "seq.mp4")
+        assert len(decoded) == 5 and info["rate"] == rate
+        assert f"crf={crf}.0".encode() in (out / "seq.mp4").read_bytes()
+    assert main(["-q", "export", "--frames", str(tmp_path / "in"), "--out", str(tmp_path / "o"),
+                 "--config", str(tmp_path / "missing.yaml")]) == 1

@@ -56,6 +56,9 @@ def register(subparsers) -> None:
     src.add_argument("--lights", type=Path, metavar="FILE_OR_DIR", help="lat-long maps from files")
     src.add_argument("--frames", type=Path, metavar="DIR", help="already-rendered EXR frames")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--config", type=Path, metavar="SITE_YAML",
+                   help="take the video settings (export: fps, crf, operator, exposure) and the "
+                        "render batch size from this site config; flags given here override them")
     p.add_argument("--name", help="sequence name (file names); default from the source")
     bars = p.add_argument_group("bars")
     bars.add_argument("--orientation", choices=("vertical", "horizontal"), default="vertical",
@@ -135,13 +138,26 @@ def _light_source(args: argparse.Namespace, map_height: int):
     return (args.lights.stem if args.lights.is_dir() else files[0].stem), len(files), make
 
 
+def _site_params(config: Path | None):
+    """(VideoParams, RenderParams) of the site config ``config`` (its ``export`` and ``render``
+    sections), or (None, None) for the parameters' own defaults."""
+    if config is None:
+        return None, None
+    from pipeline.config import load_config
+
+    site = load_config(config)
+    return site.export.params(), site.render.params()
+
+
 def run(args: argparse.Namespace) -> int:
     """Handler of ``relume export``."""
     from pipeline.commands.params import given_params
     from stages.relight import RenderParams
     from stages.video import VideoParams
 
-    video, batch = given_params(VideoParams, args), given_params(RenderParams, args).batch_size
+    video, render_params = _site_params(args.config)
+    video = given_params(VideoParams, args, base=video)
+    batch = given_params(RenderParams, args, base=render_params).batch_size
     if args.frames is not None:
         files = _hdr_files(args.frames, "--frames")
         name = args.name or args.frames.name

@@ -44,9 +44,10 @@ def add_param_flags(group, cls: type, *, skip: tuple[str, ...] = (),
         help_text = docs.get(f.name, "").replace("%", "%%")
         kind = _unwrap_optional(hints[f.name])
         if kind is bool:
-            if f.default is True:
+            if f.default is True:  # the flag turns the field off: say so, then what is turned off
                 group.add_argument("--no-" + flag[2:], *extra, dest=f.name, action="store_false",
-                                   default=argparse.SUPPRESS, help=f"{help_text} (on unless given)")
+                                   default=argparse.SUPPRESS,
+                                   help=f"turn off (on by default): {_lower_first(help_text)}")
             else:
                 group.add_argument(flag, *extra, dest=f.name, action="store_true",
                                    default=argparse.SUPPRESS, help=f"{help_text} (off unless given)")
@@ -74,6 +75,11 @@ def field_docs(cls: type) -> dict[str, str]:
         for name in names.split(","):
             out[name.strip()] = sentence
     return out
+
+
+def _lower_first(text: str) -> str:
+    """``text`` with its first letter in lower case (a sentence continued after a colon)."""
+    return text[:1].lower() + text[1:]
 
 
 def _unwrap_optional(kind: Any) -> Any:

@@ -37,9 +37,12 @@ class SmoothParams:
 
     Attributes
     ----------
-    cell_rows, cell_cols : int
-        Cells in latitude over the covered band and in longitude (64 columns: 5.625
+    cell_rows : int
+        Cells in latitude over the covered band (16 over the upper hemisphere: 5.625
         degrees each). Clamped to the map's resolution by :func:`stages.smooth.grid.cell_grid`.
+    cell_cols : int
+        Cells in longitude round the full circle (64: 5.625 degrees each). Clamped to the
+        map's resolution by :func:`stages.smooth.grid.cell_grid`.
     coverage : {"upper", "full"}
         Cells over the upper hemisphere (light from below the horizon is not modelled)
         or the whole sphere.
