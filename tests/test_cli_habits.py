@@ -188,3 +188,15 @@ def test_every_fit_option_has_its_own_help_and_off_switches_say_so():
     helps = _option_helps(fit)
     assert "latitude" in helps["--cell-rows"] and "longitude" not in helps["--cell-rows"]
     assert "longitude" in helps["--cell-cols"] and "latitude" not in helps["--cell-cols"]
+
+
+def test_a_missing_inbox_is_reported_before_the_work_folder_is_made(tmp_path, capsys):
+    """Issue 20: the error came only after the work skeleton and a run record existed."""
+    config = _site(tmp_path)
+    data = yaml.safe_load(config.read_text())
+    data["paths"]["inbox"] = "no-such-inbox"
+    config.write_text(yaml.safe_dump(data))
+    assert main(["run", str(config)]) == 1
+    err = capsys.readouterr().err
+    assert "paths.inbox" in err and "no-such-inbox" in err and "not a folder" in err
+    assert not (tmp_path / "work").exists()

@@ -130,6 +130,10 @@ def run_pipeline(config: Config, stages: list[Stage], *, command: str, force: bo
     CatalogError, ConfigError, ...
         Whatever stops the run as a whole (item failures are recorded, not raised).
     """
+    if config.demo is None and any(s.name == "ingest" for s in stages):
+        from pipeline.runners.ingest import check_inbox
+
+        check_inbox(config)  # before the work folder, its catalog and a run record exist
     workdir = WorkDir(config.paths.work)
     workdir.ensure()
     _quiet_dask()

@@ -81,10 +81,7 @@ class Candidate:
 def run(ctx: RunContext) -> StageSummary:
     """Discover new captures, then timestamp every capture whose settings changed."""
     ensure_demo_inbox(ctx)
-    inbox = ctx.config.paths.inbox
-    if not inbox.is_dir():
-        raise ConfigError(f"paths.inbox: {inbox} is not a folder (missing or a file); create it or "
-                          "fix the config")
+    check_inbox(ctx.config)
     outcomes: Counter = Counter()
     rejected: dict[str, tuple[Path, str]] = {}
     for camera in CAMERAS:
@@ -115,6 +112,18 @@ def run(ctx: RunContext) -> StageSummary:
                     f"{outcomes['pending']} still being written, {len(rejected)} rejected, "
                     f"{outcomes['unmatched']} matching no pattern")
     return summary
+
+
+def check_inbox(config) -> None:
+    """ConfigError unless ``paths.inbox`` is a folder.
+
+    Checked before a run touches the work folder (:func:`pipeline.commands.run.run_pipeline`,
+    unless a demo config's writer is to make the inbox) and again by the stage.
+    """
+    inbox = config.paths.inbox
+    if not inbox.is_dir():
+        raise ConfigError(f"paths.inbox: {inbox} is not a folder (missing or a file); create it or "
+                          "fix the config")
 
 
 def _reason(exc: BaseException) -> str:
