@@ -9,7 +9,7 @@ contact sheet :mod:`pipeline.figures`, tone mapping :mod:`stages.tonemap`.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +33,8 @@ def export_sequence(frames: np.ndarray | Callable[[np.ndarray], np.ndarray], out
                     fps: float = 24.0, crf: int = 18, size: tuple[int, int] | None = None,
                     operator: str = "filmic", exposure: float | None = None,
                     exr: bool = True, mp4: bool = True, contact: bool = True,
-                    codec: str = "libx264", exr_pixel_type: str = "float") -> dict[str, Any]:
+                    codec: str = "libx264", exr_pixel_type: str = "float",
+                    labels: Sequence[str] | None = None) -> dict[str, Any]:
     """Export a relit sequence: EXR frames, tone-mapped MP4 and a contact sheet.
 
     Frames are produced batch by batch and streamed to the files, so a long sequence
@@ -52,6 +53,8 @@ def export_sequence(frames: np.ndarray | Callable[[np.ndarray], np.ndarray], out
     operator : tone-mapping operator name (:data:`stages.tonemap.OPERATORS`).
     exposure : radiance scale; default one exposure for the whole sequence from the
         statistics of the contact sheet's frames (up to 16, evenly spaced).
+    labels : one caption per frame for the contact sheet (e.g. capture times); default
+        ``frame <i>``.
 
     Returns
     -------
@@ -68,6 +71,8 @@ def export_sequence(frames: np.ndarray | Callable[[np.ndarray], np.ndarray], out
 
         def render(idx):
             return arr[idx]
+    if labels is not None and len(labels) != n_frames:
+        raise InputError(f"labels: {len(labels)} captions for {n_frames} frames")
     if batch_size < 1:
         raise InputError(f"batch_size: expected >= 1, got {batch_size}")
     check_operator(operator)
@@ -110,5 +115,5 @@ def export_sequence(frames: np.ndarray | Callable[[np.ndarray], np.ndarray], out
     if contact:
         result["contact"] = write_contact_sheet(
             out / f"{name}_contact.png", [tonemap(f, operator, exposure=exposure) for f in sample],
-            labels=[f"frame {i}" for i in sample_idx], title=name)
+            labels=[f"frame {i}" if labels is None else labels[i] for i in sample_idx], title=name)
     return result

@@ -7,7 +7,9 @@ Left alone, the first fit would compile in every worker at once, for minutes and
 in silence. :func:`warm_up_fit` instead runs the fit once on a 2 x 2-pixel problem
 of the same dtypes in the calling process: cold, that compiles and caches every
 kernel a fit worker calls, with a log line first (``compiling ... kernels (once
-per machine, about N s)``) and the measured cost after; warm, it loads them from
+per machine; N s on this machine last time (DATE))``, the time kept by the last cold
+compile in :data:`COMPILE_RECORD`, or no time when none was measured here) and the
+measured cost after; warm, it loads them from
 the cache in well under a second and logs nothing above DEBUG.
 
 Stages that run their kernels in this process compile them on first use;
@@ -35,6 +37,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -42,11 +45,14 @@ if TYPE_CHECKING:
 
 from numba.core import event
 
+from pipeline.atomic import atomic_write_text
+
 log = logging.getLogger("pipeline.jit")  # also when run as the background child (__main__)
 
-#: Cold compile of the fit's kernels on an idle 2-core machine, seconds (measured
-#: 147 s wall, numba 0.68): the estimate the announcement gives.
-FIT_COMPILE_ESTIMATE_S = 150.0
+#: Where each cold compile's measured time is kept, by kernel group, for the next
+#: announcement: beside the compiled code of relume's sources (``__pycache__``), so it is as
+#: local to this machine and checkout as numba's cache.
+COMPILE_RECORD = Path(__file__).resolve().parent / "__pycache__" / "relume-compile-times.json"
 #: True inside :func:`warm_up`, which announces its own compiles (:func:`compile_notice` keeps quiet).
 _IN_WARM_UP: contextvars.ContextVar[bool] = contextvars.ContextVar("relume_in_warm_up", default=False)
 
@@ -59,22 +65,24 @@ class WarmUp:
     compiled: int
 
 
-def warm_up(what: str, calls: Callable[[], Any], *, estimate_s: float) -> WarmUp:
+def warm_up(what: str, calls: Callable[[], Any], *, record: Path = COMPILE_RECORD) -> WarmUp:
     """Run ``calls`` (small calls that reach the kernels), saying so when they compile.
 
     Parameters
     ----------
     what : name of the kernels in the messages, e.g. "fit".
     calls : runs the kernels once on tiny inputs of the real dtypes.
-    estimate_s : expected cold compile time, seconds, for the announcement.
+    record : JSON file of the last measured cold compile of each kernel group: the
+        announcement states it (or no time at all, when there is none), and a cold
+        compile writes its own.
 
     Returns
     -------
     WarmUp
     """
     listener = _CompileCounter(lambda: log.info(
-        "compiling %s kernels (once per machine, about %.0f s); later runs load them from "
-        "numba's cache", what, estimate_s))
+        "compiling %s kernels (once per machine%s); later runs load them from numba's cache",
+        what, _last_time(what, record)))
     start = time.perf_counter()
     token = _IN_WARM_UP.set(True)
     try:
@@ -85,9 +93,40 @@ def warm_up(what: str, calls: Callable[[], Any], *, estimate_s: float) -> WarmUp
     seconds = time.perf_counter() - start
     if listener.compiled:
         log.info("compiled %s kernels in %.1f s (%d functions)", what, seconds, listener.compiled)
+        _remember(what, seconds, listener.compiled, record)
     else:
         log.debug("%s kernels loaded from numba's cache in %.2f s", what, seconds)
     return WarmUp(seconds=seconds, compiled=listener.compiled)
+
+
+def _records(record: Path) -> dict[str, Any]:
+    """The compile record's entries (empty when it is missing or unreadable)."""
+    try:
+        data = json.loads(record.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def _last_time(what: str, record: Path) -> str:
+    """``"; 147 s on this machine last time (2026-12-18)"`` from the record, or ``""``."""
+    last = _records(record).get(what)
+    try:
+        return f"; {float(last['seconds']):.0f} s on this machine last time ({last['date']})"
+    except (TypeError, KeyError, ValueError):
+        return ""
+
+
+def _remember(what: str, seconds: float, functions: int, record: Path) -> None:
+    """Keep a cold compile's wall time for the next announcement (best effort)."""
+    entries = _records(record)
+    entries[what] = {"seconds": round(seconds, 1), "functions": functions,
+                     "date": time.strftime("%Y-%m-%d", time.gmtime())}
+    try:
+        record.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(record, json.dumps(entries, indent=1))
+    except OSError as exc:  # a read-only install: the next announcement just has no time
+        log.debug("cannot keep the compile time in %s (%s)", record, exc)
 
 
 def warm_up_fit(params: FitParams | None = None) -> WarmUp:
@@ -123,7 +162,7 @@ def warm_up_fit(params: FitParams | None = None) -> WarmUp:
         field, _ = fit_smooth(lights, images, sharp)
         render_smooth_batch(field, lights[:2])
 
-    return warm_up("fit", calls, estimate_s=FIT_COMPILE_ESTIMATE_S)
+    return warm_up("fit", calls)
 
 
 @contextlib.contextmanager

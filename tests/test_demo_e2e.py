@@ -19,6 +19,7 @@ import yaml
 from pipeline.catalog import Catalog
 from pipeline.cli import main
 from pipeline.demo_site import read_demo_truth, write_demo_site
+from pipeline.imageio import read_image
 
 REPO = Path(__file__).resolve().parents[1]
 BAR_POSITIONS = 6
@@ -55,6 +56,39 @@ def _inbox_digest(inbox: Path) -> dict[str, str]:
             for p in sorted(inbox.rglob("*")) if p.is_file()}
 
 
+#: The report's per-frame numbers (the fit's sums over the fitted pixels, float64) against the
+#: comparison sheets' (recomputed from the float32 EXR frames written by render).
+SHEET_RTOL = 1e-4
+
+
+def _check_report_against_what_it_summarises(work: Path, report: dict) -> None:
+    """The held-out table's PSNR and error are each frame's comparison sheet's; every group's
+    pooled PSNR lies between its frames' extremes and "all" between its groups; the stage
+    timings hold the crop study; the relit held-out EXRs carry their capture time and files."""
+    sheets = {r["name"]: r for r in json.loads((work / "export" / "heldout.json").read_text())["held_out"]}
+    frames = report["held_out"]["frames"]
+    assert sorted(f["name"] for f in frames) == sorted(sheets)
+    for f in frames:
+        assert f["psnr_db"] == pytest.approx(sheets[f["name"]]["psnr_db"], rel=SHEET_RTOL)
+        assert f["relative_rms"] == pytest.approx(sheets[f["name"]]["relative_rms"], rel=SHEET_RTOL)
+    summary = report["held_out"]["summary"]
+    groups = [g for g in summary if g != "all"]
+    pooled = [summary[g]["pooled_psnr_db"] for g in groups]
+    assert min(pooled) - 1e-9 <= summary["all"]["pooled_psnr_db"] <= max(pooled) + 1e-9
+    meta = json.loads((work / "export" / "report" / "report.json").read_text())["meta"]
+    study_s = report["stage_timings"]["export: crop study and models (this report)"]
+    assert study_s >= meta["study"]["seconds"] > 0  # the study and the models beside it
+    manifest = json.loads((work / "render" / "heldout" / "frames.json").read_text())
+    for name in manifest["frames"]:
+        _, info = read_image(work / "render" / "heldout" / name)
+        when = info.attributes["DateTime"]  # capDate, UTC
+        assert name.endswith(when[:10].replace(":", "") + "T" + when[11:].replace(":", "") + "Z.exr")
+        assert float(info.attributes["utcOffset"]) == 0.0
+        for camera in ("sky", "city"):
+            assert (work.parent / "inbox").resolve() in Path(
+                info.attributes[f"relume:{camera}_capture"]).resolve().parents
+
+
 @pytest.mark.slow
 def test_demo_runs_end_to_end_and_reruns_as_a_no_op(tmp_path, capsys):
     config = _tiny(tmp_path)
@@ -79,6 +113,7 @@ def test_demo_runs_end_to_end_and_reruns_as_a_no_op(tmp_path, capsys):
     assert [m["model"] for m in report["models"]] == ["kernels", "smooth"]
     assert all(m["held_out"]["count"] == 2 and m["relight_ms_single"] > 0 for m in report["models"])
     assert (work / "export" / "heldout_compare_00.png").is_file()
+    _check_report_against_what_it_summarises(work, report)
 
     inbox_before = _inbox_digest(tmp_path / "site" / "inbox")
     assert main(["run", str(config), "--no-progress"]) == 0

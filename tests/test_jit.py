@@ -1,5 +1,6 @@
 """Kernels compiled once, before the workers (issue 12 item 2), and workers deaf to Ctrl-C."""
 
+import json
 import logging
 import signal
 
@@ -18,25 +19,40 @@ def client():
         yield c
 
 
-def test_a_compile_is_announced_with_its_estimate_and_measured(caplog):
-    @numba.njit(cache=False)
-    def twice(x):
-        return 2 * x
+def test_a_compile_states_the_time_measured_last_time_or_none(caplog, tmp_path):
+    """Issue 20: the notice said "about 150 s" whatever the machine."""
+    record = tmp_path / "compile-times.json"
 
+    def cold_twice():
+        @numba.njit(cache=False)
+        def twice(x):
+            return 2 * x
+        return twice
+
+    first = cold_twice()
     with caplog.at_level(logging.DEBUG, logger="pipeline.jit"):
-        cold = warm_up("test", lambda: twice(1.5), estimate_s=7)
+        cold = warm_up("test", lambda: first(1.5), record=record)
     messages = [r.getMessage() for r in caplog.records if r.levelno >= logging.INFO]
     assert cold.compiled >= 1 and len(messages) == 2
-    assert messages[0].startswith("compiling test kernels (once per machine, about 7 s)")
+    assert messages[0].startswith("compiling test kernels (once per machine); later runs")
     assert messages[1].startswith("compiled test kernels in ")
+    kept = json.loads(record.read_text())["test"]
+    assert kept["seconds"] == pytest.approx(cold.seconds, abs=0.05) and kept["functions"] == cold.compiled
     caplog.clear()
     with caplog.at_level(logging.DEBUG, logger="pipeline.jit"):
-        warm = warm_up("test", lambda: twice(2.5), estimate_s=7)
+        warm = warm_up("test", lambda: first(2.5), record=record)
     assert warm.compiled == 0
     assert not [r for r in caplog.records if r.levelno >= logging.INFO]  # warm: nothing to say
+    second = cold_twice()  # compiled again (a changed source, say): last time's measurement
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="pipeline.jit"):
+        warm_up("test", lambda: second(1.5), record=record)
+    assert caplog.records[0].getMessage().startswith(
+        f"compiling test kernels (once per machine; {kept['seconds']:.0f} s on this machine last "
+        f"time ({kept['date']}))")
 
 
-def test_a_run_announces_compiles_outside_warm_ups_once_and_their_total(caplog):
+def test_a_run_announces_compiles_outside_warm_ups_once_and_their_total(caplog, tmp_path):
     @numba.njit(cache=False)
     def plus(x):
         return x + 1
@@ -46,7 +62,7 @@ def test_a_run_announces_compiles_outside_warm_ups_once_and_their_total(caplog):
         return x - 1
 
     with caplog.at_level(logging.INFO, logger="pipeline.jit"), compile_notice():
-        warm_up("inner", lambda: plus(1.0), estimate_s=1)  # announces itself, once
+        warm_up("inner", lambda: plus(1.0), record=tmp_path / "t.json")  # announces itself, once
         minus(1.0)
         minus(2)  # a second signature: compiled, not announced again
     messages = [r.getMessage() for r in caplog.records]

@@ -82,9 +82,13 @@ def run(ctx: RunContext) -> StageSummary:
 def _export(ctx: RunContext, item: WorkItem) -> ItemResult:
     video = ctx.params.video
     rendered, frames = read_rendered_sequence(item.payload)
+    labels = None
+    if rendered.kind == "heldout":  # the contact sheet captions each frame with its capture time
+        times = {c.key: c.timestamp_utc for c in ctx.catalog.captures("sky")}
+        labels = [_capture_time(times.get(sky)) for sky, _ in rendered.pairs]
     out = export_sequence(frames, ctx.workdir.export, name=item.key, fps=video.fps, crf=video.crf,
                           operator=video.operator, exposure=video.exposure, exr=False, mp4=True,
-                          contact=True)
+                          contact=True, labels=labels)
     record = {"sequence": item.key, "frames": int(out["frames"]), "exposure": float(out["exposure"]),
               "mp4": str(out["mp4"]), "contact": str(out["contact"])}
     if rendered.kind == "heldout":

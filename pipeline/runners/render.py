@@ -5,7 +5,9 @@ One item per ``render.sequences`` entry:
 - ``bars``: a bar of light sliding across the sky (:func:`stages.lights.sliding_bars`);
 - ``rotation``: a shipped or given HDR map turned through a full circle
   (:func:`pipeline.imageio.load_light` + :func:`stages.lights.azimuth_sweep`);
-- ``heldout``: the filled sky maps of the pairs the fit held out.
+- ``heldout``: the filled sky maps of the pairs the fit held out; each frame is named and
+  tagged with its sky capture's time (``heldout_0003_20260620T164000Z.exr``, ``capDate``
+  in UTC) and names both captures' files in its header.
 
 Frames are rendered ``render.batch_size`` at a time (:func:`stages.relight.relighter`:
 either model reads the field once per batch) and written as float EXR into
@@ -18,15 +20,17 @@ is loaded (:func:`pipeline.runners.check_output`).
 
 from __future__ import annotations
 
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 
+from pipeline.atomic import prepare_destination
 from pipeline.artefacts import RenderedSequence, write_rendered_sequence
 from pipeline.schema import BarsSequence, HeldoutSequence, RotationSequence
 from pipeline.digests import array_digest, file_digest
 from pipeline.fieldstore import load_field
-from pipeline.imageio import load_light, write_exr_sequence
+from pipeline.imageio import load_light, write_exr_sequence, write_image
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, check_output,
                               hash_json, run_items, upstream)
 from pipeline.runners.fit import sky_radiance
@@ -91,13 +95,36 @@ def _render(ctx: RunContext, item: WorkItem, field, held_out: list[tuple[str, st
     batch = ctx.params.render.batch_size
     frames, digests = [], []
     relight = relighter(kf, batch=batch)
+    facts = _held_out_facts(ctx, held_out) if isinstance(seq, HeldoutSequence) else None
     for start in range(0, len(lights), batch):
         chunk = relight(lights[start:start + batch])
-        frames += write_exr_sequence(folder, chunk, stem=seq.name, start=start,
-                                     attributes={"DateTime": ""})
+        if facts is None:
+            frames += write_exr_sequence(folder, chunk, stem=seq.name, start=start,
+                                         attributes={"DateTime": ""})
+        else:
+            frames += [write_image(prepare_destination(
+                folder / f"{seq.name}_{start + i:04d}_{facts[start + i][0]}.exr"),
+                frame, attributes=facts[start + i][1]) for i, frame in enumerate(chunk)]
         digests += [array_digest(f) for f in chunk]
     rendered = RenderedSequence(name=seq.name, kind=seq.kind, field=str(ctx.catalog.latest_field().path),
                                 frames=tuple(p.name for p in frames), digests=tuple(digests),
                                 pairs=tuple(held_out) if isinstance(seq, HeldoutSequence) else None)
     path = write_rendered_sequence(folder / MANIFEST, rendered)
     return ItemResult(output_path=path, values={"frames": len(frames)})
+
+
+def _held_out_facts(ctx: RunContext, pairs: list[tuple[str, str]]) -> list[tuple[str, dict]]:
+    """Per held-out pair: its sky capture's time for the file name (``20260620T164000Z``) and
+    the EXR header (``capDate``/``utcOffset`` as OpenImageIO's ``DateTime``, UTC, and the two
+    captures' inbox files as ``relume:sky_capture`` / ``relume:city_capture``)."""
+    captures = {c.key: c for c in ctx.catalog.captures()}
+    out = []
+    for sky, city in pairs:
+        when = captures[sky].timestamp_utc
+        stamp = datetime.fromtimestamp(when, timezone.utc) if when is not None else None
+        header = {"DateTime": stamp.strftime("%Y:%m:%d %H:%M:%S") if stamp else "",
+                  "relume:sky_capture": captures[sky].path, "relume:city_capture": captures[city].path}
+        if stamp:
+            header["utcOffset"] = 0.0
+        out.append((stamp.strftime("%Y%m%dT%H%M%SZ") if stamp else "unknown-time", header))
+    return out
