@@ -75,4 +75,7 @@ demo:                        # pipeline.demo_site.write_demo_site: 3 days, a fra
             # hard part is one mirror window and one refracting block (about 14% of the
             # pixels): they see single sky texels, so their sun glints are what the fit
             # predicts worst (the report flags them)
-            scene_blocks: 16, scene_kind_weights: [0.45, 0.3, 0.0, 0.0, 0.25]}
+            scene_blocks: 16, scene_kind_weights: [0.45, 0.3, 0.0, 0.0, 0.25],
+            # five exposures, the shortest 1/20000 s, so that the sun stays unclipped in
+            # the sky photos of these sunnier days (a clipped sky is left out of the fit)
+            sky_exposure_times_s: [5.0e-5, 5.0e-4, 5.0e-3, 5.0e-2, 0.5]}
