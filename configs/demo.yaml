@@ -38,7 +38,8 @@ pairing:
 fit:
   model: smooth                 # the shared smooth transport; kernels: the paper's (the keys below)
   kernels: 25
-  frame_weighting: sqrt_energy  # held-out rel. RMS here: 0.28 (sqrt_energy), 0.31 (none), 4.9 (energy)
+  frame_weighting: sqrt_energy  # kernels' held-out rel. RMS on the demo scene before issue 20:
+                                # 0.28 (sqrt_energy), 0.31 (none), 4.9 (energy)
   tile_size: 40
   workers: 2
   holdout_fraction: 0.15
@@ -48,6 +49,8 @@ render:
   batch_size: 16
   sequences:
     - {kind: bars, name: bars, positions: 24}
+    # the hard part, labelled: a real HDR map turned in azimuth, light no training sky had
+    # (README: What the demo produces); the held-out skies below are what the method is for
     - {kind: rotation, name: courtyard, map: courtyard, steps: 12}
     - {kind: heldout, name: heldout}
 

@@ -8,6 +8,7 @@ import pytest
 from pipeline import captures
 from pipeline.demo_site import TRUTH_FILE, read_demo_truth, write_demo_site
 from pipeline.errors import ConfigError
+from stages.errors import InputError
 
 STAMP_TOL_S = 2e-3  # stamps are stored to the millisecond
 TINY = dict(days=0.25, interval_s=1800.0, start_utc="2026-06-20T00:00:00+00:00", sky_size=48,
@@ -95,3 +96,30 @@ def test_city_brackets(tmp_path):
 def test_bad_options(tmp_path):
     with pytest.raises(ConfigError, match="city_format"):
         write_demo_site(tmp_path, city_format="png")
+    with pytest.raises(ConfigError, match="cover_range"):
+        write_demo_site(tmp_path, cover_range=(0.5, 0.2))
+    with pytest.raises(InputError, match="kind_weights"):
+        write_demo_site(tmp_path, days=0.05, scene_kind_weights=(1.0, 0.0, 0.0))
+
+
+def test_weather_and_scene_options(tmp_path):
+    """cover_range maps the weather onto its range (clear spans stay clear); the scene's kind
+    weights keep a zero-weight kind to the one block every kind gets (the demo's hard part)."""
+    options = TINY | dict(days=1.0, interval_s=3600.0, clear_spans_h=((10.0, 12.0),))
+    wide = write_demo_site(tmp_path / "wide", seed=3, **options)
+    narrow = write_demo_site(tmp_path / "narrow", seed=3, cover_range=(0.2, 0.6), **options)
+    for a, b in zip(wide.frames, narrow.frames):
+        hour = (a.true_time_s - wide.frames[0].true_time_s) / 3600.0
+        expected = 0.0 if 10.0 <= hour < 12.0 else 0.2 + 0.4 * a.cover
+        assert b.cover == pytest.approx(expected, abs=1e-12)
+    assert sum(wide.kind_share.values()) == pytest.approx(1.0, abs=1e-3)
+    few_hard = write_demo_site(tmp_path / "few", seed=3, scene_blocks=24,
+                               scene_kind_weights=(1.0, 1.0, 0.0, 0.0, 1.0), **options)
+    from stages.synthetic.transport import make_scene
+    scene = make_scene(12, 16, 16, seed=4, n_blocks=24, kind_weights=(1.0, 1.0, 0.0, 0.0, 1.0))
+    kinds = np.bincount(scene.kind.ravel(), minlength=5) / scene.kind.size
+    assert few_hard.kind_share == {k: pytest.approx(v, abs=1e-4) for k, v in
+                                   zip(("diffuse_shadow", "glossy", "mirror", "refraction",
+                                        "subsurface"), kinds)}
+    hard = few_hard.kind_share["mirror"] + few_hard.kind_share["refraction"]
+    assert 0 < hard < wide.kind_share["mirror"] + wide.kind_share["refraction"]
