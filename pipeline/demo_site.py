@@ -38,10 +38,11 @@ from pipeline.atomic import atomic_write_text
 from pipeline.captures import SIDECAR_FORMAT, SIDECAR_SUFFIX
 from pipeline.errors import ConfigError
 from pipeline.imageio import write_image
+from pipeline.jsonable import jsonable
 from stages.synthetic.captures import BracketCamera, expose_bracket, to_integer, two_clocks
 from stages.synthetic.probe import render_probe
 from stages.synthetic.sky import cloud_cover_series, sky_sequence
-from stages.synthetic.transport import KIND_NAMES, make_scene
+from stages.synthetic.transport import KIND_NAMES, TransportScene, make_scene
 from stages.unwrap_geometry import ProbeGeometry
 
 log = logging.getLogger(__name__)
@@ -74,7 +75,9 @@ class DemoTruth:
     ``offset_s`` is city clock - sky clock (:mod:`stages.pair` convention); file
     paths are relative to the inbox root; stamps are each camera's clock, POSIX seconds.
     ``kind_share``: the share of the city's pixels of each transport kind
-    (:data:`stages.synthetic.transport.KIND_NAMES`; mirror and refraction are the hard part).
+    (:data:`stages.synthetic.transport.KIND_NAMES`; mirror and refraction are the hard part);
+    ``scene``: the keyword arguments of :func:`stages.synthetic.transport.make_scene` that
+    built the city (:func:`demo_scene` builds it again).
     """
 
     seed: int
@@ -94,6 +97,7 @@ class DemoTruth:
     frames: tuple[DemoFrame, ...]
     class_counts: dict[str, int] = field(default_factory=dict)
     kind_share: dict[str, float] = field(default_factory=dict)
+    scene: dict = field(default_factory=dict)
 
     def to_json(self) -> str:
         """The truth as indented JSON."""
@@ -229,9 +233,11 @@ def write_demo_site(root: str | os.PathLike, *, days: float = 2.0, interval_s: f
     log.info("demo: rendering %d skies at %dx%d", true.size, 2 * sky_map_height, sky_map_height)
     skies = sky_sequence(true, latitude_deg, longitude_deg, sky_map_height, seed=seed, cover=cover,
                          north_heading_deg=north_heading_deg)
-    scene_options = {k: v for k, v in (("n_blocks", scene_blocks),
-                                       ("kind_weights", scene_kind_weights)) if v is not None}
-    scene = make_scene(city_height, city_width, sky_map_height, seed=seed + 1, **scene_options)
+    scene_args = {"height": city_height, "width": city_width, "map_height": sky_map_height,
+                  "seed": seed + 1, **{k: v for k, v in (("n_blocks", scene_blocks),
+                                                         ("kind_weights", scene_kind_weights))
+                                       if v is not None}}
+    scene = make_scene(**scene_args)
     city_images = scene.render(skies.maps)
     clocks = two_clocks(true, sky_error_s=sky_clock_error_s, city_error_s=city_clock_error_s,
                         jitter_s=jitter_s, drop_fraction=drop_fraction, seed=seed + 2)
@@ -287,12 +293,19 @@ def write_demo_site(root: str | os.PathLike, *, days: float = 2.0, interval_s: f
         longitude_deg=longitude_deg, north_heading_deg=north_heading_deg, sky_timezone=sky_timezone,
         city_timezone=city_timezone, probe=asdict(geometry) | {"size": sky_size},
         sky_exposure_times_s=tuple(float(t) for t in sky_exposure_times_s), frames=frames_out,
-        class_counts=counts, kind_share=_kind_share(scene.kind))
+        class_counts=counts, kind_share=_kind_share(scene.kind),
+        scene=jsonable(scene_args))
     atomic_write_text(root / TRUTH_FILE, truth.to_json())
     log.info("demo: %d sky and %d city captures in %s (offset %.1f s; %s; city pixels by "
              "transport kind %s: mirror and refraction are the hard part)", len(sky_files),
              len(city_files), root, truth.offset_s, counts, truth.kind_share)
     return truth
+
+
+def demo_scene(truth: DemoTruth) -> TransportScene | None:
+    """The demo city's exact transport, built again from its truth (None for a truth written
+    before the scene was recorded)."""
+    return make_scene(**truth.scene) if truth.scene else None
 
 
 def read_demo_truth(root: str | os.PathLike) -> DemoTruth:

@@ -47,6 +47,7 @@ SECTIONS = {
     "checks": "Checks: implausible held-out errors",
     "held_out": "Held-out frames",
     "models": "Models side by side: the paper kernels and the shared smooth transport",
+    "demo_truth": "Relit sequences against the exact transport (demo only)",
     "training_curve": "Error against number of training frames (Figure 7)",
     "speed_error": "Speed against error",
     "kernel_stats": "Kernel statistics (Table 1)",
@@ -77,6 +78,9 @@ LIKELY_CAUSES = {
                "fit over all pixels",
     "model": "the model cannot represent this transport from these training skies (compare the "
              "other model on the same frames)",
+    "extrapolation": "relit under light unlike any training sky (a real HDR map turned in "
+                     "azimuth, a sliding bar): the model extrapolates to directions and balances "
+                     "of light the site's skies never had; the demo's labelled hard part",
     "rising": "more training frames made the held-out error worse: the added frames disagree with "
               "the held-out ones (mis-paired frames, skies lacking light the city saw) or the "
               "model over-fits a growing set of similar skies",
@@ -177,7 +181,7 @@ def _too_high(what: str, stats: Mapping[str, Any], cause: str) -> list[dict[str,
     median = stats.get("median")
     if median is None or not median > IMPLAUSIBLE_RMS:
         return []
-    return [_flag(f"{what}: held-out median relative RMS over {stats.get('count', '?')} frames",
+    return [_flag(f"{what}: median relative RMS over {stats.get('count', '?')} frames",
                   median, f"> {IMPLAUSIBLE_RMS}", cause)]
 
 
@@ -208,6 +212,9 @@ def implausible_errors(numbers: Mapping[str, Any]) -> list[dict[str, Any]]:
         for group in ("sun", "mixed", "overcast"):
             flags += _too_high(f"model {model!r}, group {group!r}", row.get(group, {}),
                                "sun" if group == "sun" else cause)
+    for row in numbers.get("demo_truth", []):
+        flags += _too_high(f"relit sequence {row['sequence']!r} ({row['kind']}) against the "
+                           "exact transport", row["relative_rms"], "extrapolation")
     curve = numbers.get("training_curve", {})
     for key, values in curve.items():
         if key == "frames" or key.endswith(("_q1", "_q3")):
@@ -219,6 +226,21 @@ def implausible_errors(numbers: Mapping[str, Any]) -> list[dict[str, Any]]:
                                "training frames", ends[-1], f"> {RISING_FACTOR} x {ends[0]:.3g}",
                                "rising"))
     return flags
+
+
+def _demo_truth_html(rows: Sequence[Mapping[str, Any]]) -> str:
+    kinds = list(dict.fromkeys(k for r in rows for k in r.get("by_kind", {})))
+    return _table([{"sequence": r["sequence"], "kind": r["kind"],
+                    "frames": r["relative_rms"].get("count", 0),
+                    "median rel. RMS": r["relative_rms"].get("median"),
+                    "quartiles": _quartiles(r["relative_rms"]), "max": r["relative_rms"].get("max"),
+                    **{f"{k} (median)": r.get("by_kind", {}).get(k) for k in kinds}}
+                   for r in rows]) + (
+        "<p>The demo knows its city's light transport exactly, so its relit sequences are scored "
+        "too: image relative RMS over the fitted pixels against the exact city under the same "
+        "lights, in all and per kind of transport. A real HDR map or a bar is light no training "
+        "sky resembled: these rows measure how far the model extrapolates (the demo's hard "
+        "part); the held-out skies above are what the method is for.</p>")
 
 
 def _checks_html(flags: Sequence[Mapping[str, Any]]) -> str:
@@ -368,7 +390,8 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
                  pairing: Mapping[str, Any] | None = None,
                  clock_offset: Mapping[str, Any] | None = None,
                  figures: Mapping[str, Any] | None = None,
-                 models: Sequence[Mapping[str, Any]] | None = None, held_out_note: str = "",
+                 models: Sequence[Mapping[str, Any]] | None = None,
+                 demo_truth: Sequence[Mapping[str, Any]] | None = None, held_out_note: str = "",
                  study_note: str = "",
                  comparisons: int = 3, operator: str = "filmic",
                  meta: Mapping[str, Any] | None = None) -> Path:
@@ -393,6 +416,9 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
     figures : ``{caption: (H, W, 3) uint8 image or path of an image file}`` (kernel
         pictures, relit frames, contact sheets), embedded; HDR files are tone-mapped.
     models : rows of :func:`pipeline.study.model_comparison` (the models side by side).
+    demo_truth : the demo only: per relit sequence ``{"sequence", "kind", "relative_rms":
+        spread over its frames, "by_kind": {transport kind: median}}``, its frames against the
+        demo city's exact transport under the same lights.
     held_out_note : a sentence above the held-out table (which pixels count, how many
         were masked).
     study_note : a sentence above the studies (models, Figure 7, speed against error):
@@ -448,6 +474,10 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
             "<p>Image relative RMS over the fitted pixels of the study crop, median over the "
             "held-out frames [quartiles]; sun: at least half the frame's light from the sun, "
             "overcast: at most 5%. Relighting: median of repeated calls on this machine.</p>")
+
+    if demo_truth is not None:
+        numbers["demo_truth"] = [dict(r) for r in demo_truth]
+        html_parts["demo_truth"] = _demo_truth_html(numbers["demo_truth"])
 
     if training_curve is not None:
         curve = _check_curve(training_curve)

@@ -114,6 +114,9 @@ def test_demo_runs_end_to_end_and_reruns_as_a_no_op(tmp_path, capsys):
     assert all(m["held_out"]["count"] == 2 and m["relight_ms_single"] > 0 for m in report["models"])
     assert (work / "export" / "heldout_compare_00.png").is_file()
     _check_report_against_what_it_summarises(work, report)
+    # the demo knows its exact transport: its bar sweep and rotation are scored against it
+    assert [(r["sequence"], r["relative_rms"]["count"]) for r in report["demo_truth"]] == [
+        ("bars", BAR_POSITIONS), ("courtyard", 3)]
 
     inbox_before = _inbox_digest(tmp_path / "site" / "inbox")
     assert main(["run", str(config), "--no-progress"]) == 0

@@ -123,3 +123,23 @@ def test_weather_and_scene_options(tmp_path):
                                         "subsurface"), kinds)}
     hard = few_hard.kind_share["mirror"] + few_hard.kind_share["refraction"]
     assert 0 < hard < wide.kind_share["mirror"] + wide.kind_share["refraction"]
+
+
+def test_the_truth_rebuilds_the_city_that_made_the_inbox(tmp_path):
+    """demo_scene (the report's exact transport of the demo city) renders each city file of the
+    inbox again from its true sky; only the files' half-float storage differs."""
+    from pipeline.demo_site import demo_scene
+    from pipeline.imageio import read_image
+    from stages.synthetic.sky import sky_sequence
+
+    options = TINY | dict(days=0.5, interval_s=7200.0, city_noise=0.0, scene_blocks=9,
+                          scene_kind_weights=(1.0, 1.0, 0.0, 0.0, 1.0))
+    truth = write_demo_site(tmp_path, seed=8, **options)
+    scene = demo_scene(read_demo_truth(tmp_path))
+    lit = [f for f in truth.frames if f.city_file and f.sun_elevation_deg > 0]
+    skies = sky_sequence(np.array([f.true_time_s for f in lit]), truth.latitude_deg,
+                         truth.longitude_deg, options["sky_map_height"], seed=truth.seed,
+                         cover=np.array([f.cover for f in lit]))
+    for f, sky in zip(lit, skies.maps):
+        written = read_image(tmp_path / f.city_file)[0]
+        assert np.allclose(scene.render(sky), written, rtol=2e-3, atol=1e-6), f.city_file

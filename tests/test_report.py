@@ -47,6 +47,8 @@ def all_sections(rng):
                  "mixed": spread([0.2]), "overcast": spread([0.1]), "fit_s": 1.0,
                  "bytes_per_pixel": 300.0, "relight_ms_single": 2.0, "relight_ms_batched": 0.5}
                 for m in ("kernels", "smooth")],
+        demo_truth=[{"sequence": "courtyard", "kind": "rotation", "relative_rms": spread([0.1, 0.2]),
+                     "by_kind": {"diffuse_shadow": 0.1, "mirror": 0.4}}],
     )
 
 
@@ -74,6 +76,7 @@ def test_json_numbers_match_a_direct_recomputation(tmp_path, rng):
     assert got["kernel_stats"] == sections["kernel_stats"]
     assert got["stage_timings"] == sections["stage_timings"]
     assert got["clock_offset"] == sections["clock_offset"]
+    assert got["demo_truth"] == sections["demo_truth"]
     assert got["figures"] == {"kernel pictures": None}  # an array: no file to embed again
 
 
@@ -224,7 +227,10 @@ def test_implausible_errors_are_flagged_with_their_likely_cause(tmp_path):
                                           ("sun", 0.2)])]
     curve = {"frames": [25, 50, 88], "with_correction": [3.0, 5.0, 7.49],
              "smooth": [0.2, 0.1, 0.05]}
-    build_report(tmp_path, held_out=held, models=_models(7.49), training_curve=curve)
+    truth = [{"sequence": s, "kind": "rotation", "relative_rms": spread([e] * 4), "by_kind": {}}
+             for s, e in (("courtyard", 0.66), ("city", 0.3))]
+    build_report(tmp_path, held_out=held, models=_models(7.49), training_curve=curve,
+                 demo_truth=truth)
     doc = json.loads((tmp_path / "report.json").read_text())["sections"]
     checks = doc["checks"]
     whats = [c["what"] for c in checks]
@@ -237,6 +243,9 @@ def test_implausible_errors_are_flagged_with_their_likely_cause(tmp_path):
     rising = [c for c in checks if "training curve" in c["what"]]
     assert len(rising) == 1 and "'with_correction'" in rising[0]["what"]
     assert rising[0]["likely_cause"] == LIKELY_CAUSES["rising"]
+    relit = [c for c in checks if c["what"].startswith("relit sequence")]
+    assert [c["value"] for c in relit] == [pytest.approx(0.66)] and "'courtyard'" in relit[0]["what"]
+    assert relit[0]["likely_cause"] == LIKELY_CAUSES["extrapolation"]
     assert list(doc)[0] == "checks"
     page = (tmp_path / "report.html").read_text()
     assert page.index('id="checks"') < page.index('id="held_out"')

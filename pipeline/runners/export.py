@@ -39,11 +39,15 @@ from pipeline.report import build_report
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
 from pipeline.runners.fit import city_frames, day_groups, sky_radiance
+from pipeline.runners.render import sequence_lights
+from pipeline.demo_site import demo_scene, read_demo_truth
+from pipeline.schema import HeldoutSequence
 from pipeline.study import crop_study_data, model_comparison, run_study
 from pipeline.atomic import atomic_write_bytes
 from stages.field import KernelField
 from stages.kernelviz import kernel_statistics
-from stages.metrics import error_map
+from stages.metrics import error_map, relative_rms, spread
+from stages.synthetic.transport import KIND_NAMES
 from stages.tonemap import exposure_from_statistics
 from stages.smooth.diagnostics import transport_concentration, transport_map
 
@@ -262,12 +266,39 @@ def _report(ctx: RunContext, exports: dict) -> ItemResult:
                         stage_timings=timings or None, classification=facts["classification"],
                         pairing=facts["pairing"], clock_offset=facts["clock_offset"],
                         figures=figures, operator=ctx.params.video.operator,
+                        demo_truth=_demo_truth(ctx),
                         meta={"site": ctx.config.site.name, "run_id": ctx.run_id,
                               "field": facts["field"], "study": study and study["facts"]})
     values = {"held_out_frames": len(held_out)}
     if study:
         values["study_seconds"] = study["facts"]["seconds"]
     return ItemResult(output_path=path, values=values)
+
+
+def _demo_truth(ctx: RunContext) -> list[dict] | None:
+    """Demo configs only: every bars and rotation sequence's relit frames against the demo
+    city's exact transport under the same lights (at the scene's own map size), over the
+    fitted pixels, in all and per transport kind; None for a real site."""
+    if ctx.config.demo is None:
+        return None
+    scene = demo_scene(read_demo_truth(ctx.config.paths.inbox))
+    if scene is None:
+        log.info("export: the demo inbox's truth.json has no scene (an older demo); the report "
+                 "goes without the relit frames against the exact transport")
+        return None
+    renders = upstream(ctx, "render")
+    fitted = _fit_mask_of_latest(ctx, (scene.height, scene.width))
+    rows = []
+    for seq in ctx.config.render.sequences:
+        if isinstance(seq, HeldoutSequence) or seq.name not in renders:
+            continue
+        relit = read_rendered_sequence(renders[seq.name].output_path)[1]
+        truth = scene.render(sequence_lights(ctx, seq, scene.map_height, []))
+        kinds = {name: float(np.median(relative_rms(truth, relit, fitted & (scene.kind == k))))
+                 for k, name in enumerate(KIND_NAMES) if (fitted & (scene.kind == k)).any()}
+        rows.append({"sequence": seq.name, "kind": seq.kind,
+                     "relative_rms": spread(relative_rms(truth, relit, fitted)), "by_kind": kinds})
+    return rows
 
 
 def _stage_timings(ctx: RunContext) -> dict[str, float]:

@@ -74,8 +74,10 @@ def run(ctx: RunContext) -> StageSummary:
     return summary
 
 
-def _lights(ctx: RunContext, seq, height: int, held_out: list[tuple[str, str]]) -> np.ndarray:
-    """The sequence's lat-long maps, (F, h, 2h, 3) float32."""
+def sequence_lights(ctx: RunContext, seq, height: int, held_out: list[tuple[str, str]]
+                    ) -> np.ndarray:
+    """The sequence's lat-long maps at ``height``, (F, h, 2h, 3) float32 (held-out ones: the
+    filled sky maps of ``held_out``, at the maps' own height)."""
     if isinstance(seq, BarsSequence):
         return sliding_bars(height, orientation=seq.orientation, width_deg=seq.width_deg,
                             positions=seq.positions, value=seq.value, soft_edge_px=seq.soft_edge_px)
@@ -90,7 +92,7 @@ def _lights(ctx: RunContext, seq, height: int, held_out: list[tuple[str, str]]) 
 def _render(ctx: RunContext, item: WorkItem, field, held_out: list[tuple[str, str]]) -> ItemResult:
     seq = item.payload
     kf = field()
-    lights = _lights(ctx, seq, kf.map_height, held_out)
+    lights = sequence_lights(ctx, seq, kf.map_height, held_out)
     folder = ctx.workdir.render(seq.name)
     batch = ctx.params.render.batch_size
     frames, digests = [], []
