@@ -4,11 +4,12 @@
 never runs a fit) and writes ``report.html`` (plots and pictures embedded as base64
 PNG) and ``report.json`` (the same numbers, machine-readable) atomically.
 
-Sections, in order (:data:`SECTIONS`): checks (:func:`implausible_errors`: groups and
-models whose held-out error no working fit produces, training curves that rise, each with
-its likely cause; also logged by the export stage); held-out frames (relative RMS and PSNR per
-frame, summaries per label such as sun / overcast, comparison sheets of the worst
-frames); error against the number of training frames with and without spatial
+Sections, in order (:data:`SECTIONS`): checks (:func:`implausible_errors`: groups,
+models and relit sequences whose error no working fit produces, training curves that rise,
+each with its likely cause; also logged as warnings); held-out frames (relative RMS and PSNR
+per frame, summaries per label such as sun / overcast, each group's PSNR from its pooled
+squared error, comparison sheets of the worst frames); both models side by side; the demo's
+relit sequences against its exact transport (demo only); error against the number of training frames with and without spatial
 correction (the paper's Figure 7); speed against error; kernel statistics (Table 1);
 stage timings; classification and pairing summaries; the estimated clock offset;
 extra figures (kernel pictures, relit frames).
@@ -233,7 +234,7 @@ def _demo_truth_html(rows: Sequence[Mapping[str, Any]]) -> str:
     return _table([{"sequence": r["sequence"], "kind": r["kind"],
                     "frames": r["relative_rms"].get("count", 0),
                     "median rel. RMS": r["relative_rms"].get("median"),
-                    "quartiles": _quartiles(r["relative_rms"]), "max": r["relative_rms"].get("max"),
+                    "quartiles": _quartiles(r["relative_rms"]),
                     **{f"{k} (median)": r.get("by_kind", {}).get(k) for k in kinds}}
                    for r in rows]) + (
         "<p>The demo knows its city's light transport exactly, so its relit sequences are scored "

@@ -294,7 +294,7 @@ def _demo_truth(ctx: RunContext) -> list[dict] | None:
             continue
         relit = read_rendered_sequence(renders[seq.name].output_path)[1]
         truth = scene.render(sequence_lights(ctx, seq, scene.map_height, []))
-        kinds = {name: float(np.median(relative_rms(truth, relit, fitted & (scene.kind == k))))
+        kinds = {name: spread(relative_rms(truth, relit, fitted & (scene.kind == k)))["median"]
                  for k, name in enumerate(KIND_NAMES) if (fitted & (scene.kind == k)).any()}
         rows.append({"sequence": seq.name, "kind": seq.kind,
                      "relative_rms": spread(relative_rms(truth, relit, fitted)), "by_kind": kinds})
