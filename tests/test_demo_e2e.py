@@ -89,7 +89,6 @@ def _check_report_against_what_it_summarises(work: Path, report: dict) -> None:
                 info.attributes[f"relume:{camera}_capture"]).resolve().parents
 
 
-@pytest.mark.slow
 def test_demo_runs_end_to_end_and_reruns_as_a_no_op(tmp_path, capsys):
     config = _tiny(tmp_path)
     assert main(["run", str(config), "--no-progress"]) == 0

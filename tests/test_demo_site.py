@@ -105,12 +105,12 @@ def test_bad_options(tmp_path):
 def test_weather_and_scene_options(tmp_path):
     """cover_range maps the weather onto its range (clear spans stay clear); the scene's kind
     weights keep a zero-weight kind to the one block every kind gets (the demo's hard part)."""
-    options = TINY | dict(days=1.0, interval_s=3600.0, clear_spans_h=((10.0, 12.0),))
+    options = TINY | dict(days=0.5, interval_s=3600.0, clear_spans_h=((8.0, 10.0),))
     wide = write_demo_site(tmp_path / "wide", seed=3, **options)
     narrow = write_demo_site(tmp_path / "narrow", seed=3, cover_range=(0.2, 0.6), **options)
     for a, b in zip(wide.frames, narrow.frames):
         hour = (a.true_time_s - wide.frames[0].true_time_s) / 3600.0
-        expected = 0.0 if 10.0 <= hour < 12.0 else 0.2 + 0.4 * a.cover
+        expected = 0.0 if 8.0 <= hour < 10.0 else 0.2 + 0.4 * a.cover
         assert b.cover == pytest.approx(expected, abs=1e-12)
     assert sum(wide.kind_share.values()) == pytest.approx(1.0, abs=1e-3)
     few_hard = write_demo_site(tmp_path / "few", seed=3, scene_blocks=24,
