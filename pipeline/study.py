@@ -46,7 +46,7 @@ from stages.smooth import SmoothParams, fit_smooth
 
 log = logging.getLogger(__name__)
 
-__all__ = ["StudyData", "CropFits", "centre_crop", "crop_study_data", "training_subset",
+__all__ = ["StudyData", "KeptNumbers", "CropFits", "centre_crop", "crop_study_data", "training_subset",
            "training_counts", "held_out_error", "training_curve", "speed_error", "run_study",
            "model_comparison"]
 #: Repeats of the relighting timings (median).
@@ -144,6 +144,59 @@ def held_out_error(field, held_lights: np.ndarray, held_images: np.ndarray,
     return spread(relit_errors(field, held_lights, held_images, mask)[0])
 
 
+class KeptNumbers:
+    """A folder of finished computations' numbers, one JSON file each, named by a digest of
+    what they were computed from, so that a study stopped part way (Ctrl-C) reads them when
+    run again instead of computing them again.
+
+    Parameters
+    ----------
+    folder : where the files go; None keeps nothing (every :meth:`get` computes).
+    """
+
+    def __init__(self, folder: Path | None):
+        self.folder = folder
+        self.reused = 0
+        self._used: set[str] = set()
+
+    def get(self, key: str, compute) -> dict[str, Any]:
+        """The numbers kept under ``key``, or ``compute()``'s (then kept)."""
+        if self.folder is None:
+            return compute()
+        path = self.folder / f"{text_digest(key)[:24]}.json"
+        self._used.add(path.name)
+        if path.is_file():
+            try:
+                got = json.loads(path.read_text(encoding="utf-8"))
+                self.reused += 1
+                return got
+            except (OSError, ValueError):
+                log.warning("study: %s unreadable, computing it again", path)
+        got = compute()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(path, json.dumps(got))
+        return got
+
+    def forget_others(self) -> None:
+        """Delete the kept numbers not asked for since this object was made (older crops or
+        settings)."""
+        if self.folder is None or not self.folder.is_dir():
+            return
+        for path in self.folder.glob("*.json"):
+            if path.name not in self._used:
+                path.unlink(missing_ok=True)
+
+
+def _data_key(data: StudyData) -> str:
+    """Digest of the crop's frames and mask (part of every kept number's key)."""
+    return array_digest(data.lights, data.images, data.held_lights, data.held_images, data.mask)
+
+
+def _params_key(params: FitParams | SmoothParams) -> str:
+    return json.dumps([type(params).__name__, dataclasses.asdict(params)], sort_keys=True,
+                      default=str)
+
+
 class CropFits:
     """Fits of a study's crop, by (params, training indices), each run, timed and scored once.
 
@@ -154,19 +207,15 @@ class CropFits:
     Parameters
     ----------
     data : the crop's frames.
-    store : optional folder where every finished fit's numbers are kept (one JSON file per
-        fit, named by the digest of the crop's frames, the settings and the training frames),
-        so that a study stopped part way (Ctrl-C) reuses them when run again.
+    kept : where finished fits are kept for a rerun (:class:`KeptNumbers`), optional.
     progress : a tqdm-like bar advanced by one per fit (fitted or reused), optional.
     """
 
-    def __init__(self, data: StudyData, *, store: Path | None = None, progress=None):
+    def __init__(self, data: StudyData, *, kept: KeptNumbers | None = None, progress=None):
         self.data = data
-        self.store = store
+        self.kept = kept or KeptNumbers(None)
         self.progress = progress
-        self.reused = 0
-        self._data_digest = array_digest(data.lights, data.images, data.held_lights,
-                                         data.held_images, data.mask) if store is not None else ""
+        self._data_key = _data_key(data) if self.kept.folder is not None else ""
         self._done: dict[tuple, dict[str, Any]] = {}
 
     def __len__(self) -> int:
@@ -176,13 +225,8 @@ class CropFits:
     def get(self, params: FitParams | SmoothParams, idx: np.ndarray) -> dict[str, Any]:
         key = (params, idx.tobytes())
         if key not in self._done:
-            kept = self._kept(params, idx)
-            if kept is None:
-                kept = self._fit(params, idx)
-                self._keep(params, idx, kept)
-            else:
-                self.reused += 1
-            self._done[key] = kept
+            self._done[key] = self.kept.get(self._data_key + _params_key(params) + idx.tobytes().hex(),
+                                            lambda: self._fit(params, idx))
             if self.progress is not None:
                 self.progress.update(1)
         return self._done[key]
@@ -205,39 +249,6 @@ class CropFits:
         log.info("study: %s on %d training frames: fitted in %.1f s, held-out median %.4g",
                  _setting_name(params), len(idx), seconds, got["relative_rms"])
         return got
-
-    def _path(self, params: FitParams | SmoothParams, idx: np.ndarray) -> Path | None:
-        if self.store is None:
-            return None
-        what = json.dumps([type(params).__name__, dataclasses.asdict(params)], sort_keys=True,
-                          default=str)
-        return self.store / f"{text_digest(self._data_digest + what + idx.tobytes().hex())[:24]}.json"
-
-    def _kept(self, params, idx) -> dict[str, Any] | None:
-        """The numbers of an earlier run of this fit (None: not kept, or unreadable)."""
-        path = self._path(params, idx)
-        if path is None or not path.is_file():
-            return None
-        try:
-            return json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            log.warning("study: %s unreadable, fitting again", path)
-            return None
-
-    def _keep(self, params, idx, got: dict[str, Any]) -> None:
-        path = self._path(params, idx)
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(path, json.dumps(got))
-
-    def forget_others(self) -> None:
-        """Delete the kept fits this study did not use (those of older crops or settings)."""
-        if self.store is None or not self.store.is_dir():
-            return
-        used = {self._path(p, np.frombuffer(i, dtype=np.int64)).name for p, i in self._done}
-        for path in self.store.glob("*.json"):
-            if path.name not in used:
-                path.unlink(missing_ok=True)
 
 
 def _setting_name(params: FitParams | SmoothParams) -> str:
@@ -306,7 +317,7 @@ def speed_error(fits: CropFits, params: FitParams,
 
 def run_study(data: StudyData, params: FitParams, *, training_frames: Sequence[int],
               settings: Sequence[Mapping[str, Any]], seed: int = 0,
-              smooth_params: SmoothParams | None = None, store: Path | None = None,
+              smooth_params: SmoothParams | None = None, kept: KeptNumbers | None = None,
               progress=None) -> dict[str, Any]:
     """Both studies on one crop.
 
@@ -316,7 +327,7 @@ def run_study(data: StudyData, params: FitParams, *, training_frames: Sequence[i
     params : the run's kernel fit settings.
     training_frames, settings, seed, smooth_params : see :func:`training_curve` and
         :func:`speed_error`.
-    store, progress : see :class:`CropFits` (keep finished fits for a rerun; a bar).
+    kept, progress : see :class:`CropFits` (finished fits kept for a rerun; a bar).
 
     Returns
     -------
@@ -327,14 +338,14 @@ def run_study(data: StudyData, params: FitParams, *, training_frames: Sequence[i
     if data.held_images.shape[0] == 0:
         raise InputError("study: no held-out frames to score (fit.holdout_pairs is 0?)")
     start = time.perf_counter()
-    fits = CropFits(data, store=store, progress=progress)
+    fits = CropFits(data, kept=kept, progress=progress)
+    reused_before = fits.kept.reused
     curve = training_curve(fits, params, training_frames, seed, smooth_params)
     speed = speed_error(fits, params, settings)
-    fits.forget_others()
     facts = {"crop": list(data.window), "pixels_fitted": int(data.mask.sum()),
              "training_frames": int(data.lights.shape[0]),
              "held_out_frames": int(data.held_images.shape[0]), "seed": seed,
-             "fits": len(fits), "fits_reused": fits.reused,
+             "fits": len(fits), "fits_reused": fits.kept.reused - reused_before,
              "seconds": round(time.perf_counter() - start, 3)}
     log.info("study on %s: %s; speed: %s", facts, curve,
              [(r["label"], round(r["fit_s"], 3), round(r["relative_rms"], 4)) for r in speed])
@@ -350,8 +361,33 @@ def _median_ms(fn, repeats: int = RELIGHT_REPEATS) -> float:
     return 1e3 * float(np.median(times))
 
 
+def _model_row(data: StudyData, model: str, params: FitParams | SmoothParams,
+               groups: np.ndarray | None) -> dict[str, Any]:
+    """One row of :func:`model_comparison`: fit ``model`` on the crop, score and time it."""
+    log.info("study: fitting the %s model for the models side by side", model)
+    labels = sun_groups(sun_share(data.held_lights))
+    pixels = max(1, int(data.mask.sum()))
+    start = time.perf_counter()
+    if model == "kernels":
+        field = fit_field(data.lights, data.images, params, mask=data.mask).field
+    else:
+        field = fit_smooth(data.lights, data.images, params, mask=data.mask, groups=groups)[0]
+    fit_s = time.perf_counter() - start
+    relight = relighter(field)
+    err = relative_rms(data.held_images, relight(data.held_lights), data.mask)
+    one = data.held_lights[:1]
+    relight(one)  # first call: plan, caches
+    return {"model": model, "held_out": spread(err),
+            **{g: spread(err[[lab == g for lab in labels]]) for g in ("sun", "mixed", "overcast")},
+            "fit_s": round(fit_s, 3), "bytes_per_pixel": round(field.nbytes() / pixels, 1),
+            "relight_ms_single": round(_median_ms(lambda: relight(one)), 3),
+            "relight_ms_batched": round(_median_ms(lambda: relight(data.held_lights))
+                                        / len(data.held_lights), 3)}
+
+
 def model_comparison(data: StudyData, kernel_params: FitParams, smooth_params: SmoothParams, *,
-                     groups: np.ndarray | None = None) -> list[dict[str, Any]]:
+                     groups: np.ndarray | None = None,
+                     kept: KeptNumbers | None = None) -> list[dict[str, Any]]:
     """Both models on the crop: held-out error by sun share, fit time, size, relight speed.
 
     Parameters
@@ -359,6 +395,7 @@ def model_comparison(data: StudyData, kernel_params: FitParams, smooth_params: S
     data : the crop's training and held-out frames.
     kernel_params, smooth_params : the settings of each model.
     groups : (N,) int day of each training frame (the smooth model's cross-validation).
+    kept : where each model's finished row is kept for a rerun (:class:`KeptNumbers`), optional.
 
     Returns
     -------
@@ -368,29 +405,11 @@ def model_comparison(data: StudyData, kernel_params: FitParams, smooth_params: S
     ``relight_ms_single`` (one frame, median of :data:`RELIGHT_REPEATS`) and
     ``relight_ms_batched`` (per frame, all held-out frames in one call).
     """
-    labels = sun_groups(sun_share(data.held_lights))
-    pixels = max(1, int(data.mask.sum()))
+    kept = kept or KeptNumbers(None)
+    base = _data_key(data) + array_digest(groups) if kept.folder is not None else ""
     rows = []
-    for model in ("kernels", "smooth"):
-        log.info("study: fitting the %s model for the models side by side", model)
-        start = time.perf_counter()
-        if model == "kernels":
-            field = fit_field(data.lights, data.images, kernel_params, mask=data.mask).field
-        else:
-            field = fit_smooth(data.lights, data.images, smooth_params, mask=data.mask,
-                               groups=groups)[0]
-        fit_s = time.perf_counter() - start
-        relight = relighter(field)
-        predicted = relight(data.held_lights)
-        err = relative_rms(data.held_images, predicted, data.mask)
-        one = data.held_lights[:1]
-        relight(one)  # first call: plan, caches
-        row = {"model": model, "held_out": spread(err),
-               **{g: spread(err[[lab == g for lab in labels]]) for g in ("sun", "mixed", "overcast")},
-               "fit_s": round(fit_s, 3), "bytes_per_pixel": round(field.nbytes() / pixels, 1),
-               "relight_ms_single": round(_median_ms(lambda: relight(one)), 3),
-               "relight_ms_batched": round(_median_ms(lambda: relight(data.held_lights))
-                                           / len(data.held_lights), 3)}
-        rows.append(row)
+    for model, params in (("kernels", kernel_params), ("smooth", smooth_params)):
+        rows.append(kept.get(base + "models side by side" + _params_key(params),
+                             lambda m=model, p=params: _model_row(data, m, p, groups)))
     log.info("model comparison on the crop: %s", [(r["model"], r["held_out"]["median"]) for r in rows])
     return rows

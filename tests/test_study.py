@@ -1,5 +1,6 @@
 """The report's validation studies (pipeline.study): subsets, crop, numbers against direct fits."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -11,11 +12,12 @@ from pipeline.config import load_config
 from pipeline.schema import ExportConfig, StudyConfig
 from pipeline.errors import ConfigError
 from pipeline.report import build_report
-from pipeline.study import (centre_crop, crop_study_data, run_study, training_counts,
-                            training_subset)
+from pipeline.study import (KeptNumbers, centre_crop, crop_study_data, model_comparison,
+                            run_study, training_counts, training_subset)
 from stages.errors import InputError
 from stages.fit import FitParams, fit_field
 from stages.relight import render_batch
+from stages.smooth import SmoothParams
 
 REPO = Path(__file__).resolve().parents[1]
 #: A study row against the same fit and render done directly: the same deterministic
@@ -155,10 +157,10 @@ def test_an_interrupted_study_resumes_from_its_finished_fits(tmp_path, data):
     whole = run_study(data, PARAMS, **args)
     assert whole["facts"]["fits_reused"] == 0
     with pytest.raises(KeyboardInterrupt):
-        run_study(data, PARAMS, store=store, progress=_CtrlCAfter(3), **args)
+        run_study(data, PARAMS, kept=KeptNumbers(store), progress=_CtrlCAfter(3), **args)
     assert len(list(store.glob("*.json"))) == 3
     bar = _CtrlCAfter(-1)
-    resumed = run_study(data, PARAMS, store=store, progress=bar, **args)
+    resumed = run_study(data, PARAMS, kept=KeptNumbers(store), progress=bar, **args)
     assert resumed["facts"]["fits_reused"] == 3
     assert bar.count == resumed["facts"]["fits"] == whole["facts"]["fits"]
     for key in ("with_correction", "without_correction"):
@@ -167,7 +169,22 @@ def test_an_interrupted_study_resumes_from_its_finished_fits(tmp_path, data):
     assert [r["relative_rms"] for r in resumed["speed_error"]] == pytest.approx(
         [r["relative_rms"] for r in whole["speed_error"]], rel=DIRECT_TOLERANCE)
     assert len(list(store.glob("*.json"))) == whole["facts"]["fits"]
-    other = run_study(data, PARAMS, store=store, training_frames=(8,), settings=[], seed=1)
+    kept = KeptNumbers(store)
+    other = run_study(data, PARAMS, kept=kept, training_frames=(8,), settings=[], seed=1)
+    kept.forget_others()
     # 8 and all 24 frames, with and without correction: kept; the K=2 setting's fit is not
     assert other["facts"]["fits_reused"] == other["facts"]["fits"] == 4
     assert len(list(store.glob("*.json"))) == 4  # the fit this study did not use is gone
+
+
+def test_the_models_side_by_side_are_kept_for_a_rerun(tmp_path, data):
+    smooth = SmoothParams(cell_rows=2, cell_cols=4, rank=2, lam=1.0, sharp_window=0)
+    direct = model_comparison(data, PARAMS, smooth)
+    kept = KeptNumbers(tmp_path / "fits")
+    first = model_comparison(data, PARAMS, smooth, kept=kept)
+    assert [r["held_out"] for r in first] == [r["held_out"] for r in direct]  # deterministic fits
+    again = KeptNumbers(tmp_path / "fits")
+    assert model_comparison(data, PARAMS, smooth, kept=again) == first and again.reused == 2
+    changed = KeptNumbers(tmp_path / "fits")
+    model_comparison(data, dataclasses.replace(PARAMS, kernels=2), smooth, kept=changed)
+    assert changed.reused == 1  # the smooth row is kept, the kernels' refitted

@@ -42,7 +42,7 @@ from pipeline.runners.fit import city_frames, day_groups, sky_radiance
 from pipeline.runners.render import sequence_lights
 from pipeline.demo_site import demo_scene, read_demo_truth
 from pipeline.schema import HeldoutSequence
-from pipeline.study import crop_study_data, model_comparison, run_study
+from pipeline.study import KeptNumbers, crop_study_data, model_comparison, run_study
 from pipeline.atomic import atomic_write_bytes
 from stages.field import KernelField
 from stages.kernelviz import kernel_statistics
@@ -55,7 +55,8 @@ log = logging.getLogger(__name__)
 
 STAGE = "export"
 REPORT = "report"
-#: Folder under ``export/report`` of the crop study's finished fits (:class:`pipeline.study.CropFits`).
+#: Folder under ``export/report`` of the crop study's finished fits and model rows
+#: (:class:`pipeline.study.KeptNumbers`).
 STUDY_FITS = "study-fits"
 
 
@@ -216,12 +217,14 @@ def _study(ctx: RunContext, latest, pairs, lights: np.ndarray, images: np.ndarra
              "training-set size and setting, one log line each; finished fits are kept in %s, "
              "so an interrupted study resumes (export.study.enabled: false turns it off)",
              c1 - c0, r1 - r0, len(data.lights), len(data.held_lights), store)
+    kept = KeptNumbers(store)
     with tqdm(desc="export: crop study", unit="fit", disable=not ctx.progress, leave=False) as bar:
         study = run_study(data, params.kernels, training_frames=cfg.training_frames,
                           settings=[s.model_dump() for s in cfg.settings], seed=cfg.seed,
-                          smooth_params=params.smooth, store=store, progress=bar)
+                          smooth_params=params.smooth, kept=kept, progress=bar)
     study["models"] = model_comparison(data, params.kernels, params.smooth,
-                                       groups=day_groups(ctx, pairs))
+                                       groups=day_groups(ctx, pairs), kept=kept)
+    kept.forget_others()
     return study
 
 
