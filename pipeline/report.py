@@ -45,7 +45,7 @@ log = logging.getLogger(__name__)
 REPORT_FORMAT = "relume-report/1"
 #: Section keys and their headings, in page order.
 SECTIONS = {
-    "checks": "Checks: implausible held-out errors",
+    "checks": "Checks: implausible errors",
     "held_out": "Held-out frames",
     "models": "Models side by side: the paper kernels and the shared smooth transport",
     "demo_truth": "Relit sequences against the exact transport (demo only)",
