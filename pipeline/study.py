@@ -24,13 +24,18 @@ A fit both studies need (the run's own settings on every training pair) runs onc
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from pipeline.atomic import atomic_write_text
+from pipeline.digests import array_digest, text_digest
 
 from stages.errors import InputError, check_array
 from stages.fit import FitParams, auto_mask, fit_field
@@ -41,7 +46,7 @@ from stages.smooth import SmoothParams, fit_smooth
 
 log = logging.getLogger(__name__)
 
-__all__ = ["StudyData", "CropFits", "centre_crop", "crop_study_data", "training_subset",
+__all__ = ["StudyData", "KeptNumbers", "CropFits", "centre_crop", "crop_study_data", "training_subset",
            "training_counts", "held_out_error", "training_curve", "speed_error", "run_study",
            "model_comparison"]
 #: Repeats of the relighting timings (median).
@@ -139,36 +144,118 @@ def held_out_error(field, held_lights: np.ndarray, held_images: np.ndarray,
     return spread(relit_errors(field, held_lights, held_images, mask)[0])
 
 
+class KeptNumbers:
+    """A folder of finished computations' numbers, one JSON file each, named by a digest of
+    what they were computed from, so that a study stopped part way (Ctrl-C) reads them when
+    run again instead of computing them again.
+
+    Parameters
+    ----------
+    folder : where the files go; None keeps nothing (every :meth:`get` computes).
+    """
+
+    def __init__(self, folder: Path | None):
+        self.folder = folder
+        self.reused = 0
+        self._used: set[str] = set()
+
+    def get(self, key: str, compute) -> dict[str, Any]:
+        """The numbers kept under ``key``, or ``compute()``'s (then kept)."""
+        if self.folder is None:
+            return compute()
+        path = self.folder / f"{text_digest(key)[:24]}.json"
+        self._used.add(path.name)
+        if path.is_file():
+            try:
+                got = json.loads(path.read_text(encoding="utf-8"))
+                self.reused += 1
+                return got
+            except (OSError, ValueError):
+                log.warning("study: %s unreadable, computing it again", path)
+        got = compute()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(path, json.dumps(got))
+        return got
+
+    def forget_others(self) -> None:
+        """Delete the kept numbers not asked for since this object was made (older crops or
+        settings)."""
+        if self.folder is None or not self.folder.is_dir():
+            return
+        for path in self.folder.glob("*.json"):
+            if path.name not in self._used:
+                path.unlink(missing_ok=True)
+
+
+def _data_key(data: StudyData) -> str:
+    """Digest of the crop's frames and mask (part of every kept number's key)."""
+    return array_digest(data.lights, data.images, data.held_lights, data.held_images, data.mask)
+
+
+def _params_key(params: FitParams | SmoothParams) -> str:
+    return json.dumps([type(params).__name__, dataclasses.asdict(params)], sort_keys=True,
+                      default=str)
+
+
 class CropFits:
     """Fits of a study's crop, by (params, training indices), each run, timed and scored once.
 
     :meth:`get` returns ``{"fit_s", "fit_ms_per_pixel", "relative_rms", "q1", "q3",
     "kernels_per_pixel"}`` (held-out median and quartiles over frames, fitted pixels only)
     for kernel settings, and the same without ``kernels_per_pixel`` for smooth ones.
+
+    Parameters
+    ----------
+    data : the crop's frames.
+    kept : where finished fits are kept for a rerun (:class:`KeptNumbers`), optional.
+    progress : a tqdm-like bar advanced by one per fit (fitted or reused), optional.
     """
 
-    def __init__(self, data: StudyData):
+    def __init__(self, data: StudyData, *, kept: KeptNumbers | None = None, progress=None):
         self.data = data
+        self.kept = kept or KeptNumbers(None)
+        self.progress = progress
+        self._data_key = _data_key(data) if self.kept.folder is not None else ""
         self._done: dict[tuple, dict[str, Any]] = {}
+
+    def __len__(self) -> int:
+        """Number of distinct fits asked for so far (fitted or reused)."""
+        return len(self._done)
 
     def get(self, params: FitParams | SmoothParams, idx: np.ndarray) -> dict[str, Any]:
         key = (params, idx.tobytes())
         if key not in self._done:
-            d = self.data
-            start = time.perf_counter()
-            if isinstance(params, SmoothParams):
-                field = fit_smooth(d.lights[idx], d.images[idx], params, mask=d.mask)[0]
-            else:
-                field = fit_field(d.lights[idx], d.images[idx], params, mask=d.mask).field
-            seconds = time.perf_counter() - start
-            pixels = int(d.mask.sum())
-            err = held_out_error(field, d.held_lights, d.held_images, d.mask)
-            self._done[key] = {
-                "fit_s": seconds, "fit_ms_per_pixel": 1e3 * seconds / max(1, pixels),
-                "relative_rms": err["median"], "q1": err["q1"], "q3": err["q3"]}
-            if isinstance(field, KernelField):
-                self._done[key]["kernels_per_pixel"] = field.n_kernels / max(1, pixels)
+            self._done[key] = self.kept.get(self._data_key + _params_key(params) + idx.tobytes().hex(),
+                                            lambda: self._fit(params, idx))
+            if self.progress is not None:
+                self.progress.update(1)
         return self._done[key]
+
+    def _fit(self, params: FitParams | SmoothParams, idx: np.ndarray) -> dict[str, Any]:
+        """Fit, time and score one setting on the training frames ``idx``; one log line."""
+        d = self.data
+        start = time.perf_counter()
+        if isinstance(params, SmoothParams):
+            field = fit_smooth(d.lights[idx], d.images[idx], params, mask=d.mask)[0]
+        else:
+            field = fit_field(d.lights[idx], d.images[idx], params, mask=d.mask).field
+        seconds = time.perf_counter() - start
+        pixels = int(d.mask.sum())
+        err = held_out_error(field, d.held_lights, d.held_images, d.mask)
+        got = {"fit_s": seconds, "fit_ms_per_pixel": 1e3 * seconds / max(1, pixels),
+               "relative_rms": err["median"], "q1": err["q1"], "q3": err["q3"]}
+        if isinstance(field, KernelField):
+            got["kernels_per_pixel"] = field.n_kernels / max(1, pixels)
+        log.info("study: %s on %d training frames: fitted in %.1f s, held-out median %.4g",
+                 _setting_name(params), len(idx), seconds, got["relative_rms"])
+        return got
+
+
+def _setting_name(params: FitParams | SmoothParams) -> str:
+    """A fit setting in a few words, for log lines."""
+    if isinstance(params, SmoothParams):
+        return f"smooth rank {params.rank}"
+    return _label(params) + ("" if params.spatial_correction else " without correction")
 
 
 def training_curve(fits: CropFits, params: FitParams, counts: Sequence[int],
@@ -230,8 +317,17 @@ def speed_error(fits: CropFits, params: FitParams,
 
 def run_study(data: StudyData, params: FitParams, *, training_frames: Sequence[int],
               settings: Sequence[Mapping[str, Any]], seed: int = 0,
-              smooth_params: SmoothParams | None = None) -> dict[str, Any]:
+              smooth_params: SmoothParams | None = None, kept: KeptNumbers | None = None,
+              progress=None) -> dict[str, Any]:
     """Both studies on one crop.
+
+    Parameters
+    ----------
+    data : the crop's frames (:func:`crop_study_data`).
+    params : the run's kernel fit settings.
+    training_frames, settings, seed, smooth_params : see :func:`training_curve` and
+        :func:`speed_error`.
+    kept, progress : see :class:`CropFits` (finished fits kept for a rerun; a bar).
 
     Returns
     -------
@@ -242,12 +338,14 @@ def run_study(data: StudyData, params: FitParams, *, training_frames: Sequence[i
     if data.held_images.shape[0] == 0:
         raise InputError("study: no held-out frames to score (fit.holdout_pairs is 0?)")
     start = time.perf_counter()
-    fits = CropFits(data)
+    fits = CropFits(data, kept=kept, progress=progress)
+    reused_before = fits.kept.reused
     curve = training_curve(fits, params, training_frames, seed, smooth_params)
     speed = speed_error(fits, params, settings)
     facts = {"crop": list(data.window), "pixels_fitted": int(data.mask.sum()),
              "training_frames": int(data.lights.shape[0]),
              "held_out_frames": int(data.held_images.shape[0]), "seed": seed,
+             "fits": len(fits), "fits_reused": fits.kept.reused - reused_before,
              "seconds": round(time.perf_counter() - start, 3)}
     log.info("study on %s: %s; speed: %s", facts, curve,
              [(r["label"], round(r["fit_s"], 3), round(r["relative_rms"], 4)) for r in speed])
@@ -263,8 +361,33 @@ def _median_ms(fn, repeats: int = RELIGHT_REPEATS) -> float:
     return 1e3 * float(np.median(times))
 
 
+def _model_row(data: StudyData, model: str, params: FitParams | SmoothParams,
+               groups: np.ndarray | None) -> dict[str, Any]:
+    """One row of :func:`model_comparison`: fit ``model`` on the crop, score and time it."""
+    log.info("study: fitting the %s model for the models side by side", model)
+    labels = sun_groups(sun_share(data.held_lights))
+    pixels = max(1, int(data.mask.sum()))
+    start = time.perf_counter()
+    if model == "kernels":
+        field = fit_field(data.lights, data.images, params, mask=data.mask).field
+    else:
+        field = fit_smooth(data.lights, data.images, params, mask=data.mask, groups=groups)[0]
+    fit_s = time.perf_counter() - start
+    relight = relighter(field)
+    err = relative_rms(data.held_images, relight(data.held_lights), data.mask)
+    one = data.held_lights[:1]
+    relight(one)  # first call: plan, caches
+    return {"model": model, "held_out": spread(err),
+            **{g: spread(err[[lab == g for lab in labels]]) for g in ("sun", "mixed", "overcast")},
+            "fit_s": round(fit_s, 3), "bytes_per_pixel": round(field.nbytes() / pixels, 1),
+            "relight_ms_single": round(_median_ms(lambda: relight(one)), 3),
+            "relight_ms_batched": round(_median_ms(lambda: relight(data.held_lights))
+                                        / len(data.held_lights), 3)}
+
+
 def model_comparison(data: StudyData, kernel_params: FitParams, smooth_params: SmoothParams, *,
-                     groups: np.ndarray | None = None) -> list[dict[str, Any]]:
+                     groups: np.ndarray | None = None,
+                     kept: KeptNumbers | None = None) -> list[dict[str, Any]]:
     """Both models on the crop: held-out error by sun share, fit time, size, relight speed.
 
     Parameters
@@ -272,6 +395,7 @@ def model_comparison(data: StudyData, kernel_params: FitParams, smooth_params: S
     data : the crop's training and held-out frames.
     kernel_params, smooth_params : the settings of each model.
     groups : (N,) int day of each training frame (the smooth model's cross-validation).
+    kept : where each model's finished row is kept for a rerun (:class:`KeptNumbers`), optional.
 
     Returns
     -------
@@ -281,28 +405,11 @@ def model_comparison(data: StudyData, kernel_params: FitParams, smooth_params: S
     ``relight_ms_single`` (one frame, median of :data:`RELIGHT_REPEATS`) and
     ``relight_ms_batched`` (per frame, all held-out frames in one call).
     """
-    labels = sun_groups(sun_share(data.held_lights))
-    pixels = max(1, int(data.mask.sum()))
+    kept = kept or KeptNumbers(None)
+    base = _data_key(data) + array_digest(groups) if kept.folder is not None else ""
     rows = []
-    for model in ("kernels", "smooth"):
-        start = time.perf_counter()
-        if model == "kernels":
-            field = fit_field(data.lights, data.images, kernel_params, mask=data.mask).field
-        else:
-            field = fit_smooth(data.lights, data.images, smooth_params, mask=data.mask,
-                               groups=groups)[0]
-        fit_s = time.perf_counter() - start
-        relight = relighter(field)
-        predicted = relight(data.held_lights)
-        err = relative_rms(data.held_images, predicted, data.mask)
-        one = data.held_lights[:1]
-        relight(one)  # first call: plan, caches
-        row = {"model": model, "held_out": spread(err),
-               **{g: spread(err[[lab == g for lab in labels]]) for g in ("sun", "mixed", "overcast")},
-               "fit_s": round(fit_s, 3), "bytes_per_pixel": round(field.nbytes() / pixels, 1),
-               "relight_ms_single": round(_median_ms(lambda: relight(one)), 3),
-               "relight_ms_batched": round(_median_ms(lambda: relight(data.held_lights))
-                                           / len(data.held_lights), 3)}
-        rows.append(row)
+    for model, params in (("kernels", kernel_params), ("smooth", smooth_params)):
+        rows.append(kept.get(base + "models side by side" + _params_key(params),
+                             lambda m=model, p=params: _model_row(data, m, p, groups)))
     log.info("model comparison on the crop: %s", [(r["model"], r["held_out"]["median"]) for r in rows])
     return rows

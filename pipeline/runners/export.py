@@ -20,10 +20,12 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from pipeline.artefacts import RenderedSequence, read_rendered_sequence
 from pipeline.export import export_sequence
@@ -37,11 +39,15 @@ from pipeline.report import build_report
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
 from pipeline.runners.fit import city_frames, day_groups, sky_radiance
-from pipeline.study import crop_study_data, model_comparison, run_study
+from pipeline.runners.render import sequence_lights
+from pipeline.demo_site import demo_scene, read_demo_truth
+from pipeline.schema import HeldoutSequence
+from pipeline.study import KeptNumbers, crop_study_data, model_comparison, run_study
 from pipeline.atomic import atomic_write_bytes
 from stages.field import KernelField
 from stages.kernelviz import kernel_statistics
-from stages.metrics import error_map
+from stages.metrics import error_map, relative_rms, spread
+from stages.synthetic.transport import KIND_NAMES
 from stages.tonemap import exposure_from_statistics
 from stages.smooth.diagnostics import transport_concentration, transport_map
 
@@ -49,6 +55,9 @@ log = logging.getLogger(__name__)
 
 STAGE = "export"
 REPORT = "report"
+#: Folder under ``export/report`` of the crop study's finished fits and model rows
+#: (:class:`pipeline.study.KeptNumbers`).
+STUDY_FITS = "study-fits"
 
 
 def run(ctx: RunContext) -> StageSummary:
@@ -78,9 +87,13 @@ def run(ctx: RunContext) -> StageSummary:
 def _export(ctx: RunContext, item: WorkItem) -> ItemResult:
     video = ctx.params.video
     rendered, frames = read_rendered_sequence(item.payload)
+    labels = None
+    if rendered.kind == "heldout":  # the contact sheet captions each frame with its capture time
+        times = {c.key: c.timestamp_utc for c in ctx.catalog.captures("sky")}
+        labels = [_capture_time(times.get(sky)) for sky, _ in rendered.pairs]
     out = export_sequence(frames, ctx.workdir.export, name=item.key, fps=video.fps, crf=video.crf,
                           operator=video.operator, exposure=video.exposure, exr=False, mp4=True,
-                          contact=True)
+                          contact=True, labels=labels)
     record = {"sequence": item.key, "frames": int(out["frames"]), "exposure": float(out["exposure"]),
               "mp4": str(out["mp4"]), "contact": str(out["contact"])}
     if rendered.kind == "heldout":
@@ -198,11 +211,20 @@ def _study(ctx: RunContext, latest, pairs, lights: np.ndarray, images: np.ndarra
     ctx.fit_kernels_ready()
     params = ctx.params
     warm_up_fit(params.kernels)  # the paper's kernels are fitted here: say so when cold
-    study = run_study(data, params.kernels, training_frames=cfg.training_frames,
-                      settings=[s.model_dump() for s in cfg.settings], seed=cfg.seed,
-                      smooth_params=params.smooth)
+    store = ctx.workdir.export / REPORT / STUDY_FITS
+    r0, r1, c0, c1 = data.window
+    log.info("export: crop study on a %dx%d crop (%d training, %d held-out frames): a fit per "
+             "training-set size and setting, one log line each; finished fits are kept in %s, "
+             "so an interrupted study resumes (export.study.enabled: false turns it off)",
+             c1 - c0, r1 - r0, len(data.lights), len(data.held_lights), store)
+    kept = KeptNumbers(store)
+    with tqdm(desc="export: crop study", unit="fit", disable=not ctx.progress, leave=False) as bar:
+        study = run_study(data, params.kernels, training_frames=cfg.training_frames,
+                          settings=[s.model_dump() for s in cfg.settings], seed=cfg.seed,
+                          smooth_params=params.smooth, kept=kept, progress=bar)
     study["models"] = model_comparison(data, params.kernels, params.smooth,
-                                       groups=day_groups(ctx, pairs))
+                                       groups=day_groups(ctx, pairs), kept=kept)
+    kept.forget_others()
     return study
 
 
@@ -218,13 +240,14 @@ def _report(ctx: RunContext, exports: dict) -> ItemResult:
         figures = _kernel_figures(ctx, field, stacks, out_dir)
     else:
         figures = _transport_figures(field, latest.path, stacks, out_dir)
+    study_start = time.perf_counter()
     study = (_study(ctx, latest, pairs, *stacks)
              if ctx.config.export.study.enabled and stacks is not None else None)
+    study_s = time.perf_counter() - study_start
     times = {c.key: c.timestamp_utc for c in ctx.catalog.captures("sky")}
     held_out = [{"name": _capture_time(times.get(r["sky"])), "label": r["group"],
                  "relative_rms": r["relative_rms"], "psnr_db": None, "mse": r["mse"],
                  "peak": r["peak"]} for r in latest.values.get("held_out_frames", [])]
-    timings = {}
     for name, rec in sorted(exports.items()):
         record = json.loads(Path(rec.output_path).read_text())
         figures[f"{name}: contact sheet"] = record["contact"]
@@ -233,10 +256,9 @@ def _report(ctx: RunContext, exports: dict) -> ItemResult:
             "the fit mask leaves out (never lit, constant, clipped in a training frame, or painted "
             "out) are predicted black and not counted. Groups by the share of the sky's light in "
             "the sun." if fitted is not None else "")
-    for stage in STAGE_NAMES:  # processing time of the items that made the current outputs
-        seconds = [r.values.get("seconds", 0.0) for r in upstream(ctx, stage).values()]
-        if seconds:
-            timings[stage] = round(sum(seconds), 3)
+    timings = _stage_timings(ctx)
+    if study:
+        timings["export: crop study and models (this report)"] = round(study_s, 3)
     path = build_report(out_dir, title=f"relume report: {ctx.config.site.name}",
                         held_out=held_out or None, held_out_note=note,
                         models=study and study.get("models"), study_note=_study_note(study),
@@ -247,12 +269,51 @@ def _report(ctx: RunContext, exports: dict) -> ItemResult:
                         stage_timings=timings or None, classification=facts["classification"],
                         pairing=facts["pairing"], clock_offset=facts["clock_offset"],
                         figures=figures, operator=ctx.params.video.operator,
+                        demo_truth=_demo_truth(ctx),
                         meta={"site": ctx.config.site.name, "run_id": ctx.run_id,
                               "field": facts["field"], "study": study and study["facts"]})
     values = {"held_out_frames": len(held_out)}
     if study:
         values["study_seconds"] = study["facts"]["seconds"]
     return ItemResult(output_path=path, values=values)
+
+
+def _demo_truth(ctx: RunContext) -> list[dict] | None:
+    """Demo configs only: every bars and rotation sequence's relit frames against the demo
+    city's exact transport under the same lights (at the scene's own map size), over the
+    fitted pixels, in all and per transport kind; None for a real site."""
+    if ctx.config.demo is None:
+        return None
+    scene = demo_scene(read_demo_truth(ctx.config.paths.inbox))
+    if scene is None:
+        log.info("export: the demo inbox's truth.json has no scene (an older demo); the report "
+                 "goes without the relit frames against the exact transport")
+        return None
+    renders = upstream(ctx, "render")
+    fitted = _fit_mask_of_latest(ctx, (scene.height, scene.width))
+    rows = []
+    for seq in ctx.config.render.sequences:
+        if isinstance(seq, HeldoutSequence) or seq.name not in renders:
+            continue
+        relit = read_rendered_sequence(renders[seq.name].output_path)[1]
+        truth = scene.render(sequence_lights(ctx, seq, scene.map_height, []))
+        kinds = {name: spread(relative_rms(truth, relit, fitted & (scene.kind == k)))["median"]
+                 for k, name in enumerate(KIND_NAMES) if (fitted & (scene.kind == k)).any()}
+        rows.append({"sequence": seq.name, "kind": seq.kind,
+                     "relative_rms": spread(relative_rms(truth, relit, fitted)), "by_kind": kinds})
+    return rows
+
+
+def _stage_timings(ctx: RunContext) -> dict[str, float]:
+    """Processing seconds of the items that made each stage's current outputs; the export's
+    without its report item (the one being made, whose crop study the caller adds)."""
+    timings = {}
+    for stage in STAGE_NAMES:
+        seconds = [r.values.get("seconds", 0.0) for key, r in upstream(ctx, stage).items()
+                   if not (stage == STAGE and key == REPORT)]
+        if seconds:
+            timings[stage] = round(sum(seconds), 3)
+    return timings
 
 
 def _distinct_pixels(scores: list[np.ndarray], mask: np.ndarray) -> list[tuple[int, int]]:
