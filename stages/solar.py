@@ -3,8 +3,10 @@
 The position follows the NOAA solar calculator (Meeus, *Astronomical Algorithms*,
 low-precision solar coordinates): within 0.03 degree of NREL's SPA (pysolar) over
 2001-2023 in the tests, and of that order for 1800-2200. Elevations are geometric
-(no atmospheric refraction, which lifts the apparent sun by about 0.5 degree at the
-horizon and < 0.02 degree above 45).
+unless ``refraction=True``: the atmosphere lifts the apparent sun by about 0.5 degree
+at the horizon and < 0.02 degree above 45 (:func:`refraction_deg`, Saemundsson's
+formula for standard air). What a camera photographs is the apparent sun; near the
+horizon the difference moves a glint on a 256-pixel probe by about 0.1 pixel.
 
 World frame (docs/CONVENTIONS.md): right-handed, +y up. By default +z points to true north
 and therefore **+x points west** (x = y cross z). In a lat-long map
@@ -63,8 +65,31 @@ def _is_datetime_seq(times) -> bool:
         return False
 
 
-def solar_position(times, latitude_deg: float, longitude_deg: float) -> tuple[np.ndarray, np.ndarray]:
-    """Geometric solar elevation and azimuth seen from a site.
+def refraction_deg(elevation_deg) -> np.ndarray:
+    """Atmospheric refraction of a body at true (geometric) elevation ``elevation_deg``.
+
+    Saemundsson's formula (Sky & Telescope 1986; Meeus, *Astronomical Algorithms*,
+    ch. 16) for air at 1010 hPa and 10 C: ``R = 1.02 / tan(h + 10.3 / (h + 5.11))``
+    arcminutes, ``h`` in degrees. It inverts Bennett's formula for the apparent
+    elevation to within 0.1 arcminute. Below -1 degree (the sun has set even
+    when lifted) the refraction at -1 degree is returned, so the result stays
+    finite and continuous.
+
+    Parameters
+    ----------
+    elevation_deg : array of float, true elevation in degrees.
+
+    Returns
+    -------
+    array of float64 like the input, degrees to add to the true elevation (>= 0).
+    """
+    h = np.maximum(np.asarray(elevation_deg, dtype=np.float64), -1.0)
+    return 1.02 / np.tan(np.deg2rad(h + 10.3 / (h + 5.11))) / 60.0
+
+
+def solar_position(times, latitude_deg: float, longitude_deg: float, *,
+                   refraction: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Solar elevation and azimuth seen from a site, geometric or apparent.
 
     Parameters
     ----------
@@ -73,6 +98,9 @@ def solar_position(times, latitude_deg: float, longitude_deg: float) -> tuple[np
         Site latitude in degrees, north positive, in [-90, 90].
     longitude_deg : float
         Site longitude in degrees, east positive.
+    refraction : bool
+        Add the atmospheric refraction (:func:`refraction_deg`): the apparent elevation,
+        where a camera sees the sun.
 
     Returns
     -------
@@ -112,6 +140,8 @@ def solar_position(times, latitude_deg: float, longitude_deg: float) -> tuple[np
     sin_elev = (np.sin(lat) * np.sin(declination)
                 + np.cos(lat) * np.cos(declination) * np.cos(hour_angle))
     elevation = np.arcsin(np.clip(sin_elev, -1.0, 1.0))
+    if refraction:
+        elevation = elevation + np.deg2rad(refraction_deg(np.rad2deg(elevation)))
     azimuth = np.arctan2(np.sin(hour_angle),
                          np.cos(hour_angle) * np.sin(lat) - np.tan(declination) * np.cos(lat)) + np.pi
     return elevation, np.mod(azimuth, 2 * np.pi)
@@ -140,3 +170,21 @@ def sun_direction(elevation, azimuth, north_heading_deg: float = 0.0) -> np.ndar
     ce = np.cos(e)
     # clockwise from +z (seen from +y, right-handed) turns towards -x
     return np.stack([-ce * np.sin(rel), np.sin(e), ce * np.cos(rel)], axis=-1)
+
+
+def sun_vectors(times, latitude_deg: float, longitude_deg: float, north_heading_deg: float = 0.0
+                ) -> np.ndarray:
+    """Unit world vectors towards the apparent sun (refraction included) at ``times``.
+
+    Parameters
+    ----------
+    times : (N,) float POSIX seconds (UTC) or aware datetimes, as :func:`solar_position`.
+    latitude_deg, longitude_deg : float, the site, degrees (north, east positive).
+    north_heading_deg : float, compass bearing of world +z (:func:`sun_direction`).
+
+    Returns
+    -------
+    (N, 3) float64 unit vectors, +y up.
+    """
+    elevation, azimuth = solar_position(times, latitude_deg, longitude_deg, refraction=True)
+    return sun_direction(elevation, azimuth, north_heading_deg)

@@ -96,3 +96,40 @@ def test_sun_direction_frame_and_map_placement():
     # heading: +z points to azimuth 90 (east) -> the east sun is straight ahead
     np.testing.assert_allclose(sun_direction([0.3], [np.pi / 2], 90.0)[0],
                                [0, np.sin(0.3), np.cos(0.3)], atol=1e-12)
+
+
+# ----------------------------------------------------------------------------- refraction
+
+REFRACTION_BENNETT_TOL_ARCMIN = 0.1   # Saemundsson vs Bennett, the agreement Meeus (ch. 16) states
+HORIZON_REFRACTION_ARCMIN = 34.5      # standard refraction at apparent altitude 0 (Meeus ch. 16)
+HORIZON_TOL_ARCMIN = 0.6
+
+
+def _bennett_arcmin(apparent_deg):
+    """Bennett (1982): refraction from the apparent altitude, arcminutes."""
+    return 1.0 / np.tan(np.deg2rad(apparent_deg + 7.31 / (apparent_deg + 4.4)))
+
+
+def test_refraction_inverts_bennett():
+    from stages.solar import refraction_deg
+
+    apparent = np.linspace(0.0, 89.0, 179)
+    true = apparent - _bennett_arcmin(apparent) / 60.0
+    ours = refraction_deg(true) * 60.0
+    assert np.abs(ours - _bennett_arcmin(apparent)).max() < REFRACTION_BENNETT_TOL_ARCMIN
+    # at the horizon: the published standard value; overhead: none
+    horizon = refraction_deg(-HORIZON_REFRACTION_ARCMIN / 60.0) * 60.0
+    assert abs(horizon - HORIZON_REFRACTION_ARCMIN) < HORIZON_TOL_ARCMIN
+    assert refraction_deg(90.0) * 60.0 < 0.01
+
+
+def test_apparent_position_lifts_only_elevation():
+    from stages.solar import refraction_deg
+
+    times = _utc(2024, 6, 21, 4, 0) + np.arange(0, 16 * 3600, 600.0)
+    e0, a0 = solar_position(times, 47.37, 8.54)
+    e1, a1 = solar_position(times, 47.37, 8.54, refraction=True)
+    np.testing.assert_array_equal(a0, a1)
+    np.testing.assert_allclose(np.rad2deg(e1 - e0), refraction_deg(np.rad2deg(e0)), rtol=0, atol=1e-12)
+    below = np.rad2deg(e0) < -1.0  # night: the lift stays finite and small
+    assert np.all(np.isfinite(e1)) and np.all(np.rad2deg(e1 - e0)[below] < 0.8)
