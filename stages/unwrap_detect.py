@@ -67,6 +67,23 @@ class DetectParams:
         Half-width of the window around the calibrated rim searched per frame, pixels.
     seed : int
         Seeds the RANSAC triples.
+    glints : bool
+        Calibrate from the sun's glints where the frames allow it (:mod:`stages.glints`),
+        the rim being the prior on the centre and the fallback.
+    max_glint_frames : int
+        Most frames (evenly spaced) searched for glints.
+    glint_contrast : float
+        Least peak luminance of a glint over the sphere's median luminance.
+    min_glints, min_glint_spread_deg : int, float
+        Glints needed, and the least angle (degrees) their sun directions must span.
+    glint_sigma_px : float
+        Expected scatter of a glint's position, pixels (sets the robust loss).
+    glint_outlier_px : float
+        A glint further than this from its fitted place is an outlier, pixels.
+    rim_prior_px : float
+        Standard deviation of the rim's centre as a prior of the glint fit, pixels.
+    max_rim_disagreement_px : float
+        Largest distance between the glints' and the rim's centres still trusted, pixels.
     """
 
     min_radius_frac: float = 0.15
@@ -75,6 +92,15 @@ class DetectParams:
     min_confidence: float = 0.5
     search_px: float = 8.0
     seed: int = 0
+    glints: bool = True
+    max_glint_frames: int = 400
+    glint_contrast: float = 100.0
+    min_glints: int = 10
+    min_glint_spread_deg: float = 20.0
+    glint_sigma_px: float = 0.2
+    glint_outlier_px: float = 1.0
+    rim_prior_px: float = 0.3
+    max_rim_disagreement_px: float = 1.0
 
     def __post_init__(self) -> None:
         if not 0 < self.min_radius_frac < self.max_radius_frac <= 1.0:
@@ -87,6 +113,18 @@ class DetectParams:
         if not (math.isfinite(self.search_px) and self.search_px > 0):
             raise InputError(f"DetectParams.search_px: expected a finite number > 0, got {self.search_px}")
         check_at_most("DetectParams.max_frames", self.max_frames, 10_000)
+        if not 2 <= self.min_glints <= self.max_glint_frames <= 100_000:
+            raise InputError("DetectParams.min_glints: expected 2 <= min_glints <= max_glint_frames <= "
+                             f"100000, got {self.min_glints}, {self.max_glint_frames}")
+        for name in ("glint_contrast", "glint_sigma_px", "glint_outlier_px", "rim_prior_px",
+                     "max_rim_disagreement_px"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise InputError(f"DetectParams.{name}: expected a finite number > 0, got {value}")
+            check_at_most(f"DetectParams.{name}", value, 1e6)
+        if not 0 <= self.min_glint_spread_deg <= 180:
+            raise InputError("DetectParams.min_glint_spread_deg: expected degrees in [0, 180], got "
+                             f"{self.min_glint_spread_deg}")
         check_at_most("DetectParams.search_px", self.search_px, 1024.0)
         check_at_most("DetectParams.seed", self.seed, 2**32 - 1)
 
@@ -109,6 +147,11 @@ class SphereCalibration:
         per-frame check compares against it).
     image_shape : (H, W) the circle is for.
     n_frames : int, frames in the temporal median.
+    method : str, where the circle comes from: "rim", "glints" (:mod:`stages.glints`) or
+        "pinned".
+    glint_fit : :class:`stages.glints.GlintFit` or None, the glints and their residuals
+        (also when they were not enough and the rim's circle stands).
+    rim_circle : (cx, cy, r) or None, the rim's own circle (the cross-check).
     """
 
     centre_x: float
@@ -123,6 +166,9 @@ class SphereCalibration:
     rim_step: float
     image_shape: tuple[int, int]
     n_frames: int
+    method: str = "rim"
+    glint_fit: object = None
+    rim_circle: tuple[float, float, float] | None = None
 
     @property
     def circle(self) -> tuple[float, float, float]:
@@ -400,7 +446,7 @@ def _consensus(stack: np.ndarray, circle: tuple[float, float, float], rng: np.ra
 
 # ----------------------------------------------------------------------------- calibration
 
-def _score(value: float, good: float, bad: float) -> float:
+def score(value: float, good: float, bad: float) -> float:
     """1 at ``good``, 0 at ``bad``, linear between (either order)."""
     if not math.isfinite(value):
         return 0.0
@@ -451,10 +497,10 @@ def calibrate_sphere(frames: Sequence[np.ndarray], params: DetectParams | None =
         (cx, cy, r), support, residual = agreed
     spread = _spread(stack, (cx, cy, r), rng)
     contrast = _contrast(logimg, (cx, cy, r), steps)
-    scores = {"support": _score(support, 0.7, 0.35), "residual": _score(residual, 0.25, 0.45),
-              "spread": _score(spread, 0.3, 1.0) if math.isfinite(spread) else 0.6,
-              "contrast": _score(contrast, 2.0, 1.2),
-              "uniqueness": _score(rival / max(support, 1e-9), 0.7, 0.95)}
+    scores = {"support": score(support, 0.7, 0.35), "residual": score(residual, 0.25, 0.45),
+              "spread": score(spread, 0.3, 1.0) if math.isfinite(spread) else 0.6,
+              "contrast": score(contrast, 2.0, 1.2),
+              "uniqueness": score(rival / max(support, 1e-9), 0.7, 0.95)}
     measures = {"support": f"rim edges along {100 * support:.0f}% of the circle",
                 "residual": f"rim edges {residual:.2f} px RMS off the circle",
                 "spread": (f"circles of frame subsets {spread:.2f} px apart" if math.isfinite(spread)
@@ -554,7 +600,7 @@ def pinned_calibration(circle: tuple[float, float, float], image_shape: tuple[in
     return SphereCalibration(*map(float, circle), confidence=1.0, reason="pinned in the config",
                              scores={}, support=float("nan"), residual_px=float("nan"),
                              spread_px=float("nan"), rim_step=step,
-                             image_shape=tuple(image_shape), n_frames=len(frames))
+                             image_shape=tuple(image_shape), n_frames=len(frames), method="pinned")
 
 
 def detect_sphere(image: np.ndarray, *, radius_range: tuple[float, float] | None = None,

@@ -21,6 +21,7 @@ seeded relative ``noise`` imitates a sensor.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 
@@ -190,6 +191,50 @@ def render_probe(latlong: Environment, geometry: ProbeGeometry, size: int, *,
         image *= 1 + noise * rng.standard_normal(image.shape)
         image = np.maximum(image, 0)
     return image.astype(np.float32), body_frac > 0.5
+
+
+def photograph_probe(latlong: Environment, geometry: ProbeGeometry, size: int, *, psf_px: float,
+                     supersample: int = 4, noise: float = 0.0, seed: int = 0, **options
+                     ) -> np.ndarray:
+    """:func:`render_probe` through a lens: a Gaussian point spread before the pixels' box.
+
+    The probe is rendered ``supersample`` times finer (one ray per fine pixel), blurred
+    by a Gaussian of ``psf_px`` (probe pixels) and box-averaged down, so a light smaller
+    than a pixel (the sun's glint, about half a pixel on a 256-pixel probe) spreads
+    over its neighbours as it does through a real lens, deterministically. A sharp
+    render (:func:`render_probe`) leaves such a light inside one pixel, where its
+    position within the pixel is lost.
+
+    Parameters
+    ----------
+    latlong, geometry, size : as :func:`render_probe`.
+    psf_px : float >= 0, standard deviation of the point spread, pixels.
+    supersample : int >= 1, fine pixels per probe pixel along each axis.
+    noise : float >= 0, relative standard deviation of seeded Gaussian sensor noise.
+    seed : int, seeds the noise (and :func:`render_probe`'s textures).
+    **options : further keywords of :func:`render_probe` (``camera_blob``, ``background``,
+        ``reflectance``, ...).
+
+    Returns
+    -------
+    (size, size, 3) float32 linear radiance.
+    """
+    import cv2
+
+    s = int(supersample)
+    if s < 1 or not 0 <= psf_px <= size or not noise >= 0:
+        raise InputError(f"supersample/psf_px/noise: expected >= 1 / [0, size] / >= 0, got "
+                         f"{supersample}/{psf_px}/{noise}")
+    fine = dataclasses.replace(geometry, centre_x=(geometry.centre_x + 0.5) * s - 0.5,
+                               centre_y=(geometry.centre_y + 0.5) * s - 0.5, radius=geometry.radius * s,
+                               focal_px=None if geometry.focal_px is None else geometry.focal_px * s)
+    image, _ = render_probe(latlong, fine, size * s, supersample=1, seed=seed, **options)
+    if psf_px > 0:
+        image = cv2.GaussianBlur(image, (0, 0), psf_px * s)
+    image = image.reshape(size, s, size, s, 3).mean(axis=(1, 3), dtype=np.float64)
+    if noise > 0:
+        image *= 1 + noise * np.random.default_rng([seed, 1]).standard_normal(image.shape)
+    return np.maximum(image, 0).astype(np.float32)
 
 
 def _fibonacci_directions(n: int) -> np.ndarray:

@@ -1,0 +1,127 @@
+"""The sphere's circle from the sun's glints (stages.glints) against rendered probe photographs.
+
+The photographs are ray-traced forward (stages.synthetic.probe.photograph_probe: camera
+ray -> sphere -> reflection -> an analytic sky with the sun's disc, through a lens of
+0.5 px point spread) at a known circle; the fit goes the other way (the exact inverse
+map of stages.unwrap_geometry), so agreement is a real check. The sky is visible all
+around the sphere, so its perfect-mirror rim is nearly invisible: the rim's own
+radius comes out too small, as issue 19 found on path-traced captures.
+"""
+
+import dataclasses
+import datetime as dt
+import math
+
+import numpy as np
+import pytest
+
+from stages.glints import (GlintFit, SunSite, calibrate_with_glints, find_glint, find_glints,
+                           fit_glints, predict_glints)
+from stages.solar import sun_vectors
+from stages.synthetic.probe import photograph_probe, rooftop_geometry
+from stages.unwrap_detect import DetectParams, calibrate_sphere
+
+CIRCLE_TOL_PX = 0.1        # issue 19's target for centre and radius
+GLINT_TOL_PX = 0.15        # one glint against its true place (the 4x finer render samples the
+                           # half-pixel disc every 0.25 px, through a 0.5 px lens blur)
+CLOCK_TOL_S = 20.0         # the probe clock's offset (the sun moves 0.25 deg a minute)
+SIZE = 256
+SITE = SunSite(47.37, 8.54, north_heading_deg=25.0)
+CLOCK_S = 90.0             # probe clock minus UTC
+SUN_RADIUS = math.radians(0.2665)
+START = dt.datetime(2024, 6, 21, 6, 0, tzinfo=dt.timezone.utc).timestamp()
+
+
+def _sky(sun):
+    """Blue sky brightening towards the zenith, dim ground, and (``sun`` not None) the sun's
+    disc at 2e4 times the zenith."""
+    def env(d):
+        out = ((0.3 + 0.7 * np.clip(d[:, 1], 0, 1))[:, None] * np.array([0.4, 0.6, 1.0])
+               * (d[:, 1] > -0.05)[:, None] + 0.05)
+        if sun is not None:
+            out[d @ sun >= math.cos(SUN_RADIUS)] += 2e4
+        return out
+    return env
+
+
+def _photos(times, geometry, *, sun=True, supersample=4):
+    suns = sun_vectors(times, SITE.latitude_deg, SITE.longitude_deg, SITE.north_heading_deg)
+    return [photograph_probe(_sky(s if sun else None), geometry, SIZE, psf_px=0.5, supersample=supersample,
+                             background="sky", noise=0.01, seed=i) for i, s in enumerate(suns)]
+
+
+@pytest.fixture(scope="module")
+def site():
+    """12 sunny photographs over 8 hours of a summer day, the rim's calibration from them."""
+    geometry = rooftop_geometry(SIZE, heading_deg=200.0, tilt_deg=-5.0, offset_px=(0.3, -0.2))
+    times = START + np.linspace(0, 8 * 3600, 12)
+    frames = _photos(times, geometry)
+    rim = calibrate_sphere(frames, DetectParams())
+    return geometry, times, frames, rim
+
+
+def _truth(geometry):
+    return np.array([geometry.centre_x, geometry.centre_y, geometry.radius])
+
+
+def test_glint_centroids_on_the_true_places(site):
+    geometry, times, frames, _ = site
+    x, y, valid = predict_glints(times, geometry, (SIZE, SIZE), SITE)
+    assert valid.all()
+    for image, tx, ty in zip(frames, x, y):
+        gx, gy, contrast = find_glint(image, _truth(geometry), min_contrast=100.0)
+        assert math.hypot(gx - tx, gy - ty) < GLINT_TOL_PX
+        assert contrast > 100.0
+
+
+def test_circle_from_glints_within_a_tenth_of_a_pixel(site):
+    geometry, times, frames, rim = site
+    params = DetectParams()
+    names = [f"sky-{i:02d}" for i in range(len(frames))]
+    cal = calibrate_with_glints(rim, frames, names, times + CLOCK_S, geometry, SITE, params)
+    assert cal.method == "glints", cal.reason
+    err = np.abs(np.array(cal.circle) - _truth(geometry))
+    assert err.max() < CIRCLE_TOL_PX, (err, cal.reason)
+    assert abs(cal.glint_fit.clock_offset_s - CLOCK_S) < CLOCK_TOL_S
+    assert cal.confidence >= params.min_confidence and cal.rim_circle == rim.circle
+    # the rim alone misses the radius of a perfect mirror seen against the sky
+    assert abs(rim.radius - geometry.radius) > err[2]
+    assert len(cal.glint_fit.glints) == 12 and all(cal.glint_fit.inliers)
+    assert max(cal.glint_fit.residuals_px) < 3 * params.glint_sigma_px
+
+
+def test_no_sun_falls_back_to_the_rim(site):
+    geometry, times, _, rim = site
+    overcast = _photos(times, geometry, sun=False, supersample=1)
+    cal = calibrate_with_glints(rim, overcast, [f"o{i}" for i in range(len(overcast))], times, geometry,
+                                SITE, DetectParams())
+    assert cal.method == "rim" and cal.circle == rim.circle and cal.confidence == rim.confidence
+    assert "0 glint(s)" in cal.reason and f"confidence {rim.confidence:.2f}" in cal.reason
+
+
+def test_one_sunny_spell_is_not_enough(site):
+    geometry, times, frames, rim = site
+    params = DetectParams()
+    spell = START + 3 * 3600 + np.arange(12) * 60.0  # 12 frames a minute apart: a short arc
+    frames = _photos(spell, geometry)
+    cal = calibrate_with_glints(rim, frames, [f"s{i}" for i in range(12)], spell, geometry, SITE, params)
+    assert cal.method == "rim" and cal.circle == rim.circle
+    assert f"needs {params.min_glints} glints over {params.min_glint_spread_deg:g} deg" in cal.reason
+    assert len(cal.glint_fit.glints) == 12  # found, but too close together
+
+
+def test_wrong_heading_is_refused(site):
+    geometry, times, frames, rim = site
+    wrong = dataclasses.replace(geometry, heading_deg=geometry.heading_deg + 20.0)
+    cal = calibrate_with_glints(rim, frames, [f"f{i}" for i in range(12)], times, wrong, SITE,
+                                DetectParams())
+    assert cal.method == "rim" and cal.circle == rim.circle
+    assert "orientation wrong?" in cal.reason
+
+
+def test_fit_record_round_trips(site):
+    geometry, times, frames, rim = site
+    glints = find_glints(frames[:3], ["a", "b", "c"], times[:3], rim.circle, min_contrast=100.0)
+    fit = fit_glints(glints, rim.circle, geometry, (SIZE, SIZE), SITE, DetectParams())
+    assert not fit.used and GlintFit.from_json(fit.to_json()) == dataclasses.replace(
+        fit, residuals_px=tuple(fit.residuals_px))
