@@ -49,6 +49,15 @@ probe:                           # stages.unwrap.ProbeGeometry + output settings
     min_confidence: 0.5          # below: the unwrap stops with the reason instead of guessing
     search_px: 8.0               # per-frame rim check: window around the calibrated rim, px
     seed: 0
+    glints: true                 # calibrate from the sun's glints where they suffice (stages.glints)
+    max_glint_frames: 400        #   frames searched for glints (evenly spaced)
+    glint_contrast: 100.0        #   a glint is this many times the sphere's median luminance
+    min_glints: 10               #   glints needed ...
+    min_glint_spread_deg: 20.0   #   ... whose sun directions span this angle (a few hours of sun)
+    glint_sigma_px: 0.2          #   expected scatter of a glint's position, px (robust loss)
+    glint_outlier_px: 1.0        #   further from the fit: an outlier
+    rim_prior_px: 0.3            #   the rim's centre as a prior of the fit, standard deviation px
+    max_rim_disagreement_px: 1.0 #   glints' centre further from the rim's: not trusted (rim kept)
   camera: perspective            # perspective | orthographic
   fov_deg: 16.0                  # probe camera's horizontal field of view (perspective)
   # focal_px: 1800.0             # or the focal length in pixels (overrides fov_deg)

@@ -14,6 +14,11 @@ import math
 
 import numpy as np
 import pytest
+import yaml
+
+from pipeline.catalog import Catalog
+from pipeline.cli import main
+from pipeline.imageio import read_image, write_image
 
 from stages.glints import (GlintFit, SunSite, calibrate_with_glints, find_glint, find_glints,
                            fit_glints, predict_glints)
@@ -54,7 +59,7 @@ def _photos(times, geometry, *, sun=True, supersample=4):
 def site():
     """12 sunny photographs over 8 hours of a summer day, the rim's calibration from them."""
     geometry = rooftop_geometry(SIZE, heading_deg=200.0, tilt_deg=-5.0, offset_px=(0.3, -0.2))
-    times = START + np.linspace(0, 8 * 3600, 12)
+    times = START + np.arange(12) * 2640.0  # every 44 min, whole seconds (EXR DateTime)
     frames = _photos(times, geometry)
     rim = calibrate_sphere(frames, DetectParams())
     return geometry, times, frames, rim
@@ -125,3 +130,34 @@ def test_fit_record_round_trips(site):
     fit = fit_glints(glints, rim.circle, geometry, (SIZE, SIZE), SITE, DetectParams())
     assert not fit.used and GlintFit.from_json(fit.to_json()) == dataclasses.replace(
         fit, residuals_px=tuple(fit.residuals_px))
+
+
+def test_relume_calibrate_uses_and_shows_the_glints(site, tmp_path, capsys):
+    geometry, times, frames, _ = site
+    sky = tmp_path / "inbox" / "sky"
+    sky.mkdir(parents=True)
+    (tmp_path / "inbox" / "city").mkdir()
+    for i, (frame, t) in enumerate(zip(frames, times + CLOCK_S)):
+        stamp = dt.datetime.fromtimestamp(t, dt.timezone.utc).strftime("%Y:%m:%d %H:%M:%S")
+        write_image(sky / f"sky{i:02d}.exr", frame, attributes={"DateTime": stamp})
+    config = {"site": {"name": "t", "latitude_deg": SITE.latitude_deg, "longitude_deg": SITE.longitude_deg,
+                       "north_heading_deg": SITE.north_heading_deg},
+              "paths": {"inbox": "inbox", "work": "work"}, "cameras": {"sky": {}, "city": {}},
+              "probe": {"camera": "perspective", "fov_deg": geometry.fov_deg, "heading_deg": geometry.heading_deg,
+                        "tilt_deg": geometry.tilt_deg, "latlong_height": 32},
+              "ingest": {"settle": "0s"}}
+    path = tmp_path / "site.yaml"
+    path.write_text(yaml.safe_dump(config))
+    assert main(["calibrate", str(path), "--yaml", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    found = yaml.safe_load(out[out.index("probe:"):])["probe"]["sphere"]
+    err = np.abs(np.array([found["centre_x"], found["centre_y"], found["radius"]]) - _truth(geometry))
+    assert err.max() < CIRCLE_TOL_PX, out
+    assert "from the sun's glints" in out and "rim cross-check" in out and "glints: 12 over" in out
+    assert "sky00.exr" in out  # glints are named by the user's files
+    with Catalog.open(tmp_path / "work" / "catalog.sqlite") as cat:
+        details = cat.latest_calibration().details
+    assert details["method"] == "glints" and len(details["glint_fit"]["glints"]) == 12
+    overlay, _ = read_image(tmp_path / "work" / "calibration" / "overlay.png")
+    magenta = (overlay[..., 0] > 0.8) & (overlay[..., 1] < 0.25) & (overlay[..., 2] > 0.8)  # PNG in [0, 1]
+    assert magenta.sum() >= 12 * 5  # a cross per glint

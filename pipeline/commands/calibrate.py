@@ -2,10 +2,13 @@
 
 Brings the captures up to date through the ``hdr`` stage, then finds the sphere's
 circle from many sky frames (:func:`pipeline.runners.unwrap.site_calibration`,
-recomputed; a circle pinned in the config is shown as it is), stores it in the
-catalog, prints centre, radius and confidence with what limits it, and writes an
-overlay picture: the circle, the edge of the trusted region (``grazing_cutoff_deg``)
-and the camera's reflection drawn on a frame, beside the unwrapped map with the
+recomputed: the rim, then the sun's glints where they suffice; a circle pinned in the
+config is shown as it is), stores it in the catalog, prints centre, radius and
+confidence with what limits it, where the circle comes from (glints or rim, with the
+rim's cross-check and the worst glints' residuals), and writes an overlay picture: the
+circle, the edge of the trusted region (``grazing_cutoff_deg``), the camera's
+reflection and the glints (magenta crosses, a red line 20 times their residual
+towards their fitted place) drawn on a frame, beside the unwrapped map with the
 blind region (red) and the camera's reflection (blue) marked. ``--yaml`` prints the
 block that pins the circle in the config. Exits 1 when the confidence is below
 ``probe.detect.min_confidence``.
@@ -34,6 +37,7 @@ from pipeline.runners import RunContext
 from pipeline.runners.unwrap import (frames_named, probe_to_latlong, require_confidence, site_calibration,
                                     sky_frames)
 from pipeline.workdir import WorkDir
+from stages.glints import SunSite, predict_glints
 from stages.latlong import directions
 from stages.unwrap_detect import SphereCalibration
 from stages.unwrap_geometry import cutoff_beta, direction_to_sphere_pixel
@@ -79,15 +83,49 @@ def handle(args: argparse.Namespace) -> int:
 
 
 def describe(config: Config, cal: SphereCalibration, n_frames: int) -> list[str]:
-    """The calibration as text lines."""
+    """The calibration as text lines: the circle, where it comes from, and the glints."""
     pinned = isinstance(config.probe.sphere, SphereConfig)
-    where = "pinned in the config" if pinned else f"found from {cal.n_frames} of {n_frames} sky frame(s)"
+    source = "the sun's glints" if cal.method == "glints" else "the rim"
+    where = ("pinned in the config" if pinned else
+             f"from {source}; rim found from {cal.n_frames} of {n_frames} sky frame(s)")
     lines = [f"probe calibration ({where}), {cal.image_shape[1]}x{cal.image_shape[0]} px images:",
              f"  centre ({cal.centre_x:.2f}, {cal.centre_y:.2f}) px, radius {cal.radius:.2f} px",
              f"  confidence {cal.confidence:.2f} ({cal.reason}; unwrap needs >= "
              f"{config.probe.detect.min_confidence})"]
     if cal.scores:
         lines.append("  scores: " + ", ".join(f"{k} {v:.2f}" for k, v in cal.scores.items()))
+    return lines + _glint_lines(cal)
+
+
+#: Glints listed by ``relume calibrate``: the worst ones (all are in the catalog).
+_LISTED_GLINTS = 8
+
+
+def _glint_lines(cal: SphereCalibration) -> list[str]:
+    fit = cal.glint_fit
+    if fit is None:
+        return []
+    lines = []
+    if cal.rim_circle is not None and cal.method == "glints":
+        rx, ry, rr = cal.rim_circle
+        lines.append(f"  rim cross-check: rim centre ({rx:.2f}, {ry:.2f}) px, radius {rr:.2f} px: "
+                     f"centres {math.hypot(rx - cal.centre_x, ry - cal.centre_y):.2f} px apart, radius "
+                     f"{rr - cal.radius:+.2f} px")
+        sig = fit.sigma
+        lines.append(f"  probe clock {fit.clock_offset_s:+.0f} s from UTC (+- {sig['clock_offset_s']:.0f} s); "
+                     f"standard errors: centre {sig['centre_x']:.3f}, {sig['centre_y']:.3f} px, radius "
+                     f"{sig['radius']:.3f} px")
+    if not fit.glints:
+        return lines + ["  glints: none (no frame with the sun out on the sphere)"]
+    lines.append(f"  glints: {len(fit.glints)} over {fit.spread_deg:.0f} deg of sun; residual px (worst first):")
+    order = sorted(range(len(fit.glints)), key=lambda i: -np.nan_to_num(fit.residuals_px[i], nan=np.inf))
+    for i in order[:_LISTED_GLINTS]:
+        g, res = fit.glints[i], fit.residuals_px[i]
+        mark = "" if fit.inliers[i] else "  (outlier)"
+        lines.append(f"    {g.frame}: ({g.x:.2f}, {g.y:.2f}) px, residual "
+                     f"{'not seen' if math.isnan(res) else f'{res:.3f}'}{mark}")
+    if len(order) > _LISTED_GLINTS:
+        lines.append(f"    ... {len(order) - _LISTED_GLINTS} more")
     return lines
 
 
@@ -115,6 +153,8 @@ def overlay_picture(config: Config, frame: np.ndarray, cal: SphereCalibration) -
     edge = _cutoff_outline(geometry, frame.shape[:2])
     cv2.polylines(left, [np.round(edge * 2 ** scale).astype(np.int32)], True, (255, 255, 0), 1,
                   cv2.LINE_AA, scale)
+    if cal.glint_fit is not None and cal.glint_fit.glints:
+        _draw_glints(left, config, cal, scale)
     hm = latlong.shape[0]
     dirs = directions(hm)[camera]
     if len(dirs):
@@ -127,6 +167,30 @@ def overlay_picture(config: Config, frame: np.ndarray, cal: SphereCalibration) -
     right[camera] = 0.5 * right[camera] + (0, 0, 127)
     right = cv2.resize(right.clip(0, 255).astype(np.uint8), (2 * h, h), interpolation=cv2.INTER_NEAREST)
     return np.concatenate([left, right], axis=1)
+
+
+#: Residuals are drawn this many times longer than they are.
+GLINT_RESIDUAL_SCALE = 20.0
+
+
+def _draw_glints(image: np.ndarray, config: Config, cal: SphereCalibration, scale: int) -> None:
+    """Each glint as a magenta cross (grey: outlier) with a red line towards its fitted place,
+    :data:`GLINT_RESIDUAL_SCALE` times its residual long, drawn into ``image`` (uint8, in place)."""
+    import cv2
+
+    fit = cal.glint_fit
+    site = config.site
+    times = np.array([g.time_s for g in fit.glints]) - fit.clock_offset_s
+    px, py, seen = predict_glints(times, config.probe.geometry(*cal.circle), cal.image_shape,
+                                  SunSite(site.latitude_deg, site.longitude_deg, site.north_heading_deg))
+    for g, x, y, ok, inlier in zip(fit.glints, px, py, seen, fit.inliers):
+        at = (round(g.x * 2 ** scale), round(g.y * 2 ** scale))
+        if ok:
+            end = (round((g.x + GLINT_RESIDUAL_SCALE * (x - g.x)) * 2 ** scale),
+                   round((g.y + GLINT_RESIDUAL_SCALE * (y - g.y)) * 2 ** scale))
+            cv2.line(image, at, end, (255, 0, 0), 1, cv2.LINE_AA, scale)
+        cv2.drawMarker(image, (round(g.x), round(g.y)), (255, 0, 255) if inlier else (128, 128, 128),
+                       cv2.MARKER_CROSS, 5, 1)
 
 
 def _cutoff_outline(geometry, shape: tuple[int, int]) -> np.ndarray:

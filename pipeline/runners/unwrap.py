@@ -7,10 +7,12 @@ the map: a map pixel is saturated when any probe pixel it samples is).
 
 Every frame is unwrapped with the **site's probe calibration**: the circle pinned in
 the config (``probe.sphere``), or, with ``probe.sphere: detect``, the circle found
-once from many frames (:func:`stages.unwrap_detect.calibrate_sphere`) and kept in
-the catalog with the frames it came from (:func:`site_calibration`; ``relume
+once from many frames (:func:`stages.unwrap_detect.calibrate_sphere`, the rim; then,
+with ``probe.detect.glints``, the sun's glints where they suffice,
+:func:`stages.glints.calibrate_with_glints`) and kept in the catalog with the frames
+it came from (:func:`site_calibration`; ``relume
 calibrate`` redoes it). It is redone by itself when the probe images change size,
-the detection settings change, or the site has at least twice as many frames as the
+the detection settings, the site or the probe's camera and orientation change, or the site has at least twice as many frames as the
 calibration saw (while under ``probe.detect.max_frames``). A calibration below
 ``probe.detect.min_confidence`` (or none found) stops the stage instead of guessing: no
 frame is unwrapped, each is recorded as failed with the reason (``relume status``).
@@ -35,6 +37,7 @@ from pipeline.errors import CatalogError, ImageFileError
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
 from stages.errors import InputError
+from stages.glints import GlintFit, SunSite, calibrate_with_glints
 from stages.unwrap import apply_unwrap_map, make_unwrap_map
 from stages.unwrap_detect import SphereCalibration, calibrate_sphere, check_frame, pinned_calibration
 
@@ -103,7 +106,9 @@ def frames_named(ctx: RunContext, files: list[tuple[str, str]]) -> str:
 
 def _detected(ctx: RunContext, files: list[tuple[str, str]], shape: tuple[int, int], params,
               force: bool) -> SphereCalibration:
-    params_hash = hash_json(params)
+    # the glints' fit depends on where the site is and how the probe looks at the sphere
+    params_hash = hash_json([params, ctx.config.site.model_dump(mode="json"),
+                             ctx.config.probe.model_dump(mode="json", include=_GLINT_PROBE_KEYS)])
     stored = ctx.catalog.latest_calibration()
     if (not force and stored is not None and stored.params_hash == params_hash
             and (stored.image_height, stored.image_width) == tuple(shape)
@@ -112,18 +117,43 @@ def _detected(ctx: RunContext, files: list[tuple[str, str]], shape: tuple[int, i
     else:
         keys, frames = _read_frames(files, params.max_frames)
         calibration = calibrate_sphere(frames, params)
-        details = {"reason": calibration.reason, "scores": calibration.scores,
-                   "support": calibration.support, "residual_px": calibration.residual_px,
-                   "spread_px": None if math.isnan(calibration.spread_px) else calibration.spread_px,
-                   "rim_step": calibration.rim_step}
+        if params.glints:
+            calibration = _with_glints(ctx, files, calibration, params)
         ctx.catalog.save_calibration(image_size=(shape[1], shape[0]), circle=calibration.circle,
                                      confidence=calibration.confidence, frames=keys,
                                      input_hash=hash_json(keys), params_hash=params_hash,
-                                     details=details, run_id=ctx.run_id)
+                                     details=_details(calibration), run_id=ctx.run_id)
         log.info("probe calibration from %d frame(s): centre (%.2f, %.2f) px, radius %.2f px, "
                  "confidence %.2f (%s)", len(keys), *calibration.circle, calibration.confidence,
                  calibration.reason)
     return calibration
+
+
+#: The probe settings the glints' fit uses (the camera and its orientation).
+_GLINT_PROBE_KEYS = {"camera", "fov_deg", "focal_px", "heading_deg", "tilt_deg", "grazing_cutoff_deg"}
+
+
+def _with_glints(ctx: RunContext, files: list[tuple[str, str]], rim: SphereCalibration,
+                 params) -> SphereCalibration:
+    """The rim's calibration improved by the sun's glints (:func:`stages.glints.calibrate_with_glints`),
+    from up to ``max_glint_frames`` evenly spaced frames with a capture time."""
+    site = ctx.config.site
+    timed = [(k, p) for k, p in files if ctx.catalog.capture(k).timestamp_utc is not None]
+    keys, frames = _read_frames(timed, params.max_glint_frames)
+    names = [ctx.catalog.capture(k).path for k in keys]
+    times = [ctx.catalog.capture(k).timestamp_utc for k in keys]
+    return calibrate_with_glints(rim, frames, names, times, ctx.config.probe.geometry(*rim.circle),
+                                 SunSite(site.latitude_deg, site.longitude_deg, site.north_heading_deg),
+                                 params)
+
+
+def _details(cal: SphereCalibration) -> dict:
+    """What the catalog keeps of a calibration besides its circle and confidence."""
+    return {"reason": cal.reason, "scores": cal.scores, "support": cal.support,
+            "residual_px": cal.residual_px,
+            "spread_px": None if math.isnan(cal.spread_px) else cal.spread_px, "rim_step": cal.rim_step,
+            "method": cal.method, "rim_circle": cal.rim_circle,
+            "glint_fit": None if cal.glint_fit is None else cal.glint_fit.to_json()}
 
 
 def require_confidence(calibration: SphereCalibration, min_confidence: float, source: str) -> None:
@@ -145,7 +175,10 @@ def _from_record(rec) -> SphereCalibration:
         centre_x=rec.centre_x, centre_y=rec.centre_y, radius=rec.radius, confidence=rec.confidence,
         reason=d["reason"], scores=d["scores"], support=d["support"], residual_px=d["residual_px"],
         spread_px=math.nan if d["spread_px"] is None else d["spread_px"], rim_step=d["rim_step"],
-        image_shape=(rec.image_height, rec.image_width), n_frames=len(rec.frames))
+        image_shape=(rec.image_height, rec.image_width), n_frames=len(rec.frames),
+        method=d.get("method", "rim"),  # records from before the glints: the rim's
+        rim_circle=None if d.get("rim_circle") is None else tuple(d["rim_circle"]),
+        glint_fit=None if d.get("glint_fit") is None else GlintFit.from_json(d["glint_fit"]))
 
 
 def run(ctx: RunContext) -> StageSummary:
