@@ -12,8 +12,12 @@ luminance is Rec. 709 Y of the linear RGB; non-finite and invalid pixels are lef
 - ``total_energy``: integral of luminance over the sphere (sr x radiance).
 - ``irradiance_up``: cosine-weighted integral over the upper hemisphere (what lights
   a horizontal surface; a good brightness signal for clock pairing).
-- ``sun_fraction``: share of ``total_energy`` within ``cone_deg`` (at least 1.5 pixels)
-  of the brightest pixel.
+- ``upper_energy``: integral of luminance over the upper hemisphere (the sky that lights
+  the scene).
+- ``sun_fraction``: share of ``upper_energy`` within ``cone_deg`` (at least 1.5 pixels)
+  of the brightest pixel: how much of the sky's light the sun carries. ``sun_only``
+  needs the majority (``max_sun_fraction`` 0.5), the same on every site: a low sun
+  that carries a third of the light leaves two thirds for the fit to learn from.
 - ``brightest_elevation_deg``: elevation of the brightest spot (the energy centroid
   of that cone).
 - ``sun_angle_deg``: angle between the brightest spot and the predicted sun (NaN
@@ -39,11 +43,17 @@ dark when its ``total_energy`` is below ``min_energy_fraction`` of the site's
 reference energy (:func:`site_reference_energy`: the median energy of the site's lit
 frames), so the same thresholds hold for any camera, exposure and unit. A frame
 whose probe rim moved from the site calibration by more than ``max_rim_shift_px``
-(``rim_shift_px``, measured by the unwrap) is ``broken``: the camera was bumped.
+(``rim_shift_px``, measured by the unwrap) is ``broken`` only when the shift is
+confirmed (:func:`shift_confirmation`): the circle moved without resizing (a rim
+read off cloud edges near an invisible rim changes its radius as much as its
+centre), the shift persists (a neighbouring frame in time moved the same way), and
+the sun's glint, when the sun is out, is off its predicted place too. An unconfirmed
+shift leaves the frame's label to the other rules; its reason says so.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -87,7 +97,10 @@ class ClassifyThresholds:
     max_nonfinite : int
         More non-finite valid pixels than this is ``broken``.
     max_rim_shift_px : float
-        A probe rim further than this from the site calibration (pixels) is ``broken``.
+        A probe rim further than this from the site calibration (pixels) is ``broken``
+        when the shift is confirmed (:func:`shift_confirmation`).
+    max_rim_resize_ratio : float
+        A shift is a move only when the rim's radius changed by at most this share of it.
     max_saturated_fraction : float
         More saturated sky (solid-angle share) than this is ``broken`` (the sun
         alone is ~5e-6 of the sphere, but blurred over a few map pixels of a coarse map).
@@ -107,18 +120,19 @@ class ClassifyThresholds:
     structure_exclusion_deg: float = 12.0
     min_energy_fraction: float = 0.003
     lit_fraction: float = 0.05
-    max_sun_fraction: float = 0.3
+    max_sun_fraction: float = 0.5
     min_cloud_fraction: float = 0.015
     max_sun_angle_deg: float = 10.0
     max_nonfinite: int = 0
     max_rim_shift_px: float = 1.5
+    max_rim_resize_ratio: float = 0.3
     max_saturated_fraction: float = 0.01
     min_valid_fraction: float = 0.5
     reject_hidden_sun: bool = True
 
     def __post_init__(self) -> None:
         for name in ("max_sun_fraction", "min_cloud_fraction", "max_saturated_fraction",
-                     "min_valid_fraction", "min_energy_fraction", "lit_fraction"):
+                     "min_valid_fraction", "min_energy_fraction", "lit_fraction", "max_rim_resize_ratio"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise InputError(f"{name}: expected a fraction in [0, 1], got {value}")
@@ -154,7 +168,8 @@ def _local_mean(values: np.ndarray, mask: np.ndarray, size: int) -> np.ndarray:
 def _detail(values: np.ndarray, mask: np.ndarray, size: int) -> np.ndarray:
     """Local RMS of ``values`` minus their local mean: ~0 on smooth gradients, large on edges."""
     residual = np.where(mask, values - _local_mean(values, mask, size), 0.0)
-    return np.sqrt(_local_mean(residual * residual, mask, size))
+    # a running box sum of exact zeros can round to -1e-17: no square root of that
+    return np.sqrt(np.maximum(_local_mean(residual * residual, mask, size), 0.0))
 
 
 def sky_measures(latlong_map: np.ndarray, valid: np.ndarray | None = None, *,
@@ -197,8 +212,10 @@ def sky_measures(latlong_map: np.ndarray, valid: np.ndarray | None = None, *,
     total = float(energy.sum())
     valid_omega = float(omega[mask].sum())
 
+    upper = dirs[..., 1] > 0
     out = {
         "total_energy": total,
+        "upper_energy": float(energy[upper].sum()),
         "irradiance_up": float((energy * np.maximum(dirs[..., 1], 0.0)).sum()),
         "nonfinite_count": float(np.count_nonzero(mask & ~finite)),
         "valid_fraction": valid_omega / (4 * np.pi),
@@ -217,7 +234,8 @@ def sky_measures(latlong_map: np.ndarray, valid: np.ndarray | None = None, *,
     # A sub-pixel sun spreads over up to four pixels: the cone spans at least 1.5 pixels.
     cone = np.cos(np.deg2rad(max(p.cone_deg, 1.5 * 180.0 / h)))
     in_cone = dirs @ dirs[r, c] >= cone
-    out["sun_fraction"] = float(energy[in_cone].sum() / total)
+    if out["upper_energy"] > 0:
+        out["sun_fraction"] = float(energy[in_cone & upper].sum() / out["upper_energy"])
     peak = (lum[in_cone] - lum[in_cone].min()) * omega[in_cone]  # background-free sun weights
     centroid = (peak[:, None] * dirs[in_cone]).sum(axis=0)
     norm = np.linalg.norm(centroid)
@@ -273,13 +291,14 @@ def classify_sky(measures: dict[str, float], thresholds: ClassifyThresholds, *,
     """Label a sky frame from its :func:`sky_measures`.
 
     Checks in order: broken (non-finite pixels, too little valid sphere, too much
-    saturation, no energy, a probe rim off the site calibration, or, with
+    saturation, no energy, a confirmed move of the probe (:func:`shift_confirmation`), or, with
     ``check_sun``, a dominant point source far from the predicted sun), too_dark,
     sun_only, else ok.
 
     Parameters
     ----------
-    measures : dict from :func:`sky_measures` (plus ``rim_shift_px`` when measured).
+    measures : dict from :func:`sky_measures`, plus the probe's move where measured
+        (:func:`shift_confirmation`'s keys).
     thresholds : ClassifyThresholds
     reference_energy : float, optional, the site's :func:`site_reference_energy`;
         without it ``too_dark`` is not judged.
@@ -304,10 +323,16 @@ def classify_sky(measures: dict[str, float], thresholds: ClassifyThresholds, *,
                           f"{t.max_saturated_fraction}")
     if not np.isfinite(m["total_energy"]) or m["total_energy"] <= 0:
         return "broken", f"total_energy {m['total_energy']:.4g} is not a positive number"
-    shift = m.get("rim_shift_px", float("nan"))
-    if shift is not None and shift > t.max_rim_shift_px:
-        return "broken", (f"probe rim {shift:.2f} px from the site calibration > max_rim_shift_px "
-                          f"{t.max_rim_shift_px} (camera bumped?)")
+    moved, why = shift_confirmation(m, t)
+    if moved:
+        return "broken", why
+    label, reason = _unmoved_label(m, t, reference_energy)
+    return label, f"{reason}; {why}" if why else reason
+
+
+def _unmoved_label(m: dict[str, float], t: ClassifyThresholds, reference_energy: float | None
+                   ) -> tuple[str, str]:
+    """:func:`classify_sky`'s rules after the probe's move: darkness, the sun, the sky."""
     ref = reference_energy
     if ref is not None and np.isfinite(ref) and ref > 0 and m["total_energy"] < t.min_energy_fraction * ref:
         return "too_dark", (f"total_energy {m['total_energy']:.4g} is {m['total_energy'] / ref:.4f} of the "
@@ -327,3 +352,76 @@ def classify_sky(measures: dict[str, float], thresholds: ClassifyThresholds, *,
         return "ok", (f"sun_fraction {m['sun_fraction']:.3f} >= {t.max_sun_fraction} but cloud_fraction "
                       f"{cloud:.3f} >= min_cloud_fraction {t.min_cloud_fraction}")
     return "ok", f"sun_fraction {m['sun_fraction']:.3f} < max_sun_fraction {t.max_sun_fraction}"
+
+
+def shift_confirmation(measures: dict[str, float], thresholds: ClassifyThresholds) -> tuple[bool, str]:
+    """Is this frame's rim shift a move of the probe camera? (module docstring)
+
+    Parameters
+    ----------
+    measures : dict with ``rim_shift_px`` (centre's shift from the site calibration, px),
+        and where measured ``rim_resize_px`` (the rim radius's change, px),
+        ``rim_shift_persists`` (1.0 / 0.0, :func:`shift_persistence`) and
+        ``glint_offset_px`` (the sun's glint from its predicted place, px; NaN when the sun
+        is not out). A missing or NaN measure neither confirms nor refutes.
+    thresholds : ClassifyThresholds (``max_rim_shift_px``, ``max_rim_resize_ratio``).
+
+    Returns
+    -------
+    (confirmed, why) : ``why`` is empty when the rim did not shift beyond ``max_rim_shift_px``.
+    """
+    nan = float("nan")
+    shift = measures.get("rim_shift_px", nan)
+    if shift is None or not shift > thresholds.max_rim_shift_px:
+        return False, ""
+    resize = _number(measures.get("rim_resize_px", nan))
+    persists = _number(measures.get("rim_shift_persists", nan))
+    glint = _number(measures.get("glint_offset_px", nan))
+    against = []
+    if abs(resize) > thresholds.max_rim_resize_ratio * shift:
+        against.append(f"its radius changed {resize:+.2f} px too (> max_rim_resize_ratio "
+                       f"{thresholds.max_rim_resize_ratio} of the shift: edges read off the sky, not a move)")
+    if persists == 0.0:
+        against.append("no neighbouring frame moved the same way")
+    if glint < 0.5 * thresholds.max_rim_shift_px:
+        against.append(f"the sun's glint is {glint:.2f} px from its predicted place")
+    said = f"probe rim {shift:.2f} px from the site calibration > max_rim_shift_px {thresholds.max_rim_shift_px}"
+    if against:
+        return False, f"{said} not confirmed: " + "; ".join(against)
+    evidence = [f"radius {resize:+.2f} px" if math.isfinite(resize) else "",
+                "persists in a neighbouring frame" if persists == 1.0 else "",
+                f"glint {glint:.2f} px off" if math.isfinite(glint) else ""]
+    return True, f"{said} ({', '.join(e for e in evidence if e) or 'unconfirmed measures absent'}): camera bumped"
+
+
+def _number(value) -> float:
+    return float("nan") if value is None else float(value)
+
+
+def shift_persistence(times_s, shift_x, shift_y, tolerance_px: float) -> np.ndarray:
+    """Whether each frame's rim shift is shared by a neighbouring frame in time.
+
+    Parameters
+    ----------
+    times_s : (N,) float, capture times (any order).
+    shift_x, shift_y : (N,) float, rim centre shifts from the site calibration, px (NaN:
+        not measured).
+    tolerance_px : float, largest difference of two shift vectors that counts as the same move.
+
+    Returns
+    -------
+    (N,) float64: 1.0 when the previous or next frame with a measured shift moved the
+    same way, 0.0 when neither did, NaN without a measured shift or neighbour.
+    """
+    t = check_array("times_s", times_s, ndim=1).astype(np.float64)
+    v = np.stack([np.asarray(shift_x, np.float64), np.asarray(shift_y, np.float64)], axis=1)
+    if v.shape != (len(t), 2):
+        raise InputError(f"shift_x/shift_y: expected {len(t)} values each, got {v.shape}")
+    out = np.full(len(t), np.nan)
+    measured = np.flatnonzero(np.isfinite(v).all(axis=1) & np.isfinite(t))
+    order = measured[np.argsort(t[measured], kind="stable")]
+    for k, i in enumerate(order):
+        near = [order[j] for j in (k - 1, k + 1) if 0 <= j < len(order)]
+        if near:
+            out[i] = float(any(np.hypot(*(v[i] - v[j])) <= tolerance_px for j in near))
+    return out

@@ -238,6 +238,31 @@ def sun_spread_deg(times_s: np.ndarray, site: SunSite) -> float:
     return float(np.rad2deg(np.arccos(np.clip((d @ d.T).min(), -1.0, 1.0))))
 
 
+def glint_offset_px(image: np.ndarray, time_s: float, geometry: ProbeGeometry, site: SunSite, *,
+                    clock_offset_s: float, min_contrast: float, name: str = "image") -> float:
+    """Distance of one frame's glint from where the site calibration predicts it, pixels.
+
+    Parameters
+    ----------
+    image : (H, W, 3) float array, linear radiance.
+    time_s : float, POSIX seconds of the probe clock.
+    geometry : ProbeGeometry with the site's circle.
+    site : SunSite.
+    clock_offset_s : float, probe clock minus UTC (:attr:`GlintFit.clock_offset_s`; 0 if unknown).
+    min_contrast : float, see :func:`find_glint`.
+
+    Returns
+    -------
+    float, NaN when there is no glint (the sun is not out) or the probe cannot see the sun.
+    """
+    circle = (geometry.centre_x, geometry.centre_y, geometry.radius)
+    found = find_glint(image, circle, min_contrast=min_contrast, name=name)
+    if found is None:
+        return math.nan
+    x, y, valid = predict_glints(np.array([time_s - clock_offset_s]), geometry, image.shape[:2], site)
+    return float(math.hypot(found[0] - x[0], found[1] - y[0])) if valid[0] else math.nan
+
+
 # ----------------------------------------------------------------------------- fit
 
 def fit_glints(glints: Sequence[Glint], rim_circle: tuple[float, float, float],

@@ -13,14 +13,16 @@ from stages.synthetic.probe import _smooth_noise, probe_site_frames, rooftop_geo
 
 CIRCLE_TOL_PX = 0.5
 SIZE = 128
-N_SKY = 7
+N_SKY = 10
+BUMPED = (4, 5)
 OLD = time.time() - 3600
 
 
 def _site(tmp_path, *, sphere=True):
     g = rooftop_geometry(SIZE)
     frames = probe_site_frames(g, SIZE, N_SKY, kind="mixed", seed=7, supersample=2, map_height=32)
-    frames[3] = np.roll(frames[3], 3, axis=1)  # the camera was bumped for this one
+    for i in BUMPED:  # the camera was bumped for two frames, then put back
+        frames[i] = np.roll(frames[i], 3, axis=1)
     if not sphere:  # textures without a sphere
         rng = np.random.default_rng(1)
         frames = [np.repeat((0.2 + _smooth_noise(SIZE, rng, 7))[..., None], 3, 2).astype(np.float32)
@@ -62,10 +64,13 @@ def test_calibrate_prints_stores_and_draws_the_sites_circle(tmp_path, capsys):
         classes = {os.path.basename(cat.capture(k).path): v for k, v in cat.classifications().items()}
         unwrap = cat.stage_records("unwrap")
         assert {r.values["radius"] for r in unwrap.values()} == {cal.radius}
-    label, reason, measures = classes["sky3.exr"]
-    assert label == "broken" and "px from the site calibration" in reason, reason
-    assert abs(measures["rim_shift_px"] - 3.0) < 0.3
-    assert all(v[0] != "broken" for k, v in classes.items() if k != "sky3.exr"), classes
+    bumped = {f"sky{i}.exr" for i in BUMPED}
+    for name in bumped:  # a move that persists over neighbouring frames, without resizing
+        label, reason, measures = classes[name]
+        assert label == "broken" and "px from the site calibration" in reason, reason
+        assert "persists in a neighbouring frame" in reason and measures["rim_shift_persists"] == 1.0
+        assert abs(measures["rim_shift_px"] - 3.0) < 0.3
+    assert all(v[0] != "broken" for k, v in classes.items() if k not in bumped), classes
 
 
 def test_a_doubtful_circle_stops_the_unwrap(tmp_path, capsys):

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from stages import latlong
-from stages.classify import LABELS, ClassifyThresholds, classify_sky, site_reference_energy, sky_measures
+from stages.classify import (LABELS, ClassifyThresholds, classify_sky, shift_confirmation, shift_persistence,
+                             site_reference_energy, sky_measures)
 from stages.colour import luminance
 from stages.errors import InputError
 from stages.synthetic.sky import sky_sequence, sun_solid_angle
@@ -65,7 +66,7 @@ def test_energy_against_an_independent_integral():
 def test_sun_fraction_matches_the_generator_truth(skies):
     m = sky_measures(skies.maps[0])
     sun_energy = float(luminance(skies.sun_disk_radiance[0])) * sun_solid_angle(0.533)
-    assert m["sun_fraction"] >= sun_energy / m["total_energy"] * 0.999
+    assert m["sun_fraction"] >= sun_energy / m["upper_energy"] * 0.999
 
 
 def test_misplaced_sun_is_broken(skies):
@@ -157,3 +158,62 @@ def test_measure_settings_come_from_the_thresholds(skies):
     assert loose > default > strict == 0.0
     wide = sky_measures(skies.maps[0], params=ClassifyThresholds(cone_deg=30.0))["sun_fraction"]
     assert wide > sky_measures(skies.maps[0])["sun_fraction"]
+
+
+def _sun_and_sky(share, ground=5.0):
+    """A clear, uniform upper sky (radiance 1, energy 2 pi), a bright ground, and a one-pixel sun
+    carrying ``share`` of the upper hemisphere's light."""
+    sky = np.zeros((H, 2 * H, 3), np.float32)
+    sky[: H // 2] = 1.0
+    sky[H // 2:] = ground
+    row, col = H // 4, H
+    omega = latlong.solid_angles(H)[row]
+    others = 2 * np.pi - omega  # the upper hemisphere without the sun's pixel
+    sky[row, col] = share / (1 - share) * others / omega
+    return sky
+
+
+@pytest.mark.parametrize("share,label", [(0.32, "ok"), (0.47, "ok"), (0.55, "sun_only"), (0.9, "sun_only")])
+def test_sun_only_needs_the_majority_of_the_skys_light(share, label):
+    m = sky_measures(_sun_and_sky(share))
+    # the sun plus the sky in the cone around it (a cap of 1.5 pixels: 2 pi (1 - cos) sr of radiance
+    # 1, counted by pixel centre: 1.5 x slack); the bright ground does not count
+    cap = 1.5 * (1 - np.cos(np.deg2rad(1.5 * 180.0 / H))) * (1 - share)
+    assert share <= m["sun_fraction"] <= share + cap
+    assert m["upper_energy"] == pytest.approx(2 * np.pi / (1 - share), rel=1e-3)
+    got, why = classify_sky(m, ClassifyThresholds())
+    assert got == label, why
+
+
+BUMP = {"rim_shift_px": 2.5, "rim_resize_px": 0.1, "rim_shift_persists": 1.0, "glint_offset_px": 2.4}
+
+
+@pytest.mark.parametrize("change,moved,words", [
+    ({}, True, "camera bumped"),
+    ({"glint_offset_px": float("nan")}, True, "camera bumped"),          # the sun is not out
+    ({"rim_resize_px": -1.4}, False, "radius changed -1.40 px"),          # edges read off clouds
+    ({"rim_shift_persists": 0.0}, False, "no neighbouring frame"),       # one frame alone
+    ({"glint_offset_px": 0.3}, False, "glint is 0.30 px from its predicted place"),
+    ({"rim_shift_px": 1.2}, False, ""),                                  # below max_rim_shift_px
+])
+def test_a_shift_is_broken_only_when_confirmed(skies, change, moved, words):
+    measures = {**BUMP, **change}
+    confirmed, why = shift_confirmation(measures, ClassifyThresholds())
+    assert confirmed == moved and words in why
+    m = {**sky_measures(skies.maps[1], sun_direction=skies.sun_direction[1]), **measures}
+    label, reason = classify_sky(m, ClassifyThresholds())
+    assert (label == "broken") == moved, reason
+    if why and not moved:
+        assert "not confirmed" in reason  # the unconfirmed shift is still reported
+
+
+def test_shift_persistence_over_neighbouring_frames():
+    times = np.arange(10) * 600.0
+    dx = np.array([0.1, -0.2, 2.0, 0.1, 0.0, 2.6, 2.5, 2.7, 0.2, np.nan])
+    dy = np.array([0.0, 0.1, -1.5, 0.0, 0.1, 0.4, 0.5, 0.3, 0.0, np.nan])
+    order = np.random.default_rng(3).permutation(10)  # any order of the frames
+    got = shift_persistence(times[order], dx[order], dy[order], 0.75)[np.argsort(order)]
+    assert got[2] == 0.0            # a one-frame "shift" (cloud edges): its neighbours did not move
+    assert (got[5:8] == 1.0).all()  # a bump that stays: each neighbour moved the same way
+    assert np.isnan(got[9])         # not measured
+    assert got[8] == 0.0 and got[4] == 1.0  # (unshifted frames agree with unshifted neighbours)

@@ -35,9 +35,9 @@ from pipeline.imageio import write_image
 from pipeline.locks import exclusive_lock
 from pipeline.runners import RunContext
 from pipeline.runners.unwrap import (frames_named, probe_to_latlong, require_confidence, site_calibration,
-                                    sky_frames)
+                                    sky_frames, sun_site)
 from pipeline.workdir import WorkDir
-from stages.glints import SunSite, predict_glints
+from stages.glints import predict_glints
 from stages.latlong import directions
 from stages.unwrap_detect import SphereCalibration
 from stages.unwrap_geometry import cutoff_beta, direction_to_sphere_pixel
@@ -179,10 +179,9 @@ def _draw_glints(image: np.ndarray, config: Config, cal: SphereCalibration, scal
     import cv2
 
     fit = cal.glint_fit
-    site = config.site
     times = np.array([g.time_s for g in fit.glints]) - fit.clock_offset_s
     px, py, seen = predict_glints(times, config.probe.geometry(*cal.circle), cal.image_shape,
-                                  SunSite(site.latitude_deg, site.longitude_deg, site.north_heading_deg))
+                                  sun_site(config))
     for g, x, y, ok, inlier in zip(fit.glints, px, py, seen, fit.inliers):
         at = (round(g.x * 2 ** scale), round(g.y * 2 ** scale))
         if ok:

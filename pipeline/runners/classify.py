@@ -2,7 +2,9 @@
 
 Input: the filled :class:`~pipeline.artefacts.SkyMap` ``fill/<key>.exr``, the capture's camera
 time (for the predicted sun direction, ``classify.check_sun``) and the unwrap's
-rim check (``rim_shift_px``: a bumped camera is ``broken``). ``too_dark`` is judged
+rim check and glint (rim shift, resize, glint offset; with the shift's persistence over
+neighbouring frames, :func:`stages.classify.shift_persistence`: a confirmed move is
+``broken``, :func:`stages.classify.shift_confirmation`). ``too_dark`` is judged
 against the site's own energies (:func:`stages.classify.site_reference_energy`, the
 median of its lit frames, rounded to two significant digits so that every new frame
 does not relabel the site); the reference is part of the stage's parameters, so when
@@ -15,12 +17,14 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from pipeline.artefacts import read_sky_map
 from pipeline.catalog import CLASSIFY_STAGE
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
-from stages.classify import classify_sky, site_reference_energy, sky_measures
-from stages.solar import solar_position, sun_direction
+from stages.classify import classify_sky, shift_persistence, site_reference_energy, sky_measures
+from stages.solar import sun_vectors
 
 STAGE = CLASSIFY_STAGE
 PREVIOUS = "fill"
@@ -29,12 +33,12 @@ PREVIOUS = "fill"
 def run(ctx: RunContext) -> StageSummary:
     cfg = ctx.config
     items = []
-    unwraps = upstream(ctx, "unwrap")
+    moves = _probe_moves(ctx)
     for key, rec in upstream(ctx, PREVIOUS).items():
         cap = ctx.catalog.capture(key)
-        shift = unwraps[key].values.get("rim_shift_px") if key in unwraps else None
-        items.append(WorkItem(key=key, input_hash=hash_json([rec.output_hash, cap.timestamp_utc, shift]),
-                              payload=(rec.output_path, cap.timestamp_utc, shift)))
+        move = moves.get(key, {})
+        items.append(WorkItem(key=key, input_hash=hash_json([rec.output_hash, cap.timestamp_utc, move]),
+                              payload=(rec.output_path, cap.timestamp_utc, move)))
     measured = _measure_changed(ctx, items)
     known = ctx.catalog.classifications()
     energies = [measured[i.key]["total_energy"] if i.key in measured else known[i.key][2]["total_energy"]
@@ -49,6 +53,27 @@ def run(ctx: RunContext) -> StageSummary:
     if reference is not None:
         summary.note += f"; site lit median energy {reference:.3g}"
     return summary
+
+
+#: The unwrap's measures of the probe's move that the classifier reads.
+_MOVE_KEYS = ("rim_shift_px", "rim_resize_px", "glint_offset_px")
+
+
+def _probe_moves(ctx: RunContext) -> dict[str, dict[str, float | None]]:
+    """Per sky frame, the unwrap's rim shift, resize and glint offset, and whether a neighbouring
+    frame in time shares the shift (:func:`stages.classify.shift_persistence`)."""
+    unwraps = upstream(ctx, "unwrap")
+    keys = sorted(unwraps)
+    if not keys:
+        return {}
+    get = lambda k, name: unwraps[k].values.get(name)  # noqa: E731
+    num = lambda v: np.nan if v is None else float(v)  # noqa: E731
+    times = [num(ctx.catalog.capture(k).timestamp_utc) for k in keys]
+    persists = shift_persistence(times, [num(get(k, "rim_dx")) for k in keys],
+                                 [num(get(k, "rim_dy")) for k in keys],
+                                 0.5 * ctx.params.classify.max_rim_shift_px)
+    return {k: {**{name: get(k, name) for name in _MOVE_KEYS},
+                "rim_shift_persists": None if np.isnan(p) else float(p)} for k, p in zip(keys, persists)}
 
 
 def _two_digits(value: float) -> float | None:
@@ -76,16 +101,16 @@ def _measure_changed(ctx: RunContext, items: list[WorkItem]) -> dict[str, dict]:
 
 def _measures(ctx: RunContext, item: WorkItem) -> dict:
     cfg = ctx.config
-    path, when, shift = item.payload
+    path, when, move = item.payload
     sky = read_sky_map(path)
     sun = None
     thresholds = ctx.params.classify
     if thresholds.check_sun and when is not None:
-        elevation, azimuth = solar_position([when], cfg.site.latitude_deg, cfg.site.longitude_deg)
-        sun = sun_direction(elevation, azimuth, cfg.site.north_heading_deg)[0]
+        sun = sun_vectors([when], cfg.site.latitude_deg, cfg.site.longitude_deg,
+                          cfg.site.north_heading_deg)[0]
     measures = sky_measures(sky.radiance, valid=sky.valid, saturated=sky.saturated, sun_direction=sun,
                             params=thresholds)
-    measures["rim_shift_px"] = float("nan") if shift is None else float(shift)
+    measures.update({k: float("nan") if v is None else float(v) for k, v in move.items()})
     return measures
 
 

@@ -16,8 +16,10 @@ the detection settings, the site or the probe's camera and orientation change, o
 calibration saw (while under ``probe.detect.max_frames``). A calibration below
 ``probe.detect.min_confidence`` (or none found) stops the stage instead of guessing: no
 frame is unwrapped, each is recorded as failed with the reason (``relume status``).
-Each frame's rim is checked against the circle (:func:`stages.unwrap_detect.check_frame`);
-the measured shift goes to the classifier, which labels a bumped frame ``broken``.
+Each frame's rim is checked against the circle (:func:`stages.unwrap_detect.check_frame`)
+and its glint, where the sun is out, against its predicted place
+(:func:`stages.glints.glint_offset_px`); the measured shift, resize and glint offset
+go to the classifier, which labels a frame ``broken`` when they confirm a move.
 The unwrap map (the expensive part) is built once per run.
 """
 
@@ -37,7 +39,7 @@ from pipeline.errors import CatalogError, ImageFileError
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
 from stages.errors import InputError
-from stages.glints import GlintFit, SunSite, calibrate_with_glints
+from stages.glints import GlintFit, SunSite, calibrate_with_glints, glint_offset_px
 from stages.unwrap import apply_unwrap_map, make_unwrap_map
 from stages.unwrap_detect import SphereCalibration, calibrate_sphere, check_frame, pinned_calibration
 
@@ -137,14 +139,18 @@ def _with_glints(ctx: RunContext, files: list[tuple[str, str]], rim: SphereCalib
                  params) -> SphereCalibration:
     """The rim's calibration improved by the sun's glints (:func:`stages.glints.calibrate_with_glints`),
     from up to ``max_glint_frames`` evenly spaced frames with a capture time."""
-    site = ctx.config.site
     timed = [(k, p) for k, p in files if ctx.catalog.capture(k).timestamp_utc is not None]
     keys, frames = _read_frames(timed, params.max_glint_frames)
     names = [ctx.catalog.capture(k).path for k in keys]
     times = [ctx.catalog.capture(k).timestamp_utc for k in keys]
     return calibrate_with_glints(rim, frames, names, times, ctx.config.probe.geometry(*rim.circle),
-                                 SunSite(site.latitude_deg, site.longitude_deg, site.north_heading_deg),
-                                 params)
+                                 sun_site(ctx.config), params)
+
+
+def sun_site(config) -> SunSite:
+    """The config's site as :class:`stages.glints.SunSite`."""
+    site = config.site
+    return SunSite(site.latitude_deg, site.longitude_deg, site.north_heading_deg)
 
 
 def _details(cal: SphereCalibration) -> dict:
@@ -227,10 +233,18 @@ def _unwrap(ctx: RunContext, item: WorkItem, calibration: SphereCalibration, map
     sky = SkyMap(radiance=latlong, valid=valid, saturated=sat_map[..., 0] > 0, time=frame.time)
     path = write_sky_map(ctx.workdir.unwrap(item.key), sky)
     finite = lambda v: None if math.isnan(v) else float(v)  # noqa: E731
+    glint = math.nan
+    if frame.time is not None:  # where the sun is out: its glint against the calibration
+        clock = calibration.glint_fit.clock_offset_s if calibration.method == "glints" else 0.0
+        glint = glint_offset_px(image, frame.time.timestamp(), probe.geometry(*calibration.circle),
+                                sun_site(ctx.config), clock_offset_s=clock,
+                                min_contrast=probe.detect.glint_contrast, name=name)
     return ItemResult(output_path=path, values={
         "centre_x": calibration.centre_x, "centre_y": calibration.centre_y,
         "radius": calibration.radius, "valid_fraction": float(valid.mean()),
-        "rim_shift_px": finite(check.shift_px), "rim_check": check.reason})
+        "rim_shift_px": finite(check.shift_px), "rim_dx": finite(check.shift_x),
+        "rim_dy": finite(check.shift_y), "rim_resize_px": finite(check.radius_change_px),
+        "glint_offset_px": finite(glint), "rim_check": check.reason})
 
 
 def probe_to_latlong(config, image: np.ndarray, calibration: SphereCalibration, *, name: str = "probe"
