@@ -71,6 +71,11 @@ def test_calibrate_prints_stores_and_draws_the_sites_circle(tmp_path, capsys):
         assert "persists in a neighbouring frame" in reason and measures["rim_shift_persists"] == 1.0
         assert abs(measures["rim_shift_px"] - 3.0) < 0.3
     assert all(v[0] != "broken" for k, v in classes.items() if k not in bumped), classes
+    capsys.readouterr()
+    assert main(["status", str(config)]) == 0  # each label's reason, by rule, with an example
+    out = capsys.readouterr().out
+    line = next(ln for ln in out.splitlines() if ln.startswith(f"  broken {len(BUMPED)}: e.g. "))
+    assert "camera bumped" in line and "inbox/sky/sky" in line, out
 
 
 def test_a_doubtful_circle_stops_the_unwrap(tmp_path, capsys):

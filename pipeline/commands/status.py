@@ -1,6 +1,7 @@
 """``relume status CONFIG``: what the catalog knows about a site, read-only.
 
-Counts per camera, class and stage; failures with their reasons; the clock offset;
+Counts per camera, class and stage; why frames got their labels (by rule, with an
+example); failures with their reasons; the clock offset;
 the field's state; the last runs. Reading uses SQLite's WAL snapshot, so it works
 while a run is writing.
 """
@@ -10,6 +11,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import re
 from typing import Any
 
 from pipeline.catalog import Catalog
@@ -71,6 +73,7 @@ def status_data(catalog: Catalog) -> dict[str, Any]:
         "captures": captures,
         "inbox_files": {"duplicate": seen.get("duplicate", 0), "rejected": seen.get("rejected", 0)},
         "classes": dict(sorted(catalog.class_counts().items())),
+        "class_reasons": class_reasons(catalog.classifications(), paths),
         "stages": {stage: dict(counts[stage]) for stage in STAGE_NAMES if counts.get(stage)},
         "clock_offset": None if pairing is None else {
             "offset_s": pairing.offset_s, "uncertainty_s": pairing.uncertainty_s,
@@ -89,6 +92,32 @@ def status_data(catalog: Catalog) -> dict[str, Any]:
     }
 
 
+_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:e[-+]?\d+)?")
+
+
+def class_reasons(classes: dict[str, tuple[str, str, dict]], paths: dict[str, str]) -> dict[str, list[dict]]:
+    """Why frames got their labels: per label, the rules that gave it (the reason with its
+    numbers as ``#``), most frequent first, each with its count and an example frame."""
+    groups: dict[str, dict[str, list[str]]] = {}
+    for key, (label, reason, _) in sorted(classes.items()):
+        groups.setdefault(label, {}).setdefault(_NUMBER.sub("#", reason or ""), []).append(key)
+    return {label: [{"rule": rule, "count": len(keys), "example": {
+                "item": keys[0], "path": paths.get(keys[0]), "reason": classes[keys[0]][1]}}
+                    for rule, keys in sorted(rules.items(), key=lambda kv: -len(kv[1]))]
+            for label, rules in sorted(groups.items())}
+
+
+def _reason_lines(reasons: dict[str, list[dict]]) -> list[str]:
+    """Every label but ``ok`` by rule, and the ``ok`` frames whose rim shift was not confirmed."""
+    lines = []
+    for label, rules in reasons.items():
+        for r in rules:
+            if label != "ok" or "not confirmed" in r["rule"]:
+                ex = r["example"]
+                lines.append(f"  {label} {r['count']}: e.g. {ex['path'] or ex['item']}: {ex['reason']}")
+    return lines
+
+
 def status_lines(data: dict[str, Any], *, all_failures: bool = False) -> list[str]:
     """The status report of :func:`status_data` as text lines."""
     lines = [f"catalog: {data['catalog']} (schema v{data['schema_version']})"]
@@ -102,6 +131,7 @@ def status_lines(data: dict[str, Any], *, all_failures: bool = False) -> list[st
         lines.append(f"inbox files: {inbox['duplicate']} duplicate(s), {inbox['rejected']} rejected")
     if data["classes"]:
         lines.append("classes: " + ", ".join(f"{k} {v}" for k, v in data["classes"].items()))
+        lines += _reason_lines(data.get("class_reasons", {}))
     lines.append("stages:")
     for stage, c in data["stages"].items():
         lines.append(f"  {stage:9s} " + ", ".join(f"{k} {c[k]}" for k in ("done", "skipped", "failed")
