@@ -58,10 +58,13 @@ probe:                           # stages.unwrap.ProbeGeometry + output settings
     glint_outlier_px: 1.0        #   further from the fit: an outlier
     rim_prior_px: 0.3            #   the rim's centre as a prior of the fit, standard deviation px
     max_rim_disagreement_px: 1.0 #   glints' centre further from the rim's: not trusted (rim kept)
+    max_orientation_error_deg: 2.0  # glints further from the solar position (median, deg): warning
   camera: perspective            # perspective | orthographic
   fov_deg: 16.0                  # probe camera's horizontal field of view (perspective)
   # focal_px: 1800.0             # or the focal length in pixels (overrides fov_deg)
-  heading_deg: 0.0               # longitude of the probe camera's view direction (camera -> sphere)
+  view_bearing_deg: 0.0          # compass bearing the probe camera looks towards (camera -> sphere):
+                                 #   0 = it looks north (stands south of the sphere); sets heading_deg
+  # heading_deg: 0.0             # or the same as a world longitude (atan2(x, z)); give one of the two
   tilt_deg: 0.0                  # elevation of the view direction (negative: looking down)
   grazing_cutoff_deg: 80.0       # directions seen at a larger angle of incidence are invalid
   latlong_height: 128            # sky maps 256 x 128
@@ -79,11 +82,13 @@ classify:                        # stages.classify.ClassifyThresholds (+ measure
   structure_exclusion_deg: 12.0  #   and the cone left out around the sun, degrees
   min_energy_fraction: 0.003     # total energy below this share of the site's lit median: too_dark
   lit_fraction: 0.05             #   lit frames: energy above this share of the 95th percentile
-  max_sun_fraction: 0.3          # share of the energy in the sun cone at or above: sun_only ...
+  max_sun_fraction: 0.5          # share of the upper sky's light in the sun cone at or above: sun_only ...
   min_cloud_fraction: 0.015      #   ... unless this share of the sky is cloud-like
   max_sun_angle_deg: 10.0        # brightest spot further from the predicted sun (deg): broken
   max_nonfinite: 0               # more NaN/inf valid pixels: broken
-  max_rim_shift_px: 1.5          # probe rim further from the site calibration (px): broken (bumped)
+  max_rim_shift_px: 1.5          # probe rim further from the site calibration (px): broken (bumped) when
+                                 #   confirmed: persists in a neighbouring frame, glint off its place too,
+  max_rim_resize_ratio: 0.3      #   and the radius changed by at most this share of the shift
   max_saturated_fraction: 0.01   # more clipped sky (solid-angle share): broken
   min_valid_fraction: 0.5        # less valid sphere (solid-angle share): broken
   reject_hidden_sun: true        # predicted sun in the blind spot / camera reflection (filled): broken

@@ -42,6 +42,7 @@ from stages.fit.params import TILE_SIZE
 from stages.hdr import BracketParams
 from stages.pair import PairParams
 from stages.relight import RenderParams
+from stages.solar import bearing_to_longitude
 from stages.smooth import SmoothParams
 from stages.unwrap_detect import DetectParams
 from stages.unwrap_geometry import MAX_PROBE_PX, ProbeGeometry
@@ -242,6 +243,10 @@ class _ProbeExtra(_Strict):
                               "kept in the catalog; relume calibrate) or a pinned centre/radius")
     detect: DetectConfig = Field(default_factory=DetectConfig,
                                  description="settings of the site calibration and per-frame rim check")
+    view_bearing_deg: float | None = Field(None, ge=-360, le=360, description=(
+        "compass bearing the probe camera looks towards (camera -> sphere), degrees clockwise from "
+        "true north: 0 = it looks north, standing south of the sphere. Sets heading_deg (a world "
+        "longitude) through site.north_heading_deg; give one of the two"))
     latlong_height: int = Field(64, ge=4, le=4096, description="output map height (width = 2x)")
     supersample: int = Field(4, ge=1, le=16, description="sub-samples per output pixel per axis")
     reflectance: float = Field(1.0, gt=0, le=1, description="mirror reflectance of the sphere")
@@ -435,6 +440,27 @@ class Config(_Strict):
     export: ExportConfig = Field(default_factory=ExportConfig)
     ingest: IngestConfig = IngestConfig()
     demo: DemoConfig | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _heading_from_bearing(cls, data: Any) -> Any:
+        """``probe.view_bearing_deg`` (a compass bearing) -> ``probe.heading_deg`` (a world
+        longitude), with ``site.north_heading_deg``; both given must agree."""
+        probe = data.get("probe") if isinstance(data, dict) else None
+        bearing = probe.get("view_bearing_deg") if isinstance(probe, dict) else None
+        site = data.get("site") if isinstance(data, dict) else None
+        north = site.get("north_heading_deg", 0.0) if isinstance(site, dict) else 0.0
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (bearing, north)):
+            return data  # absent, or the fields' own validation names the bad value
+        heading = float(bearing_to_longitude(bearing, north))
+        given = probe.get("heading_deg")
+        if given is not None and not (isinstance(given, (int, float)) and
+                                      abs((given - heading + 180.0) % 360.0 - 180.0) < 1e-6):
+            raise ValueError(
+                f"probe.view_bearing_deg {bearing} (compass bearing) and probe.heading_deg {given} (world "
+                f"longitude) disagree: with site.north_heading_deg {north} that bearing is heading_deg "
+                f"{heading:.4g}; give one of the two")
+        return {**data, "probe": {**probe, "heading_deg": heading}}
 
     def camera_folder(self, camera: str) -> Path:
         """Absolute capture folder of ``camera`` ("sky" or "city")."""

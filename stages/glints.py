@@ -44,8 +44,8 @@ from scipy.optimize import least_squares
 
 from stages.colour import luminance
 from stages.errors import InputError, check_array
-from stages.solar import sun_vectors
-from stages.unwrap_geometry import ProbeGeometry, direction_to_sphere_pixel
+from stages.solar import bearing_to_longitude, sun_vectors
+from stages.unwrap_geometry import ProbeGeometry, direction_to_sphere_pixel, trace_probe_pixels
 
 _WINDOW = 3            # half-width of the centroid window, pixels (7 x 7)
 _COMPACT = 0.1         # the window's border must stay below this share of the peak
@@ -417,3 +417,69 @@ def calibrate_with_glints(rim, frames: Sequence[np.ndarray], names: Sequence[str
         rim_circle=rim.circle,
         reason=(f"circle from the sun's glints: {fit.reason}; weakest {weakest}: {measures[weakest]}; "
                 f"rim confidence {rim.confidence:.2f}"))
+
+
+
+# ----------------------------------------------------------------------------- orientation
+
+@dataclass(frozen=True)
+class OrientationCheck:
+    """The probe's orientation against the sun (:func:`check_orientation`).
+
+    Attributes
+    ----------
+    n_glints : int, glints on the sphere that entered the check.
+    median_angle_deg : float, median angle between the direction each glint shows and
+        the apparent sun at its time, degrees (NaN without glints).
+    bearing_offset_deg : float, median compass bearing of the shown directions minus the
+        sun's, degrees clockwise (a probe camera turned clockwise by ``b`` from the
+        configured bearing shows the sun ``-b`` away).
+    confirmed : bool, ``median_angle_deg`` within the allowed error.
+    text : str, the finding in words.
+    """
+
+    n_glints: int
+    median_angle_deg: float
+    bearing_offset_deg: float
+    confirmed: bool
+    text: str
+
+
+def check_orientation(glints: Sequence[Glint], geometry: ProbeGeometry, image_shape: tuple[int, int],
+                      site: SunSite, *, clock_offset_s: float, max_angle_deg: float) -> OrientationCheck:
+    """Does the configured orientation put the glints where the sun is? (issue 20 item 4)
+
+    Each glint's pixel is traced forward (camera ray -> sphere -> reflection,
+    :func:`stages.unwrap_geometry.trace_probe_pixels`) with ``geometry`` (the site's circle,
+    the configured heading and tilt) into a world direction and compared with the
+    apparent sun (:func:`stages.solar.sun_vectors`) at its time less ``clock_offset_s``.
+
+    Returns
+    -------
+    OrientationCheck; not confirmed (with the reason) without glints.
+    """
+    xs = np.array([g.x for g in glints], np.float64)
+    ys = np.array([g.y for g in glints], np.float64)
+    shown, on, _, _ = trace_probe_pixels(xs, ys, geometry, image_shape)
+    if not on.any():
+        return OrientationCheck(0, math.nan, math.nan, False,
+                                "orientation not checked from the data: no glint of the sun on the sphere")
+    times = np.array([g.time_s for g in glints], np.float64)[on] - clock_offset_s
+    sun = sun_vectors(times, site.latitude_deg, site.longitude_deg, site.north_heading_deg)
+    shown = shown[on]
+    angle = float(np.median(np.rad2deg(np.arccos(np.clip(np.sum(shown * sun, axis=1), -1, 1)))))
+
+    def bearing(d: np.ndarray) -> np.ndarray:
+        return bearing_to_longitude(np.rad2deg(np.arctan2(d[:, 0], d[:, 2])), site.north_heading_deg)
+
+    offset = float(np.median(np.mod(bearing(shown) - bearing(sun) + 180.0, 360.0) - 180.0))
+    probe_bearing = float(bearing_to_longitude(geometry.heading_deg, site.north_heading_deg))
+    found = f"the sun's glints lie {angle:.2f} deg (median of {int(on.sum())}) from the solar position"
+    if angle <= max_angle_deg:
+        return OrientationCheck(int(on.sum()), angle, offset, True,
+                                f"orientation confirmed: {found} (<= {max_angle_deg:g} deg)")
+    return OrientationCheck(int(on.sum()), angle, offset, False, (
+        f"orientation doubtful: {found} > {max_angle_deg:g} deg; the shown sun is {offset:+.1f} deg of "
+        f"compass bearing off, as if the probe camera looked towards {probe_bearing - offset:.1f} deg "
+        f"(configured: {probe_bearing:.1f} deg). Check probe.view_bearing_deg (or heading_deg), "
+        "site.north_heading_deg and the sky camera's time zone"))

@@ -188,3 +188,23 @@ def sun_vectors(times, latitude_deg: float, longitude_deg: float, north_heading_
     """
     elevation, azimuth = solar_position(times, latitude_deg, longitude_deg, refraction=True)
     return sun_direction(elevation, azimuth, north_heading_deg)
+
+
+def bearing_to_longitude(bearing_deg, north_heading_deg: float = 0.0):
+    """World longitude (``atan2(x, z)``, degrees) of the horizontal direction at compass bearing
+    ``bearing_deg`` (clockwise from true north), with world +z at ``north_heading_deg``.
+
+    Longitude grows anticlockwise seen from above while bearings grow clockwise, so
+    ``longitude = north_heading_deg - bearing_deg``, wrapped to [-180, 180). The same
+    formula turns a longitude back into a bearing (it is its own inverse).
+    """
+    return np.mod(np.asarray(north_heading_deg - np.asarray(bearing_deg, np.float64)) + 180.0, 360.0) - 180.0
+
+
+#: The compass points and their bearings, degrees clockwise from true north.
+COMPASS = {"N": 0.0, "E": 90.0, "S": 180.0, "W": 270.0}
+
+
+def compass_vectors(north_heading_deg: float = 0.0) -> dict[str, np.ndarray]:
+    """World unit vectors (3,) float64 of the horizon's compass points (:data:`COMPASS`)."""
+    return {k: sun_direction(0.0, np.deg2rad(b), north_heading_deg)[0] for k, b in COMPASS.items()}

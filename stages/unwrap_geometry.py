@@ -227,3 +227,46 @@ def direction_to_sphere_pixel(d: np.ndarray, geometry: ProbeGeometry,
         y = geometry.centre_y - focal * (ray @ up) / depth
     valid = beta <= cutoff_beta(dist, geometry.grazing_cutoff_deg)
     return x, y, valid
+
+
+def trace_probe_pixels(x: np.ndarray, y: np.ndarray, geometry: ProbeGeometry,
+                       image_shape: tuple[int, int]) -> tuple[np.ndarray, ...]:
+    """The forward map: camera ray through a probe-image position -> sphere -> mirror reflection.
+
+    Parameters
+    ----------
+    x, y : (...) float pixel coordinates (OpenCV convention).
+    geometry : ProbeGeometry
+    image_shape : (H, W) of the probe image.
+
+    Returns
+    -------
+    reflected : (..., 3) float64 unit world directions the positions show (where they lie
+        on the sphere); on_sphere : (...) bool; normal : (..., 3) float64, the sphere's
+        unit normal at the hit point (the point itself, the sphere being the unit sphere
+        at the origin); camera_ray : (..., 3) float64 unit direction of the camera ray.
+    """
+    right, up, forward = geometry.basis()
+    dist = geometry.distance(image_shape[1])
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    if math.isinf(dist):
+        a = (x - geometry.centre_x) / geometry.radius
+        b = -(y - geometry.centre_y) / geometry.radius
+        rho2 = a * a + b * b
+        normal = (a[..., None] * right + b[..., None] * up
+                  - np.sqrt(np.maximum(1 - rho2, 0))[..., None] * forward)
+        ray = np.broadcast_to(forward, normal.shape)
+        on = rho2 <= 1.0
+    else:
+        focal = geometry.focal_length(image_shape[1])
+        ray = (forward + ((x - geometry.centre_x) / focal)[..., None] * right
+               - ((y - geometry.centre_y) / focal)[..., None] * up)
+        ray = ray / np.linalg.norm(ray, axis=-1, keepdims=True)
+        origin = -dist * forward
+        half_b = ray @ origin
+        disc = half_b * half_b - (dist * dist - 1)
+        on = disc >= 0
+        t = -half_b - np.sqrt(np.maximum(disc, 0))
+        normal = origin + t[..., None] * ray
+    reflected = ray - 2 * np.sum(ray * normal, axis=-1, keepdims=True) * normal
+    return reflected, on, normal, ray

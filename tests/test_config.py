@@ -113,3 +113,35 @@ def test_cli_prints_one_line_and_exits_nonzero(tmp_path, capsys):
     assert main(["status", str(path)]) == 1
     err = capsys.readouterr().err
     assert err.startswith("relume: error: ") and "fit.kernals" in err and "Traceback" not in err
+
+
+BEARING_TOL = 1e-9
+
+
+@pytest.mark.parametrize("north", [0.0, 30.0, -135.0])
+@pytest.mark.parametrize("bearing", [0.0, 90.0, 180.0, 250.0])
+def test_the_probe_bearing_is_a_compass_bearing(tmp_path, north, bearing):
+    """probe.view_bearing_deg: the camera looks towards that compass bearing, whatever world +z
+    is; the reference is the solar model's compass (azimuth clockwise from north)."""
+    import numpy as np
+
+    from stages.solar import sun_direction
+
+    data = deep_merge(BASE, {"site": {"north_heading_deg": north}, "probe": {"view_bearing_deg": bearing}})
+    config = load_config(_write(tmp_path, "site.yaml", data))
+    forward = config.probe.geometry(100.0, 100.0, 50.0).basis()[2]
+    expected = sun_direction(0.0, np.deg2rad(bearing), north)[0]
+    np.testing.assert_allclose(forward, expected, atol=BEARING_TOL)
+    assert Config.model_validate(config.resolved()) == config  # the bearing and its heading round-trip
+
+
+def test_bearing_and_heading_must_agree(tmp_path):
+    agree = deep_merge(BASE, {"site": {"north_heading_deg": 30.0},
+                              "probe": {"view_bearing_deg": 90.0, "heading_deg": -60.0}})
+    assert load_config(_write(tmp_path, "a.yaml", agree)).probe.heading_deg == pytest.approx(-60.0)
+    clash = deep_merge(BASE, {"probe": {"view_bearing_deg": 90.0, "heading_deg": 90.0}})
+    message = _error(_write(tmp_path, "b.yaml", clash))
+    assert "probe.view_bearing_deg 90.0" in message and "probe.heading_deg 90.0" in message
+    assert "heading_deg -90" in message and "give one of the two" in message
+    old = deep_merge(BASE, {"probe": {"heading_deg": 20.0}})  # the existing key still works
+    assert load_config(_write(tmp_path, "c.yaml", old)).probe.heading_deg == 20.0

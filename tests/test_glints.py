@@ -20,9 +20,9 @@ from pipeline.catalog import Catalog
 from pipeline.cli import main
 from pipeline.imageio import read_image, write_image
 
-from stages.glints import (GlintFit, SunSite, calibrate_with_glints, find_glint, find_glints,
-                           fit_glints, predict_glints)
-from stages.solar import sun_vectors
+from stages.glints import (GlintFit, SunSite, calibrate_with_glints, check_orientation, find_glint,
+                           find_glints, fit_glints, predict_glints)
+from stages.solar import bearing_to_longitude, sun_vectors
 from stages.synthetic.probe import photograph_probe, rooftop_geometry
 from stages.unwrap_detect import DetectParams, calibrate_sphere
 
@@ -132,6 +132,11 @@ def test_fit_record_round_trips(site):
         fit, residuals_px=tuple(fit.residuals_px))
 
 
+def _bearing(geometry):
+    """The probe camera's compass bearing: its heading is a longitude, +z at SITE's bearing."""
+    return float(bearing_to_longitude(geometry.heading_deg, SITE.north_heading_deg))
+
+
 def test_relume_calibrate_uses_and_shows_the_glints(site, tmp_path, capsys):
     geometry, times, frames, _ = site
     sky = tmp_path / "inbox" / "sky"
@@ -143,7 +148,7 @@ def test_relume_calibrate_uses_and_shows_the_glints(site, tmp_path, capsys):
     config = {"site": {"name": "t", "latitude_deg": SITE.latitude_deg, "longitude_deg": SITE.longitude_deg,
                        "north_heading_deg": SITE.north_heading_deg},
               "paths": {"inbox": "inbox", "work": "work"}, "cameras": {"sky": {}, "city": {}},
-              "probe": {"camera": "perspective", "fov_deg": geometry.fov_deg, "heading_deg": geometry.heading_deg,
+              "probe": {"camera": "perspective", "fov_deg": geometry.fov_deg, "view_bearing_deg": _bearing(geometry),
                         "tilt_deg": geometry.tilt_deg, "latlong_height": 32},
               "ingest": {"settle": "0s"}}
     path = tmp_path / "site.yaml"
@@ -154,6 +159,7 @@ def test_relume_calibrate_uses_and_shows_the_glints(site, tmp_path, capsys):
     err = np.abs(np.array([found["centre_x"], found["centre_y"], found["radius"]]) - _truth(geometry))
     assert err.max() < CIRCLE_TOL_PX, out
     assert "from the sun's glints" in out and "rim cross-check" in out and "glints: 12 over" in out
+    assert "orientation confirmed" in out
     assert "sky00.exr" in out  # glints are named by the user's files
     with Catalog.open(tmp_path / "work" / "catalog.sqlite") as cat:
         details = cat.latest_calibration().details
@@ -161,3 +167,47 @@ def test_relume_calibrate_uses_and_shows_the_glints(site, tmp_path, capsys):
     overlay, _ = read_image(tmp_path / "work" / "calibration" / "overlay.png")
     magenta = (overlay[..., 0] > 0.8) & (overlay[..., 1] < 0.25) & (overlay[..., 2] > 0.8)  # PNG in [0, 1]
     assert magenta.sum() >= 12 * 5  # a cross per glint
+
+
+ORIENTATION_TOL_DEG = 0.5   # the bearing the glints suggest against the true one
+
+
+def test_orientation_from_the_glints(site):
+    geometry, times, frames, rim = site
+    glints = find_glints(frames, [f"f{i}" for i in range(12)], times, rim.circle, min_contrast=100.0)
+    right = check_orientation(glints, geometry, (SIZE, SIZE), SITE, clock_offset_s=0.0, max_angle_deg=2.0)
+    assert right.confirmed and right.n_glints == 12 and right.median_angle_deg < 0.3, right.text
+    true_bearing = _bearing(geometry)
+    wrong = dataclasses.replace(geometry, heading_deg=geometry.heading_deg + 20.0)  # 20 deg anticlockwise
+    found = check_orientation(glints, wrong, (SIZE, SIZE), SITE, clock_offset_s=0.0, max_angle_deg=2.0)
+    assert not found.confirmed and found.median_angle_deg > 10.0
+    suggested = float(bearing_to_longitude(wrong.heading_deg, SITE.north_heading_deg)) - found.bearing_offset_deg
+    assert abs((suggested - true_bearing + 180) % 360 - 180) < ORIENTATION_TOL_DEG, found.text
+    assert f"looked towards {suggested:.1f} deg" in found.text
+    none = check_orientation((), geometry, (SIZE, SIZE), SITE, clock_offset_s=0.0, max_angle_deg=2.0)
+    assert not none.confirmed and "not checked" in none.text
+
+
+def test_overlay_labels_the_compass(site, tmp_path):
+    from pipeline.commands.calibrate import overlay_picture
+    from pipeline.config import load_config
+
+    geometry, _, frames, rim = site
+    config = {"site": {"name": "t", "latitude_deg": SITE.latitude_deg, "longitude_deg": SITE.longitude_deg,
+                       "north_heading_deg": SITE.north_heading_deg},
+              "paths": {"inbox": "inbox", "work": "work"}, "cameras": {"sky": {}, "city": {}},
+              "probe": {"fov_deg": geometry.fov_deg, "view_bearing_deg": _bearing(geometry),
+                        "tilt_deg": geometry.tilt_deg, "latlong_height": 32}}
+    (tmp_path / "site.yaml").write_text(yaml.safe_dump(config))
+    picture = overlay_picture(load_config(tmp_path / "site.yaml"), frames[0], rim)
+    white = picture.min(axis=2) >= 200  # the letters (anti-aliased), the sky is bluer
+    left, right = white[:, :SIZE], white[:, SIZE:]
+    width = right.shape[1]
+
+    def letter_pixels(col):
+        return int(right[SIZE // 2 - 14: SIZE // 2, max(int(col) - 6, 0): int(col) + 7].sum())
+
+    for bearing in (0.0, 90.0, 180.0, 270.0):  # the letters stand at their columns, above the horizon
+        col = (180.0 - float(bearing_to_longitude(bearing, SITE.north_heading_deg))) / 360.0 * width
+        assert letter_pixels(col) >= letter_pixels(col + 32) + 6, bearing  # more than beside them
+    assert left.sum() >= 8  # some letters on the sphere (those it shows)

@@ -35,9 +35,10 @@ from pipeline.imageio import write_image
 from pipeline.locks import exclusive_lock
 from pipeline.runners import RunContext
 from pipeline.runners.unwrap import (frames_named, probe_to_latlong, require_confidence, site_calibration,
-                                    sky_frames, sun_site)
+                                    orientation, sky_frames, sun_site)
 from pipeline.workdir import WorkDir
 from stages.glints import predict_glints
+from stages.solar import COMPASS, bearing_to_longitude, compass_vectors
 from stages.latlong import directions
 from stages.unwrap_detect import SphereCalibration
 from stages.unwrap_geometry import cutoff_beta, direction_to_sphere_pixel
@@ -94,7 +95,8 @@ def describe(config: Config, cal: SphereCalibration, n_frames: int) -> list[str]
              f"{config.probe.detect.min_confidence})"]
     if cal.scores:
         lines.append("  scores: " + ", ".join(f"{k} {v:.2f}" for k, v in cal.scores.items()))
-    return lines + _glint_lines(cal)
+    return lines + _glint_lines(cal) + [f"  {orientation(config, cal).text}"]
+
 
 
 #: Glints listed by ``relume calibrate``: the worst ones (all are in the catalog).
@@ -166,7 +168,32 @@ def overlay_picture(config: Config, frame: np.ndarray, cal: SphereCalibration) -
     right[~valid & ~camera] = 0.5 * right[~valid & ~camera] + (127, 0, 0)
     right[camera] = 0.5 * right[camera] + (0, 0, 127)
     right = cv2.resize(right.clip(0, 255).astype(np.uint8), (2 * h, h), interpolation=cv2.INTER_NEAREST)
+    right = np.ascontiguousarray(right)
+    _label_compass(left, right, config, geometry)
     return np.concatenate([left, right], axis=1)
+
+
+def _label_compass(probe: np.ndarray, latlong: np.ndarray, config: Config, geometry) -> None:
+    """N, E, S, W written where the horizon's compass points are: on the probe image (where the
+    sphere shows them) and above the horizon of the lat-long map (uint8 images, in place)."""
+    h, w = latlong.shape[:2]
+    north = config.site.north_heading_deg
+    for letter, d in compass_vectors(north).items():
+        x, y, seen = direction_to_sphere_pixel(d[None, :], geometry, probe.shape[:2])
+        if seen[0]:
+            _text(probe, letter, float(x[0]), float(y[0]))
+        lon = float(bearing_to_longitude(COMPASS[letter], north))
+        _text(latlong, letter, (180.0 - lon) / 360.0 * w - 0.5, 0.5 * h - 6)
+
+
+def _text(image: np.ndarray, text: str, x: float, y: float) -> None:
+    """``text`` centred at (x, y), white on a dark outline."""
+    import cv2
+
+    (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+    at = (int(round(x - tw / 2)), int(round(y + th / 2)))
+    cv2.putText(image, text, at, cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(image, text, at, cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
 
 
 #: Residuals are drawn this many times longer than they are.

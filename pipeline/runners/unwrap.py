@@ -39,7 +39,8 @@ from pipeline.errors import CatalogError, ImageFileError
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
 from stages.errors import InputError
-from stages.glints import GlintFit, SunSite, calibrate_with_glints, glint_offset_px
+from stages.glints import (GlintFit, OrientationCheck, SunSite, calibrate_with_glints, check_orientation,
+                           glint_offset_px)
 from stages.unwrap import apply_unwrap_map, make_unwrap_map
 from stages.unwrap_detect import SphereCalibration, calibrate_sphere, check_frame, pinned_calibration
 
@@ -121,6 +122,9 @@ def _detected(ctx: RunContext, files: list[tuple[str, str]], shape: tuple[int, i
         calibration = calibrate_sphere(frames, params)
         if params.glints:
             calibration = _with_glints(ctx, files, calibration, params)
+            checked = orientation(ctx.config, calibration)
+            if checked.n_glints and not checked.confirmed:
+                log.warning("probe calibration: %s", checked.text)
         ctx.catalog.save_calibration(image_size=(shape[1], shape[0]), circle=calibration.circle,
                                      confidence=calibration.confidence, frames=keys,
                                      input_hash=hash_json(keys), params_hash=params_hash,
@@ -145,6 +149,16 @@ def _with_glints(ctx: RunContext, files: list[tuple[str, str]], rim: SphereCalib
     times = [ctx.catalog.capture(k).timestamp_utc for k in keys]
     return calibrate_with_glints(rim, frames, names, times, ctx.config.probe.geometry(*rim.circle),
                                  sun_site(ctx.config), params)
+
+
+def orientation(config, cal: SphereCalibration) -> OrientationCheck:
+    """The configured orientation against the calibration's glints
+    (:func:`stages.glints.check_orientation`; without glints: not checked)."""
+    fit = cal.glint_fit
+    clock = fit.clock_offset_s if fit is not None and cal.method == "glints" else 0.0
+    return check_orientation(() if fit is None else fit.glints, config.probe.geometry(*cal.circle),
+                             tuple(cal.image_shape), sun_site(config), clock_offset_s=clock,
+                             max_angle_deg=config.probe.detect.max_orientation_error_deg)
 
 
 def sun_site(config) -> SunSite:
@@ -191,7 +205,9 @@ def run(ctx: RunContext) -> StageSummary:
     probe = ctx.config.probe
     items = [WorkItem(key=k, input_hash=r.output_hash, payload=r.output_path)
              for k, r in upstream(ctx, PREVIOUS).items() if k.startswith("sky-")]
-    base = {**probe.model_dump(mode="json", exclude={"occlusion_mask", "fill_method"}), "format": FORMAT}
+    # view_bearing_deg is carried by heading_deg (the same camera in other words)
+    base = {**probe.model_dump(mode="json", exclude={"occlusion_mask", "fill_method", "view_bearing_deg"}),
+            "format": FORMAT}
     try:
         calibration = site_calibration(ctx) if items else None
     except InputError as exc:  # no frame is unwrapped from a doubtful circle: each says why

@@ -29,7 +29,7 @@ import numpy as np
 
 from stages.errors import InputError, check_array
 from stages.latlong import check_latlong_shape
-from stages.unwrap_geometry import ProbeGeometry
+from stages.unwrap_geometry import ProbeGeometry, trace_probe_pixels
 
 Environment = np.ndarray | Callable[[np.ndarray], np.ndarray]
 _CHUNK_ROWS = 16
@@ -65,32 +65,13 @@ def sample_latlong_bilinear(latlong: np.ndarray, d: np.ndarray) -> np.ndarray:
 def _trace(px: np.ndarray, py: np.ndarray, geometry: ProbeGeometry, size: int,
            blob_cos: float, blob_radius: float):
     """Reflected ray of each sub-pixel position: (dirs, on_sphere, hits_camera, camera_ray)."""
-    right, up, forward = geometry.basis()
+    forward = geometry.basis()[2]
+    refl, on, normal, w = trace_probe_pixels(px, py, geometry, (size, size))
     dist = geometry.distance(size)
     if math.isinf(dist):
-        a = (px - geometry.centre_x) / geometry.radius
-        b = -(py - geometry.centre_y) / geometry.radius
-        rho2 = a * a + b * b
-        on = rho2 <= 1.0
-        normal = (a[:, None] * right + b[:, None] * up
-                  - np.sqrt(np.maximum(1 - rho2, 0))[:, None] * forward)
-        w = np.broadcast_to(forward, normal.shape)
-        refl = w - 2 * np.sum(w * normal, axis=1, keepdims=True) * normal
-        hits = refl @ (-forward) > blob_cos
-        return refl, on, hits, w
-    focal = geometry.focal_length(size)
-    w = (forward[None, :] + ((px - geometry.centre_x) / focal)[:, None] * right
-         - ((py - geometry.centre_y) / focal)[:, None] * up)
-    w /= np.linalg.norm(w, axis=1, keepdims=True)
-    origin = -dist * forward
-    half_b = w @ origin
-    disc = half_b * half_b - (dist * dist - 1)
-    on = disc >= 0
-    t = -half_b - np.sqrt(np.maximum(disc, 0))
-    normal = origin[None, :] + t[:, None] * w
-    refl = w - 2 * np.sum(w * normal, axis=1, keepdims=True) * normal
-    # Does the reflected ray hit the camera-body sphere (centre `origin`)?
-    rel = normal - origin[None, :]
+        return refl, on, refl @ (-forward) > blob_cos, w
+    # Does the reflected ray hit the camera-body sphere (centre at the camera)?
+    rel = normal + dist * forward[None, :]
     hb = np.sum(refl * rel, axis=1)
     hits = (hb < 0) & (hb * hb - (np.sum(rel * rel, axis=1) - blob_radius ** 2) >= 0)
     return refl, on, hits, w
