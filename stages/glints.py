@@ -157,31 +157,37 @@ def find_glint(image: np.ndarray, circle: tuple[float, float, float], *, min_con
     (x, y, contrast) : sub-pixel position (OpenCV convention) and peak contrast, or None.
     """
     image = check_array(name, image, ndim=3, last=3)
-    lum = np.maximum(luminance(np.nan_to_num(image.astype(np.float64), nan=0.0, posinf=0.0,
-                                             neginf=0.0)), 0.0)
-    h, w = lum.shape
+    h, w = image.shape[:2]
     cx, cy, r = circle
-    yy, xx = np.mgrid[0:h, 0:w]
-    inside = np.hypot(xx - cx, yy - cy) <= _INSIDE * r
+    # the circle's bounding box and a window's margin only (float32: a large image stays cheap)
+    x0, x1 = max(int(math.floor(cx - r)) - _WINDOW, 0), min(int(math.ceil(cx + r)) + _WINDOW + 1, w)
+    y0, y1 = max(int(math.floor(cy - r)) - _WINDOW, 0), min(int(math.ceil(cy + r)) + _WINDOW + 1, h)
+    if x0 >= x1 or y0 >= y1:
+        raise InputError(f"{name}: the circle ({cx:.1f}, {cy:.1f}) r {r:.1f} px lies outside the "
+                         f"{w}x{h} image")
+    crop = np.nan_to_num(image[y0:y1, x0:x1].astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    lum = np.maximum(luminance(crop, np.float32), 0.0)
+    yy, xx = np.ogrid[y0:y1, x0:x1]
+    inside = (xx - np.float32(cx)) ** 2 + (yy - np.float32(cy)) ** 2 <= np.float32((_INSIDE * r) ** 2)
     if not inside.any():
         raise InputError(f"{name}: the circle ({cx:.1f}, {cy:.1f}) r {r:.1f} px lies outside the "
                          f"{w}x{h} image")
     median = float(np.median(lum[inside]))
     k = int(np.argmax(np.where(inside, lum, -1.0)))
-    py, px = divmod(k, w)
+    py, px = divmod(k, x1 - x0)
     peak = float(lum[py, px])
     if not (peak > 0 and peak >= min_contrast * median):
         return None
-    y0, y1 = max(py - _WINDOW, 0), min(py + _WINDOW + 1, h)
-    x0, x1 = max(px - _WINDOW, 0), min(px + _WINDOW + 1, w)
-    window = lum[y0:y1, x0:x1]
+    wy0, wy1 = max(py - _WINDOW, 0), min(py + _WINDOW + 1, lum.shape[0])
+    wx0, wx1 = max(px - _WINDOW, 0), min(px + _WINDOW + 1, lum.shape[1])
+    window = lum[wy0:wy1, wx0:wx1].astype(np.float64)
     border = np.concatenate([window[0], window[-1], window[:, 0], window[:, -1]])
     background = float(np.median(border))
     if border.max() - background > _COMPACT * (peak - background) or window.shape != (2 * _WINDOW + 1,) * 2:
         return None  # a bright patch (sun behind thin cloud) or at the image edge: no point
     weights = np.maximum(window - background, 0.0)
     total = weights.sum()
-    gy, gx = np.mgrid[y0:y1, x0:x1]
+    gy, gx = np.mgrid[y0 + wy0:y0 + wy1, x0 + wx0:x0 + wx1]
     contrast = peak / median if median > 0 else math.inf
     return float((weights * gx).sum() / total), float((weights * gy).sum() / total), contrast
 
