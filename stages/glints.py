@@ -29,7 +29,8 @@ depends on the circle, so many glints at different sun positions pin the circle.
    which condition failed.
 
 Pixel coordinates follow :mod:`stages.unwrap_geometry` (OpenCV: pixel centres at integers);
-times are POSIX seconds of the probe camera's clock.
+times are POSIX seconds of the probe camera's clock. The agreements (bearings, the apparent
+sun, the clock offset, when the glints are trusted) are in docs/CONVENTIONS.md.
 """
 
 from __future__ import annotations
