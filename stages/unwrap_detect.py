@@ -559,8 +559,8 @@ def check_frame(image: np.ndarray, calibration: SphereCalibration, params: Detec
 
     Returns
     -------
-    FrameCheck: the rim is looked for within ``search_px`` of the circle, then within
-    three times that.
+    FrameCheck: the rim is looked for within ``search_px`` of the site's rim circle
+    (``rim_circle``, else ``circle``), then within three times that.
     """
     p = params or DetectParams()
     lum = _relative_luminance(image, name)
@@ -568,7 +568,9 @@ def check_frame(image: np.ndarray, calibration: SphereCalibration, params: Detec
         raise InputError(f"{name}: probe image is {lum.shape[1]}x{lum.shape[0]}, the site calibration "
                          f"is for {calibration.image_shape[1]}x{calibration.image_shape[0]}")
     logimg = _log_image(lum)
-    cx, cy, r = calibration.circle
+    # rim against rim: a circle from the glints sits where the rim cannot be seen (its radius
+    # larger), so the frame's rim is compared with the site's rim circle
+    cx, cy, r = calibration.rim_circle or calibration.circle
     expected = calibration.rim_step
     for half in (p.search_px, 3 * p.search_px):  # a wider look only when the rim is not near
         px, py, found, step = _rim_points(logimg, cx, cy, r, half)

@@ -211,3 +211,28 @@ def test_overlay_labels_the_compass(site, tmp_path):
         col = (180.0 - float(bearing_to_longitude(bearing, SITE.north_heading_deg))) / 360.0 * width
         assert letter_pixels(col) >= letter_pixels(col + 32) + 6, bearing  # more than beside them
     assert left.sum() >= 8  # some letters on the sphere (those it shows)
+
+
+RIM_CHECK_TOL_PX = 0.3   # median over the frames of a bump's measured shift and resize
+
+
+def test_frame_check_measures_a_bump_on_a_glint_calibrated_site(site):
+    """A site calibrated from the glints checks each frame's rim against its rim circle (the
+    glints' radius is larger than the rim's, which would read as a resize of every frame); a
+    bump of 2 px reads as a shift of 2 px without resizing, against the same frames unmoved."""
+    from stages.classify import ClassifyThresholds, shift_confirmation
+    from stages.unwrap_detect import check_frame
+
+    geometry, times, frames, rim = site
+    cal = calibrate_with_glints(rim, frames, [f"f{i}" for i in range(12)], times, geometry, SITE,
+                                DetectParams())
+    assert cal.method == "glints" and abs(cal.radius - rim.radius) > 2 * RIM_CHECK_TOL_PX
+    still = [check_frame(f, cal) for f in frames]
+    bumped = [check_frame(np.roll(f, 2, axis=1), cal) for f in frames]
+    assert abs(np.median([b.shift_x - s.shift_x for b, s in zip(bumped, still)]) - 2.0) < RIM_CHECK_TOL_PX
+    assert abs(np.median([b.shift_y - s.shift_y for b, s in zip(bumped, still)])) < RIM_CHECK_TOL_PX
+    # the classifier reads the resize as measured: against the glints' radius every frame would
+    # "shrink" by the rim's deficit and no bump would be confirmed
+    confirmed = [shift_confirmation({"rim_shift_px": b.shift_px, "rim_resize_px": b.radius_change_px,
+                                     "rim_shift_persists": 1.0}, ClassifyThresholds())[0] for b in bumped]
+    assert sum(confirmed) >= 10, [round(b.radius_change_px, 2) for b in bumped]
