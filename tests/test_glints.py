@@ -167,6 +167,9 @@ def test_relume_calibrate_uses_and_shows_the_glints(site, tmp_path, capsys):
     overlay, _ = read_image(tmp_path / "work" / "calibration" / "overlay.png")
     magenta = (overlay[..., 0] > 0.8) & (overlay[..., 1] < 0.25) & (overlay[..., 2] > 0.8)  # PNG in [0, 1]
     assert magenta.sum() >= 12 * 5  # a cross per glint
+    capsys.readouterr()
+    assert main(["status", str(path)]) == 0
+    assert "from the sun's glints, confidence" in capsys.readouterr().out
 
 
 ORIENTATION_TOL_DEG = 0.5   # the bearing the glints suggest against the true one
@@ -236,3 +239,16 @@ def test_frame_check_measures_a_bump_on_a_glint_calibrated_site(site):
     confirmed = [shift_confirmation({"rim_shift_px": b.shift_px, "rim_resize_px": b.radius_change_px,
                                      "rim_shift_persists": 1.0}, ClassifyThresholds())[0] for b in bumped]
     assert sum(confirmed) >= 10, [round(b.radius_change_px, 2) for b in bumped]
+
+
+def test_outlying_glints_do_not_move_the_circle(site):
+    """Bright points that are not the sun's glint (a window reflecting it, a sun half behind a
+    cloud edge) are flagged as outliers by the robust loss; the circle stays within tolerance."""
+    geometry, times, frames, rim = site
+    glints = find_glints(frames, [f"f{i}" for i in range(12)], times, rim.circle, min_contrast=100.0)
+    wrong = [dataclasses.replace(g, frame=f"{g.frame}-wrong", x=g.x + dx, y=g.y + dy)
+             for g, (dx, dy) in zip(glints[1::4], [(6.0, -3.0), (-4.0, 5.0), (3.0, 8.0)])]
+    fit = fit_glints(glints + wrong, rim.circle, geometry, (SIZE, SIZE), SITE, DetectParams())
+    assert fit.used, fit.reason
+    assert np.abs(np.array(fit.circle) - _truth(geometry)).max() < CIRCLE_TOL_PX
+    assert fit.inliers == (True,) * len(glints) + (False,) * len(wrong)

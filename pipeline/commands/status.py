@@ -1,7 +1,7 @@
 """``relume status CONFIG``: what the catalog knows about a site, read-only.
 
-Counts per camera, class and stage; why frames got their labels (by rule, with an
-example); failures with their reasons; the clock offset;
+Counts per camera, class and stage; the probe calibration and where it comes from; why
+frames got their labels (by rule, with an example); failures with their reasons; the clock offset;
 the field's state; the last runs. Reading uses SQLite's WAL snapshot, so it works
 while a run is writing.
 """
@@ -67,6 +67,7 @@ def status_data(catalog: Catalog) -> dict[str, Any]:
     counts = catalog.stage_counts()
     pairing = catalog.latest_pairing()
     field = catalog.latest_field()
+    calibration = catalog.latest_calibration()
     return {
         "catalog": str(catalog.path),
         "schema_version": catalog.schema_version,
@@ -74,6 +75,11 @@ def status_data(catalog: Catalog) -> dict[str, Any]:
         "inbox_files": {"duplicate": seen.get("duplicate", 0), "rejected": seen.get("rejected", 0)},
         "classes": dict(sorted(catalog.class_counts().items())),
         "class_reasons": class_reasons(catalog.classifications(), paths),
+        "calibration": None if calibration is None else {
+            "method": calibration.details.get("method", "rim"), "centre_x": calibration.centre_x,
+            "centre_y": calibration.centre_y, "radius": calibration.radius,
+            "confidence": calibration.confidence, "reason": calibration.details.get("reason"),
+            "frames": len(calibration.frames)},
         "stages": {stage: dict(counts[stage]) for stage in STAGE_NAMES if counts.get(stage)},
         "clock_offset": None if pairing is None else {
             "offset_s": pairing.offset_s, "uncertainty_s": pairing.uncertainty_s,
@@ -132,6 +138,12 @@ def status_lines(data: dict[str, Any], *, all_failures: bool = False) -> list[st
     if data["classes"]:
         lines.append("classes: " + ", ".join(f"{k} {v}" for k, v in data["classes"].items()))
         lines += _reason_lines(data.get("class_reasons", {}))
+    cal = data.get("calibration")
+    if cal is not None:
+        source = "the sun's glints" if cal["method"] == "glints" else "the rim"
+        lines.append(f"probe calibration: centre ({cal['centre_x']:.2f}, {cal['centre_y']:.2f}) px, radius "
+                     f"{cal['radius']:.2f} px from {source}, confidence {cal['confidence']:.2f} "
+                     f"({cal['reason']})")
     lines.append("stages:")
     for stage, c in data["stages"].items():
         lines.append(f"  {stage:9s} " + ", ".join(f"{k} {c[k]}" for k in ("done", "skipped", "failed")

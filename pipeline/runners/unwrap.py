@@ -221,7 +221,8 @@ def run(ctx: RunContext) -> StageSummary:
     maps: dict = {}  # image shape -> UnwrapMap, for this run only
     summary = run_items(ctx, STAGE, items, params, lambda item: _unwrap(ctx, item, calibration, maps))
     summary.note = (f"circle ({calibration.centre_x:.2f}, {calibration.centre_y:.2f}) r "
-                    f"{calibration.radius:.2f} px, confidence {calibration.confidence:.2f}")
+                    f"{calibration.radius:.2f} px from the {calibration.method}, confidence "
+                    f"{calibration.confidence:.2f}")
     return summary
 
 
