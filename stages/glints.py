@@ -331,12 +331,11 @@ def fit_glints(glints: Sequence[Glint], rim_circle: tuple[float, float, float],
     upper = [rim[0] + 0.1 * r0, rim[1] + 0.1 * r0, 1.1 * r0, _MAX_CLOCK_MIN]
     sol = least_squares(residuals, np.array([*rim, 0.0]), bounds=(lower, upper), loss="soft_l1",
                         f_scale=2.0, method="trf")
-    sol.x[3] *= 60.0
-    xy, valid = predicted(sol.x * [1, 1, 1, 1 / 60.0])
+    xy, valid = predicted(sol.x)
     dist = np.where(valid, np.hypot(*(xy - obs).T), np.nan)
     inliers = np.nan_to_num(dist, nan=np.inf) <= params.glint_outlier_px
     sigma = _standard_errors(sol.jac, np.hypot(*(xy - obs)[seen].T), sigma_g)
-    circle, dt = tuple(float(v) for v in sol.x[:3]), float(sol.x[3])
+    circle, dt = tuple(float(v) for v in sol.x[:3]), 60.0 * float(sol.x[3])
     args = dict(circle=circle, dt=dt, sigma=sigma, residuals=dist.tolist(), inliers=inliers.tolist())
     if inliers.sum() < params.min_glints:
         return fallback(f"only {int(inliers.sum())} of {len(glints)} glints within "

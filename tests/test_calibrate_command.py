@@ -88,3 +88,23 @@ def test_a_doubtful_circle_stops_the_unwrap(tmp_path, capsys):
     with Catalog.open(tmp_path / "work" / "catalog.sqlite") as cat:
         assert not [r for r in cat.stage_records("unwrap").values() if r.status == "done"]
     assert main(["calibrate", str(config), "--no-progress"]) == 1  # shown, and refused
+
+
+def test_a_calibration_without_glints_is_redone_as_the_site_grows():
+    """Overcast first days: the rim's circle stands; once twice the frames are in (up to
+    probe.detect.max_glint_frames), the glints are searched again. A glint calibration stays."""
+    from pipeline.catalog import CalibrationRecord
+    from pipeline.runners.unwrap import _grown
+    from stages.unwrap_detect import DetectParams
+
+    params = DetectParams(max_frames=64, max_glint_frames=400)
+
+    def stored(method, searched):
+        return CalibrationRecord(1, 0.0, 8, 8, 4.0, 4.0, 3.0, 0.9, frames=[f"k{i}" for i in range(64)],
+                                 input_hash="", params_hash="",
+                                 details={"method": method, "glint_frames": searched})
+
+    assert not _grown(stored("rim", 100), 199, params) and _grown(stored("rim", 100), 200, params)
+    assert not _grown(stored("glints", 100), 1000, params)  # the glints were enough
+    assert not _grown(stored("rim", 400), 5000, params)     # searched as many as allowed
+    assert not _grown(stored("rim", 100), 1000, DetectParams(glints=False))

@@ -10,10 +10,11 @@ the config (``probe.sphere``), or, with ``probe.sphere: detect``, the circle fou
 once from many frames (:func:`stages.unwrap_detect.calibrate_sphere`, the rim; then,
 with ``probe.detect.glints``, the sun's glints where they suffice,
 :func:`stages.glints.calibrate_with_glints`) and kept in the catalog with the frames
-it came from (:func:`site_calibration`; ``relume
-calibrate`` redoes it). It is redone by itself when the probe images change size,
-the detection settings, the site or the probe's camera and orientation change, or the site has at least twice as many frames as the
-calibration saw (while under ``probe.detect.max_frames``). A calibration below
+it came from (:func:`site_calibration`; ``relume calibrate`` redoes it). It is redone by
+itself when the probe images change size, the detection settings, the site or the
+probe's camera and orientation change, or the site has at least twice as many frames as
+the calibration saw: for the rim while under ``probe.detect.max_frames``, for the glints
+(where they were not yet enough) while under ``probe.detect.max_glint_frames``. A calibration below
 ``probe.detect.min_confidence`` (or none found) stops the stage instead of guessing: no
 frame is unwrapped, each is recorded as failed with the reason (``relume status``).
 Each frame's rim is checked against the circle (:func:`stages.unwrap_detect.check_frame`)
@@ -115,20 +116,22 @@ def _detected(ctx: RunContext, files: list[tuple[str, str]], shape: tuple[int, i
     stored = ctx.catalog.latest_calibration()
     if (not force and stored is not None and stored.params_hash == params_hash
             and (stored.image_height, stored.image_width) == tuple(shape)
-            and not (len(stored.frames) < params.max_frames and len(files) >= 2 * len(stored.frames))):
+            and not _grown(stored, len(files), params)):
         calibration = _from_record(stored)
     else:
         keys, frames = _read_frames(files, params.max_frames)
         calibration = calibrate_sphere(frames, params)
+        searched = 0
         if params.glints:
-            calibration = _with_glints(ctx, files, calibration, params)
+            calibration, searched = _with_glints(ctx, files, calibration, params)
             checked = orientation(ctx.config, calibration)
             if checked.n_glints and not checked.confirmed:
                 log.warning("probe calibration: %s", checked.text)
         ctx.catalog.save_calibration(image_size=(shape[1], shape[0]), circle=calibration.circle,
                                      confidence=calibration.confidence, frames=keys,
                                      input_hash=hash_json(keys), params_hash=params_hash,
-                                     details=_details(calibration), run_id=ctx.run_id)
+                                     details={**_details(calibration), "glint_frames": searched},
+                                     run_id=ctx.run_id)
         log.info("probe calibration from %d frame(s): centre (%.2f, %.2f) px, radius %.2f px, "
                  "confidence %.2f (%s)", len(keys), *calibration.circle, calibration.confidence,
                  calibration.reason)
@@ -139,16 +142,30 @@ def _detected(ctx: RunContext, files: list[tuple[str, str]], shape: tuple[int, i
 _GLINT_PROBE_KEYS = {"camera", "fov_deg", "focal_px", "heading_deg", "tilt_deg", "grazing_cutoff_deg"}
 
 
+def _grown(stored, n_files: int, params) -> bool:
+    """The site has twice the frames the stored calibration saw: for the rim (while under
+    ``max_frames``), or, where the glints were not enough, for the glints (while under
+    ``max_glint_frames``: later sunny days can still give them)."""
+    rim = len(stored.frames) < params.max_frames and n_files >= 2 * len(stored.frames)
+    searched = stored.details.get("glint_frames", 0)
+    glints = (params.glints and stored.details.get("method") != "glints"
+              and searched < params.max_glint_frames and n_files >= 2 * max(searched, 1))
+    return rim or glints
+
+
 def _with_glints(ctx: RunContext, files: list[tuple[str, str]], rim: SphereCalibration,
-                 params) -> SphereCalibration:
+                 params) -> tuple[SphereCalibration, int]:
     """The rim's calibration improved by the sun's glints (:func:`stages.glints.calibrate_with_glints`),
-    from up to ``max_glint_frames`` evenly spaced frames with a capture time."""
+    from up to ``max_glint_frames`` evenly spaced frames with a capture time; and how many
+    frames were searched."""
     timed = [(k, p) for k, p in files if ctx.catalog.capture(k).timestamp_utc is not None]
+    if not timed:
+        return rim, 0
     keys, frames = _read_frames(timed, params.max_glint_frames)
     names = [ctx.catalog.capture(k).path for k in keys]
     times = [ctx.catalog.capture(k).timestamp_utc for k in keys]
     return calibrate_with_glints(rim, frames, names, times, ctx.config.probe.geometry(*rim.circle),
-                                 sun_site(ctx.config), params)
+                                 sun_site(ctx.config), params), len(keys)
 
 
 def orientation(config, cal: SphereCalibration) -> OrientationCheck:
