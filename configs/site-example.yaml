@@ -58,6 +58,7 @@ probe:                           # stages.unwrap.ProbeGeometry + output settings
     glint_outlier_px: 1.0        #   further from the fit: an outlier
     rim_prior_px: 0.3            #   the rim's centre as a prior of the fit, standard deviation px
     max_rim_disagreement_px: 1.0 #   glints' centre further from the rim's: not trusted (rim kept)
+    max_glint_sigma_px: 0.1      #   the glints replace the rim only at this standard error or better, px
     max_orientation_error_deg: 2.0  # glints further from the solar position (median, deg): warning
   camera: perspective            # perspective | orthographic
   fov_deg: 16.0                  # probe camera's horizontal field of view (perspective)

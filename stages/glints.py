@@ -23,10 +23,12 @@ depends on the circle, so many glints at different sun positions pin the circle.
    ``min_glint_spread_deg`` (the largest angle between two of them: a few hours of
    sun, not one sunny spell, whose glints lie on a short arc that leaves radius and
    clock offset tied to the centre), at least ``min_glints`` of them within
-   ``glint_outlier_px`` of the fit, and the fitted centre within
+   ``glint_outlier_px`` of the fit, the fitted centre within
    ``max_rim_disagreement_px`` of the rim's (a cross-check of the time zone, the
-   site and the orientation). Otherwise the rim's circle stands and the reason says
-   which condition failed.
+   site and the orientation), and the fit's standard errors of centre and radius
+   (from its Jacobian and the glints' scatter) within ``max_glint_sigma_px``: blurred
+   or noisy glints that cannot beat the rim do not replace it. Otherwise the rim's
+   circle stands and the reason says which condition failed.
 
 Pixel coordinates follow :mod:`stages.unwrap_geometry` (OpenCV: pixel centres at integers);
 times are POSIX seconds of the probe camera's clock. The agreements (bearings, the apparent
@@ -96,7 +98,8 @@ class GlintFit:
 
     Attributes
     ----------
-    centre_x, centre_y, radius : float, pixels (the rim's circle when not ``used``).
+    centre_x, centre_y, radius : float, pixels: the fitted circle (also when it is not
+        ``used``, for the record), the rim's when no fit was made.
     clock_offset_s : float, probe clock minus UTC, seconds (0 when not fitted).
     sigma : dict of str -> float, standard errors of :data:`FIT_PARAMETERS` (pixels,
         seconds; empty when not fitted).
@@ -345,6 +348,10 @@ def fit_glints(glints: Sequence[Glint], rim_circle: tuple[float, float, float],
     if off > params.max_rim_disagreement_px:
         return fallback(f"the glints' centre is {off:.2f} px from the rim's > max_rim_disagreement_px "
                         f"{params.max_rim_disagreement_px:g} (site, time zone or orientation wrong?)", **args)
+    worst = max(sigma[k] for k in FIT_PARAMETERS[:3])
+    if not worst <= params.max_glint_sigma_px:
+        return fallback(f"the glints fix centre and radius only to {worst:.2f} px (standard error) > "
+                        f"max_glint_sigma_px {params.max_glint_sigma_px:g}", **args)
     rms = float(np.sqrt(np.mean(dist[inliers] ** 2)))
     return GlintFit(*circle, clock_offset_s=dt, sigma=sigma, glints=tuple(glints),
                     residuals_px=tuple(dist.tolist()), inliers=tuple(inliers.tolist()), spread_deg=spread,
@@ -372,7 +379,8 @@ def glint_scores(fit: GlintFit, params) -> tuple[dict[str, float], dict[str, str
 
     ``inliers``: share of glints within ``glint_outlier_px`` (1 at 80%, 0 at 50%);
     ``residual``: their RMS distance from the fit (1 at 2, 0 at 5 ``glint_sigma_px``);
-    ``precision``: the largest standard error of centre and radius (1 at 0.1 px, 0 at 0.5 px).
+    ``precision``: the largest standard error of centre and radius (1 at half
+    ``max_glint_sigma_px``, 0 at twice it).
     """
     from stages.unwrap_detect import score
 
@@ -382,7 +390,7 @@ def glint_scores(fit: GlintFit, params) -> tuple[dict[str, float], dict[str, str
     worst = max(fit.sigma.get(k, math.inf) for k in FIT_PARAMETERS[:3])
     scores = {"inliers": score(inl.mean() if inl.size else 0.0, 0.8, 0.5),
               "residual": score(rms, 2 * params.glint_sigma_px, 5 * params.glint_sigma_px),
-              "precision": score(worst, 0.1, 0.5)}
+              "precision": score(worst, 0.5 * params.max_glint_sigma_px, 2 * params.max_glint_sigma_px)}
     measures = {"inliers": f"{int(inl.sum())} of {inl.size} glints on the fit",
                 "residual": f"glints {rms:.2f} px RMS off their predicted places",
                 "precision": f"centre and radius to {worst:.2f} px (standard error)"}

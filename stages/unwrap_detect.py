@@ -84,6 +84,9 @@ class DetectParams:
         Standard deviation of the rim's centre as a prior of the glint fit, pixels.
     max_rim_disagreement_px : float
         Largest distance between the glints' and the rim's centres still trusted, pixels.
+    max_glint_sigma_px : float
+        The glints replace the rim only when they fix centre and radius to this standard
+        error or better, pixels.
     max_orientation_error_deg : float
         The configured orientation is confirmed when the glints show the sun within this
         angle of its solar position (median, degrees); a warning otherwise.
@@ -104,6 +107,7 @@ class DetectParams:
     glint_outlier_px: float = 1.0
     rim_prior_px: float = 0.3
     max_rim_disagreement_px: float = 1.0
+    max_glint_sigma_px: float = 0.1
     max_orientation_error_deg: float = 2.0
 
     def __post_init__(self) -> None:
@@ -121,7 +125,7 @@ class DetectParams:
             raise InputError("DetectParams.min_glints: expected 2 <= min_glints <= max_glint_frames <= "
                              f"100000, got {self.min_glints}, {self.max_glint_frames}")
         for name in ("glint_contrast", "glint_sigma_px", "glint_outlier_px", "rim_prior_px",
-                     "max_rim_disagreement_px", "max_orientation_error_deg"):
+                     "max_rim_disagreement_px", "max_glint_sigma_px", "max_orientation_error_deg"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise InputError(f"DetectParams.{name}: expected a finite number > 0, got {value}")

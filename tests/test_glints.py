@@ -252,3 +252,17 @@ def test_outlying_glints_do_not_move_the_circle(site):
     assert fit.used, fit.reason
     assert np.abs(np.array(fit.circle) - _truth(geometry)).max() < CIRCLE_TOL_PX
     assert fit.inliers == (True,) * len(glints) + (False,) * len(wrong)
+
+
+def test_imprecise_glints_leave_the_rim(site):
+    """Glints scattered by 0.4 px (a blurred or noisy sun) cannot fix the circle to 0.1 px: the
+    rim's circle stays, and the reason gives the glints' precision."""
+    geometry, times, frames, rim = site
+    glints = find_glints(frames, [f"f{i}" for i in range(12)], times, rim.circle, min_contrast=100.0)
+    jitter = np.random.default_rng(2).normal(0.0, 0.4, (len(glints), 2))
+    noisy = [dataclasses.replace(g, x=g.x + dx, y=g.y + dy) for g, (dx, dy) in zip(glints, jitter)]
+    params = DetectParams()
+    fit = fit_glints(noisy, rim.circle, geometry, (SIZE, SIZE), SITE, params)
+    assert not fit.used
+    assert f"> max_glint_sigma_px {params.max_glint_sigma_px:g}" in fit.reason
+    assert max(fit.sigma[k] for k in ("centre_x", "centre_y", "radius")) > params.max_glint_sigma_px
