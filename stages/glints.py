@@ -494,6 +494,6 @@ def check_orientation(glints: Sequence[Glint], geometry: ProbeGeometry, image_sh
                                 f"orientation confirmed: {found} (<= {max_angle_deg:g} deg)")
     return OrientationCheck(int(on.sum()), angle, offset, False, (
         f"orientation doubtful: {found} > {max_angle_deg:g} deg; the shown sun is {offset:+.1f} deg of "
-        f"compass bearing off, as if the probe camera looked towards {probe_bearing - offset:.1f} deg "
-        f"(configured: {probe_bearing:.1f} deg). Check probe.view_bearing_deg (or heading_deg), "
+        f"compass bearing off, as if the probe camera looked towards {(probe_bearing - offset) % 360:.1f} "
+        f"deg (configured: {probe_bearing % 360:.1f} deg). Check probe.view_bearing_deg (or heading_deg), "
         "site.north_heading_deg and the sky camera's time zone"))

@@ -186,7 +186,7 @@ def test_orientation_from_the_glints(site):
     assert not found.confirmed and found.median_angle_deg > 10.0
     suggested = float(bearing_to_longitude(wrong.heading_deg, SITE.north_heading_deg)) - found.bearing_offset_deg
     assert abs((suggested - true_bearing + 180) % 360 - 180) < ORIENTATION_TOL_DEG, found.text
-    assert f"looked towards {suggested:.1f} deg" in found.text
+    assert f"looked towards {suggested % 360:.1f} deg" in found.text
     none = check_orientation((), geometry, (SIZE, SIZE), SITE, clock_offset_s=0.0, max_angle_deg=2.0)
     assert not none.confirmed and "not checked" in none.text
 
