@@ -273,6 +273,20 @@ def glint_offset_px(image: np.ndarray, time_s: float, geometry: ProbeGeometry, s
     return float(math.hypot(found[0] - x[0], found[1] - y[0])) if valid[0] else math.nan
 
 
+def glints_at(glints: Sequence[Glint], geometry: ProbeGeometry, image_shape: tuple[int, int],
+              site: SunSite, params, reason: str) -> GlintFit:
+    """The glints against a given circle (``geometry``'s, e.g. one pinned in the config),
+    without a fit: their residuals and inliers, ``used`` False, ``reason`` as given."""
+    times = np.array([g.time_s for g in glints], np.float64)
+    x, y, valid = predict_glints(times, geometry, image_shape, site)
+    obs = np.array([[g.x, g.y] for g in glints], np.float64).reshape(-1, 2)
+    dist = np.where(valid, np.hypot(x - obs[:, 0], y - obs[:, 1]), np.nan)
+    return GlintFit(geometry.centre_x, geometry.centre_y, geometry.radius, clock_offset_s=0.0, sigma={},
+                    glints=tuple(glints), residuals_px=tuple(dist.tolist()),
+                    inliers=tuple((np.nan_to_num(dist, nan=np.inf) <= params.glint_outlier_px).tolist()),
+                    spread_deg=sun_spread_deg(times, site), used=False, reason=reason)
+
+
 # ----------------------------------------------------------------------------- fit
 
 def fit_glints(glints: Sequence[Glint], rim_circle: tuple[float, float, float],

@@ -137,8 +137,8 @@ def _bearing(geometry):
     return float(bearing_to_longitude(geometry.heading_deg, SITE.north_heading_deg))
 
 
-def test_relume_calibrate_uses_and_shows_the_glints(site, tmp_path, capsys):
-    geometry, times, frames, _ = site
+def _write_site(tmp_path, geometry, frames, times, **probe):
+    """The frames as EXRs stamped on the probe clock (CLOCK_S ahead), and the site's config."""
     sky = tmp_path / "inbox" / "sky"
     sky.mkdir(parents=True)
     (tmp_path / "inbox" / "city").mkdir()
@@ -149,10 +149,16 @@ def test_relume_calibrate_uses_and_shows_the_glints(site, tmp_path, capsys):
                        "north_heading_deg": SITE.north_heading_deg},
               "paths": {"inbox": "inbox", "work": "work"}, "cameras": {"sky": {}, "city": {}},
               "probe": {"camera": "perspective", "fov_deg": geometry.fov_deg, "view_bearing_deg": _bearing(geometry),
-                        "tilt_deg": geometry.tilt_deg, "latlong_height": 32},
+                        "tilt_deg": geometry.tilt_deg, "latlong_height": 32, **probe},
               "ingest": {"settle": "0s"}}
     path = tmp_path / "site.yaml"
     path.write_text(yaml.safe_dump(config))
+    return path
+
+
+def test_relume_calibrate_uses_and_shows_the_glints(site, tmp_path, capsys):
+    geometry, times, frames, _ = site
+    path = _write_site(tmp_path, geometry, frames, times)
     assert main(["calibrate", str(path), "--yaml", "--no-progress"]) == 0
     out = capsys.readouterr().out
     found = yaml.safe_load(out[out.index("probe:"):])["probe"]["sphere"]
@@ -266,3 +272,17 @@ def test_imprecise_glints_leave_the_rim(site):
     assert not fit.used
     assert f"> max_glint_sigma_px {params.max_glint_sigma_px:g}" in fit.reason
     assert max(fit.sigma[k] for k in ("centre_x", "centre_y", "radius")) > params.max_glint_sigma_px
+
+
+def test_a_pinned_circle_is_checked_against_the_glints(site, tmp_path, capsys):
+    """With probe.sphere pinned, relume calibrate keeps the circle and shows the glints' residuals
+    against it and the orientation they confirm. No clock offset is fitted for a pinned circle:
+    the probe clock's 90 s (0.375 deg of sun) leave the glints up to about 0.7 px off."""
+    geometry, times, frames, _ = site
+    pinned = {"centre_x": geometry.centre_x, "centre_y": geometry.centre_y, "radius": geometry.radius}
+    path = _write_site(tmp_path, geometry, frames, times, sphere=pinned)
+    assert main(["calibrate", str(path), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "pinned in the config" in out and "glints: 12 over" in out and "orientation confirmed" in out, out
+    worst = float(out.split("residual px (worst first):")[1].split("residual ")[1].split()[0])
+    assert worst < 1.0

@@ -19,6 +19,7 @@ from __future__ import annotations
 from pipeline.commands import SUMMARIES, description
 
 import argparse
+import dataclasses
 import math
 from pathlib import Path
 
@@ -35,9 +36,9 @@ from pipeline.imageio import write_image
 from pipeline.locks import exclusive_lock
 from pipeline.runners import RunContext
 from pipeline.runners.unwrap import (frames_named, probe_to_latlong, require_confidence, site_calibration,
-                                    orientation, sky_frames, sun_site)
+                                    orientation, sky_frames, sun_site, timed_frames)
 from pipeline.workdir import WorkDir
-from stages.glints import predict_glints
+from stages.glints import find_glints, glints_at, predict_glints
 from stages.solar import COMPASS, bearing_to_longitude, compass_vectors
 from stages.latlong import directions
 from stages.unwrap_detect import SphereCalibration
@@ -73,6 +74,8 @@ def handle(args: argparse.Namespace) -> int:
         files, _ = sky_frames(ctx)
         source = frames_named(ctx, files)
         frame = read_hdr_frame(files[len(files) // 2][1]).radiance
+        if calibration.method == "pinned" and config.probe.detect.glints:
+            calibration = _pinned_glints(ctx, files, calibration)
     overlay = args.overlay or workdir.root / "calibration" / "overlay.png"
     print("\n".join(describe(config, calibration, len(files))))
     write_image(overlay, overlay_picture(config, frame, calibration))
@@ -81,6 +84,17 @@ def handle(args: argparse.Namespace) -> int:
         print(pin_block(calibration))
     require_confidence(calibration, config.probe.detect.min_confidence, source)
     return 0
+
+
+def _pinned_glints(ctx: RunContext, files, cal: SphereCalibration) -> SphereCalibration:
+    """A pinned circle with the sun's glints against it (shown, and the orientation checked;
+    the circle stays as pinned)."""
+    params = ctx.config.probe.detect
+    names, frames, times = timed_frames(ctx, files, params.max_glint_frames)
+    glints = find_glints(frames, names, times, cal.circle, min_contrast=params.glint_contrast)
+    fit = glints_at(glints, ctx.config.probe.geometry(*cal.circle), tuple(cal.image_shape),
+                    sun_site(ctx.config), params, "the circle is pinned: glints only checked against it")
+    return dataclasses.replace(cal, glint_fit=fit)
 
 
 def describe(config: Config, cal: SphereCalibration, n_frames: int) -> list[str]:

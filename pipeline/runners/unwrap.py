@@ -158,14 +158,23 @@ def _with_glints(ctx: RunContext, files: list[tuple[str, str]], rim: SphereCalib
     """The rim's calibration improved by the sun's glints (:func:`stages.glints.calibrate_with_glints`),
     from up to ``max_glint_frames`` evenly spaced frames with a capture time; and how many
     frames were searched."""
+    names, frames, times = timed_frames(ctx, files, params.max_glint_frames)
+    if not frames:
+        return rim, 0
+    return calibrate_with_glints(rim, frames, names, times, ctx.config.probe.geometry(*rim.circle),
+                                 sun_site(ctx.config), params), len(frames)
+
+
+def timed_frames(ctx: RunContext, files: list[tuple[str, str]], n: int
+                 ) -> tuple[list[str], list[np.ndarray], list[float]]:
+    """Up to ``n`` evenly spaced sky frames with a capture time: their inbox paths, HDR radiance
+    and POSIX times (probe clock)."""
     timed = [(k, p) for k, p in files if ctx.catalog.capture(k).timestamp_utc is not None]
     if not timed:
-        return rim, 0
-    keys, frames = _read_frames(timed, params.max_glint_frames)
-    names = [ctx.catalog.capture(k).path for k in keys]
-    times = [ctx.catalog.capture(k).timestamp_utc for k in keys]
-    return calibrate_with_glints(rim, frames, names, times, ctx.config.probe.geometry(*rim.circle),
-                                 sun_site(ctx.config), params), len(keys)
+        return [], [], []
+    keys, frames = _read_frames(timed, n)
+    return ([ctx.catalog.capture(k).path for k in keys], frames,
+            [ctx.catalog.capture(k).timestamp_utc for k in keys])
 
 
 def orientation(config, cal: SphereCalibration) -> OrientationCheck:
