@@ -10,8 +10,9 @@ depends on the circle, so many glints at different sun positions pin the circle.
 
 1. **Glints** (:func:`find_glint`): the brightest pixel inside the rim's circle, when
    it is at least ``glint_contrast`` times the sphere's median luminance and
-   compact (the border of a 7 x 7 window around it below a tenth of its peak); its
-   position is the background-free luminance centroid of that window, sub-pixel.
+   compact (the border of a window around it, 7 x 7 pixels plus 1% of the radius,
+   below a tenth of its peak); its position is the background-free luminance centroid
+   of that window, sub-pixel.
 2. **Fit** (:func:`fit_glints`): centre, radius and the probe clock's offset from UTC
    by robust least squares (``scipy.optimize.least_squares``, soft-L1 loss, the
    transition at ``2 * glint_sigma_px``), the residuals being glint minus predicted
@@ -50,7 +51,9 @@ from stages.errors import InputError, check_array
 from stages.solar import bearing_to_longitude, sun_vectors
 from stages.unwrap_geometry import ProbeGeometry, direction_to_sphere_pixel, trace_probe_pixels
 
-_WINDOW = 3            # half-width of the centroid window, pixels (7 x 7)
+_WINDOW = 3            # half-width of the centroid window, pixels (7 x 7), plus ...
+_WINDOW_PER_RADIUS = 0.005  # ... this share of the radius: the sun's disc spans ~0.005 r at the
+                            # sphere's centre (more towards the rim), 5 px on a 1000 px sphere
 _COMPACT = 0.1         # the window's border must stay below this share of the peak
 _INSIDE = 0.98         # glints are looked for within this share of the rim radius
 _MAX_CLOCK_MIN = 180.0  # the probe clock's offset is searched within +-3 hours
@@ -163,9 +166,10 @@ def find_glint(image: np.ndarray, circle: tuple[float, float, float], *, min_con
     image = check_array(name, image, ndim=3, last=3)
     h, w = image.shape[:2]
     cx, cy, r = circle
+    half = _WINDOW + math.ceil(_WINDOW_PER_RADIUS * r)
     # the circle's bounding box and a window's margin only (float32: a large image stays cheap)
-    x0, x1 = max(int(math.floor(cx - r)) - _WINDOW, 0), min(int(math.ceil(cx + r)) + _WINDOW + 1, w)
-    y0, y1 = max(int(math.floor(cy - r)) - _WINDOW, 0), min(int(math.ceil(cy + r)) + _WINDOW + 1, h)
+    x0, x1 = max(int(math.floor(cx - r)) - half, 0), min(int(math.ceil(cx + r)) + half + 1, w)
+    y0, y1 = max(int(math.floor(cy - r)) - half, 0), min(int(math.ceil(cy + r)) + half + 1, h)
     if x0 >= x1 or y0 >= y1:
         raise InputError(f"{name}: the circle ({cx:.1f}, {cy:.1f}) r {r:.1f} px lies outside the "
                          f"{w}x{h} image")
@@ -182,12 +186,12 @@ def find_glint(image: np.ndarray, circle: tuple[float, float, float], *, min_con
     peak = float(lum[py, px])
     if not (peak > 0 and peak >= min_contrast * median):
         return None
-    wy0, wy1 = max(py - _WINDOW, 0), min(py + _WINDOW + 1, lum.shape[0])
-    wx0, wx1 = max(px - _WINDOW, 0), min(px + _WINDOW + 1, lum.shape[1])
+    wy0, wy1 = max(py - half, 0), min(py + half + 1, lum.shape[0])
+    wx0, wx1 = max(px - half, 0), min(px + half + 1, lum.shape[1])
     window = lum[wy0:wy1, wx0:wx1].astype(np.float64)
     border = np.concatenate([window[0], window[-1], window[:, 0], window[:, -1]])
     background = float(np.median(border))
-    if border.max() - background > _COMPACT * (peak - background) or window.shape != (2 * _WINDOW + 1,) * 2:
+    if border.max() - background > _COMPACT * (peak - background) or window.shape != (2 * half + 1,) * 2:
         return None  # a bright patch (sun behind thin cloud) or at the image edge: no point
     weights = np.maximum(window - background, 0.0)
     total = weights.sum()

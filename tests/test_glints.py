@@ -286,3 +286,15 @@ def test_a_pinned_circle_is_checked_against_the_glints(site, tmp_path, capsys):
     assert "pinned in the config" in out and "glints: 12 over" in out and "orientation confirmed" in out, out
     worst = float(out.split("residual px (worst first):")[1].split("residual ")[1].split()[0])
     assert worst < 1.0
+
+
+def test_a_large_spheres_glint_is_found():
+    """On a 700 px sphere the sun's disc and the lens spread the glint over several pixels (here
+    a Gaussian of 2 px): the window grows with the radius, and the centroid is the blob's centre."""
+    size, centre, radius = 1500, (749.5, 751.0), 700.0
+    yy, xx = np.mgrid[0:size, 0:size]
+    blob = (912.3, 604.8)
+    image = np.full((size, size, 3), 1.0, np.float32)
+    image += (5e3 * np.exp(-((xx - blob[0]) ** 2 + (yy - blob[1]) ** 2) / (2 * 2.0 ** 2)))[..., None]
+    x, y, _ = find_glint(image, (*centre, radius), min_contrast=100.0)
+    assert math.hypot(x - blob[0], y - blob[1]) < 0.01
