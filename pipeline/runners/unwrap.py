@@ -7,15 +7,20 @@ the map: a map pixel is saturated when any probe pixel it samples is).
 
 Every frame is unwrapped with the **site's probe calibration**: the circle pinned in
 the config (``probe.sphere``), or, with ``probe.sphere: detect``, the circle found
-once from many frames (:func:`stages.unwrap_detect.calibrate_sphere`) and kept in
-the catalog with the frames it came from (:func:`site_calibration`; ``relume
-calibrate`` redoes it). It is redone by itself when the probe images change size,
-the detection settings change, or the site has at least twice as many frames as the
-calibration saw (while under ``probe.detect.max_frames``). A calibration below
+once from many frames (:func:`stages.unwrap_detect.calibrate_sphere`, the rim; then,
+with ``probe.detect.glints``, the sun's glints where they suffice,
+:func:`stages.glints.calibrate_with_glints`) and kept in the catalog with the frames
+it came from (:func:`site_calibration`; ``relume calibrate`` redoes it). It is redone by
+itself when the probe images change size, the detection settings, the site or the
+probe's camera and orientation change, or the site has at least twice as many frames as
+the calibration saw: for the rim while under ``probe.detect.max_frames``, for the glints
+(where they were not yet enough) while under ``probe.detect.max_glint_frames``. A calibration below
 ``probe.detect.min_confidence`` (or none found) stops the stage instead of guessing: no
 frame is unwrapped, each is recorded as failed with the reason (``relume status``).
-Each frame's rim is checked against the circle (:func:`stages.unwrap_detect.check_frame`);
-the measured shift goes to the classifier, which labels a bumped frame ``broken``.
+Each frame's rim is checked against the circle (:func:`stages.unwrap_detect.check_frame`)
+and its glint, where the sun is out, against its predicted place
+(:func:`stages.glints.glint_offset_px`); the measured shift, resize and glint offset
+go to the classifier, which labels a frame ``broken`` when they confirm a move.
 The unwrap map (the expensive part) is built once per run.
 """
 
@@ -35,6 +40,8 @@ from pipeline.errors import CatalogError, ImageFileError
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
 from stages.errors import InputError
+from stages.glints import (GlintFit, OrientationCheck, SunSite, calibrate_with_glints, check_orientation,
+                           glint_offset_px)
 from stages.unwrap import apply_unwrap_map, make_unwrap_map
 from stages.unwrap_detect import SphereCalibration, calibrate_sphere, check_frame, pinned_calibration
 
@@ -103,27 +110,96 @@ def frames_named(ctx: RunContext, files: list[tuple[str, str]]) -> str:
 
 def _detected(ctx: RunContext, files: list[tuple[str, str]], shape: tuple[int, int], params,
               force: bool) -> SphereCalibration:
-    params_hash = hash_json(params)
+    # the glints' fit depends on where the site is and how the probe looks at the sphere
+    params_hash = hash_json([params, ctx.config.site.model_dump(mode="json"),
+                             ctx.config.probe.model_dump(mode="json", include=_GLINT_PROBE_KEYS)])
     stored = ctx.catalog.latest_calibration()
     if (not force and stored is not None and stored.params_hash == params_hash
             and (stored.image_height, stored.image_width) == tuple(shape)
-            and not (len(stored.frames) < params.max_frames and len(files) >= 2 * len(stored.frames))):
+            and not _grown(stored, len(files), params)):
         calibration = _from_record(stored)
     else:
         keys, frames = _read_frames(files, params.max_frames)
         calibration = calibrate_sphere(frames, params)
-        details = {"reason": calibration.reason, "scores": calibration.scores,
-                   "support": calibration.support, "residual_px": calibration.residual_px,
-                   "spread_px": None if math.isnan(calibration.spread_px) else calibration.spread_px,
-                   "rim_step": calibration.rim_step}
+        searched = 0
+        if params.glints:
+            calibration, searched = _with_glints(ctx, files, calibration, params)
+            checked = orientation(ctx.config, calibration)
+            if checked.n_glints and not checked.confirmed:
+                log.warning("probe calibration: %s", checked.text)
         ctx.catalog.save_calibration(image_size=(shape[1], shape[0]), circle=calibration.circle,
                                      confidence=calibration.confidence, frames=keys,
                                      input_hash=hash_json(keys), params_hash=params_hash,
-                                     details=details, run_id=ctx.run_id)
+                                     details={**_details(calibration), "glint_frames": searched},
+                                     run_id=ctx.run_id)
         log.info("probe calibration from %d frame(s): centre (%.2f, %.2f) px, radius %.2f px, "
                  "confidence %.2f (%s)", len(keys), *calibration.circle, calibration.confidence,
                  calibration.reason)
     return calibration
+
+
+#: The probe settings the glints' fit uses (the camera and its orientation).
+_GLINT_PROBE_KEYS = {"camera", "fov_deg", "focal_px", "heading_deg", "tilt_deg", "grazing_cutoff_deg"}
+
+
+def _grown(stored, n_files: int, params) -> bool:
+    """The site has twice the frames the stored calibration saw: for the rim (while under
+    ``max_frames``), or, where the glints were not enough, for the glints (while under
+    ``max_glint_frames``: later sunny days can still give them)."""
+    rim = len(stored.frames) < params.max_frames and n_files >= 2 * len(stored.frames)
+    searched = stored.details.get("glint_frames", 0)
+    glints = (params.glints and stored.details.get("method") != "glints"
+              and searched < params.max_glint_frames and n_files >= 2 * max(searched, 1))
+    return rim or glints
+
+
+def _with_glints(ctx: RunContext, files: list[tuple[str, str]], rim: SphereCalibration,
+                 params) -> tuple[SphereCalibration, int]:
+    """The rim's calibration improved by the sun's glints (:func:`stages.glints.calibrate_with_glints`),
+    from up to ``max_glint_frames`` evenly spaced frames with a capture time; and how many
+    frames were searched."""
+    names, frames, times = timed_frames(ctx, files, params.max_glint_frames)
+    if not frames:
+        return rim, 0
+    return calibrate_with_glints(rim, frames, names, times, ctx.config.probe.geometry(*rim.circle),
+                                 sun_site(ctx.config), params), len(frames)
+
+
+def timed_frames(ctx: RunContext, files: list[tuple[str, str]], n: int
+                 ) -> tuple[list[str], list[np.ndarray], list[float]]:
+    """Up to ``n`` evenly spaced sky frames with a capture time: their inbox paths, HDR radiance
+    and POSIX times (probe clock)."""
+    timed = [(k, p) for k, p in files if ctx.catalog.capture(k).timestamp_utc is not None]
+    if not timed:
+        return [], [], []
+    keys, frames = _read_frames(timed, n)
+    return ([ctx.catalog.capture(k).path for k in keys], frames,
+            [ctx.catalog.capture(k).timestamp_utc for k in keys])
+
+
+def orientation(config, cal: SphereCalibration) -> OrientationCheck:
+    """The configured orientation against the calibration's glints
+    (:func:`stages.glints.check_orientation`; without glints: not checked)."""
+    fit = cal.glint_fit
+    clock = fit.clock_offset_s if fit is not None and cal.method == "glints" else 0.0
+    return check_orientation(() if fit is None else fit.glints, config.probe.geometry(*cal.circle),
+                             tuple(cal.image_shape), sun_site(config), clock_offset_s=clock,
+                             max_angle_deg=config.probe.detect.max_orientation_error_deg)
+
+
+def sun_site(config) -> SunSite:
+    """The config's site as :class:`stages.glints.SunSite`."""
+    site = config.site
+    return SunSite(site.latitude_deg, site.longitude_deg, site.north_heading_deg)
+
+
+def _details(cal: SphereCalibration) -> dict:
+    """What the catalog keeps of a calibration besides its circle and confidence."""
+    return {"reason": cal.reason, "scores": cal.scores, "support": cal.support,
+            "residual_px": cal.residual_px,
+            "spread_px": None if math.isnan(cal.spread_px) else cal.spread_px, "rim_step": cal.rim_step,
+            "method": cal.method, "rim_circle": cal.rim_circle,
+            "glint_fit": None if cal.glint_fit is None else cal.glint_fit.to_json()}
 
 
 def require_confidence(calibration: SphereCalibration, min_confidence: float, source: str) -> None:
@@ -145,14 +221,19 @@ def _from_record(rec) -> SphereCalibration:
         centre_x=rec.centre_x, centre_y=rec.centre_y, radius=rec.radius, confidence=rec.confidence,
         reason=d["reason"], scores=d["scores"], support=d["support"], residual_px=d["residual_px"],
         spread_px=math.nan if d["spread_px"] is None else d["spread_px"], rim_step=d["rim_step"],
-        image_shape=(rec.image_height, rec.image_width), n_frames=len(rec.frames))
+        image_shape=(rec.image_height, rec.image_width), n_frames=len(rec.frames),
+        method=d.get("method", "rim"),  # records from before the glints: the rim's
+        rim_circle=None if d.get("rim_circle") is None else tuple(d["rim_circle"]),
+        glint_fit=None if d.get("glint_fit") is None else GlintFit.from_json(d["glint_fit"]))
 
 
 def run(ctx: RunContext) -> StageSummary:
     probe = ctx.config.probe
     items = [WorkItem(key=k, input_hash=r.output_hash, payload=r.output_path)
              for k, r in upstream(ctx, PREVIOUS).items() if k.startswith("sky-")]
-    base = {**probe.model_dump(mode="json", exclude={"occlusion_mask", "fill_method"}), "format": FORMAT}
+    # view_bearing_deg is carried by heading_deg (the same camera in other words)
+    base = {**probe.model_dump(mode="json", exclude={"occlusion_mask", "fill_method", "view_bearing_deg"}),
+            "format": FORMAT}
     try:
         calibration = site_calibration(ctx) if items else None
     except InputError as exc:  # no frame is unwrapped from a doubtful circle: each says why
@@ -166,7 +247,8 @@ def run(ctx: RunContext) -> StageSummary:
     maps: dict = {}  # image shape -> UnwrapMap, for this run only
     summary = run_items(ctx, STAGE, items, params, lambda item: _unwrap(ctx, item, calibration, maps))
     summary.note = (f"circle ({calibration.centre_x:.2f}, {calibration.centre_y:.2f}) r "
-                    f"{calibration.radius:.2f} px, confidence {calibration.confidence:.2f}")
+                    f"{calibration.radius:.2f} px from the {calibration.method}, confidence "
+                    f"{calibration.confidence:.2f}")
     return summary
 
 
@@ -194,10 +276,18 @@ def _unwrap(ctx: RunContext, item: WorkItem, calibration: SphereCalibration, map
     sky = SkyMap(radiance=latlong, valid=valid, saturated=sat_map[..., 0] > 0, time=frame.time)
     path = write_sky_map(ctx.workdir.unwrap(item.key), sky)
     finite = lambda v: None if math.isnan(v) else float(v)  # noqa: E731
+    glint = math.nan
+    if frame.time is not None:  # where the sun is out: its glint against the calibration
+        clock = calibration.glint_fit.clock_offset_s if calibration.method == "glints" else 0.0
+        glint = glint_offset_px(image, frame.time.timestamp(), probe.geometry(*calibration.circle),
+                                sun_site(ctx.config), clock_offset_s=clock,
+                                min_contrast=probe.detect.glint_contrast, name=name)
     return ItemResult(output_path=path, values={
         "centre_x": calibration.centre_x, "centre_y": calibration.centre_y,
         "radius": calibration.radius, "valid_fraction": float(valid.mean()),
-        "rim_shift_px": finite(check.shift_px), "rim_check": check.reason})
+        "rim_shift_px": finite(check.shift_px), "rim_dx": finite(check.shift_x),
+        "rim_dy": finite(check.shift_y), "rim_resize_px": finite(check.radius_change_px),
+        "glint_offset_px": finite(glint), "rim_check": check.reason})
 
 
 def probe_to_latlong(config, image: np.ndarray, calibration: SphereCalibration, *, name: str = "probe"

@@ -21,6 +21,7 @@ seeded relative ``noise`` imitates a sensor.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 
@@ -28,7 +29,7 @@ import numpy as np
 
 from stages.errors import InputError, check_array
 from stages.latlong import check_latlong_shape
-from stages.unwrap_geometry import ProbeGeometry
+from stages.unwrap_geometry import ProbeGeometry, trace_probe_pixels
 
 Environment = np.ndarray | Callable[[np.ndarray], np.ndarray]
 _CHUNK_ROWS = 16
@@ -64,32 +65,13 @@ def sample_latlong_bilinear(latlong: np.ndarray, d: np.ndarray) -> np.ndarray:
 def _trace(px: np.ndarray, py: np.ndarray, geometry: ProbeGeometry, size: int,
            blob_cos: float, blob_radius: float):
     """Reflected ray of each sub-pixel position: (dirs, on_sphere, hits_camera, camera_ray)."""
-    right, up, forward = geometry.basis()
+    forward = geometry.basis()[2]
+    refl, on, normal, w = trace_probe_pixels(px, py, geometry, (size, size))
     dist = geometry.distance(size)
     if math.isinf(dist):
-        a = (px - geometry.centre_x) / geometry.radius
-        b = -(py - geometry.centre_y) / geometry.radius
-        rho2 = a * a + b * b
-        on = rho2 <= 1.0
-        normal = (a[:, None] * right + b[:, None] * up
-                  - np.sqrt(np.maximum(1 - rho2, 0))[:, None] * forward)
-        w = np.broadcast_to(forward, normal.shape)
-        refl = w - 2 * np.sum(w * normal, axis=1, keepdims=True) * normal
-        hits = refl @ (-forward) > blob_cos
-        return refl, on, hits, w
-    focal = geometry.focal_length(size)
-    w = (forward[None, :] + ((px - geometry.centre_x) / focal)[:, None] * right
-         - ((py - geometry.centre_y) / focal)[:, None] * up)
-    w /= np.linalg.norm(w, axis=1, keepdims=True)
-    origin = -dist * forward
-    half_b = w @ origin
-    disc = half_b * half_b - (dist * dist - 1)
-    on = disc >= 0
-    t = -half_b - np.sqrt(np.maximum(disc, 0))
-    normal = origin[None, :] + t[:, None] * w
-    refl = w - 2 * np.sum(w * normal, axis=1, keepdims=True) * normal
-    # Does the reflected ray hit the camera-body sphere (centre `origin`)?
-    rel = normal - origin[None, :]
+        return refl, on, refl @ (-forward) > blob_cos, w
+    # Does the reflected ray hit the camera-body sphere (centre at the camera)?
+    rel = normal + dist * forward[None, :]
     hb = np.sum(refl * rel, axis=1)
     hits = (hb < 0) & (hb * hb - (np.sum(rel * rel, axis=1) - blob_radius ** 2) >= 0)
     return refl, on, hits, w
@@ -190,6 +172,50 @@ def render_probe(latlong: Environment, geometry: ProbeGeometry, size: int, *,
         image *= 1 + noise * rng.standard_normal(image.shape)
         image = np.maximum(image, 0)
     return image.astype(np.float32), body_frac > 0.5
+
+
+def photograph_probe(latlong: Environment, geometry: ProbeGeometry, size: int, *, psf_px: float,
+                     supersample: int = 4, noise: float = 0.0, seed: int = 0, **options
+                     ) -> np.ndarray:
+    """:func:`render_probe` through a lens: a Gaussian point spread before the pixels' box.
+
+    The probe is rendered ``supersample`` times finer (one ray per fine pixel), blurred
+    by a Gaussian of ``psf_px`` (probe pixels) and box-averaged down, so a light smaller
+    than a pixel (the sun's glint, about half a pixel on a 256-pixel probe) spreads
+    over its neighbours as it does through a real lens, deterministically. A sharp
+    render (:func:`render_probe`) leaves such a light inside one pixel, where its
+    position within the pixel is lost.
+
+    Parameters
+    ----------
+    latlong, geometry, size : as :func:`render_probe`.
+    psf_px : float >= 0, standard deviation of the point spread, pixels.
+    supersample : int >= 1, fine pixels per probe pixel along each axis.
+    noise : float >= 0, relative standard deviation of seeded Gaussian sensor noise.
+    seed : int, seeds the noise (and :func:`render_probe`'s textures).
+    **options : further keywords of :func:`render_probe` (``camera_blob``, ``background``,
+        ``reflectance``, ...).
+
+    Returns
+    -------
+    (size, size, 3) float32 linear radiance.
+    """
+    import cv2
+
+    s = int(supersample)
+    if s < 1 or not 0 <= psf_px <= size or not noise >= 0:
+        raise InputError(f"supersample/psf_px/noise: expected >= 1 / [0, size] / >= 0, got "
+                         f"{supersample}/{psf_px}/{noise}")
+    fine = dataclasses.replace(geometry, centre_x=(geometry.centre_x + 0.5) * s - 0.5,
+                               centre_y=(geometry.centre_y + 0.5) * s - 0.5, radius=geometry.radius * s,
+                               focal_px=None if geometry.focal_px is None else geometry.focal_px * s)
+    image, _ = render_probe(latlong, fine, size * s, supersample=1, seed=seed, **options)
+    if psf_px > 0:
+        image = cv2.GaussianBlur(image, (0, 0), psf_px * s)
+    image = image.reshape(size, s, size, s, 3).mean(axis=(1, 3), dtype=np.float64)
+    if noise > 0:
+        image *= 1 + noise * np.random.default_rng([seed, 1]).standard_normal(image.shape)
+    return np.maximum(image, 0).astype(np.float32)
 
 
 def _fibonacci_directions(n: int) -> np.ndarray:
