@@ -7,7 +7,8 @@ summaries), so start-up does not pay for numba, scipy or matplotlib unless the
 subcommand needs them; ``relume bench cli`` measures it.
 
 The global options (``-q``, ``-v``, ``--debug``) are accepted before and after the
-subcommand. Errors of the project (``RelumeError``) print as one line and exit 1
+subcommand. Before the subcommand runs, the program's threading policy is applied
+(:func:`stages.threads.apply_policy`: BLAS on one thread). Errors of the project (``RelumeError``) print as one line and exit 1
 (``--debug`` shows the traceback); Ctrl-C prints one line and exits 130.
 """
 
@@ -21,6 +22,7 @@ from collections.abc import Iterable
 from pipeline.commands import SUMMARIES
 from pipeline.logs import configure_logging
 from stages.errors import RelumeError
+from stages.threads import apply_policy
 
 #: Every subcommand, in the order ``relume --help`` lists them.
 COMMANDS = tuple(SUMMARIES)
@@ -111,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.quiet and args.verbose:
             parser.error("-q/--quiet and -v/--verbose: give one of them")
         configure_logging(args.quiet, args.verbose)
+        apply_policy()  # BLAS on one thread inside numba's and Dask's work (stages.threads)
         return int(args.func(args) or 0)
     except RelumeError as exc:
         if debug:

@@ -50,10 +50,12 @@ def _lost_with_worker_errors() -> tuple[type[BaseException], ...]:
 def cluster_client(client, scheduler: str | None, workers: int, threads_per_worker: int
                    ) -> Iterator[Any]:
     """The caller's client, a client of ``scheduler``, or a LocalCluster relume owns (closed
-    on exit)."""
+    on exit); its workers, present and future, run under the threading policy
+    (:func:`thread_policy_plugin`)."""
     from distributed import Client
 
     if client is not None:
+        client.register_plugin(thread_policy_plugin())
         yield client
         return
     if scheduler is not None:
@@ -62,15 +64,34 @@ def cluster_client(client, scheduler: str | None, workers: int, threads_per_work
         except OSError as exc:
             raise RelumeError(f"scheduler {scheduler!r}: cannot connect ({exc})") from None
         with c:
+            c.register_plugin(thread_policy_plugin())
             yield c
         return
     cluster = local_cluster(workers, threads_per_worker)
     try:
         with Client(cluster) as c:
+            c.register_plugin(thread_policy_plugin())
             yield c
     finally:
         with orderly_close():
             cluster.close()
+
+
+def thread_policy_plugin():
+    """A Dask worker plugin whose setup applies :func:`stages.threads.apply_policy` in
+    the worker process (BLAS on one thread: the worker's threads and numba spread the
+    work), on every worker, including those that join later."""
+    from distributed import WorkerPlugin
+
+    class ThreadPolicy(WorkerPlugin):
+        name = "relume-thread-policy"
+
+        def setup(self, worker) -> None:
+            from stages.threads import apply_policy
+
+            apply_policy()
+
+    return ThreadPolicy()
 
 
 def local_cluster(workers: int = 2, threads_per_worker: int = 1):

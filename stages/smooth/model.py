@@ -40,6 +40,7 @@ from stages.latlong import check_latlong_shape
 from stages.smooth._half import to_half
 from stages.smooth.grid import CellGrid, cell_grid, cell_integrals
 from stages.smooth.params import SmoothParams
+from stages.threads import blas_on_all_cores
 
 if TYPE_CHECKING:
     from stages.smooth.sharp import SharpPixels  # noqa: F401 (annotation only: sharp imports this module)
@@ -384,6 +385,7 @@ def _principal(Y: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
     return U, sigma ** 2
 
 
+@blas_on_all_cores()  # one big factorisation, run alone (stages.threads)
 def fit_basis(cells: np.ndarray, gram: np.ndarray, params: SmoothParams, *, grid: CellGrid,
               groups: np.ndarray | None = None, cv_gram: np.ndarray | None = None,
               progress: Callable[[str], None] | None = None) -> SmoothBasis:
