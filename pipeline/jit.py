@@ -121,7 +121,8 @@ def warm_up_fit(params: FitParams | None = None) -> WarmUp:
         images = np.repeat(lights.sum(axis=(1, 2))[:, None, None], 2, axis=1).repeat(2, axis=2)
         images[:, 0, 0] = 40 * lights[:, 0, 3]               # a mirror: refined, so rendered
         field, _ = fit_smooth(lights, images, sharp)
-        render_smooth_batch(field, lights[:2])
+        render_smooth_batch(field, lights[:2])       # the one-pass kernel
+        render_smooth_batch(field, lights)           # the products on decoded chunks
 
     return warm_up("fit", calls, estimate_s=FIT_COMPILE_ESTIMATE_S)
 

@@ -358,9 +358,8 @@ def relighter(field, *, batch: int = 16):
     Parameters
     ----------
     field : KernelField (the paper's kernels: SAT rendering, its :class:`RenderPlan`
-        built once here) or :class:`stages.smooth.SmoothField` (one matrix product per
-        batch, :func:`stages.smooth.render_smooth_batch`, its float32 coefficients
-        widened once here).
+        built once here) or :class:`stages.smooth.SmoothField` (its stored float16
+        coefficients read as they are, :func:`stages.smooth.render_smooth_batch`).
     batch : frames per pass over the field.
 
     Returns
@@ -370,9 +369,8 @@ def relighter(field, *, batch: int = 16):
     if isinstance(field, KernelField):
         plan = prepare_render(field)
         return lambda lights: render_batch(field, lights, batch=batch, plan=plan)
-    from stages.smooth import SmoothField, prepare_smooth_render, render_smooth_batch
+    from stages.smooth import SmoothField, render_smooth_batch
 
     if not isinstance(field, SmoothField):
         raise InputError(f"field: expected a KernelField or SmoothField, got {type(field).__name__}")
-    smooth_plan = prepare_smooth_render(field)
-    return lambda lights: render_smooth_batch(field, lights, batch=batch, plan=smooth_plan)
+    return lambda lights: render_smooth_batch(field, lights, batch=batch)

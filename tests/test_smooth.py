@@ -17,7 +17,7 @@ from stages.lights import sliding_bars
 from stages.relight import render_batch
 from stages.smooth import (CellGrid, SmoothField, SmoothParams, cell_grid, cell_integrals, fit_basis,
                            fit_smooth, frame_weights, image_gram, pixel_coefficients,
-                           prepare_smooth_render, project_lights, render_smooth, render_smooth_batch)
+                           project_lights, render_smooth, render_smooth_batch)
 from stages.synthetic.sky import sky_sequence
 from stages.synthetic.transport import make_scene
 
@@ -375,13 +375,14 @@ def test_render_equals_float64_transport_dotted_with_cells(rng):
         assert rel_rms(got[f], ref[f]) <= RENDER_RTOL
         np.testing.assert_allclose(render_smooth(field, test[f]), got[f], rtol=RENDER_RTOL,
                                    atol=RENDER_RTOL * np.abs(got[f]).max())
-    plan = prepare_smooth_render(field)
-    np.testing.assert_array_equal(render_smooth_batch(field, test, batch=2, plan=plan), got)
-    # a batch above _FUSED_FRAMES takes the BLAS path: the same values
-    np.testing.assert_allclose(render_smooth_batch(field, test, batch=5, plan=plan), got,
+    reused = np.full_like(got, np.nan)
+    assert render_smooth_batch(field, test, batch=2, out=reused) is reused
+    np.testing.assert_array_equal(reused, got)
+    # a batch above _FUSED_FRAMES takes the float32 products: the same values
+    np.testing.assert_allclose(render_smooth_batch(field, test, batch=5), got,
                                rtol=RENDER_RTOL, atol=RENDER_RTOL * np.abs(got).max())
-    with pytest.raises(InputError, match="plan"):
-        render_smooth(field, test[0], plan=prepare_smooth_render(fit_smooth(lights, images, PARAMS)[0]))
+    with pytest.raises(InputError, match="out"):
+        render_smooth(field, test[0], out=np.empty((5, 6, 3), np.float64))
     v = project_lights(field, test)
     assert v.shape == (5, 3, 10) and v.dtype == np.float32
 

@@ -200,7 +200,8 @@ def _ieee_unsafe_flags(kernel):
 def test_smooth_kernels_keep_nan_and_infinity_semantics():
     from stages.smooth import render, sharp
 
-    for kernel in (sharp._best_texels, sharp._fit_windows, sharp._apply, render._render):
+    for kernel in (sharp._best_texels, sharp._fit_windows, sharp._apply, sharp.refine_pixel,
+                   render._render_half):
         assert not _ieee_unsafe_flags(kernel), kernel.__name__
 
 

@@ -43,7 +43,7 @@ from dataclasses import replace
 import numba
 import numpy as np
 
-from pipeline.bench import description
+from pipeline.bench import description, floors
 from pipeline.imageio import read_image
 from pipeline.shipped import SHIPPED_MAPS, shipped_map
 from pipeline.validation_scene import TEST_GROUPS, ValidationScene, load_validation_scene
@@ -56,10 +56,11 @@ from stages.latlong import resample_latlong, rotate_azimuth, solid_angles
 from stages.lights import sliding_bars
 from stages.relight import relighter, render_batch
 from stages.sat import corner_major_sat
+from stages import threads
 from stages.solar import solar_position
 from stages.synthetic.sky import SkyParams, sky_sequence, sun_solid_angle
 from stages.smooth import (SmoothParams, cell_grid, fit_smooth, frame_weights as smooth_frame_weights,
-                           image_gram, prepare_smooth_render, render_smooth, render_smooth_batch)
+                           image_gram, render_smooth, render_smooth_batch)
 from stages.synthetic.transport import KIND_NAMES, make_scene
 
 SITE = (42.36, -71.06)
@@ -264,27 +265,28 @@ def _fit_cell_nnls(lights, images, cols: int, rows: int, mask=None):
                     init=_cell_field(images.shape[1], images.shape[2], grid), frame_weights=fw)
 
 
-def _smooth_renderer(field):
-    """A batch renderer of a smooth field with its plan built once."""
-    plan = prepare_smooth_render(field)
-    return lambda lights: render_smooth_batch(field, lights, plan=plan)
-
-
-def _render_speed(field) -> tuple[float, float, float]:
-    """(s to build the render plan, frames/s one light at a time, frames/s in one batch of
-    RENDER_FRAMES) of a smooth field."""
+def _render_speed(field, repeats: int = 5) -> dict[str, float]:
+    """Render speed of a smooth field beside this machine's floors, measured now (median
+    of ``repeats``): ``single_s`` (one light, into a reused image) and ``read_s`` (one
+    read pass over the field's stored arrays); ``batch_s`` (RENDER_FRAMES lights in one
+    batch, into a reused stack) and ``gemm_s`` (the float32 products of that shape)."""
     lights = sliding_bars(field.map_height, positions=RENDER_FRAMES)
-    t = time.perf_counter()
-    plan = prepare_smooth_render(field)
-    plan_s = time.perf_counter() - t
-    render_smooth(field, lights[0], plan=plan)                        # warm
-    t = time.perf_counter()
-    for light in lights[:8]:
-        render_smooth(field, light, plan=plan)
-    single = 8 / (time.perf_counter() - t)
-    t = time.perf_counter()
-    render_smooth_batch(field, lights, batch=RENDER_FRAMES, plan=plan)
-    return plan_s, single, RENDER_FRAMES / (time.perf_counter() - t)
+    image = np.empty((field.height, field.width, 3), np.float32)
+    stack = np.empty((RENDER_FRAMES, field.height, field.width, 3), np.float32)
+    stored = [field.coeffs, field.scale]
+    if field.sharp is not None:
+        stored += [field.sharp.pixels, field.sharp.origin, field.sharp.weights, field.sharp.gain]
+    read_s, _ = floors.read_s(stored, repeats)
+    return {"single_s": floors.median_s(lambda: render_smooth(field, lights[0], out=image), repeats),
+            "read_s": read_s,
+            "batch_s": floors.median_s(lambda: render_smooth_batch(field, lights, batch=RENDER_FRAMES,
+                                                                   out=stack), repeats),
+            "gemm_s": floors.gemm_s(RENDER_FRAMES, field.rank, field.height * field.width, repeats)}
+
+
+def _error_text(errors: dict) -> str:
+    """The relit error per group (median image relative RMS), for a speed line."""
+    return ", ".join(f"{g} {e[0]:.3f}" for g, e in errors.items())
 
 
 def _table_header(names) -> str:
@@ -319,18 +321,30 @@ def _smooth_table(lights, images, test, truth, groups, kernel_rows, repeats, nnl
         return _table_row(name, wall, peak, nbytes / n_pix, errors, names)
 
     (field, basis), wall, peak = _timed_fit(lambda: fit_smooth(lights, images, SmoothParams()), repeats)
+    errors = group_errors(relighter(field), test, truth, groups)
     yield line(f"smooth 64x16 cells, r={basis.rank}, lambda {basis.lam:g} (CV)", wall, peak,
-               field.nbytes(), group_errors(_smooth_renderer(field), test, truth, groups))
+               field.nbytes(), errors)
     yield (_cv_line(basis) + f"; energy in the first 1/5/10/25 components: "
            + "/".join(f"{basis.component_energy[:k].sum():.4f}" for k in (1, 5, 10, 25)))
-    plan_s, single, batched = _render_speed(field)
-    yield (f"  render {images.shape[2]}x{images.shape[1]}: {single:.0f} frames/s one at a time, "
-           f"{batched:.0f} frames/s in a batch of {RENDER_FRAMES} (targets at 1024x768: >= 60 / >= 200); "
-           f"render plan (float32 coefficients) built once in {plan_s:.2f} s")
+    floor = floors.fit_floor_s(images, basis.rank, 3)
+    yield (f"  fit {wall:.1f} s = {wall / floor['total']:.1f}x this machine's fit floor measured now "
+           f"({floor['total']:.2f} s: reading the {len(images)} training images {floor['read']:.2f} s + "
+           f"float32 image Grams {floor['grams']:.2f} s + projection onto {basis.rank} components "
+           f"{floor['projection']:.2f} s; target <= 3x); relit error {_error_text(errors)}; "
+           f"{threads.describe()}")
+    speed = _render_speed(field)
+    yield (f"  render {images.shape[2]}x{images.shape[1]}: one frame {speed['single_s'] * 1e3:.1f} ms "
+           f"({1 / speed['single_s']:.0f} frames/s) = {speed['single_s'] / speed['read_s']:.2f}x one read "
+           f"of the stored field ({speed['read_s'] * 1e3:.1f} ms for {field.nbytes() / 1e6:.0f} MB); batch of "
+           f"{RENDER_FRAMES}: {speed['batch_s'] / RENDER_FRAMES * 1e3:.2f} ms/frame "
+           f"({RENDER_FRAMES / speed['batch_s']:.0f} frames/s) = {speed['batch_s'] / speed['gemm_s']:.2f}x the "
+           f"float32 GEMM of that shape ({speed['gemm_s'] / RENDER_FRAMES * 1e3:.2f} ms/frame); targets at "
+           f"1024x768: <= 1.2x and >= 100 frames/s, <= 2x and >= 300 frames/s; relit error "
+           f"{_error_text(errors)}")
     full_params = SmoothParams(coverage="full", cell_rows=32, lam=basis.lam)
     (full, _), wall_f, peak_f = _timed_fit(lambda: fit_smooth(lights, images, full_params), 1)
     yield line(f"smooth, full sphere 64x32 cells, lambda {basis.lam:g}", wall_f, peak_f, full.nbytes(),
-               group_errors(_smooth_renderer(full), test, truth, groups))
+               group_errors(relighter(full), test, truth, groups))
     for name, fit, wall_k in kernel_rows:
         yield line(name, wall_k, None, fit.field.nbytes(),
                    group_errors(lambda maps: render_batch(fit.field, maps), test, truth, groups))
@@ -346,7 +360,7 @@ def _smooth_table(lights, images, test, truth, groups, kernel_rows, repeats, nnl
     for name, params in sweep:
         (f_s, _), wall_s, peak_s = _timed_fit(lambda: fit_smooth(lights, images, params), 1)
         yield line(f"  smooth {name}", wall_s, peak_s, f_s.nbytes(),
-                   group_errors(_smooth_renderer(f_s), test, truth, groups))
+                   group_errors(relighter(f_s), test, truth, groups))
 
 
 def pathtraced_rows(scene: ValidationScene, *, kernel_params: FitParams = FitParams(),

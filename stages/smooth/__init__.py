@@ -7,10 +7,9 @@ from stages.smooth.model import (SmoothBasis, SmoothField, fit_basis, frame_weig
                                  pixel_coefficients)
 from stages.smooth.params import SmoothParams
 from stages.smooth.sharp import SharpPixels
-from stages.smooth.render import (SmoothRenderPlan, prepare_smooth_render, project_lights,
-                                 render_smooth, render_smooth_batch)
+from stages.smooth.render import project_lights, render_smooth, render_smooth_batch
 
 __all__ = ["CellGrid", "SharedFit", "SharpPixels", "SmoothBasis", "SmoothField", "SmoothParams", "cell_grid", "cell_integrals",
-           "SmoothRenderPlan", "assemble_field", "fit_basis", "fit_pixels", "fit_shared", "fit_smooth", "frame_weights", "image_gram",
-           "pixel_coefficients", "prepare_smooth_render", "project_lights", "render_smooth",
+           "assemble_field", "fit_basis", "fit_pixels", "fit_shared", "fit_smooth", "frame_weights", "image_gram",
+           "pixel_coefficients", "project_lights", "render_smooth",
            "render_smooth_batch"]

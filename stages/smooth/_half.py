@@ -40,18 +40,39 @@ def _encode(bits, out):
         out[i] = np.uint16(sign | h)
 
 
+#: What the float32 read from :func:`half_bits` must be multiplied by (exact: a power of 2).
+HALF_RESCALE = 2.0 ** 112
+
+
+@numba.njit(cache=True, inline="always")
+def half_bits(h):
+    """(bits, bad) for the float16 whose bits are ``h`` (uint16): ``bits`` are those of a
+    float32 equal to the value times 2**-112 (multiply by :data:`HALF_RESCALE` in floating
+    point, which also handles subnormals); ``bad`` is 1 for an infinity or a NaN (exponent
+    bits all set; ``bits`` then meaningless), else 0. For the kernels that decode the
+    stored coefficients themselves (:mod:`stages.smooth.render`)."""
+    h = np.uint32(h)
+    bad = np.uint32(1) if h & np.uint32(0x7C00) == np.uint32(0x7C00) else np.uint32(0)
+    return ((h & np.uint32(0x7FFF)) << np.uint32(13)) | ((h & np.uint32(0x8000)) << np.uint32(16)), bad
+
+
 @numba.njit(parallel=True, cache=True)
 def _decode(half, out):
-    """out[i] = float32 bits of the float16 whose bits are half[i], times 2**-112 (the caller
-    rescales by 2**112 in floating point, which also handles subnormals); returns how many
-    half[i] are infinities or NaNs (exponent bits all set), whose out[i] is meaningless."""
+    """out[i] = :func:`half_bits` of half[i]; returns how many half[i] are infinities or
+    NaNs, whose out[i] is meaningless."""
     bad = 0
     for i in numba.prange(half.shape[0]):
-        h = np.uint32(half[i])
-        if h & np.uint32(0x7C00) == np.uint32(0x7C00):
-            bad += 1
-        out[i] = ((h & np.uint32(0x7FFF)) << np.uint32(13)) | ((h & np.uint32(0x8000)) << np.uint32(16))
+        out[i], b = half_bits(half[i])
+        bad += b
     return bad
+
+
+def refuse_non_finite(name: str, flat: np.ndarray, bad: int) -> None:
+    """Raise InputError for ``bad`` float16 infinities or NaNs among ``flat`` (uint16 bits),
+    naming the first by its flat index and bits."""
+    first = int(np.flatnonzero((flat & 0x7C00) == 0x7C00)[0])
+    raise InputError(f"{name}: {bad} float16 infinities or NaNs (first: flat index {first}, "
+                     f"bits {int(flat[first]):#06x}); expected finite coefficients")
 
 
 def to_half(values: np.ndarray) -> np.ndarray:
@@ -85,11 +106,9 @@ def from_half(values: np.ndarray, scale: float | np.ndarray = 1.0) -> np.ndarray
     flat = h.reshape(-1).view(np.uint16)
     bad = _decode(flat, bits.reshape(-1))
     if bad:
-        first = int(np.flatnonzero((flat & 0x7C00) == 0x7C00)[0])
-        raise InputError(f"values: {bad} float16 infinities or NaNs (first: flat index {first}, "
-                         f"bits {int(flat[first]):#06x}); expected finite coefficients")
+        refuse_non_finite("values", flat, bad)
     out = bits.view(np.float32)
-    out *= np.float32(2.0 ** 112)
+    out *= np.float32(HALF_RESCALE)
     if not (np.isscalar(scale) and scale == 1.0):
         out *= scale
     return out

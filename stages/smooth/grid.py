@@ -1,7 +1,7 @@
 """Sky cells of the smooth model: integer map-pixel rectangles over the lit band (issue 10, item 1).
 
 A cell's value under a lat-long map is the sum of radiance x pixel solid angle over
-its pixels (radiance x sr), taken from a float64 summed-area table, so the model's
+its pixels (radiance x sr), summed in float64, so the model's
 unknowns are transport densities per unit of incident power and smoothness across
 cells of different solid angle means something. Cells are numbered row-major: cell
 ``k = i * cols + j`` is cell row i (from the zenith down) and column j (left to
@@ -12,14 +12,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from stages.errors import InputError, check_array
 from stages.latlong import check_latlong_shape, solid_angles
-from stages.sat import rect_sums, summed_area_table
 from stages.smooth.params import SmoothParams
-
-_FRAME_CHUNK = 16  # maps per float64 summed-area table (bounds the temporary memory)
 
 
 @dataclass(frozen=True)
@@ -154,6 +152,30 @@ def check_grid_maps(lights, grid: CellGrid) -> np.ndarray:
     return arr
 
 
+@numba.njit(parallel=True, cache=True)
+def _cell_sums(lights, omega, row_edges, col_edges, out):
+    """out[f, i cols + j, ch] = sum over the cell's map pixels of lights[f, row, col, ch]
+    x omega[row], float64: per cell row and frame (in parallel), per map row the column
+    sums of each cell, times that row's solid angle. out (F, n_cells, 3) float64, zeroed."""
+    rows, cols = row_edges.shape[0] - 1, col_edges.shape[0] - 1
+    for t in numba.prange(lights.shape[0] * rows):
+        f, i = t // rows, t % rows
+        for r in range(row_edges[i], row_edges[i + 1]):
+            o = omega[r]
+            for j in range(cols):
+                a0 = 0.0
+                a1 = 0.0
+                a2 = 0.0
+                for c in range(col_edges[j], col_edges[j + 1]):
+                    a0 += np.float64(lights[f, r, c, 0])
+                    a1 += np.float64(lights[f, r, c, 1])
+                    a2 += np.float64(lights[f, r, c, 2])
+                k = i * cols + j
+                out[f, k, 0] += a0 * o
+                out[f, k, 1] += a1 * o
+                out[f, k, 2] += a2 * o
+
+
 def cell_integrals(lights: np.ndarray, grid: CellGrid) -> np.ndarray:
     """Power of every cell of every map: sum of radiance x pixel solid angle.
 
@@ -164,15 +186,15 @@ def cell_integrals(lights: np.ndarray, grid: CellGrid) -> np.ndarray:
 
     Returns
     -------
-    (N, n_cells, 3) float64, radiance x sr, cells row-major; from float64
-    summed-area tables of ``L * solid angle`` over the covered rows.
+    (N, n_cells, 3) float64, radiance x sr, cells row-major; summed in float64 straight
+    from the maps (one numba pass over the covered rows, no summed-area table: issue 22
+    measured 0.24 ms against 31 ms for one 512x256 map).
     """
     arr = check_grid_maps(lights, grid)
-    band = int(grid.row_edges[-1])
-    omega = solid_angles(grid.map_height)[:band, None, None]
-    rects = grid.rects()
-    out = np.empty((arr.shape[0], grid.n_cells, 3))
-    for i0 in range(0, arr.shape[0], _FRAME_CHUNK):
-        chunk = arr[i0:i0 + _FRAME_CHUNK, :band].astype(np.float64) * omega
-        out[i0:i0 + _FRAME_CHUNK] = rect_sums(summed_area_table(chunk), rects)
+    if arr.dtype not in (np.float32, np.float64):
+        arr = arr.astype(np.float64)
+    omega = solid_angles(grid.map_height)
+    out = np.zeros((arr.shape[0], grid.n_cells, 3))
+    _cell_sums(arr, omega, np.ascontiguousarray(grid.row_edges, dtype=np.int64),
+               np.ascontiguousarray(grid.col_edges, dtype=np.int64), out)
     return out

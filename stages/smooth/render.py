@@ -1,10 +1,14 @@
 """Relighting a smooth field (issue 10, item 6).
 
 Each new light is projected once onto the shared basis, ``v_c = V' l_c`` with ``l_c``
-the light's cell integrals (radiance x sr, float64 summed-area tables); every pixel's
-value is then ``max(0, C_{p,c} . v_c)``, and a sequence of lights is one matrix
-product per channel. The field's float16 coefficients are widened to float32 once per
-field (:func:`prepare_smooth_render`, pass ``plan=``), not once per frame.
+the light's cell integrals (radiance x sr, :func:`stages.smooth.grid.cell_integrals`);
+every pixel's value is then ``max(0, C_{p,c} . v_c)``. Relighting reads the field's
+stored float16 coefficients as they are (issue 22, item 2): the kernels decode the
+float16 bits themselves (:func:`stages.smooth._half.half_bits`), so no float32 copy of
+the field (twice its bytes) is built or read. A few frames take one pass over the
+coefficients that also refines the sharp pixels; a batch takes one float32 product per
+decoded chunk of pixels and channel, into a preallocated output. A float16 infinity or
+NaN among the coefficients (a corrupt store) is refused with InputError, never decoded.
 
 Lights of another lat-long size than the training maps are resampled to the grid's
 size with :func:`stages.latlong.resample_latlong` (area resampling in solid-angle
@@ -14,45 +18,107 @@ so a 1024x512 map relights a field fitted on 512x256 maps.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
-from dataclasses import dataclass
+from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
 
-from stages.errors import InputError, check_array, plan_for
+from stages.errors import InputError, check_array
 from stages.latlong import check_latlong_shape, resample_latlong
-from stages.smooth._half import from_half
+from stages.smooth._half import HALF_RESCALE, half_bits, refuse_non_finite
 from stages.smooth.grid import CellGrid, cell_integrals
 from stages.smooth.model import SmoothBasis, SmoothField
-from stages.smooth.sharp import FASTMATH, apply_sharp, texel_powers
+from stages.smooth.sharp import FASTMATH, apply_sharp, check_sharp, refine_pixel, texel_powers
+from stages.threads import blas_single
 
-_PIXEL_CHUNK = 16384   # pixels whose float16 coefficients are widened at once
-_RENDER_CHUNK = 4096   # pixels per parallel work item of the fused render
-_PRODUCT_CHUNK = 16384  # pixels per BLAS product (keeps the (frames, pixels) block in cache)
-#: Batches of at most this many frames take the fused one-pass kernel, larger ones BLAS
-#: products (measured at 1024x768, r=50: 39 against 24 frames/s for one frame, 35 against
-#: 62 for 32 frames).
+_RENDER_CHUNK = 2048   # pixels per parallel work item of the one-pass kernel
+_GEMM_CHUNK = 4096     # pixels decoded per float32 product (3 x 4096 x r float32: 2.4 MB at r = 50)
+#: Batches of at most this many frames take the one-pass kernel, larger ones float32
+#: products on decoded chunks (issue 22: at 1024x768, r = 50, the kernel reads the
+#: 300 B/pixel once per batch, the products pay for the decoding once per chunk).
 _FUSED_FRAMES = 4
 
 
 @numba.njit(parallel=True, cache=True, fastmath=FASTMATH)
-def _render(coeffs, v, out, counts, chunk):
-    """out[f, p, c] = max(0, coeffs[c, p] . v[f, c]); counts[k, f] += the clipped values of
-    frame f in pixel chunk k. One pass over the coefficients per batch of frames."""
-    n_pix, rank = coeffs.shape[1], coeffs.shape[2]
+def _render_half(bits, scale, v, out, counts, bad, chunk, sharp_pixels, sharp_first, origin,
+                 weights, gain, window, texels):
+    """One pass over the stored coefficients for a few frames.
+
+    out[f, p, c] = max(0, scale[p] (decoded bits[p, c]) . v[f, c]), then refined pixels
+    (``sharp_pixels``, ascending; ``sharp_first[k]`` the first of pixel chunk k) replaced
+    by :func:`stages.smooth.sharp.refine_pixel` in the same pass. bits (P, 3 r) uint16
+    (float16 bits), scale (P,) float32, v (F, 3, r) float32, out (F, P, 3) float32;
+    counts[k, f] += values of frame f clipped at 0 in chunk k; bad[k] += float16
+    infinities or NaNs met in chunk k (their pixels' values are meaningless).
+    """
+    n_pix, rank = bits.shape[0], v.shape[2]
     n_frames = v.shape[0]
+    rescale = np.float32(HALF_RESCALE)
     for k in numba.prange(counts.shape[0]):
+        raw = np.empty(3 * rank, np.uint32)
+        val = raw.view(np.float32)
+        q = sharp_first[k]
+        n_bad = np.uint32(0)
         for p in range(k * chunk, min(n_pix, (k + 1) * chunk)):
+            for i in range(3 * rank):
+                raw[i], b = half_bits(bits[p, i])
+                n_bad += b
+            for i in range(3 * rank):
+                val[i] *= rescale
+            s = scale[p]
             for c in range(3):
                 for f in range(n_frames):
                     acc = np.float32(0.0)
                     for j in range(rank):
-                        acc += coeffs[c, p, j] * v[f, c, j]
+                        acc += val[c * rank + j] * v[f, c, j]
+                    acc *= s
                     if acc < 0:
                         counts[k, f] += 1
                         acc = np.float32(0.0)
                     out[f, p, c] = acc
+            if q < sharp_pixels.shape[0] and sharp_pixels[q] == p:
+                for f in range(n_frames):
+                    refine_pixel(q, p, f, origin, weights, gain, window, texels, out)
+                q += 1
+        bad[k] += n_bad
+
+
+@numba.njit(cache=True, nogil=True)
+def _decode_chunk(bits, scale, p0, p1, out):
+    """out[c, i, :] = scale[p0 + i] x decoded bits[p0 + i, c r:(c + 1) r] (float32) for the
+    pixels p0..p1; out (3, >= p1 - p0, r) float32. Returns the float16 infinities and NaNs
+    met. Serial, without the GIL: one call per worker thread."""
+    rank = out.shape[2]
+    raw = np.empty(rank, np.uint32)
+    val = raw.view(np.float32)
+    rescale = np.float32(HALF_RESCALE)
+    n_bad = 0
+    for p in range(p0, p1):
+        s = scale[p]
+        for c in range(3):
+            for j in range(rank):
+                raw[j], b = half_bits(bits[p, c * rank + j])
+                n_bad += b
+            for j in range(rank):
+                out[c, p - p0, j] = val[j] * rescale * s  # no fast-math: never val (rescale s)
+    return n_bad
+
+
+@numba.njit(cache=True, nogil=True)
+def _clip_into(values, out, f0, p0, c, counts):
+    """out[f0 + f, p0 + i, c] = max(0, values[f, i]); counts[f] += the values clipped.
+    Serial, without the GIL."""
+    for f in range(values.shape[0]):
+        n = 0
+        for i in range(values.shape[1]):
+            x = values[f, i]
+            if x < 0:
+                n += 1
+                x = np.float32(0.0)
+            out[f0 + f, p0 + i, c] = x
+        counts[f] += n
 
 
 def project_lights(model: SmoothField | SmoothBasis, lights: np.ndarray) -> np.ndarray:
@@ -93,58 +159,46 @@ def project_cells(model: SmoothField | SmoothBasis, cells: np.ndarray) -> np.nda
     return np.einsum("fmc,mk->fck", cells, model.basis.astype(np.float64)).astype(np.float32)
 
 
-@dataclass(frozen=True)
-class SmoothRenderPlan:
-    """A smooth field's coefficients widened for relighting (built by :func:`prepare_smooth_render`).
-
-    Attributes
-    ----------
-    field : SmoothField, the field it was built from.
-    coeffs : (3, height * width, r) float32, per channel the pixels' coefficients
-        ``coeffs * scale`` (12 r bytes per pixel: 600 B at r = 50).
-    """
-
-    field: SmoothField
-    coeffs: np.ndarray
-
-
-def prepare_smooth_render(field: SmoothField) -> SmoothRenderPlan:
-    """Widen a field's float16 coefficients once, for :func:`render_smooth` and
-    :func:`render_smooth_batch` (``plan=``): the conversion costs about as much as a
-    batch of products, so it is paid once per field, not once per frame."""
+def _check_field(field) -> None:
+    """InputError unless ``field`` is a SmoothField whose arrays the kernels can read
+    without bounds checks."""
     if not isinstance(field, SmoothField):
         raise InputError(f"field: expected a SmoothField, got {type(field).__name__}")
     n_pix = field.height * field.width
-    out = np.empty((3, n_pix, field.rank), dtype=np.float32)
-    for p0 in range(0, n_pix, _PIXEL_CHUNK):
-        p1 = min(p0 + _PIXEL_CHUNK, n_pix)
-        block = from_half(field.coeffs[p0:p1], field.scale[p0:p1, None, None])
-        out[:, p0:p1] = block.transpose(1, 0, 2)
-    return SmoothRenderPlan(field, out)
+    for name, arr, shape, dtype in (("coeffs", field.coeffs, (n_pix, 3, field.rank), np.float16),
+                                    ("scale", field.scale, (n_pix,), np.float32)):
+        if not isinstance(arr, np.ndarray) or arr.shape != shape or arr.dtype != dtype:
+            raise InputError(f"field.{name}: expected {shape} {np.dtype(dtype)}, got "
+                             f"{getattr(arr, 'shape', type(arr).__name__)} {getattr(arr, 'dtype', '')}")
 
 
 def render_smooth_batch(field: SmoothField, lights: np.ndarray, *, batch: int = 16,
-                        negatives: np.ndarray | None = None,
-                        plan: SmoothRenderPlan | None = None) -> np.ndarray:
+                        negatives: np.ndarray | None = None, out: np.ndarray | None = None
+                        ) -> np.ndarray:
     """Relight a smooth field under a sequence of lights.
 
     Parameters
     ----------
     field : SmoothField
     lights : (F, h, 2h, 3) finite float lat-long maps (any size, see :func:`project_lights`).
-    batch : int, frames per matrix product (bounds the (batch, pixels) temporaries).
+    batch : int, frames per pass over the stored coefficients.
     negatives : (F,) int64 array, optional, receives per frame how many values
         (pixels x channels) came out negative and were clipped to 0.
-    plan : SmoothRenderPlan of this field, optional (built here if None: for many calls,
-        build it once with :func:`prepare_smooth_render`).
+    out : (F, H, W, 3) float32 C-contiguous array to write into, optional (reusing one
+        saves the page faults of a fresh stack on every call).
 
     Returns
     -------
     (F, H, W, 3) float32, ``max(0, C_p . v)``, refined where the field has sharp pixels
-    (:func:`stages.smooth.sharp.apply_sharp`); masked pixels 0.
+    (:func:`stages.smooth.sharp.apply_sharp`); masked pixels 0 (``out`` if given).
+
+    Raises
+    ------
+    InputError
+        On bad arguments, and when a stored coefficient is a float16 infinity or NaN
+        (a corrupt field: refused, never decoded to a number).
     """
-    if not isinstance(field, SmoothField):
-        raise InputError(f"field: expected a SmoothField, got {type(field).__name__}")
+    _check_field(field)
     arr = check_array("lights", lights, ndim=4, last=3)
     if isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 1:
         raise InputError(f"batch: expected a positive integer, got {batch!r}")
@@ -154,75 +208,156 @@ def render_smooth_batch(field: SmoothField, lights: np.ndarray, *, batch: int = 
         raise InputError(f"negatives: expected a ({n_frames},) int64 array, got "
                          f"{getattr(negatives, 'dtype', type(negatives).__name__)} "
                          f"{getattr(negatives, 'shape', '')}")
+    result = _output(out, (n_frames, field.height, field.width, 3))
     stack = _on_grid(field.grid, arr)
-    out = render_projected(field, np.ascontiguousarray(_project(field, stack)),
-                           lambda f0, f1: texel_powers(stack[f0:f1], field.grid),
-                           batch=batch, plan=plan, counts=negatives)
-    return out.reshape(n_frames, field.height, field.width, 3)
+    render_projected(field, np.ascontiguousarray(_project(field, stack)),
+                     lambda f0, f1: texel_powers(stack[f0:f1], field.grid),
+                     batch=batch, counts=negatives, out=result.reshape(n_frames, -1, 3))
+    return result
+
+
+def _output(out, shape: tuple[int, ...]) -> np.ndarray:
+    """A fresh float32 output, or the caller's (checked: shape, float32, C-contiguous, writeable)."""
+    if out is None:
+        return np.empty(shape, dtype=np.float32)
+    if not isinstance(out, np.ndarray) or out.shape != shape or out.dtype != np.float32 \
+            or not out.flags.c_contiguous or not out.flags.writeable:
+        got = f"{out.shape} {out.dtype}" if isinstance(out, np.ndarray) else type(out).__name__
+        raise InputError(f"out: expected a writeable C-contiguous float32 array of shape {shape}, "
+                         f"got {got}")
+    return out
 
 
 def render_projected(field: SmoothField, v: np.ndarray, texels: Callable[[int, int], np.ndarray],
-                     *, batch: int = 16, plan: SmoothRenderPlan | None = None,
-                     counts: np.ndarray | None = None) -> np.ndarray:
-    """Relight a smooth field under lights already projected on its basis.
+                     *, batch: int = 16, counts: np.ndarray | None = None,
+                     out: np.ndarray | None = None) -> np.ndarray:
+    """Relight a smooth field under lights already projected on its basis, straight from
+    its stored float16 coefficients (decoded in the kernels: no widened copy of the field).
+
+    Batches of at most :data:`_FUSED_FRAMES` frames take one pass over the coefficients
+    (decoding, products, clipping and the sharp pixels per pixel); larger ones decode
+    chunks of :data:`_GEMM_CHUNK` pixels to float32 and take one float32 product per
+    chunk and channel, chunks spread over ``numba.get_num_threads()`` threads with BLAS
+    on one thread in each (:mod:`stages.threads`), the sharp pixels after them.
 
     Parameters
     ----------
     field : SmoothField
     v : (F, 3, r) float32, the lights' coordinates (:func:`project_lights`).
     texels : ``texels(f0, f1)`` gives the (f1 - f0, band, 2h, 3) float32 texel powers of
-        lights f0..f1 (:func:`stages.smooth.sharp.texel_powers`); called only when the
-        field has sharp pixels, a batch at a time.
+        lights f0..f1 (:func:`stages.smooth.sharp.texel_powers`), any strides; called
+        only when the field has sharp pixels, a batch at a time.
     batch : frames per pass.
-    plan : SmoothRenderPlan of this field, optional.
     counts : (F,) int64, optional, receives the values clipped at 0 per frame.
+    out : (F, H * W, 3) float32 C-contiguous, optional, written in place.
 
     Returns
     -------
-    (F, H * W, 3) float32.
+    (F, H * W, 3) float32 (``out`` if given).
+
+    Raises
+    ------
+    InputError
+        When a stored coefficient is a float16 infinity or NaN (named by flat index).
     """
-    coeffs = plan_for(field, plan, SmoothRenderPlan, prepare_smooth_render).coeffs
+    _check_field(field)
     n_frames = v.shape[0]
     n_pix = field.height * field.width
-    out = np.empty((n_frames, n_pix, 3), dtype=np.float32)
+    if v.shape != (n_frames, 3, field.rank) or v.dtype != np.float32:
+        raise InputError(f"v: expected (F, 3, {field.rank}) float32, got {v.shape} {v.dtype}")
+    out = _output(out, (n_frames, n_pix, 3))
+    bits = np.ascontiguousarray(field.coeffs).reshape(n_pix, 3 * field.rank).view(np.uint16)
+    scale = np.ascontiguousarray(field.scale)
+    sharp = field.sharp if field.sharp is not None and field.sharp.count else None
+    band = int(field.grid.row_edges[-1])
+    if sharp is not None:
+        check_sharp(sharp, n_pix, band, field.map_width)
     clipped = np.zeros(n_frames, dtype=np.int64)
-    chunk_counts = np.zeros((-(-n_pix // _RENDER_CHUNK), _FUSED_FRAMES), np.int64)
+    n_chunks = -(-n_pix // _RENDER_CHUNK)
+    bad = np.zeros(n_chunks, np.uint32)
+    if sharp is None:
+        pixels, first = np.zeros(0, np.int64), np.zeros(n_chunks, np.int64)
+        origin, weights, gain = np.zeros((0, 2), np.int32), np.zeros((0, 3, 1), np.float32), \
+            np.zeros((0, 3), np.float32)
+        window = 1
+    else:
+        pixels, origin, weights, gain, window = (sharp.pixels, sharp.origin, sharp.weights,
+                                                 sharp.gain, sharp.window)
+        first = np.searchsorted(pixels, np.arange(n_chunks, dtype=np.int64) * _RENDER_CHUNK)
     for f0 in range(0, n_frames, batch):
         f1 = min(f0 + batch, n_frames)
+        tex = np.zeros((f1 - f0, 1, 1, 3), np.float32) if sharp is None \
+            else _texels(texels, (f1 - f0, band, field.map_width, 3), f0, f1)
         if f1 - f0 <= _FUSED_FRAMES:  # one pass, no temporaries: reading the coefficients is the cost
-            chunk_counts[:] = 0
-            _render(coeffs, v[f0:f1], out[f0:f1], chunk_counts[:, :f1 - f0], _RENDER_CHUNK)
-            clipped[f0:f1] = chunk_counts[:, :f1 - f0].sum(axis=0)
-            continue
-        for p0 in range(0, n_pix, _PRODUCT_CHUNK):  # many frames: BLAS products win
-            p1 = min(p0 + _PRODUCT_CHUNK, n_pix)
-            for c in range(3):
-                values = v[f0:f1, c] @ coeffs[c, p0:p1].T                # (frames, pixels)
-                clipped[f0:f1] += np.count_nonzero(values < 0, axis=1)
-                np.maximum(values, 0.0, out=values)
-                out[f0:f1, p0:p1, c] = values
-    if field.sharp is not None and field.sharp.count:
-        for f0 in range(0, n_frames, batch):
-            f1 = min(f0 + batch, n_frames)
-            apply_sharp(field.sharp, texels(f0, f1), out[f0:f1])
+            chunk_counts = np.zeros((n_chunks, f1 - f0), np.int64)
+            _render_half(bits, scale, v[f0:f1], out[f0:f1], chunk_counts, bad, _RENDER_CHUNK,
+                         pixels, first, origin, weights, gain, window, tex)
+            clipped[f0:f1] = chunk_counts.sum(axis=0)
+        else:
+            bad[0] += _render_products(bits, scale, v, out, f0, f1, clipped)
+            if sharp is not None:
+                apply_sharp(sharp, tex, out[f0:f1])
+        if bad.any():
+            refuse_non_finite("field.coeffs", bits.reshape(-1), int(bad.sum()))
     if counts is not None:
         counts[:] = clipped
     return out
 
 
-def render_smooth(field: SmoothField, light: np.ndarray, *,
-                  plan: SmoothRenderPlan | None = None) -> np.ndarray:
+def _texels(texels: Callable[[int, int], np.ndarray], shape: tuple[int, ...], f0: int, f1: int
+            ) -> np.ndarray:
+    """The texel powers of frames f0..f1, checked to be of ``shape`` (f1 - f0, band, 2h, 3), float32."""
+    tex = check_array("texels", texels(f0, f1))
+    if tex.shape != shape:
+        raise InputError(f"texels: expected shape {shape}, got {tex.shape}")
+    return tex if tex.dtype == np.float32 else tex.astype(np.float32)
+
+
+def _render_products(bits: np.ndarray, scale: np.ndarray, v: np.ndarray, out: np.ndarray,
+                     f0: int, f1: int, clipped: np.ndarray) -> int:
+    """Frames f0..f1 into ``out`` by float32 products on decoded chunks of pixels, chunks
+    spread over numba's thread count with BLAS on one thread; adds the clipped values to
+    ``clipped[f0:f1]``; returns the float16 infinities and NaNs met."""
+    n_pix, rank = bits.shape[0], v.shape[2]
+    starts = range(0, n_pix, _GEMM_CHUNK)
+    local = threading.local()
+
+    def chunk(p0: int) -> tuple[np.ndarray, int]:
+        if not hasattr(local, "decoded"):
+            local.decoded = np.empty((3, _GEMM_CHUNK, rank), np.float32)
+            local.values = np.empty((f1 - f0) * _GEMM_CHUNK, np.float32)
+        p1 = min(p0 + _GEMM_CHUNK, n_pix)
+        n_bad = _decode_chunk(bits, scale, p0, p1, local.decoded)
+        values = local.values[:(f1 - f0) * (p1 - p0)].reshape(f1 - f0, p1 - p0)
+        neg = np.zeros(f1 - f0, np.int64)
+        for c in range(3):
+            np.matmul(v[f0:f1, c], local.decoded[c, :p1 - p0].T, out=values)
+            _clip_into(values, out, f0, p0, c, neg)
+        return neg, n_bad
+
+    with blas_single(), ThreadPoolExecutor(max(numba.get_num_threads(), 1)) as pool:
+        results = list(pool.map(chunk, starts))
+    clipped[f0:f1] += np.sum([neg for neg, _ in results], axis=0)
+    return sum(n for _, n in results)
+
+
+def render_smooth(field: SmoothField, light: np.ndarray, *, out: np.ndarray | None = None
+                  ) -> np.ndarray:
     """Relight a smooth field under one lat-long light.
 
     Parameters
     ----------
     field : SmoothField
     light : (h, 2h, 3) finite float, linear radiance (any size, see :func:`project_lights`).
-    plan : SmoothRenderPlan of this field, optional (see :func:`render_smooth_batch`).
+    out : (H, W, 3) float32 C-contiguous array to write into, optional.
 
     Returns
     -------
-    (H, W, 3) float32.
+    (H, W, 3) float32 (``out`` if given).
     """
+    _check_field(field)
     arr = check_array("light", light, ndim=3, last=3)
-    return render_smooth_batch(field, arr[None], plan=plan)[0]
+    if out is None:
+        return render_smooth_batch(field, arr[None])[0]
+    render_smooth_batch(field, arr[None], out=_output(out, (field.height, field.width, 3))[None])
+    return out

@@ -626,30 +626,37 @@ def _refine_chunk(basis, cells, tables, obs_all, coeffs, scale, cand, window):
     return sharp, np.sqrt(residual[keep] / np.maximum(reference, np.finfo(float).tiny))
 
 
+@numba.njit(cache=True, fastmath=FASTMATH, inline="always")
+def refine_pixel(q, p, fr, origin, weights, gain, window, texels, out):
+    """out[fr, p] = gain[q] * out[fr, p] + sum of window weights x texels[fr] for refined
+    pixel q (image pixel p): one pixel of :func:`apply_sharp`, also inlined in the smooth
+    render's one-pass kernel (:mod:`stages.smooth.render`). Unchecked indices."""
+    width = texels.shape[2]
+    acc0 = gain[q, 0] * out[fr, p, 0]
+    acc1 = gain[q, 1] * out[fr, p, 1]
+    acc2 = gain[q, 2] * out[fr, p, 2]
+    k = 0
+    for a in range(window):
+        row = origin[q, 0] + a
+        col = origin[q, 1]
+        for _ in range(window):
+            acc0 += weights[q, 0, k] * texels[fr, row, col, 0]
+            acc1 += weights[q, 1, k] * texels[fr, row, col, 1]
+            acc2 += weights[q, 2, k] * texels[fr, row, col, 2]
+            k += 1
+            col += 1
+            if col == width:  # wrap in longitude (no integer division in the loop)
+                col = 0
+    out[fr, p, 0] = acc0
+    out[fr, p, 1] = acc1
+    out[fr, p, 2] = acc2
+
+
 @numba.njit(parallel=True, cache=True, fastmath=FASTMATH)
 def _apply(pixels, origin, weights, gain, window, texels, out):
-    width = texels.shape[2]
     for fr in range(out.shape[0]):  # frame by frame: the frame's texels stay in cache
         for q in numba.prange(pixels.shape[0]):
-            p = pixels[q]
-            acc0 = gain[q, 0] * out[fr, p, 0]
-            acc1 = gain[q, 1] * out[fr, p, 1]
-            acc2 = gain[q, 2] * out[fr, p, 2]
-            k = 0
-            for a in range(window):
-                row = origin[q, 0] + a
-                col = origin[q, 1]
-                for _ in range(window):
-                    acc0 += weights[q, 0, k] * texels[fr, row, col, 0]
-                    acc1 += weights[q, 1, k] * texels[fr, row, col, 1]
-                    acc2 += weights[q, 2, k] * texels[fr, row, col, 2]
-                    k += 1
-                    col += 1
-                    if col == width:  # wrap in longitude (no integer division in the loop)
-                        col = 0
-            out[fr, p, 0] = acc0
-            out[fr, p, 1] = acc1
-            out[fr, p, 2] = acc2
+            refine_pixel(q, pixels[q], fr, origin, weights, gain, window, texels, out)
 
 
 def check_sharp(sharp: SharpPixels, n_pixels: int, band: int, width: int) -> None:
