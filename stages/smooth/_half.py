@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba.core import types
+from numba.extending import intrinsic
 
 from stages.errors import InputError
 
@@ -40,37 +43,42 @@ def _encode(bits, out):
         out[i] = np.uint16(sign | h)
 
 
-#: What the float32 read from :func:`half_bits` must be multiplied by (exact: a power of 2).
-HALF_RESCALE = 2.0 ** 112
+@intrinsic
+def half_to_float(typingctx, h):
+    """float32 value of the float16 whose bits are ``h`` (uint16), exact (LLVM's ``fpext
+    half to float``: one ``vcvtph2ps`` per 8 values where the CPU has F16C); infinities
+    and NaNs come out as such, so callers check the bits first (:data:`EXPONENT_BITS`).
+    For the kernels that decode the stored coefficients themselves (:mod:`stages.smooth.render`)."""
+    if h != types.uint16:
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.fpext(builder.bitcast(args[0], ir.HalfType()), ir.FloatType())
+
+    return types.float32(types.uint16), codegen
 
 
-@numba.njit(cache=True, inline="always")
-def half_bits(h):
-    """(bits, bad) for the float16 whose bits are ``h`` (uint16): ``bits`` are those of a
-    float32 equal to the value times 2**-112 (multiply by :data:`HALF_RESCALE` in floating
-    point, which also handles subnormals); ``bad`` is 1 for an infinity or a NaN (exponent
-    bits all set; ``bits`` then meaningless), else 0. For the kernels that decode the
-    stored coefficients themselves (:mod:`stages.smooth.render`)."""
-    h = np.uint32(h)
-    bad = np.uint32(1) if h & np.uint32(0x7C00) == np.uint32(0x7C00) else np.uint32(0)
-    return ((h & np.uint32(0x7FFF)) << np.uint32(13)) | ((h & np.uint32(0x8000)) << np.uint32(16)), bad
+#: A float16 is an infinity or a NaN when ``bits & 0x7FFF >= EXPONENT_BITS`` (exponent all ones).
+EXPONENT_BITS = 0x7C00
 
 
 @numba.njit(parallel=True, cache=True)
 def _decode(half, out):
-    """out[i] = :func:`half_bits` of half[i]; returns how many half[i] are infinities or
-    NaNs, whose out[i] is meaningless."""
+    """out[i] = the float32 value of the float16 bits half[i]; returns how many are
+    infinities or NaNs."""
     bad = 0
     for i in numba.prange(half.shape[0]):
-        out[i], b = half_bits(half[i])
-        bad += b
+        h = half[i]
+        out[i] = half_to_float(h)
+        if h & np.uint16(0x7FFF) >= np.uint16(EXPONENT_BITS):
+            bad += 1
     return bad
 
 
 def refuse_non_finite(name: str, flat: np.ndarray, bad: int) -> None:
     """Raise InputError for ``bad`` float16 infinities or NaNs among ``flat`` (uint16 bits),
     naming the first by its flat index and bits."""
-    first = int(np.flatnonzero((flat & 0x7C00) == 0x7C00)[0])
+    first = int(np.flatnonzero((flat & 0x7FFF) >= EXPONENT_BITS)[0])
     raise InputError(f"{name}: {bad} float16 infinities or NaNs (first: flat index {first}, "
                      f"bits {int(flat[first]):#06x}); expected finite coefficients")
 
@@ -102,13 +110,11 @@ def from_half(values: np.ndarray, scale: float | np.ndarray = 1.0) -> np.ndarray
         When a value is an infinity or a NaN (a corrupt coefficient), naming the first.
     """
     h = np.ascontiguousarray(values, dtype=np.float16)
-    bits = np.empty(h.shape, dtype=np.uint32)
+    out = np.empty(h.shape, dtype=np.float32)
     flat = h.reshape(-1).view(np.uint16)
-    bad = _decode(flat, bits.reshape(-1))
+    bad = _decode(flat, out.reshape(-1))
     if bad:
         refuse_non_finite("values", flat, bad)
-    out = bits.view(np.float32)
-    out *= np.float32(HALF_RESCALE)
     if not (np.isscalar(scale) and scale == 1.0):
         out *= scale
     return out

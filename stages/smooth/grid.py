@@ -152,28 +152,29 @@ def check_grid_maps(lights, grid: CellGrid) -> np.ndarray:
     return arr
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(cache=True)
 def _cell_sums(lights, omega, row_edges, col_edges, out):
     """out[f, i cols + j, ch] = sum over the cell's map pixels of lights[f, row, col, ch]
-    x omega[row], float64: per cell row and frame (in parallel), per map row the column
-    sums of each cell, times that row's solid angle. out (F, n_cells, 3) float64, zeroed."""
+    x omega[row], float64: per map row the column sums of each cell, times that row's
+    solid angle. out (F, n_cells, 3) float64, zeroed. Serial: about 0.1 ms a 512x256 map,
+    less than a parallel launch costs on a busy machine."""
     rows, cols = row_edges.shape[0] - 1, col_edges.shape[0] - 1
-    for t in numba.prange(lights.shape[0] * rows):
-        f, i = t // rows, t % rows
-        for r in range(row_edges[i], row_edges[i + 1]):
-            o = omega[r]
-            for j in range(cols):
-                a0 = 0.0
-                a1 = 0.0
-                a2 = 0.0
-                for c in range(col_edges[j], col_edges[j + 1]):
-                    a0 += np.float64(lights[f, r, c, 0])
-                    a1 += np.float64(lights[f, r, c, 1])
-                    a2 += np.float64(lights[f, r, c, 2])
-                k = i * cols + j
-                out[f, k, 0] += a0 * o
-                out[f, k, 1] += a1 * o
-                out[f, k, 2] += a2 * o
+    for f in range(lights.shape[0]):
+        for i in range(rows):
+            for r in range(row_edges[i], row_edges[i + 1]):
+                o = omega[r]
+                for j in range(cols):
+                    a0 = 0.0
+                    a1 = 0.0
+                    a2 = 0.0
+                    for c in range(col_edges[j], col_edges[j + 1]):
+                        a0 += np.float64(lights[f, r, c, 0])
+                        a1 += np.float64(lights[f, r, c, 1])
+                        a2 += np.float64(lights[f, r, c, 2])
+                    k = i * cols + j
+                    out[f, k, 0] += a0 * o
+                    out[f, k, 1] += a1 * o
+                    out[f, k, 2] += a2 * o
 
 
 def cell_integrals(lights: np.ndarray, grid: CellGrid) -> np.ndarray:
@@ -187,7 +188,7 @@ def cell_integrals(lights: np.ndarray, grid: CellGrid) -> np.ndarray:
     Returns
     -------
     (N, n_cells, 3) float64, radiance x sr, cells row-major; summed in float64 straight
-    from the maps (one numba pass over the covered rows, no summed-area table: issue 22
+    from the maps (one serial numba pass over the covered rows, no summed-area table: issue 22
     measured 0.24 ms against 31 ms for one 512x256 map).
     """
     arr = check_grid_maps(lights, grid)

@@ -4,7 +4,7 @@ Each new light is projected once onto the shared basis, ``v_c = V' l_c`` with ``
 the light's cell integrals (radiance x sr, :func:`stages.smooth.grid.cell_integrals`);
 every pixel's value is then ``max(0, C_{p,c} . v_c)``. Relighting reads the field's
 stored float16 coefficients as they are (issue 22, item 2): the kernels decode the
-float16 bits themselves (:func:`stages.smooth._half.half_bits`), so no float32 copy of
+float16 bits themselves (:func:`stages.smooth._half.half_to_float`), so no float32 copy of
 the field (twice its bytes) is built or read. A few frames take one pass over the
 coefficients that also refines the sharp pixels; a batch takes one float32 product per
 decoded chunk of pixels and channel, into a preallocated output. A float16 infinity or
@@ -27,7 +27,7 @@ import numpy as np
 
 from stages.errors import InputError, check_array
 from stages.latlong import check_latlong_shape, resample_latlong
-from stages.smooth._half import HALF_RESCALE, half_bits, refuse_non_finite
+from stages.smooth._half import EXPONENT_BITS, half_to_float, refuse_non_finite
 from stages.smooth.grid import CellGrid, cell_integrals
 from stages.smooth.model import SmoothBasis, SmoothField
 from stages.smooth.sharp import FASTMATH, apply_sharp, check_sharp, refine_pixel, texel_powers
@@ -46,64 +46,75 @@ def _render_half(bits, scale, v, out, counts, bad, chunk, sharp_pixels, sharp_fi
                  weights, gain, window, texels):
     """One pass over the stored coefficients for a few frames.
 
-    out[f, p, c] = max(0, scale[p] (decoded bits[p, c]) . v[f, c]), then refined pixels
-    (``sharp_pixels``, ascending; ``sharp_first[k]`` the first of pixel chunk k) replaced
-    by :func:`stages.smooth.sharp.refine_pixel` in the same pass. bits (P, 3 r) uint16
-    (float16 bits), scale (P,) float32, v (F, 3, r) float32, out (F, P, 3) float32;
-    counts[k, f] += values of frame f clipped at 0 in chunk k; bad[k] += float16
-    infinities or NaNs met in chunk k (their pixels' values are meaningless).
+    out[f, p, c] = max(0, scale[p] (float16 bits[p, c r:(c + 1) r] decoded) . v[f, c]),
+    the three channels in one loop over the components; then refined pixels
+    (``sharp_pixels``, ascending; ``sharp_first[k]`` the first of pixel chunk k) replaced by
+    :func:`stages.smooth.sharp.refine_pixel` in the same pass. bits (P, 3 r) uint16,
+    scale (P,) float32, v (F, 3, r) finite float32, out (F, P, 3) float32; counts[k, f] +=
+    values of frame f clipped at 0 in chunk k; bad[k] (bool) set when a value of chunk k
+    came out infinite or NaN (a float16 infinity or NaN among its coefficients, or a
+    non-finite scale: the caller refuses the field).
     """
     n_pix, rank = bits.shape[0], v.shape[2]
     n_frames = v.shape[0]
-    rescale = np.float32(HALF_RESCALE)
     for k in numba.prange(counts.shape[0]):
-        raw = np.empty(3 * rank, np.uint32)
-        val = raw.view(np.float32)
+        non_finite = 0
         q = sharp_first[k]
-        n_bad = np.uint32(0)
         for p in range(k * chunk, min(n_pix, (k + 1) * chunk)):
-            for i in range(3 * rank):
-                raw[i], b = half_bits(bits[p, i])
-                n_bad += b
-            for i in range(3 * rank):
-                val[i] *= rescale
             s = scale[p]
-            for c in range(3):
-                for f in range(n_frames):
-                    acc = np.float32(0.0)
-                    for j in range(rank):
-                        acc += val[c * rank + j] * v[f, c, j]
-                    acc *= s
-                    if acc < 0:
-                        counts[k, f] += 1
-                        acc = np.float32(0.0)
-                    out[f, p, c] = acc
+            for f in range(n_frames):
+                a0 = np.float32(0.0)
+                a1 = np.float32(0.0)
+                a2 = np.float32(0.0)
+                for j in range(rank):
+                    a0 += half_to_float(bits[p, j]) * v[f, 0, j]
+                    a1 += half_to_float(bits[p, rank + j]) * v[f, 1, j]
+                    a2 += half_to_float(bits[p, 2 * rank + j]) * v[f, 2, j]
+                a0 *= s
+                a1 *= s
+                a2 *= s
+                # an infinite or NaN coefficient (or scale) makes the sum infinite or NaN (v is
+                # finite; FASTMATH keeps IEEE semantics), and then x * 0 is NaN, not 0
+                # (math.isfinite was folded away inside this parallel loop: tests catch it)
+                if not (a0 + a1 + a2) * np.float32(0.0) == np.float32(0.0):
+                    non_finite += 1
+                if a0 < 0:
+                    counts[k, f] += 1
+                    a0 = np.float32(0.0)
+                if a1 < 0:
+                    counts[k, f] += 1
+                    a1 = np.float32(0.0)
+                if a2 < 0:
+                    counts[k, f] += 1
+                    a2 = np.float32(0.0)
+                out[f, p, 0] = a0
+                out[f, p, 1] = a1
+                out[f, p, 2] = a2
             if q < sharp_pixels.shape[0] and sharp_pixels[q] == p:
                 for f in range(n_frames):
                     refine_pixel(q, p, f, origin, weights, gain, window, texels, out)
                 q += 1
-        bad[k] += n_bad
+        if non_finite:
+            bad[k] = True
 
 
 @numba.njit(cache=True, nogil=True)
 def _decode_chunk(bits, scale, p0, p1, out):
     """out[c, i, :] = scale[p0 + i] x decoded bits[p0 + i, c r:(c + 1) r] (float32) for the
-    pixels p0..p1; out (3, >= p1 - p0, r) float32. Returns the float16 infinities and NaNs
-    met. Serial, without the GIL: one call per worker thread."""
+    pixels p0..p1; out (3, >= p1 - p0, r) float32. Returns the largest ``bits & 0x7FFF``
+    met (an infinity or NaN when >= EXPONENT_BITS). Serial, without the GIL: one call per
+    worker thread."""
     rank = out.shape[2]
-    raw = np.empty(rank, np.uint32)
-    val = raw.view(np.float32)
-    rescale = np.float32(HALF_RESCALE)
-    n_bad = 0
+    low = np.uint16(0x7FFF)
+    top = np.uint16(0)
     for p in range(p0, p1):
         s = scale[p]
         for c in range(3):
             for j in range(rank):
-                raw[j], b = half_bits(bits[p, c * rank + j])
-                n_bad += b
-            for j in range(rank):
-                out[c, p - p0, j] = val[j] * rescale * s  # no fast-math: never val (rescale s)
-    return n_bad
+                b = bits[p, c * rank + j]
+                top = max(top, b & low)
+                out[c, p - p0, j] = half_to_float(b) * s
+    return top
 
 
 @numba.njit(cache=True, nogil=True)
@@ -274,7 +285,7 @@ def render_projected(field: SmoothField, v: np.ndarray, texels: Callable[[int, i
         check_sharp(sharp, n_pix, band, field.map_width)
     clipped = np.zeros(n_frames, dtype=np.int64)
     n_chunks = -(-n_pix // _RENDER_CHUNK)
-    bad = np.zeros(n_chunks, np.uint32)
+    bad = np.zeros(n_chunks, np.bool_)
     if sharp is None:
         pixels, first = np.zeros(0, np.int64), np.zeros(n_chunks, np.int64)
         origin, weights, gain = np.zeros((0, 2), np.int32), np.zeros((0, 3, 1), np.float32), \
@@ -294,14 +305,26 @@ def render_projected(field: SmoothField, v: np.ndarray, texels: Callable[[int, i
                          pixels, first, origin, weights, gain, window, tex)
             clipped[f0:f1] = chunk_counts.sum(axis=0)
         else:
-            bad[0] += _render_products(bits, scale, v, out, f0, f1, clipped)
+            bad[0] |= _render_products(bits, scale, v, out, f0, f1, clipped) >= EXPONENT_BITS
             if sharp is not None:
                 apply_sharp(sharp, tex, out[f0:f1])
         if bad.any():
-            refuse_non_finite("field.coeffs", bits.reshape(-1), int(bad.sum()))
+            _refuse(bits, scale)
     if counts is not None:
         counts[:] = clipped
     return out
+
+
+def _refuse(bits: np.ndarray, scale: np.ndarray) -> None:
+    """Raise InputError naming the first float16 infinity or NaN of the stored coefficients
+    (``bits`` (P, 3 r) uint16), or else the first non-finite scale."""
+    flat = bits.reshape(-1)
+    bad = int(np.count_nonzero((flat & 0x7FFF) >= EXPONENT_BITS))
+    if bad:
+        refuse_non_finite("field.coeffs", flat, bad)
+    where = np.flatnonzero(~np.isfinite(scale))
+    raise InputError(f"field.scale: {len(where)} infinities or NaNs (first: pixel "
+                     f"{where[0] if len(where) else '?'}); expected finite scales")
 
 
 def _texels(texels: Callable[[int, int], np.ndarray], shape: tuple[int, ...], f0: int, f1: int
@@ -317,7 +340,7 @@ def _render_products(bits: np.ndarray, scale: np.ndarray, v: np.ndarray, out: np
                      f0: int, f1: int, clipped: np.ndarray) -> int:
     """Frames f0..f1 into ``out`` by float32 products on decoded chunks of pixels, chunks
     spread over numba's thread count with BLAS on one thread; adds the clipped values to
-    ``clipped[f0:f1]``; returns the float16 infinities and NaNs met."""
+    ``clipped[f0:f1]``; returns the largest ``bits & 0x7FFF`` met (:func:`_decode_chunk`)."""
     n_pix, rank = bits.shape[0], v.shape[2]
     starts = range(0, n_pix, _GEMM_CHUNK)
     local = threading.local()
@@ -327,18 +350,18 @@ def _render_products(bits: np.ndarray, scale: np.ndarray, v: np.ndarray, out: np
             local.decoded = np.empty((3, _GEMM_CHUNK, rank), np.float32)
             local.values = np.empty((f1 - f0) * _GEMM_CHUNK, np.float32)
         p1 = min(p0 + _GEMM_CHUNK, n_pix)
-        n_bad = _decode_chunk(bits, scale, p0, p1, local.decoded)
+        top = _decode_chunk(bits, scale, p0, p1, local.decoded)
         values = local.values[:(f1 - f0) * (p1 - p0)].reshape(f1 - f0, p1 - p0)
         neg = np.zeros(f1 - f0, np.int64)
         for c in range(3):
             np.matmul(v[f0:f1, c], local.decoded[c, :p1 - p0].T, out=values)
             _clip_into(values, out, f0, p0, c, neg)
-        return neg, n_bad
+        return neg, top
 
     with blas_single(), ThreadPoolExecutor(max(numba.get_num_threads(), 1)) as pool:
         results = list(pool.map(chunk, starts))
     clipped[f0:f1] += np.sum([neg for neg, _ in results], axis=0)
-    return sum(n for _, n in results)
+    return max(int(n) for _, n in results)
 
 
 def render_smooth(field: SmoothField, light: np.ndarray, *, out: np.ndarray | None = None
