@@ -6,12 +6,14 @@ machine does for the same work at the same moment:
 - :func:`read_s`: one read pass over arrays (numba, every thread): the floor of a
   renderer that streams a field once per frame;
 - :func:`gemm_s`: the float32 products of a batched render's shape, ``(F, r) x (r, P)``
-  per channel into a preallocated output, BLAS on every core (one big product alone);
+  per channel into a preallocated output;
 - :func:`fit_floor_s`: what any fit of the images must do at least: read the training
   images once, their float32 image Grams (``(N, P) x (P, N)`` per channel) and the
   projection of the images onto r components (``(r, N) x (N, P)`` per channel).
 
-Each is a median of ``repeats`` runs after one warm-up.
+Each is a median of ``repeats`` runs after one warm-up; the products are timed with
+BLAS on every core (one big product alone) and on one thread, and the faster counts (on
+a loaded machine a multithreaded BLAS can lose several times).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from collections.abc import Callable
 import numba
 import numpy as np
 
-from stages.threads import blas_on_all_cores
+from stages.threads import blas_on_all_cores, blas_single
 
 
 def median_s(fn: Callable[[], object], repeats: int) -> float:
@@ -76,9 +78,17 @@ def read_s(arrays: list[np.ndarray], repeats: int) -> tuple[float, int]:
             int(sum(a.nbytes + b.nbytes for a, b in streams)))
 
 
+def best_blas_s(fn: Callable[[], object], repeats: int) -> float:
+    """:func:`median_s` of ``fn`` with BLAS on every core and on one thread: the faster."""
+    with blas_on_all_cores():
+        spread = median_s(fn, repeats)
+    with blas_single():
+        return min(spread, median_s(fn, repeats))
+
+
 def gemm_s(frames: int, rank: int, n_pix: int, repeats: int, seed: int = 0) -> float:
     """Median seconds of 3 float32 products ``(frames, rank) x (rank, n_pix)`` (one per
-    channel) into a preallocated output, BLAS on every core."""
+    channel) into a preallocated output (:func:`best_blas_s`)."""
     rng = np.random.default_rng(seed)
     v = rng.random((3, frames, rank), dtype=np.float32)
     c = rng.random((3, n_pix, rank), dtype=np.float32)
@@ -88,15 +98,14 @@ def gemm_s(frames: int, rank: int, n_pix: int, repeats: int, seed: int = 0) -> f
         for ch in range(3):
             np.matmul(v[ch], c[ch].T, out=out[ch])
 
-    with blas_on_all_cores():
-        return median_s(products, repeats)
+    return best_blas_s(products, repeats)
 
 
 def fit_floor_s(images: np.ndarray, rank: int, repeats: int) -> dict[str, float]:
     """Floors of a fit of ``images`` (N, H, W, 3) onto ``rank`` components, in seconds:
     ``read`` (one pass over the images), ``grams`` (the float32 image Grams, one
     ``(N, P) x (P, N)`` product per channel), ``projection`` (``(rank, N) x (N, P)``
-    per channel) and their ``total``; BLAS on every core."""
+    per channel) and their ``total`` (:func:`best_blas_s`)."""
     n = images.shape[0]
     flat = np.ascontiguousarray(images, dtype=np.float32).reshape(n, -1, 3)
     channels = [np.ascontiguousarray(flat[:, :, c]) for c in range(3)]   # (N, P) each
@@ -114,8 +123,7 @@ def fit_floor_s(images: np.ndarray, rank: int, repeats: int) -> dict[str, float]
         for ch in channels:
             np.matmul(left, ch, out=proj)
 
-    with blas_on_all_cores():
-        out["grams"] = median_s(grams, repeats)
-        out["projection"] = median_s(projection, repeats)
+    out["grams"] = best_blas_s(grams, repeats)
+    out["projection"] = best_blas_s(projection, repeats)
     out["total"] = out["read"] + out["grams"] + out["projection"]
     return out

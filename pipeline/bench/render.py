@@ -22,7 +22,7 @@ The smooth model's table (``--model smooth``) relights a random smooth field of 
 default settings' shape (64 x 16 cells, r = 50, 15% sharp pixels) from its stored
 float16 coefficients: ``stored field read`` (one read pass over its stored arrays:
 the floor of a single frame), ``float32 GEMM`` (the products of a batch's shape,
-BLAS on every core: the floor of a batch), a sky's projection, a single frame and a
+the faster of BLAS on every core and on one thread: the floor of a batch), a sky's projection, a single frame and a
 batch of sliding bars, with the error against a float64 reference.
 """
 
@@ -209,7 +209,6 @@ def smooth_lines(size: tuple[int, int, int], repeats: int, frames: int, batch: i
     floors.read_pass(streams)
     read_s = _median_s(lambda: floors.read_pass(streams), repeats)
     read_bytes = sum(a.nbytes for a in stored)
-    floors.gemm_s(batch, field.rank, n_pix, 1)                              # warm
     gemm_s = floors.gemm_s(batch, field.rank, n_pix, repeats)
     single = _median_s(lambda: render_smooth(field, sky, out=image), repeats)
     project = _median_s(lambda: project_lights(field, sky), repeats)

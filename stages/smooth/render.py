@@ -34,7 +34,7 @@ from stages.smooth.sharp import FASTMATH, apply_sharp, check_sharp, refine_pixel
 from stages.threads import blas_single
 
 _RENDER_CHUNK = 2048   # pixels per parallel work item of the one-pass kernel
-_GEMM_CHUNK = 4096     # pixels decoded per float32 product (3 x 4096 x r float32: 2.4 MB at r = 50)
+_GEMM_CHUNK = 1024     # pixels decoded per float32 product (3 x 1024 x r float32: 600 kB at r = 50)
 #: Batches of at most this many frames take the one-pass kernel, larger ones float32
 #: products on decoded chunks (issue 22: at 1024x768, r = 50, the kernel reads the
 #: 300 B/pixel once per batch, the products pay for the decoding once per chunk).
@@ -118,17 +118,18 @@ def _decode_chunk(bits, scale, p0, p1, out):
 
 
 @numba.njit(cache=True, nogil=True)
-def _clip_into(values, out, f0, p0, c, counts):
-    """out[f0 + f, p0 + i, c] = max(0, values[f, i]); counts[f] += the values clipped.
-    Serial, without the GIL."""
-    for f in range(values.shape[0]):
+def _clip_into(values, out, f0, p0, counts):
+    """out[f0 + f, p0 + i, c] = max(0, values[c, f, i]) (the three channels of a pixel
+    written together); counts[f] += the values clipped. Serial, without the GIL."""
+    for f in range(values.shape[1]):
         n = 0
-        for i in range(values.shape[1]):
-            x = values[f, i]
-            if x < 0:
-                n += 1
-                x = np.float32(0.0)
-            out[f0 + f, p0 + i, c] = x
+        for i in range(values.shape[2]):
+            for c in range(3):
+                x = values[c, f, i]
+                if x < 0:
+                    n += 1
+                    x = np.float32(0.0)
+                out[f0 + f, p0 + i, c] = x
         counts[f] += n
 
 
@@ -317,14 +318,17 @@ def render_projected(field: SmoothField, v: np.ndarray, texels: Callable[[int, i
 
 def _refuse(bits: np.ndarray, scale: np.ndarray) -> None:
     """Raise InputError naming the first float16 infinity or NaN of the stored coefficients
-    (``bits`` (P, 3 r) uint16), or else the first non-finite scale."""
+    (``bits`` (P, 3 r) uint16), or else the first non-finite scale, or else the basis."""
     flat = bits.reshape(-1)
     bad = int(np.count_nonzero((flat & 0x7FFF) >= EXPONENT_BITS))
     if bad:
         refuse_non_finite("field.coeffs", flat, bad)
     where = np.flatnonzero(~np.isfinite(scale))
-    raise InputError(f"field.scale: {len(where)} infinities or NaNs (first: pixel "
-                     f"{where[0] if len(where) else '?'}); expected finite scales")
+    if len(where):
+        raise InputError(f"field.scale: {len(where)} infinities or NaNs (first: pixel {where[0]}); "
+                         "expected finite scales")
+    raise InputError("field: relit values came out infinite or NaN from finite coefficients and "
+                     "scales; expected a finite basis (field.basis)")
 
 
 def _texels(texels: Callable[[int, int], np.ndarray], shape: tuple[int, ...], f0: int, f1: int
@@ -348,14 +352,14 @@ def _render_products(bits: np.ndarray, scale: np.ndarray, v: np.ndarray, out: np
     def chunk(p0: int) -> tuple[np.ndarray, int]:
         if not hasattr(local, "decoded"):
             local.decoded = np.empty((3, _GEMM_CHUNK, rank), np.float32)
-            local.values = np.empty((f1 - f0) * _GEMM_CHUNK, np.float32)
+            local.values = np.empty(3 * (f1 - f0) * _GEMM_CHUNK, np.float32)
         p1 = min(p0 + _GEMM_CHUNK, n_pix)
         top = _decode_chunk(bits, scale, p0, p1, local.decoded)
-        values = local.values[:(f1 - f0) * (p1 - p0)].reshape(f1 - f0, p1 - p0)
-        neg = np.zeros(f1 - f0, np.int64)
+        values = local.values[:3 * (f1 - f0) * (p1 - p0)].reshape(3, f1 - f0, p1 - p0)
         for c in range(3):
-            np.matmul(v[f0:f1, c], local.decoded[c, :p1 - p0].T, out=values)
-            _clip_into(values, out, f0, p0, c, neg)
+            np.matmul(v[f0:f1, c], local.decoded[c, :p1 - p0].T, out=values[c])
+        neg = np.zeros(f1 - f0, np.int64)
+        _clip_into(values, out, f0, p0, neg)
         return neg, top
 
     with blas_single(), ThreadPoolExecutor(max(numba.get_num_threads(), 1)) as pool:
