@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 from collections.abc import Iterator
 
 #: Environment variables that set the thread count of a BLAS when it loads.
@@ -45,11 +46,14 @@ def apply_policy() -> None:
     """BLAS and LAPACK on one thread, process-wide, from now on.
 
     Sets :data:`BLAS_ENV` to 1 (for BLAS libraries loaded later, and for child
-    processes) and limits the BLAS libraries already loaded (threadpoolctl). Idempotent;
-    does not import numpy (the command line's start-up stays light).
+    processes) and, once numpy (which loads BLAS) is imported, limits the BLAS libraries
+    already loaded (threadpoolctl). Idempotent; imports neither numpy nor, before numpy
+    is loaded, threadpoolctl (about 30-90 ms here): the command line's start-up stays light.
     """
     for name in BLAS_ENV:
         os.environ[name] = "1"
+    if "numpy" not in sys.modules:  # no BLAS loaded yet: the variables are read when it loads
+        return
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(limits=1, user_api="blas")

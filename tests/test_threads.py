@@ -3,6 +3,8 @@ core inside one big factorisation; in this process and inside a real Dask LocalC
 worker (threadpoolctl's view of the loaded BLAS, not a mock)."""
 
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -64,3 +66,20 @@ def test_policy_in_dask_worker(default_blas):
         assert threads and all(n == 1 for n in threads)
         assert env == {name: "1" for name in BLAS_ENV}
         assert client.submit(_worker_state, pure=False).result()[0] == threads
+
+
+@pytest.mark.skipif(cores() < 2, reason="BLAS defaults to 1 thread on one core: nothing to limit")
+def test_policy_before_numpy_loads(default_blas):
+    # the command line applies the policy before numpy (and so BLAS) is imported: the
+    # environment must then hold BLAS at one thread when it loads, in a fresh interpreter
+    script = ("import sys; from stages.threads import apply_policy, blas_threads; "
+              "assert 'numpy' not in sys.modules; {} import numpy; print(blas_threads())")
+    # (OMP_NUM_THREADS too: OpenBLAS reads it when its own variable is unset, and a
+    # LocalCluster leaves it at 1 in this process)
+    env = {k: v for k, v in os.environ.items() if k not in BLAS_ENV + ("OMP_NUM_THREADS",)}
+    run = [sys.executable, "-c"]
+    assert subprocess.run(run + [script.format("")], env=env, capture_output=True, text=True,
+                          check=True).stdout.strip() != "[1]"  # without the policy: every core
+    out = subprocess.run(run + [script.format("apply_policy();")], env=env, capture_output=True,
+                         text=True, check=True).stdout.strip()
+    assert out.startswith("[") and set(out.strip("[]").split(", ")) == {"1"}
