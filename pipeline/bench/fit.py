@@ -266,22 +266,27 @@ def _fit_cell_nnls(lights, images, cols: int, rows: int, mask=None):
 
 
 def _render_speed(field, repeats: int = 5) -> dict[str, float]:
-    """Render speed of a smooth field beside this machine's floors, measured now (median
-    of ``repeats``): ``single_s`` (one light, into a reused image) and ``read_s`` (one
-    read pass over the field's stored arrays); ``batch_s`` (RENDER_FRAMES lights in one
-    batch, into a reused stack) and ``gemm_s`` (the float32 products of that shape)."""
+    """Render speed of a smooth field beside this machine's floors, each alternated with its
+    floor (:func:`pipeline.bench.floors.side_by_side`, median of ``repeats``): ``single_s``
+    (one light, into a reused image) beside ``read_s`` (one read pass over the field's
+    stored arrays), ``batch_s`` (RENDER_FRAMES lights in one batch, into a reused stack)
+    beside ``gemm_s`` (the float32 products of that shape), and the median ratios
+    ``single_x``, ``batch_x``."""
     lights = sliding_bars(field.map_height, positions=RENDER_FRAMES)
     image = np.empty((field.height, field.width, 3), np.float32)
     stack = np.empty((RENDER_FRAMES, field.height, field.width, 3), np.float32)
     stored = [field.coeffs, field.scale]
     if field.sharp is not None:
         stored += [field.sharp.pixels, field.sharp.origin, field.sharp.weights, field.sharp.gain]
-    read_s, _ = floors.read_s(stored, repeats)
-    return {"single_s": floors.median_s(lambda: render_smooth(field, lights[0], out=image), repeats),
-            "read_s": read_s,
-            "batch_s": floors.median_s(lambda: render_smooth_batch(field, lights, batch=RENDER_FRAMES,
-                                                                   out=stack), repeats),
-            "gemm_s": floors.gemm_s(RENDER_FRAMES, field.rank, field.height * field.width, repeats)}
+    streams = floors.words(stored)
+    gemm, _ = floors.best_blas(floors.gemm_products(RENDER_FRAMES, field.rank,
+                                                    field.height * field.width), 3)
+    out = {}
+    out["single_s"], out["read_s"], out["single_x"] = floors.side_by_side(
+        lambda: render_smooth(field, lights[0], out=image), lambda: floors.read_pass(streams), repeats)
+    out["batch_s"], out["gemm_s"], out["batch_x"] = floors.side_by_side(
+        lambda: render_smooth_batch(field, lights, batch=RENDER_FRAMES, out=stack), gemm, repeats)
+    return out
 
 
 def _error_text(errors: dict) -> str:
@@ -334,10 +339,10 @@ def _smooth_table(lights, images, test, truth, groups, kernel_rows, repeats, nnl
            f"{threads.describe()}")
     speed = _render_speed(field)
     yield (f"  render {images.shape[2]}x{images.shape[1]}: one frame {speed['single_s'] * 1e3:.1f} ms "
-           f"({1 / speed['single_s']:.0f} frames/s) = {speed['single_s'] / speed['read_s']:.2f}x one read "
+           f"({1 / speed['single_s']:.0f} frames/s) = {speed['single_x']:.2f}x one read "
            f"of the stored field ({speed['read_s'] * 1e3:.1f} ms for {field.nbytes() / 1e6:.0f} MB); batch of "
            f"{RENDER_FRAMES}: {speed['batch_s'] / RENDER_FRAMES * 1e3:.2f} ms/frame "
-           f"({RENDER_FRAMES / speed['batch_s']:.0f} frames/s) = {speed['batch_s'] / speed['gemm_s']:.2f}x the "
+           f"({RENDER_FRAMES / speed['batch_s']:.0f} frames/s) = {speed['batch_x']:.2f}x the "
            f"float32 GEMM of that shape ({speed['gemm_s'] / RENDER_FRAMES * 1e3:.2f} ms/frame); targets at "
            f"1024x768: <= 1.2x and >= 100 frames/s, <= 2x and >= 300 frames/s; relit error "
            f"{_error_text(errors)}")

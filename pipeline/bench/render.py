@@ -187,55 +187,53 @@ def _smooth_error(images: np.ndarray, field: SmoothField, lights: np.ndarray, pi
     return worst
 
 
-def smooth_lines(size: tuple[int, int, int], repeats: int, frames: int, batch: int, seed: int
-                 ) -> list[str]:
+def smooth_lines(size: tuple[int, int, int], repeats: int, batch: int, seed: int) -> list[str]:
     """The smooth field's table: each figure beside this machine's floor, measured here."""
     height, width, map_height = size
     field = random_smooth_field(height, width, map_height, seed)
     n_pix = height * width
     sky = sky_sequence([NOON_UTC], *BOSTON, map_height, seed=seed, cover=0.3).maps[0]
-    bars = paper_bar_sweep(map_height, positions=frames)
+    bars = paper_bar_sweep(map_height, positions=batch)
     rng = np.random.default_rng(seed)
     pixels = np.unique(np.concatenate([rng.choice(n_pix, N_CHECK_PIXELS, replace=False),
                                        field.sharp.pixels[:N_CHECK_PIXELS // 3]]))
     image = np.empty((height, width, 3), dtype=np.float32)
-    images = np.empty((frames, height, width, 3), dtype=np.float32)
+    images = np.empty((batch, height, width, 3), dtype=np.float32)
     render_smooth(field, sky, out=image)                                   # warm: cache load
     render_smooth_batch(field, bars[:batch], batch=batch)
     project_lights(field, sky)
     sharp = field.sharp
     stored = [field.coeffs, field.scale, sharp.pixels, sharp.origin, sharp.weights, sharp.gain]
     streams = floors.words(stored)
-    floors.read_pass(streams)
-    read_s = _median_s(lambda: floors.read_pass(streams), repeats)
     read_bytes = sum(a.nbytes for a in stored)
-    gemm_s = floors.gemm_s(batch, field.rank, n_pix, repeats)
-    single = _median_s(lambda: render_smooth(field, sky, out=image), repeats)
+    gemm, _ = floors.best_blas(floors.gemm_products(batch, field.rank, n_pix), 3)
+    single_s, read_s, single_x = floors.side_by_side(
+        lambda: render_smooth(field, sky, out=image), lambda: floors.read_pass(streams), repeats)
+    batch_s, gemm_s, batch_x = floors.side_by_side(
+        lambda: render_smooth_batch(field, bars[:batch], batch=batch, out=images[:batch]), gemm, repeats)
     project = _median_s(lambda: project_lights(field, sky), repeats)
-    batched = _median_s(lambda: render_smooth_batch(field, bars, batch=batch, out=images), repeats)
     err_single = _smooth_error(image[None], field, sky[None], pixels)
-    check = np.linspace(0, frames - 1, min(frames, 4)).astype(int)
+    check = np.linspace(0, batch - 1, min(batch, 4)).astype(int)
     err_batch = _smooth_error(images[check], field, bars[check], pixels[:200])
-    gemm_frame = gemm_s / batch
     return [
         f"smooth field {width}x{height} over {2 * map_height}x{map_height} maps: random, "
         f"{field.grid.n_cells} cells, r={field.rank}, {field.sharp.count:,} sharp pixels "
         f"({field.sharp.window}x{field.sharp.window} texels), stored arrays (float16 coefficients, "
         f"scales, sharp pixels) {read_bytes / n_pix:.0f} B/pixel ({read_bytes / 1e6:.0f} MB), rendered "
-        f"from them as stored; {threads.describe()}, median of {repeats}, load average "
-        f"{os.getloadavg()[0]:.1f}",
+        f"from them as stored; {threads.describe()}, median of {repeats}, each figure alternated "
+        f"with its floor; load average {os.getloadavg()[0]:.1f}",
         HEAD,
-        _row("stored field read (floor)", read_s[0], read_s[1], 1, 1.0, None),
+        _row("stored field read (floor)", read_s, None, 1, 1.0, None),
         _row(f"float32 GEMM {batch}x{field.rank}x{n_pix} x3 (floor)", gemm_s, None, batch, 1.0, None),
         _row("sky projection (cells, V' l)", *project, 1, None, None),
-        _row("single frame (sky, projection incl.)", *single, 1, single[0] / read_s[0], err_single),
-        _row(f"batched {frames} bars (batch {batch})", *batched, frames,
-             batched[0] / frames / gemm_frame, err_batch),
-        f"x floor: single frames over one read of the stored arrays ({read_bytes / read_s[0] / 1e9:.1f} "
-        f"GB/s); batches per frame over the float32 GEMM of the same shape per frame "
-        f"({gemm_frame * 1e3:.2f} ms); targets at 1024x768: single <= 1.2x and >= 100 frames/s, "
-        f"batches <= 2x and >= 300 frames/s; rel.err: max |err| / max |ref| against float64 "
-        f"on {len(pixels)} pixels ({min(len(pixels), N_CHECK_PIXELS // 3)} sharp)",
+        _row("single frame (sky, projection incl.)", single_s, None, 1, single_x, err_single),
+        _row(f"batch of {batch} bars", batch_s, None, batch, batch_x, err_batch),
+        f"x floor: median over the pairs of the figure over its floor: single frames over one read "
+        f"of the stored arrays ({read_bytes / read_s / 1e9:.1f} GB/s), a batch over the float32 "
+        f"GEMM of its shape (the faster of BLAS on every core and on one thread); targets at "
+        f"1024x768: single <= 1.2x and >= 100 frames/s, batches <= 2x and >= 300 frames/s; "
+        f"rel.err: max |err| / max |ref| against float64 on {len(pixels)} pixels "
+        f"({min(len(pixels), N_CHECK_PIXELS // 3)} sharp)",
     ]
 
 
@@ -308,7 +306,7 @@ def _handler(args: argparse.Namespace) -> int:
         for line in kernel_lines(size, args.repeats, args.frames, args.batch, args.kernels, args.seed):
             print(line, flush=True)
     if args.model in ("smooth", "both"):
-        for line in smooth_lines(size, args.repeats, args.frames, args.smooth_batch, args.seed):
+        for line in smooth_lines(size, args.repeats, args.smooth_batch, args.seed):
             print(line, flush=True)
     return 0
 
