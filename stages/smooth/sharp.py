@@ -653,10 +653,17 @@ def refine_pixel(q, p, fr, origin, weights, gain, window, texels, out):
 
 
 @numba.njit(parallel=True, cache=True, fastmath=FASTMATH)
-def _apply(pixels, origin, weights, gain, window, texels, out):
-    for fr in range(out.shape[0]):  # frame by frame: the frame's texels stay in cache
-        for q in numba.prange(pixels.shape[0]):
-            refine_pixel(q, pixels[q], fr, origin, weights, gain, window, texels, out)
+def _apply(pixels, origin, weights, gain, window, texels, out, threads):
+    if out.shape[0] >= threads:
+        # whole frames per thread: one parallel launch, each frame's texels in cache
+        # (issue 22: half the time of a launch per frame for 32 frames on a busy machine)
+        for fr in numba.prange(out.shape[0]):
+            for q in range(pixels.shape[0]):
+                refine_pixel(q, pixels[q], fr, origin, weights, gain, window, texels, out)
+    else:
+        for fr in range(out.shape[0]):  # frame by frame: the frame's texels stay in cache
+            for q in numba.prange(pixels.shape[0]):
+                refine_pixel(q, pixels[q], fr, origin, weights, gain, window, texels, out)
 
 
 def check_sharp(sharp: SharpPixels, n_pixels: int, band: int, width: int) -> None:
@@ -726,4 +733,5 @@ def apply_sharp(sharp: SharpPixels, texels: np.ndarray, out: np.ndarray) -> None
     check_sharp(sharp, out.shape[1], texels.shape[1], texels.shape[2])
     if not sharp.count:
         return
-    _apply(sharp.pixels, sharp.origin, sharp.weights, sharp.gain, sharp.window, texels, out)
+    _apply(sharp.pixels, sharp.origin, sharp.weights, sharp.gain, sharp.window, texels, out,
+           numba.get_num_threads())
