@@ -39,7 +39,7 @@ def case():
     coeffs[rng.random(coeffs.shape) < 0.05] *= 1e-6          # float16 subnormals
     coeffs[:, :, 0] = np.abs(coeffs[:, :, 0]) + 0.5          # mostly positive values
     coeffs = coeffs.astype(np.float16)
-    scale = rng.uniform(0.01, 3e4, n_pix).astype(np.float32)  # scale x 2**112 > float32 max
+    scale = rng.uniform(0.01, 3e4, n_pix).astype(np.float32)  # large values: products up to 1e9
     scale[::97] = 0.0                                          # masked pixels
     band = int(grid.row_edges[-1])
     k = 300
