@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba.core import types
+from numba.extending import intrinsic
 
 from stages.errors import InputError
 
@@ -40,18 +43,44 @@ def _encode(bits, out):
         out[i] = np.uint16(sign | h)
 
 
+@intrinsic
+def half_to_float(typingctx, h):
+    """float32 value of the float16 whose bits are ``h`` (uint16), exact (LLVM's ``fpext
+    half to float``: one ``vcvtph2ps`` per 8 values where the CPU has F16C); infinities
+    and NaNs come out as such, so callers check the bits first (:data:`EXPONENT_BITS`).
+    For the kernels that decode the stored coefficients themselves (:mod:`stages.smooth.render`)."""
+    if h != types.uint16:
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.fpext(builder.bitcast(args[0], ir.HalfType()), ir.FloatType())
+
+    return types.float32(types.uint16), codegen
+
+
+#: A float16 is an infinity or a NaN when ``bits & 0x7FFF >= EXPONENT_BITS`` (exponent all ones).
+EXPONENT_BITS = 0x7C00
+
+
 @numba.njit(parallel=True, cache=True)
 def _decode(half, out):
-    """out[i] = float32 bits of the float16 whose bits are half[i], times 2**-112 (the caller
-    rescales by 2**112 in floating point, which also handles subnormals); returns how many
-    half[i] are infinities or NaNs (exponent bits all set), whose out[i] is meaningless."""
+    """out[i] = the float32 value of the float16 bits half[i]; returns how many are
+    infinities or NaNs."""
     bad = 0
     for i in numba.prange(half.shape[0]):
-        h = np.uint32(half[i])
-        if h & np.uint32(0x7C00) == np.uint32(0x7C00):
+        h = half[i]
+        out[i] = half_to_float(h)
+        if h & np.uint16(0x7FFF) >= np.uint16(EXPONENT_BITS):
             bad += 1
-        out[i] = ((h & np.uint32(0x7FFF)) << np.uint32(13)) | ((h & np.uint32(0x8000)) << np.uint32(16))
     return bad
+
+
+def refuse_non_finite(name: str, flat: np.ndarray, bad: int) -> None:
+    """Raise InputError for ``bad`` float16 infinities or NaNs among ``flat`` (uint16 bits),
+    naming the first by its flat index and bits."""
+    first = int(np.flatnonzero((flat & 0x7FFF) >= EXPONENT_BITS)[0])
+    raise InputError(f"{name}: {bad} float16 infinities or NaNs (first: flat index {first}, "
+                     f"bits {int(flat[first]):#06x}); expected finite coefficients")
 
 
 def to_half(values: np.ndarray) -> np.ndarray:
@@ -81,15 +110,11 @@ def from_half(values: np.ndarray, scale: float | np.ndarray = 1.0) -> np.ndarray
         When a value is an infinity or a NaN (a corrupt coefficient), naming the first.
     """
     h = np.ascontiguousarray(values, dtype=np.float16)
-    bits = np.empty(h.shape, dtype=np.uint32)
+    out = np.empty(h.shape, dtype=np.float32)
     flat = h.reshape(-1).view(np.uint16)
-    bad = _decode(flat, bits.reshape(-1))
+    bad = _decode(flat, out.reshape(-1))
     if bad:
-        first = int(np.flatnonzero((flat & 0x7C00) == 0x7C00)[0])
-        raise InputError(f"values: {bad} float16 infinities or NaNs (first: flat index {first}, "
-                         f"bits {int(flat[first]):#06x}); expected finite coefficients")
-    out = bits.view(np.float32)
-    out *= np.float32(2.0 ** 112)
+        refuse_non_finite("values", flat, bad)
     if not (np.isscalar(scale) and scale == 1.0):
         out *= scale
     return out
