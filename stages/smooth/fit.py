@@ -62,8 +62,10 @@ class SkyTables:
     texels: TrainingTexels | None
 
 
-#: Bytes the pixel sample of :func:`sample_index` may take (it holds every training frame).
-SAMPLE_BYTES = 256 * 2 ** 20
+#: Bytes the pixel sample of :func:`sample_index` may take (it holds every training frame,
+#: and the shared fit makes float64 work arrays of it): the whole 20000 pixels up to 419
+#: frames, 4793 at 1750 (a few thousand pixels still pin the cut's quantile).
+SAMPLE_BYTES = 96 * 2 ** 20
 
 
 def sky_tables(lights: Iterable[np.ndarray], n: int, map_height: int, params: SmoothParams,
