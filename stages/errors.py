@@ -74,3 +74,24 @@ def plan_for(field, plan, plan_type: type, prepare: Callable):
         raise InputError(f"plan: expected the {plan_type.__name__} that {prepare.__name__} built "
                          f"from this field, got {got}")
     return plan
+
+
+def output_array(name: str, out, shape: tuple[int, ...]):
+    """A fresh (``shape``) float32 output array, or the caller's ``out`` checked to be one
+    (shape, float32, C-contiguous, writeable).
+
+    Raises
+    ------
+    InputError
+        ``out`` is given and is not such an array (named ``name``).
+    """
+    import numpy as np
+
+    if out is None:
+        return np.empty(shape, dtype=np.float32)
+    if not isinstance(out, np.ndarray) or out.shape != shape or out.dtype != np.float32 \
+            or not out.flags.c_contiguous or not out.flags.writeable:
+        got = f"{out.shape} {out.dtype}" if isinstance(out, np.ndarray) else type(out).__name__
+        raise InputError(f"{name}: expected a writeable C-contiguous float32 array of shape {shape}, "
+                         f"got {got}")
+    return out

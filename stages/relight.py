@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from stages.errors import InputError, check_array, check_at_most, plan_for
+from stages.errors import InputError, check_array, check_at_most, output_array, plan_for
 from stages.field import KernelField
 
 _PIXEL_CHUNK = 256  # pixels per parallel work item of a batch (amortises the accumulator)
@@ -217,18 +217,6 @@ def _render_many(offsets, corners, weights, sat, w1, n_frames, out, f0, chunk):
                     out[f0 + f, p, c] = acc[c * n_frames + f]
 
 
-def _output(name: str, out, shape: tuple[int, ...]) -> np.ndarray:
-    """A fresh output array, or the caller's (checked: shape, float32, C-contiguous)."""
-    if out is None:
-        return np.empty(shape, dtype=np.float32)
-    if not isinstance(out, np.ndarray) or out.shape != shape or out.dtype != np.float32 \
-            or not out.flags.c_contiguous or not out.flags.writeable:
-        got = f"{out.shape} {out.dtype}" if isinstance(out, np.ndarray) else type(out).__name__
-        raise InputError(f"{name}: expected a writeable C-contiguous float32 array of shape {shape}, "
-                         f"got {got}")
-    return out
-
-
 def _field_arrays(plan: RenderPlan):
     """offsets (P+1,) int64, corners (2 M,) uint32 and weights (3 M,) float32, flat."""
     field = plan.field
@@ -244,7 +232,7 @@ def _padded_table(field: KernelField) -> np.ndarray:
 def _render_padded(plan: RenderPlan, table: np.ndarray, out) -> np.ndarray:
     """(H, W, 3) float32 from one frame's padded corner-major table (h+1, w+1, 4, 1)."""
     field = plan.field
-    result = _output("out", out, (field.height, field.width, 3))
+    result = output_array("out", out, (field.height, field.width, 3))
     _render_one(*_field_arrays(plan), table.reshape(-1), field.map_width + 1, result.reshape(-1, 3))
     return result
 
@@ -341,7 +329,7 @@ def render_batch(field: KernelField, lights: np.ndarray, *, batch: int = 16,
     arr = _as_float(arr)
     plan = plan_for(field, plan, RenderPlan, prepare_render)
     n, batch = arr.shape[0], int(batch)
-    result = _output("out", out, (n, field.height, field.width, 3))
+    result = output_array("out", out, (n, field.height, field.width, 3))
     flat = result.reshape(n, field.height * field.width, 3)
     arrays = _field_arrays(plan)
     buffer = np.empty((field.map_height + 1) * (field.map_width + 1) * 3 * min(n, batch))

@@ -25,7 +25,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numba
 import numpy as np
 
-from stages.errors import InputError, check_array
+from stages.errors import InputError, check_array, output_array
 from stages.latlong import check_latlong_shape, resample_latlong
 from stages.smooth._half import EXPONENT_BITS, half_to_float, refuse_non_finite
 from stages.smooth.grid import CellGrid, cell_integrals
@@ -220,24 +220,12 @@ def render_smooth_batch(field: SmoothField, lights: np.ndarray, *, batch: int = 
         raise InputError(f"negatives: expected a ({n_frames},) int64 array, got "
                          f"{getattr(negatives, 'dtype', type(negatives).__name__)} "
                          f"{getattr(negatives, 'shape', '')}")
-    result = _output(out, (n_frames, field.height, field.width, 3))
+    result = output_array("out", out, (n_frames, field.height, field.width, 3))
     stack = _on_grid(field.grid, arr)
     render_projected(field, np.ascontiguousarray(_project(field, stack)),
                      lambda f0, f1: texel_powers(stack[f0:f1], field.grid),
                      batch=batch, counts=negatives, out=result.reshape(n_frames, -1, 3))
     return result
-
-
-def _output(out, shape: tuple[int, ...]) -> np.ndarray:
-    """A fresh float32 output, or the caller's (checked: shape, float32, C-contiguous, writeable)."""
-    if out is None:
-        return np.empty(shape, dtype=np.float32)
-    if not isinstance(out, np.ndarray) or out.shape != shape or out.dtype != np.float32 \
-            or not out.flags.c_contiguous or not out.flags.writeable:
-        got = f"{out.shape} {out.dtype}" if isinstance(out, np.ndarray) else type(out).__name__
-        raise InputError(f"out: expected a writeable C-contiguous float32 array of shape {shape}, "
-                         f"got {got}")
-    return out
 
 
 def render_projected(field: SmoothField, v: np.ndarray, texels: Callable[[int, int], np.ndarray],
@@ -277,7 +265,7 @@ def render_projected(field: SmoothField, v: np.ndarray, texels: Callable[[int, i
     n_pix = field.height * field.width
     if v.shape != (n_frames, 3, field.rank) or v.dtype != np.float32:
         raise InputError(f"v: expected (F, 3, {field.rank}) float32, got {v.shape} {v.dtype}")
-    out = _output(out, (n_frames, n_pix, 3))
+    out = output_array("out", out, (n_frames, n_pix, 3))
     bits = np.ascontiguousarray(field.coeffs).reshape(n_pix, 3 * field.rank).view(np.uint16)
     scale = np.ascontiguousarray(field.scale)
     sharp = field.sharp if field.sharp is not None and field.sharp.count else None
@@ -386,5 +374,5 @@ def render_smooth(field: SmoothField, light: np.ndarray, *, out: np.ndarray | No
     arr = check_array("light", light, ndim=3, last=3)
     if out is None:
         return render_smooth_batch(field, arr[None])[0]
-    render_smooth_batch(field, arr[None], out=_output(out, (field.height, field.width, 3))[None])
+    render_smooth_batch(field, arr[None], out=output_array("out", out, (field.height, field.width, 3))[None])
     return out
