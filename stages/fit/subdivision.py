@@ -23,6 +23,7 @@ from stages.fit.weighting import frame_weights as _frame_weights
 from stages.fit.weighting import weights_from_energy
 from stages.latlong import check_latlong_shape
 from stages.sat import corner_major_sat
+from stages.tables import MEMORY, TableSpace
 
 #: A rectangle sum whose magnitude is below this many ulps of the frame's largest
 #: SAT value is cancellation noise and counts as exactly 0 (an always-black rectangle
@@ -55,22 +56,35 @@ def _validation_order(n: int, fraction: float, seed: int) -> tuple[np.ndarray, n
     return order, np.array([0, n - n_val, n], dtype=np.int64)
 
 
-def prepare(sat_cm, observations, mask, params: FitParams, frame_weights=None) -> Problem:
-    """Validate the inputs of :func:`fit_tile` and lay them out for the kernels."""
+class PreparedLights(NamedTuple):
+    """What :func:`prepare` derives from the lights alone: the same for every tile of a fit
+    (:func:`prepare_lights`), so a tiled fit prepares it once."""
+
+    sat: np.ndarray        # (h+1, w+1, N, 3) float64 corner-major SAT
+    order: np.ndarray      # (N,) int64, training frames first
+    ranges: np.ndarray     # (3,) int64
+    fw: np.ndarray         # (N,) float64 row factors
+    thr: np.ndarray        # (N, 3) float64 cancellation thresholds
+    sat_fit: np.ndarray    # (h+1, w+1, 3, N) float64: sat * fw, frames in ``order``
+    thr_fit: np.ndarray    # (3, N) float64
+
+
+def prepare_lights(sat_cm, params: FitParams, frame_weights=None,
+                   space: TableSpace = MEMORY) -> PreparedLights:
+    """Validate the lights of :func:`fit_tile` and lay them out for the kernels.
+
+    Parameters
+    ----------
+    sat_cm : (h+1, w+1, N, 3) float64 corner-major SATs (:func:`stages.sat.corner_major_sat`).
+    params : FitParams
+    frame_weights : (N,) float64 >= 0, optional (default from ``params.frame_weighting``).
+    space : TableSpace, where the weighted, reordered copy ``sat_fit`` lives (as big as
+        the SATs: on disk in a fit from the training stack).
+    """
     sat = check_array("sat_cm", sat_cm, ndim=4, last=3)
     hp1, wp1, n, _ = sat.shape
     check_latlong_shape("sat_cm (map of h+1 x w+1 corners)", (hp1 - 1, wp1 - 1, 3))
     sat = np.ascontiguousarray(sat, dtype=np.float64)
-    obs = check_array("observations", observations, ndim=4, last=3, finite=True)
-    if obs.shape[0] != n:
-        raise InputError(f"observations: expected {n} frames to match sat_cm, got {obs.shape[0]}")
-    obs = np.ascontiguousarray(obs, dtype=np.float32)
-    th, tw = obs.shape[1:3]
-    if mask is None:
-        mask = np.ones((th, tw), dtype=bool)
-    mask = check_array("mask", mask, ndim=2)
-    if mask.shape != (th, tw) or mask.dtype != np.bool_:
-        raise InputError(f"mask: expected ({th}, {tw}) bool, got {mask.shape} {mask.dtype}")
     if frame_weights is None:
         fw = weights_from_energy(sat[-1, -1].mean(axis=-1), params.frame_weighting)
     else:
@@ -81,12 +95,34 @@ def prepare(sat_cm, observations, mask, params: FitParams, frame_weights=None) -
     thr = CANCELLATION_ULPS * np.finfo(np.float64).eps * peak
     order, ranges = _validation_order(n, params.validation_fraction, params.seed)
     fw_fit = fw[order]
-    sat_fit = np.empty((hp1, wp1, 3, n))
-    for r in range(hp1):        # row by row: no second full-size temporary
-        np.multiply(sat[r][:, order, :].transpose(0, 2, 1), fw_fit, out=sat_fit[r])
+    rows = (sat[r][:, order, :].transpose(0, 2, 1) * fw_fit for r in range(hp1))  # row by row
+    sat_fit = space.rows("sat_fit", rows, (hp1, wp1, 3, n), np.float64)
     thr_fit = np.ascontiguousarray((thr[order] * fw_fit[:, None]).T)
-    return Problem(sat, obs, np.ascontiguousarray(mask), order, ranges,
-                   np.ascontiguousarray(fw), np.ascontiguousarray(thr), sat_fit, thr_fit)
+    return PreparedLights(sat, order, ranges, np.ascontiguousarray(fw), np.ascontiguousarray(thr),
+                          sat_fit, thr_fit)
+
+
+def prepare(sat_cm, observations, mask, params: FitParams, frame_weights=None,
+            lights: PreparedLights | None = None) -> Problem:
+    """Validate the inputs of :func:`fit_tile` and lay them out for the kernels
+    (``lights``: :func:`prepare_lights` of ``sat_cm`` done already)."""
+    if lights is None:
+        lights = prepare_lights(sat_cm, params, frame_weights)
+    elif not isinstance(lights, PreparedLights):
+        raise InputError(f"lights: expected PreparedLights, got {type(lights).__name__}")
+    n = lights.sat.shape[2]
+    obs = check_array("observations", observations, ndim=4, last=3, finite=True)
+    if obs.shape[0] != n:
+        raise InputError(f"observations: expected {n} frames to match sat_cm, got {obs.shape[0]}")
+    obs = np.ascontiguousarray(obs, dtype=np.float32)
+    th, tw = obs.shape[1:3]
+    if mask is None:
+        mask = np.ones((th, tw), dtype=bool)
+    mask = check_array("mask", mask, ndim=2)
+    if mask.shape != (th, tw) or mask.dtype != np.bool_:
+        raise InputError(f"mask: expected ({th}, {tw}) bool, got {mask.shape} {mask.dtype}")
+    return Problem(lights.sat, obs, np.ascontiguousarray(mask), lights.order, lights.ranges,
+                   lights.fw, lights.thr, lights.sat_fit, lights.thr_fit)
 
 
 def _init_arrays(init: KernelField | None, th: int, tw: int, h: int, w: int, kernels: int):
@@ -119,9 +155,10 @@ def dense_to_field(prob: Problem, rects, weights, counts) -> KernelField:
                        np.ascontiguousarray(weights[keep], dtype=np.float32))
 
 
-def fit_tile(sat_cm: np.ndarray, observations: np.ndarray, mask: np.ndarray | None,
+def fit_tile(sat_cm: np.ndarray | None, observations: np.ndarray, mask: np.ndarray | None,
              params: FitParams, *, init: KernelField | None = None,
-             frame_weights: np.ndarray | None = None) -> TileFit:
+             frame_weights: np.ndarray | None = None,
+             lights: PreparedLights | None = None) -> TileFit:
     """Fit the kernels of one tile of pixels (paper §5.2, then §5.3 if enabled).
 
     Parameters
@@ -139,6 +176,9 @@ def fit_tile(sat_cm: np.ndarray, observations: np.ndarray, mask: np.ndarray | No
         re-solved on the given frames) and keep splitting while above tolerance.
     frame_weights : (N,) float64 >= 0, optional
         Row factors; default from ``params.frame_weighting`` and the SAT totals.
+    lights : PreparedLights, optional
+        :func:`prepare_lights` of the lights, done once for every tile of a fit (then
+        ``sat_cm`` and ``frame_weights`` are not used).
 
     Returns
     -------
@@ -148,7 +188,7 @@ def fit_tile(sat_cm: np.ndarray, observations: np.ndarray, mask: np.ndarray | No
     """
     if not isinstance(params, FitParams):
         raise InputError(f"params: expected FitParams, got {type(params).__name__}")
-    prob = prepare(sat_cm, observations, mask, params, frame_weights)
+    prob = prepare(sat_cm, observations, mask, params, frame_weights, lights)
     th, tw = prob.mask.shape
     rects, weights, counts, err = subdivide(prob, params, init)
     if params.spatial_correction:

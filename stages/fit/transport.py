@@ -18,8 +18,7 @@ import numpy as np
 from stages.errors import InputError, check_array
 from stages.field import KernelField, crop_field
 from stages.fit.params import FitParams
-from stages.fit.subdivision import fit_tile
-from stages.fit.weighting import weights_from_energy
+from stages.fit.subdivision import PreparedLights, fit_tile, prepare_lights
 from stages.tables import MEMORY, TableSpace, counted
 from stages.transport import TransportModel
 
@@ -34,16 +33,16 @@ class KernelShared:
     Attributes
     ----------
     params : FitParams
-    sat : (h+1, 2h+1, N, 3) float64 corner-major SATs of the training maps.
-    frame_weights : (N,) float64, the whole training set's row factors.
-    scored_sat : (h+1, 2h+1, F, 3) float64, the same of the scored maps.
+    lights : PreparedLights of the training maps: their corner-major SATs ``lights.sat``
+        ((h+1, 2h+1, N, 3) float64), the whole training set's row factors ``lights.fw``
+        and the weighted copy the kernels read, prepared once for every tile.
+    scored_sat : (h+1, 2h+1, F, 3) float64, the SATs of the scored maps.
     init : KernelField of the whole image or None: the previous field each tile starts
         from (progressive refinement).
     """
 
     params: FitParams
-    sat: np.ndarray
-    frame_weights: np.ndarray
+    lights: PreparedLights
     scored_sat: np.ndarray
     init: KernelField | None = None
 
@@ -73,23 +72,22 @@ class KernelTransport(TransportModel):
     def sky_tables(self, params: FitParams, train: Iterable[np.ndarray], n_train: int,
                    scored: Iterable[np.ndarray], n_scored: int, map_height: int,
                    groups: np.ndarray | None, space: TableSpace = MEMORY
-                   ) -> tuple[np.ndarray, np.ndarray]:
-        return (corner_major_sat_of(train, n_train, map_height, space, "sat"),
+                   ) -> tuple[PreparedLights, np.ndarray]:
+        sat = corner_major_sat_of(train, n_train, map_height, space, "sat")
+        return (prepare_lights(sat, params, space=space),
                 corner_major_sat_of(scored, n_scored, map_height, space, "scored_sat"))
 
-    def shared(self, params: FitParams, tables: tuple[np.ndarray, np.ndarray], image_sum: Any,
+    def shared(self, params: FitParams, tables: tuple[PreparedLights, np.ndarray], image_sum: Any,
                sample: np.ndarray | None, groups: np.ndarray | None,
                progress: Callable[[str], None] | None, init: KernelField | None = None
                ) -> KernelShared:
-        sat, scored = tables
-        weights = weights_from_energy(sat[-1, -1].mean(axis=-1), params.frame_weighting)
-        return KernelShared(params, sat, weights, scored, init)
+        lights, scored = tables
+        return KernelShared(params, lights, scored, init)
 
     def fit_tile(self, shared: KernelShared, observations: np.ndarray, mask: np.ndarray,
                  crop: tuple[int, int, int, int], window: tuple[int, int, int, int]) -> KernelTile:
         init = None if shared.init is None else crop_field(shared.init, *window)
-        fit = fit_tile(shared.sat, observations, mask, shared.params, init=init,
-                       frame_weights=shared.frame_weights)
+        fit = fit_tile(None, observations, mask, shared.params, init=init, lights=shared.lights)
         r0, r1, c0, c1 = crop
         field = fit.field
         if (r0, c0, r1, c1) != (0, 0, field.height, field.width):
@@ -97,7 +95,7 @@ class KernelTransport(TransportModel):
         return KernelTile(field, np.asarray(fit.error[r0:r1, c0:c1], np.float32))
 
     def render_tile(self, shared: KernelShared, result: KernelTile, scored: bool) -> np.ndarray:
-        return render_corner_major(result.field, shared.scored_sat if scored else shared.sat)
+        return render_corner_major(result.field, shared.scored_sat if scored else shared.lights.sat)
 
     def write_tile(self, store, key: tuple[int, int], result: KernelTile) -> None:
         store.write_tile(key, result.field, result.error)
