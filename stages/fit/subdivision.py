@@ -84,7 +84,10 @@ def prepare_lights(sat_cm, params: FitParams, frame_weights=None,
     sat = check_array("sat_cm", sat_cm, ndim=4, last=3)
     hp1, wp1, n, _ = sat.shape
     check_latlong_shape("sat_cm (map of h+1 x w+1 corners)", (hp1 - 1, wp1 - 1, 3))
-    sat = np.ascontiguousarray(sat, dtype=np.float64)
+    if isinstance(sat_cm, np.ndarray) and sat_cm.dtype == np.float64 and sat_cm.flags.c_contiguous:
+        sat = sat_cm  # itself, not a view: a table mapped from disk pickles as its path
+    else:
+        sat = np.ascontiguousarray(sat, dtype=np.float64)
     if frame_weights is None:
         fw = weights_from_energy(sat[-1, -1].mean(axis=-1), params.frame_weighting)
     else:
