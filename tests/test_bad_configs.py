@@ -124,8 +124,14 @@ def _children(pid: int) -> list[str]:
 
 def test_ctrl_c_while_the_background_compile_starts_prints_no_traceback(tmp_path):
     """A terminal's Ctrl-C goes to the whole foreground process group: sent the moment the
-    background compile's child exists (it is still importing numba), only one line is printed."""
-    (tmp_path / "inbox").mkdir()
+    background compile's child exists (it is still importing numba), only one line is printed.
+    The inbox holds files that are not images, so the run is still ingesting (rejecting them
+    one by one) when the signal arrives, however fast the machine: an empty inbox's run can
+    end before it."""
+    city = tmp_path / "inbox" / "city"
+    city.mkdir(parents=True)
+    for i in range(2000):
+        (city / f"junk{i:04d}.exr").write_bytes(b"not an image")
     cfg = _site(tmp_path)
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "run", str(cfg), "--no-progress"],
