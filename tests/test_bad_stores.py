@@ -291,6 +291,10 @@ def test_a_store_changed_in_place_is_not_skipped_as_unchanged(tmp_path, inbox, c
     assert _run(config, "--to", "render") == 1
     err = capsys.readouterr().err
     assert f"{store} changed since the fit stage wrote it" in err
+    assert _run(config, "--only", "export", "--force") == 0  # its report reads the store too
+    with Catalog.open(tmp_path / "work" / "catalog.sqlite") as cat:
+        report = cat.stage_record("export", "report")
+    assert report.status == "failed" and "changed since the fit stage wrote it" in report.reason
     assert _run(config, "--to", "render", "--force") == 1  # a forced fit would resume from it
     assert _run(config, "--only", "render", "--force") == 0  # render checks before loading:
     with Catalog.open(tmp_path / "work" / "catalog.sqlite") as cat:  # its item fails, the batch goes on

@@ -122,10 +122,26 @@ class RunContext:
     background_warm_up: Any = None
     stage: str | None = None
     params: StageParams | None = None  # built from config when not given (a stage's copy shares it)
+    #: (path, digest) of the output folders checked against the catalog in this run
+    verified: set = field(default_factory=set)
 
     def __post_init__(self) -> None:
         if self.params is None:
             self.params = StageParams.of(self.config)
+
+    def verify_output(self, stage: str, rec: StageRecord) -> None:
+        """:func:`check_output` of a record, once per run for each folder and digest."""
+        key = (rec.output_path, rec.output_hash)
+        if key not in self.verified:
+            check_output(stage, rec)
+            self.verified.add(key)
+
+    def verify_field(self) -> None:
+        """Refuse the fit stage's field store when it changed since the fit wrote it (the
+        render and export stages read it; a run of only those stages checks it here)."""
+        rec = self.catalog.stage_record("fit", "field")
+        if rec is not None:
+            self.verify_output("fit", rec)
 
     def fit_kernels_ready(self) -> None:
         """Wait for the background compile of the kernel fit, if one is running."""
@@ -232,7 +248,7 @@ def is_unchanged(ctx: RunContext, stage: str, item: WorkItem, params_hash: str) 
     """
     prev = ctx.catalog.stage_record(stage, item.key)
     if prev is not None:
-        check_output(stage, prev)
+        ctx.verify_output(stage, prev)
     if ctx.force:
         return False
     if prev is None or prev.input_hash != item.input_hash or prev.params_hash != params_hash:

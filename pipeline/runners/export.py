@@ -132,6 +132,7 @@ def _fit_mask_of_latest(ctx: RunContext, shape: tuple[int, int]) -> np.ndarray:
     latest = ctx.catalog.latest_field()
     if latest is None:
         return np.ones(shape, dtype=bool)
+    ctx.verify_field()
     covered = FieldStore.open(latest.path).covered()
     return covered if covered.shape == shape and covered.any() else np.ones(shape, dtype=bool)
 
@@ -229,6 +230,7 @@ def _study(ctx: RunContext, latest, pairs, lights: np.ndarray, images: np.ndarra
 
 
 def _report(ctx: RunContext, exports: dict) -> ItemResult:
+    ctx.verify_field()  # the report reads the store: refused when it changed since the fit
     facts = _catalog_facts(ctx)
     latest = ctx.catalog.latest_field()
     field, _ = load_field(latest.path)
