@@ -134,9 +134,12 @@ def test_ctrl_c_while_the_background_compile_starts_prints_no_traceback(tmp_path
         (city / f"junk{i:04d}.exr").write_bytes(b"not an image")
     cfg = _site(tmp_path)
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    # as from a terminal: SIGINT at its default even when this test runs where it is ignored
+    # (a non-interactive shell's background job), which the child would otherwise inherit
     proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "run", str(cfg), "--no-progress"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=env, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 60
     while not _children(proc.pid) and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
