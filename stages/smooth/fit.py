@@ -23,9 +23,9 @@ from stages.smooth.grid import CellGrid, cell_grid, cell_integrals
 from stages.smooth.model import (SmoothBasis, SmoothField, fit_basis, fold_labels, image_gram,
                                  pixel_coefficients)
 from stages.smooth.params import SmoothParams
-from stages.tables import MEMORY, TableSpace
 from stages.smooth.sharp import (CUT_SAMPLE, SharpPixels, TrainingTexels, concatenate_sharp,
                                  no_sharp_pixels, refine_sharp, sharp_cut, training_texels)
+from stages.tables import MEMORY, TableSpace, counted
 
 
 @dataclass(frozen=True)
@@ -84,16 +84,11 @@ def sky_tables(lights: Iterable[np.ndarray], n: int, map_height: int, params: Sm
     """
     grid = cell_grid(map_height, params)
     cells = np.empty((n, grid.n_cells, 3))
-    count = 0
 
     def checked() -> Iterator[np.ndarray]:
-        nonlocal count
-        for i, light in enumerate(lights):
-            if i >= n:
-                raise InputError(f"lights: more than the {n} maps expected")
+        for i, light in enumerate(counted(lights, n, (map_height, 2 * map_height, 3), "lights")):
             light = check_array(f"lights[{i}]", light, ndim=3, last=3, finite=True)
             cells[i] = cell_integrals(light[None], grid)[0]
-            count += 1
             yield light
 
     texels = None
@@ -102,8 +97,6 @@ def sky_tables(lights: Iterable[np.ndarray], n: int, map_height: int, params: Sm
     else:
         for _ in checked():
             pass
-    if count != n:
-        raise InputError(f"lights: {count} maps, expected {n}")
     return SkyTables(grid, cells, texels)
 
 
