@@ -58,24 +58,23 @@ from typing import Any
 import numpy as np
 
 from pipeline.atomic import atomic_directory, atomic_write_bytes, atomic_write_text
-from pipeline.bounded import NpzDeclared, parse_json, read_json, read_npz
+from pipeline.bounded import NpzDeclared, read_json, read_npz
 from pipeline.digests import text_digest
 from pipeline.errors import FieldFormatError
 from pipeline.jsonable import jsonable
 from stages.errors import InputError
-from stages.field import KernelField, assemble_tiles, crop_field
-from stages.smooth import CellGrid, SharpPixels, SmoothBasis, SmoothField, assemble_field
-from stages.smooth.sharp import check_sharp
+from stages.field import KernelField, crop_field
+from stages.fit.transport import KernelTile, KernelTransport
+from stages.transport import MODEL_NAMES, ArraySpec, TileLayout, model_named
 
 log = logging.getLogger(__name__)
 
 FORMAT_NAME = "relume-field"
 FORMAT_VERSION = 3
 HEADER_NAME = "header.json"
-BASIS_NAME = "basis.npz"
 TILE_DIR = "tiles"
-#: Models a store can hold: the paper's per-pixel kernels, or the shared smooth transport.
-MODELS = ("kernels", "smooth")
+#: The model of a format version 1 store (its header names none).
+VERSION_1_MODEL = KernelTransport.name
 LATLONG_CONVENTION = (
     "openexr-latlong: width = 2 x height; top row +y (zenith), bottom row -y; image centre +z; "
     "longitude atan2(x, z) decreases left to right; pixel (col, row) centre at "
@@ -85,13 +84,12 @@ WEIGHT_DTYPES = ("float32", "float16")
 TILE_FILE = "t{row:04d}_{col:04d}.npz"
 #: Limits on what a store may make relume read: the header's bytes and JSON nesting, an
 #: image's or map's side, the tiles of one store, an ``.npz`` file's bytes (on disk and
-#: decompressed), the training frames a basis holds.
+#: decompressed) (a model's codec bounds what its own arrays may hold).
 MAX_HEADER_BYTES = 16 << 20
 MAX_HEADER_DEPTH = 16
 MAX_SIDE = 1 << 16
 MAX_TILES = 1 << 20
 MAX_NPZ_BYTES = 1 << 30
-MAX_FRAMES = 1 << 20
 #: The entries of ``header.json`` and of its sections; any other is refused.
 HEADER_KEYS = frozenset({"format", "version", "model", "image", "latlong", "tiles", "weights_dtype",
                          "fit_params", "provenance", "fingerprint"})
@@ -134,7 +132,7 @@ class FieldMeta:
     provenance: dict[str, Any] = dc_field(default_factory=dict)
     convention: str = LATLONG_CONVENTION
     format_version: int = FORMAT_VERSION
-    model: str = "kernels"
+    model: str = VERSION_1_MODEL
 
     def __post_init__(self) -> None:
         for name in ("height", "width", "map_height", "tile_height", "tile_width"):
@@ -144,8 +142,8 @@ class FieldMeta:
             raise InputError(f"FieldMeta: map {self.map_width}x{self.map_height} is not 2:1")
         if self.halo < 0:
             raise InputError(f"FieldMeta.halo: expected >= 0, got {self.halo}")
-        if self.model not in MODELS:
-            raise InputError(f"FieldMeta.model: expected one of {MODELS}, got {self.model!r}")
+        if self.model not in MODEL_NAMES:
+            raise InputError(f"FieldMeta.model: expected one of {MODEL_NAMES}, got {self.model!r}")
         if self.weights_dtype not in WEIGHT_DTYPES:
             raise InputError(f"FieldMeta.weights_dtype: expected one of {WEIGHT_DTYPES}, "
                              f"got {self.weights_dtype!r}")
@@ -170,7 +168,7 @@ class FieldMeta:
             "input_hashes": self.provenance.get("input_hashes", {}),
             "convention": self.convention,
         }
-        if self.model != "kernels":  # absent for kernels, so version-1 fingerprints still verify
+        if self.model != VERSION_1_MODEL:  # absent there, so version-1 fingerprints still verify
             key["model"] = self.model
         return text_digest(json.dumps(jsonable(key), sort_keys=True, separators=(",", ":")))
 
@@ -178,7 +176,7 @@ class FieldMeta:
 def new_meta(height: int, width: int, map_height: int, map_width: int, *,
              tile: tuple[int, int] | None = None, halo: int = 0, weights_dtype: str = "float32",
              fit_params: Any = None, input_hashes: dict[str, str] | None = None,
-             provenance: dict[str, Any] | None = None, model: str = "kernels") -> FieldMeta:
+             provenance: dict[str, Any] | None = None, model: str = VERSION_1_MODEL) -> FieldMeta:
     """A :class:`FieldMeta` with provenance filled in (code version, creation time).
 
     Parameters
@@ -323,7 +321,7 @@ def _header_int(hpath: Path, doc: dict[str, Any], section: str, key: str, low: i
 def _header_meta(hpath: Path, doc: dict[str, Any], version: int) -> FieldMeta:
     """The :class:`FieldMeta` of a header whose keys are checked."""
     texts = {"weights_dtype": doc["weights_dtype"], "convention": doc["latlong"]["convention"],
-             "model": doc.get("model", "kernels")}
+             "model": doc.get("model", VERSION_1_MODEL)}
     wrong = [k for k, v in texts.items() if not isinstance(v, str)]
     if wrong:
         raise FieldFormatError(f"{hpath}: {', '.join(wrong)} must be text")
@@ -366,22 +364,6 @@ def _diff_meta(a: FieldMeta, b: FieldMeta) -> list[str]:
 
 # --------------------------------------------------------------------------- store
 
-def _cv_curve(path: Path, text: str) -> dict[float, float]:
-    """The cross-validation curve from its JSON text (JSON keys are strings): finite errors
-    by lambda (none for a fixed lambda)."""
-    curve = parse_json(text, 1, FieldFormatError, f"{path}: cv_curve")
-    try:
-        out = {float(k): float(v) for k, v in curve.items()}
-    except (AttributeError, TypeError, ValueError):
-        out = None
-    if out is None or not np.isfinite([*out, *out.values()]).all():
-        raise FieldFormatError(f"{path}: cv_curve {text[:60]!r} is no map of lambdas to finite errors")
-    return out
-
-
-#: What an array of a store's ``.npz`` file must be: its dtype names ("str": any text) and
-#: its shape, each axis a size or a letter (the same letter is the same size in one file).
-ArraySpec = tuple[tuple[str, ...], tuple[int | str, ...]]
 _HEAD: dict[str, ArraySpec] = {"format_version": (("int64",), ()), "fingerprint": (("str",), ())}
 
 
@@ -428,15 +410,6 @@ def _check_error(path: Path, error: np.ndarray) -> None:
                                "errors >= 0, or all NaN when unknown)")
 
 
-def _check_offsets(path: Path, offsets: np.ndarray, kernels: int | None = None) -> None:
-    """CSR offsets: from 0, never decreasing, ending at ``kernels`` (when known)."""
-    end = int(offsets[-1]) if kernels is None else kernels
-    if offsets[0] != 0 or offsets[-1] != end or (np.diff(offsets) < 0).any():
-        raise FieldFormatError(f"{path}: offsets must rise monotonically from 0 to the {end} kernels "
-                               f"(got {offsets[0]} .. {offsets[-1]}, "
-                               f"{int((np.diff(offsets) < 0).sum())} decreasing)")
-
-
 class FieldStore:
     """A field store on disk, written and read tile by tile.
 
@@ -446,6 +419,7 @@ class FieldStore:
     def __init__(self, path: Path, meta: FieldMeta) -> None:
         self.path = Path(path)
         self.meta = meta
+        self.model = model_named(meta.model)
         self._fingerprint = meta.fingerprint()
 
     # ---- opening
@@ -507,67 +481,47 @@ class FieldStore:
         """File of tile ``key``."""
         return self.path / TILE_DIR / TILE_FILE.format(row=key[0], col=key[1])
 
-    # ---- tiles
-    def write_tile(self, key: TileKey, tile_field: KernelField, error: np.ndarray) -> Path:
-        """Write one tile atomically.
-
-        Parameters
-        ----------
-        key : (i, j) tile key.
-        tile_field : KernelField of exactly the tile's pixels, on the store's map size.
-        error : (th, tw) per-pixel fit error (stored float32).
-        """
-        r0, r1, c0, c1 = self.bounds(key)
-        th, tw = r1 - r0, c1 - c0
-        if (tile_field.height, tile_field.width) != (th, tw):
-            raise InputError(f"tile {key}: field of {tile_field.height}x{tile_field.width} pixels, "
-                             f"expected {th}x{tw}")
-        if (tile_field.map_height, tile_field.map_width) != (self.meta.map_height, self.meta.map_width):
-            raise InputError(f"tile {key}: map {tile_field.map_width}x{tile_field.map_height}, expected "
-                             f"{self.meta.map_width}x{self.meta.map_height}")
-        err = np.asarray(error, dtype=np.float32)
-        if err.shape != (th, tw):
-            raise InputError(f"tile {key}: error of shape {err.shape}, expected {(th, tw)}")
-        w = tile_field.weights
-        if w.size and not (np.isfinite(w).all() and (w >= 0).all()):
-            raise InputError(f"tile {key}: weights must be finite and non-negative")
-        arrays = {
-            "format_version": np.int64(FORMAT_VERSION),
-            "fingerprint": np.array(self._fingerprint),
-            "bounds": np.array([r0, r1, c0, c1], dtype=np.int64),
-            "offsets": tile_field.offsets,
-            "rects": tile_field.rects,
-            "error": err,
-        }
-        if self.meta.weights_dtype == "float16":
-            scale = np.float32(w.max()) if w.size and w.max() > 0 else np.float32(1)
-            arrays["weights"] = (w / scale).astype(np.float16)
-            arrays["weight_scale"] = scale
+    # ---- tiles, through the model's codec
+    def layout(self, key: TileKey | None = None) -> TileLayout:
+        """The :class:`~stages.transport.TileLayout` of tile ``key`` (None: the whole image)."""
+        if key is None:
+            height, width = self.meta.height, self.meta.width
         else:
-            arrays["weights"] = w
+            r0, r1, c0, c1 = self.bounds(key)
+            height, width = r1 - r0, c1 - c0
+        return TileLayout(height, width, self.meta.map_height, self.meta.map_width,
+                          self.meta.format_version, self.meta.weights_dtype)
+
+    def write_tile(self, key: TileKey, result: Any) -> Path:
+        """Write one tile's result (what the model's ``fit_tile`` returned) atomically.
+
+        Raises
+        ------
+        InputError
+            A result that does not fit the tile, naming it (nothing is written).
+        """
+        layout = self.layout(key)
+        error = np.asarray(result.error, dtype=np.float32)
+        try:
+            if error.shape != (layout.height, layout.width):
+                raise InputError(f"error of shape {error.shape}, expected "
+                                 f"{(layout.height, layout.width)}")
+            arrays = self.model.encode_tile(result, layout)
+        except InputError as exc:
+            raise InputError(f"tile {key}: {exc}") from None
+        arrays = {"format_version": np.int64(FORMAT_VERSION), "fingerprint": np.array(self._fingerprint),
+                  "bounds": np.array(self.bounds(key), dtype=np.int64), "error": error, **arrays}
         buffer = io.BytesIO()
         np.savez(buffer, **arrays)
         return atomic_write_bytes(self.tile_path(key), buffer.getvalue())
 
     def _tile_spec(self, key: TileKey) -> tuple[dict[str, ArraySpec], dict[str, int]]:
-        """The arrays tile ``key`` must hold (this store's model, version and weights dtype),
-        and the bounds of their free sizes."""
-        r0, r1, c0, c1 = self.bounds(key)
-        th, tw = r1 - r0, c1 - c0
-        n, texels = th * tw, self.meta.map_height * self.meta.map_width
-        spec = {**_HEAD, "bounds": (("int64",), (4,)), "error": (("float32",), (th, tw))}
-        if self.meta.model == "kernels":
-            spec.update(offsets=(("int64",), (n + 1,)), rects=(("int32",), ("M", 4)),
-                        weights=((self.meta.weights_dtype,), ("M", 3)))
-            if self.meta.weights_dtype == "float16":
-                spec["weight_scale"] = (("float32",), ())
-            return spec, {"M": n * texels}
-        spec.update(coeffs=(("float16",), (n, 3, "r")), scale=(("float32",), (n,)))
-        if self.meta.format_version >= 3:
-            spec.update(sharp_pixels=(("int64",), ("k",)), sharp_origin=(("int32",), ("k", 2)),
-                        sharp_weights=(("float32",), ("k", 3, "w2")), sharp_gain=(("float32",), ("k", 3)),
-                        sharp_window=(("int64",), ()))
-        return spec, {"r": texels, "k": n, "w2": texels}
+        """The arrays tile ``key`` must hold (the store's own and the model's), and the
+        bounds of their free sizes."""
+        layout = self.layout(key)
+        spec, limits = self.model.tile_spec(layout)
+        return {**_HEAD, "bounds": (("int64",), (4,)),
+                "error": (("float32",), (layout.height, layout.width)), **spec}, limits
 
     def _tile_arrays(self, key: TileKey, names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
         """Arrays of tile ``key`` (all, or ``names``), checked against :meth:`_tile_spec` before
@@ -588,8 +542,8 @@ class FieldStore:
                                    f"relume reads 1 .. {FORMAT_VERSION}; upgrade relume")
         return data
 
-    def read_tile(self, key: TileKey) -> tuple[KernelField, np.ndarray]:
-        """Read and check one tile: ``(KernelField of the tile, (th, tw) float32 error)``.
+    def read_tile(self, key: TileKey) -> Any:
+        """Read and check one tile: the model's result for it (as ``fit_tile`` returned it).
 
         Raises
         ------
@@ -597,32 +551,13 @@ class FieldStore:
             If the file is missing, not a regular file inside the store, truncated, holds
             other arrays or values than the header announces, or needs pickle.
         """
-        self._check_model("kernels")
         path = self.tile_path(key)
-        r0, r1, c0, c1 = self.bounds(key)
         data = self._tile_arrays(key)
-        weights = data["weights"]
-        if self.meta.weights_dtype == "float16":
-            scale = data["weight_scale"]
-            if not (np.isfinite(scale) and scale > 0):
-                raise FieldFormatError(f"{path}: weight_scale {scale}, expected a finite number > 0")
-            weights = weights.astype(np.float32) * scale
-        if not (np.isfinite(weights).all() and (weights >= 0).all()):
-            raise FieldFormatError(f"{path}: weights must be finite and non-negative")
-        rects = data["rects"]
-        mh, mw = self.meta.map_height, self.meta.map_width
-        if rects.size and ((rects[:, 0] < 0).any() or (rects[:, 1] > mh).any() or (rects[:, 2] < 0).any()
-                           or (rects[:, 3] > mw).any() or (rects[:, 1] <= rects[:, 0]).any()
-                           or (rects[:, 3] <= rects[:, 2]).any()):
-            raise FieldFormatError(f"{path}: rectangles outside the {mw}x{mh} map or empty")
-        _check_offsets(path, data["offsets"], len(rects))
         _check_error(path, data["error"])
         try:
-            tf = KernelField(height=r1 - r0, width=c1 - c0, map_height=mh, map_width=mw,
-                             offsets=data["offsets"], rects=rects, weights=weights)
+            return self.model.decode_tile(data, self.layout(key))
         except InputError as exc:
             raise FieldFormatError(f"{path}: {exc}") from None
-        return tf, data["error"]
 
     def done_tiles(self) -> set[TileKey]:
         """Keys of the tiles whose file exists and matches the header.
@@ -648,35 +583,40 @@ class FieldStore:
         done = self.done_tiles()
         return [k for k in self.keys() if k not in done]
 
-    def assemble(self) -> KernelField | SmoothField:
-        """The whole field from every tile (each read and checked): a :class:`KernelField`
-        for ``model: kernels``, a :class:`~stages.smooth.SmoothField` for ``smooth``.
+    def sizes(self) -> np.ndarray:
+        """(height, width) int64: how much of the field each pixel holds (kernels, or 1 for a
+        modelled pixel), read from each tile's small arrays only; 0 where none."""
+        out = np.zeros((self.meta.height, self.meta.width), dtype=np.int64)
+        for key in self.keys():
+            r0, r1, c0, c1 = self.bounds(key)
+            data = self._tile_arrays(key, self.model.size_arrays)
+            try:
+                sizes = self.model.pixel_sizes(data, self.layout(key))
+            except InputError as exc:
+                raise FieldFormatError(f"{self.tile_path(key)}: {exc}") from None
+            out[r0:r1, c0:c1] = sizes.reshape(r1 - r0, c1 - c0)
+        return out
+
+    def covered(self) -> np.ndarray:
+        """(height, width) bool: pixels the field models (:meth:`sizes` > 0)."""
+        return self.sizes() > 0
+
+    def assemble(self) -> Any:
+        """The whole field from every tile (each read and checked): a
+        :class:`~stages.field.KernelField` or a :class:`~stages.smooth.SmoothField`, as the
+        store's model assembles it.
 
         Raises
         ------
         FieldFormatError
             If a tile is missing or corrupt (naming the file).
         """
-        if self.meta.model == "smooth":
-            return self._assemble_smooth()
-        # two passes: kernel counts from the (small) offsets arrays, then one tile at a
-        # time into the result, so memory holds the field once, not twice
-        counts = np.zeros((self.meta.height, self.meta.width), dtype=np.int64)
-        for key in self.keys():
-            r0, r1, c0, c1 = self.bounds(key)
-            offsets = self._tile_arrays(key, ("offsets",))["offsets"]
-            _check_offsets(self.tile_path(key), offsets)
-            counts[r0:r1, c0:c1] = np.diff(offsets).reshape(r1 - r0, c1 - c0)
-
-        def tiles():
-            for key in self.keys():
-                r0, _, c0, _ = self.bounds(key)
-                yield (r0, c0), self.read_tile(key)[0]
-
+        shared = self.read_shared() if self.model.shared_file else None
+        sizes = self.sizes()
+        tiles = ((self.bounds(key), self.read_tile(key)) for key in self.keys())
         try:
-            return assemble_tiles(self.meta.height, self.meta.width, self.meta.map_height,
-                                  self.meta.map_width, tiles(), counts=counts)
-        except InputError as exc:  # a tile changed between the passes, or negative counts
+            return self.model.assemble(self.layout(), shared, sizes, tiles)
+        except InputError as exc:  # tiles that disagree with each other or with the sizes
             raise FieldFormatError(f"{self.path}: tiles inconsistent ({exc})") from None
 
     def assemble_error(self) -> np.ndarray:
@@ -684,182 +624,53 @@ class FieldStore:
         out = np.empty((self.meta.height, self.meta.width), dtype=np.float32)
         for key in self.keys():
             r0, r1, c0, c1 = self.bounds(key)
-            out[r0:r1, c0:c1] = (self.read_tile(key)[-1] if self.meta.model == "kernels"
-                                 else self.read_smooth_tile(key)[2])
+            out[r0:r1, c0:c1] = self.read_tile(key).error
         return out
 
-    # ---- the smooth model's shared basis and coefficient tiles
-    def _check_model(self, model: str) -> None:
-        if self.meta.model != model:
-            raise FieldFormatError(f"{self.path}: holds a {self.meta.model!r} field, not {model!r}")
+    # ---- the shared part of a model that has one (the smooth model's basis)
+    def _shared_path(self) -> Path:
+        if self.model.shared_file is None:
+            raise FieldFormatError(f"{self.path}: a {self.meta.model!r} field has no shared part")
+        return self.path / self.model.shared_file
 
-    def write_basis(self, basis: SmoothBasis) -> Path:
-        """Write the smooth model's shared part (``basis.npz``) atomically."""
-        self._check_model("smooth")
-        g = basis.grid
-        if (g.map_height, g.map_width) != (self.meta.map_height, self.meta.map_width):
-            raise InputError(f"basis: cell grid over a {g.map_width}x{g.map_height} map, the store's "
-                             f"map is {self.meta.map_width}x{self.meta.map_height}")
+    def write_shared(self, part: Any) -> Path:
+        """Write the model's shared part (what its ``decode_shared`` reads back) atomically."""
+        path = self._shared_path()
         arrays = {"format_version": np.int64(FORMAT_VERSION), "fingerprint": np.array(self._fingerprint),
-                  "row_edges": np.asarray(g.row_edges, np.int64),
-                  "col_edges": np.asarray(g.col_edges, np.int64),
-                  "basis": np.asarray(basis.basis, np.float32),
-                  "projector": np.asarray(basis.projector, np.float64),
-                  "component_energy": np.asarray(basis.component_energy, np.float64),
-                  "frame_weights": np.asarray(basis.frame_weights, np.float64),
-                  "lam": np.float64(basis.lam), "sharp_cut": np.float64(basis.sharp_cut),
-                  "cv_curve": np.array(json.dumps(jsonable(basis.cv_curve)))}
+                  **self.model.encode_shared(part, self.layout())}
         buffer = io.BytesIO()
         np.savez(buffer, **arrays)
-        return atomic_write_bytes(self.path / BASIS_NAME, buffer.getvalue())
+        return atomic_write_bytes(path, buffer.getvalue())
 
-    def _basis_arrays(self, names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
-        """Arrays of ``basis.npz`` (all, or ``names``), checked against what the header implies
-        before they are read, and its fingerprint against the header's."""
-        self._check_model("smooth")
-        path = self.path / BASIS_NAME
+    def _shared_arrays(self, names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """Arrays of the shared part's file (all, or ``names``), checked against the model's
+        spec before they are read, and its fingerprint against the header's."""
+        path = self._shared_path()
         if not (path.exists() or path.is_symlink()):
             raise FieldFormatError(f"{path}: missing (fit not finished? resume it)")
-        mh, mw = self.meta.map_height, self.meta.map_width
-        spec = {**_HEAD, "row_edges": (("int64",), ("rows",)), "col_edges": (("int64",), ("cols",)),
-                "basis": (("float32",), ("cells", "r")), "projector": (("float64",), (3, "r", "N")),
-                "component_energy": (("float64",), ("r",)), "frame_weights": (("float64",), ("N",)),
-                "lam": (("float64",), ()), "cv_curve": (("str",), ())}
-        if self.meta.format_version >= 3:
-            spec["sharp_cut"] = (("float64",), ())
-        limits = {"rows": mh + 1, "cols": mw + 1, "cells": mh * mw, "r": mh * mw, "N": MAX_FRAMES}
-        data = _read_arrays(self.path, path, spec, limits, names)
+        spec, limits = self.model.shared_spec(self.layout())
+        data = _read_arrays(self.path, path, {**_HEAD, **spec}, limits, names)
         if str(data["fingerprint"]) != self._fingerprint:
             raise FieldFormatError(f"{path}: belongs to another fit (fingerprint differs from "
                                    f"{self.path / HEADER_NAME})")
         return data
 
-    def has_basis(self) -> bool:
-        """True when ``basis.npz`` exists, is well formed and belongs to this fit."""
+    def has_shared(self) -> bool:
+        """True when the shared part's file exists, is well formed and belongs to this fit."""
         try:
-            self._basis_arrays(("fingerprint",))
+            self._shared_arrays(("fingerprint",))
         except FieldFormatError:
             return False
         return True
 
-    def read_basis(self) -> SmoothBasis:
-        """The smooth model's shared part, checked against the header: a cell grid on the
-        map, finite arrays of matching sizes."""
-        path = self.path / BASIS_NAME
-        d = self._basis_arrays()
-        rows, cols = d["row_edges"], d["col_edges"]
-        for edges, end in ((rows, self.meta.map_height), (cols, self.meta.map_width)):
-            if len(edges) < 2 or edges[0] != 0 or edges[-1] > end or (np.diff(edges) <= 0).any():
-                raise FieldFormatError(f"{path}: cell edges {edges.tolist()} do not rise from 0 "
-                                       f"within the map's {end}")
-        if d["basis"].shape[0] != (len(rows) - 1) * (len(cols) - 1):
-            raise FieldFormatError(f"{path}: basis of {d['basis'].shape[0]} cells, the grid has "
-                                   f"{(len(rows) - 1) * (len(cols) - 1)}")
-        arrays = ("basis", "projector", "component_energy", "frame_weights", "lam")
-        bad = [n for n in arrays if not np.isfinite(d[n]).all()]
-        cut = float(d["sharp_cut"]) if "sharp_cut" in d else float("inf")
-        if bad or np.isnan(cut) or cut < 0:
-            raise FieldFormatError(f"{path}: non-finite {bad} or sharp_cut {cut} (expected >= 0)")
-        grid = CellGrid(map_height=self.meta.map_height, map_width=self.meta.map_width,
-                        row_edges=rows, col_edges=cols)
-        return SmoothBasis(grid=grid, basis=d["basis"], projector=d["projector"], lam=float(d["lam"]),
-                           cv_curve=_cv_curve(path, str(d["cv_curve"])),
-                           component_energy=d["component_energy"], frame_weights=d["frame_weights"],
-                           sharp_cut=cut)
-
-    def write_smooth_tile(self, key: TileKey, coeffs: np.ndarray, scale: np.ndarray,
-                          error: np.ndarray, sharp: SharpPixels) -> Path:
-        """Write one tile of smooth-model coefficients atomically.
-
-        Parameters
-        ----------
-        key : (i, j) tile key.
-        coeffs : (th*tw, 3, r) float16, per pixel and channel the coefficients on the basis.
-        scale : (th*tw,) float32, per-pixel scale (coefficient = coeffs * scale).
-        error : (th, tw) per-pixel fit error (stored float32).
-        sharp : SharpPixels of the tile, tile-local indices.
-        """
-        self._check_model("smooth")
-        r0, r1, c0, c1 = self.bounds(key)
-        n = (r1 - r0) * (c1 - c0)
-        if coeffs.ndim != 3 or coeffs.shape[:2] != (n, 3) or coeffs.dtype != np.float16:
-            raise InputError(f"tile {key}: coeffs {coeffs.shape} {coeffs.dtype}, expected ({n}, 3, r) "
-                             "float16")
-        if scale.shape != (n,) or scale.dtype != np.float32 or not np.isfinite(scale).all():
-            raise InputError(f"tile {key}: scale {scale.shape} {scale.dtype}, expected ({n},) finite "
-                             "float32")
-        err = np.asarray(error, dtype=np.float32)
-        if err.shape != (r1 - r0, c1 - c0):
-            raise InputError(f"tile {key}: error of shape {err.shape}, expected {(r1 - r0, c1 - c0)}")
-        if not isinstance(sharp, SharpPixels) or (sharp.count and sharp.pixels.max() >= n):
-            raise InputError(f"tile {key}: sharp pixels must be SharpPixels with tile-local indices "
-                             f"below {n}")
-        arrays = {"format_version": np.int64(FORMAT_VERSION), "fingerprint": np.array(self._fingerprint),
-                  "bounds": np.array([r0, r1, c0, c1], dtype=np.int64), "coeffs": coeffs,
-                  "scale": scale, "error": err, "sharp_pixels": sharp.pixels,
-                  "sharp_origin": sharp.origin, "sharp_weights": sharp.weights,
-                  "sharp_gain": sharp.gain, "sharp_window": np.int64(sharp.window)}
-        buffer = io.BytesIO()
-        np.savez(buffer, **arrays)
-        return atomic_write_bytes(self.tile_path(key), buffer.getvalue())
-
-    def read_smooth_tile(self, key: TileKey
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, SharpPixels]:
-        """``(coeffs (th*tw, 3, r) float16, scale (th*tw,) float32, error (th, tw) float32,
-        sharp pixels (tile-local indices; none in a version 2 tile))``."""
-        self._check_model("smooth")
-        path = self.tile_path(key)
-        data = self._tile_arrays(key)
-        coeffs, scale, error = data["coeffs"], data["scale"], data["error"]
-        if not (np.isfinite(coeffs).all() and np.isfinite(scale).all()):
-            raise FieldFormatError(f"{path}: non-finite coefficients or scale")
-        _check_error(path, error)
-        return coeffs, scale, error, _tile_sharp(path, data, len(scale), self.meta.map_height,
-                                                 self.meta.map_width)
-
-    def _assemble_smooth(self) -> SmoothField:
-        basis = self.read_basis()
-        r = basis.basis.shape[1]
-        n = self.meta.height * self.meta.width
-        coeffs = np.zeros((n, 3, r), dtype=np.float16)
-        scale = np.zeros(n, dtype=np.float32)
-        pixel = np.arange(n).reshape(self.meta.height, self.meta.width)
-        sharp = []
-        for key in self.keys():
-            r0, r1, c0, c1 = self.bounds(key)
-            c, s, _, tile_sharp = self.read_smooth_tile(key)
-            if c.shape[2] != r:
-                raise FieldFormatError(f"{self.tile_path(key)}: rank {c.shape[2]}, the basis has {r}")
-            idx = pixel[r0:r1, c0:c1].ravel()
-            coeffs[idx] = c
-            scale[idx] = s
-            sharp.append(dataclasses.replace(tile_sharp, pixels=idx[tile_sharp.pixels]))
-        windows = {p.window for p in sharp if p.count}
-        if len(windows) > 1:
-            raise FieldFormatError(f"{self.path}: tiles hold sharp windows of sizes {sorted(windows)}")
-        field = assemble_field(basis, self.meta.height, self.meta.width, coeffs, scale, sharp,
-                               windows.pop() if windows else 0)
-        if field.sharp is not None and field.sharp.count:
-            try:
-                check_sharp(field.sharp, n, int(field.grid.row_edges[-1]), field.grid.map_width)
-            except InputError as exc:
-                raise FieldFormatError(f"{self.path}: {exc}") from None
-        return field
-
-    def covered(self) -> np.ndarray:
-        """(height, width) bool: pixels the field models (own kernels, or a non-zero
-        coefficient scale), read from each tile's small arrays only."""
-        out = np.zeros((self.meta.height, self.meta.width), dtype=bool)
-        for key in self.keys():
-            r0, r1, c0, c1 = self.bounds(key)
-            if self.meta.model == "kernels":
-                offsets = self._tile_arrays(key, ("offsets",))["offsets"]
-                _check_offsets(self.tile_path(key), offsets)
-                counts = np.diff(offsets)
-            else:
-                counts = self._tile_arrays(key, ("scale",))["scale"]
-            out[r0:r1, c0:c1] = (counts > 0).reshape(r1 - r0, c1 - c0)
-        return out
+    def read_shared(self) -> Any:
+        """The model's shared part, checked against the header (e.g. the smooth model's
+        :class:`~stages.smooth.SmoothBasis`)."""
+        data = self._shared_arrays()
+        try:
+            return self.model.decode_shared(data, self.layout())
+        except InputError as exc:
+            raise FieldFormatError(f"{self._shared_path()}: {exc}") from None
 
     def nbytes_on_disk(self) -> int:
         """Bytes of the header and all tile files."""
@@ -900,34 +711,12 @@ def save_field(path: str | os.PathLike, field: KernelField, meta: FieldMeta, *,
         store = FieldStore.create(tmp, meta)
         for key in store.keys():
             r0, r1, c0, c1 = store.bounds(key)
-            store.write_tile(key, crop_field(field, r0, r1, c0, c1), error[r0:r1, c0:c1])
+            store.write_tile(key, KernelTile(crop_field(field, r0, r1, c0, c1),
+                                             np.asarray(error[r0:r1, c0:c1], np.float32)))
     return FieldStore(path, meta)
 
 
-def _tile_sharp(path: Path, data: dict[str, np.ndarray], n: int, map_height: int,
-                map_width: int) -> SharpPixels:
-    """The sharp pixels of a smooth tile's arrays (none in a version 2 tile), checked: ascending
-    pixels of the tile, windows on the map, finite non-negative weights and gains."""
-    from stages.smooth.sharp import no_sharp_pixels
-
-    if "sharp_pixels" not in data:
-        return no_sharp_pixels(0)
-    sharp = SharpPixels(data["sharp_pixels"], data["sharp_origin"], data["sharp_weights"],
-                        data["sharp_gain"], int(data["sharp_window"]))
-    k, w, p, o = sharp.count, sharp.window, sharp.pixels, sharp.origin
-    if (sharp.weights.shape[2] != w * w or w < 0 or (k and (
-            w < 1 or p[0] < 0 or p[-1] >= n or (np.diff(p) <= 0).any()
-            or (o[:, 0] < 0).any() or (o[:, 0] > map_height - w).any()
-            or (o[:, 1] < 0).any() or (o[:, 1] >= map_width).any()))
-            or not (np.isfinite(sharp.weights).all() and np.isfinite(sharp.gain).all()
-                    and (sharp.weights >= 0).all() and (sharp.gain >= 0).all())):
-        raise FieldFormatError(f"{path}: sharp pixel arrays do not match ({k} pixels, window {w}): "
-                               f"expected ascending pixels below {n}, windows on the "
-                               f"{map_width}x{map_height} map, finite weights and gains >= 0")
-    return sharp
-
-
-def load_field(path: str | os.PathLike) -> tuple[KernelField | SmoothField, FieldMeta]:
+def load_field(path: str | os.PathLike) -> tuple[Any, FieldMeta]:
     """Read a complete store: ``(field, FieldMeta)``; no pickle involved. The field is a
     :class:`KernelField` or a :class:`~stages.smooth.SmoothField` (``meta.model``).
 

@@ -12,9 +12,10 @@ The passes (see :mod:`stages.transport`):
 1. **mask**: per block, the pixels to fit: the configured mask, less the pixels never
    lit or never varying (when asked), less every pixel clipped in a training frame;
 2. **skies**: the model's tables of the training and held-out maps;
-3. **images** (models with a shared part): the block sums of the image pass, and the
+3. **images** (models with a shared part): the image Gram summed over blocks, and the
    pixel sample; the shared part is fitted and written to the store first, so a
-   resumed fit skips passes 3's work;
+   resumed fit skips passes 3's work. The Gram is kept beside the stack
+   (:mod:`pipeline.gramcache`): the next fit computes only the rows of frames it lacks;
 4. **tiles**: every tile fitted (or, when already in the store, read back) and relit
    under the training and held-out skies, so the per-frame errors are sums over tiles.
 
@@ -27,6 +28,7 @@ interrupted fit resumes with the missing ones.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 from collections.abc import Callable, Iterator
@@ -40,6 +42,7 @@ from tqdm import tqdm
 from pipeline.disktables import DiskTables
 from pipeline.distributed import map_tasks, uses_cluster, warm_workers
 from pipeline.fieldstore import FieldStore, TileKey, load_field, new_meta
+from pipeline.gramcache import GRAM_FILE, assemble_gram, frame_ids, load_gram, plan_gram, save_gram
 from pipeline.trainstack import StackSource, TrainingStack, chunk_edge
 from stages.errors import InputError, check_array
 from stages.fit.params import TILE_SIZE
@@ -161,6 +164,8 @@ class FitResult:
     train_error, train_mse : (N,) float64 per training frame (relative RMS, MSE) over the mask.
     held_error, held_mse, held_peak, held_sun_share : (F,) float64 per held-out frame.
     reused_tiles : tiles found in the store (a resumed fit), not fitted again.
+    reused_gram_frames : training frames whose image-Gram rows came from the Gram the
+        previous fit on this stack kept (:mod:`pipeline.gramcache`), not computed again.
     """
 
     store: Path
@@ -174,6 +179,7 @@ class FitResult:
     held_peak: np.ndarray
     held_sun_share: np.ndarray
     reused_tiles: int = 0
+    reused_gram_frames: int = 0
     notes: list[str] = dc_field(default_factory=list)
 
 
@@ -269,19 +275,21 @@ def _fit_tables(run, stack, train, held, blocks, mask, clipped, model, params, s
                 groups, init_store, shares) -> FitResult:
     height, width, map_height, _ = stack.shape
     shared = model.resume(params, tables, store)
+    reused = 0
     if shared is not None:
         log.info("%s: shared part found, resuming the tiles", store.path)
     else:
-        image_sum, sample = (_image_pass(run, stack, train, blocks, mask, model, params)
-                             if model.needs_image_pass(params) else (None, None))
+        image_sum, sample, reused = (_image_pass(run, stack, train, blocks, mask, model, params)
+                                     if model.needs_image_pass(params) else (None, None, 0))
         init = None
         if init_store is not None:
             init = _load_init(init_store, height, width, map_height)
         shared = model.shared(params, tables, image_sum, sample, groups,
                               lambda message: log.info("%s", message), init=init)
         model.save_shared(store, shared)
-    return _tile_pass(run, stack, train, held, blocks, mask, clipped, model, shared, tables,
-                      store, np.asarray(shares))
+    result = _tile_pass(run, stack, train, held, blocks, mask, clipped, model, shared, tables,
+                        store, np.asarray(shares))
+    return dataclasses.replace(result, reused_gram_frames=reused)
 
 
 def _with_sun_share(maps: Iterator[np.ndarray], shares: list[float]) -> Iterator[np.ndarray]:
@@ -339,23 +347,36 @@ def _mask_task(common, bounds, configured):
 
 
 def _image_pass(run, stack, train, blocks, mask, model, params):
+    """The image Gram (only the rows of frames the kept Gram lacks are computed, see
+    :mod:`pipeline.gramcache`) and the pixel sample, from one pass over the blocks."""
     height, width = stack.shape[:2]
     index = model.sample_index(params, mask, len(train))
     sample = np.empty((len(train), 1, len(index), 3), np.float32)
-    total = [None]
+    frames = frame_ids(stack.keys, stack.digests, train)
+    kept = load_gram(stack.path, (height, width))
+    plan = plan_gram(kept, frames)
+    sums = {"new": None, "correction": None}
+    changed = 0 if plan.previous_mask is None else int((plan.previous_mask != mask).sum())
 
     def args(block: Block):
         r0, r1, c0, c1 = block.bounds
-        return (block.bounds, mask[r0:r1, c0:c1], _local_index(index, width, block.bounds))
+        before = None if plan.previous_mask is None else plan.previous_mask[r0:r1, c0:c1]
+        return (block.bounds, mask[r0:r1, c0:c1], before, _local_index(index, width, block.bounds))
 
     def handle(block: Block, result) -> None:
-        partial, where, values = result
-        total[0] = partial if total[0] is None else total[0] + partial
+        partials, where, values = result
+        for name, partial in partials.items():
+            sums[name] = partial if sums[name] is None else sums[name] + partial
         sample[:, 0, where] = values
 
-    run.map(blocks, _image_task, (stack.path, train, model, params), args, handle,
-            "fit: image pass")
-    return total[0], sample
+    log.info("fit: image pass over %d frames: Gram rows of %d kept from %s, %d computed; "
+             "%d pixels changed mask since", len(train), len(plan.kept),
+             stack.path / GRAM_FILE, len(plan.new), changed)
+    run.map(blocks, _image_task, (stack.path, train, model, params, plan.kept, plan.new), args,
+            handle, "fit: image pass")
+    gram = assemble_gram(kept, plan, len(train), sums["new"], sums["correction"])
+    save_gram(stack.path, frames, mask, gram)
+    return gram, sample, len(plan.kept)
 
 
 def _local_index(index: np.ndarray, width: int, bounds) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -367,12 +388,21 @@ def _local_index(index: np.ndarray, width: int, bounds) -> tuple[np.ndarray, np.
     return inside, rows[inside] - r0, cols[inside] - c0
 
 
-def _image_task(common, bounds, mask, local):
-    stack_path, train, model, params = common
+def _image_task(common, bounds, mask, before, local):
+    """A block's Gram rows of the new frames, the kept frames' Gram of the pixels whose
+    mask changed (joined minus left), and its sampled pixels' values."""
+    stack_path, train, model, params, kept, new = common
     r0, r1, c0, c1 = bounds
     obs, _ = _open_stack(stack_path).read_city(train, (r0, r1), (c0, c1), clipped=False)
+    partials = {}
+    if len(new):
+        partials["new"] = model.image_partial(params, obs, mask, new)
+    if before is not None and (before != mask).any():
+        old = obs[kept]
+        partials["correction"] = (model.image_partial(params, old, mask & ~before)
+                                  - model.image_partial(params, old, before & ~mask))
     where, rows, cols = local
-    return model.image_partial(params, obs, mask), where, obs[:, rows, cols]
+    return partials, where, obs[:, rows, cols]
 
 
 def _tile_pass(run, stack, train, held, blocks, mask, clipped, model, shared, tables, store,
@@ -391,7 +421,7 @@ def _tile_pass(run, stack, train, held, blocks, mask, clipped, model, shared, ta
     def handle(block: Block, result) -> None:
         fitted, block_sums, block_counts = result
         for key, tile_result in fitted:
-            model.write_tile(store, key, tile_result)
+            store.write_tile(key, tile_result)
         for name, values in block_sums.items():
             if name == "held_peak":
                 np.maximum(sums[name], values, out=sums[name])
@@ -432,7 +462,7 @@ def _tile_task(common, block: Block, mask: np.ndarray, todo: tuple[TileKey, ...]
             fitted.append((key, result))
         else:
             store = store or FieldStore.open(store_path)
-            result = model.read_tile(store, key)
+            result = store.read_tile(key)
         for name, value in model.tile_counts(result).items():
             counts[name] = counts.get(name, 0) + value
         tile_mask = mask[crop[0]:crop[1], crop[2]:crop[3]]
@@ -563,11 +593,9 @@ def fit_arrays(lights: np.ndarray, images: np.ndarray, params: Any,
     store_path : the field store.
     options : :func:`fit_stack`'s keywords (``mask``, ``groups``, ``tile``, ``client``, ...).
     """
-    from stages.transport import models
+    from stages.transport import model_of
 
-    model = next((m for m in models().values() if isinstance(params, m.params_type)), None)
-    if model is None:
-        raise InputError(f"params: no transport model takes {type(params).__name__}")
+    model = model_of(params)
     stack_path = Path(stack_path if stack_path is not None else f"{store_path}.stack")
     tile = options.get("tile", (TILE_SIZE, TILE_SIZE))
     keys = write_stack(stack_path, lights, images, chunk=chunk_edge(max(tile)))
@@ -603,6 +631,7 @@ def fit_values(result: FitResult, model: TransportModel, held_labels: list[dict[
               "saturated_pixels": result.clipped_pixels,
               "bytes_per_pixel": round(store.bytes_per_pixel(), 1),
               "reused_tiles": result.reused_tiles,
+              "reused_gram_frames": result.reused_gram_frames,
               "training_error": spread(result.train_error if fitted else []),
               "held_out_error": spread(result.held_error if fitted else []),
               "held_out_by_sun": {g: spread([r["relative_rms"] for r in frames if r["group"] == g])

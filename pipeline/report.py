@@ -74,9 +74,6 @@ LIKELY_CAUSES = {
     "group": "light of a direction or balance the training skies never had (too few or too "
              "similar training days), or sky maps that do not match their city frames (pairing, "
              "clock offset, a hidden or clipped sun)",
-    "kernels": "the paper's kernels are fitted pixel by pixel from that pixel's values alone: with "
-               "this few, this similar training skies they over-fit; the smooth model shares one "
-               "fit over all pixels",
     "model": "the model cannot represent this transport from these training skies (compare the "
              "other model on the same frames)",
     "extrapolation": "relit under light unlike any training sky (a real HDR map turned in "
@@ -175,7 +172,19 @@ def _check_curve(curve: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _flag(what: str, value: float, limit: str, cause: str) -> dict[str, Any]:
-    return {"what": what, "value": float(value), "limit": limit, "likely_cause": LIKELY_CAUSES[cause]}
+    """A check's flag; ``cause`` is a key of :data:`LIKELY_CAUSES` or the text itself."""
+    return {"what": what, "value": float(value), "limit": limit,
+            "likely_cause": LIKELY_CAUSES.get(cause, cause)}
+
+
+def _model_cause(name: str) -> str:
+    """Why a transport model's held-out error is implausibly high: the model's own reason
+    (:attr:`stages.transport.TransportModel.held_out_cause`) or the general one."""
+    from stages.transport import models
+
+    model = models().get(name)
+    return (model.held_out_cause if model is not None and model.held_out_cause
+            else LIKELY_CAUSES["model"])
 
 
 def _too_high(what: str, stats: Mapping[str, Any], cause: str) -> list[dict[str, Any]]:
@@ -208,7 +217,7 @@ def implausible_errors(numbers: Mapping[str, Any]) -> list[dict[str, Any]]:
                            "sun" if group == "sun" else "group")
     for row in numbers.get("models", []):
         model = str(row["model"])
-        cause = "kernels" if model == "kernels" else "model"
+        cause = _model_cause(model)
         flags += _too_high(f"model {model!r}", row["held_out"], cause)
         for group in ("sun", "mixed", "overcast"):
             flags += _too_high(f"model {model!r}, group {group!r}", row.get(group, {}),

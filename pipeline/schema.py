@@ -46,6 +46,7 @@ from stages.solar import bearing_to_longitude
 from stages.smooth import SmoothParams
 from stages.unwrap_detect import DetectParams
 from stages.unwrap_geometry import MAX_PROBE_PX, ProbeGeometry
+from stages.transport import MODEL_NAMES
 from stages.video import VideoParams
 
 __all__ = ["Config", "CameraConfig", "ProbeConfig", "PairingConfig", "FitConfig", "RenderConfig",
@@ -283,9 +284,9 @@ SmoothConfig = stage_section(SmoothParams, "Shared smooth transport model (stage
 
 
 class _FitExtra(_Strict):
-    model: Literal["smooth", "kernels"] = Field(
-        "smooth", description="'smooth': the shared smooth transport model (fit.smooth); "
-                              "'kernels': the paper's per-pixel kernels (the other fit keys)")
+    model: Literal[MODEL_NAMES] = Field(
+        MODEL_NAMES[0], description="'smooth': the shared smooth transport model (fit.smooth); "
+                                    "'kernels': the paper's per-pixel kernels (the other fit keys)")
     smooth: SmoothConfig = Field(default_factory=SmoothConfig,
                                  description="settings of the smooth model")
     tile_size: int = Field(TILE_SIZE, ge=1, le=4096, description="tile edge in city pixels (unit of work and "

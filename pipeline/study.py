@@ -38,11 +38,12 @@ from pipeline.atomic import atomic_write_text
 from pipeline.digests import array_digest, text_digest
 
 from stages.errors import InputError, check_array
-from stages.fit import FitParams, auto_mask, fit_field
+from stages.fit import FitParams, auto_mask
 from stages.field import KernelField
 from stages.metrics import relative_rms, relit_errors, spread, sun_groups, sun_share
 from stages.relight import relighter
-from stages.smooth import SmoothParams, fit_smooth
+from stages.smooth import SmoothParams
+from stages.transport import model_of
 
 log = logging.getLogger(__name__)
 
@@ -235,10 +236,7 @@ class CropFits:
         """Fit, time and score one setting on the training frames ``idx``; one log line."""
         d = self.data
         start = time.perf_counter()
-        if isinstance(params, SmoothParams):
-            field = fit_smooth(d.lights[idx], d.images[idx], params, mask=d.mask)[0]
-        else:
-            field = fit_field(d.lights[idx], d.images[idx], params, mask=d.mask).field
+        field = model_of(params).fit_field(d.lights[idx], d.images[idx], params, mask=d.mask)
         seconds = time.perf_counter() - start
         pixels = int(d.mask.sum())
         err = held_out_error(field, d.held_lights, d.held_images, d.mask)
@@ -361,23 +359,21 @@ def _median_ms(fn, repeats: int = RELIGHT_REPEATS) -> float:
     return 1e3 * float(np.median(times))
 
 
-def _model_row(data: StudyData, model: str, params: FitParams | SmoothParams,
-               groups: np.ndarray | None) -> dict[str, Any]:
-    """One row of :func:`model_comparison`: fit ``model`` on the crop, score and time it."""
-    log.info("study: fitting the %s model for the models side by side", model)
+def _model_row(data: StudyData, params: Any, groups: np.ndarray | None) -> dict[str, Any]:
+    """One row of :func:`model_comparison`: fit the model of ``params`` on the crop, score and
+    time it."""
+    model = model_of(params)
+    log.info("study: fitting the %s model for the models side by side", model.name)
     labels = sun_groups(sun_share(data.held_lights))
     pixels = max(1, int(data.mask.sum()))
     start = time.perf_counter()
-    if model == "kernels":
-        field = fit_field(data.lights, data.images, params, mask=data.mask).field
-    else:
-        field = fit_smooth(data.lights, data.images, params, mask=data.mask, groups=groups)[0]
+    field = model.fit_field(data.lights, data.images, params, mask=data.mask, groups=groups)
     fit_s = time.perf_counter() - start
     relight = relighter(field)
     err = relative_rms(data.held_images, relight(data.held_lights), data.mask)
     one = data.held_lights[:1]
     relight(one)  # first call: plan, caches
-    return {"model": model, "held_out": spread(err),
+    return {"model": model.name, "held_out": spread(err),
             **{g: spread(err[[lab == g for lab in labels]]) for g in ("sun", "mixed", "overcast")},
             "fit_s": round(fit_s, 3), "bytes_per_pixel": round(field.nbytes() / pixels, 1),
             "relight_ms_single": round(_median_ms(lambda: relight(one)), 3),
@@ -385,15 +381,16 @@ def _model_row(data: StudyData, model: str, params: FitParams | SmoothParams,
                                         / len(data.held_lights), 3)}
 
 
-def model_comparison(data: StudyData, kernel_params: FitParams, smooth_params: SmoothParams, *,
+def model_comparison(data: StudyData, params: Sequence[Any], *,
                      groups: np.ndarray | None = None,
                      kept: KeptNumbers | None = None) -> list[dict[str, Any]]:
-    """Both models on the crop: held-out error by sun share, fit time, size, relight speed.
+    """The models on the crop: held-out error by sun share, fit time, size, relight speed.
 
     Parameters
     ----------
     data : the crop's training and held-out frames.
-    kernel_params, smooth_params : the settings of each model.
+    params : the settings of each model compared (a model's parameter type names it), in
+        the rows' order.
     groups : (N,) int day of each training frame (the smooth model's cross-validation).
     kept : where each model's finished row is kept for a rerun (:class:`KeptNumbers`), optional.
 
@@ -408,8 +405,8 @@ def model_comparison(data: StudyData, kernel_params: FitParams, smooth_params: S
     kept = kept or KeptNumbers(None)
     base = _data_key(data) + array_digest(groups) if kept.folder is not None else ""
     rows = []
-    for model, params in (("kernels", kernel_params), ("smooth", smooth_params)):
-        rows.append(kept.get(base + "models side by side" + _params_key(params),
-                             lambda m=model, p=params: _model_row(data, m, p, groups)))
+    for setting in params:
+        rows.append(kept.get(base + "models side by side" + _params_key(setting),
+                             lambda p=setting: _model_row(data, p, groups)))
     log.info("model comparison on the crop: %s", [(r["model"], r["held_out"]["median"]) for r in rows])
     return rows

@@ -27,6 +27,7 @@ files (the store is passed in by the caller and used only through its tile metho
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 from collections.abc import Callable, Iterable
 from typing import Any, ClassVar
 
@@ -34,6 +35,40 @@ import numpy as np
 
 from stages.errors import InputError
 from stages.tables import MEMORY, TableSpace
+
+#: What one stored array must be: the dtype names it may have (``("str",)``: any text) and
+#: its shape, each axis a size or a letter (one letter is one size within a file).
+ArraySpec = tuple[tuple[str, ...], tuple["int | str", ...]]
+#: Arrays by name, and the upper bound of each letter's size.
+ArraySpecs = tuple[dict[str, ArraySpec], dict[str, int]]
+
+
+@dataclass(frozen=True)
+class TileLayout:
+    """What a model's codec knows of where a tile sits.
+
+    Attributes
+    ----------
+    height, width : the tile's pixels (the whole image's for :meth:`TransportModel.assemble`).
+    map_height, map_width : the lat-long maps the field is defined on.
+    version : the store's format version (older versions lack some arrays).
+    weights_dtype : "float32" or "float16", the store's storage precision option.
+    """
+
+    height: int
+    width: int
+    map_height: int
+    map_width: int
+    version: int
+    weights_dtype: str = "float32"
+
+    @property
+    def pixels(self) -> int:
+        return self.height * self.width
+
+    @property
+    def texels(self) -> int:
+        return self.map_height * self.map_width
 
 
 class TransportModel(ABC):
@@ -57,6 +92,9 @@ class TransportModel(ABC):
     storage_options: ClassVar[tuple[str, ...]] = ()
     #: What to try when a fit overfits (held-out error far above the training error).
     overfit_hint: ClassVar[str] = "more training frames"
+    #: Why this model's held-out error is implausibly high, when the model knows a reason of
+    #: its own (the report's checks; None: the general reason).
+    held_out_cause: ClassVar[str | None] = None
 
     def halo(self, params: Any) -> int:
         """Pixels fitted around each tile and cropped away (0: pixels are independent)."""
@@ -88,8 +126,23 @@ class TransportModel(ABC):
         """(k,) int64 flat indices of the pixels whose training values :meth:`shared` needs."""
         return np.zeros(0, np.int64)
 
-    def image_partial(self, params: Any, observations: np.ndarray, mask: np.ndarray) -> Any:
-        """One block's contribution to the image pass (summed with ``+`` over blocks)."""
+    def image_partial(self, params: Any, observations: np.ndarray, mask: np.ndarray,
+                      rows: np.ndarray | None = None) -> np.ndarray:
+        """One block's rows of the image pass's per-channel frame Gram.
+
+        The image pass is defined as a Gram, so that the orchestration can keep it and, when
+        frames are appended, compute only the new frames' rows and update the rest.
+
+        Parameters
+        ----------
+        observations : (N, h, w, 3) float32, the block's training values.
+        mask : (h, w) bool, the fitted pixels.
+        rows : (n,) int frame indices, or None for all.
+
+        Returns
+        -------
+        (3, n, N) float64, ``B_c[rows] B_c'`` over the fitted pixels (summed over blocks).
+        """
         raise InputError(f"{self.name}: has no image pass")
 
     @abstractmethod
@@ -101,11 +154,13 @@ class TransportModel(ABC):
         is a previous field of the whole image to start from (models that :attr:`refines`)."""
 
     def resume(self, params: Any, tables: Any, store) -> Any | None:
-        """The shared part of an interrupted fit from its store, or None when it has none."""
+        """What every tile needs, from the shared part an interrupted fit left in its store
+        (``store.read_shared()``), or None when it has none."""
         return None
 
     def save_shared(self, store, shared: Any) -> None:
-        """Write what a resumed fit needs of the shared part into the store."""
+        """Write what a resumed fit needs of the shared part into the store
+        (``store.write_shared(part)``, through :meth:`encode_shared`)."""
 
     @abstractmethod
     def fit_tile(self, shared: Any, observations: np.ndarray, mask: np.ndarray,
@@ -122,7 +177,8 @@ class TransportModel(ABC):
 
         Returns
         -------
-        The tile's result (what :meth:`write_tile` stores), for the tile alone.
+        The tile's result for the tile alone: any object with a (th, tw) float32 ``error``
+        (the per-pixel fit error), stored through :meth:`encode_tile`.
         """
 
     @abstractmethod
@@ -130,13 +186,77 @@ class TransportModel(ABC):
         """(F, th, tw, 3) float32 the tile relit under the training frames or, with
         ``scored``, under the scored frames."""
 
+    # ---- the store's codec: a tile, and the shared part, as named arrays (no file I/O)
     @abstractmethod
-    def write_tile(self, store, key: tuple[int, int], result: Any) -> None:
-        """Store one tile's result."""
+    def tile_spec(self, layout: TileLayout) -> ArraySpecs:
+        """The arrays a stored tile holds besides the store's own (``format_version``,
+        ``fingerprint``, ``bounds`` and the (th, tw) float32 ``error``), and the bounds of
+        their free sizes: what :meth:`encode_tile` gives and :meth:`decode_tile` takes."""
 
     @abstractmethod
-    def read_tile(self, store, key: tuple[int, int]) -> Any:
-        """One stored tile's result (as :meth:`fit_tile` returned it)."""
+    def encode_tile(self, result: Any, layout: TileLayout) -> dict[str, np.ndarray]:
+        """A tile's result as the arrays of :meth:`tile_spec` (its ``error`` is the store's).
+
+        Raises
+        ------
+        InputError
+            A result that does not fit ``layout`` or holds values a store must not.
+        """
+
+    @abstractmethod
+    def decode_tile(self, arrays: dict[str, np.ndarray], layout: TileLayout) -> Any:
+        """The tile's result from arrays of :meth:`tile_spec`'s names, dtypes and shapes
+        (checked by the store) and the checked ``error``; the values are checked here.
+
+        Raises
+        ------
+        InputError
+            Values a fit cannot have written (the store names its file).
+        """
+
+    #: The tile arrays :meth:`pixel_sizes` reads (small: no tile is read whole for them).
+    size_arrays: ClassVar[tuple[str, ...]] = ()
+
+    @abstractmethod
+    def pixel_sizes(self, arrays: dict[str, np.ndarray], layout: TileLayout) -> np.ndarray:
+        """(th*tw,) int64 from the :attr:`size_arrays` of a tile: how much of the field each
+        pixel holds, 0 for the pixels the field does not model."""
+
+    @abstractmethod
+    def assemble(self, layout: TileLayout, shared_part: Any, sizes: np.ndarray,
+                 tiles: Iterable[tuple[tuple[int, int, int, int], Any]]) -> Any:
+        """The whole field from every tile's result, read one at a time.
+
+        Parameters
+        ----------
+        layout : the whole image's layout (its height and width are the image's).
+        shared_part : what :meth:`decode_shared` gave, or None for a model without one.
+        sizes : (H, W) int64, :meth:`pixel_sizes` of every tile in place.
+        tiles : ``((row0, row1, col0, col1), result)`` covering the image once.
+        """
+
+    #: File name of the shared part in a store, or None for a model without one.
+    shared_file: ClassVar[str | None] = None
+
+    def shared_spec(self, layout: TileLayout) -> ArraySpecs:
+        """The arrays of the shared part's file besides ``format_version`` and ``fingerprint``."""
+        raise InputError(f"{self.name}: has no shared part")
+
+    def encode_shared(self, part: Any, layout: TileLayout) -> dict[str, np.ndarray]:
+        """The shared part (what :meth:`save_shared` stores) as :meth:`shared_spec`'s arrays."""
+        raise InputError(f"{self.name}: has no shared part")
+
+    def decode_shared(self, arrays: dict[str, np.ndarray], layout: TileLayout) -> Any:
+        """The shared part from :meth:`shared_spec`'s arrays, its values checked
+        (:class:`InputError` otherwise)."""
+        raise InputError(f"{self.name}: has no shared part")
+
+    @abstractmethod
+    def fit_field(self, lights: np.ndarray, images: np.ndarray, params: Any,
+                  mask: np.ndarray | None = None, groups: np.ndarray | None = None) -> Any:
+        """A whole field fitted from stacks held in memory, in this process (small crops: the
+        report's study; tests): (N, h, 2h, 3) float32 ``lights``, (N, H, W, 3) float32
+        ``images``, (H, W) bool ``mask``, (N,) int ``groups`` (days)."""
 
     @abstractmethod
     def tile_counts(self, result: Any) -> dict[str, int]:
@@ -164,6 +284,14 @@ def models() -> dict[str, TransportModel]:
 
     found = [getattr(importlib.import_module(module), cls)() for module, cls in _MODELS]
     return {m.name: m for m in found}
+
+
+def model_of(params: Any) -> TransportModel:
+    """The registered model whose parameter type ``params`` is (InputError if none)."""
+    found = [m for m in models().values() if isinstance(params, m.params_type)]
+    if not found:
+        raise InputError(f"params: no transport model takes {type(params).__name__}")
+    return found[0]
 
 
 def model_named(name: str) -> TransportModel:

@@ -17,11 +17,14 @@ import pytest
 from pipeline.catalog import Catalog
 from pipeline.cli import main
 from pipeline.fitting import fit_arrays
-from pipeline.fieldstore import BASIS_NAME, HEADER_NAME, MAX_HEADER_BYTES, MAX_HEADER_DEPTH, FieldStore
+from pipeline.fieldstore import HEADER_NAME, MAX_HEADER_BYTES, MAX_HEADER_DEPTH, FieldStore
 from pipeline.imageio import write_latlong_exr
 from stages.fit import FitParams
 from stages.smooth import SmoothParams
+from stages.smooth.transport import SmoothTransport
 from tiny_site import site_config, write_inbox
+
+BASIS = SmoothTransport.shared_file
 
 #: The test scene: city pixels, lat-long map height (width 2x), frames, tile side.
 IMG, MAP_H, FRAMES, TILE = 16, 4, 12, 8
@@ -134,7 +137,7 @@ TAMPERED = [
      "tiles.file"),
     ("kernels", "tiles folder linked elsewhere", lambda s: _link_out(s, Path("tiles")), "tiles: a symbolic link"),
     ("smooth", "tile linked elsewhere", lambda s: _link_out(s, TILE_00), "t0000_0000.npz: a symbolic link"),
-    ("smooth", "basis linked elsewhere", lambda s: _link_out(s, Path(BASIS_NAME)), "basis.npz: a symbolic link"),
+    ("smooth", "basis linked elsewhere", lambda s: _link_out(s, Path(BASIS)), "basis.npz: a symbolic link"),
     # arrays: extra, shape, dtype
     ("kernels", "extra array", lambda s: _tile(s, extra=np.zeros(3)), "unexpected \\['extra'\\]"),
     ("smooth", "extra array", lambda s: _tile(s, notes=np.array("hi")), "unexpected \\['notes'\\]"),
@@ -151,11 +154,11 @@ TAMPERED = [
      "error holds NaN, inf or negative"),
     ("smooth", "inf error", lambda s: _tile_with(s, "error", lambda a: _set(a, (1, 1), np.inf)),
      "error holds NaN, inf or negative"),
-    ("smooth", "NaN basis", lambda s: _rewrite(s / BASIS_NAME, basis=_set(_arrays(s / BASIS_NAME)["basis"],
+    ("smooth", "NaN basis", lambda s: _rewrite(s / BASIS, basis=_set(_arrays(s / BASIS)["basis"],
                                                                          (0, 0), np.nan)),
      "basis.npz: non-finite \\['basis'\\]"),
     ("smooth", "inf projector", lambda s: _rewrite(
-        s / BASIS_NAME, projector=_set(_arrays(s / BASIS_NAME)["projector"], (0, 0, 0), np.inf)),
+        s / BASIS, projector=_set(_arrays(s / BASIS)["projector"], (0, 0, 0), np.inf)),
      "basis.npz: non-finite \\['projector'\\]"),
     # unknown header keys, sizes that are no integers, a tile grid that is not the sizes'
     ("kernels", "unknown header key", lambda s: _edit_header(s, lambda d: d.__setitem__("extra", 1)),

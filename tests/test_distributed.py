@@ -13,6 +13,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -123,8 +124,8 @@ def test_resume_fits_only_missing_tiles(client, problem, tmp_path):
     keys = store.keys()
     kept, dropped = keys[::2], keys[1::2]
     for key in kept:  # mark the finished tiles: a recomputed tile would lose the mark
-        tf, err = store.read_tile(key)
-        store.write_tile(key, tf, np.full_like(err, UNTOUCHED))
+        tile = store.read_tile(key)
+        store.write_tile(key, replace(tile, error=np.full_like(tile.error, UNTOUCHED)))
     for key in dropped:
         store.tile_path(key).unlink()
     truncated = kept[0]
@@ -134,7 +135,7 @@ def test_resume_fits_only_missing_tiles(client, problem, tmp_path):
     assert_fields_equal(field, ref.field)
     for key in keys:
         r0, r1, c0, c1 = store.bounds(key)
-        err = store.read_tile(key)[1]
+        err = store.read_tile(key).error
         if key in kept and key != truncated:
             assert (err == UNTOUCHED).all(), key
         else:

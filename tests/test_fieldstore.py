@@ -11,6 +11,7 @@ from pipeline.errors import FieldFormatError
 from pipeline.fieldstore import (FORMAT_VERSION, FieldStore, load_field, new_meta, save_field)
 from stages.errors import InputError
 from stages.field import KernelField, assemble_tiles, crop_field, empty_field
+from stages.fit.transport import KernelTile
 
 #: float16 weights are stored relative to the tile's largest weight: error bound of that share.
 FLOAT16_RELATIVE_TOLERANCE = 1e-3
@@ -144,7 +145,7 @@ def test_tile_by_tile_and_done_tiles(tmp_path, rng):
     assert store.done_tiles() == set() and len(store.keys()) == 6
     for key in store.keys()[:4]:
         r0, r1, c0, c1 = store.bounds(key)
-        store.write_tile(key, crop_field(f, r0, r1, c0, c1), np.zeros((r1 - r0, c1 - c0)))
+        store.write_tile(key, KernelTile(crop_field(f, r0, r1, c0, c1), np.zeros((r1 - r0, c1 - c0))))
     assert store.done_tiles() == set(store.keys()[:4])
     with pytest.raises(FieldFormatError, match="missing"):
         store.assemble()
@@ -152,7 +153,7 @@ def test_tile_by_tile_and_done_tiles(tmp_path, rng):
     assert again.missing_tiles() == store.keys()[4:]
     for key in again.missing_tiles():
         r0, r1, c0, c1 = again.bounds(key)
-        again.write_tile(key, crop_field(f, r0, r1, c0, c1), np.zeros((r1 - r0, c1 - c0)))
+        again.write_tile(key, KernelTile(crop_field(f, r0, r1, c0, c1), np.zeros((r1 - r0, c1 - c0))))
     assert_same_field(load_field(tmp_path / "t.relume")[0], f)
     assert not list((tmp_path / "t.relume" / "tiles").glob(".*"))  # no temporaries left
 

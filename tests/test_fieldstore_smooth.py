@@ -10,6 +10,7 @@ from fitted import tiled_field
 from pipeline.errors import FieldFormatError
 from pipeline.fieldstore import HEADER_NAME, FieldStore, _header_json, load_field, new_meta
 from stages.field import empty_field
+from stages.fit.transport import KernelTile
 from stages.smooth import SmoothField, SmoothParams, fit_smooth
 from stages.smooth.diagnostics import pixel_error, transport_concentration, transport_map
 
@@ -37,7 +38,7 @@ def test_tiled_fit_round_trips_and_matches_the_single_process_fit(rng, tmp_path)
     store = FieldStore.open(tmp_path / "s.relume")
     assert store.meta.model == "smooth" and json.loads(
         (tmp_path / "s.relume" / HEADER_NAME).read_text())["model"] == "smooth"
-    assert store.read_basis().lam == basis.lam
+    assert store.read_shared().lam == basis.lam
     np.testing.assert_allclose(tiled.coeffs.astype(np.float64) * tiled.scale[:, None, None],
                                single.coeffs.astype(np.float64) * single.scale[:, None, None],
                                rtol=TILED_TOLERANCE, atol=TILED_TOLERANCE * float(single.scale.max()))
@@ -83,7 +84,7 @@ def test_a_version_1_kernel_store_still_loads(tmp_path):
     meta = new_meta(3, 4, 4, 8, fit_params={"kernels": 5})
     v1 = type(meta)(**{**meta.__dict__, "format_version": 1})
     store = FieldStore.create(tmp_path / "old.relume", v1)
-    store.write_tile((0, 0), field, np.zeros((3, 4), np.float32))
+    store.write_tile((0, 0), KernelTile(field, np.zeros((3, 4), np.float32)))
     doc = json.loads((tmp_path / "old.relume" / HEADER_NAME).read_text())
     del doc["model"]
     assert doc == {k: v for k, v in _header_json(v1).items() if k != "model"}
@@ -124,5 +125,5 @@ def test_covered_pixels_come_from_the_tiles_small_arrays(rng, tmp_path):
     np.testing.assert_array_equal(FieldStore.open(tmp_path / "s.relume").covered(), mask)
     kernels = empty_field(3, 4, 4, 8)
     store = FieldStore.create(tmp_path / "k.relume", new_meta(3, 4, 4, 8))
-    store.write_tile((0, 0), kernels, np.zeros((3, 4), np.float32))
+    store.write_tile((0, 0), KernelTile(kernels, np.zeros((3, 4), np.float32)))
     assert not store.covered().any()

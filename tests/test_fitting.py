@@ -9,6 +9,7 @@ import pytest
 from pipeline.errors import StackError
 from pipeline.fieldstore import FieldStore
 from pipeline.fitting import fit_arrays, fit_stack, plan_blocks, write_stack
+from pipeline.gramcache import GRAM_FILE, load_gram
 from pipeline.trainstack import TrainingStack
 from stages.fit import FitParams, fit_field
 from stages.metrics import relit_errors
@@ -133,3 +134,90 @@ def test_blocks_cover_every_tile_once_and_stay_under_the_budget(tmp_path):
             assert w0 == max(r0 - 2, 0) and v1 == min(c1 + 2, 500)
             assert len(b.tiles) == 1 or frames * 12 * (w1 - w0) * (v1 - v0) <= fitting.BLOCK_BYTES
     assert len(plan_blocks(store, 128, 10, halo=0)) >= fitting.MIN_BLOCKS
+
+
+# -- the image Gram kept for the next fit (pipeline.gramcache) ----------------------------
+
+#: A Gram updated from kept rows against one computed whole (float64 sums in another order).
+GRAM_RTOL = 1e-10
+PLAIN = SmoothParams(cell_rows=2, cell_cols=8, rank=8, lam=0.1, sharp_window=0)
+
+
+def _kept_gram(stack):
+    kept = load_gram(stack, (H, W))
+    assert kept is not None
+    return kept
+
+
+def _direct_gram(images, mask):
+    """The reference: the Gram of the training images held in memory, summed in one go."""
+    flat = images.astype(np.float64)[:, mask]                     # (N, P, 3)
+    return np.einsum("npc,mpc->cnm", flat, flat)
+
+
+def test_appended_frames_compute_only_their_gram_rows(tmp_path):
+    lights, images = _scene(7)
+    stack = tmp_path / "site.stack"
+    model = model_named("smooth")
+    keys = write_stack(stack, lights[:20], images[:20], chunk=8)
+    first = fit_stack(stack, keys[:16], keys[16:], model, PLAIN, tmp_path / "a.relume",
+                      tile=(4, 4), progress=False)
+    assert first.reused_gram_frames == 0
+    keys = write_stack(stack, lights, images, chunk=8)          # 10 more pairs arrive
+    train, held = keys[:4] + keys[8:N - HELD], keys[N - HELD:]   # and two frames are held out
+    grown = fit_stack(stack, train, held, model, PLAIN, tmp_path / "b.relume", tile=(4, 4),
+                      progress=False)
+    assert grown.reused_gram_frames == 12                          # keys 0-3 and 8-15 kept
+    idx = [keys.index(k) for k in train]
+    kept = _kept_gram(stack)
+    np.testing.assert_allclose(kept.gram, _direct_gram(images[idx], grown.mask), rtol=GRAM_RTOL)
+    fresh = fit_arrays(lights[idx + list(range(N - HELD, N))], images[idx + list(range(N - HELD, N))],
+                       PLAIN, tmp_path / "c.relume", held=HELD, tile=(4, 4), progress=False)
+    assert fresh.reused_gram_frames == 0
+    np.testing.assert_allclose(grown.held_error, fresh.held_error, rtol=1e-6)
+
+
+def test_a_changed_mask_updates_the_kept_gram(tmp_path):
+    lights, images = _scene(8)
+    stack = tmp_path / "site.stack"
+    model = model_named("smooth")
+    keys = write_stack(stack, lights, images, chunk=8)
+    before = np.ones((H, W), bool)
+    before[:3, :5] = False
+    after = np.ones((H, W), bool)
+    after[6:, 2:] = False
+    fit_stack(stack, keys[:N - HELD], keys[N - HELD:], model, PLAIN, tmp_path / "a.relume",
+              mask=before, tile=(4, 4), progress=False)
+    again = fit_stack(stack, keys[:N - HELD], keys[N - HELD:], model, PLAIN, tmp_path / "b.relume",
+                      mask=after, tile=(4, 4), progress=False)
+    assert again.reused_gram_frames == N - HELD
+    kept = _kept_gram(stack)
+    np.testing.assert_array_equal(kept.mask, again.mask)
+    np.testing.assert_allclose(kept.gram, _direct_gram(images[:N - HELD], again.mask),
+                               rtol=GRAM_RTOL)
+
+
+def test_a_rewritten_frame_or_an_unreadable_kept_gram_is_computed_anew(tmp_path, caplog):
+    lights, images = _scene(9)
+    stack = tmp_path / "site.stack"
+    model = model_named("smooth")
+    keys = write_stack(stack, lights, images, chunk=8)
+    fit_stack(stack, keys[:N - HELD], keys[N - HELD:], model, PLAIN, tmp_path / "a.relume",
+              tile=(4, 4), progress=False)
+    changed = images.copy()
+    changed[3] *= 1.5                                              # frame 3's source changed
+    keys = write_stack(stack, lights, changed, chunk=8)
+    again = fit_stack(stack, keys[:N - HELD], keys[N - HELD:], model, PLAIN, tmp_path / "b.relume",
+                      tile=(4, 4), progress=False)
+    assert again.reused_gram_frames == N - HELD - 1
+    np.testing.assert_allclose(_kept_gram(stack).gram, _direct_gram(changed[:N - HELD], again.mask),
+                               rtol=GRAM_RTOL)
+    (stack / GRAM_FILE).write_bytes(b"PK\x03\x04 not a zip")
+    with caplog.at_level("WARNING"):
+        third = fit_stack(stack, keys[:N - HELD], keys[N - HELD:], model, PLAIN,
+                          tmp_path / "c.relume", tile=(4, 4), progress=False)
+    assert third.reused_gram_frames == 0
+    assert any(GRAM_FILE in r.getMessage() and "computed whole" in r.getMessage()
+               for r in caplog.records)
+    np.testing.assert_allclose(_kept_gram(stack).gram, _direct_gram(changed[:N - HELD], third.mask),
+                               rtol=GRAM_RTOL)

@@ -14,6 +14,7 @@ from pipeline.errors import ImageFileError
 from pipeline.imageio import write_image
 from pipeline.report import (IMPLAUSIBLE_RMS, LIKELY_CAUSES, SECTIONS, build_report,
                              held_out_numbers)
+from stages.fit.transport import KernelTransport
 from stages.metrics import pooled_psnr_db, spread
 from stages.errors import InputError
 
@@ -251,7 +252,7 @@ def test_implausible_errors_are_flagged_with_their_likely_cause(tmp_path):
     assert not any("'overcast'" in w or "'sun'" in w and "held-out frames" in w for w in whats)
     kernels = [c for c in checks if c["what"].startswith("model 'kernels'")]
     assert kernels and kernels[0]["value"] == pytest.approx(7.49)
-    assert kernels[0]["likely_cause"] == LIKELY_CAUSES["kernels"]
+    assert kernels[0]["likely_cause"] == KernelTransport.held_out_cause
     assert not any(w.startswith("model 'smooth'") for w in whats)
     rising = [c for c in checks if "training curve" in c["what"]]
     assert len(rising) == 1 and "'with_correction'" in rising[0]["what"]

@@ -17,11 +17,12 @@ from scipy.ndimage import gaussian_filter
 from scipy.optimize import nnls as scipy_nnls
 
 from fitted import tiled_field
-from pipeline.fieldstore import BASIS_NAME, HEADER_NAME, FieldStore, _header_json, load_field
+from pipeline.fieldstore import HEADER_NAME, FieldStore, _header_json, load_field
 from stages import latlong
 from stages.smooth import SmoothParams, cell_integrals, fit_smooth, render_smooth_batch
 from stages.smooth.diagnostics import pixel_error
 from stages.smooth.sharp import texel_powers
+from stages.smooth.transport import SmoothTransport
 
 MAP_H = 16                                  # 32x16 maps, upper band of 8 rows
 MIRROR_TEXEL = (3, 11)                      # the texel the mirror pixel sees
@@ -165,7 +166,7 @@ def test_tiled_fit_stores_the_same_sharp_pixels_and_old_stores_load(fitted, tmp_
     store = FieldStore.open(path)
     v2 = dataclasses.replace(store.meta, format_version=2)
     (path / HEADER_NAME).write_text(json.dumps(_header_json(v2)))
-    for npz in [store.tile_path(k) for k in store.keys()] + [path / BASIS_NAME]:
+    for npz in [store.tile_path(k) for k in store.keys()] + [path / SmoothTransport.shared_file]:
         with np.load(npz) as data:
             kept = {k: data[k] for k in data.files if not k.startswith("sharp_")}
         kept.update(format_version=np.int64(2), fingerprint=np.array(v2.fingerprint()))

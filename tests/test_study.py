@@ -179,12 +179,12 @@ def test_an_interrupted_study_resumes_from_its_finished_fits(tmp_path, data):
 
 def test_the_models_side_by_side_are_kept_for_a_rerun(tmp_path, data):
     smooth = SmoothParams(cell_rows=2, cell_cols=4, rank=2, lam=1.0, sharp_window=0)
-    direct = model_comparison(data, PARAMS, smooth)
+    direct = model_comparison(data, [PARAMS, smooth])
     kept = KeptNumbers(tmp_path / "fits")
-    first = model_comparison(data, PARAMS, smooth, kept=kept)
+    first = model_comparison(data, [PARAMS, smooth], kept=kept)
     assert [r["held_out"] for r in first] == [r["held_out"] for r in direct]  # deterministic fits
     again = KeptNumbers(tmp_path / "fits")
-    assert model_comparison(data, PARAMS, smooth, kept=again) == first and again.reused == 2
+    assert model_comparison(data, [PARAMS, smooth], kept=again) == first and again.reused == 2
     changed = KeptNumbers(tmp_path / "fits")
-    model_comparison(data, dataclasses.replace(PARAMS, kernels=2), smooth, kept=changed)
+    model_comparison(data, [dataclasses.replace(PARAMS, kernels=2), smooth], kept=changed)
     assert changed.reused == 1  # the smooth row is kept, the kernels' refitted

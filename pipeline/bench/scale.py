@@ -19,6 +19,7 @@ pass over the stack's city frames (``read s``) and writing the stack (``stack s`
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -29,6 +30,7 @@ import time
 from pathlib import Path
 
 from pipeline.bench import description
+from stages.transport import MODEL_NAMES
 
 SITE = (42.36, -71.06)
 DAY0 = 1717200000.0  # 2024-06-01 00:00 UTC
@@ -46,8 +48,6 @@ def _case(spec: dict) -> dict:
 
     from pipeline.fitting import fit_stack
     from pipeline.trainstack import StackSource, TrainingStack, chunk_edge
-    from stages.fit import FitParams
-    from stages.smooth import SmoothParams
     from stages.solar import solar_position
     from stages.synthetic.sky import sky_sequence
     from stages.synthetic.transport import make_scene
@@ -91,7 +91,9 @@ def _case(spec: dict) -> dict:
                             (c0, min(c0 + stack.shape[3], width)))
     read_s = time.perf_counter() - start
     model = model_named(spec["model"])
-    params = SmoothParams() if model.name == "smooth" else FitParams(kernels=spec["kernels"])
+    # the bench's --kernels sets the kernel count of the models that have one
+    has_kernels = "kernels" in {f.name for f in dataclasses.fields(model.params_type)}
+    params = model.params_type(**({"kernels": spec["kernels"]} if has_kernels else {}))
     days = ((times - DAY0) // 86400).astype(np.int64)
     groups = days[[int(k[1:]) for k in train]]
     store = work / f"{spec['name']}.relume"
@@ -207,7 +209,7 @@ def _handler(args: argparse.Namespace) -> int:
     work.mkdir(parents=True, exist_ok=True)
     print(f"# relume bench scale: stacks and fields in {work}; load {_os.getloadavg()[0]:.1f}")
     print(_header(), flush=True)
-    models = ("smooth", "kernels") if args.model == "both" else (args.model,)
+    models = MODEL_NAMES if args.model == "both" else (args.model,)
     pixels = [c for c in PIXEL_SWEEP if c[1] * c[2] <= args.max_pixels]
     frames = [c for c in FRAME_SWEEP if c[3] <= args.max_frames]
     options = dict(models=models, cluster=args.dask, map_height=args.map_height, kernels=args.kernels,
@@ -224,7 +226,7 @@ def register(subparsers) -> None:
     """Add ``relume bench scale``."""
     parser = subparsers.add_parser("scale", help="fit time and peak memory against pixels and frames",
                                    description=description(__doc__))
-    parser.add_argument("--model", choices=("smooth", "kernels", "both"), default="both")
+    parser.add_argument("--model", choices=(*MODEL_NAMES, "both"), default="both")
     parser.add_argument("--dask", action="store_true",
                         help="also fit each case on a LocalCluster of 2 workers")
     parser.add_argument("--map-height", type=int, default=256, help="lat-long height (width 2x)")

@@ -88,13 +88,16 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--figure {item!r}: expected CAPTION=PATH")
         figures[caption] = Path(path)
     if args.field is not None:
-        from pipeline.fieldstore import load_field
+        from pipeline.fieldstore import FieldStore
+        from stages.fit.transport import KernelTransport
         from stages.kernelviz import kernel_count_image, kernel_statistics
 
-        field, meta = load_field(args.field)
-        if meta.model != "kernels":
-            raise ConfigError(f"--field {args.field}: a {meta.model!r} field has no kernels; Table 1's "
-                              "statistics and the kernels-per-pixel map need a fit.model: kernels field")
+        store = FieldStore.open(args.field)
+        if not isinstance(store.model, KernelTransport):
+            raise ConfigError(f"--field {args.field}: a {store.meta.model!r} field has no kernels; "
+                              "Table 1's statistics and the kernels-per-pixel map need a fit.model: "
+                              f"{KernelTransport.name} field")
+        field = store.assemble()
         sections["kernel_stats"] = kernel_statistics(field)
         figures["kernels per pixel"] = to_display(kernel_count_image(field))
     path = build_report(args.out, title=args.title, figures=figures or None, **sections)

@@ -45,10 +45,13 @@ from pipeline.workdir import WorkDir
 from stages.classify import ClassifyThresholds
 from stages.errors import RelumeError
 from stages.fit import FitParams
+from stages.fit.transport import KernelTransport
 from stages.hdr import BracketParams
 from stages.pair import PairParams
 from stages.relight import RenderParams
 from stages.smooth import SmoothParams
+from stages.smooth.transport import SmoothTransport
+from stages.transport import models
 from stages.unwrap_detect import DetectParams
 from stages.video import VideoParams
 
@@ -68,9 +71,9 @@ class StageParams:
     detect : :class:`~stages.unwrap_detect.DetectParams` (unwrap)
     classify : :class:`~stages.classify.ClassifyThresholds`
     pair : :class:`~stages.pair.PairParams`
-    model : ``fit.model``, "smooth" or "kernels"
-    kernels : :class:`~stages.fit.FitParams` (fit with the kernels; the report's study)
-    smooth : :class:`~stages.smooth.SmoothParams` (fit with the smooth model)
+    model : ``fit.model``, the name of the transport model fitted
+    fits : every registered transport model's parameters by its name, each from the
+        model's config section (:attr:`stages.transport.TransportModel.config_section`)
     render : :class:`~stages.relight.RenderParams`
     video : :class:`~stages.video.VideoParams` (export)
     """
@@ -80,8 +83,7 @@ class StageParams:
     classify: ClassifyThresholds
     pair: PairParams
     model: str
-    kernels: FitParams
-    smooth: SmoothParams
+    fits: dict[str, Any]
     render: RenderParams
     video: VideoParams
 
@@ -91,13 +93,31 @@ class StageParams:
         return cls(bracket={c: getattr(config.cameras, c).bracket.params() for c in ("sky", "city")},
                    detect=config.probe.detect.params(), classify=config.classify.params(),
                    pair=config.pairing.params(), model=config.fit.model,
-                   kernels=config.fit.params(), smooth=config.fit.smooth.params(),
+                   fits={m.name: _section(config, m.config_section).params()
+                         for m in models().values()},
                    render=config.render.params(), video=config.export.params())
 
     @property
     def fit(self) -> FitParams | SmoothParams:
         """The parameters of the configured fit model."""
-        return self.smooth if self.model == "smooth" else self.kernels
+        return self.fits[self.model]
+
+    @property
+    def kernels(self) -> FitParams:
+        """The paper's kernels' parameters (the report's crop study fits them too)."""
+        return self.fits[KernelTransport.name]
+
+    @property
+    def smooth(self) -> SmoothParams:
+        """The smooth model's parameters (the report's crop study compares it)."""
+        return self.fits[SmoothTransport.name]
+
+
+def _section(config: Config, dotted: str) -> Any:
+    """The config section at a dotted path such as ``fit.smooth``."""
+    for name in dotted.split("."):
+        config = getattr(config, name)
+    return config
 
 
 @dataclass

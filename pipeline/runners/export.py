@@ -223,7 +223,7 @@ def _study(ctx: RunContext, latest, pairs, lights: np.ndarray, images: np.ndarra
         study = run_study(data, params.kernels, training_frames=cfg.training_frames,
                           settings=[s.model_dump() for s in cfg.settings], seed=cfg.seed,
                           smooth_params=params.smooth, kept=kept, progress=bar)
-    study["models"] = model_comparison(data, params.kernels, params.smooth,
+    study["models"] = model_comparison(data, [params.kernels, params.smooth],
                                        groups=day_groups(ctx, pairs), kept=kept)
     kept.forget_others()
     return study
@@ -367,7 +367,7 @@ def _transport_figures(field, store_path: str, stacks: tuple[np.ndarray, np.ndar
     """
     store = FieldStore.open(store_path)
     energy = write_component_energy(out_dir / "component_energy.png",
-                                    store.read_basis().component_energy)
+                                    store.read_shared().component_energy)
     energy_caption = "light energy held by the basis components (in place of Table 1)"
     if stacks is None:
         return {energy_caption: str(energy)}

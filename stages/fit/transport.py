@@ -16,11 +16,11 @@ from typing import Any
 import numpy as np
 
 from stages.errors import InputError, check_array
-from stages.field import KernelField, crop_field
+from stages.field import KernelField, assemble_tiles, crop_field
 from stages.fit.params import FitParams
-from stages.fit.subdivision import PreparedLights, fit_tile, prepare_lights
+from stages.fit.subdivision import PreparedLights, fit_field, fit_tile, prepare_lights
 from stages.tables import MEMORY, TableSpace, counted
-from stages.transport import TransportModel
+from stages.transport import ArraySpecs, TileLayout, TransportModel
 
 #: Halo (pixels) of each tile when spatial correction is on (see pipeline.fitting).
 DEFAULT_HALO = 2
@@ -65,6 +65,9 @@ class KernelTransport(TransportModel):
     refines = True
     storage_options = ("halo", "weights")
     overfit_hint = "fewer kernels (fit.kernels) or more training frames"
+    held_out_cause = ("the paper's kernels are fitted pixel by pixel from that pixel's values "
+                      "alone: with this few, this similar training skies they over-fit; the smooth "
+                      "model shares one fit over all pixels")
 
     def halo(self, params: FitParams) -> int:
         return DEFAULT_HALO if params.spatial_correction else 0
@@ -97,11 +100,70 @@ class KernelTransport(TransportModel):
     def render_tile(self, shared: KernelShared, result: KernelTile, scored: bool) -> np.ndarray:
         return render_corner_major(result.field, shared.scored_sat if scored else shared.lights.sat)
 
-    def write_tile(self, store, key: tuple[int, int], result: KernelTile) -> None:
-        store.write_tile(key, result.field, result.error)
+    # ---- codec: a tile is its kernels as compressed sparse rows (docs/FORMATS.md)
+    size_arrays = ("offsets",)
 
-    def read_tile(self, store, key: tuple[int, int]) -> KernelTile:
-        return KernelTile(*store.read_tile(key))
+    def tile_spec(self, layout: TileLayout) -> ArraySpecs:
+        spec = {"offsets": (("int64",), (layout.pixels + 1,)), "rects": (("int32",), ("M", 4)),
+                "weights": ((layout.weights_dtype,), ("M", 3))}
+        if layout.weights_dtype == "float16":
+            spec["weight_scale"] = (("float32",), ())
+        return spec, {"M": layout.pixels * layout.texels}
+
+    def encode_tile(self, result: KernelTile, layout: TileLayout) -> dict[str, np.ndarray]:
+        field = result.field
+        if (field.height, field.width) != (layout.height, layout.width):
+            raise InputError(f"field of {field.height}x{field.width} pixels, expected "
+                             f"{layout.height}x{layout.width}")
+        if (field.map_height, field.map_width) != (layout.map_height, layout.map_width):
+            raise InputError(f"map {field.map_width}x{field.map_height}, expected "
+                             f"{layout.map_width}x{layout.map_height}")
+        w = field.weights
+        if w.size and not (np.isfinite(w).all() and (w >= 0).all()):
+            raise InputError("weights must be finite and non-negative")
+        arrays = {"offsets": field.offsets, "rects": field.rects}
+        if layout.weights_dtype == "float16":
+            scale = np.float32(w.max()) if w.size and w.max() > 0 else np.float32(1)
+            arrays.update(weights=(w / scale).astype(np.float16), weight_scale=scale)
+        else:
+            arrays["weights"] = w
+        return arrays
+
+    def decode_tile(self, arrays: dict[str, np.ndarray], layout: TileLayout) -> KernelTile:
+        weights = arrays["weights"]
+        if layout.weights_dtype == "float16":
+            scale = arrays["weight_scale"]
+            if not (np.isfinite(scale) and scale > 0):
+                raise InputError(f"weight_scale {scale}, expected a finite number > 0")
+            weights = weights.astype(np.float32) * scale
+        if not (np.isfinite(weights).all() and (weights >= 0).all()):
+            raise InputError("weights must be finite and non-negative")
+        rects = arrays["rects"]
+        mh, mw = layout.map_height, layout.map_width
+        if rects.size and ((rects[:, 0] < 0).any() or (rects[:, 1] > mh).any() or (rects[:, 2] < 0).any()
+                           or (rects[:, 3] > mw).any() or (rects[:, 1] <= rects[:, 0]).any()
+                           or (rects[:, 3] <= rects[:, 2]).any()):
+            raise InputError(f"rectangles outside the {mw}x{mh} map or empty")
+        check_offsets(arrays["offsets"], len(rects))
+        field = KernelField(height=layout.height, width=layout.width, map_height=mh, map_width=mw,
+                            offsets=arrays["offsets"], rects=rects, weights=weights)
+        return KernelTile(field, arrays["error"])
+
+    def pixel_sizes(self, arrays: dict[str, np.ndarray], layout: TileLayout) -> np.ndarray:
+        check_offsets(arrays["offsets"])
+        return np.diff(arrays["offsets"])
+
+    def assemble(self, layout: TileLayout, shared_part: None, sizes: np.ndarray,
+                 tiles: Iterable[tuple[tuple[int, int, int, int], KernelTile]]) -> KernelField:
+        # the counts come first (from the small offsets arrays), so the tiles are read
+        # one at a time into the result and memory holds the field once, not twice
+        return assemble_tiles(layout.height, layout.width, layout.map_height, layout.map_width,
+                              (((r0, c0), tile.field) for (r0, _, c0, _), tile in tiles),
+                              counts=sizes)
+
+    def fit_field(self, lights: np.ndarray, images: np.ndarray, params: FitParams,
+                  mask: np.ndarray | None = None, groups: np.ndarray | None = None) -> KernelField:
+        return fit_field(lights, images, params, mask=mask).field
 
     def tile_counts(self, result: KernelTile) -> dict[str, int]:
         return {"kernels": int(result.field.n_kernels)}
@@ -114,6 +176,15 @@ class KernelTransport(TransportModel):
     def summary_line(self, facts: dict[str, Any]) -> str:
         return (f"kernels: {facts['kernels']} total, {facts['kernels_per_pixel']:.2f} per fitted "
                 "pixel")
+
+
+def check_offsets(offsets: np.ndarray, kernels: int | None = None) -> None:
+    """Refuse CSR offsets that do not rise from 0 to ``kernels`` (when known) (InputError)."""
+    end = int(offsets[-1]) if kernels is None else kernels
+    if offsets[0] != 0 or offsets[-1] != end or (np.diff(offsets) < 0).any():
+        raise InputError(f"offsets must rise monotonically from 0 to the {end} kernels "
+                         f"(got {offsets[0]} .. {offsets[-1]}, "
+                         f"{int((np.diff(offsets) < 0).sum())} decreasing)")
 
 
 def corner_major_sat_of(maps: Iterable[np.ndarray], n: int, map_height: int,

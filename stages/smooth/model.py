@@ -168,28 +168,34 @@ def _check_images(images) -> np.ndarray:
     return arr
 
 
-def image_gram(images: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+def image_gram(images: np.ndarray, mask: np.ndarray | None = None,
+               rows: np.ndarray | None = None) -> np.ndarray:
     """Per-channel Gram matrices ``B_c B_c'`` of a stack of images over the mask's pixels.
 
     Parameters
     ----------
     images : (N, H, W, 3) float, linear radiance of the scene (or one tile of it).
     mask : (H, W) bool, optional, True = pixel fitted (default: every pixel).
+    rows : (n,) int, optional, the frames whose rows are wanted (default: all): a refit
+        with appended frames computes only theirs.
 
     Returns
     -------
-    (3, N, N) float64, accumulated in float64 by chunks of pixels. Grams of disjoint
-    tiles add up to the Gram of their union.
+    (3, n, N) float64 (n = N without ``rows``), accumulated in float64 by chunks of pixels.
+    Grams of disjoint tiles add up to the Gram of their union.
     """
     arr = _check_images(images)
     n, h, w, _ = arr.shape
     index = _pixel_index((h, w), mask)
+    picked = None if rows is None else np.asarray(rows, dtype=np.int64)
+    if picked is not None and picked.size and (picked.min() < 0 or picked.max() >= n):
+        raise InputError(f"rows: frame indices must lie in 0..{n - 1}")
     flat = arr.reshape(n, h * w, 3)
-    gram = np.zeros((3, n, n))
+    gram = np.zeros((3, n if picked is None else len(picked), n))
     for sel in _chunks(h * w, index):
         for c, block in enumerate(_channel_blocks(flat, sel, "images")):
             b64 = block.astype(np.float64, copy=False)
-            gram[c] += b64 @ b64.T
+            gram[c] += (b64 if picked is None else b64[picked]) @ b64.T
     return gram
 
 
