@@ -21,7 +21,9 @@ A fit runs in passes over a training stack that does not fit in memory:
    squared residuals over the tiles).
 
 Every method takes arrays and returns arrays or frozen dataclasses: nothing here reads
-files (the store is passed in by the caller and used only through its tile methods).
+files. The field store stores a model's tiles (and its shared part) through the model's
+own codec (:meth:`TransportModel.encode_tile`, :meth:`TransportModel.decode_tile`, ...):
+named arrays whose names, dtypes and shapes the model declares and the store checks.
 """
 
 from __future__ import annotations

@@ -30,7 +30,8 @@ import time
 from pathlib import Path
 
 from pipeline.bench import description
-from stages.transport import MODEL_NAMES
+from pipeline.gramcache import GRAM_FILE
+from stages.transport import MODEL_NAMES, model_named
 
 SITE = (42.36, -71.06)
 DAY0 = 1717200000.0  # 2024-06-01 00:00 UTC
@@ -43,46 +44,34 @@ SAMPLE_S = 0.02
 
 
 def _case(spec: dict) -> dict:
-    """One case, in the child: write the stack, time a read pass, fit; a JSON-able record."""
+    """One case, in the child: write the stack, time a read pass, fit; a JSON-able record.
+
+    With ``spec["append"]`` frames more, the campaign then goes on: they are appended to
+    the stack and the fit is redone twice, once keeping the previous fit's image Gram
+    (``refit_s``) and once from scratch (``fresh_s``), each with its held-out error.
+    """
     import numpy as np
 
-    from pipeline.fitting import fit_stack
-    from pipeline.trainstack import StackSource, TrainingStack, chunk_edge
+    from pipeline.trainstack import TrainingStack, chunk_edge
     from stages.solar import solar_position
-    from stages.synthetic.sky import sky_sequence
     from stages.synthetic.transport import make_scene
-    from stages.transport import model_named
 
     height, width, frames, map_height = spec["height"], spec["width"], spec["frames"], spec["map_height"]
+    total = frames + spec.get("append", 0)
     scene = make_scene(height, width, map_height, seed=spec["seed"])
     rng = np.random.default_rng(spec["seed"])
     times = []
-    while len(times) < frames:  # daylight instants over 40 days
-        t = DAY0 + rng.uniform(0, 40, 4 * frames) * 86400.0
+    while len(times) < total:  # daylight instants over 40 days
+        t = DAY0 + rng.uniform(0, 40, 4 * total) * 86400.0
         times += list(t[solar_position(t, *SITE)[0] > np.deg2rad(3.0)])
-    times = np.sort(np.array(times[:frames]))
+    times = np.sort(np.array(times[:total]))
     work = Path(spec["work"])
-    stack_path = work / f"{height}x{width}x{frames}.stack"
-    sources = [StackSource(f"f{i:05d}", f"scene{spec['seed']}:{t:.0f}") for i, t in enumerate(times)]
-    chunk_skies: dict[int, np.ndarray] = {}
-
-    def read(source: StackSource):
-        i = int(source.key[1:])
-        block = i // 64
-        if block not in chunk_skies:  # skies 64 frames at a time
-            chunk_skies.clear()
-            chunk_skies[block] = sky_sequence(times[block * 64:(block + 1) * 64], *SITE, map_height,
-                                              seed=spec["seed"]).maps
-        sky = chunk_skies[block][i - block * 64]
-        return sky, scene.render(sky).astype(np.float32), np.zeros((height, width), bool)
-
+    stack_path = work / f"{height}x{width}x{frames}{'+%d' % (total - frames) if total > frames else ''}.stack"
     start = time.perf_counter()
     stack = TrainingStack.open_for(stack_path, height, width, map_height, chunk_edge(32))
-    stack.sync(sources, read)
+    _sync(stack, scene, times[:frames], spec["seed"], map_height)
     stack_s = time.perf_counter() - start
-    keys = [s.key for s in sources]
-    held = keys[HELD_EVERY // 2::HELD_EVERY]
-    train = [k for k in keys if k not in set(held)]
+    train, held = _split(stack.keys)
     start = time.perf_counter()
     positions = stack.positions(train)
     for r0 in range(0, height, stack.shape[3]):
@@ -90,23 +79,75 @@ def _case(spec: dict) -> dict:
             stack.read_city(positions, (r0, min(r0 + stack.shape[3], height)),
                             (c0, min(c0 + stack.shape[3], width)))
     read_s = time.perf_counter() - start
+    record = {"stack_s": stack_s, "read_s": read_s,
+              **_fit_case(spec, stack_path, train, held, times, "")}
+    if total > frames:
+        _sync(stack, scene, times, spec["seed"], map_height)
+        train, held = _split(stack.keys)
+        refit = _fit_case(spec, stack_path, train, held, times, "_refit")
+        (stack_path / GRAM_FILE).unlink()
+        fresh = _fit_case(spec, stack_path, train, held, times, "_fresh")
+        record.update({"refit_s": refit["fit_s"], "refit_held": refit["held_median"],
+                       "reused_gram_frames": refit["reused_gram_frames"],
+                       "fresh_s": fresh["fit_s"], "fresh_held": fresh["held_median"]})
+    record["stack_gib"] = sum(f.stat().st_size for f in stack_path.rglob("*") if f.is_file()) / 2 ** 30
+    return record
+
+
+def _sync(stack, scene, times, seed: int, map_height: int) -> None:
+    """The stack holds the scene's frame under each of ``times``' skies (rendered 64 at a
+    time, only for the frames it lacks)."""
+    import numpy as np
+
+    from pipeline.trainstack import StackSource
+    from stages.synthetic.sky import sky_sequence
+
+    sources = [StackSource(f"f{i:05d}", f"scene{seed}:{t:.0f}") for i, t in enumerate(times)]
+    skies: dict[int, np.ndarray] = {}
+
+    def read(source: StackSource):
+        i = int(source.key[1:])
+        block = i // 64
+        if block not in skies:
+            skies.clear()
+            skies[block] = sky_sequence(times[block * 64:(block + 1) * 64], *SITE, map_height,
+                                        seed=seed).maps
+        sky = skies[block][i - block * 64]
+        return sky, scene.render(sky).astype(np.float32), np.zeros((scene.height, scene.width), bool)
+
+    stack.sync(sources, read)
+
+
+def _split(keys: list[str]) -> tuple[list[str], list[str]]:
+    """(training, held-out) keys: every :data:`HELD_EVERY`-th frame is held out."""
+    held = keys[HELD_EVERY // 2::HELD_EVERY]
+    return [k for k in keys if k not in set(held)], held
+
+
+def _fit_case(spec: dict, stack_path: Path, train: list[str], held: list[str], times,
+              suffix: str) -> dict:
+    """Fit the case's model on ``train`` and score it on ``held``: time, errors, reuse."""
+    import numpy as np
+
+    from pipeline.fitting import fit_stack
+    from stages.transport import model_named
+
     model = model_named(spec["model"])
     # the bench's --kernels sets the kernel count of the models that have one
     has_kernels = "kernels" in {f.name for f in dataclasses.fields(model.params_type)}
     params = model.params_type(**({"kernels": spec["kernels"]} if has_kernels else {}))
     days = ((times - DAY0) // 86400).astype(np.int64)
     groups = days[[int(k[1:]) for k in train]]
-    store = work / f"{spec['name']}.relume"
+    store = Path(spec["work"]) / f"{spec['name']}{suffix}.relume"
     start = time.perf_counter()
     result = fit_stack(stack_path, train, held, model, params, store, tile=(32, 32), groups=groups,
                        workers=spec["workers"], scheduler=None, progress=False,
                        client=None if not spec["cluster"] else _local_client(spec["workers"]))
     fit_s = time.perf_counter() - start
     finite = result.held_error[np.isfinite(result.held_error)]
-    return {"stack_s": stack_s, "read_s": read_s, "fit_s": fit_s,
-            "held_median": float(np.median(finite)) if len(finite) else None,
+    return {"fit_s": fit_s, "held_median": float(np.median(finite)) if len(finite) else None,
             "train_median": float(np.median(result.train_error)),
-            "stack_gib": sum(f.stat().st_size for f in stack_path.rglob("*") if f.is_file()) / 2 ** 30}
+            "reused_gram_frames": result.reused_gram_frames}
 
 
 def _local_client(workers: int):
@@ -186,7 +227,7 @@ def sweep(cases, *, models, cluster: bool, map_height: int, kernels: int, kernel
         for on_cluster in (False, True) if cluster else (False,):
             base = None
             for label, height, width, frames in cases:
-                if model == "kernels" and height * width > kernel_max_pixels:
+                if model_named(model).cluster_by_default and height * width > kernel_max_pixels:
                     continue
                 name = f"{model} {label} {width}x{height}x{frames}" + (" dask" if on_cluster else "")
                 spec = dict(name=name.replace(" ", "_"), model=model, height=height, width=width,
@@ -219,7 +260,35 @@ def _handler(args: argparse.Namespace) -> int:
         sweep(pixels, **options)
     if not args.only_pixels:
         sweep(frames, **options)
+    if args.append and frames:
+        refit_rows(frames[-1], args.append, **options)
     return 0
+
+
+def refit_rows(case, append: int, *, models, cluster: bool, map_height: int, kernels: int,
+               kernel_max_pixels: int, seed: int, work: Path, measure) -> list[str]:
+    """A campaign that goes on: ``case``'s frames fitted, ``append`` more appended, and the
+    refit that keeps the image Gram beside a fit from scratch of the same frames."""
+    label, height, width, frames = case
+    print(f"# refit after appending {append} frames to {frames}: the kept image Gram's rows "
+          "against a fit from scratch (same frames, same process)", flush=True)
+    print(f"{'case':<30}{'first s':>8}{'refit s':>8}{'fresh s':>8}{'kept':>6}{'peak MiB':>9}"
+          f"{'held refit':>11}{'held fresh':>11}", flush=True)
+    lines = []
+    for model in models:
+        transport = model_named(model)
+        if not transport.needs_image_pass(transport.params_type()):  # nothing to keep
+            continue
+        name = f"{model} {width}x{height}x{frames}+{append}"
+        spec = dict(name=name.replace(" ", "_").replace("+", "p"), model=model, height=height,
+                    width=width, frames=frames, append=append, map_height=map_height,
+                    kernels=kernels, seed=seed, work=str(work), workers=2, cluster=False)
+        r = measure(spec)
+        lines.append(f"{name:<30}{r['fit_s']:>8.1f}{r['refit_s']:>8.1f}{r['fresh_s']:>8.1f}"
+                     f"{r['reused_gram_frames']:>6}{r['peak_mib']:>9.0f}{r['refit_held']:>11.4f}"
+                     f"{r['fresh_held']:>11.4f}")
+        print(lines[-1], flush=True)
+    return lines
 
 
 def register(subparsers) -> None:
@@ -238,6 +307,9 @@ def register(subparsers) -> None:
                         help="the paper's kernels only on cases up to this many pixels (its fit "
                              "costs milliseconds per pixel)")
     parser.add_argument("--kernels", type=int, default=25, help="K of the kernel model")
+    parser.add_argument("--append", type=int, default=0,
+                        help="then append this many frames to the largest frames case and time "
+                             "the refit that keeps the image Gram against one from scratch")
     parser.add_argument("--only-pixels", action="store_true", help="only the pixel sweep")
     parser.add_argument("--only-frames", action="store_true", help="only the frame sweep")
     parser.add_argument("--work", help="folder for the stacks and fields (default: a new temporary one)")
