@@ -54,7 +54,7 @@ def kernel_figure(rows: Sequence[tuple[str, Sequence[np.ndarray]]], *,
                 ax.set_ylabel(label, fontsize=8, rotation=0, ha="right", va="center")
     return fig
 
-def kernel_pictures_figure(lights: np.ndarray, images: np.ndarray,
+def kernel_pictures_figure(lights: np.ndarray, values: np.ndarray,
                            pixels: Sequence[tuple[int, int]], params, *,
                            steps: Sequence[int] = PAPER_SUBDIVISIONS, background_index: int = 0,
                            labels: Sequence[str] | None = None, city: np.ndarray | None = None,
@@ -65,25 +65,29 @@ def kernel_pictures_figure(lights: np.ndarray, images: np.ndarray,
     ----------
     lights : (n, h, 2h, 3) training maps; ``lights[background_index]`` is drawn faintly
         under every layout.
-    images : (n, H, W, 3) training photographs.
-    pixels : (row, col) city pixels.
+    values : (n, k, 3) the k pixels' values in the n training photographs.
+    pixels : the k (row, col) city pixels.
     params : the fit's parameters (``stages.fit.FitParams``); refitted per step by
         :func:`stages.kernelviz.subdivision_history`.
     labels : one row label per pixel (default "row, col").
     city : (H, W, 3) HDR city image; if given, each row starts with it, the pixel marked.
     fit : the fit function (default ``stages.fit.fit_field``).
     """
-    imgs = check_array("images", images, ndim=4, last=3)
+    vals = check_array("values", values, ndim=3, last=3)
     lts = check_array("lights", lights, ndim=4, last=3)
+    if vals.shape[:2] != (len(lts), len(pixels)):
+        raise InputError(f"values: expected ({len(lts)}, {len(pixels)}, 3) for {len(lts)} maps and "
+                         f"{len(pixels)} pixels, got {vals.shape}")
     if not 0 <= background_index < len(lts):
         raise InputError(f"background_index: expected 0..{len(lts) - 1}, got {background_index}")
     h = lts.shape[1]
     scale = max(1, KERNEL_PANEL_WIDTH // (2 * h))
     rows = []
     for i, (r, c) in enumerate(pixels):
-        if not (0 <= r < imgs.shape[1] and 0 <= c < imgs.shape[2]):
-            raise InputError(f"pixels[{i}] = ({r}, {c}): outside the {imgs.shape[1]}x{imgs.shape[2]} image")
-        history = subdivision_history(lts, imgs[:, r, c, :], params, steps=steps, fit=fit)
+        if city is not None and not (0 <= r < city.shape[0] and 0 <= c < city.shape[1]):
+            raise InputError(f"pixels[{i}] = ({r}, {c}): outside the {city.shape[0]}x{city.shape[1]} "
+                             "city image")
+        history = subdivision_history(lts, vals[:, i, :], params, steps=steps, fit=fit)
         panels = [layout_image(rects, weights, h, background=lts[background_index], scale=scale)
                   for rects, weights in history]
         if city is not None:
@@ -100,10 +104,10 @@ def _marked_city(city: np.ndarray, row: int, col: int) -> np.ndarray:
     img[ring] = OUTLINE_RGB
     return img
 
-def write_kernel_pictures(path: str | os.PathLike, lights: np.ndarray, images: np.ndarray,
+def write_kernel_pictures(path: str | os.PathLike, lights: np.ndarray, values: np.ndarray,
                           pixels: Sequence[tuple[int, int]], params, **kwargs) -> Path:
     """Write :func:`kernel_pictures_figure` as PNG."""
-    return write_figure(path, kernel_pictures_figure(lights, images, pixels, params, **kwargs))
+    return write_figure(path, kernel_pictures_figure(lights, values, pixels, params, **kwargs))
 
 def kernel_count_figure(field: KernelField, city: np.ndarray | None = None, *,
                         title: str = "kernels per pixel", colormap: str = "viridis") -> Figure:

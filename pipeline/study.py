@@ -47,7 +47,8 @@ from stages.transport import model_of
 
 log = logging.getLogger(__name__)
 
-__all__ = ["StudyData", "KeptNumbers", "CropFits", "centre_crop", "crop_study_data", "training_subset",
+__all__ = ["StudyData", "KeptNumbers", "CropFits", "centre_crop", "crop_study_data", "study_data",
+           "training_subset",
            "training_counts", "held_out_error", "training_curve", "speed_error", "run_study",
            "model_comparison"]
 #: Repeats of the relighting timings (median).
@@ -103,10 +104,18 @@ def crop_study_data(lights: np.ndarray, images: np.ndarray, held_lights: np.ndar
                          f"got {held_images.shape[1:]}")
     window = centre_crop(images.shape[1], images.shape[2], crop_px)
     r0, r1, c0, c1 = window
-    crop = np.ascontiguousarray(images[:, r0:r1, c0:c1])
-    return StudyData(lights=lights, images=crop, held_lights=held_lights,
-                     held_images=np.ascontiguousarray(held_images[:, r0:r1, c0:c1]),
-                     mask=auto_mask(crop), window=window)
+    return study_data(lights, images[:, r0:r1, c0:c1], held_lights, held_images[:, r0:r1, c0:c1],
+                      window)
+
+
+def study_data(lights: np.ndarray, crop: np.ndarray, held_lights: np.ndarray,
+               held_crop: np.ndarray, window: tuple[int, int, int, int]) -> StudyData:
+    """The studies' arrays from crops already cut (e.g. read a frame at a time): (N, h, 2h, 3)
+    ``lights``, (N, ch, cw, 3) ``crop`` and the held-out ones, the crop's ``window``."""
+    crop = np.ascontiguousarray(check_array("crop", crop, ndim=4, last=3))
+    held_crop = np.ascontiguousarray(check_array("held_crop", held_crop, ndim=4, last=3))
+    return StudyData(lights=lights, images=crop, held_lights=held_lights, held_images=held_crop,
+                     mask=auto_mask(crop), window=tuple(int(v) for v in window))
 
 
 def training_counts(requested: Sequence[int], available: int) -> list[int]:

@@ -1,6 +1,7 @@
 """Export (pipeline.export, .video, .figures, .kernel_figures): MP4 read back with PyAV, EXR
 sequences, sheets, atomic writes."""
 
+import json
 import math
 from pathlib import Path
 from fractions import Fraction
@@ -251,12 +252,16 @@ def test_kernel_pictures_and_kernel_count_map(tmp_path, rng):
     transport[:, 2:, 5:, :] = 0.1
     images = np.einsum("nrcx,ijrc->nijx", maps.astype(np.float64), transport).astype(np.float32)
     params = FitParams(spatial_correction=False)
-    path = kernel_figures.write_kernel_pictures(tmp_path / "k.png", maps, images, [(0, 0), (2, 3)], params,
-                                        steps=(1, 2, 4), city=images[0])
+    path = kernel_figures.write_kernel_pictures(tmp_path / "k.png", maps, images[:, [0, 2], [0, 3]],
+                                                [(0, 0), (2, 3)], params, steps=(1, 2, 4),
+                                                city=images[0])
     sheet, info = read_image(path)
     assert info.format == "png" and sheet.shape[1] > sheet.shape[0]
     with pytest.raises(InputError, match="pixels\\[1\\]"):
-        kernel_figures.kernel_pictures_figure(maps, images, [(0, 0), (3, 0)], params)
+        kernel_figures.kernel_pictures_figure(maps, images[:, [0, 0], [0, 0]], [(0, 0), (3, 0)],
+                                              params, city=images[0])
+    with pytest.raises(InputError, match="values: expected \\(40, 2, 3\\)"):
+        kernel_figures.kernel_pictures_figure(maps, images[:, 0], [(0, 0), (2, 3)], params)
     field = fit_field(maps, images, FitParams(kernels=4, spatial_correction=False)).field
     count_map, _ = read_image(kernel_figures.write_kernel_count_map(tmp_path / "kc.png", field, images[0]))
     assert count_map.ndim == 3 and count_map.std() > 0
@@ -284,3 +289,29 @@ def test_cli_export_takes_the_video_settings_of_the_site_config(tmp_path, rng):
         assert f"crf={crf}.0".encode() in (out / "seq.mp4").read_bytes()
     assert main(["-q", "export", "--frames", str(tmp_path / "in"), "--out", str(tmp_path / "o"),
                  "--config", str(tmp_path / "missing.yaml")]) == 1
+
+
+def test_the_report_holds_at_most_its_budget_of_sky_maps(tmp_path, monkeypatch, capsys):
+    """A campaign's maps do not fit in memory: past the budget the report's pictures and crop
+    study read evenly spaced pairs, one pair at a time, and say so."""
+    import yaml
+
+    from pipeline.cli import main
+    from pipeline.runners import export as export_runner
+    from tiny_site import site_config, write_inbox
+
+    config = site_config(tmp_path, write_inbox(tmp_path / "captures"),
+                         fit={"model": "smooth", "tile_size": 8, "workers": 1, "holdout_pairs": 2},
+                         render={"batch_size": 4, "sequences": [{"kind": "heldout", "name": "heldout"}]},
+                         export={"study": {"enabled": True, "crop_px": 6, "training_frames": [2],
+                                           "settings": []}})
+    assert main(["-q", "run", str(config), "--no-progress", "--to", "render"]) == 0
+    map_bytes = 8 * 16 * 3 * 4                                  # the tiny site's 16x8 maps
+    monkeypatch.setattr(export_runner, "REPORT_SKY_BYTES", 3 * map_bytes)
+    capsys.readouterr()
+    assert main(["run", str(config), "--no-progress", "--only", "export"]) == 0
+    assert "the report's pictures and study use 3 of the 12 pairs" in capsys.readouterr().err
+    report = json.loads((tmp_path / "work" / "export" / "report" / "report.json").read_text())
+    assert report["meta"]["study"]["training_frames"] == 3
+    assert yaml.safe_load(config.read_text())["export"]["study"]["crop_px"] == 6
+    assert report["meta"]["study"]["crop"] == [3, 9, 5, 11]      # the 6 px centre of 12x16

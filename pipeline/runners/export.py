@@ -21,13 +21,14 @@ from __future__ import annotations
 import json
 import logging
 import time
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.artefacts import RenderedSequence, read_rendered_sequence
+from pipeline.artefacts import RenderedSequence, read_rendered_sequence, read_sky_map
 from pipeline.export import export_sequence
 from pipeline.fieldstore import FieldStore, load_field
 from pipeline.figures import write_comparison_sheet
@@ -38,11 +39,11 @@ from pipeline.kernel_figures import (write_component_energy, write_kernel_count_
 from pipeline.report import build_report
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
-from pipeline.runners.fit import city_frames, day_groups, sky_radiance
+from pipeline.runners.fit import city_frames, day_groups, pair_frames
 from pipeline.runners.render import sequence_lights
 from pipeline.demo_site import demo_scene, read_demo_truth
 from pipeline.schema import HeldoutSequence
-from pipeline.study import KeptNumbers, crop_study_data, model_comparison, run_study
+from pipeline.study import KeptNumbers, centre_crop, model_comparison, run_study, study_data
 from pipeline.atomic import atomic_write_bytes
 from stages.field import KernelField
 from stages.kernelviz import kernel_statistics
@@ -58,6 +59,9 @@ REPORT = "report"
 #: Folder under ``export/report`` of the crop study's finished fits and model rows
 #: (:class:`pipeline.study.KeptNumbers`).
 STUDY_FITS = "study-fits"
+#: Sky maps the report holds at most: beyond, its pictures and crop study use evenly spaced
+#: pairs (a campaign's thousands of maps do not fit in memory).
+REPORT_SKY_BYTES = 512 * 2 ** 20
 
 
 def run(ctx: RunContext) -> StageSummary:
@@ -191,12 +195,57 @@ def _missing(records: dict, stage: str, key: str) -> str | None:
     return None if Path(path).exists() else path
 
 
-def _pair_stacks(ctx: RunContext, pairs: list[tuple[str, str]]) -> tuple[np.ndarray, np.ndarray]:
-    """The maps (N, h, 2h, 3) and images (N, H, W, 3) of usable pairs (:func:`_usable_pairs`)."""
-    return sky_radiance(ctx, pairs), city_frames(ctx, pairs)[0]
+@dataclass(frozen=True)
+class _Views:
+    """What the report reads of some pairs, a pair at a time (issue 17: a campaign's frames
+    do not fit in memory, so it holds at most :data:`REPORT_SKY_BYTES` of sky maps and the
+    frames' values only where it draws or fits them).
+
+    Attributes
+    ----------
+    pairs : the pairs read: all, or evenly spaced ones when their maps pass the budget.
+    lights : (n, h, 2h, 3) float32 their sky maps.
+    city : (H, W, 3) float32 the mean of their city frames.
+    values : (n, k, 3) float32 their city values at the pixels asked for.
+    crop : (n, ch, cw, 3) float32 their city frames in the window asked for, or None.
+    """
+
+    pairs: list[tuple[str, str]]
+    lights: np.ndarray
+    city: np.ndarray
+    values: np.ndarray
+    crop: np.ndarray | None
 
 
-def _study(ctx: RunContext, latest, pairs, lights: np.ndarray, images: np.ndarray) -> dict | None:
+def _views(ctx: RunContext, pairs: list[tuple[str, str]], pixels: list[tuple[int, int]],
+           window: tuple[int, int, int, int] | None) -> _Views:
+    """:class:`_Views` of ``pairs``: one pass over their files."""
+    first_map = read_sky_map(upstream(ctx, "fill")[pairs[0][0]].output_path).radiance
+    n = int(min(len(pairs), max(1, REPORT_SKY_BYTES // first_map.nbytes)))
+    if n < len(pairs):
+        log.info("export: the report's pictures and study use %d of the %d pairs, evenly spaced "
+                 "(their sky maps would pass %d MiB)", n, len(pairs), REPORT_SKY_BYTES >> 20)
+    used = [pairs[i] for i in np.unique(np.linspace(0, len(pairs) - 1, n).round().astype(int))]
+    rows, cols = (np.array([p[i] for p in pixels], dtype=np.int64) for i in (0, 1))
+    lights, values, crops, total = [], [], [], None
+    for maps, frame in pair_frames(ctx, used):
+        total = frame.astype(np.float64) if total is None else total + frame
+        lights.append(maps)
+        values.append(frame[rows, cols])
+        if window is not None:
+            r0, r1, c0, c1 = window
+            crops.append(frame[r0:r1, c0:c1].copy())
+    return _Views(used, np.stack(lights), (total / len(used)).astype(np.float32),
+                  np.stack(values), np.stack(crops) if window is not None else None)
+
+
+def _study_window(ctx: RunContext, shape: tuple[int, int]) -> tuple[int, int, int, int] | None:
+    """The crop study's window on a city of ``shape``, or None when the study is off."""
+    cfg = ctx.config.export.study
+    return centre_crop(shape[0], shape[1], cfg.crop_px) if cfg.enabled else None
+
+
+def _study(ctx: RunContext, latest, pairs, views: _Views) -> dict | None:
     """:func:`pipeline.study.run_study` on the field's training and held-out pairs (None: no
     held-out pair to score)."""
     cfg = ctx.config.export.study
@@ -207,8 +256,10 @@ def _study(ctx: RunContext, latest, pairs, lights: np.ndarray, images: np.ndarra
     held = _usable_pairs(ctx, held_out, "held-out", "the study")
     if not held:
         return None
-    held_lights, held_images = _pair_stacks(ctx, held)
-    data = crop_study_data(lights, images, held_lights, held_images, cfg.crop_px)
+    window = _study_window(ctx, views.city.shape[:2])
+    held_views = _views(ctx, held, [], window)
+    data = study_data(views.lights, views.crop, held_views.lights, held_views.crop, window)
+    pairs = views.pairs
     ctx.fit_kernels_ready()
     params = ctx.params
     warm_up_fit(params.kernels)  # the paper's kernels are fitted here: say so when cold
@@ -237,14 +288,18 @@ def _report(ctx: RunContext, exports: dict) -> ItemResult:
     out_dir = ctx.workdir.export / REPORT
     pairs = _usable_pairs(ctx, latest.pair_keys, "training",
                           "the pictures of single pixels and the study")
-    stacks = _pair_stacks(ctx, pairs) if pairs else None
-    if isinstance(field, KernelField):
-        figures = _kernel_figures(ctx, field, stacks, out_dir)
+    error = np.nan_to_num(FieldStore.open(latest.path).assemble_error(), nan=0.0)
+    kernels = isinstance(field, KernelField)
+    pixels = _kernel_pixels(field, error) if kernels else _transport_pixels(field, error)
+    views = (_views(ctx, pairs, pixels, _study_window(ctx, (field.height, field.width)))
+             if pairs else None)
+    if kernels:
+        figures = _kernel_figures(ctx, field, pixels, views, out_dir)
     else:
-        figures = _transport_figures(field, latest.path, stacks, out_dir)
+        figures = _transport_figures(field, latest.path, pixels, views, out_dir)
     study_start = time.perf_counter()
-    study = (_study(ctx, latest, pairs, *stacks)
-             if ctx.config.export.study.enabled and stacks is not None else None)
+    study = (_study(ctx, latest, pairs, views)
+             if ctx.config.export.study.enabled and views is not None else None)
     study_s = time.perf_counter() - study_start
     times = {c.key: c.timestamp_utc for c in ctx.catalog.captures("sky")}
     held_out = [{"name": _capture_time(times.get(r["sky"])), "label": r["group"],
@@ -331,55 +386,59 @@ def _distinct_pixels(scores: list[np.ndarray], mask: np.ndarray) -> list[tuple[i
     return chosen
 
 
-def _kernel_figures(ctx: RunContext, field, stacks: tuple[np.ndarray, np.ndarray] | None,
-                    out_dir: Path) -> dict[str, str]:
-    """Kernel pictures (Figure 8) of the pixel with the most kernels (ties: the larger error),
-    the one with the largest fit error and a typical one (median error); the kernel-count map.
+def _kernel_pixels(field: KernelField, error: np.ndarray) -> list[tuple[int, int]]:
+    """The pixel with the most kernels (ties: the larger error), the one with the largest fit
+    error and a typical one (median error)."""
+    counts = field.kernels_per_pixel()
+    median = np.median(error[counts > 0]) if (counts > 0).any() else 0.0
+    return _distinct_pixels([counts + error / (1.0 + error.max()), error, -np.abs(error - median)],
+                            counts > 0)
 
-    ``stacks``: the training pairs' maps and images (:func:`_pair_stacks`); None when none is
-    left, and only the kernel-count map is drawn, without the city behind it.
+
+def _kernel_figures(ctx: RunContext, field, pixels: list[tuple[int, int]], views: _Views | None,
+                    out_dir: Path) -> dict[str, str]:
+    """Kernel pictures (Figure 8) of ``pixels`` (:func:`_kernel_pixels`); the kernel-count map.
+
+    ``views``: the training pairs (:func:`_views`); None when none is left, and only the
+    kernel-count map is drawn, without the city behind it.
     """
-    if stacks is None:
+    if views is None:
         count_map = write_kernel_count_map(out_dir / "kernels_per_pixel.png", field)
         return {"kernels per pixel": str(count_map)}
-    lights, images = stacks
-    counts = field.kernels_per_pixel()
-    error = np.nan_to_num(FieldStore.open(ctx.catalog.latest_field().path).assemble_error(), nan=0.0)
-    median = np.median(error[counts > 0]) if (counts > 0).any() else 0.0
-    pixels = _distinct_pixels([counts + error / (1.0 + error.max()), error, -np.abs(error - median)],
-                              counts > 0)
-    city = images.mean(axis=0)
-    pictures = write_kernel_pictures(out_dir / "kernel_pictures.png", lights, images, pixels,
-                                     ctx.params.kernels, city=city)
-    count_map = write_kernel_count_map(out_dir / "kernels_per_pixel.png", field, city)
+    pictures = write_kernel_pictures(out_dir / "kernel_pictures.png", views.lights, views.values,
+                                     pixels, ctx.params.kernels, city=views.city)
+    count_map = write_kernel_count_map(out_dir / "kernels_per_pixel.png", field, views.city)
     return {"kernel layouts after 1..24 subdivisions (Figure 8) of the pixel with the most "
             "kernels, the one with the largest fit error and a typical one": str(pictures),
             "kernels per pixel": str(count_map)}
 
 
-def _transport_figures(field, store_path: str, stacks: tuple[np.ndarray, np.ndarray] | None,
-                       out_dir: Path) -> dict[str, str]:
-    """The smooth model's pictures: the transport of a specular, a diffuse and the worst-fitted
-    pixel as lat-long maps, and the light energy each basis component holds.
+def _transport_pixels(field, error: np.ndarray) -> list[tuple[int, int]]:
+    """The smooth field's most concentrated (specular), least concentrated (diffuse) and
+    worst-fitted pixel."""
+    concentration = transport_concentration(field)
+    fitted = field.scale.reshape(field.height, field.width) > 0
+    return _distinct_pixels([concentration, -concentration, error], fitted)
 
-    ``stacks``: the training pairs' maps and images (:func:`_pair_stacks`); None when none is
+
+def _transport_figures(field, store_path: str, pixels: list[tuple[int, int]],
+                       views: _Views | None, out_dir: Path) -> dict[str, str]:
+    """The smooth model's pictures: the transport of ``pixels`` (:func:`_transport_pixels`) as
+    lat-long maps, and the light energy each basis component holds.
+
+    ``views``: the training pairs (:func:`_views`, the city drawn behind); None when none is
     left, and only the component energy is drawn.
     """
     store = FieldStore.open(store_path)
     energy = write_component_energy(out_dir / "component_energy.png",
                                     store.read_shared().component_energy)
     energy_caption = "light energy held by the basis components (in place of Table 1)"
-    if stacks is None:
+    if views is None:
         return {energy_caption: str(energy)}
-    error = np.nan_to_num(store.assemble_error(), nan=0.0)
-    concentration = transport_concentration(field)
-    fitted = field.scale.reshape(field.height, field.width) > 0
-    pixels = _distinct_pixels([concentration, -concentration, error], fitted)
     labels = ["specular", "diffuse", "worst fit"]
-    city = stacks[1].mean(axis=0)
     maps = [transport_map(field, r * field.width + c) for r, c in pixels]
-    pictures = write_transport_pictures(out_dir / "transport_pictures.png", city, pixels, maps,
-                                        labels[:len(pixels)])
+    pictures = write_transport_pictures(out_dir / "transport_pictures.png", views.city, pixels,
+                                        maps, labels[:len(pixels)])
     return {"transport over the sky of three city pixels (smooth model): the most concentrated "
             "(specular), the least (diffuse) and the one with the largest fit error": str(pictures),
             energy_caption: str(energy)}

@@ -34,7 +34,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -163,6 +163,27 @@ def city_frames(ctx: RunContext, pairs: list[tuple[str, str]]) -> tuple[np.ndarr
     hdrs = upstream(ctx, "hdr")
     frames = _read_same_size([(c, hdrs[c].output_path) for _, c in pairs], "city image", read_hdr_frame)
     return np.stack([f.radiance for f in frames]), np.stack([f.saturated for f in frames])
+
+
+def pair_frames(ctx: RunContext, pairs: list[tuple[str, str]]
+                ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Each pair's (h, 2h, 3) float32 filled sky map and (H, W, 3) float32 city frame, read one
+    pair at a time (a campaign's pairs do not fit in memory), all of the first one's sizes."""
+    fills, hdrs = upstream(ctx, "fill"), upstream(ctx, "hdr")
+    first = None
+    for sky, city in pairs:
+        maps = read_sky_map(fills[sky].output_path).radiance
+        frame = read_hdr_frame(hdrs[city].output_path).radiance
+        if first is None:
+            first = (maps.shape, frame.shape, (sky, city))
+        for what, key, path, got, want in (
+                ("sky map", sky, fills[sky].output_path, maps.shape, first[0]),
+                ("city image", city, hdrs[city].output_path, frame.shape, first[1])):
+            if got != want:
+                raise InputError(f"{what} of {key} ({path}) is {got[1]}x{got[0]}, the first pair's "
+                                 f"({first[2]}) {want[1]}x{want[0]}; every frame of a fit needs the "
+                                 "same size")
+        yield maps, frame
 
 
 def overfit_warning(values: dict) -> str | None:
