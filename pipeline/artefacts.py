@@ -32,6 +32,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -173,22 +174,22 @@ def write_rendered_sequence(path: str | os.PathLike, rendered: RenderedSequence)
     return atomic_write_bytes(Path(path), json.dumps(doc, indent=1).encode())
 
 
-def read_rendered_sequence(path: str | os.PathLike) -> tuple[RenderedSequence, np.ndarray]:
-    """Read a rendered sequence's manifest and its frames.
-
-    Returns
-    -------
-    rendered : RenderedSequence
-    frames : (F, H, W, 3) float32, linear radiance, in the manifest's order.
-    """
-    p = Path(path)
-    doc = json.loads(p.read_text())
+def read_rendered_sequence(path: str | os.PathLike) -> RenderedSequence:
+    """Read a rendered sequence's manifest (its frames: :func:`read_rendered_frames`)."""
+    doc = json.loads(Path(path).read_text())
     pairs = doc.get("pairs")
-    rendered = RenderedSequence(name=doc["sequence"], kind=doc["kind"], field=doc["field"],
-                        frames=tuple(doc["frames"]), digests=tuple(doc["digests"]),
-                        pairs=None if pairs is None else tuple((s, c) for s, c in pairs))
-    frames = np.stack([read_channels(p.parent / f, RGB)[0] for f in rendered.frames])
-    return rendered, frames
+    return RenderedSequence(name=doc["sequence"], kind=doc["kind"], field=doc["field"],
+                            frames=tuple(doc["frames"]), digests=tuple(doc["digests"]),
+                            pairs=None if pairs is None else tuple((s, c) for s, c in pairs))
+
+
+def read_rendered_frames(path: str | os.PathLike, rendered: RenderedSequence,
+                         indices: Sequence[int]) -> np.ndarray:
+    """(B, H, W, 3) float32 linear radiance of the frames ``indices`` of the rendered sequence
+    whose manifest is ``path`` (read a batch at a time: a long 4K sequence does not fit in
+    memory)."""
+    folder = Path(path).parent
+    return np.stack([read_channels(folder / rendered.frames[i], RGB)[0] for i in indices])
 
 
 def _channel(mask: np.ndarray) -> np.ndarray:

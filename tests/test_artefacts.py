@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from pipeline.artefacts import (FORMAT, HdrFrame, RenderedSequence, SkyMap, read_hdr_frame,
-                                read_rendered_sequence, read_sky_map, utc_time, write_hdr_frame,
-                                write_rendered_sequence, write_sky_map)
+                                read_rendered_frames, read_rendered_sequence, read_sky_map,
+                                utc_time, write_hdr_frame, write_rendered_sequence, write_sky_map)
 from pipeline.errors import ImageFileError
 from pipeline.imageio import (LATLONG_TEXTUREFORMAT, read_image, write_exr_sequence, write_image,
                               write_latlong_exr)
@@ -107,8 +107,10 @@ def test_a_rendered_sequence_round_trips_with_its_frames(tmp_path, rng):
                            frames=tuple(p.name for p in paths), digests=("a", "b", "c"),
                            pairs=(("sky-1", "city-1"), ("sky-2", "city-2"), ("sky-3", "city-3")))
     manifest = write_rendered_sequence(tmp_path / "frames.json", seq)
-    back, pixels = read_rendered_sequence(manifest)
+    back = read_rendered_sequence(manifest)
     assert back == seq
-    np.testing.assert_array_equal(pixels, np.stack(frames))
+    np.testing.assert_array_equal(read_rendered_frames(manifest, back, range(3)), np.stack(frames))
+    np.testing.assert_array_equal(read_rendered_frames(manifest, back, [2, 0]),
+                                  np.stack([frames[2], frames[0]]))
     bars = RenderedSequence(name="bars", kind="bars", field="f", frames=seq.frames, digests=seq.digests)
-    assert read_rendered_sequence(write_rendered_sequence(tmp_path / "bars.json", bars))[0].pairs is None
+    assert read_rendered_sequence(write_rendered_sequence(tmp_path / "bars.json", bars)).pairs is None

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -28,8 +29,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.artefacts import RenderedSequence, read_rendered_sequence, read_sky_map
-from pipeline.export import export_sequence
+from pipeline.artefacts import (RenderedSequence, read_hdr_frame, read_rendered_frames,
+                                read_rendered_sequence, read_sky_map)
+from pipeline.export import contact_indices, export_sequence
 from pipeline.fieldstore import FieldStore, load_field
 from pipeline.figures import write_comparison_sheet
 from pipeline.graph import STAGE_NAMES
@@ -39,7 +41,7 @@ from pipeline.kernel_figures import (write_component_energy, write_kernel_count_
 from pipeline.report import build_report
 from pipeline.runners import (ItemResult, RunContext, StageSummary, WorkItem, hash_json, run_items,
                               upstream)
-from pipeline.runners.fit import city_frames, day_groups, pair_frames
+from pipeline.runners.fit import day_groups, pair_frames
 from pipeline.runners.render import sequence_lights
 from pipeline.demo_site import demo_scene, read_demo_truth
 from pipeline.schema import HeldoutSequence
@@ -90,12 +92,17 @@ def run(ctx: RunContext) -> StageSummary:
 
 def _export(ctx: RunContext, item: WorkItem) -> ItemResult:
     video = ctx.params.video
-    rendered, frames = read_rendered_sequence(item.payload)
+    rendered = read_rendered_sequence(item.payload)
+
+    def frames(indices) -> np.ndarray:  # a batch at a time: a long 4K sequence is gigabytes
+        return read_rendered_frames(item.payload, rendered, indices)
+
     labels = None
     if rendered.kind == "heldout":  # the contact sheet captions each frame with its capture time
         times = {c.key: c.timestamp_utc for c in ctx.catalog.captures("sky")}
         labels = [_capture_time(times.get(sky)) for sky, _ in rendered.pairs]
-    out = export_sequence(frames, ctx.workdir.export, name=item.key, fps=video.fps, crf=video.crf,
+    out = export_sequence(frames, ctx.workdir.export, name=item.key, n_frames=len(rendered.frames),
+                          batch_size=ctx.params.render.batch_size, fps=video.fps, crf=video.crf,
                           operator=video.operator, exposure=video.exposure, exr=False, mp4=True,
                           contact=True, labels=labels)
     record = {"sequence": item.key, "frames": int(out["frames"]), "exposure": float(out["exposure"]),
@@ -107,19 +114,31 @@ def _export(ctx: RunContext, item: WorkItem) -> ItemResult:
     return ItemResult(output_path=path, values={k: v for k, v in record.items() if k != "held_out"})
 
 
-def _comparisons(ctx: RunContext, name: str, rendered: RenderedSequence, predicted: np.ndarray
-                 ) -> list[dict]:
+def _comparisons(ctx: RunContext, name: str, rendered: RenderedSequence,
+                 predicted: Callable[[Sequence[int]], np.ndarray]) -> list[dict]:
     """actual | predicted | error sheets of the held-out frames, on one error colour scale and
-    one exposure, titled with the capture time; errors over the fitted pixels."""
+    one exposure, titled with the capture time; errors over the fitted pixels.
+
+    Two passes, a frame at a time: the error scale (the largest 99th percentile of a frame's
+    error) and the exposure (of the per-pixel median of up to 16 evenly spaced actual frames,
+    :func:`pipeline.export.contact_indices`), then the sheets."""
     times = {c.key: c.timestamp_utc for c in ctx.catalog.captures("sky")}
     pairs = list(rendered.pairs)
-    actual, _ = city_frames(ctx, pairs)
-    mask = _fit_mask_of_latest(ctx, actual.shape[1:3])
-    errors = [np.where(mask, error_map(a, p), 0.0) for a, p in zip(actual, predicted)]
-    error_max = max(max(float(np.percentile(e, 99)) for e in errors), 1e-6) if errors else None
-    exposure = exposure_from_statistics(np.median(actual, axis=0)) if len(actual) else None
+    if not pairs:
+        return []
+    hdrs = upstream(ctx, "hdr")
+
+    def actual(i: int) -> np.ndarray:
+        return read_hdr_frame(hdrs[pairs[i][1]].output_path).radiance
+
+    mask = _fit_mask_of_latest(ctx, actual(0).shape[:2])
+    error_max = max(max(float(np.percentile(np.where(mask, error_map(actual(i), predicted([i])[0]),
+                                                     0.0), 99)) for i in range(len(pairs))), 1e-6)
+    exposure = exposure_from_statistics(np.median([actual(i) for i in contact_indices(len(pairs))],
+                                                  axis=0))
     rows = []
-    for i, ((sky, city), a, pred) in enumerate(zip(pairs, actual, predicted)):
+    for i, (sky, city) in enumerate(pairs):
+        a, pred = actual(i), predicted([i])[0]
         when = _capture_time(times.get(sky))
         sheet, metrics = write_comparison_sheet(ctx.workdir.export / f"{name}_compare_{i:02d}.png",
                                                 a, pred, operator=ctx.params.video.operator,
@@ -352,7 +371,9 @@ def _demo_truth(ctx: RunContext) -> list[dict] | None:
     for seq in ctx.config.render.sequences:
         if isinstance(seq, HeldoutSequence) or seq.name not in renders:
             continue
-        relit = read_rendered_sequence(renders[seq.name].output_path)[1]
+        path = renders[seq.name].output_path
+        rendered = read_rendered_sequence(path)
+        relit = read_rendered_frames(path, rendered, range(len(rendered.frames)))  # the demo: tiny
         truth = scene.render(sequence_lights(ctx, seq, scene.map_height, []))
         kinds = {name: spread(relative_rms(truth, relit, fitted & (scene.kind == k)))["median"]
                  for k, name in enumerate(KIND_NAMES) if (fitted & (scene.kind == k)).any()}

@@ -157,14 +157,6 @@ def sky_radiance(ctx: RunContext, pairs: list[tuple[str, str]]) -> np.ndarray:
     return np.stack([sky.radiance for sky in skies])
 
 
-def city_frames(ctx: RunContext, pairs: list[tuple[str, str]]) -> tuple[np.ndarray, np.ndarray]:
-    """(N, H, W, 3) float32 radiance of the pairs' city frames (all of one size) and (N, H, W)
-    bool their clipped pixels."""
-    hdrs = upstream(ctx, "hdr")
-    frames = _read_same_size([(c, hdrs[c].output_path) for _, c in pairs], "city image", read_hdr_frame)
-    return np.stack([f.radiance for f in frames]), np.stack([f.saturated for f in frames])
-
-
 def pair_frames(ctx: RunContext, pairs: list[tuple[str, str]]
                 ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """Each pair's (h, 2h, 3) float32 filled sky map and (H, W, 3) float32 city frame, read one
