@@ -251,7 +251,7 @@ def _handler(args: argparse.Namespace) -> int:
     print(f"# relume bench scale: stacks and fields in {work}; load {_os.getloadavg()[0]:.1f}")
     print(_header(), flush=True)
     models = MODEL_NAMES if args.model == "both" else (args.model,)
-    pixels = [c for c in PIXEL_SWEEP if c[1] * c[2] <= args.max_pixels]
+    pixels = [c for c in PIXEL_SWEEP if args.min_pixels <= c[1] * c[2] <= args.max_pixels]
     frames = [c for c in FRAME_SWEEP if c[3] <= args.max_frames]
     options = dict(models=models, cluster=args.dask, map_height=args.map_height, kernels=args.kernels,
                    kernel_max_pixels=args.kernel_max_pixels, seed=args.seed, work=work,
@@ -301,6 +301,9 @@ def register(subparsers) -> None:
     parser.add_argument("--map-height", type=int, default=256, help="lat-long height (width 2x)")
     parser.add_argument("--max-pixels", type=int, default=9_000_000,
                         help="leave out pixel-sweep cases above this many pixels")
+    parser.add_argument("--min-pixels", type=int, default=0,
+                        help="leave out pixel-sweep cases below this many pixels (the baseline "
+                             "for 'linear' is then the first case left)")
     parser.add_argument("--max-frames", type=int, default=5000,
                         help="leave out frame-sweep cases above this many frames")
     parser.add_argument("--kernel-max-pixels", type=int, default=60_000,
