@@ -35,7 +35,7 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 import numpy as np
 
 from pipeline import bounded
-from pipeline.errors import ConfigError, ImageFileError
+from pipeline.errors import ConfigError, ImageFileError, display_text
 from pipeline.imageio import HDR_SUFFIXES, ImageInfo, read_image, read_info
 from stages.errors import InputError
 from stages.hdr import BracketParams, HdrMerge, merge_brackets
@@ -161,11 +161,6 @@ def open_regular(path: str | os.PathLike, max_bytes: int = MAX_FILE_BYTES):
     return bounded.open_regular(p, max_bytes, ImageFileError)
 
 
-def display_path(path: str | os.PathLike) -> str:
-    """A path as text that any log or the catalog can hold (undecodable bytes escaped)."""
-    return os.fsencode(path).decode("utf-8", "backslashreplace")
-
-
 def is_utf8_name(path: str | os.PathLike) -> bool:
     """False for a file name holding bytes that are not UTF-8 (undecodable on this system)."""
     try:
@@ -239,7 +234,7 @@ def scan_captures(folder: str | os.PathLike,
             framed.update(capture_files(p)[1:])
     scan.captures = [p for p in found if p not in framed]
     scan.unmatched = Counter(p.suffix.lower() or "(none)" for p in others if p not in framed)
-    scan.rejected.sort(key=lambda r: display_path(r[0]))
+    scan.rejected.sort(key=lambda r: display_text(r[0]))
     return scan
 
 

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import CatalogError
+from pipeline.errors import CatalogError, display_text
 
 MIGRATIONS: tuple[str, ...] = (
     # version 1
@@ -472,10 +472,11 @@ class Catalog:
                      params_hash: str, output_path: str | None = None,
                      output_hash: str | None = None, reason: str | None = None,
                      values: dict[str, Any] | None = None, run_id: int | None = None) -> None:
-        """Record (replace) the outcome of ``stage`` on ``item``."""
+        """Record (replace) the outcome of ``stage`` on ``item``; a ``reason`` quoting bytes
+        that are not UTF-8 (a file's name or metadata) is stored with them escaped."""
         self._write(
             "INSERT OR REPLACE INTO stage_status VALUES (?,?,?,?,?,?,?,?,?,?,?)",
-            (stage, item, status, reason, input_hash, params_hash, output_path, output_hash,
+            (stage, item, status, None if reason is None else display_text(reason), input_hash, params_hash, output_path, output_hash,
              json.dumps(values or {}, sort_keys=True), run_id, time.time()),
             doing=f"recording {stage} of {item}")
 

@@ -27,7 +27,7 @@ import yaml
 from pydantic import BaseModel, ValidationError
 
 from pipeline.bounded import number_text
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, display_text
 from pipeline.schema import DEPRECATED_KEYS, REMOVED_KEYS, Config, RotationSequence
 from pipeline.shipped import SHIPPED_MAPS
 from stages.errors import RelumeError
@@ -60,10 +60,10 @@ def load_config(path: str | Path) -> Config:
 def _config_path(path: str | Path) -> Path:
     """The config file's absolute path, symlinks resolved; ConfigError for a looping link or a
     name that is not UTF-8 (no log or catalog could name it)."""
-    from pipeline.captures import display_path, is_utf8_name
+    from pipeline.captures import is_utf8_name
 
     if not is_utf8_name(path):
-        raise ConfigError(f"{display_path(path)}: the config file's name is not UTF-8 text; rename it")
+        raise ConfigError(f"{display_text(path)}: the config file's name is not UTF-8 text; rename it")
     return _resolved(Path(path), "the config file")
 
 

@@ -4,11 +4,13 @@ Every message names the file, config key or frame, shows what arrived and says
 what was expected.
 """
 
+import os
+
 from stages.errors import InputError, RelumeError
 
 __all__ = [
     "RelumeError", "InputError", "ConfigError", "ImageFileError", "FieldFormatError",
-    "CatalogError", "DeviceError", "GraphError", "StackError", "listed",
+    "CatalogError", "DeviceError", "GraphError", "StackError", "listed", "display_text",
 ]
 
 #: Items (bad files, names) one message lists before "... and N more".
@@ -37,6 +39,13 @@ class CatalogError(RelumeError):
 
 class DeviceError(RelumeError):
     """A capture device cannot be found or stopped answering."""
+
+
+def display_text(text: str | os.PathLike) -> str:
+    """``text`` (a path, a message, a metadata string) as text that any log or the catalog
+    can hold: bytes that are not UTF-8 (carried as lone surrogates, as Python decodes file
+    names and OpenImageIO metadata) shown escaped, e.g. ``\\x80``."""
+    return os.fsencode(text).decode("utf-8", "backslashreplace")
 
 
 def listed(items: list[str], sep: str = ", ") -> str:

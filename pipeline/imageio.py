@@ -17,7 +17,7 @@ import numpy as np
 import OpenImageIO as oiio
 
 from pipeline.atomic import atomic_path, prepare_destination
-from pipeline.errors import ImageFileError, InputError, listed
+from pipeline.errors import ImageFileError, InputError, display_text, listed
 from stages.errors import check_array
 from stages.latlong import check_latlong, resample_latlong, rotate_azimuth
 
@@ -37,7 +37,8 @@ class ImageInfo:
     pixel_type : str        Stored channel type ("half", "float", "uint8", "uint16", ...;
                             "mixed (R half, G float, ...)" when the channels differ).
     channels : int          Channels in the file (before any reduction to RGB).
-    attributes : dict       Every metadata attribute OpenImageIO reports, by name.
+    attributes : dict       Every metadata attribute OpenImageIO reports, by name (bytes of
+                            names and text that are not UTF-8 escaped, e.g. ``\\x80``).
     channel_names : tuple   Names of the stored channels, in file order.
     """
 
@@ -170,10 +171,13 @@ def _open(p: Path):
 
 
 def _info(p: Path, inp, spec) -> ImageInfo:
-    attributes = {a.name: a.value for a in spec.extra_attribs}
+    """The header's facts; names and text values that are not UTF-8 (OpenImageIO hands them
+    over as lone surrogates, which no log or catalog can store) come with those bytes escaped."""
+    attributes = {display_text(a.name): display_text(a.value) if isinstance(a.value, str) else a.value
+                  for a in spec.extra_attribs}
     return ImageInfo(path=p, format=inp.format_name(), pixel_type=_pixel_type(spec),
                      channels=spec.nchannels, attributes=attributes,
-                     channel_names=tuple(spec.channelnames))
+                     channel_names=tuple(display_text(n) for n in spec.channelnames))
 
 
 def _pixel_type(spec) -> str:
@@ -181,7 +185,8 @@ def _pixel_type(spec) -> str:
     formats = [str(f) for f in spec.channelformats]
     if len(set(formats)) <= 1:
         return str(spec.format)
-    return "mixed (" + ", ".join(f"{n} {f}" for n, f in zip(spec.channelnames, formats)) + ")"
+    names = (display_text(n) for n in spec.channelnames)
+    return "mixed (" + ", ".join(f"{n} {f}" for n, f in zip(names, formats)) + ")"
 
 
 def _one_line(message: str) -> str:

@@ -88,3 +88,49 @@ def test_bad_captures_are_named_and_good_ones_kept(tmp_path):
     assert len(kept) == 1
     lost = ingest[next(p for p in pair if p not in kept)]
     assert lost.status == "failed" and all(p in lost.reason for p in pair), lost.reason
+
+
+def _not_utf8(path, text: str):
+    """Put bytes that are not UTF-8 in place of the last two of ``text`` (in the file's header)."""
+    data = path.read_bytes()
+    assert text.encode() in data
+    path.write_bytes(data.replace(text.encode(), text.encode()[:-2] + b"\x80\xfe"))
+    return path
+
+
+def test_text_that_is_not_utf8_is_named_and_stops_nothing(tmp_path):
+    """Issue 18 item 7: metadata, channel names and sidecar text that are not UTF-8 (OpenImageIO
+    hands them over as lone surrogates, which neither SQLite nor the run's log can store) fail
+    their item with its file named and the bytes shown escaped; no raw Unicode error, no
+    logging traceback, the good captures are taken."""
+    sky, city = tmp_path / "inbox" / "sky", tmp_path / "inbox" / "city"
+    for d in (sky, city):
+        d.mkdir(parents=True)
+    good = [_exr(sky / "s0.exr", when="2026:06:01 12:10:00"), _exr(city / "c0.exr", when="2026:06:01 12:00:00")]
+    channels = _exr(city / "channels.exr", np.full((*SIZE, 3), 0.5, np.float32), when="2026:06:01 12:20:00",
+                    channels=("R", "G", "QQQQQQQQ"))
+    tiff = _bracket(sky, "tiff_time", time_utc="2026-06-01T12:50:00+00:00")
+    sidecar = _bracket(sky, "sidecar_bytes", time_utc="2026-06-01T13:00:00+00:00", device_id="demo-sky")
+    bad = {  # file -> what its reason must say
+        _not_utf8(channels, "QQQQQQQQ"): "QQQQQQ\\x80\\xfe",
+        _not_utf8(_exr(city / "when.exr", when="2026:06:01 12:30:00"), "2026:06:01 12:30:00"): "DateTime",
+        tiff: "tiff_time_e0.tif",
+        _not_utf8(sidecar, "demo-sky"): "not JSON",
+    }
+    _not_utf8(sky / "tiff_time_e0.tif", "2026:06:01 10:00:00")
+    for p in [*sky.iterdir(), *city.iterdir()]:
+        os.utime(p, (OLD, OLD))
+
+    cfg = _site(tmp_path)
+    run = _relume("run", str(cfg), "--to", "hdr", "--no-progress")
+    status = _relume("status", str(cfg), "--all-failures")
+    assert run.returncode == 0 and status.returncode == 0, run.stderr[-3000:]
+    for out in (run.stderr, status.stdout, *(p.read_text() for p in (tmp_path / "work" / "logs").iterdir())):
+        assert "Traceback" not in out and "Logging error" not in out and "UnicodeDecodeError" not in out
+    lines = status.stdout.splitlines()
+    for path, says in bad.items():
+        told = [ln for ln in lines if str(path) in ln]
+        assert told and any(says in ln for ln in told), (path, says, told)
+    with Catalog.open(tmp_path / "work" / "catalog.sqlite") as cat:
+        done = {cat.capture(k).path for k, r in cat.stage_records("hdr").items() if r.status == "done"}
+    assert {str(p) for p in good} <= done

@@ -192,7 +192,7 @@ def _quiet_dask() -> None:
 def run_log(path: Path) -> Iterator[None]:
     """Copy the block's log records, INFO and up whatever the console shows, into ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    handler = logging.FileHandler(path, encoding="utf-8")
+    handler = logging.FileHandler(path, encoding="utf-8", errors="backslashreplace")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     root = logging.getLogger()
     console_level = root.level

@@ -47,7 +47,7 @@ from pipeline import captures
 from pipeline.atomic import atomic_directory
 from pipeline.catalog import CaptureRecord
 from pipeline.digests import files_digest
-from pipeline.errors import CatalogError, ConfigError, ImageFileError
+from pipeline.errors import CatalogError, ConfigError, ImageFileError, display_text
 from pipeline.runners import ItemResult, RunContext, StageSummary, WorkItem, params_hash, run_items
 from stages.errors import RelumeError
 
@@ -87,7 +87,7 @@ def run(ctx: RunContext) -> StageSummary:
     for camera in CAMERAS:
         scan = scan_camera(ctx, camera)
         for path, reason in scan.rejected:
-            rejected[captures.display_path(path)] = (path, reason)
+            rejected[display_text(path)] = (path, reason)
         for path in scan.captures:
             try:
                 outcomes[discover(ctx, candidate(camera, path))] += 1
@@ -96,9 +96,9 @@ def run(ctx: RunContext) -> StageSummary:
             except OSError as exc:
                 if exc.errno in _STOP_ERRNOS:
                     raise
-                rejected[captures.display_path(path)] = (path, _reason(exc))
+                rejected[display_text(path)] = (path, _reason(exc))
             except Exception as exc:  # noqa: BLE001 - one file never stops the batch
-                rejected[captures.display_path(path)] = (path, _reason(exc))
+                rejected[display_text(path)] = (path, _reason(exc))
         if scan.unmatched:
             log.info("ingest: %d %s file(s) match no pattern (%s): %s", sum(scan.unmatched.values()),
                      camera, ", ".join(getattr(ctx.config.cameras, camera).patterns),
@@ -128,7 +128,7 @@ def check_inbox(config) -> None:
 
 def _reason(exc: BaseException) -> str:
     text = str(exc) if isinstance(exc, (ImageFileError, CatalogError)) else f"{type(exc).__name__}: {exc}"
-    return captures.display_path(text) if not captures.is_utf8_name(text) else text
+    return display_text(text) if not captures.is_utf8_name(text) else text
 
 
 # -- discovery -----------------------------------------------------------------------
