@@ -279,6 +279,7 @@ class Catalog:
             conn = sqlite3.connect(p, timeout=busy_timeout_s, isolation_level=None)
         except sqlite3.Error as exc:
             raise CatalogError(f"{p}: cannot open the catalog ({exc})") from exc
+        conn.text_factory = display_text  # text that is not UTF-8 (a catalog edited by hand) reads escaped
         cat = cls(conn, p, busy_timeout_s)
         try:
             with cat._errors("opening"):

@@ -41,10 +41,10 @@ class DeviceError(RelumeError):
     """A capture device cannot be found or stopped answering."""
 
 
-def display_text(text: str | os.PathLike) -> str:
-    """``text`` (a path, a message, a metadata string) as text that any log or the catalog
-    can hold: bytes that are not UTF-8 (carried as lone surrogates, as Python decodes file
-    names and OpenImageIO metadata) shown escaped, e.g. ``\\x80``."""
+def display_text(text: str | bytes | os.PathLike) -> str:
+    """``text`` (a path, a message, a metadata string, UTF-8 bytes) as text that any log or
+    the catalog can hold: bytes that are not UTF-8 (in a ``str`` carried as lone surrogates,
+    as Python decodes file names and OpenImageIO metadata) shown escaped, e.g. ``\\x80``."""
     return os.fsencode(text).decode("utf-8", "backslashreplace")
 
 

@@ -209,3 +209,21 @@ def test_kill_inside_a_transaction_leaves_no_partial_item(tmp_path):
     with Catalog.open(path) as cat:
         assert cat.captures() == [] and cat.stage_record("ingest", "sky-k") is None
         assert cat.add_capture(_capture(key="sky-k", h="hk"))
+
+
+def test_text_that_is_not_utf8_is_stored_and_read_escaped(tmp_path):
+    """Issue 18 item 7: a failure reason quoting a file's non-UTF-8 bytes (a lone surrogate
+    in Python) is stored with them escaped, and a catalog whose text was edited to hold such
+    bytes reads them escaped: no raw UnicodeEncodeError or "Could not decode" from SQLite."""
+    path = tmp_path / "c.sqlite"
+    with Catalog.open(path) as cat:
+        cat.record_stage("hdr", "city-00", "failed", input_hash="i", params_hash="p",
+                         reason="/in/city/a.exr: channels R, G, Q\udc80\udcfe")
+        cat.record_stage("hdr", "city-01", "failed", input_hash="i", params_hash="p", reason="x")
+    con = sqlite3.connect(path)
+    con.execute("UPDATE stage_status SET reason = CAST(X'41ff42' AS TEXT) WHERE item = 'city-01'")
+    con.commit()
+    con.close()
+    with Catalog.open(path) as cat:
+        reasons = {r.item: r.reason for r in cat.failures()}
+    assert reasons == {"city-00": "/in/city/a.exr: channels R, G, Q\\x80\\xfe", "city-01": "A\\xffB"}
