@@ -28,6 +28,7 @@ interrupted fit resumes with the missing ones.
 from __future__ import annotations
 
 import logging
+import operator
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field as dc_field
@@ -342,7 +343,7 @@ def _image_pass(run, stack, train, blocks, mask, model, params):
     height, width = stack.shape[:2]
     index = model.sample_index(params, mask, len(train))
     sample = np.empty((len(train), 1, len(index), 3), np.float32)
-    total = [None]
+    total = _OrderedSum(blocks)
 
     def args(block: Block):
         r0, r1, c0, c1 = block.bounds
@@ -350,12 +351,38 @@ def _image_pass(run, stack, train, blocks, mask, model, params):
 
     def handle(block: Block, result) -> None:
         partial, where, values = result
-        total[0] = partial if total[0] is None else total[0] + partial
+        total.add(block, partial)
         sample[:, 0, where] = values
 
     run.map(blocks, _image_task, (stack.path, train, model, params), args, handle,
             "fit: image pass")
-    return total[0], sample
+    return total.total, sample
+
+
+class _OrderedSum:
+    """The sum of one partial per block, added in the blocks' order whatever order the
+    workers return them in, so that it has the same bits on every run, resumed or not
+    (floating-point addition is not associative). A partial that arrives before an earlier
+    block's waits for it: in practice a few, those of the blocks in flight.
+
+    ``start`` is the total before any block (None: the first block's partial), and
+    ``combine(a, b)`` adds two partials (default ``a + b``).
+    """
+
+    def __init__(self, blocks: list[Block], start: Any = None,
+                 combine: Callable[[Any, Any], Any] = operator.add):
+        self._position = {block.bounds: i for i, block in enumerate(blocks)}
+        self._combine = combine
+        self._waiting: dict[int, Any] = {}
+        self._next = 0
+        self.total: Any = start
+
+    def add(self, block: Block, partial: Any) -> None:
+        self._waiting[self._position[block.bounds]] = partial
+        while self._next in self._waiting:
+            value = self._waiting.pop(self._next)
+            self.total = value if self.total is None else self._combine(self.total, value)
+            self._next += 1
 
 
 def _local_index(index: np.ndarray, width: int, bounds) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -378,9 +405,10 @@ def _image_task(common, bounds, mask, local):
 def _tile_pass(run, stack, train, held, blocks, mask, clipped, model, shared, tables, store,
                held_share) -> FitResult:
     done = store.done_tiles()
-    sums = {name: np.zeros(n) for name, n in (("train_diff", len(train)), ("train_ref", len(train)),
-                                              ("held_diff", len(held)), ("held_ref", len(held)),
-                                              ("held_peak", len(held)))}
+    added = _OrderedSum(blocks, {name: np.zeros(n) for name, n in (
+        ("train_diff", len(train)), ("train_ref", len(train)), ("held_diff", len(held)),
+        ("held_ref", len(held)))}, lambda a, b: {name: a[name] + b[name] for name in a})
+    held_peak = np.zeros(len(held))
     counts: dict[str, int] = {}
 
     def args(block: Block):
@@ -392,23 +420,21 @@ def _tile_pass(run, stack, train, held, blocks, mask, clipped, model, shared, ta
         fitted, block_sums, block_counts = result
         for key, tile_result in fitted:
             model.write_tile(store, key, tile_result)
-        for name, values in block_sums.items():
-            if name == "held_peak":
-                np.maximum(sums[name], values, out=sums[name])
-            else:
-                sums[name] += values
+        np.maximum(held_peak, block_sums["held_peak"], out=held_peak)
+        added.add(block, {name: v for name, v in block_sums.items() if name != "held_peak"})
         for name, value in block_counts.items():
             counts[name] = counts.get(name, 0) + value
 
     common = (stack.path, train, held, model, shared, store.path)
     run.map(blocks, _tile_task, common, args, handle, "fit: tiles")
+    sums = added.total
     fitted_pixels = int(mask.sum())
     train_err, train_mse = errors_from_sums(sums["train_diff"], sums["train_ref"], 3 * fitted_pixels)
     held_err, held_mse = errors_from_sums(sums["held_diff"], sums["held_ref"], 3 * fitted_pixels)
     return FitResult(store=store.path, mask=mask, clipped_pixels=clipped,
                      facts=model.describe(shared, counts, fitted_pixels),
                      train_error=train_err, train_mse=train_mse,
-                     held_error=held_err, held_mse=held_mse, held_peak=sums["held_peak"],
+                     held_error=held_err, held_mse=held_mse, held_peak=held_peak,
                      held_sun_share=held_share, reused_tiles=len(done))
 
 

@@ -208,10 +208,10 @@ def test_worker_killed_mid_fit(client, slow_problem, tmp_path):
     thread.start()
     victim, deadline = None, time.monotonic() + 60
     while victim is None and thread.is_alive() and time.monotonic() < deadline:
-        busy = [w for w, keys in client.processing().items() if keys]
+        busy = {w: keys for w, keys in client.processing().items() if keys}
         tiles = path / "tiles"
         if busy and tiles.is_dir() and any(tiles.glob("t*.npz")):
-            victim = busy[0]
+            victim, running = next(iter(busy.items()))
         else:
             time.sleep(0.005)
     assert victim is not None, "the fit ended before a worker could be killed"
@@ -219,7 +219,10 @@ def test_worker_killed_mid_fit(client, slow_problem, tmp_path):
     os.kill(pids_before[victim], signal.SIGKILL)
     thread.join(120)
     assert not thread.is_alive() and not failure, failure
-    assert done_at_kill < 16
+    # caught mid-way: some tiles done before the kill, the rest after it, and the worker was
+    # given tiles it had not finished when it was killed
+    assert 0 < done_at_kill < 16 and running
+    assert len(FieldStore.open(path).done_tiles()) == 16
     assert_fields_equal(result["field"], ref.field)
     client.wait_for_workers(2, timeout=60)
     assert pids_before[victim] not in client.run(os.getpid).values()
@@ -246,3 +249,33 @@ def test_smooth_fit_with_sharp_pixels_on_the_cluster_equals_one_process(client, 
     # float32 products over other pixel blocks may round to the neighbouring float16
     np.testing.assert_allclose(tiled.coeffs.astype(np.float64), single.coeffs.astype(np.float64),
                                rtol=FLOAT16_ULP, atol=FLOAT16_ULP)
+
+
+def test_cluster_fit_has_the_bits_of_the_one_process_fit(client, tmp_path):
+    """Issue 18 (a rerun after Ctrl-C differed from an uninterrupted run): the workers return
+    blocks in any order, and the image pass's sum and the fit's error sums are added in
+    block order, so a fit on the cluster, however its blocks come back, stores the same
+    bytes and reports the same errors, bit for bit, as the same fit in one process."""
+    from pipeline.fitting import fit_arrays
+    from stages.smooth import SmoothParams
+
+    lights, _ = make_problem(3, n=24)
+    albedo = np.random.default_rng(4).uniform(0.2, 1.0, (11, 13, 1)).astype(np.float32)
+    images = albedo * lights.mean(axis=(1, 2))[:, None, None] + 0.01 * make_problem(5, n=24)[1]
+    params = SmoothParams(cell_rows=2, cell_cols=8, rank=8, lam=0.1)
+    groups = np.repeat(np.arange(4), 5)
+
+    def fit(name, **options):
+        path = tmp_path / name
+        result = fit_arrays(lights, images, params, path, held=4, groups=groups, tile=(4, 5),
+                            progress=False, **options)
+        files = {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*.np*"))}
+        return result, files
+
+    one, one_files = fit("one.relume")
+    assert len(one_files) > 8  # the basis and a tile per block: enough blocks to come back out of order
+    for run in range(3):
+        many, files = fit(f"cluster{run}.relume", client=client)
+        for name in ("train_error", "train_mse", "held_error", "held_mse"):
+            np.testing.assert_array_equal(getattr(many, name), getattr(one, name), err_msg=name)
+        assert files == one_files
