@@ -26,8 +26,10 @@ def hdri_dir() -> Path:
 #: instead of decorators in every file; a name that no longer exists is an error.
 SLOW_TESTS = {
     "test_acceptance_site.py": ["test_night_frames_neither_spoil_nor_are_needed_for_the_offset"],
-    "test_bad_captures.py": ["test_bad_captures_are_named_and_good_ones_kept"],
+    "test_bad_captures.py": ["test_bad_captures_are_named_and_good_ones_kept",
+                             "test_text_that_is_not_utf8_is_named_and_stops_nothing"],
     "test_bad_configs.py": ["test_ctrl_c_while_the_background_compile_starts_prints_no_traceback"],
+    "test_interrupts.py": ["test_ctrl_c_at_each_stage_then_rerun_matches_uninterrupted"],
     "test_bad_inputs.py": ["test_a_hundred_bad_files_stop_nothing"],
     "test_bad_stores.py": ["test_a_store_changed_in_place_is_not_skipped_as_unchanged",
                            "test_tampered_store_is_refused_by_render"],
