@@ -164,3 +164,9 @@ def test_kill_during_the_fit_then_rerun_gives_the_same_field(tmp_path, inbox):
     assert got.pair_keys == ref.pair_keys and got.mode == ref.mode == "fit"
     for name in ("offsets", "rects", "weights"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    # the recorded errors too, to the last bit (the workers' sums are added in block order);
+    # only how the fit ran differs: its time and the tiles it found done
+    how = {"fit_seconds", "reused_tiles"}
+    assert got.values["reused_tiles"] > 0
+    assert ({k: v for k, v in got.values.items() if k not in how}
+            == {k: v for k, v in ref.values.items() if k not in how})
