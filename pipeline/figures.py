@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
+import matplotlib
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
@@ -24,6 +25,8 @@ from stages.tonemap import check_operator, exposure_from_statistics, tonemap
 
 #: Heat-map colormap of comparison sheets.
 ERROR_COLORMAP = "magma"
+#: Colormap of confidence maps (0: the data say nothing, 1: well constrained).
+CONFIDENCE_COLORMAP = "viridis"
 #: Largest and smallest panel width of comparison sheets, in pixels (small frames are
 #: enlarged so the labels fit).
 PANEL_MAX_WIDTH = 640
@@ -141,6 +144,36 @@ def write_comparison_sheet(path: str | os.PathLike, actual: np.ndarray, predicte
     """Write :func:`comparison_figure` as PNG; returns (path, metrics)."""
     fig, metrics = comparison_figure(actual, predicted, **kwargs)
     return write_figure(path, fig), metrics
+
+def confidence_figure(confidence: np.ndarray, *, mask: np.ndarray | None = None,
+                      title: str | None = None) -> Figure:
+    """A relit frame's confidence map on a fixed 0..1 colour scale, with a colour bar.
+
+    Parameters
+    ----------
+    confidence : (H, W) float in [0, 1] (:func:`stages.smooth.coverage.light_confidence`).
+    mask : (H, W) bool, optional, the fitted pixels (the others are drawn black).
+    title : optional title.
+    """
+    conf = check_array("confidence", confidence, ndim=2).astype(np.float32)
+    if mask is not None:
+        conf = np.where(np.asarray(mask, bool), conf, np.nan).astype(np.float32)
+    img = _fit_width(conf, PANEL_MAX_WIDTH)
+    h, w = img.shape
+    pw = min(max(w, PANEL_MIN_WIDTH), PANEL_MAX_WIDTH) / 100
+    fig = Figure(figsize=(pw + 0.9, pw * h / w + 0.5), dpi=100, layout="constrained")
+    ax = fig.subplots()
+    cmap = matplotlib.colormaps[CONFIDENCE_COLORMAP].with_extremes(bad="black")
+    im = ax.imshow(img, cmap=cmap, vmin=0.0, vmax=1.0, interpolation="nearest")
+    ax.set_axis_off()
+    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02, label="share of the relit value the data constrain")
+    if title:
+        ax.set_title(title, fontsize=10)
+    return fig
+
+def write_confidence_sheet(path: str | os.PathLike, confidence: np.ndarray, **kwargs) -> Path:
+    """Write :func:`confidence_figure` as PNG."""
+    return write_figure(path, confidence_figure(confidence, **kwargs))
 
 def _fit_width(img: np.ndarray, max_width: int) -> np.ndarray:
     if img.shape[1] <= max_width:

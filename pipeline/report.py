@@ -110,7 +110,10 @@ def held_out_numbers(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         ``relative_rms`` and ``psnr_db`` themselves (None = not finite, as report.json
         stores an infinite PSNR); with ``mse`` and ``peak`` beside them, the frame's PSNR is
         computed from those (:func:`stages.metrics.psnr_db`) and the groups' pooled PSNR
-        from their sum. Optional ``label`` (e.g. "sun", "overcast") groups the summaries.
+        from their sum. Optional ``label`` (e.g. "sun", "overcast") groups the summaries;
+        optional ``confidence`` (``{"median", "low_share"}`` of the frame's confidence map,
+        :func:`stages.smooth.coverage.frame_confidence`) and ``confidence_sheet`` (the path
+        of its picture) are kept in the frame's row.
 
     Returns
     -------
@@ -135,7 +138,10 @@ def held_out_numbers(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             m["psnr_db"] = _finite_or_none(psnr_db(m["mse"], m["peak"]))
         rows.append({"name": str(f["name"]), "label": f.get("label"),
                      "relative_rms": m["relative_rms"], "psnr_db": m["psnr_db"],
-                     **({"mse": m["mse"], "peak": m["peak"]} if "mse" in m else {})})
+                     **({"mse": m["mse"], "peak": m["peak"]} if "mse" in m else {}),
+                     **({"confidence": _confidence(i, f)} if "confidence" in f else {}),
+                     **({"confidence_sheet": str(Path(f["confidence_sheet"]).resolve())}
+                        if "confidence_sheet" in f else {})})
     groups: dict[str, list[dict]] = {"all": rows}
     for r in rows:
         if r["label"] is not None:
@@ -148,6 +154,15 @@ def held_out_numbers(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             summary[g]["pooled_psnr_db"] = pooled_psnr_db([r["mse"] for r in rs],
                                                           [r["peak"] for r in rs])
     return {"frames": rows, "summary": summary}
+
+
+def _confidence(i: int, frame: Mapping[str, Any]) -> dict[str, float | None]:
+    """A frame's confidence numbers (:func:`stages.smooth.coverage.frame_confidence`), checked."""
+    c = frame["confidence"]
+    if not isinstance(c, Mapping) or set(c) != {"median", "low_share"}:
+        raise InputError(f"held_out[{i}] ({frame['name']}): 'confidence' must be "
+                         "{'median': ..., 'low_share': ...}")
+    return {k: _finite_or_none(float(c[k])) for k in ("median", "low_share")}
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -402,7 +417,8 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
     ----------
     held_out : per held-out frame, see :func:`held_out_numbers` (or the ``held_out``
         section of a report.json, ``{"frames": [...]}``); the ``comparisons`` worst
-        frames given with arrays get an actual | predicted | error sheet.
+        frames given with arrays get an actual | predicted | error sheet, and every frame
+        given a ``confidence_sheet`` (a PNG path) shows it.
     training_curve : ``{"frames": [25, 50, ...], "with_correction": [...],
         "without_correction": [...]}`` held-out relative RMS per training-set size
         (any further series keys are plotted too; None = not measured).
@@ -442,7 +458,10 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
         ho = held_out_numbers(held_out)
         numbers["held_out"] = ho
         body = [_table([{"name": r["name"], "label": r["label"], "relative RMS": r["relative_rms"],
-                         "PSNR (dB)": r["psnr_db"]} for r in ho["frames"]]),
+                         "PSNR (dB)": r["psnr_db"],
+                         **({"confidence (median)": r["confidence"]["median"],
+                             "share below 0.5": r["confidence"]["low_share"]}
+                            if "confidence" in r else {})} for r in ho["frames"]]),
                 "<h3>Summary</h3>",
                 _table([{"group": g, "frames": s["relative_rms"].get("count", 0),
                          "median rel. RMS": s["relative_rms"].get("median"),
@@ -461,6 +480,16 @@ def build_report(out_dir: str | os.PathLike, *, title: str = "relume validation 
                                        operator=operator, title=str(f["name"]))
             body.append(f"<figure>{_img_tag(_figure_png(fig), str(f['name']))}"
                         f"<figcaption>{html.escape(str(f['name']))}</figcaption></figure>")
+        maps = [f for f in held_out if "confidence_sheet" in f]
+        if maps:
+            body.append("<h3>Confidence</h3><p>Per fitted pixel, the share of the relit value that "
+                        "comes from sky directions the training skies lit well (light from "
+                        "directions they never lit, or from below the horizon, is the prior's "
+                        "guess).</p>")
+        for f in maps:
+            caption = f"confidence, {f['name']}"
+            body.append(f"<figure>{_img_tag(_figure_image_png(f['confidence_sheet'], caption, operator), caption)}"
+                        f"<figcaption>{html.escape(caption)}</figcaption></figure>")
         html_parts["held_out"] = "".join(body)
 
     if models is not None:

@@ -107,6 +107,9 @@ def test_demo_runs_end_to_end_and_reruns_as_a_no_op(tmp_path, capsys):
     assert report["clock_offset"]["offset_s"] == pytest.approx(
         read_demo_truth(tmp_path / "site" / "inbox").offset_s, abs=OFFSET_TOLERANCE_S)
     assert len(report["held_out"]["frames"]) == 2
+    for frame in report["held_out"]["frames"]:   # the smooth field's confidence beside each
+        assert 0 <= frame["confidence"]["median"] <= 1 and 0 <= frame["confidence"]["low_share"] <= 1
+        assert Path(frame["confidence_sheet"]).is_file()
     assert report["training_curve"]["frames"] and len(report["speed_error"]) == 6
     # the default model is the smooth one, shown beside the paper's kernels on the same crop
     assert [m["model"] for m in report["models"]] == ["kernels", "smooth"]

@@ -272,3 +272,25 @@ def test_plausible_errors_raise_no_flag(tmp_path):
     doc = json.loads((tmp_path / "report.json").read_text())["sections"]
     assert doc["checks"] == []
     assert "No held-out error above" in (tmp_path / "report.html").read_text()
+
+
+def test_confidence_maps_and_numbers_sit_beside_their_held_out_frames(tmp_path, rng):
+    from pipeline.figures import write_confidence_sheet
+
+    conf = rng.uniform(0, 1, (12, 16))
+    mask = np.ones((12, 16), bool)
+    mask[0] = False
+    sheet = write_confidence_sheet(tmp_path / "c.png", conf, mask=mask, title="confidence")
+    pixels = cv2.imread(str(sheet))
+    assert pixels is not None and pixels.shape[1] > 16     # the picture and its colour bar
+    rows = [{"name": "a", "label": "sun", "relative_rms": 0.1, "psnr_db": 20.0,
+             "confidence": {"median": 0.8, "low_share": 0.1}, "confidence_sheet": str(sheet)},
+            {"name": "b", "label": "sun", "relative_rms": 0.2, "psnr_db": 15.0}]
+    path = build_report(tmp_path / "r", held_out=rows)
+    doc = json.loads((tmp_path / "r" / "report.json").read_text())["sections"]["held_out"]["frames"]
+    assert doc[0]["confidence"] == {"median": 0.8, "low_share": 0.1}
+    assert doc[0]["confidence_sheet"] == str(sheet.resolve()) and "confidence" not in doc[1]
+    page = path.read_text()
+    assert "confidence, a" in page and "confidence (median)" in page
+    with pytest.raises(InputError, match="confidence"):
+        held_out_numbers([{"name": "a", "relative_rms": 0.1, "psnr_db": 1.0, "confidence": 0.5}])

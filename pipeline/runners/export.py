@@ -30,7 +30,7 @@ from tqdm import tqdm
 from pipeline.artefacts import RenderedSequence, read_rendered_sequence
 from pipeline.export import export_sequence
 from pipeline.fieldstore import FieldStore, load_field
-from pipeline.figures import write_comparison_sheet
+from pipeline.figures import write_comparison_sheet, write_confidence_sheet
 from pipeline.graph import STAGE_NAMES
 from pipeline.jit import warm_up_fit
 from pipeline.kernel_figures import (write_component_energy, write_kernel_count_map, write_kernel_pictures,
@@ -49,6 +49,8 @@ from stages.kernelviz import kernel_statistics
 from stages.metrics import error_map, relative_rms, spread
 from stages.synthetic.transport import KIND_NAMES
 from stages.tonemap import exposure_from_statistics
+from stages.smooth import SmoothField, cell_integrals
+from stages.smooth.coverage import direction_coverage, frame_confidence, light_confidence
 from stages.smooth.diagnostics import transport_concentration, transport_map
 
 log = logging.getLogger(__name__)
@@ -247,9 +249,13 @@ def _report(ctx: RunContext, exports: dict) -> ItemResult:
              if ctx.config.export.study.enabled and stacks is not None else None)
     study_s = time.perf_counter() - study_start
     times = {c.key: c.timestamp_utc for c in ctx.catalog.captures("sky")}
+    held_frames = latest.values.get("held_out_frames", [])
     held_out = [{"name": _capture_time(times.get(r["sky"])), "label": r["group"],
                  "relative_rms": r["relative_rms"], "psnr_db": None, "mse": r["mse"],
-                 "peak": r["peak"]} for r in latest.values.get("held_out_frames", [])]
+                 "peak": r["peak"]} for r in held_frames]
+    if isinstance(field, SmoothField) and stacks is not None and held_frames:
+        _add_confidence(ctx, field, FieldStore.open(latest.path).read_basis(), latest.pair_keys,
+                        pairs, stacks[0], held_frames, held_out, out_dir)
     for name, rec in sorted(exports.items()):
         record = json.loads(Path(rec.output_path).read_text())
         figures[f"{name}: contact sheet"] = record["contact"]
@@ -278,6 +284,30 @@ def _report(ctx: RunContext, exports: dict) -> ItemResult:
     if study:
         values["study_seconds"] = study["facts"]["seconds"]
     return ItemResult(output_path=path, values=values)
+
+
+def _add_confidence(ctx: RunContext, field: SmoothField, basis, fit_pairs, pairs, lights: np.ndarray,
+                    held_frames: list[dict], held_out: list[dict], out_dir: Path) -> None:
+    """Put a confidence map (:func:`stages.smooth.coverage.light_confidence`) and its numbers
+    beside every held-out frame of the report whose filled sky map is there.
+
+    ``lights``: the maps of the usable training ``pairs`` (a subset of the fit's
+    ``fit_pairs``, whose frame weights the basis holds).
+    """
+    order = {tuple(p): i for i, p in enumerate(fit_pairs)}
+    weights = np.asarray(basis.frame_weights)[[order[tuple(p)] for p in pairs]]
+    coverage = direction_coverage(cell_integrals(lights, field.grid), weights, field.grid)
+    fitted = field.scale.reshape(field.height, field.width) > 0
+    held = [(r["sky"], r["city"]) for r in held_frames]
+    usable = set(_usable_pairs(ctx, held, "held-out", "the confidence maps"))
+    for i, (pair, row) in enumerate(zip(held, held_out)):
+        if pair not in usable:
+            continue
+        conf = light_confidence(field, coverage, sky_radiance(ctx, [pair]))[0]
+        row["confidence"] = frame_confidence(conf, fitted)
+        row["confidence_sheet"] = str(write_confidence_sheet(
+            out_dir / f"confidence_{i:02d}.png", conf, mask=fitted,
+            title=f"confidence, held out {row['name']}"))
 
 
 def _demo_truth(ctx: RunContext) -> list[dict] | None:
