@@ -107,3 +107,18 @@ def test_bad_inputs_name_the_argument(rng):
         direction_coverage(np.ones((3, field.grid.n_cells, 3)), np.ones(2), field.grid)
     with pytest.raises(InputError, match="cells"):
         direction_coverage(np.ones((3, 5, 3)), np.ones(3), field.grid)
+
+
+def test_the_smoothness_prior_gives_a_never_lit_cell_its_neighbours_transport(rng):
+    """Issue 21 item 2's check: unseen directions are not left at zero transport; the Laplacian
+    prior over the hemisphere's cells makes the dark cell the mean of its 4 neighbours (harmonic)."""
+    from stages.smooth.diagnostics import _transport
+
+    field, cov = _field(rng)
+    assert cov[0] == 0.0
+    t = _transport(field, np.arange(field.height * field.width)).sum(axis=2)     # (P, m)
+    cols = field.grid.cols
+    neighbours = [1, cols - 1, cols]                 # east, west (wrapping), south; none north
+    mean = t[:, neighbours].mean(axis=1)
+    assert np.all(np.abs(t[:, 0] - mean) <= 0.1 * np.abs(mean))
+    assert np.abs(t[:, 0]).min() > 0.1 * np.abs(t).mean()
