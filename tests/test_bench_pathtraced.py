@@ -37,9 +37,9 @@ def scene():
 
 def test_smooth_rows_cover_every_group(scene):
     rows = list(pathtraced_rows(scene, only_smooth=True, lambdas=(0.1,)))
-    assert [r["model"].strip().split()[0] for r in rows] == ["smooth", "cells", "smooth"]
+    assert [r["model"].strip().split()[0] for r in rows] == ["smooth", "no", "cells", "smooth"]
     assert rows[0]["basis"].cv_curve, "the first row's lambda comes from cross-validation"
-    assert rows[2]["basis"].lam == 0.1
+    assert rows[3]["basis"].lam == 0.1
     for r in rows:
         assert list(r["errors"]) == list(TEST_GROUPS)
         assert all(np.isfinite(v).all() and (np.array(v) > 0).all() for v in r["errors"].values())

@@ -1,6 +1,7 @@
 """The field store's smooth model (format version 2): basis and coefficient tiles round trip,
 a resumed fit finds its basis, a version-1 kernel store still loads, mismatches are refused."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -24,7 +25,11 @@ def _scene(rng, n=24, h=6, w=7, map_height=8):
     return lights, (images / images.mean()).astype(np.float32)
 
 
-PARAMS = SmoothParams(cell_rows=4, cell_cols=8, rank=6, lambdas=(0.1, 1.0))
+PARAMS = SmoothParams(cell_rows=4, cell_cols=8, rank=6, lambdas=(0.1, 1.0), neighbours=0.0)
+#: With the prior across pixels on, each tile's window (the tile and its halo) measures its own
+#: noise and ends where the halo does: tiled and single-process coefficients then differ by
+#: this much of the largest (measured 1.6e-3).
+HALO_TOLERANCE = 5e-3
 
 
 def test_tiled_fit_round_trips_and_matches_the_single_process_fit(rng, tmp_path):
@@ -45,6 +50,18 @@ def test_tiled_fit_round_trips_and_matches_the_single_process_fit(rng, tmp_path)
     np.testing.assert_array_equal(again.coeffs, tiled.coeffs)
     error = store.assemble_error()
     assert error.shape == (6, 7) and np.isfinite(error).all() and (error >= 0).all()
+
+
+def test_tiles_with_the_prior_across_pixels_see_their_neighbours_through_the_halo(rng, tmp_path):
+    lights, images = _scene(rng)
+    params = dataclasses.replace(PARAMS, neighbours=1.0)
+    tiled = tiled_field(lights, images, params, tmp_path / "s.relume", tile=(4, 3), progress=False)
+    single, _ = fit_smooth(lights, images, params)
+    alone, _ = fit_smooth(lights, images, PARAMS)
+    got, want, plain = (f.coeffs.astype(np.float64) * f.scale[:, None, None] for f in (tiled, single, alone))
+    assert FieldStore.open(tmp_path / "s.relume").meta.halo == 4
+    np.testing.assert_allclose(got, want, atol=HALO_TOLERANCE * np.abs(want).max())
+    assert np.abs(want - plain).max() > 3 * HALO_TOLERANCE * np.abs(want).max()   # the prior acts
 
 
 def test_a_resumed_fit_reuses_its_basis_and_writes_only_missing_tiles(rng, tmp_path):

@@ -41,8 +41,11 @@ GRAM_RTOL = 1e-12
 RECOVERY_BOUND = 0.06
 
 MAP_H = 16                     # maps 32x16; upper band 8 rows
-PARAMS = SmoothParams(cell_rows=4, cell_cols=8, rank=32, lam=0.1)   # 32 cells
+PARAMS = SmoothParams(cell_rows=4, cell_cols=8, rank=32, lam=0.1, neighbours=0.0)   # 32 cells
 
+
+# The per-pixel solve is tested here pixel by pixel (neighbours=0.0): the prior across
+# pixels has its own dense reference (tests/test_smooth_neighbours.py).
 
 # --- slow references -------------------------------------------------------------------
 
@@ -231,7 +234,7 @@ def test_a_dim_frame_keeps_its_large_weight_in_the_fit(rng):
     f = frame_weights(gram, "median_norm")
     assert f[dim] > 300 * np.median(f)
     lam = 0.1
-    params = SmoothParams(cell_rows=4, cell_cols=8, rank=grid.n_cells, lam=lam)
+    params = SmoothParams(cell_rows=4, cell_cols=8, rank=grid.n_cells, lam=lam, neighbours=0.0)
     basis = fit_basis(cell_integrals(lights, grid), gram, params, grid=grid)
     np.testing.assert_array_equal(basis.frame_weights, f)
     test_cells = reference_cells(random_lights(rng, 4), grid)
@@ -274,7 +277,7 @@ def test_full_rank_fit_matches_the_dense_reference(rng, name):
     test[0, 1, 3] = 1e5
     test_cells = reference_cells(test, grid)
     for lam in (1e-6, 0.1, 3.0):
-        params = SmoothParams(cell_rows=4, cell_cols=8, rank=grid.n_cells, lam=lam)
+        params = SmoothParams(cell_rows=4, cell_cols=8, rank=grid.n_cells, lam=lam, neighbours=0.0)
         basis = fit_basis(cell_integrals(lights, grid), image_gram(images), params, grid=grid)
         ref = reference_values(reference_transport(cells, images, lam, grid.rows, grid.cols),
                                test_cells)
@@ -296,7 +299,7 @@ def test_full_rank_fit_matches_the_dense_reference(rng, name):
 
 def test_stored_field_renders_the_reference_within_float16(rng):
     grid, lights, images, cells = _case(rng, "sun_1e5")
-    params = SmoothParams(cell_rows=4, cell_cols=8, rank=grid.n_cells, lam=0.1)
+    params = SmoothParams(cell_rows=4, cell_cols=8, rank=grid.n_cells, lam=0.1, neighbours=0.0)
     field, basis = fit_smooth(lights, images, params)
     assert field.coeffs.dtype == np.float16 and field.scale.dtype == np.float32
     assert basis.rank == grid.n_cells and basis.lam == 0.1 and basis.cv_curve == {}
@@ -337,7 +340,7 @@ def test_cv_curve_matches_explicit_refits_and_picks_its_minimum(rng):
     grid, lights, images, cells = _case(rng, "plain")
     groups = np.repeat(np.arange(4), 10)
     lambdas = (0.01, 0.3)
-    params = SmoothParams(cell_rows=4, cell_cols=8, rank=8, lambdas=lambdas)
+    params = SmoothParams(cell_rows=4, cell_cols=8, rank=8, lambdas=lambdas, neighbours=0.0)
     basis = fit_basis(cells, image_gram(images), params, grid=grid, groups=groups)
     n = len(images)
     B = images.reshape(n, -1, 3).astype(np.float64)
@@ -365,7 +368,7 @@ def test_cv_curve_matches_explicit_refits_and_picks_its_minimum(rng):
 
 def test_render_equals_float64_transport_dotted_with_cells(rng):
     grid, lights, images, _ = _case(rng, "plain")
-    field, _ = fit_smooth(lights, images, SmoothParams(cell_rows=4, cell_cols=8, rank=10, lam=0.1))
+    field, _ = fit_smooth(lights, images, SmoothParams(cell_rows=4, cell_cols=8, rank=10, lam=0.1, neighbours=0.0))
     test = random_lights(rng, 5)
     test[2, 3, 9] = 1e5
     C = field.coeffs.astype(np.float64) * field.scale[:, None, None]

@@ -25,7 +25,7 @@ from stages.smooth.sharp import texel_powers
 
 MAP_H = 16                                  # 32x16 maps, upper band of 8 rows
 MIRROR_TEXEL = (3, 11)                      # the texel the mirror pixel sees
-PARAMS = SmoothParams(cell_rows=4, cell_cols=16, rank=24, lam=0.1, sharp_window=3)
+PARAMS = SmoothParams(cell_rows=4, cell_cols=16, rank=24, lam=0.1, sharp_window=3, neighbours=0.0)
 #: The mirror pixel relit under new skies (relative RMS over the lights): the refined model
 #: must be within MIRROR_TOLERANCE of the truth and MIRROR_GAIN times closer than the cell
 #: model alone (measured 0.090 against 0.454; what is left is the faint second texel,

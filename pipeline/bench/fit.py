@@ -22,6 +22,7 @@ Rows:
   pixel, relit error as median over lights of the image relative RMS and "typical"
   (median over pixels of the pixel's relative error over the group's lights); then
   speed against error as r and lambda change, and render speed;
+- both with the prior across pixels off (``neighbours`` 0, issue 21), side by side;
 - the same models on the path-traced validation scene (:mod:`pipeline.validation_scene`,
   printed always, alone with ``--only-pathtraced``): smooth (lambda by leave-one-day-out
   CV, then fixed lambdas), the paper's kernels with and without spatial correction, and
@@ -346,6 +347,10 @@ def _smooth_table(lights, images, test, truth, groups, kernel_rows, repeats, nnl
            f"float32 GEMM of that shape ({speed['gemm_s'] / RENDER_FRAMES * 1e3:.2f} ms/frame); targets at "
            f"1024x768: <= 1.2x and >= 100 frames/s, <= 2x and >= 300 frames/s; relit error "
            f"{_error_text(errors)}")
+    alone = SmoothParams(neighbours=0.0)
+    (f_0, b_0), wall_0, peak_0 = _timed_fit(lambda: fit_smooth(lights, images, alone), repeats)
+    yield line(f"  no prior across pixels, lambda {b_0.lam:g} (CV)", wall_0, peak_0, f_0.nbytes(),
+               group_errors(relighter(f_0), test, truth, groups))
     full_params = SmoothParams(coverage="full", cell_rows=32, lam=basis.lam)
     (full, _), wall_f, peak_f = _timed_fit(lambda: fit_smooth(lights, images, full_params), 1)
     yield line(f"smooth, full sphere 64x32 cells, lambda {basis.lam:g}", wall_f, peak_f, full.nbytes(),
@@ -408,6 +413,8 @@ def pathtraced_rows(scene: ValidationScene, *, kernel_params: FitParams = FitPar
     sharp = 0 if field.sharp is None else field.sharp.count
     yield row(f"smooth r={basis.rank}, lambda {basis.lam:g} (CV), {sharp} sharp px", wall, peak,
               field, basis)
+    (f_0, b_0), wall_0, peak_0 = smooth(SmoothParams(neighbours=0.0), scene.groups)
+    yield row(f"  no prior across pixels, lambda {b_0.lam:g} (CV)", wall_0, peak_0, f_0, b_0)
     (f_c, b_c), wall_c, peak_c = smooth(SmoothParams(sharp_window=0), scene.groups)
     yield row(f"  cells only (no sharp px), lambda {b_c.lam:g} (CV)", wall_c, peak_c, f_c, b_c)
     if not only_smooth:

@@ -22,6 +22,7 @@ from stages.smooth.diagnostics import pixel_error
 from stages.smooth.grid import CellGrid, cell_grid, cell_integrals
 from stages.smooth.model import (SmoothBasis, SmoothField, fit_basis, fold_labels, image_gram,
                                  pixel_coefficients)
+from stages.smooth.neighbours import share_evidence
 from stages.smooth.params import SmoothParams
 from stages.smooth.sharp import (CUT_SAMPLE, SharpPixels, TrainingTexels, concatenate_sharp,
                                  no_sharp_pixels, refine_sharp, sharp_cut, training_texels)
@@ -204,19 +205,24 @@ def _say(progress, message: str) -> None:
         progress(message)
 
 
-def fit_pixels(shared: SharedFit, images: np.ndarray, mask: np.ndarray | None = None
+def fit_pixels(shared: SharedFit, images: np.ndarray, mask: np.ndarray | None = None,
+               crop: tuple[int, int, int, int] | None = None
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, SharpPixels]:
     """One tile of a smooth fit.
 
     Parameters
     ----------
     shared : SharedFit
-    images : (N, h, w, 3) float, the tile under the N training lights.
+    images : (N, h, w, 3) float, the tile (and its halo) under the N training lights.
     mask : (h, w) bool, optional, True = fitted pixel.
+    crop : (row0, row1, col0, col1), optional, the tile inside ``images``: the prior
+        across pixels (``params.neighbours``) sees the whole window, the rest (and the
+        result) the tile alone; default the whole window.
 
     Returns
     -------
-    coeffs : (h*w, 3, r) float16, scale : (h*w,) float32 (:func:`pixel_coefficients`),
+    coeffs : (h*w, 3, r) float16, scale : (h*w,) float32 (:func:`pixel_coefficients`, then
+        :func:`stages.smooth.neighbours.share_evidence`), of the cropped tile's h x w pixels,
     error : (h, w) float32 training residual (:func:`pixel_error`; of the refined
         prediction at sharp pixels),
     sharp : SharpPixels with tile-local indices.
@@ -224,6 +230,9 @@ def fit_pixels(shared: SharedFit, images: np.ndarray, mask: np.ndarray | None = 
     if not isinstance(shared, SharedFit):
         raise InputError(f"shared: expected a SharedFit, got {type(shared).__name__}")
     coeffs, scale = pixel_coefficients(shared.basis, images, mask)
+    coeffs, scale = share_evidence(coeffs, scale, images.shape[1:3], shared.params.neighbours)
+    if crop is not None:
+        images, mask, coeffs, scale = _cropped(crop, images, mask, coeffs, scale)
     error = pixel_error(shared.basis, shared.cells, images, coeffs, scale, mask)
     if not shared.params.sharp_window:
         return coeffs, scale, error, no_sharp_pixels(0)
@@ -231,6 +240,17 @@ def fit_pixels(shared: SharedFit, images: np.ndarray, mask: np.ndarray | None = 
                                   error, shared.params)
     error.reshape(-1)[sharp.pixels] = refined
     return coeffs, scale, error, sharp
+
+
+def _cropped(crop, images, mask, coeffs, scale):
+    """The tile ``crop`` = (row0, row1, col0, col1) of a window's images, mask and pixels."""
+    r0, r1, c0, c1 = crop
+    h, w = images.shape[1:3]
+    keep = (np.arange(h)[:, None] >= r0) & (np.arange(h)[:, None] < r1) \
+        & (np.arange(w)[None, :] >= c0) & (np.arange(w)[None, :] < c1)
+    flat = keep.ravel()
+    return (images[:, r0:r1, c0:c1], None if mask is None else mask[r0:r1, c0:c1],
+            coeffs[flat], scale[flat])
 
 
 def fit_smooth(lights: np.ndarray, images: np.ndarray, params: SmoothParams, *,

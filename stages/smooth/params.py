@@ -28,7 +28,8 @@ def _check_positive(name: str, value) -> None:
 
 #: Upper bounds of the smooth model's settings (cells of a 4096-row map, a usable basis).
 SMOOTH_LIMITS = {"cell_rows": 1024, "cell_cols": 2048, "rank": 4096, "lambdas": 1e6, "lam": 1e6,
-                 "ridge": 1.0, "cv_blocks": 100, "sharp_window": 64, "sharp_factor": 1e6}
+                 "ridge": 1.0, "cv_blocks": 100, "sharp_window": 64, "sharp_factor": 1e6,
+                 "neighbours": 1e3}
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,10 @@ class SmoothParams:
         At most this share (0 < x <= 1) of the fitted pixels, those of largest residual,
         are candidates: it bounds the refinement's cost (about 0.1 ms of CPU per
         candidate at 180 frames).
+    neighbours : float
+        Weight (>= 0) of the prior across pixels (:mod:`stages.smooth.neighbours`): pixels
+        of a 5x5 window whose training responses agree share their evidence, edges kept;
+        0: every pixel on its own.
 
     The fit is deterministic: it draws no random numbers, so it takes no seed.
     """
@@ -89,6 +94,7 @@ class SmoothParams:
     sharp_window: int = 3
     sharp_factor: float = 2.0
     sharp_max_fraction: float = 0.15
+    neighbours: float = 1.0
 
     def __post_init__(self) -> None:
         _check_int("cell_rows", self.cell_rows, 1)
@@ -111,5 +117,8 @@ class SmoothParams:
         _check_positive("sharp_max_fraction", self.sharp_max_fraction)
         if self.sharp_max_fraction > 1:
             raise InputError(f"sharp_max_fraction: expected a share in (0, 1], got {self.sharp_max_fraction!r}")
+        if isinstance(self.neighbours, bool) or not isinstance(self.neighbours, (int, float, np.floating, np.integer)) \
+                or not np.isfinite(self.neighbours) or self.neighbours < 0:
+            raise InputError(f"neighbours: expected a finite number >= 0, got {self.neighbours!r}")
         for name, high in SMOOTH_LIMITS.items():
             check_at_most(name, getattr(self, name), high)

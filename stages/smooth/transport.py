@@ -19,6 +19,7 @@ from stages.smooth.fit import (SharedFit, SkyTables, assemble_field, fit_pixels,
                                shared_fit, sky_tables)
 from stages.smooth.grid import cell_integrals
 from stages.smooth.model import image_gram
+from stages.smooth.neighbours import NEIGHBOUR_HALO
 from stages.smooth.params import SmoothParams
 from stages.smooth.render import project_cells, render_projected
 from stages.smooth.sharp import SharpPixels, texel_powers
@@ -76,6 +77,9 @@ class SmoothTransport(TransportModel):
     config_section = "fit.smooth"
     overfit_hint = "a larger fit.smooth.lambdas grid or more training frames"
 
+    def halo(self, params: SmoothParams) -> int:
+        return NEIGHBOUR_HALO if params.neighbours else 0
+
     def sky_tables(self, params: SmoothParams, train: Iterable[np.ndarray], n_train: int,
                    scored: Iterable[np.ndarray], n_scored: int, map_height: int,
                    groups: np.ndarray | None, space: TableSpace = MEMORY) -> SmoothTables:
@@ -132,8 +136,12 @@ class SmoothTransport(TransportModel):
     def fit_tile(self, shared: SmoothShared, observations: np.ndarray, mask: np.ndarray,
                  crop: tuple[int, int, int, int], window: tuple[int, int, int, int]) -> SmoothTile:
         r0, r1, c0, c1 = crop
-        obs = observations[:, r0:r1, c0:c1]
-        coeffs, scale, error, sharp = fit_pixels(shared.fit, obs, mask[r0:r1, c0:c1])
+        # the tile and the pixels the prior across pixels needs round it (halo), in the window
+        halo = self.halo(shared.fit.params)
+        h, w = observations.shape[1:3]
+        s0, s1, t0, t1 = max(r0 - halo, 0), min(r1 + halo, h), max(c0 - halo, 0), min(c1 + halo, w)
+        coeffs, scale, error, sharp = fit_pixels(shared.fit, observations[:, s0:s1, t0:t1],
+                                                 mask[s0:s1, t0:t1], (r0 - s0, r1 - s0, c0 - t0, c1 - t0))
         return SmoothTile(r1 - r0, c1 - c0, coeffs, scale, error, sharp)
 
     def render_tile(self, shared: SmoothShared, result: SmoothTile, scored: bool) -> np.ndarray:
