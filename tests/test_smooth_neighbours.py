@@ -86,3 +86,15 @@ def test_zero_strength_and_bad_inputs(rng):
         share_evidence(coeffs, scale, fitted.shape, -1.0)
     with pytest.raises(InputError, match="coeffs"):
         share_evidence(coeffs, scale, (3, 3), 1.0)
+
+
+def test_noiseless_surfaces_are_left_as_they_are(rng):
+    """Every pixel has an identical neighbour: the measured noise is 0, nothing is shared."""
+    h, w, r = 6, 8, 5
+    base = rng.uniform(0.2, 1.0, (2, 3, r))
+    left = (np.arange(w) < w // 2)[None, :, None, None]
+    clean = np.broadcast_to(np.where(left, base[0], base[1]), (h, w, 3, r)).reshape(h * w, 3, r)
+    top = np.abs(clean).max(axis=(1, 2)).astype(np.float32)
+    c16 = to_half((clean / top[:, None, None]).astype(np.float32))
+    got16, s = share_evidence(c16, top, (h, w), 1.0)
+    np.testing.assert_allclose(from_half(got16) * s[:, None, None], clean, rtol=2e-3, atol=1e-3)

@@ -9,18 +9,19 @@ light) are computed, each channel's response is split into its size ``n_pc = ||C
     sum_p ||z_p - y_p||^2 + strength sum_{p, q in its 5x5 window} w_pq ||z_p - z_q||^2 / 2,
 
 ``w_pq = exp(-||y_p - y_q||^2 / (KAPPA 2 nu^2))`` (all channels' shapes together), with
-``nu^2`` the noise of a shape measured in the tile itself: half the median over its
+``nu^2`` the noise of a shape measured in the window itself: half the median over its
 pixels of the squared distance to their most similar neighbour (two pixels of one
-surface differ by their noise alone). Pixels of another response (an edge, a shadow
-boundary, another material) get weights near zero, so edges are kept; pixels of one
-surface average their training noise away. The minimiser solves the sparse symmetric
-positive definite system ``(I + strength L_w) Z = Y`` (L_w the weighted graph Laplacian
-of the fitted pixels), one column per channel and component, by a banded Cholesky
-factorisation (the matrix's band in raster order is ``2 w + 2`` wide); the new coefficients are ``n_pc z_pc``. Masked pixels
-take no part. The solve runs in blocks of :data:`BLOCK_ROWS` x :data:`BLOCK_COLS`, each in a window
-grown by :data:`NEIGHBOUR_HALO` and cropped back, as the field's tiles do (the model's halo,
-:meth:`stages.smooth.transport.SmoothTransport.halo`), so a whole image in memory is solved as a
-tiled fit solves it, block by block.
+surface differ by their noise alone; where most pixels have an identical neighbour, as in
+noiseless data, only identical pixels are joined). Pixels of another response (an edge,
+a shadow boundary, another material) get weights near zero, so edges are kept; pixels of
+one surface average their training noise away. The minimiser solves the sparse
+symmetric positive definite system ``(I + strength L_w) Z = Y`` (L_w the weighted graph
+Laplacian of the fitted pixels), one column per channel and component, by a banded
+Cholesky factorisation (in raster order the band is ``2 w + 2`` wide); the new
+coefficients are ``n_pc z_pc``. Masked pixels take no part. The solve runs in blocks of
+:data:`BLOCK_ROWS` x :data:`BLOCK_COLS`, each in a window grown by :data:`NEIGHBOUR_HALO`
+and cropped back; a field's tiles see their neighbours the same way, through the model's
+halo (:meth:`stages.smooth.transport.SmoothTransport.halo`).
 """
 
 from __future__ import annotations
