@@ -6,7 +6,8 @@ into ``export/<name>.mp4`` and ``export/<name>_contact.png``
 (:func:`pipeline.export.export_sequence`); held-out frames also get an
 actual | predicted | error sheet each. Then one item ``report``: kernel pictures
 (paper Figure 8) and the kernels-per-pixel map, and ``export/report/report.html`` +
-``report.json`` (:func:`pipeline.report.build_report`) with the held-out errors,
+``report.json`` (:func:`pipeline.report.build_report`) with the held-out errors (for a
+smooth field each with its confidence map and numbers, :mod:`stages.smooth.coverage`),
 Table 1's kernel statistics, the classification, pairing and clock offset, and, with
 ``export.study.enabled``, the validation studies of :mod:`pipeline.study` (error against
 training frames, speed against error) on a crop, from the field's own training and
