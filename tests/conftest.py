@@ -48,6 +48,7 @@ SLOW_TESTS = {
                        "test_watch_stops_cleanly_on_sigterm"],
     "test_kill_resume.py": ["test_kill_during_the_fit_then_rerun_gives_the_same_field",
                             "test_kill_at_random_points_then_rerun_matches_uninterrupted"],
+    "test_probe_scene.py": ["test_capture_path_holds_to_the_truth"],
     "test_smooth.py": ["test_recovers_the_exact_transport_scene_better_than_the_kernels"],
     "test_smooth_sharp.py": ["test_a_store_with_a_window_outside_the_map_is_refused",
                              "test_smooth_and_noisy_pixels_keep_the_cell_model",

@@ -14,6 +14,12 @@
    holes filled): classification against the truth (confusion matrix, accuracy; too_dark
    relative to the site's lit median energy) and the recovered clock offset against the
    truth, with the pairing it gives.
+5. Raw probe photographs of the path-traced validation scene's skies, a perfect mirror
+   and a chrome of reflectance 0.6 (:mod:`pipeline.bench.probe_path`): circle error,
+   unwrap error against the true maps, classification against the truth labels and the
+   capture path's relit error beside the same model fitted on the true maps
+   (``--probe-size``, ``--probe-supersample``, ``--probe-reflectances``; ``--only-probe``
+   runs this section alone).
 """
 
 from __future__ import annotations
@@ -188,7 +194,22 @@ def format_sequence(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _probe_section(args: argparse.Namespace) -> None:
+    from pipeline.bench import probe_path
+    from pipeline.probe_scene import ProbeRig
+    from pipeline.validation_scene import load_validation_scene
+
+    print("\n== Raw probe photographs of the validation scene: the whole capture path "
+          "(pipeline.bench.probe_path) ==")
+    rigs = [ProbeRig(size=args.probe_size, supersample=args.probe_supersample, reflectance=r)
+            for r in args.probe_reflectances]
+    print(probe_path.format_rows(probe_path.run(load_validation_scene(), rigs)))
+
+
 def _handler(args: argparse.Namespace) -> int:
+    if args.only_probe:
+        _probe_section(args)
+        return 0
     print("== HDR merge (median over images, bit depths and responses) ==")
     rows = bench_hdr.run(args.quick)
     print(bench_hdr.format_rows([r for r in rows if r["image"] == "MEDIAN"]))
@@ -206,7 +227,15 @@ def _handler(args: argparse.Namespace) -> int:
     print("\n== Synthetic site: classification and clock offset ==")
     with tempfile.TemporaryDirectory(prefix="relume-bench-") as tmp:
         print(format_sequence(synthetic_sequence(Path(tmp), quick=args.quick)))
+    _probe_section(args)
     return 0
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return value
 
 
 def register(subparsers) -> None:
@@ -215,4 +244,12 @@ def register(subparsers) -> None:
         "capture", help="capture stages: HDR merge, unwrap, classification, clock offset",
         description=description(__doc__))
     parser.add_argument("--quick", action="store_true", help="smaller inputs, fewer repetitions")
+    parser.add_argument("--probe-size", type=_positive_int, default=256,
+                        help="side of the validation scene's probe photographs, pixels (default 256)")
+    parser.add_argument("--probe-supersample", type=_positive_int, default=2,
+                        help="rays per probe pixel along each axis (default 2)")
+    parser.add_argument("--probe-reflectances", type=float, nargs="+", default=[1.0, 0.6],
+                        help="mirror reflectances of the probe rigs (default 1.0 0.6)")
+    parser.add_argument("--only-probe", action="store_true",
+                        help="run only the validation scene's probe section")
     parser.set_defaults(func=_handler)

@@ -245,18 +245,37 @@ def rooftop_geometry(size: int = 256, *, distance: float = 8.0, fov_deg: float =
                          heading_deg=heading_deg, tilt_deg=tilt_deg)
 
 
-def _buildings(env: Callable[[np.ndarray], np.ndarray], seed: int) -> Callable[[np.ndarray], np.ndarray]:
-    """The environment with a seeded skyline of dark blocks up to 25 degrees high."""
+def with_skyline(env: Callable[[np.ndarray], np.ndarray], seed: int, *, axis: np.ndarray | None = None,
+                 within_deg: float = 180.0) -> Callable[[np.ndarray], np.ndarray]:
+    """The environment with a seeded skyline of dark blocks up to 25 degrees high.
+
+    Parameters
+    ----------
+    env : callable, (N, 3) unit directions -> (N, 3) radiance.
+    seed : int, the blocks' edges, heights and albedos.
+    axis : (3,) unit vector, optional; with ``within_deg``, the blocks stand only within
+        that angle of it (e.g. behind the sphere, round the probe camera's viewing direction).
+    within_deg : float, degrees (180: all round).
+
+    Returns
+    -------
+    callable, as ``env``: a wall's radiance is its albedo times the environment's mean
+    channel there (at least 0.05).
+    """
     rng = np.random.default_rng(seed)
     edges = np.sort(rng.uniform(-np.pi, np.pi, 24))
     heights = np.radians(rng.uniform(3, 25, 24))
     albedo = rng.uniform(0.05, 0.3, 24)
+    cone = math.cos(math.radians(within_deg))
+    centre = None if axis is None else np.asarray(axis, np.float64) / np.linalg.norm(axis)
 
     def lookup(d: np.ndarray) -> np.ndarray:
         lon = np.arctan2(d[:, 0], d[:, 2])
         elev = np.arcsin(np.clip(d[:, 1], -1, 1))
         block = np.searchsorted(edges, lon) % len(edges)
         wall = (elev < heights[block]) & (elev > -0.05)
+        if centre is not None:
+            wall &= d @ centre >= cone
         out = env(d)
         out[wall] = albedo[block[wall], None] * out[wall].mean(axis=1, keepdims=True).clip(0.05)
         return out
@@ -295,7 +314,7 @@ def probe_site_frames(geometry: ProbeGeometry, size: int, n: int, *, kind: str =
         sky = procedural_sky(map_height, sun, cover=cover, seed=seed + i, time_s=600.0 * i).astype(np.float64)
         env: Callable = lambda d, sky=sky: sample_latlong_bilinear(sky, d)  # noqa: E731
         if kind == "buildings":
-            env = _buildings(env, seed)
+            env = with_skyline(env, seed)
         image, _ = render_probe(env, geometry, size, supersample=supersample, background="sky",
                                 reflectance=reflectance, noise=noise, seed=seed + i)
         frames.append(image)

@@ -1,0 +1,96 @@
+"""Raw probe photographs of the validation scene and the capture path held to their truth (issue 19, item 4)."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.bench import probe_path
+from pipeline.demo_site import DARK_ELEVATION_DEG
+from pipeline.probe_scene import DUSK_ELEVATIONS_DEG, ProbeRig, _environment, probe_photos, site_frames
+from pipeline.validation_scene import TEST_GROUPS, load_validation_scene
+from stages.latlong import solid_angles
+from stages.solar import solar_position, sun_vectors
+from stages.synthetic.probe import _fibonacci_directions
+from stages.unwrap_geometry import direction_to_sphere_pixel
+
+#: Monte-Carlo integral of the redrawn environment over 2**20 nearly uniform directions
+#: against the map's own integral (the sun's lobe spans ~3000 of them).
+ENERGY_RTOL = 0.01
+#: The dusk frames' instants are searched on a 5 s grid: the sun sinks ~0.02 deg in 5 s.
+ELEVATION_ATOL_DEG = 0.03
+#: Spacing of the 2**20 directions, degrees: the brightest of them is this near the lobe's peak.
+SPACING_DEG = math.degrees(math.sqrt(4 * math.pi / (1 << 20)))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return load_validation_scene()
+
+
+@pytest.fixture(scope="module")
+def frames(scene):
+    return site_frames(scene)
+
+
+def test_dusk_frames_sit_at_their_elevations_and_labels(frames):
+    dusk = np.flatnonzero(np.array(frames.kinds) == "dusk")
+    assert len(dusk) == 6 * len(DUSK_ELEVATIONS_DEG)
+    elevation = np.rad2deg(solar_position(frames.times_s[dusk], 42.36, -71.06)[0])
+    wanted = np.tile(DUSK_ELEVATIONS_DEG, 6)
+    np.testing.assert_array_less(elevation, wanted)
+    np.testing.assert_allclose(elevation, wanted, atol=ELEVATION_ATOL_DEG)
+    labels = np.array(frames.labels)[dusk]
+    assert (labels == np.where(wanted < DARK_ELEVATION_DEG, "too_dark", "ok")).all()
+    assert set(np.array(frames.labels)[np.array(frames.kinds) != "dusk"]) <= {"ok", "sun_only"}
+
+
+def test_redrawn_sun_keeps_the_map_energy(scene, frames):
+    i = int(np.argmax([m.max() for m in frames.maps[:120]]))  # a frame with its sun out
+    sun = sun_vectors(frames.times_s[i:i + 1], 42.36, -71.06)[0]
+    table = frames.maps[i].astype(np.float64)
+    d = _fibonacci_directions(1 << 20)
+    got = _environment(table, sun)(d).mean(axis=0) * 4 * math.pi
+    omega = solid_angles(table.shape[0])[:, None, None]
+    np.testing.assert_allclose(got, (table * omega).sum(axis=(0, 1)), rtol=ENERGY_RTOL)
+    # the lobe's peak is at the sun, not at its map pixel's centre
+    near = d[d @ sun > math.cos(math.radians(1.5))]
+    values = _environment(table, sun)(near).mean(axis=1)
+    assert np.degrees(np.arccos(near[np.argmax(values)] @ sun)) < SPACING_DEG
+
+
+def test_glint_is_where_the_sun_is(frames):
+    rig = ProbeRig(size=128, noise=0.0)
+    i = int(np.argmax([m.max() for m in frames.maps[:120]]))
+    sun = sun_vectors(frames.times_s[i:i + 1], 42.36, -71.06)
+    photo = probe_photos(frames.maps[i:i + 1], rig, suns=sun)[0]
+    lum = photo.mean(axis=-1)
+    y, x = np.unravel_index(np.argmax(lum), lum.shape)
+    px, py, seen = direction_to_sphere_pixel(sun, rig.geometry(), lum.shape)
+    assert seen[0] and math.hypot(x - px[0], y - py[0]) <= 1.0
+
+
+def test_capture_path_holds_to_the_truth(scene, frames):
+    """A reduced run of the bench section: every training day, one light per test group."""
+    keep = np.r_[np.arange(0, 120, 4), np.flatnonzero(np.array(frames.kinds) != "train")]
+    small = dataclasses.replace(frames, maps=frames.maps[keep], names=tuple(np.array(frames.names)[keep]),
+                                kinds=tuple(np.array(frames.kinds)[keep]), times_s=frames.times_s[keep],
+                                labels=tuple(np.array(frames.labels)[keep]),
+                                sun_elevation_deg=frames.sun_elevation_deg[keep])
+    names = np.array(scene.test_groups)
+    test = np.concatenate([np.flatnonzero(names == g)[:1] for g in TEST_GROUPS])
+    train = np.arange(0, 120, 4)
+    sub = dataclasses.replace(
+        scene, train_lights=scene.train_lights[train], train_images=scene.train_images[train],
+        groups=scene.groups[train], train_names=tuple(scene.train_names[i] for i in train),
+        test_lights=scene.test_lights[test], test_images=scene.test_images[test],
+        test_groups=tuple(names[test]), test_names=tuple(scene.test_names[i] for i in test))
+    row = probe_path.run_rig(sub, small, ProbeRig(size=160))
+    assert row["method"] == "glints"
+    assert max(map(abs, row["circle"]["glints"])) < 0.1
+    assert row["unwrap"]["detected"] < 1.05 * row["unwrap"]["true circle"]
+    assert row["accuracy"] > 0.85
+    assert list(row["relit"]) == list(TEST_GROUPS)
+    assert all(0 < a < 1 and 0 < b < 1 for a, b in row["relit"].values())
+    assert "reflectance 1" in probe_path.format_rows([row])
