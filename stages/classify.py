@@ -41,7 +41,11 @@ luminance is Rec. 709 Y of the linear RGB; non-finite and invalid pixels are lef
 ``too_dark`` is relative to the site, not a number in camera units: a frame is too
 dark when its ``total_energy`` is below ``min_energy_fraction`` of the site's
 reference energy (:func:`site_reference_energy`: the median energy of the site's lit
-frames), so the same thresholds hold for any camera, exposure and unit. A frame
+frames), so the same thresholds hold for any camera, exposure and unit. The default cut,
+1% of the lit median, is where a clear or partly cloudy procedural sky stands with the sun
+about 5.5 degrees below the horizon: every frame past civil twilight (-6 degrees; 0.3-0.6%
+of the lit median just after it, 0.01% at night) is too dark, at the price of the last
+half degree of twilight before it (rendered probe frames, :mod:`pipeline.probe_scene`). A frame
 whose probe rim moved from the site calibration by more than ``max_rim_shift_px``
 (``rim_shift_px``, measured by the unwrap) is ``broken`` only when the shift is
 confirmed (:func:`shift_confirmation`): the circle moved without resizing (a rim
@@ -118,7 +122,7 @@ class ClassifyThresholds:
     structure_contrast: float = 0.08
     structure_min_elevation_deg: float = 5.0
     structure_exclusion_deg: float = 12.0
-    min_energy_fraction: float = 0.003
+    min_energy_fraction: float = 0.01
     lit_fraction: float = 0.05
     max_sun_fraction: float = 0.5
     min_cloud_fraction: float = 0.015

@@ -30,7 +30,8 @@ from stages.colour import luminance
 from stages.errors import InputError, check_array
 from stages.latlong import check_latlong_shape, direction_to_pixel, directions, solid_angles
 
-FILL_METHODS = ("telea", "ns", "pushpull")
+INPAINT_METHODS = ("telea", "ns", "pushpull")
+FILL_METHODS = INPAINT_METHODS + ("skymodel",)
 FILL_DOMAINS = ("linear", "log")
 # Log-domain floor relative to the median valid luminance (zeros become this).
 _LOG_FLOOR = 1e-6
@@ -179,8 +180,47 @@ def _fill_padded(work: np.ndarray, holes: np.ndarray, method: str, radius_px: fl
     return filled_p[pad_r:pad_r + h, pad_c:pad_c + w].astype(np.float64)
 
 
+def _fill_from_sky_model(latlong: np.ndarray, holes: np.ndarray, sun_direction) -> np.ndarray:
+    """Holes above the horizon from a Perez sky fitted to the measured sky
+    (:func:`stages.skymodel.fit_perez`), below it from the median of the measured ground
+    in the same map row (the nearest row with measured ground where a row has none)."""
+    from stages.skymodel import fit_perez
+
+    h, w = holes.shape
+    dirs = directions(h)
+    out = latlong.astype(np.float64, copy=True)
+    up = holes & (dirs[..., 1] > 0)
+    if up.any():
+        out[up] = fit_perez(latlong, ~holes, sun_direction).radiance(dirs[up])
+    ground_rows = [r for r in range(h) if dirs[r, 0, 1] <= 0 and (~holes[r]).any()]
+    for r in range(h):
+        down = holes[r] & (dirs[r, :, 1] <= 0)
+        if down.any():
+            if not ground_rows:
+                raise InputError("valid: no measured pixel below the horizon to fill the ground from")
+            nearest = min(ground_rows, key=lambda k: abs(k - r))
+            out[r, down] = np.median(latlong[nearest][~holes[nearest]], axis=0)
+    return out
+
+
+def _fill_inpainted(latlong: np.ndarray, holes: np.ndarray, method: str, domain: str,
+                    radius_px: float) -> np.ndarray:
+    """Holes from their neighbours (OpenCV inpainting or push-pull), in log or capped linear radiance."""
+    if domain == "log":
+        lum = luminance(latlong[~holes])
+        floor = max(float(np.median(lum)) * _LOG_FLOOR, 1e-30)
+        return np.exp(_fill_padded(np.log(np.maximum(latlong, floor)), holes, method, radius_px))
+    # A sun next to a hole must not bleed into it: highlights are capped (colour
+    # kept) at a high percentile of the valid luminance for the fill's source.
+    lum = luminance(latlong)
+    cap = float(np.percentile(lum[~holes], _HIGHLIGHT_PERCENTILE))
+    scale = np.where(lum > cap, cap / np.maximum(lum, 1e-30), 1.0)
+    return _fill_padded(latlong.astype(np.float64) * scale[..., None], holes, method, radius_px)
+
+
 def fill_latlong(latlong: np.ndarray, valid: np.ndarray, *, camera_mask: np.ndarray | None = None,
-                 method: str = "telea", domain: str = "linear", radius_px: float = 3.0) -> FillResult:
+                 method: str = "telea", domain: str = "linear", radius_px: float = 3.0,
+                 sun_direction=None) -> FillResult:
     """Fill invalid pixels (blind spot, grazing band) and the camera's reflection.
 
     Parameters
@@ -189,11 +229,14 @@ def fill_latlong(latlong: np.ndarray, valid: np.ndarray, *, camera_mask: np.ndar
     valid : (h, 2h) bool, True where the probe measured the direction.
     camera_mask : (h, 2h) bool, optional, True on the camera's reflection (from
         :func:`detect_camera_reflection` or the config).
-    method : {"telea", "ns", "pushpull"}, OpenCV inpainting (Telea 2004,
-        Navier-Stokes) or push-pull pyramid filling.
+    method : {"telea", "ns", "pushpull", "skymodel"}, OpenCV inpainting (Telea 2004,
+        Navier-Stokes), push-pull pyramid filling, or a Perez sky fitted to the measured
+        sky above the horizon and the measured ground's row medians below it
+        (:func:`_fill_from_sky_model`; needs ``sun_direction``).
     domain : {"linear", "log"}, radiance domain in which to fill (linear: with the
         source's highlights capped, see the module notes).
     radius_px : float, inpainting neighbourhood radius (OpenCV methods).
+    sun_direction : (3,) float, towards the sun (:func:`stages.solar.sun_vectors`); ``skymodel`` only.
 
     Returns
     -------
@@ -217,20 +260,12 @@ def fill_latlong(latlong: np.ndarray, valid: np.ndarray, *, camera_mask: np.ndar
         return FillResult(out, holes, 0.0)
     if holes.all():
         raise InputError("valid: no valid pixel to fill from (the whole map is masked)")
-    if domain == "log":
-        lum = luminance(latlong[~holes])
-        floor = max(float(np.median(lum)) * _LOG_FLOOR, 1e-30)
-        work = np.log(np.maximum(latlong, floor))
+    if method == "skymodel":
+        if sun_direction is None:
+            raise InputError("sun_direction: the skymodel fill needs the sun's direction")
+        filled = _fill_from_sky_model(latlong, holes, sun_direction)
     else:
-        # A sun next to a hole must not bleed into it: highlights are capped (colour
-        # kept) at a high percentile of the valid luminance for the fill's source.
-        lum = luminance(latlong)
-        cap = float(np.percentile(lum[~holes], _HIGHLIGHT_PERCENTILE))
-        scale = np.where(lum > cap, cap / np.maximum(lum, 1e-30), 1.0)
-        work = latlong.astype(np.float64) * scale[..., None]
-    filled = _fill_padded(work, holes, method, radius_px)
-    if domain == "log":
-        filled = np.exp(filled)
+        filled = _fill_inpainted(latlong, holes, method, domain, radius_px)
     out[holes] = filled[holes].astype(np.float32)
     weights = np.broadcast_to(solid_angles(h)[:, None], (h, w))
     fraction = float(weights[holes].sum() / (4 * math.pi))

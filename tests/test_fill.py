@@ -9,7 +9,7 @@ import pytest
 
 from pipeline.imageio import read_image
 from stages.errors import InputError
-from stages.fill import FILL_METHODS, detect_camera_reflection, fill_latlong
+from stages.fill import INPAINT_METHODS, detect_camera_reflection, fill_latlong
 from stages.latlong import directions, solid_angles
 from stages.synthetic.probe import render_probe
 from stages.unwrap import unwrap_probe
@@ -43,7 +43,7 @@ def holes_for(geometry, h):
     return cone(h, forward, 27.0), cone(h, -forward, 7.0)   # blind spot, camera body
 
 
-@pytest.mark.parametrize("method", FILL_METHODS)
+@pytest.mark.parametrize("method", INPAINT_METHODS)
 def test_smooth_field_is_reconstructed(method):
     truth = smooth_field(H)
     blind, camera = holes_for(ROOFTOP, H)
@@ -60,7 +60,7 @@ def test_smooth_field_is_reconstructed(method):
     assert res.fraction == pytest.approx(expected, rel=1e-12)
 
 
-@pytest.mark.parametrize("method", FILL_METHODS)
+@pytest.mark.parametrize("method", INPAINT_METHODS)
 @pytest.mark.parametrize("domain", ["log", "linear"])
 def test_no_dark_hole_no_halo_on_a_real_map(hdri_dir, method, domain):
     env, _ = read_image(hdri_dir / "forest.exr")
@@ -90,7 +90,7 @@ def test_fill_wraps_around_longitude_seam():
     np.testing.assert_allclose(np.roll(rolled.latlong, -shift, axis=1), res.latlong, rtol=SHIFT_TOL)
 
 
-@pytest.mark.parametrize("method", FILL_METHODS)
+@pytest.mark.parametrize("method", INPAINT_METHODS)
 def test_fill_across_the_pole(method):
     # a camera looking straight up at the sphere puts the blind spot on the zenith
     g = ProbeGeometry(127.5, 127.5, 115.0, fov_deg=16.0, tilt_deg=90.0)

@@ -10,6 +10,7 @@ from pipeline.bench import probe_path
 from pipeline.demo_site import DARK_ELEVATION_DEG
 from pipeline.probe_scene import DUSK_ELEVATIONS_DEG, ProbeRig, _environment, probe_photos, site_frames
 from pipeline.validation_scene import TEST_GROUPS, load_validation_scene
+from stages.classify import ClassifyThresholds, classify_sky, site_reference_energy, sky_measures
 from stages.latlong import solid_angles
 from stages.solar import solar_position, sun_vectors
 from stages.synthetic.probe import _fibonacci_directions
@@ -94,3 +95,69 @@ def test_capture_path_holds_to_the_truth(scene, frames):
     assert list(row["relit"]) == list(TEST_GROUPS)
     assert all(0 < a < 1 and 0 < b < 1 for a, b in row["relit"].values())
     assert "reflectance 1" in probe_path.format_rows([row])
+
+
+def _dusk_labels(frames, thresholds):
+    """Labels of one day's dusk frames photographed and captured (the lit median from every
+    tenth training frame, captured the same way)."""
+    dusk = np.flatnonzero(np.array(frames.kinds) == "dusk")[:len(DUSK_ELEVATIONS_DEG)]
+    index = np.r_[np.arange(0, 120, 10), dusk]
+    rig = ProbeRig(size=96)
+    suns = sun_vectors(frames.times_s[index], 42.36, -71.06)
+    g = rig.geometry()
+    captured = probe_path.capture(probe_photos(frames.maps[index], rig, suns=suns),
+                                  (g.centre_x, g.centre_y, g.radius), rig, 32)
+    filled = captured.filled("inpaint", suns)
+    measures = [sky_measures(m, valid=v, sun_direction=s, params=thresholds)
+                for m, v, s in zip(filled, captured.measured, suns)]
+    reference = site_reference_energy([m["total_energy"] for m in measures], thresholds.lit_fraction)
+    got = [classify_sky(m, thresholds, reference_energy=reference)[0] for m in measures[-len(dusk):]]
+    return got, [frames.labels[i] for i in dusk]
+
+
+def test_dusk_frames_past_civil_twilight_are_too_dark(frames):
+    got, truth = _dusk_labels(frames, ClassifyThresholds())
+    assert truth == ["ok", "ok", "too_dark", "too_dark", "too_dark"]
+    assert got == truth
+    # the former cut (0.3% of the lit median) keeps the frame just past twilight (~0.5%)
+    old, _ = _dusk_labels(frames, ClassifyThresholds(min_energy_fraction=0.003))
+    assert old[2] == "ok"
+
+
+#: Relit difference (image relative RMS) between a held-out sky's full-sphere map and the
+#: map its probe photograph gives (true circle, today's fill), median over the group. Sun hidden
+#: (its share of the light under 0.1): the blind cone and the resampling alone; skies with
+#: the sun out: its disc spread over map pixels (and cells) by the photograph and the unwrap
+#: where the map holds it in one pixel. Measured at 128 px: sun hidden 0.013-0.029 (median
+#: 0.014), sun out 0.024-0.24 (median 0.033; the worst two with the sun near a cell edge).
+OVERCAST_AGREEMENT = 0.02
+SUNNY_AGREEMENT = 0.05
+
+
+def test_relighting_a_probe_photo_agrees_with_the_full_sphere_map(scene):
+    from datetime import datetime
+
+    from stages.metrics import relative_rms
+    from stages.relight import relighter
+    from stages.smooth import SmoothParams, fit_smooth
+
+    train = np.arange(0, 120, 4)
+    field, _ = fit_smooth(scene.train_lights[train], scene.train_images[train],
+                          SmoothParams(lam=0.1, sharp_window=0), mask=scene.mask)
+    entries = {e["name"]: e for e in scene.manifest["lights"]}
+    skies = [i for i, g in enumerate(scene.test_groups) if g == "heldout_sky"]
+    times = np.array([datetime.fromisoformat(entries[scene.test_names[i]]["time_utc"]).timestamp()
+                      for i in skies])
+    suns = sun_vectors(times, 42.36, -71.06)
+    rig = ProbeRig(size=128)
+    g = rig.geometry()
+    captured = probe_path.capture(probe_photos(scene.test_lights[skies], rig, suns=suns),
+                                  (g.centre_x, g.centre_y, g.radius), rig, scene.test_lights.shape[1])
+    relight = relighter(field)
+    full = relight(scene.test_lights[skies]).astype(np.float64)
+    probe = relight(captured.filled("inpaint", suns)).astype(np.float64)
+    difference = relative_rms(full, probe, scene.mask)
+    sunny = np.array([entries[scene.test_names[i]]["sun_share"] > 0.1 for i in skies])
+    assert sunny.any() and (~sunny).any()
+    assert np.median(difference[~sunny]) < OVERCAST_AGREEMENT
+    assert np.median(difference[sunny]) < SUNNY_AGREEMENT

@@ -203,7 +203,8 @@ def _probe_section(args: argparse.Namespace) -> None:
           "(pipeline.bench.probe_path) ==")
     rigs = [ProbeRig(size=args.probe_size, supersample=args.probe_supersample, reflectance=r)
             for r in args.probe_reflectances]
-    print(probe_path.format_rows(probe_path.run(load_validation_scene(), rigs)))
+    print(probe_path.format_rows(probe_path.run(load_validation_scene(), rigs,
+                                                unwrap_supersample=args.probe_unwrap_supersample)))
 
 
 def _handler(args: argparse.Namespace) -> int:
@@ -250,6 +251,9 @@ def register(subparsers) -> None:
                         help="rays per probe pixel along each axis (default 2)")
     parser.add_argument("--probe-reflectances", type=float, nargs="+", default=[1.0, 0.6],
                         help="mirror reflectances of the probe rigs (default 1.0 0.6)")
+    parser.add_argument("--probe-unwrap-supersample", type=_positive_int, default=4,
+                        help="the unwrap's sub-samples per map pixel along each axis (default 4, the "
+                             "config's probe.supersample default)")
     parser.add_argument("--only-probe", action="store_true",
                         help="run only the validation scene's probe section")
     parser.set_defaults(func=_handler)

@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from datetime import datetime
 
 import numpy as np
 
@@ -49,33 +50,77 @@ LAMBDA = 0.1
 SUN_CONE_DEG = 5.0  # the unwrap error leaves out this cone round the truth's brightest pixel
 
 
+#: How the directions the probe did not measure are filled, for the fit and for relighting:
+#: today's inpainting, the Perez sky fitted to the measured sky (stages.skymodel), zeros (the
+#: directions left unmeasured: no light from them in training or at relighting), and the
+#: true values (a diagnostic bound, not a method).
+FILLS = ("inpaint", "sky model", "unmeasured", "truth")
+
+
 @dataclasses.dataclass(frozen=True)
 class Captured:
-    """Probe photographs taken through unwrap and fill with one circle.
+    """Probe photographs unwrapped with one circle, not yet filled.
 
     Attributes
     ----------
-    latlong : (N, h, 2h, 3) float32, the filled maps.
-    measured : (N, h, 2h) bool, directions the probe measured (valid, not the camera's reflection).
+    latlong : (N, h, 2h, 3) float32, the unwrapped maps (unmeasured directions as the unwrap left them).
+    valid : (N, h, 2h) bool, the unwrap's valid directions.
+    camera : (N, h, 2h) bool, the camera's reflection found in each.
     """
 
     latlong: np.ndarray
-    measured: np.ndarray
+    valid: np.ndarray
+    camera: np.ndarray
+
+    @property
+    def measured(self) -> np.ndarray:
+        """(N, h, 2h) bool, valid and not the camera's reflection."""
+        return self.valid & ~self.camera
+
+    def take(self, index) -> Captured:
+        return Captured(self.latlong[index], self.valid[index], self.camera[index])
+
+    def filled(self, how: str, suns: np.ndarray, truth: np.ndarray | None = None) -> np.ndarray:
+        """(N, h, 2h, 3) float32 maps filled as ``how`` (one of :data:`FILLS`; ``truth``
+        needs the true maps, ``sky model`` the sun's (N, 3) directions)."""
+        out = np.empty_like(self.latlong)
+        for i, (latlong, valid, camera) in enumerate(zip(self.latlong, self.valid, self.camera)):
+            holes = ~(valid & ~camera)
+            if how == "inpaint":
+                out[i] = fill_latlong(latlong, valid, camera_mask=camera).latlong
+            elif how == "sky model":
+                out[i] = fill_latlong(latlong, valid, camera_mask=camera, method="skymodel",
+                                      sun_direction=suns[i]).latlong
+            elif how == "unmeasured":
+                out[i] = np.where(holes[..., None], 0.0, latlong)
+            elif how == "truth":
+                out[i] = np.where(holes[..., None], truth[i], latlong)
+            else:
+                raise ValueError(f"how: expected one of {FILLS}, got {how!r}")
+        return out
 
 
-def capture(photos: np.ndarray, circle, rig: ProbeRig, height: int) -> Captured:
-    """Unwrap (with ``circle``), find the camera's reflection and fill each photograph."""
+def capture(photos: np.ndarray, circle, rig: ProbeRig, height: int, supersample: int = 4) -> Captured:
+    """Unwrap each photograph with ``circle`` (``supersample``: the unwrap's sub-samples per
+    map pixel along each axis, :func:`stages.unwrap.make_unwrap_map`) and find the camera's
+    reflection in it."""
     geometry = dataclasses.replace(rig.geometry(), centre_x=circle[0], centre_y=circle[1], radius=circle[2])
-    umap = make_unwrap_map(geometry, photos.shape[1:3], height)
+    umap = make_unwrap_map(geometry, photos.shape[1:3], height, supersample=supersample)
     toward_camera = -geometry.basis()[2]
     maps = np.empty((len(photos), height, 2 * height, 3), np.float32)
-    measured = np.empty((len(photos), height, 2 * height), bool)
+    valid = np.empty((len(photos), height, 2 * height), bool)
+    camera = np.empty_like(valid)
     for i, photo in enumerate(photos):
-        latlong, valid = apply_unwrap_map(photo, umap, reflectance=rig.reflectance)
-        camera = detect_camera_reflection(latlong, valid, toward_camera)
-        maps[i] = fill_latlong(latlong, valid, camera_mask=camera).latlong
-        measured[i] = valid & ~camera
-    return Captured(maps, measured)
+        maps[i], valid[i] = apply_unwrap_map(photo, umap, reflectance=rig.reflectance)
+        camera[i] = detect_camera_reflection(maps[i], valid[i], toward_camera)
+    return Captured(maps, valid, camera)
+
+
+def brightest_directions(captured: Captured) -> np.ndarray:
+    """(N, 3) the brightest measured direction of each map (the sun of a map without a time)."""
+    dirs = directions(captured.latlong.shape[1])
+    lum = np.where(captured.measured, captured.latlong.mean(axis=-1), -np.inf).reshape(len(captured.latlong), -1)
+    return dirs.reshape(-1, 3)[np.argmax(lum, axis=1)]
 
 
 def unwrap_error(captured: Captured, truth: np.ndarray) -> float:
@@ -92,7 +137,7 @@ def unwrap_error(captured: Captured, truth: np.ndarray) -> float:
     return float(np.median(out))
 
 
-def classify_site(photos: np.ndarray, captured: Captured, frames: SiteFrames, calibration, rig: ProbeRig,
+def classify_site(photos: np.ndarray, captured: Captured, filled: np.ndarray, frames: SiteFrames, calibration, rig: ProbeRig,
                   site, thresholds: ClassifyThresholds, params: DetectParams) -> list[tuple[str, str]]:
     """(label, reason) of each site frame, as the unwrap and classify stages judge it."""
     geometry = dataclasses.replace(rig.geometry(), centre_x=calibration.centre_x,
@@ -105,7 +150,7 @@ def classify_site(photos: np.ndarray, captured: Captured, frames: SiteFrames, ca
         check = check_frame(photo, calibration, params)
         glint = glint_offset_px(photo, probe_times[i], geometry, site, clock_offset_s=clock,
                                 min_contrast=params.glint_contrast)
-        m = sky_measures(captured.latlong[i], valid=captured.measured[i], sun_direction=suns[i],
+        m = sky_measures(filled[i], valid=captured.measured[i], sun_direction=suns[i],
                          params=thresholds)
         m.update(rim_shift_px=check.shift_px, rim_resize_px=check.radius_change_px, glint_offset_px=glint,
                  rim_dx=check.shift_x, rim_dy=check.shift_y)
@@ -121,7 +166,8 @@ def classify_site(photos: np.ndarray, captured: Captured, frames: SiteFrames, ca
 
 
 def run_rig(scene: ValidationScene, frames: SiteFrames, rig: ProbeRig, *, lam: float = LAMBDA,
-            thresholds: ClassifyThresholds = ClassifyThresholds(), seed: int = 0) -> dict:
+            thresholds: ClassifyThresholds = ClassifyThresholds(), seed: int = 0,
+            fills: tuple[str, ...] = FILLS, unwrap_supersample: int = 4) -> dict:
     """Every step of the capture path for one rig (module docstring).
 
     Returns
@@ -129,8 +175,8 @@ def run_rig(scene: ValidationScene, frames: SiteFrames, rig: ProbeRig, *, lam: f
     dict: ``rig``; ``circle`` {"rim", "glints"} -> (dx, dy, dr) px against the truth,
     ``method``, ``confidence``, ``glints`` (count); ``unwrap`` {"true circle", "detected"};
     ``confusion`` {truth: {label: count}}, ``accuracy``, ``wrong`` (lines); ``kept``
-    (training frames labelled ok); ``relit`` {group: (true maps, capture path)} (median
-    image relative RMS); ``seconds`` per step.
+    (training frames labelled ok); ``relit`` {"true maps" or a fill of ``fills``: {group:
+    median image relative RMS}}; ``seconds`` per step.
     """
     seconds = {}
     height = scene.train_lights.shape[1]
@@ -154,15 +200,16 @@ def run_rig(scene: ValidationScene, frames: SiteFrames, rig: ProbeRig, *, lam: f
               "glints": tuple(np.array(fit.circle) - truth_circle) if fit is not None and fit.used else None}
 
     t0 = time.perf_counter()
-    site_cap = capture(photos, cal.circle, rig, height)
-    floor = unwrap_error(capture(photos[train], truth_circle, rig, height), frames.maps[train])
-    unwrap = {"true circle": floor, "detected": unwrap_error(
-        Captured(site_cap.latlong[train], site_cap.measured[train]), frames.maps[train])}
-    test_cap = capture(test_photos, cal.circle, rig, height)
+    site_cap = capture(photos, cal.circle, rig, height, unwrap_supersample)
+    floor = unwrap_error(capture(photos[train], truth_circle, rig, height, unwrap_supersample),
+                         frames.maps[train])
+    unwrap = {"true circle": floor, "detected": unwrap_error(site_cap.take(train), frames.maps[train])}
+    test_cap = capture(test_photos, cal.circle, rig, height, unwrap_supersample)
+    site_today = site_cap.filled("inpaint", suns)
     seconds["unwrap_fill"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    labels = classify_site(photos, site_cap, frames, cal, rig, site, thresholds, params)
+    labels = classify_site(photos, site_cap, site_today, frames, cal, rig, site, thresholds, params)
     seconds["classify"] = time.perf_counter() - t0
     confusion = {a: {b: 0 for b in LABELS} for a in LABELS}
     wrong = []
@@ -172,22 +219,41 @@ def run_rig(scene: ValidationScene, frames: SiteFrames, rig: ProbeRig, *, lam: f
             wrong.append(f"{name} (sun {el:+.1f} deg) truth {truth} -> {label}: {reason}")
 
     t0 = time.perf_counter()
-    kept = np.array([labels[i][0] == "ok" for i in train])
+    kept = train[[labels[i][0] == "ok" for i in train]]
+    test_suns = _test_suns(scene, site, test_cap)
     names = np.array(scene.test_groups)
     groups = {grp: np.flatnonzero(names == grp) for grp in TEST_GROUPS if (names == grp).any()}
     params_fit = SmoothParams(lam=lam)
-    true_field, _ = fit_smooth(scene.train_lights[kept], scene.train_images[kept], params_fit, mask=scene.mask)
-    cap_field, _ = fit_smooth(site_cap.latlong[train][kept], scene.train_images[kept], params_fit,
-                              mask=scene.mask)
-    e_true = group_errors(relighter(true_field), scene.test_lights, scene.test_images, groups, scene.mask)
-    e_cap = group_errors(relighter(cap_field), test_cap.latlong, scene.test_images, groups, scene.mask)
+    images = scene.train_images[kept]
+
+    def errors(train_maps, test_maps):
+        field, _ = fit_smooth(train_maps, images, params_fit, mask=scene.mask)
+        found = group_errors(relighter(field), test_maps, scene.test_images, groups, scene.mask)
+        return {grp: v[0] for grp, v in found.items()}
+
+    relit = {"true maps": errors(frames.maps[kept], scene.test_lights)}
+    kept_cap = site_cap.take(kept)
+    for how in fills:
+        relit[how] = errors(kept_cap.filled(how, suns[kept], frames.maps[kept]),
+                            test_cap.filled(how, test_suns, scene.test_lights))
     seconds["fit_relight"] = time.perf_counter() - t0
     n = len(frames.labels)
-    return {"rig": rig, "circle": circle, "method": cal.method, "confidence": cal.confidence,
+    return {"rig": rig, "unwrap_supersample": unwrap_supersample, "circle": circle, "method": cal.method, "confidence": cal.confidence,
             "glints": 0 if fit is None else len(fit.glints), "unwrap": unwrap, "confusion": confusion,
             "accuracy": sum(confusion[a][a] for a in LABELS) / n, "n_frames": n, "wrong": wrong,
-            "kept": int(kept.sum()), "n_train": len(train),
-            "relit": {grp: (e_true[grp][0], e_cap[grp][0]) for grp in groups}, "seconds": seconds}
+            "kept": len(kept), "n_train": len(train), "relit": relit, "seconds": seconds}
+
+
+def _test_suns(scene: ValidationScene, site, captured: Captured) -> np.ndarray:
+    """The sun of each test light: the solar model's at its time, else the brightest measured direction."""
+    entries = {e["name"]: e for e in scene.manifest["lights"]}
+    out = brightest_directions(captured)
+    for i, name in enumerate(scene.test_names):
+        when = entries[name].get("time_utc")
+        if when:
+            out[i] = sun_vectors(np.array([datetime.fromisoformat(when).timestamp()]), site.latitude_deg,
+                                 site.longitude_deg, site.north_heading_deg)[0]
+    return out
 
 
 def run(scene: ValidationScene, rigs: list[ProbeRig], **options) -> list[dict]:
@@ -201,7 +267,8 @@ def format_rows(rows: list[dict]) -> str:
     lines = []
     for r in rows:
         rig = r["rig"]
-        lines.append(f"-- reflectance {rig.reflectance:g}, {rig.size} px probe, {r['n_frames']} site frames, "
+        lines.append(f"-- reflectance {rig.reflectance:g}, {rig.size} px probe (x{rig.supersample} rays), unwrap "
+                     f"supersample {r['unwrap_supersample']}, {r['n_frames']} site frames, "
                      f"circle from {r['method']} (confidence {r['confidence']:.2f}, {r['glints']} glints)")
         for source, err in r["circle"].items():
             text = "not used" if err is None else "  ".join(f"{k} {v:+.3f}" for k, v in zip(("dx", "dy", "dr"), err))
@@ -215,8 +282,12 @@ def format_rows(rows: list[dict]) -> str:
         lines += ["     " + w for w in r["wrong"][:6]]
         lines.append(f"   relit (median image rel RMS), smooth lambda {LAMBDA:g}, {r['kept']}/{r['n_train']} "
                      f"training frames kept:")
-        lines.append(f"     {'group':<12}{'true maps':>10}{'capture':>10}{'ratio':>8}")
-        for grp, (a, b) in r["relit"].items():
-            lines.append(f"     {grp:<12}{a:>10.4f}{b:>10.4f}{b / a:>8.3f}")
+        columns = list(r["relit"])
+        lines.append(f"     {'group':<12}" + "".join(f"{c:>12}" for c in columns)
+                     + "".join(f"{c + '/true':>16}" for c in columns[1:]))
+        for grp in r["relit"]["true maps"]:
+            values = [r["relit"][c][grp] for c in columns]
+            lines.append(f"     {grp:<12}" + "".join(f"{v:>12.4f}" for v in values)
+                         + "".join(f"{v / values[0]:>16.3f}" for v in values[1:]))
         lines.append("   seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in r["seconds"].items()))
     return "\n".join(lines)
