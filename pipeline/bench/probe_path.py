@@ -16,10 +16,15 @@ capture stages as a site would be:
    shift persistence, :func:`stages.classify.classify_sky` against the site's lit
    median): confusion against the truth labels;
 4. relit error: the smooth model fitted on the training frames the capture path keeps
-   (labelled ``ok``), once on the true maps and once on the captured maps, each relit
+   (labelled ``ok``), once on the true maps and once on the captured maps for each way
+   of filling what the probe did not measure (:data:`FILLS`, side by side), each relit
    under the test lights (true maps for the first, the test lights' own probe
-   photographs through the same path for the second), per test group
+   photographs through the same path and the same fill for the others), per test group
    (:func:`pipeline.bench.fit.group_errors`, the path-traced images as truth).
+
+The same neighbouring frame cannot fill a direction (issue 19's option b): the probe does
+not move, so the blind cone and the camera's reflection are the same directions in every
+frame.
 """
 
 from __future__ import annotations
