@@ -81,7 +81,9 @@ classify:                        # stages.classify.ClassifyThresholds (+ measure
   structure_contrast: 0.08       #   RMS detail of natural-log luminance that counts as cloud
   structure_min_elevation_deg: 5.0   # lowest elevation measured, degrees
   structure_exclusion_deg: 12.0  #   and the cone left out around the sun, degrees
-  min_energy_fraction: 0.01      # total energy below this share of the site's lit median: too_dark
+  min_energy_fraction: 0.003     # total energy below this share of the site's lit median: too_dark
+  twilight_energy_fraction: 0.02 #   ... and below this share with the sun below
+  twilight_sun_elevation_deg: -5.35  #   this apparent elevation (civil twilight, -6 geometric), degrees
   lit_fraction: 0.05             #   lit frames: energy above this share of the 95th percentile
   max_sun_fraction: 0.5          # share of the upper sky's light in the sun cone at or above: sun_only ...
   min_cloud_fraction: 0.015      #   ... unless this share of the sky is cloud-like

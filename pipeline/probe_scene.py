@@ -50,9 +50,9 @@ from stages.synthetic.sky import sky_sequence
 from stages.unwrap_geometry import ProbeGeometry
 
 #: Sun elevations (degrees) of the dusk frames, one evening frame each per training day:
-#: two before civil twilight ends, three after (one just after, at about 0.5% of the
-#: lit median energy of the procedural sky).
-DUSK_ELEVATIONS_DEG = (-3.0, -5.0, -6.05, -6.6, -8.0)
+#: three before civil twilight ends (the last just before, at about 0.7% of the lit median
+#: energy of the procedural sky), three after (the first just after, at about 0.5%).
+DUSK_ELEVATIONS_DEG = (-3.0, -5.0, -5.8, -6.05, -6.6, -8.0)
 
 
 @dataclass(frozen=True)

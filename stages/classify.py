@@ -30,6 +30,7 @@ luminance is Rec. 709 Y of the linear RGB; non-finite and invalid pixels are lef
   ``structure_contrast``: clear sky is a smooth gradient, which the local mean
   follows, cloud edges are not. Overcast skies are uniform but then
   ``sun_fraction`` is small.
+- ``sun_elevation_deg``: elevation of the predicted sun (NaN without a prediction).
 - ``sun_hidden``: 1 if the predicted sun is above the horizon and its pixel is
   invalid (the probe's blind spot or the camera's reflection, filled from
   neighbours: the map then lacks the sun's energy while the city saw it), else 0;
@@ -41,11 +42,14 @@ luminance is Rec. 709 Y of the linear RGB; non-finite and invalid pixels are lef
 ``too_dark`` is relative to the site, not a number in camera units: a frame is too
 dark when its ``total_energy`` is below ``min_energy_fraction`` of the site's
 reference energy (:func:`site_reference_energy`: the median energy of the site's lit
-frames), so the same thresholds hold for any camera, exposure and unit. The default cut,
-1% of the lit median, is where a clear or partly cloudy procedural sky stands with the sun
-about 5.5 degrees below the horizon: every frame past civil twilight (-6 degrees; 0.3-0.6%
-of the lit median just after it, 0.01% at night) is too dark, at the price of the last
-half degree of twilight before it (rendered probe frames, :mod:`pipeline.probe_scene`). A frame
+frames), so the same thresholds hold for any camera, exposure and unit. Where the sun's place
+is known, a frame past civil twilight (the predicted apparent sun below
+``twilight_sun_elevation_deg``, :data:`CIVIL_TWILIGHT_DEG`) is ``too_dark`` as well while its energy is below
+``twilight_energy_fraction`` (2%) of the reference: just past twilight a sky still holds
+0.3-0.6% of the lit median (more under cloud and in summer: rendered probe frames,
+:mod:`pipeline.probe_scene`, and the demo site), on either side of the 0.3% cut, so the
+energy alone cannot tell civil twilight on every site; the 2% ceiling keeps a wrong clock or
+site from darkening a lit frame. A frame
 whose probe rim moved from the site calibration by more than ``max_rim_shift_px``
 (``rim_shift_px``, measured by the unwrap) is ``broken`` only when the shift is
 confirmed (:func:`shift_confirmation`): the circle moved without resizing (a rim
@@ -66,8 +70,13 @@ from scipy import ndimage
 from stages import latlong
 from stages.colour import luminance
 from stages.errors import InputError, check_array
+from stages.solar import refraction_deg
 
 LABELS = ("ok", "sun_only", "too_dark", "broken")
+#: Civil twilight (the sun's centre 6 degrees below the horizon) as the predicted sun's
+#: elevation: the predictions are of the apparent sun (:func:`stages.solar.sun_vectors`),
+#: which below the horizon is lifted by a constant :func:`stages.solar.refraction_deg` (-5.35).
+CIVIL_TWILIGHT_DEG = -6.0 + float(refraction_deg(-6.0))
 
 
 @dataclass(frozen=True)
@@ -88,6 +97,10 @@ class ClassifyThresholds:
     min_energy_fraction : float
         ``total_energy`` below this fraction of the site's reference energy
         (:func:`site_reference_energy`) is ``too_dark``.
+    twilight_energy_fraction, twilight_sun_elevation_deg : float
+        ... and so is ``total_energy`` below ``twilight_energy_fraction`` of it with the
+        predicted (apparent) sun below ``twilight_sun_elevation_deg`` (degrees; default
+        :data:`CIVIL_TWILIGHT_DEG`).
     lit_fraction : float
         Frames with more than this fraction of the site's 95th-percentile energy count
         as lit for the reference energy (their median).
@@ -122,7 +135,9 @@ class ClassifyThresholds:
     structure_contrast: float = 0.08
     structure_min_elevation_deg: float = 5.0
     structure_exclusion_deg: float = 12.0
-    min_energy_fraction: float = 0.01
+    min_energy_fraction: float = 0.003
+    twilight_energy_fraction: float = 0.02
+    twilight_sun_elevation_deg: float = CIVIL_TWILIGHT_DEG
     lit_fraction: float = 0.05
     max_sun_fraction: float = 0.5
     min_cloud_fraction: float = 0.015
@@ -136,7 +151,8 @@ class ClassifyThresholds:
 
     def __post_init__(self) -> None:
         for name in ("max_sun_fraction", "min_cloud_fraction", "max_saturated_fraction",
-                     "min_valid_fraction", "min_energy_fraction", "lit_fraction", "max_rim_resize_ratio"):
+                     "min_valid_fraction", "min_energy_fraction", "lit_fraction", "max_rim_resize_ratio",
+                     "twilight_energy_fraction"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise InputError(f"{name}: expected a fraction in [0, 1], got {value}")
@@ -144,6 +160,8 @@ class ClassifyThresholds:
             value = getattr(self, name)
             if not 0.0 < value <= 180.0:
                 raise InputError(f"{name}: expected an angle in (0, 180] degrees, got {value}")
+        if not -90.0 <= self.twilight_sun_elevation_deg <= 0.0:
+            raise InputError(f"twilight_sun_elevation_deg: expected [-90, 0], got {self.twilight_sun_elevation_deg}")
         if not -90.0 <= self.structure_min_elevation_deg < 90.0:
             raise InputError(f"structure_min_elevation_deg: expected [-90, 90), "
                              f"got {self.structure_min_elevation_deg}")
@@ -226,12 +244,14 @@ def sky_measures(latlong_map: np.ndarray, valid: np.ndarray | None = None, *,
         "saturated_fraction": float(omega[sat & mask].sum() / valid_omega) if valid_omega > 0 else 0.0,
         "sun_fraction": float("nan"), "brightest_elevation_deg": float("nan"),
         "sun_angle_deg": float("nan"), "cloud_fraction": float("nan"), "sun_hidden": float("nan"),
+        "sun_elevation_deg": float("nan"),
     }
     if sun_direction is not None:
         sun = check_array("sun_direction", sun_direction, ndim=1, last=3, finite=True).astype(np.float64)
         sun = sun / np.linalg.norm(sun)
         col, row = latlong.direction_to_pixel(sun, h)
         out["sun_hidden"] = float(sun[1] > 0 and not mask[min(int(row), h - 1), int(col) % w])
+        out["sun_elevation_deg"] = float(np.rad2deg(np.arcsin(np.clip(sun[1], -1, 1))))
     if not good.any() or total <= 0:
         return out
     r, c = np.unravel_index(int(np.argmax(lum)), lum.shape)
@@ -338,9 +358,16 @@ def _unmoved_label(m: dict[str, float], t: ClassifyThresholds, reference_energy:
                    ) -> tuple[str, str]:
     """:func:`classify_sky`'s rules after the probe's move: darkness, the sun, the sky."""
     ref = reference_energy
-    if ref is not None and np.isfinite(ref) and ref > 0 and m["total_energy"] < t.min_energy_fraction * ref:
-        return "too_dark", (f"total_energy {m['total_energy']:.4g} is {m['total_energy'] / ref:.4f} of the "
-                            f"site's lit median {ref:.4g} < min_energy_fraction {t.min_energy_fraction}")
+    if ref is not None and np.isfinite(ref) and ref > 0:
+        share = m["total_energy"] / ref
+        said = f"total_energy {m['total_energy']:.4g} is {share:.4f} of the site's lit median {ref:.4g}"
+        if share < t.min_energy_fraction:
+            return "too_dark", f"{said} < min_energy_fraction {t.min_energy_fraction}"
+        elevation = m.get("sun_elevation_deg", float("nan"))
+        if share < t.twilight_energy_fraction and elevation < t.twilight_sun_elevation_deg:
+            return "too_dark", (f"{said} < twilight_energy_fraction {t.twilight_energy_fraction} with the "
+                                f"sun {elevation:.1f} deg < twilight_sun_elevation_deg "
+                                f"{t.twilight_sun_elevation_deg} (past civil twilight)")
     if t.check_sun and t.reject_hidden_sun and m.get("sun_hidden") == 1.0:
         return "broken", ("the predicted sun lies in the probe's blind spot or camera reflection "
                           "(filled, so the map lacks its energy); reject_hidden_sun is on")

@@ -217,3 +217,25 @@ def test_shift_persistence_over_neighbouring_frames():
     assert (got[5:8] == 1.0).all()  # a bump that stays: each neighbour moved the same way
     assert np.isnan(got[9])         # not measured
     assert got[8] == 0.0 and got[4] == 1.0  # (unshifted frames agree with unshifted neighbours)
+
+
+def test_past_civil_twilight_is_too_dark_below_the_twilight_ceiling():
+    """The twilight rule against the solar model: refraction lifts a sun 6 degrees down to
+    the apparent -5.35 degrees that the predictions give."""
+    from stages.classify import CIVIL_TWILIGHT_DEG
+    from stages.solar import refraction_deg, sun_direction
+
+    assert CIVIL_TWILIGHT_DEG == pytest.approx(-6.0 + 0.6466, abs=1e-3)
+    t = ClassifyThresholds()
+    sky = np.full((16, 32, 3), 1.0, np.float32)
+
+    def label(share, true_elevation_deg):
+        apparent = true_elevation_deg + float(refraction_deg(true_elevation_deg))
+        sun = sun_direction(np.deg2rad([apparent]), np.deg2rad([180.0]))[0]
+        m = sky_measures(sky, sun_direction=sun)
+        return classify_sky(m, t, reference_energy=m["total_energy"] / share)[0]
+
+    assert label(0.005, -6.1) == "too_dark"      # past twilight, dark: the energy cut alone misses it
+    assert label(0.005, -5.9) == "ok"            # not yet past twilight
+    assert label(0.05, -8.0) == "ok"             # past twilight but lit (clock or site wrong?)
+    assert label(0.002, -3.0) == "too_dark"      # the energy cut alone

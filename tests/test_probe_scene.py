@@ -87,13 +87,14 @@ def test_capture_path_holds_to_the_truth(scene, frames):
         groups=scene.groups[train], train_names=tuple(scene.train_names[i] for i in train),
         test_lights=scene.test_lights[test], test_images=scene.test_images[test],
         test_groups=tuple(names[test]), test_names=tuple(scene.test_names[i] for i in test))
-    row = probe_path.run_rig(sub, small, ProbeRig(size=160))
+    row = probe_path.run_rig(sub, small, ProbeRig(size=160), fills=("inpaint", "truth"))
     assert row["method"] == "glints"
     assert max(map(abs, row["circle"]["glints"])) < 0.1
     assert row["unwrap"]["detected"] < 1.05 * row["unwrap"]["true circle"]
     assert row["accuracy"] > 0.85
-    assert list(row["relit"]) == list(TEST_GROUPS)
-    assert all(0 < a < 1 and 0 < b < 1 for a, b in row["relit"].values())
+    assert list(row["relit"]) == ["true maps", "inpaint", "truth"]
+    for errors in row["relit"].values():
+        assert list(errors) == list(TEST_GROUPS) and all(0 < e < 1 for e in errors.values())
     assert "reflectance 1" in probe_path.format_rows([row])
 
 
@@ -117,11 +118,11 @@ def _dusk_labels(frames, thresholds):
 
 def test_dusk_frames_past_civil_twilight_are_too_dark(frames):
     got, truth = _dusk_labels(frames, ClassifyThresholds())
-    assert truth == ["ok", "ok", "too_dark", "too_dark", "too_dark"]
+    assert truth == ["ok", "ok", "ok", "too_dark", "too_dark", "too_dark"]
     assert got == truth
-    # the former cut (0.3% of the lit median) keeps the frame just past twilight (~0.5%)
-    old, _ = _dusk_labels(frames, ClassifyThresholds(min_energy_fraction=0.003))
-    assert old[2] == "ok"
+    # the energy cut alone (0.3% of the lit median) keeps the frame just past twilight (~0.5%)
+    energy_only, _ = _dusk_labels(frames, ClassifyThresholds(twilight_energy_fraction=0.0))
+    assert energy_only[3] == "ok"
 
 
 #: Relit difference (image relative RMS) between a held-out sky's full-sphere map and the

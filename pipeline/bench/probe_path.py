@@ -41,6 +41,7 @@ from pipeline.probe_scene import ProbeRig, SiteFrames, probe_photos, scene_site,
 from pipeline.validation_scene import TEST_GROUPS, ValidationScene
 from stages.classify import (LABELS, ClassifyThresholds, classify_sky, shift_persistence,
                              site_reference_energy, sky_measures)
+from stages.errors import InputError
 from stages.fill import detect_camera_reflection, fill_latlong
 from stages.glints import calibrate_with_glints, glint_offset_px
 from stages.latlong import directions
@@ -101,7 +102,7 @@ class Captured:
             elif how == "truth":
                 out[i] = np.where(holes[..., None], truth[i], latlong)
             else:
-                raise ValueError(f"how: expected one of {FILLS}, got {how!r}")
+                raise InputError(f"how: expected one of {FILLS}, got {how!r}")
         return out
 
 
