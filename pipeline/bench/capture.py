@@ -40,7 +40,7 @@ from pipeline.demo_site import write_demo_site
 from stages.classify import LABELS, ClassifyThresholds, classify_sky, site_reference_energy, sky_measures
 from stages.fill import detect_camera_reflection, fill_latlong
 from stages.pair import estimate_clock_offset, pair_by_time
-from stages.solar import solar_position, sun_direction
+from stages.solar import sun_vectors
 from stages.synthetic.probe import probe_site_frames, rooftop_geometry
 from stages.unwrap import apply_unwrap_map, make_unwrap_map
 from stages.unwrap_detect import DetectParams, calibrate_sphere
@@ -89,9 +89,9 @@ def synthetic_sequence(root: Path, *, quick: bool, seed: int = 2004) -> dict:
         sat, _ = apply_unwrap_map(np.repeat(cap.saturated[..., None], 3, axis=2).astype(np.float32), umap)
         camera = detect_camera_reflection(latlong, valid, -geometry.basis()[2])
         filled = fill_latlong(latlong, valid, camera_mask=camera)
-        elevation, azimuth = solar_position(np.array([when.timestamp()]), truth.latitude_deg,
-                                            truth.longitude_deg)
-        sun = sun_direction(elevation, azimuth, truth.north_heading_deg)[0]
+        # the apparent sun, as the classify stage predicts it (pipeline.runners.classify)
+        sun = sun_vectors(np.array([when.timestamp()]), truth.latitude_deg, truth.longitude_deg,
+                          truth.north_heading_deg)[0]
         m = sky_measures(filled.latlong, saturated=sat[..., 0] > 0, sun_direction=sun, params=thresholds)
         measured.append((frame, m))
         sky_t.append(when.timestamp())
