@@ -179,7 +179,8 @@ def run_rig(scene: ValidationScene, frames: SiteFrames, rig: ProbeRig, *, lam: f
     Returns
     -------
     dict: ``rig``; ``circle`` {"rim", "glints"} -> (dx, dy, dr) px against the truth,
-    ``method``, ``confidence``, ``glints`` (count); ``unwrap`` {"true circle", "detected"};
+    ``method``, ``confidence``, ``glints`` (count), ``clock_error_s`` (the glints' probe clock
+    offset minus the rig's, NaN without glints); ``unwrap`` {"true circle", "detected"};
     ``confusion`` {truth: {label: count}}, ``accuracy``, ``wrong`` (lines); ``kept``
     (training frames labelled ok); ``relit`` {"true maps" or a fill of ``fills``: {group:
     median image relative RMS}}; ``seconds`` per step.
@@ -244,8 +245,10 @@ def run_rig(scene: ValidationScene, frames: SiteFrames, rig: ProbeRig, *, lam: f
                             test_cap.filled(how, test_suns, scene.test_lights))
     seconds["fit_relight"] = time.perf_counter() - t0
     n = len(frames.labels)
-    return {"rig": rig, "unwrap_supersample": unwrap_supersample, "circle": circle, "method": cal.method, "confidence": cal.confidence,
-            "glints": 0 if fit is None else len(fit.glints), "unwrap": unwrap, "confusion": confusion,
+    clock_error = fit.clock_offset_s - rig.clock_offset_s if cal.method == "glints" else math.nan
+    return {"rig": rig, "unwrap_supersample": unwrap_supersample, "circle": circle, "method": cal.method,
+            "confidence": cal.confidence, "glints": 0 if fit is None else len(fit.glints),
+            "clock_error_s": clock_error, "unwrap": unwrap, "confusion": confusion,
             "accuracy": sum(confusion[a][a] for a in LABELS) / n, "n_frames": n, "wrong": wrong,
             "kept": len(kept), "n_train": len(train), "relit": relit, "seconds": seconds}
 
@@ -274,7 +277,8 @@ def format_rows(rows: list[dict]) -> str:
     for r in rows:
         rig = r["rig"]
         lines.append(f"-- reflectance {rig.reflectance:g}, {rig.size} px probe (x{rig.supersample} rays), unwrap "
-                     f"supersample {r['unwrap_supersample']}, {r['n_frames']} site frames, "
+                     f"supersample {r['unwrap_supersample']}, {r['n_frames']} site frames, clock error from the "
+                     f"glints {r['clock_error_s']:+.1f} s, "
                      f"circle from {r['method']} (confidence {r['confidence']:.2f}, {r['glints']} glints)")
         for source, err in r["circle"].items():
             text = "not used" if err is None else "  ".join(f"{k} {v:+.3f}" for k, v in zip(("dx", "dy", "dr"), err))
