@@ -13,8 +13,10 @@ from stages.field import empty_field
 from stages.smooth import SmoothField, SmoothParams, fit_smooth
 from stages.smooth.diagnostics import pixel_error, transport_concentration, transport_map
 
-#: Tiled and single-process fits do the same float64 products in another order.
-TILED_TOLERANCE = 1e-5
+#: Tiled and single-process fits sum float32 Gram products over other chunks of pixels
+#: (1e-7 relative), which the basis's weak components amplify: 1.4e-5 of the largest
+#: coefficient measured (float64 products in another order: under 1e-5).
+TILED_TOLERANCE = 1e-4
 
 
 def _scene(rng, n=24, h=6, w=7, map_height=8):
@@ -106,7 +108,8 @@ def test_diagnostics_against_direct_evaluation(rng):
     pred = np.einsum("nkc,pkc->npc", cells, t)
     obs = images.reshape(len(images), -1, 3)
     ref = np.sqrt(((pred - obs) ** 2).sum(axis=(0, 2)) / (obs ** 2).sum(axis=(0, 2)))
-    np.testing.assert_allclose(err.reshape(-1), ref, rtol=1e-5)
+    # from the Grams (float32 L'b cancelling against b.b): absolute on the relative RMS
+    np.testing.assert_allclose(err.reshape(-1), ref, rtol=0, atol=1e-4)
     tmap = transport_map(field, 5)
     r0, r1, c0, c1 = basis.grid.rects()[3]
     np.testing.assert_allclose(tmap[r0, c0], t[5, 3], rtol=1e-5)

@@ -18,6 +18,7 @@ from stages.relight import render_batch
 from stages.smooth import (CellGrid, SmoothField, SmoothParams, cell_grid, cell_integrals, fit_basis,
                            fit_smooth, frame_weights, image_gram, pixel_coefficients,
                            project_lights, render_smooth, render_smooth_batch)
+from stages.smooth.model import GRAM_RTOL
 from stages.synthetic.sky import sky_sequence
 from stages.synthetic.transport import make_scene
 
@@ -33,8 +34,12 @@ RENDER_REFERENCE_RTOL = 3e-3
 RENDER_RTOL = 1e-5
 #: Cross-validation curve from the Grams against explicit refits of every pixel.
 CV_RTOL = 1e-6
-#: Grams of tiles against the whole image's.
-GRAM_RTOL = 1e-12
+#: The same curve from float32 image Grams: their 1e-7 relative error is divided by the
+#: held-out residual's share of the energy (rel RMS 0.025: 6e-4), 1e-4 measured.
+CV_FLOAT32_RTOL = 1e-3
+#: Relative training residual from the Grams (float32 ``L' b`` cancelling against
+#: ``b . b``) against the explicit float64 residual: absolute, on the relative RMS.
+RESIDUAL_ATOL = 1e-4
 #: End to end on the exact-transport scene: median held-out image relative RMS must stay
 #: under this (measured 0.040, held-out skies and vertical bars together; the paper's
 #: kernels without correction 0.076) and under the kernels on the same data.
@@ -192,15 +197,36 @@ def test_a_bright_pixel_lands_in_its_cell():
 
 # --- Grams -----------------------------------------------------------------------------
 
+def _assert_gram_close(gram, reference):
+    """Within the float32 chunk products' bound, relative to the largest entry per channel."""
+    for c in range(3):
+        assert np.abs(gram[c] - reference[c]).max() <= GRAM_RTOL * np.abs(reference[c]).max()
+
+
 def test_grams_of_tiles_add_up_to_the_whole(rng):
     images = rng.uniform(0, 1, (7, 10, 12, 3)).astype(np.float32)
     mask = rng.uniform(size=(10, 12)) > 0.3
     whole = image_gram(images, mask)
     B = images.reshape(7, -1, 3)[:, mask.ravel()].astype(np.float64)
-    np.testing.assert_allclose(whole, np.einsum("npc,mpc->cnm", B, B), rtol=GRAM_RTOL)
+    _assert_gram_close(whole, np.einsum("npc,mpc->cnm", B, B))
     tiles = sum(image_gram(images[:, r0:r0 + 5, c0:c0 + 4], mask[r0:r0 + 5, c0:c0 + 4])
                 for r0 in (0, 5) for c0 in (0, 4, 8))
-    np.testing.assert_allclose(tiles, whole, rtol=GRAM_RTOL)
+    _assert_gram_close(tiles, whole)
+
+
+def test_float32_gram_of_many_pixels_against_float64(rng):
+    """Several chunks of pixels spanning six decades (a sunlit few among dim ones): the
+    float32 chunk products stay within GRAM_RTOL of the float64 Gram, and the frame
+    weights from them agree to 1e-6."""
+    n, h, w = 40, 96, 200                     # 19200 pixels: three chunks
+    images = (rng.lognormal(0.0, 1.0, (n, h, w, 3))
+              * np.where(rng.uniform(size=(1, h, w, 1)) < 0.01, 1e4, 1.0)).astype(np.float32)
+    gram = image_gram(images)
+    B = images.reshape(n, -1, 3).astype(np.float64)
+    reference = np.einsum("npc,mpc->cnm", B, B)
+    _assert_gram_close(gram, reference)
+    np.testing.assert_allclose(frame_weights(gram, "median_norm"),
+                               frame_weights(reference, "median_norm"), rtol=1e-6)
 
 
 def test_frame_weights_equalise_frame_norms(rng):
@@ -338,7 +364,12 @@ def test_cv_curve_matches_explicit_refits_and_picks_its_minimum(rng):
     groups = np.repeat(np.arange(4), 10)
     lambdas = (0.01, 0.3)
     params = SmoothParams(cell_rows=4, cell_cols=8, rank=8, lambdas=lambdas)
-    basis = fit_basis(cells, image_gram(images), params, grid=grid, groups=groups)
+    basis = fit_basis(cells, image_gram(images.astype(np.float64)), params, grid=grid, groups=groups)
+    # the float32 Grams of float32 images: the same choice, the curve within CV_FLOAT32_RTOL
+    basis32 = fit_basis(cells, image_gram(images.astype(np.float32)), params, grid=grid, groups=groups)
+    assert basis32.lam == basis.lam
+    for lam in lambdas:
+        assert basis32.cv_curve[lam] == pytest.approx(basis.cv_curve[lam], rel=CV_FLOAT32_RTOL)
     n = len(images)
     B = images.reshape(n, -1, 3).astype(np.float64)
     norms = np.sqrt((B ** 2).sum(axis=(1, 2)))
@@ -433,6 +464,36 @@ def test_pixel_coefficients_by_tile_and_mask(rng):
     tiles = np.concatenate([top, bottom]).astype(np.float32)
     np.testing.assert_allclose(tiles, field.coeffs.astype(np.float32), rtol=1e-3, atol=1e-3)
     assert not render_smooth(field, lights[0])[1, 2].any()
+
+
+@pytest.mark.parametrize("name", ["plain", "energy_1e4", "sun_1e5"])
+def test_one_pass_coefficients_and_residuals_against_float64(rng, name):
+    """pixel_fit's residuals (from the Grams L'b, L'L) equal the float64 residual of the
+    stored coefficients' explicit prediction within RESIDUAL_ATOL, its coefficients are
+    pixel_coefficients' (to float16's last place), and diagnostics.pixel_error agrees."""
+    from stages.smooth.diagnostics import pixel_error
+    from stages.smooth.model import pixel_fit
+
+    grid, lights, images, cells = _case(rng, name)
+    images = np.concatenate([images, images[:, :, ::-1] * 3.0], axis=1)          # (N, 10, 6, 3)
+    images[:, 0, 0] = np.einsum("nm,m->n", cells[:, :, 0], rng.uniform(0, 1, grid.n_cells))[:, None]
+    mask = np.ones(images.shape[1:3], bool)
+    mask[2, 3] = False
+    _, basis = fit_smooth(lights, images, PARAMS, mask=mask)
+    coeffs, scale, error = pixel_fit(basis, cells, images, mask)
+    plain_coeffs, plain_scale = pixel_coefficients(basis, images, mask)
+    # one stacked product rounds as the projector's alone to float16's last place
+    np.testing.assert_allclose(coeffs.astype(np.float32), plain_coeffs.astype(np.float32), atol=1e-3)
+    np.testing.assert_allclose(scale, plain_scale, rtol=1e-6)
+    c = coeffs.astype(np.float64) * scale[:, None, None].astype(np.float64)         # (P, 3, r)
+    pred = np.einsum("nmc,mr,pcr->npc", cells, basis.basis.astype(np.float64), c)
+    b = images.reshape(len(images), -1, 3).astype(np.float64)
+    reference = np.sqrt(((pred - b) ** 2).sum(axis=(0, 2)) / (b ** 2).sum(axis=(0, 2)))
+    reference[~mask.ravel()] = 0.0
+    np.testing.assert_allclose(error.ravel(), reference, rtol=0, atol=RESIDUAL_ATOL)
+    assert error[2, 3] == 0
+    np.testing.assert_allclose(pixel_error(basis, cells, images, coeffs, scale, mask), error,
+                               rtol=0, atol=RESIDUAL_ATOL)
 
 
 # --- bad input -------------------------------------------------------------------------

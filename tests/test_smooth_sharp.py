@@ -158,7 +158,10 @@ def test_tiled_fit_stores_the_same_sharp_pixels_and_old_stores_load(fitted, tmp_
     tiled = tiled_field(lights, images, PARAMS, path, groups=groups, tile=(1, 2), progress=False)
     np.testing.assert_array_equal(tiled.sharp.pixels, field.sharp.pixels)
     np.testing.assert_array_equal(tiled.sharp.origin, field.sharp.origin)
-    np.testing.assert_allclose(tiled.sharp.weights, field.sharp.weights, rtol=1e-5, atol=1e-6)
+    # the tiled fit reads a float32 stack (float32 Gram products, 1e-7 relative), the
+    # in-memory one float64 images: equal within 1e-7 of the largest weight
+    np.testing.assert_allclose(tiled.sharp.weights, field.sharp.weights, rtol=1e-5,
+                               atol=1e-7 * np.abs(field.sharp.weights).max())
     again, _ = load_field(path)
     np.testing.assert_array_equal(again.sharp.weights, tiled.sharp.weights)
     # a format-2 store (no sharp arrays, no cut) still loads, as the cell model alone

@@ -7,12 +7,14 @@ import numpy as np
 
 from stages.errors import InputError, check_array
 from stages.smooth._half import from_half
-from stages.smooth.model import SmoothBasis, SmoothField, _channel_blocks, _chunks, _pixel_index
+from stages.smooth.model import (SmoothBasis, SmoothField, _channel_blocks, _chunks, _pixel_index,
+                                 basis_lights, residual_energy)
 
 
 def pixel_error(basis: SmoothBasis, cells: np.ndarray, images: np.ndarray, coeffs: np.ndarray,
                 scale: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
-    """Per-pixel training residual ``||A_c V C_c - b_c|| / ||b||`` over frames and channels.
+    """Per-pixel training residual ``||A_c V C_c - b_c|| / ||b||`` over frames and channels
+    of stored coefficients (a fit gets it with them: :func:`stages.smooth.model.pixel_fit`).
 
     Parameters
     ----------
@@ -26,8 +28,8 @@ def pixel_error(basis: SmoothBasis, cells: np.ndarray, images: np.ndarray, coeff
     Returns
     -------
     (h, w) float32 relative residual without the render's clipping at 0 (0 for black
-    or masked pixels). Frames are unweighted; float32 products by chunks of pixels,
-    float64 sums.
+    or masked pixels). Frames are unweighted; from the Grams ``L' b`` (float32 products
+    by chunks of pixels) and ``L' L`` (:func:`stages.smooth.model.residual_energy`).
     """
     obs = check_array("images", images, ndim=4, last=3, finite=True)
     n, h, w = obs.shape[:3]
@@ -35,18 +37,19 @@ def pixel_error(basis: SmoothBasis, cells: np.ndarray, images: np.ndarray, coeff
         raise InputError(f"cells/coeffs: {cells.shape[0]} frames and {coeffs.shape[0]} pixels for a "
                          f"{n}-frame {h}x{w} tile")
     flat = obs.reshape(n, h * w, 3)
-    lights = [(cells[:, :, ch] @ basis.basis.astype(np.float64)).astype(np.float32)   # (N, r)
-              for ch in range(3)]
+    lights = basis_lights(basis, cells)                                # (3, N, r)
+    lgrams = np.einsum("cnr,cns->crs", lights, lights)
+    lights32 = lights.transpose(0, 2, 1).astype(np.float32)            # (3, r, N)
     err = np.zeros(h * w)
     for sel in _chunks(h * w, _pixel_index((h, w), mask)):
         c = from_half(coeffs[sel], scale[sel, None, None])            # (k, 3, r) float32
         resid = np.zeros(c.shape[0])
         ref = np.zeros(c.shape[0])
         for ch, block in enumerate(_channel_blocks(flat, sel, "images")):
-            b = block.astype(np.float32, copy=False)
-            d = lights[ch] @ c[:, ch, :].T - b                        # (N, k) float32
-            resid += np.einsum("nk,nk->k", d, d, dtype=np.float64)
-            ref += np.einsum("nk,nk->k", b, b, dtype=np.float64)
+            bb = np.einsum("nk,nk->k", block, block, dtype=np.float64)
+            lb = (lights32[ch] @ block.astype(np.float32, copy=False)).T
+            resid += residual_energy(c[:, ch], lb, bb, lgrams[ch])
+            ref += bb
         lit = ref > 0
         err[sel] = np.where(lit, np.sqrt(resid / np.where(lit, ref, 1.0)), 0.0)
     return err.reshape(h, w).astype(np.float32)

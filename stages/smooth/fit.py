@@ -18,10 +18,9 @@ import numpy as np
 
 from stages.errors import InputError, check_array
 from stages.latlong import check_latlong_shape
-from stages.smooth.diagnostics import pixel_error
 from stages.smooth.grid import CellGrid, cell_grid, cell_integrals
 from stages.smooth.model import (SmoothBasis, SmoothField, fit_basis, fold_labels, image_gram,
-                                 pixel_coefficients)
+                                 pixel_fit)
 from stages.smooth.params import SmoothParams
 from stages.smooth.sharp import (CUT_SAMPLE, SharpPixels, TrainingTexels, concatenate_sharp,
                                  no_sharp_pixels, refine_sharp, sharp_cut, training_texels)
@@ -195,8 +194,8 @@ def _with_sharp_cut(basis, tables, gram, sample, params, groups, progress) -> Sm
 def _sample_error(basis: SmoothBasis, cells: np.ndarray, sample: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray]:
     """(k,) training residual of each sampled pixel, and (k,) bool whether it is lit."""
-    coeffs, scale = pixel_coefficients(basis, sample)
-    return pixel_error(basis, cells, sample, coeffs, scale)[0], scale > 0
+    _, scale, error = pixel_fit(basis, cells, sample)
+    return error[0], scale > 0
 
 
 def _say(progress, message: str) -> None:
@@ -216,15 +215,14 @@ def fit_pixels(shared: SharedFit, images: np.ndarray, mask: np.ndarray | None = 
 
     Returns
     -------
-    coeffs : (h*w, 3, r) float16, scale : (h*w,) float32 (:func:`pixel_coefficients`),
-    error : (h, w) float32 training residual (:func:`pixel_error`; of the refined
+    coeffs : (h*w, 3, r) float16, scale : (h*w,) float32, error : (h, w) float32 training
+        residual (:func:`stages.smooth.model.pixel_fit`; of the refined
         prediction at sharp pixels),
     sharp : SharpPixels with tile-local indices.
     """
     if not isinstance(shared, SharedFit):
         raise InputError(f"shared: expected a SharedFit, got {type(shared).__name__}")
-    coeffs, scale = pixel_coefficients(shared.basis, images, mask)
-    error = pixel_error(shared.basis, shared.cells, images, coeffs, scale, mask)
+    coeffs, scale, error = pixel_fit(shared.basis, shared.cells, images, mask)
     if not shared.params.sharp_window:
         return coeffs, scale, error, no_sharp_pixels(0)
     sharp, refined = refine_sharp(shared.basis, shared.cells, shared.texels, images, coeffs, scale,

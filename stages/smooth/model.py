@@ -37,7 +37,7 @@ import numpy as np
 
 from stages.errors import InputError, check_array
 from stages.latlong import check_latlong_shape
-from stages.smooth._half import to_half
+from stages.smooth._half import from_half, to_half
 from stages.smooth.grid import CellGrid, cell_grid, cell_integrals
 from stages.smooth.params import SmoothParams
 from stages.threads import blas_on_all_cores
@@ -46,6 +46,9 @@ if TYPE_CHECKING:
     from stages.smooth.sharp import SharpPixels  # noqa: F401 (annotation only: sharp imports this module)
 
 _PIXEL_CHUNK = 8192  # pixels per matrix product (bounds the float64 temporaries)
+#: Bound on ``max |G32 - G64| / max |G64|`` of :func:`image_gram`'s float32 chunk products
+#: against the float64 Gram (float32's 6e-8 grown by the sums over a chunk's pixels).
+GRAM_RTOL = 1e-5
 
 
 @dataclass(frozen=True)
@@ -178,8 +181,11 @@ def image_gram(images: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray
 
     Returns
     -------
-    (3, N, N) float64, accumulated in float64 by chunks of pixels. Grams of disjoint
-    tiles add up to the Gram of their union.
+    (3, N, N) float64, the chunks of :data:`_PIXEL_CHUNK` pixels summed in float64.
+    Each chunk's product is in the images' precision: float32 images (the training
+    stack's) take SGEMM, half DGEMM's time, within :data:`GRAM_RTOL` of the float64 Gram
+    (issue 22: 2e-7 measured, lambda unchanged); float64 images a float64 product.
+    Grams of disjoint tiles add up to the Gram of their union.
     """
     arr = _check_images(images)
     n, h, w, _ = arr.shape
@@ -188,8 +194,7 @@ def image_gram(images: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray
     gram = np.zeros((3, n, n))
     for sel in _chunks(h * w, index):
         for c, block in enumerate(_channel_blocks(flat, sel, "images")):
-            b64 = block.astype(np.float64, copy=False)
-            gram[c] += b64 @ b64.T
+            gram[c] += block @ block.T
     return gram
 
 
@@ -488,25 +493,105 @@ def pixel_coefficients(basis: SmoothBasis, images: np.ndarray, mask: np.ndarray 
         result is stored to float16's 5e-4 anyway) divided by the scale.
     scale : (h * w,) float32, per pixel ``max |C|`` (0 for masked or black pixels).
     """
+    coeffs, scale, _ = _coefficients(basis, None, images, mask)
+    return coeffs, scale
+
+
+def pixel_fit(basis: SmoothBasis, cells: np.ndarray, images: np.ndarray,
+              mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`pixel_coefficients` and each pixel's training residual in one pass (issue 22).
+
+    One float32 product per chunk and channel, ``[projector_c; L_c'] @ B_c`` with
+    ``L_c = A_c V`` (N, r), gives the coefficients and ``L_c' b``; the residual of the
+    stored (float16) coefficients c then comes from the Grams alone,
+    ``||L_c c - b||^2 = c' (L_c' L_c) c - 2 c . (L_c' b) + b . b`` (float64), without
+    materialising the (N, P) prediction (:func:`residual_energy`).
+
+    Parameters
+    ----------
+    basis : SmoothBasis
+    cells : (N, n_cells, 3) float64 cell integrals of the training lights.
+    images : (N, h, w, 3) float, the tile.
+    mask : (h, w) bool, optional.
+
+    Returns
+    -------
+    coeffs, scale : as :func:`pixel_coefficients`.
+    error : (h, w) float32 relative training residual ``||A_c V C_c - b_c|| / ||b||`` over
+        frames and channels, unweighted and without the render's clipping at 0 (0 for
+        black or masked pixels; :func:`stages.smooth.diagnostics.pixel_error`).
+    """
+    cells = check_array("cells", cells, ndim=3, last=3)
+    coeffs, scale, error = _coefficients(basis, cells, images, mask)
+    return coeffs, scale, error
+
+
+def basis_lights(basis: SmoothBasis, cells: np.ndarray) -> np.ndarray:
+    """(3, N, r) float64 ``L_c = A_c V``: the training lights' coordinates on the basis."""
+    v = basis.basis.astype(np.float64)
+    return np.stack([cells[:, :, c] @ v for c in range(3)])
+
+
+def residual_energy(c: np.ndarray, lb: np.ndarray, bb: np.ndarray, lgram: np.ndarray) -> np.ndarray:
+    """(k,) float64 ``||L c - b||^2`` of k pixels of one channel from Grams alone.
+
+    Parameters
+    ----------
+    c : (k, r) coefficients (as stored: decoded float16).
+    lb : (k, r) ``L' b`` of each pixel's observations b.
+    bb : (k,) ``b . b``.
+    lgram : (r, r) float64 ``L' L``.
+
+    Clipped at 0 (the float32 ``L' b`` cancels against ``b . b`` for a near-exact pixel).
+    """
+    c64 = c.astype(np.float64)
+    quad = np.einsum("kr,kr->k", c64 @ lgram, c64)
+    return np.maximum(quad - 2.0 * np.einsum("kr,kr->k", c64, lb) + bb, 0.0)
+
+
+def _coefficients(basis, cells, images, mask):
+    """The loop of :func:`pixel_coefficients` (``cells`` None) and :func:`pixel_fit`."""
     if not isinstance(basis, SmoothBasis):
         raise InputError(f"basis: expected a SmoothBasis, got {type(basis).__name__}")
     arr = _check_images(images)
     n, h, w, _ = arr.shape
     if n != basis.projector.shape[2]:
         raise InputError(f"images: the basis was fitted on {basis.projector.shape[2]} frames, got {n}")
+    if cells is not None and cells.shape[0] != n:
+        raise InputError(f"cells: expected {n} frames to match images, got shape {cells.shape}")
     index = _pixel_index((h, w), mask)
     flat = arr.reshape(n, h * w, 3)
     r = basis.rank
     coeffs = np.zeros((h * w, 3, r), dtype=np.float16)
     scale = np.zeros(h * w, dtype=np.float32)
-    projector = basis.projector.astype(np.float32)
+    error = None if cells is None else np.zeros(h * w)
+    operator = basis.projector.astype(np.float32)                        # (3, r, N)
+    if cells is not None:
+        lights = basis_lights(basis, cells)                               # (3, N, r)
+        lgrams = np.einsum("cnr,cns->crs", lights, lights)
+        operator = np.concatenate([operator, lights.transpose(0, 2, 1).astype(np.float32)], axis=1)
     for sel in _chunks(h * w, index):
         blocks = _channel_blocks(flat, sel, "images")
-        C = np.empty((blocks[0].shape[1], 3, r), dtype=np.float32)
+        k = blocks[0].shape[1]
+        C = np.empty((k, 3, r), dtype=np.float32)
+        lb = None if cells is None else np.empty((k, 3, r), dtype=np.float32)
         for c, block in enumerate(blocks):
-            C[:, c, :] = (projector[c] @ block.astype(np.float32, copy=False)).T
+            product = (operator[c] @ block.astype(np.float32, copy=False)).T  # (k, r or 2r)
+            C[:, c, :] = product[:, :r]
+            if cells is not None:
+                lb[:, c, :] = product[:, r:]
         top = np.abs(C).max(axis=(1, 2))
         C /= np.where(top > 0, top, 1.0)[:, None, None]
         coeffs[sel] = to_half(C)
         scale[sel] = top
-    return coeffs, scale
+        if cells is not None:
+            stored = from_half(coeffs[sel], top[:, None, None])          # (k, 3, r) float32
+            resid = np.zeros(k)
+            ref = np.zeros(k)
+            for c, block in enumerate(blocks):
+                bb = np.einsum("nk,nk->k", block, block, dtype=np.float64)
+                resid += residual_energy(stored[:, c], lb[:, c], bb, lgrams[c])
+                ref += bb
+            lit = ref > 0
+            error[sel] = np.where(lit, np.sqrt(resid / np.where(lit, ref, 1.0)), 0.0)
+    return coeffs, scale, None if error is None else error.reshape(h, w).astype(np.float32)
