@@ -352,27 +352,40 @@ def _training_gram(X, y, skip_lo, skip_hi, G, h):
 
 
 @numba.njit(parallel=True, cache=True, fastmath=FASTMATH)
-def _fit_windows(power, smooth, obs, f, starts, origin, fold_origin, window, min_gain, weights,
-                 cv_sharp, cv_smooth, residual):
+def _fit_windows(power, smooth, obs, f, starts, origin, fold_origin, window, min_gain, members,
+                 group_starts, weights, cv_sharp, cv_smooth, residual):
     """Per pixel p and channel c: NNLS of ``f b`` on ``f [window texels, smooth]`` with the
     window at ``origin[p]`` (weights[p, c]); residual[p] = the unweighted training
     ``||prediction - b||^2`` of that fit. When it lowers the weighted training error (all
     channels) by at least the share ``min_gain``, the held-out errors summed over blocks and
     channels of the fits on the other blocks, each in its own window ``fold_origin[p, block]``
-    chosen without the block (cv_sharp[p]), and of the smooth prediction (cv_smooth[p]);
-    else both stay 0 (not worth a cross-validation; not kept, as 0 < 0 is false). Frames
-    are last in every array and grouped by block (``starts``)."""
+    chosen without the block (cv_sharp[p]), and of the smooth prediction (cv_smooth[p]: its
+    weighted training error, every frame being held out once); else both stay 0 (not worth
+    a cross-validation; not kept, as 0 < 0 is false). The folds stop once cv_sharp[p]
+    reaches cv_smooth[p] (it is not kept then either: cv_sharp[p] is a partial sum). Frames
+    are last in every array and grouped by block (``starts``).
+
+    Pixels come in groups sharing a window (``members[group_starts[q]:group_starts[q + 1]]``,
+    one origin each): the window texels' rows and their per-block Grams are computed once
+    per group (issue 22: 115,855 sharp pixels used 17,072 windows); a pixel adds only its
+    smooth prediction's row. A fold in the pixel's own window subtracts the held block's
+    Gram terms from the totals (a fold in another window builds its Gram from its frames)."""
     n = obs.shape[2]
     width = power.shape[1]
     m = window * window + 1
+    t = m - 1                                              # window texels; row t: the smooth
     n_blocks = starts.shape[0] - 1
-    for p in numba.prange(obs.shape[0]):
+    for q in numba.prange(group_starts.shape[0] - 1):
+        first = members[group_starts[q]]
         X = np.empty((3, m, n))
         Xf = np.empty((m, n))
         y = np.empty((3, n))
         Gb = np.empty((3, n_blocks, m, m))
         hb = np.empty((3, n_blocks, m))
         bbb = np.empty((3, n_blocks))
+        Gc = np.empty((3, m, m))
+        hc = np.empty((3, m))
+        bbc = np.empty(3)
         G = np.empty((m, m))
         h = np.empty(m)
         x = np.empty(m)
@@ -382,80 +395,105 @@ def _fit_windows(power, smooth, obs, f, starts, origin, fold_origin, window, min
         L = np.empty((m, m))
         scratch = np.empty(m)
         blocked = np.empty(m, np.bool_)
-        rss_sharp = 0.0
-        rss_smooth = 0.0
-        for c in range(3):                             # the fit on every frame
-            _window_rows(power, f, origin[p, 0], origin[p, 1], window, c, X[c])
-            for i in range(n):
-                X[c, m - 1, i] = f[i] * smooth[p, c, i]
-                y[c, i] = f[i] * obs[p, c, i]
-                rss_smooth += (X[c, m - 1, i] - y[c, i]) ** 2
-            G[:, :] = 0.0
-            h[:] = 0.0
-            bb = 0.0
-            for g in range(n_blocks):                  # each block's Gram terms
+        for c in range(3):                                 # the group's texel rows and Grams
+            _window_rows(power, f, origin[first, 0], origin[first, 1], window, c, X[c])
+            for g in range(n_blocks):
                 i0, i1 = starts[g], starts[g + 1]
-                for j in range(m):
+                for j in range(t):
                     for k in range(j + 1):
                         acc = 0.0
                         for i in range(i0, i1):
                             acc += X[c, j, i] * X[c, k, i]
                         Gb[c, g, j, k] = acc
                         Gb[c, g, k, j] = acc
+        for member in range(group_starts[q], group_starts[q + 1]):
+            p = members[member]
+            rss_sharp = 0.0
+            rss_smooth = 0.0
+            for c in range(3):                             # the fit on every frame
+                for i in range(n):
+                    X[c, t, i] = f[i] * smooth[p, c, i]
+                    y[c, i] = f[i] * obs[p, c, i]
+                    rss_smooth += (X[c, t, i] - y[c, i]) ** 2
+                Gc[c] = 0.0
+                hc[c] = 0.0
+                bbc[c] = 0.0
+                for g in range(n_blocks):                  # this pixel's terms of each block
+                    i0, i1 = starts[g], starts[g + 1]
+                    for j in range(m):
+                        a_s, a_y = 0.0, 0.0
+                        for i in range(i0, i1):
+                            a_s += X[c, j, i] * X[c, t, i]
+                            a_y += X[c, j, i] * y[c, i]
+                        Gb[c, g, t, j] = a_s
+                        Gb[c, g, j, t] = a_s
+                        hb[c, g, j] = a_y
                     acc = 0.0
                     for i in range(i0, i1):
-                        acc += X[c, j, i] * y[c, i]
-                    hb[c, g, j] = acc
-                acc = 0.0
-                for i in range(i0, i1):
-                    acc += y[c, i] * y[c, i]
-                bbb[c, g] = acc
-                G += Gb[c, g]
-                h += hb[c, g]
-                bb += bbb[c, g]
-            x[:] = 0.0
-            x[m - 1] = 1.0                             # warm start: the smooth prediction
-            rss_sharp += _nnls_gram(G, h, bb, m, x, d, passive, idx, L, scratch, blocked)
-            for j in range(m):
-                weights[p, c, j] = x[j]
-            for i in range(n):
-                acc = x[m - 1] * smooth[p, c, i] - obs[p, c, i]
-                k = 0
-                for a in range(window):
-                    for b in range(window):
-                        acc += x[k] * power[origin[p, 0] + a, (origin[p, 1] + b) % width, c, i]
-                        k += 1
-                residual[p] += acc * acc
-        if rss_sharp > (1.0 - min_gain) * rss_smooth:
-            continue
-        for c in range(3):                             # the fits without each block
-            for held in range(n_blocks):
-                i0, i1 = starts[held], starts[held + 1]
-                if fold_origin[p, held, 0] == origin[p, 0] and fold_origin[p, held, 1] == origin[p, 1]:
-                    G[:, :] = 0.0                      # the same window: the blocks' Gram terms
-                    h[:] = 0.0
-                    bb = 0.0
-                    for g in range(n_blocks):
-                        if g != held:
-                            G += Gb[c, g]
-                            h += hb[c, g]
-                            bb += bbb[c, g]
-                    Xf[:, :] = X[c]
-                    x[:] = weights[p, c]               # warm start: the fit on every frame
-                else:
-                    _window_rows(power, f, fold_origin[p, held, 0], fold_origin[p, held, 1],
-                                 window, c, Xf)
-                    Xf[m - 1] = X[c, m - 1]
-                    bb = _training_gram(Xf, y[c], i0, i1, G, h)
-                    x[:] = 0.0
-                    x[m - 1] = 1.0
-                _nnls_gram(G, h, bb, m, x, d, passive, idx, L, scratch, blocked)
-                for i in range(i0, i1):
-                    acc = 0.0
-                    for j in range(m):
-                        acc += Xf[j, i] * x[j]
-                    cv_sharp[p] += (acc - y[c, i]) ** 2
-                    cv_smooth[p] += (X[c, m - 1, i] - y[c, i]) ** 2
+                        acc += y[c, i] * y[c, i]
+                    bbb[c, g] = acc
+                    Gc[c] += Gb[c, g]
+                    hc[c] += hb[c, g]
+                    bbc[c] += bbb[c, g]
+                G[:, :] = Gc[c]
+                x[:] = 0.0
+                x[t] = 1.0                                 # warm start: the smooth prediction
+                rss_sharp += _nnls_gram(G, hc[c], bbc[c], m, x, d, passive, idx, L, scratch, blocked)
+                for j in range(m):
+                    weights[p, c, j] = x[j]
+                for i in range(n):
+                    acc = x[t] * smooth[p, c, i] - obs[p, c, i]
+                    k = 0
+                    for a in range(window):
+                        for b in range(window):
+                            acc += x[k] * power[origin[p, 0] + a, (origin[p, 1] + b) % width, c, i]
+                            k += 1
+                    residual[p] += acc * acc
+            if rss_sharp > (1.0 - min_gain) * rss_smooth:
+                continue
+            cv_smooth[p] = rss_smooth
+            done = False
+            for c in range(3):                             # the fits without each block
+                for held in range(n_blocks):
+                    i0, i1 = starts[held], starts[held + 1]
+                    if fold_origin[p, held, 0] == origin[p, 0] and fold_origin[p, held, 1] == origin[p, 1]:
+                        for j in range(m):                 # the same window: totals less the block
+                            h[j] = hc[c, j] - hb[c, held, j]
+                            for k in range(m):
+                                G[j, k] = Gc[c, j, k] - Gb[c, held, j, k]
+                        bb = bbc[c] - bbb[c, held]
+                        x[:] = weights[p, c]               # warm start: the fit on every frame
+                        _nnls_gram(G, h, bb, m, x, d, passive, idx, L, scratch, blocked)
+                        rows = X[c]
+                    else:
+                        _window_rows(power, f, fold_origin[p, held, 0], fold_origin[p, held, 1],
+                                     window, c, Xf)
+                        Xf[t] = X[c, t]
+                        bb = _training_gram(Xf, y[c], i0, i1, G, h)
+                        x[:] = 0.0
+                        x[t] = 1.0
+                        _nnls_gram(G, h, bb, m, x, d, passive, idx, L, scratch, blocked)
+                        rows = Xf
+                    for i in range(i0, i1):
+                        acc = 0.0
+                        for j in range(m):
+                            acc += rows[j, i] * x[j]
+                        cv_sharp[p] += (acc - y[c, i]) ** 2
+                    if cv_sharp[p] >= cv_smooth[p]:        # cannot be kept: no more folds
+                        done = True
+                        break
+                if done:
+                    break
+
+
+def _window_groups(origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(members, group_starts): the pixels ordered by window origin (k,) int64 and where each
+    window's run starts (n_windows + 1,) int64, for :func:`_fit_windows`."""
+    members = np.lexsort((origin[:, 1], origin[:, 0])).astype(np.int64)
+    sorted_origin = origin[members]
+    new = np.ones(len(members), bool)
+    new[1:] = (sorted_origin[1:] != sorted_origin[:-1]).any(axis=1)
+    return members, np.append(np.flatnonzero(new), len(members)).astype(np.int64)
 
 
 def _training_frames(starts: np.ndarray, held: int) -> np.ndarray:
@@ -614,7 +652,7 @@ def _refine_chunk(basis, cells, tables, obs_all, coeffs, scale, cand, window):
     residual = np.zeros(len(cand))
     f = np.ascontiguousarray(np.asarray(basis.frame_weights, np.float64)[order])
     _fit_windows(tables.power, smooth, obs, f, tables.starts, origin, fold_origin, window,
-                 MIN_TRAINING_GAIN, weights, cv_sharp, cv_smooth, residual)
+                 MIN_TRAINING_GAIN, *_window_groups(origin), weights, cv_sharp, cv_smooth, residual)
     keep = cv_sharp < cv_smooth
     sharp = SharpPixels(cand[keep].astype(np.int64), origin[keep],
                         weights[keep, :, :-1].astype(np.float32),
