@@ -6,6 +6,8 @@ grid, by ``numpy.linalg.lstsq``), integrates cells by plain loops, and builds th
 Laplacian from an explicit edge list: none of the model's closed forms, Grams or SATs.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -390,6 +392,27 @@ def test_cv_curve_matches_explicit_refits_and_picks_its_minimum(rng):
             errors += [rel_rms(p, b) for p, b in zip(pred, B[held])]
         assert basis.cv_curve[lam] == pytest.approx(np.median(errors), rel=CV_RTOL)
     assert basis.lam == min(basis.cv_curve, key=basis.cv_curve.get)
+
+
+def test_a_second_cross_validation_reuses_the_basis_only_for_the_same_lambda(rng):
+    grid, lights, images, cells = _case(rng, "plain")
+    groups = np.repeat(np.arange(4), 10)
+    params = SmoothParams(cell_rows=4, cell_cols=8, rank=8, lambdas=(0.01, 0.3))
+    gram = image_gram(images)
+    first = fit_basis(cells, gram, params, grid=grid, groups=groups)
+    cv_gram = image_gram(images[:, :2])
+    fresh = fit_basis(cells, gram, params, grid=grid, groups=groups, cv_gram=cv_gram)
+    again = fit_basis(cells, gram, params, grid=grid, groups=groups, cv_gram=cv_gram, previous=first)
+    assert again.cv_curve == fresh.cv_curve
+    if fresh.lam == first.lam:
+        assert again.basis is first.basis
+    np.testing.assert_array_equal(again.basis, fresh.basis)
+    np.testing.assert_array_equal(again.projector, fresh.projector)
+    # a previous basis of another lambda is not reused: the basis of the chosen one is fitted
+    other = dataclasses.replace(first, lam=0.3 if first.lam != 0.3 else 0.01)
+    moved = fit_basis(cells, gram, params, grid=grid, groups=groups, previous=other)
+    assert moved.lam == first.lam
+    np.testing.assert_array_equal(moved.basis, first.basis)
 
 
 # --- rendering -------------------------------------------------------------------------

@@ -41,7 +41,7 @@ def pixel_error(basis: SmoothBasis, cells: np.ndarray, images: np.ndarray, coeff
     lgrams = np.einsum("cnr,cns->crs", lights, lights)
     lights32 = lights.transpose(0, 2, 1).astype(np.float32)            # (3, r, N)
     err = np.zeros(h * w)
-    for sel in _chunks(h * w, _pixel_index((h, w), mask)):
+    for sel in _chunks(h * w, _pixel_index((h, w), mask), n):
         c = from_half(coeffs[sel], scale[sel, None, None])            # (k, 3, r) float32
         resid = np.zeros(c.shape[0])
         ref = np.zeros(c.shape[0])

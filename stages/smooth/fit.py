@@ -158,7 +158,8 @@ def shared_fit(tables: SkyTables, gram: np.ndarray, sample: np.ndarray, params: 
     first on every fitted pixel, then (once the residual cut is known) on the pixels the
     smooth model is meant for: the sampled pixels less the sharp candidates, whose
     held-out error would otherwise decide lambda (mirror pixels dominate it); the basis
-    itself always comes from the Grams of every fitted pixel.
+    itself always comes from the Grams of every fitted pixel, and is fitted again only
+    when the second choice moves lambda.
 
     Parameters
     ----------
@@ -184,10 +185,13 @@ def _with_sharp_cut(basis, tables, gram, sample, params, groups, progress) -> Sm
         if smooth_pixels.any():
             _say(progress, f"smooth fit: lambda again without the {int((~smooth_pixels).sum())} of "
                            f"{smooth_pixels.size} sampled pixels that are sharp candidates")
-            basis = fit_basis(tables.cells, gram, params, grid=tables.grid, groups=groups,
-                              progress=progress, cv_gram=image_gram(sample, smooth_pixels[None]))
-            error, lit = _sample_error(basis, tables.cells, sample)
-            cut = sharp_cut(error[lit], params)
+            again = fit_basis(tables.cells, gram, params, grid=tables.grid, groups=groups,
+                              progress=progress, cv_gram=image_gram(sample, smooth_pixels[None]),
+                              previous=basis)
+            if again.lam != basis.lam:
+                error, lit = _sample_error(again, tables.cells, sample)
+                cut = sharp_cut(error[lit], params)
+            basis = again
     return replace(basis, sharp_cut=cut)
 
 

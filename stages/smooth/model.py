@@ -30,7 +30,7 @@ image side parallelises by tiles: :func:`image_gram` of disjoint tiles add up, a
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -46,6 +46,10 @@ if TYPE_CHECKING:
     from stages.smooth.sharp import SharpPixels  # noqa: F401 (annotation only: sharp imports this module)
 
 _PIXEL_CHUNK = 8192  # pixels per matrix product (bounds the float64 temporaries)
+#: Bytes of one channel's float32 values in a chunk: 8192 pixels up to 256 frames, 1198 at
+#: 1750 (issue 17: a sample of thousands of frames is not copied whole per channel).
+_CHUNK_BYTES = 8 * 2 ** 20
+_MIN_CHUNK = 256
 #: Bound on ``max |G32 - G64| / max |G64|`` of :func:`image_gram`'s float32 chunk products
 #: against the float64 Gram (float32's 6e-8 grown by the sums over a chunk's pixels).
 GRAM_RTOL = 1e-5
@@ -142,11 +146,13 @@ def _pixel_index(shape: tuple[int, int], mask: np.ndarray | None) -> np.ndarray 
     return np.flatnonzero(m)
 
 
-def _chunks(n_pixels: int, index: np.ndarray | None):
-    """Yield selections (slices, or index arrays of the mask) of at most _PIXEL_CHUNK pixels."""
+def _chunks(n_pixels: int, index: np.ndarray | None, n_frames: int):
+    """Yield selections (slices, or index arrays of the mask) of at most _PIXEL_CHUNK pixels,
+    fewer when one channel of ``n_frames`` frames would pass :data:`_CHUNK_BYTES` in float32."""
     total = n_pixels if index is None else len(index)
-    for p0 in range(0, total, _PIXEL_CHUNK):
-        p1 = min(p0 + _PIXEL_CHUNK, total)
+    step = max(_MIN_CHUNK, min(_PIXEL_CHUNK, _CHUNK_BYTES // (4 * max(n_frames, 1))))
+    for p0 in range(0, total, step):
+        p1 = min(p0 + step, total)
         yield slice(p0, p1) if index is None else index[p0:p1]
 
 
@@ -181,7 +187,7 @@ def image_gram(images: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray
 
     Returns
     -------
-    (3, N, N) float64, the chunks of :data:`_PIXEL_CHUNK` pixels summed in float64.
+    (3, N, N) float64, the chunks of pixels (:func:`_chunks`) summed in float64.
     Each chunk's product is in the images' precision: float32 images (the training
     stack's) take SGEMM, half DGEMM's time, within :data:`GRAM_RTOL` of the float64 Gram
     (issue 22: 2e-7 measured, lambda unchanged); float64 images a float64 product.
@@ -192,7 +198,7 @@ def image_gram(images: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray
     index = _pixel_index((h, w), mask)
     flat = arr.reshape(n, h * w, 3)
     gram = np.zeros((3, n, n))
-    for sel in _chunks(h * w, index):
+    for sel in _chunks(h * w, index, n):
         for c, block in enumerate(_channel_blocks(flat, sel, "images")):
             gram[c] += block @ block.T
     return gram
@@ -372,14 +378,29 @@ def _cv_curve(aq, evals, f, gram, lambdas, folds, progress) -> dict:
 
 class _Metric:
     """The light metric ``S = mean(f^2 a a') + rho I`` over the weighted rows of every
-    channel (``rho = ridge tr(S0) / m``), applied as ``S^1/2 X`` and ``S^-1/2 X``
-    from the thin SVD of the stacked weighted rows (never an m x m eigen-decomposition)."""
+    channel (``rho = ridge tr(S0) / m``), applied as ``S^1/2 X`` and ``S^-1/2 X``.
+
+    Its eigenbasis comes from the smaller side of the stacked weighted rows (3N, m): the
+    thin SVD of the rows while they are fewer than the cells, else the eigen-decomposition
+    of their m x m Gram summed channel by channel (the rows are never stacked: issue 17's
+    memory at thousands of frames; the eigenvalues below ``eps`` of the largest, which
+    the Gram cannot resolve, are far under the ridge ``rho`` that replaces them)."""
 
     def __init__(self, A: np.ndarray, f: np.ndarray, ridge: float):
-        rows = np.concatenate([A[c] * f[:, None] for c in range(3)])  # (3N, m)
-        _, sigma, self.vt = np.linalg.svd(rows, full_matrices=False)
-        d = sigma ** 2 / max(3 * int(np.count_nonzero(f)), 1)
-        self.rho = ridge * max(float(d.sum()) / A.shape[2], np.finfo(float).tiny)
+        n, m = A.shape[1], A.shape[2]
+        if 3 * n <= m:
+            rows = np.concatenate([A[c] * f[:, None] for c in range(3)])  # (3N, m)
+            _, sigma, self.vt = np.linalg.svd(rows, full_matrices=False)
+            s2 = sigma ** 2
+        else:
+            gram = np.zeros((m, m))
+            for c in range(3):
+                fa = A[c] * f[:, None]
+                gram += fa.T @ fa
+            s2, v = np.linalg.eigh(gram)
+            s2, self.vt = np.maximum(s2, 0.0), np.ascontiguousarray(v.T)
+        d = s2 / max(3 * int(np.count_nonzero(f)), 1)
+        self.rho = ridge * max(float(d.sum()) / m, np.finfo(float).tiny)
         self.d = d
 
     def _apply(self, X: np.ndarray, power: float) -> np.ndarray:
@@ -396,23 +417,31 @@ class _Metric:
         return self._apply(X, -0.5)
 
 
-def _gram_root(gram: np.ndarray) -> np.ndarray:
-    """(N, N) L with ``L L' = gram`` (a symmetric PSD Gram)."""
-    g, E = np.linalg.eigh(gram)
-    return E * np.sqrt(np.maximum(g, 0.0))
+def _principal(W: np.ndarray, gram: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """Top r eigenvectors (m, r) of ``M = sum_c W_c G_c W_c'`` and its eigenvalues (m,),
+    descending: the left singular vectors and squared singular values of
+    ``[W_c G_c^1/2]_c`` without any N x N root or (m, 3N) stack (issue 17's memory).
 
-
-def _principal(Y: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
-    """Top r left singular vectors of Y (m, k) and the squared singular values (all)."""
-    U, sigma, _ = np.linalg.svd(Y, full_matrices=r > min(Y.shape))
-    U = U[:, :r]
-    U *= np.where(U[np.abs(U).argmax(axis=0), np.arange(r)] < 0, -1.0, 1.0)  # deterministic signs
-    return U, sigma ** 2
+    Parameters
+    ----------
+    W : (3, m, N) float64, ``S^1/2 K_c``.
+    gram : (3, N, N) float64 image Grams G_c.
+    r : components kept (<= m).
+    """
+    m = W.shape[1]
+    M = np.zeros((m, m))
+    for c in range(3):
+        M += (W[c] @ gram[c]) @ W[c].T
+    energies, U = np.linalg.eigh((M + M.T) / 2.0)
+    energies, U = np.maximum(energies[::-1], 0.0), U[:, ::-1][:, :r]
+    U = U * np.where(U[np.abs(U).argmax(axis=0), np.arange(r)] < 0, -1.0, 1.0)  # deterministic signs
+    return np.ascontiguousarray(U), energies
 
 
 @blas_on_all_cores()  # one big factorisation, run alone (stages.threads)
 def fit_basis(cells: np.ndarray, gram: np.ndarray, params: SmoothParams, *, grid: CellGrid,
               groups: np.ndarray | None = None, cv_gram: np.ndarray | None = None,
+              previous: SmoothBasis | None = None,
               progress: Callable[[str], None] | None = None) -> SmoothBasis:
     """The shared part of the smooth fit: frame weights, lambda, transport operator, basis.
 
@@ -429,6 +458,9 @@ def fit_basis(cells: np.ndarray, gram: np.ndarray, params: SmoothParams, *, grid
         blocks in frame order. Unused when ``params.lam`` is set.
     cv_gram : (3, N, N) float64, optional, the Grams that score the cross-validation
         (default ``gram``): e.g. those of the pixels the smooth model is meant for.
+    previous : SmoothBasis, optional, fitted before on these same ``cells``, ``gram`` and
+        ``params`` (another ``cv_gram``): when the cross-validation picks its lambda again,
+        it is returned with the new curve instead of fitting the same basis twice.
     progress : callable(str), optional, receives one line per lambda tried.
 
     Returns
@@ -439,11 +471,11 @@ def fit_basis(cells: np.ndarray, gram: np.ndarray, params: SmoothParams, *, grid
         raise InputError(f"params: expected SmoothParams, got {type(params).__name__}")
     if not isinstance(grid, CellGrid):
         raise InputError(f"grid: expected a CellGrid, got {type(grid).__name__}")
-    cells = check_array("cells", cells, ndim=3, last=3, finite=True).astype(np.float64)
+    cells = check_array("cells", cells, ndim=3, last=3, finite=True).astype(np.float64, copy=False)
     n, m = cells.shape[:2]
     if m != grid.n_cells:
         raise InputError(f"cells: expected {grid.n_cells} cells of the grid, got shape {cells.shape}")
-    gram = check_array("gram", gram, ndim=3, finite=True).astype(np.float64)
+    gram = check_array("gram", gram, ndim=3, finite=True).astype(np.float64, copy=False)
     if gram.shape != (3, n, n):
         raise InputError(f"gram: expected (3, {n}, {n}) to match cells' {n} frames, got {gram.shape}")
     f = frame_weights(gram, params.frame_weighting)
@@ -460,6 +492,9 @@ def fit_basis(cells: np.ndarray, gram: np.ndarray, params: SmoothParams, *, grid
         _progress(progress, f"smooth fit: chose lambda {lam:g}")
     else:
         lam, curve = float(params.lam), {}
+    if previous is not None and previous.lam == lam:
+        _progress(progress, f"smooth fit: lambda {lam:g} again: the basis is the one fitted")
+        return replace(previous, cv_curve=curve)
     metric = _Metric(A, f, params.ridge)
     cells_scaled = _scaled(Q, evals)                                # each cell's functional
     W = np.empty((3, m, n))
@@ -468,7 +503,7 @@ def fit_basis(cells: np.ndarray, gram: np.ndarray, params: SmoothParams, *, grid
         K = solver.operator(lam, Q[:, 0], None if solver.black else solver.project(cells_scaled))
         W[c] = metric.half(K)                                       # S^1/2 K_c
     r = min(params.rank, m)
-    U, energies = _principal(np.concatenate([W[c] @ _gram_root(gram[c]) for c in range(3)], axis=1), r)
+    U, energies = _principal(W, gram, r)
     total = float(energies.sum())
     share = np.zeros(r)
     share[:min(r, len(energies))] = energies[:r] / total if total > 0 else 0.0
@@ -570,7 +605,7 @@ def _coefficients(basis, cells, images, mask):
         lights = basis_lights(basis, cells)                               # (3, N, r)
         lgrams = np.einsum("cnr,cns->crs", lights, lights)
         operator = np.concatenate([operator, lights.transpose(0, 2, 1).astype(np.float32)], axis=1)
-    for sel in _chunks(h * w, index):
+    for sel in _chunks(h * w, index, n):
         blocks = _channel_blocks(flat, sel, "images")
         k = blocks[0].shape[1]
         C = np.empty((k, 3, r), dtype=np.float32)
