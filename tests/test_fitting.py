@@ -14,6 +14,7 @@ from pipeline.trainstack import TrainingStack
 from stages.fit import FitParams, fit_field
 from stages.metrics import relit_errors
 from stages.smooth import SmoothParams, fit_smooth
+from stages.smooth.model import GRAM_RTOL
 from stages.transport import model_named
 
 #: One float16 step near 1: coefficients are stored as float16 of their value / scale.
@@ -138,8 +139,8 @@ def test_blocks_cover_every_tile_once_and_stay_under_the_budget(tmp_path):
 
 # -- the image Gram kept for the next fit (pipeline.gramcache) ----------------------------
 
-#: A Gram updated from kept rows against one computed whole (float64 sums in another order).
-GRAM_RTOL = 1e-10
+#: A Gram updated from kept rows against the float64 Gram computed whole: the model's float32
+#: chunk products (stages.smooth.model.GRAM_RTOL), summed in another order.
 PLAIN = SmoothParams(cell_rows=2, cell_cols=8, rank=8, lam=0.1, sharp_window=0)
 
 

@@ -21,7 +21,7 @@ from stages.latlong import check_latlong_shape
 from stages.smooth.diagnostics import pixel_error
 from stages.smooth.grid import CellGrid, cell_grid, cell_integrals
 from stages.smooth.model import (SmoothBasis, SmoothField, fit_basis, fold_labels, image_gram,
-                                 pixel_coefficients)
+                                 pixel_coefficients, pixel_fit)
 from stages.smooth.neighbours import share_evidence
 from stages.smooth.params import SmoothParams
 from stages.smooth.sharp import (CUT_SAMPLE, SharpPixels, TrainingTexels, concatenate_sharp,
@@ -160,7 +160,8 @@ def shared_fit(tables: SkyTables, gram: np.ndarray, sample: np.ndarray, params: 
     first on every fitted pixel, then (once the residual cut is known) on the pixels the
     smooth model is meant for: the sampled pixels less the sharp candidates, whose
     held-out error would otherwise decide lambda (mirror pixels dominate it); the basis
-    itself always comes from the Grams of every fitted pixel.
+    itself always comes from the Grams of every fitted pixel, and is fitted again only
+    when the second choice moves lambda.
 
     Parameters
     ----------
@@ -186,18 +187,21 @@ def _with_sharp_cut(basis, tables, gram, sample, params, groups, progress) -> Sm
         if smooth_pixels.any():
             _say(progress, f"smooth fit: lambda again without the {int((~smooth_pixels).sum())} of "
                            f"{smooth_pixels.size} sampled pixels that are sharp candidates")
-            basis = fit_basis(tables.cells, gram, params, grid=tables.grid, groups=groups,
-                              progress=progress, cv_gram=image_gram(sample, smooth_pixels[None]))
-            error, lit = _sample_error(basis, tables.cells, sample)
-            cut = sharp_cut(error[lit], params)
+            again = fit_basis(tables.cells, gram, params, grid=tables.grid, groups=groups,
+                              progress=progress, cv_gram=image_gram(sample, smooth_pixels[None]),
+                              previous=basis)
+            if again.lam != basis.lam:
+                error, lit = _sample_error(again, tables.cells, sample)
+                cut = sharp_cut(error[lit], params)
+            basis = again
     return replace(basis, sharp_cut=cut)
 
 
 def _sample_error(basis: SmoothBasis, cells: np.ndarray, sample: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray]:
     """(k,) training residual of each sampled pixel, and (k,) bool whether it is lit."""
-    coeffs, scale = pixel_coefficients(basis, sample)
-    return pixel_error(basis, cells, sample, coeffs, scale)[0], scale > 0
+    _, scale, error = pixel_fit(basis, cells, sample)
+    return error[0], scale > 0
 
 
 def _say(progress, message: str) -> None:
@@ -223,17 +227,25 @@ def fit_pixels(shared: SharedFit, images: np.ndarray, mask: np.ndarray | None = 
     -------
     coeffs : (h*w, 3, r) float16, scale : (h*w,) float32 (:func:`pixel_coefficients`, then
         :func:`stages.smooth.neighbours.share_evidence`), of the cropped tile's h x w pixels,
-    error : (h, w) float32 training residual (:func:`pixel_error`; of the refined
+    error : (h, w) float32 training residual (:func:`stages.smooth.model.pixel_fit` in one
+        pass with the coefficients, or :func:`pixel_error` of the shared ones; of the refined
         prediction at sharp pixels),
     sharp : SharpPixels with tile-local indices.
     """
     if not isinstance(shared, SharedFit):
         raise InputError(f"shared: expected a SharedFit, got {type(shared).__name__}")
-    coeffs, scale = pixel_coefficients(shared.basis, images, mask)
-    coeffs, scale = share_evidence(coeffs, scale, images.shape[1:3], shared.params.neighbours)
-    if crop is not None:
-        images, mask, coeffs, scale = _cropped(crop, images, mask, coeffs, scale)
-    error = pixel_error(shared.basis, shared.cells, images, coeffs, scale, mask)
+    if shared.params.neighbours:
+        # the prior moves the coefficients after they are fitted: their residual comes after
+        coeffs, scale = pixel_coefficients(shared.basis, images, mask)
+        coeffs, scale = share_evidence(coeffs, scale, images.shape[1:3], shared.params.neighbours)
+        if crop is not None:
+            images, mask, coeffs, scale = _cropped(crop, images, mask, coeffs, scale)
+        error = pixel_error(shared.basis, shared.cells, images, coeffs, scale, mask)
+    else:
+        if crop is not None:
+            r0, r1, c0, c1 = crop
+            images, mask = images[:, r0:r1, c0:c1], None if mask is None else mask[r0:r1, c0:c1]
+        coeffs, scale, error = pixel_fit(shared.basis, shared.cells, images, mask)
     if not shared.params.sharp_window:
         return coeffs, scale, error, no_sharp_pixels(0)
     sharp, refined = refine_sharp(shared.basis, shared.cells, shared.texels, images, coeffs, scale,

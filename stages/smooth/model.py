@@ -30,14 +30,14 @@ image side parallelises by tiles: :func:`image_gram` of disjoint tiles add up, a
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from stages.errors import InputError, check_array
 from stages.latlong import check_latlong_shape
-from stages.smooth._half import to_half
+from stages.smooth._half import from_half, to_half
 from stages.smooth.grid import CellGrid, cell_grid, cell_integrals
 from stages.smooth.params import SmoothParams
 from stages.threads import blas_on_all_cores
@@ -46,6 +46,13 @@ if TYPE_CHECKING:
     from stages.smooth.sharp import SharpPixels  # noqa: F401 (annotation only: sharp imports this module)
 
 _PIXEL_CHUNK = 8192  # pixels per matrix product (bounds the float64 temporaries)
+#: Bytes of one channel's float32 values in a chunk: 8192 pixels up to 256 frames, 1198 at
+#: 1750 (issue 17: a sample of thousands of frames is not copied whole per channel).
+_CHUNK_BYTES = 8 * 2 ** 20
+_MIN_CHUNK = 256
+#: Bound on ``max |G32 - G64| / max |G64|`` of :func:`image_gram`'s float32 chunk products
+#: against the float64 Gram (float32's 6e-8 grown by the sums over a chunk's pixels).
+GRAM_RTOL = 1e-5
 
 
 @dataclass(frozen=True)
@@ -139,11 +146,13 @@ def _pixel_index(shape: tuple[int, int], mask: np.ndarray | None) -> np.ndarray 
     return np.flatnonzero(m)
 
 
-def _chunks(n_pixels: int, index: np.ndarray | None):
-    """Yield selections (slices, or index arrays of the mask) of at most _PIXEL_CHUNK pixels."""
+def _chunks(n_pixels: int, index: np.ndarray | None, n_frames: int):
+    """Yield selections (slices, or index arrays of the mask) of at most _PIXEL_CHUNK pixels,
+    fewer when one channel of ``n_frames`` frames would pass :data:`_CHUNK_BYTES` in float32."""
     total = n_pixels if index is None else len(index)
-    for p0 in range(0, total, _PIXEL_CHUNK):
-        p1 = min(p0 + _PIXEL_CHUNK, total)
+    step = max(_MIN_CHUNK, min(_PIXEL_CHUNK, _CHUNK_BYTES // (4 * max(n_frames, 1))))
+    for p0 in range(0, total, step):
+        p1 = min(p0 + step, total)
         yield slice(p0, p1) if index is None else index[p0:p1]
 
 
@@ -181,7 +190,10 @@ def image_gram(images: np.ndarray, mask: np.ndarray | None = None,
 
     Returns
     -------
-    (3, n, N) float64 (n = N without ``rows``), accumulated in float64 by chunks of pixels.
+    (3, n, N) float64 (n = N without ``rows``), the chunks of pixels (:func:`_chunks`)
+    summed in float64. Each chunk's product is in the images' precision: float32 images
+    (the training stack's) take SGEMM, half DGEMM's time, within :data:`GRAM_RTOL` of the
+    float64 Gram (issue 22: 2e-7 measured, lambda unchanged); float64 images a float64 product.
     Grams of disjoint tiles add up to the Gram of their union.
     """
     arr = _check_images(images)
@@ -192,10 +204,9 @@ def image_gram(images: np.ndarray, mask: np.ndarray | None = None,
         raise InputError(f"rows: frame indices must lie in 0..{n - 1}")
     flat = arr.reshape(n, h * w, 3)
     gram = np.zeros((3, n if picked is None else len(picked), n))
-    for sel in _chunks(h * w, index):
+    for sel in _chunks(h * w, index, n):
         for c, block in enumerate(_channel_blocks(flat, sel, "images")):
-            b64 = block.astype(np.float64, copy=False)
-            gram[c] += (b64 if picked is None else b64[picked]) @ b64.T
+            gram[c] += (block if picked is None else block[picked]) @ block.T
     return gram
 
 
@@ -373,14 +384,29 @@ def _cv_curve(aq, evals, f, gram, lambdas, folds, progress) -> dict:
 
 class _Metric:
     """The light metric ``S = mean(f^2 a a') + rho I`` over the weighted rows of every
-    channel (``rho = ridge tr(S0) / m``), applied as ``S^1/2 X`` and ``S^-1/2 X``
-    from the thin SVD of the stacked weighted rows (never an m x m eigen-decomposition)."""
+    channel (``rho = ridge tr(S0) / m``), applied as ``S^1/2 X`` and ``S^-1/2 X``.
+
+    Its eigenbasis comes from the smaller side of the stacked weighted rows (3N, m): the
+    thin SVD of the rows while they are fewer than the cells, else the eigen-decomposition
+    of their m x m Gram summed channel by channel (the rows are never stacked: issue 17's
+    memory at thousands of frames; the eigenvalues below ``eps`` of the largest, which
+    the Gram cannot resolve, are far under the ridge ``rho`` that replaces them)."""
 
     def __init__(self, A: np.ndarray, f: np.ndarray, ridge: float):
-        rows = np.concatenate([A[c] * f[:, None] for c in range(3)])  # (3N, m)
-        _, sigma, self.vt = np.linalg.svd(rows, full_matrices=False)
-        d = sigma ** 2 / max(3 * int(np.count_nonzero(f)), 1)
-        self.rho = ridge * max(float(d.sum()) / A.shape[2], np.finfo(float).tiny)
+        n, m = A.shape[1], A.shape[2]
+        if 3 * n <= m:
+            rows = np.concatenate([A[c] * f[:, None] for c in range(3)])  # (3N, m)
+            _, sigma, self.vt = np.linalg.svd(rows, full_matrices=False)
+            s2 = sigma ** 2
+        else:
+            gram = np.zeros((m, m))
+            for c in range(3):
+                fa = A[c] * f[:, None]
+                gram += fa.T @ fa
+            s2, v = np.linalg.eigh(gram)
+            s2, self.vt = np.maximum(s2, 0.0), np.ascontiguousarray(v.T)
+        d = s2 / max(3 * int(np.count_nonzero(f)), 1)
+        self.rho = ridge * max(float(d.sum()) / m, np.finfo(float).tiny)
         self.d = d
 
     def _apply(self, X: np.ndarray, power: float) -> np.ndarray:
@@ -397,23 +423,31 @@ class _Metric:
         return self._apply(X, -0.5)
 
 
-def _gram_root(gram: np.ndarray) -> np.ndarray:
-    """(N, N) L with ``L L' = gram`` (a symmetric PSD Gram)."""
-    g, E = np.linalg.eigh(gram)
-    return E * np.sqrt(np.maximum(g, 0.0))
+def _principal(W: np.ndarray, gram: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """Top r eigenvectors (m, r) of ``M = sum_c W_c G_c W_c'`` and its eigenvalues (m,),
+    descending: the left singular vectors and squared singular values of
+    ``[W_c G_c^1/2]_c`` without any N x N root or (m, 3N) stack (issue 17's memory).
 
-
-def _principal(Y: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
-    """Top r left singular vectors of Y (m, k) and the squared singular values (all)."""
-    U, sigma, _ = np.linalg.svd(Y, full_matrices=r > min(Y.shape))
-    U = U[:, :r]
-    U *= np.where(U[np.abs(U).argmax(axis=0), np.arange(r)] < 0, -1.0, 1.0)  # deterministic signs
-    return U, sigma ** 2
+    Parameters
+    ----------
+    W : (3, m, N) float64, ``S^1/2 K_c``.
+    gram : (3, N, N) float64 image Grams G_c.
+    r : components kept (<= m).
+    """
+    m = W.shape[1]
+    M = np.zeros((m, m))
+    for c in range(3):
+        M += (W[c] @ gram[c]) @ W[c].T
+    energies, U = np.linalg.eigh((M + M.T) / 2.0)
+    energies, U = np.maximum(energies[::-1], 0.0), U[:, ::-1][:, :r]
+    U = U * np.where(U[np.abs(U).argmax(axis=0), np.arange(r)] < 0, -1.0, 1.0)  # deterministic signs
+    return np.ascontiguousarray(U), energies
 
 
 @blas_on_all_cores()  # one big factorisation, run alone (stages.threads)
 def fit_basis(cells: np.ndarray, gram: np.ndarray, params: SmoothParams, *, grid: CellGrid,
               groups: np.ndarray | None = None, cv_gram: np.ndarray | None = None,
+              previous: SmoothBasis | None = None,
               progress: Callable[[str], None] | None = None) -> SmoothBasis:
     """The shared part of the smooth fit: frame weights, lambda, transport operator, basis.
 
@@ -430,6 +464,9 @@ def fit_basis(cells: np.ndarray, gram: np.ndarray, params: SmoothParams, *, grid
         blocks in frame order. Unused when ``params.lam`` is set.
     cv_gram : (3, N, N) float64, optional, the Grams that score the cross-validation
         (default ``gram``): e.g. those of the pixels the smooth model is meant for.
+    previous : SmoothBasis, optional, fitted before on these same ``cells``, ``gram`` and
+        ``params`` (another ``cv_gram``): when the cross-validation picks its lambda again,
+        it is returned with the new curve instead of fitting the same basis twice.
     progress : callable(str), optional, receives one line per lambda tried.
 
     Returns
@@ -440,11 +477,11 @@ def fit_basis(cells: np.ndarray, gram: np.ndarray, params: SmoothParams, *, grid
         raise InputError(f"params: expected SmoothParams, got {type(params).__name__}")
     if not isinstance(grid, CellGrid):
         raise InputError(f"grid: expected a CellGrid, got {type(grid).__name__}")
-    cells = check_array("cells", cells, ndim=3, last=3, finite=True).astype(np.float64)
+    cells = check_array("cells", cells, ndim=3, last=3, finite=True).astype(np.float64, copy=False)
     n, m = cells.shape[:2]
     if m != grid.n_cells:
         raise InputError(f"cells: expected {grid.n_cells} cells of the grid, got shape {cells.shape}")
-    gram = check_array("gram", gram, ndim=3, finite=True).astype(np.float64)
+    gram = check_array("gram", gram, ndim=3, finite=True).astype(np.float64, copy=False)
     if gram.shape != (3, n, n):
         raise InputError(f"gram: expected (3, {n}, {n}) to match cells' {n} frames, got {gram.shape}")
     f = frame_weights(gram, params.frame_weighting)
@@ -461,6 +498,9 @@ def fit_basis(cells: np.ndarray, gram: np.ndarray, params: SmoothParams, *, grid
         _progress(progress, f"smooth fit: chose lambda {lam:g}")
     else:
         lam, curve = float(params.lam), {}
+    if previous is not None and previous.lam == lam:
+        _progress(progress, f"smooth fit: lambda {lam:g} again: the basis is the one fitted")
+        return replace(previous, cv_curve=curve)
     metric = _Metric(A, f, params.ridge)
     cells_scaled = _scaled(Q, evals)                                # each cell's functional
     W = np.empty((3, m, n))
@@ -469,7 +509,7 @@ def fit_basis(cells: np.ndarray, gram: np.ndarray, params: SmoothParams, *, grid
         K = solver.operator(lam, Q[:, 0], None if solver.black else solver.project(cells_scaled))
         W[c] = metric.half(K)                                       # S^1/2 K_c
     r = min(params.rank, m)
-    U, energies = _principal(np.concatenate([W[c] @ _gram_root(gram[c]) for c in range(3)], axis=1), r)
+    U, energies = _principal(W, gram, r)
     total = float(energies.sum())
     share = np.zeros(r)
     share[:min(r, len(energies))] = energies[:r] / total if total > 0 else 0.0
@@ -494,25 +534,105 @@ def pixel_coefficients(basis: SmoothBasis, images: np.ndarray, mask: np.ndarray 
         result is stored to float16's 5e-4 anyway) divided by the scale.
     scale : (h * w,) float32, per pixel ``max |C|`` (0 for masked or black pixels).
     """
+    coeffs, scale, _ = _coefficients(basis, None, images, mask)
+    return coeffs, scale
+
+
+def pixel_fit(basis: SmoothBasis, cells: np.ndarray, images: np.ndarray,
+              mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`pixel_coefficients` and each pixel's training residual in one pass (issue 22).
+
+    One float32 product per chunk and channel, ``[projector_c; L_c'] @ B_c`` with
+    ``L_c = A_c V`` (N, r), gives the coefficients and ``L_c' b``; the residual of the
+    stored (float16) coefficients c then comes from the Grams alone,
+    ``||L_c c - b||^2 = c' (L_c' L_c) c - 2 c . (L_c' b) + b . b`` (float64), without
+    materialising the (N, P) prediction (:func:`residual_energy`).
+
+    Parameters
+    ----------
+    basis : SmoothBasis
+    cells : (N, n_cells, 3) float64 cell integrals of the training lights.
+    images : (N, h, w, 3) float, the tile.
+    mask : (h, w) bool, optional.
+
+    Returns
+    -------
+    coeffs, scale : as :func:`pixel_coefficients`.
+    error : (h, w) float32 relative training residual ``||A_c V C_c - b_c|| / ||b||`` over
+        frames and channels, unweighted and without the render's clipping at 0 (0 for
+        black or masked pixels; :func:`stages.smooth.diagnostics.pixel_error`).
+    """
+    cells = check_array("cells", cells, ndim=3, last=3)
+    coeffs, scale, error = _coefficients(basis, cells, images, mask)
+    return coeffs, scale, error
+
+
+def basis_lights(basis: SmoothBasis, cells: np.ndarray) -> np.ndarray:
+    """(3, N, r) float64 ``L_c = A_c V``: the training lights' coordinates on the basis."""
+    v = basis.basis.astype(np.float64)
+    return np.stack([cells[:, :, c] @ v for c in range(3)])
+
+
+def residual_energy(c: np.ndarray, lb: np.ndarray, bb: np.ndarray, lgram: np.ndarray) -> np.ndarray:
+    """(k,) float64 ``||L c - b||^2`` of k pixels of one channel from Grams alone.
+
+    Parameters
+    ----------
+    c : (k, r) coefficients (as stored: decoded float16).
+    lb : (k, r) ``L' b`` of each pixel's observations b.
+    bb : (k,) ``b . b``.
+    lgram : (r, r) float64 ``L' L``.
+
+    Clipped at 0 (the float32 ``L' b`` cancels against ``b . b`` for a near-exact pixel).
+    """
+    c64 = c.astype(np.float64)
+    quad = np.einsum("kr,kr->k", c64 @ lgram, c64)
+    return np.maximum(quad - 2.0 * np.einsum("kr,kr->k", c64, lb) + bb, 0.0)
+
+
+def _coefficients(basis, cells, images, mask):
+    """The loop of :func:`pixel_coefficients` (``cells`` None) and :func:`pixel_fit`."""
     if not isinstance(basis, SmoothBasis):
         raise InputError(f"basis: expected a SmoothBasis, got {type(basis).__name__}")
     arr = _check_images(images)
     n, h, w, _ = arr.shape
     if n != basis.projector.shape[2]:
         raise InputError(f"images: the basis was fitted on {basis.projector.shape[2]} frames, got {n}")
+    if cells is not None and cells.shape[0] != n:
+        raise InputError(f"cells: expected {n} frames to match images, got shape {cells.shape}")
     index = _pixel_index((h, w), mask)
     flat = arr.reshape(n, h * w, 3)
     r = basis.rank
     coeffs = np.zeros((h * w, 3, r), dtype=np.float16)
     scale = np.zeros(h * w, dtype=np.float32)
-    projector = basis.projector.astype(np.float32)
-    for sel in _chunks(h * w, index):
+    error = None if cells is None else np.zeros(h * w)
+    operator = basis.projector.astype(np.float32)                        # (3, r, N)
+    if cells is not None:
+        lights = basis_lights(basis, cells)                               # (3, N, r)
+        lgrams = np.einsum("cnr,cns->crs", lights, lights)
+        operator = np.concatenate([operator, lights.transpose(0, 2, 1).astype(np.float32)], axis=1)
+    for sel in _chunks(h * w, index, n):
         blocks = _channel_blocks(flat, sel, "images")
-        C = np.empty((blocks[0].shape[1], 3, r), dtype=np.float32)
+        k = blocks[0].shape[1]
+        C = np.empty((k, 3, r), dtype=np.float32)
+        lb = None if cells is None else np.empty((k, 3, r), dtype=np.float32)
         for c, block in enumerate(blocks):
-            C[:, c, :] = (projector[c] @ block.astype(np.float32, copy=False)).T
+            product = (operator[c] @ block.astype(np.float32, copy=False)).T  # (k, r or 2r)
+            C[:, c, :] = product[:, :r]
+            if cells is not None:
+                lb[:, c, :] = product[:, r:]
         top = np.abs(C).max(axis=(1, 2))
         C /= np.where(top > 0, top, 1.0)[:, None, None]
         coeffs[sel] = to_half(C)
         scale[sel] = top
-    return coeffs, scale
+        if cells is not None:
+            stored = from_half(coeffs[sel], top[:, None, None])          # (k, 3, r) float32
+            resid = np.zeros(k)
+            ref = np.zeros(k)
+            for c, block in enumerate(blocks):
+                bb = np.einsum("nk,nk->k", block, block, dtype=np.float64)
+                resid += residual_energy(stored[:, c], lb[:, c], bb, lgrams[c])
+                ref += bb
+            lit = ref > 0
+            error[sel] = np.where(lit, np.sqrt(resid / np.where(lit, ref, 1.0)), 0.0)
+    return coeffs, scale, None if error is None else error.reshape(h, w).astype(np.float32)
