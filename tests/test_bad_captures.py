@@ -33,6 +33,22 @@ def _bracket(folder, stem, *, time_utc="2026-06-01T12:40:00+00:00", **extra):
     return _sidecar(folder / f"{stem}.bracket.json", _frames(stem), time_utc=time_utc, **extra)
 
 
+def _run_to_hdr(tmp_path, cfg, bad: dict):
+    """``relume run --to hdr`` and ``relume status --all-failures`` of the site: both exit 0,
+    every bad file's failure names it and says what it must; ``(run, status, the paths of
+    the captures hdr did)``."""
+    run = _relume("run", str(cfg), "--to", "hdr", "--no-progress")
+    status = _relume("status", str(cfg), "--all-failures")
+    assert run.returncode == 0 and status.returncode == 0, run.stderr[-3000:]
+    lines = status.stdout.splitlines()
+    for path, says in bad.items():
+        told = [ln for ln in lines if str(path) in ln]
+        assert told and any(says in ln for ln in told), (path, says, told)
+    with Catalog.open(tmp_path / "work" / "catalog.sqlite") as cat:
+        done = {cat.capture(k).path for k, r in cat.stage_records("hdr").items() if r.status == "done"}
+    return run, status, done
+
+
 def test_bad_captures_are_named_and_good_ones_kept(tmp_path):
     sky, city = tmp_path / "inbox" / "sky", tmp_path / "inbox" / "city"
     for d in (sky, city):
@@ -69,16 +85,9 @@ def test_bad_captures_are_named_and_good_ones_kept(tmp_path):
         os.utime(p, (OLD, OLD))
 
     cfg = _site(tmp_path)
-    run = _relume("run", str(cfg), "--to", "hdr", "--no-progress")
-    status = _relume("status", str(cfg), "--all-failures")
-    assert run.returncode == 0 and status.returncode == 0, run.stderr[-3000:]
+    run, status, done = _run_to_hdr(tmp_path, cfg, bad)
     assert "Traceback" not in run.stderr + run.stdout + status.stdout
-    lines = status.stdout.splitlines()
-    for path, says in bad.items():
-        told = [ln for ln in lines if str(path) in ln]
-        assert told and any(says in ln for ln in told), (path, says, told)
     with Catalog.open(tmp_path / "work" / "catalog.sqlite") as cat:
-        done = {cat.capture(k).path for k, r in cat.stage_records("hdr").items() if r.status == "done"}
         ingest = {cat.capture(k).path: r for k, r in cat.stage_records("ingest").items()}
     assert {str(p) for p in good.values()} - {str(good["br"])} <= done
     # one capture per camera and time: of the two brackets in one second, one is kept, the
@@ -122,15 +131,7 @@ def test_text_that_is_not_utf8_is_named_and_stops_nothing(tmp_path):
         os.utime(p, (OLD, OLD))
 
     cfg = _site(tmp_path)
-    run = _relume("run", str(cfg), "--to", "hdr", "--no-progress")
-    status = _relume("status", str(cfg), "--all-failures")
-    assert run.returncode == 0 and status.returncode == 0, run.stderr[-3000:]
+    run, status, done = _run_to_hdr(tmp_path, cfg, bad)
     for out in (run.stderr, status.stdout, *(p.read_text() for p in (tmp_path / "work" / "logs").iterdir())):
         assert "Traceback" not in out and "Logging error" not in out and "UnicodeDecodeError" not in out
-    lines = status.stdout.splitlines()
-    for path, says in bad.items():
-        told = [ln for ln in lines if str(path) in ln]
-        assert told and any(says in ln for ln in told), (path, says, told)
-    with Catalog.open(tmp_path / "work" / "catalog.sqlite") as cat:
-        done = {cat.capture(k).path for k, r in cat.stage_records("hdr").items() if r.status == "done"}
     assert {str(p) for p in good} <= done
