@@ -137,24 +137,27 @@ def run(ctx: RunContext) -> StageSummary:
 
 
 
-def _read_same_size(files: list[tuple[str, str]], what: str, read: Callable[[str], Any]) -> list:
-    """``read(path)`` of each ``(key, path)``: artefacts whose ``radiance`` all have the first
-    one's size."""
-    artefacts = [read(path) for _, path in files]
-    first = artefacts[0].radiance.shape
-    for (key, path), a in zip(files, artefacts):
-        if a.radiance.shape != first:
-            raise InputError(f"{what} of {key} ({path}) is {a.radiance.shape[1]}x{a.radiance.shape[0]}, "
-                             f"the first one ({files[0][0]}) {first[1]}x{first[0]}; every frame of a "
-                             "fit needs the same size")
-    return artefacts
+def _same_size(files: list[tuple[str, str]], what: str,
+               read: Callable[[str], Any]) -> Iterator[np.ndarray]:
+    """The ``radiance`` of ``read(path)`` for each ``(key, path)``, one at a time, each of the
+    first one's size (InputError naming the file otherwise)."""
+    first = None
+    for key, path in files:
+        radiance = read(path).radiance
+        if first is None:
+            first = (radiance.shape, key)
+        if radiance.shape != first[0]:
+            raise InputError(f"{what} of {key} ({path}) is {radiance.shape[1]}x{radiance.shape[0]}, "
+                             f"the first one ({first[1]}) {first[0][1]}x{first[0][0]}; every frame "
+                             "of a fit needs the same size")
+        yield radiance
 
 
 def sky_radiance(ctx: RunContext, pairs: list[tuple[str, str]]) -> np.ndarray:
     """(N, h, 2h, 3) float32 radiance of the pairs' filled sky maps (all of one size)."""
     fills = upstream(ctx, "fill")
-    skies = _read_same_size([(s, fills[s].output_path) for s, _ in pairs], "sky map", read_sky_map)
-    return np.stack([sky.radiance for sky in skies])
+    return np.stack(list(_same_size([(s, fills[s].output_path) for s, _ in pairs], "sky map",
+                                    read_sky_map)))
 
 
 def pair_frames(ctx: RunContext, pairs: list[tuple[str, str]]
@@ -162,20 +165,9 @@ def pair_frames(ctx: RunContext, pairs: list[tuple[str, str]]
     """Each pair's (h, 2h, 3) float32 filled sky map and (H, W, 3) float32 city frame, read one
     pair at a time (a campaign's pairs do not fit in memory), all of the first one's sizes."""
     fills, hdrs = upstream(ctx, "fill"), upstream(ctx, "hdr")
-    first = None
-    for sky, city in pairs:
-        maps = read_sky_map(fills[sky].output_path).radiance
-        frame = read_hdr_frame(hdrs[city].output_path).radiance
-        if first is None:
-            first = (maps.shape, frame.shape, (sky, city))
-        for what, key, path, got, want in (
-                ("sky map", sky, fills[sky].output_path, maps.shape, first[0]),
-                ("city image", city, hdrs[city].output_path, frame.shape, first[1])):
-            if got != want:
-                raise InputError(f"{what} of {key} ({path}) is {got[1]}x{got[0]}, the first pair's "
-                                 f"({first[2]}) {want[1]}x{want[0]}; every frame of a fit needs the "
-                                 "same size")
-        yield maps, frame
+    return zip(_same_size([(s, fills[s].output_path) for s, _ in pairs], "sky map", read_sky_map),
+               _same_size([(c, hdrs[c].output_path) for _, c in pairs], "city image",
+                          read_hdr_frame))
 
 
 def overfit_warning(values: dict) -> str | None:

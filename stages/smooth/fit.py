@@ -243,8 +243,7 @@ def fit_pixels(shared: SharedFit, images: np.ndarray, mask: np.ndarray | None = 
         error = pixel_error(shared.basis, shared.cells, images, coeffs, scale, mask)
     else:
         if crop is not None:
-            r0, r1, c0, c1 = crop
-            images, mask = images[:, r0:r1, c0:c1], None if mask is None else mask[r0:r1, c0:c1]
+            images, mask = _window_crop(crop, images, mask)
         coeffs, scale, error = pixel_fit(shared.basis, shared.cells, images, mask)
     if not shared.params.sharp_window:
         return coeffs, scale, error, no_sharp_pixels(0)
@@ -261,8 +260,13 @@ def _cropped(crop, images, mask, coeffs, scale):
     keep = (np.arange(h)[:, None] >= r0) & (np.arange(h)[:, None] < r1) \
         & (np.arange(w)[None, :] >= c0) & (np.arange(w)[None, :] < c1)
     flat = keep.ravel()
-    return (images[:, r0:r1, c0:c1], None if mask is None else mask[r0:r1, c0:c1],
-            coeffs[flat], scale[flat])
+    return (*_window_crop(crop, images, mask), coeffs[flat], scale[flat])
+
+
+def _window_crop(crop, images, mask):
+    """The tile ``crop`` = (row0, row1, col0, col1) of a window's images and mask."""
+    r0, r1, c0, c1 = crop
+    return images[:, r0:r1, c0:c1], None if mask is None else mask[r0:r1, c0:c1]
 
 
 def fit_smooth(lights: np.ndarray, images: np.ndarray, params: SmoothParams, *,
