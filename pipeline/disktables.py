@@ -12,6 +12,13 @@ without touching every page of it for every frame, so it is written in two steps
 frames in slot order into a spill file, then moved into place a block of rows at a time
 (both with plain reads and writes, never through a map). Mapped tables pickle as their
 path (a Dask worker opens the file itself: nothing large travels).
+
+The pages a process touches through a map stay in its resident set until it unmaps them,
+and a fit touches a table whole when it derives another from it (the texel luminance
+from the texel powers) or gathers windows of it tile after tile: :func:`release_resident`
+drops them from the process's resident set (they stay in the page cache, so the next
+touch maps them again without reading the disk); the orchestration calls it after each
+pass and each block of tiles, so a fit's resident memory does not grow with its frames.
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ from __future__ import annotations
 import mmap
 import os
 import shutil
+import weakref
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -26,8 +34,13 @@ import numpy as np
 
 from stages.tables import TableSpace, check_slots, counted, table_shape
 
-#: Bytes moved per step of the out-of-place transposition.
+#: Bytes moved per step of the out-of-place transposition (and written between two
+#: releases of the resident pages while a table is derived row by row).
 MOVE_BYTES = 64 * 2 ** 20
+
+
+#: Every whole table this process has mapped, by id (views share their mapping).
+_MAPPED: "weakref.WeakValueDictionary[int, MappedTable]" = weakref.WeakValueDictionary()
 
 
 class MappedTable(np.memmap):
@@ -53,7 +66,26 @@ def open_table(path: str | os.PathLike) -> np.ndarray:
         raise ValueError(f"{path}: a Fortran-ordered table; tables are C-ordered")
     if int(np.prod(shape)) == 0:
         return np.empty(shape, dtype)
-    return MappedTable(path, dtype=dtype, mode="r", offset=offset, shape=shape)
+    table = MappedTable(path, dtype=dtype, mode="r", offset=offset, shape=shape)
+    _MAPPED[id(table)] = table
+    return table
+
+
+def release_resident() -> int:
+    """Drop this process's resident pages of every mapped table (``MADV_DONTNEED`` on a
+    read-only file map: the data stay in the page cache and every array stays valid).
+
+    Returns
+    -------
+    The number of maps released.
+    """
+    count = 0
+    for table in list(_MAPPED.values()):
+        mapping = getattr(table, "_mmap", None)
+        if isinstance(mapping, mmap.mmap) and not mapping.closed:
+            mapping.madvise(mmap.MADV_DONTNEED)
+            count += 1
+    return count
 
 
 def _header(fh, shape: tuple[int, ...], dtype: np.dtype) -> int:
@@ -100,10 +132,15 @@ class DiskTables(TableSpace):
         dtype = np.dtype(dtype)
         shape = tuple(int(s) for s in shape)
         path = self.folder / f"{name}.npy"
+        written = 0
         with open(path, "wb") as fh:
             _header(fh, shape, dtype)
             for row in counted(rows, shape[0], shape[1:], name):
                 fh.write(np.ascontiguousarray(row, dtype).data)
+                written += row.nbytes
+                if written >= MOVE_BYTES:   # rows derived from a mapped table touch it whole
+                    release_resident()
+                    written = 0
         return open_table(path)
 
 

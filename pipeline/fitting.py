@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.disktables import DiskTables
+from pipeline.disktables import DiskTables, release_resident
 from pipeline.distributed import map_tasks, uses_cluster, warm_workers
 from pipeline.fieldstore import FieldStore, TileKey, load_field, new_meta
 from pipeline.gramcache import GRAM_FILE, assemble_gram, frame_ids, load_gram, plan_gram, save_gram
@@ -256,7 +256,7 @@ def _fit(run, stack, train, held, model, params, store, configured, auto, groups
     log.info("fit: %s model, %d training and %d held-out frames, city %dx%d, sky maps %dx%d, "
              "%d blocks of tiles", model.name, len(train), len(held), width, height,
              2 * map_height, map_height, len(blocks))
-    mask, clipped = _mask_pass(run, stack, train, blocks, configured, auto)
+    mask, clipped, energy = _mask_pass(run, stack, train, blocks, configured, auto)
     if clipped:
         log.warning("fit: %d city pixels are clipped in at least one training frame; they are "
                     "not fitted", clipped)
@@ -266,31 +266,39 @@ def _fit(run, stack, train, held, model, params, store, configured, auto, groups
         tables = model.sky_tables(params, stack.iter_sky(train), len(train),
                                   _with_sun_share(stack.iter_sky(held), shares), len(held),
                                   map_height, groups, space)
-        return _fit_tables(run, stack, train, held, blocks, mask, clipped, model, params, store,
-                           tables, groups, init_store, shares)
+        release_resident()  # building them touched every page: the tiles touch a few
+        return _fit_tables(run, stack, train, held, blocks, mask, clipped, energy, model, params,
+                           store, tables, groups, init_store, shares)
     finally:
         space.remove()
 
 
-def _fit_tables(run, stack, train, held, blocks, mask, clipped, model, params, store, tables,
-                groups, init_store, shares) -> FitResult:
-    height, width, map_height, _ = stack.shape
+def _fit_tables(run, stack, train, held, blocks, mask, clipped, energy, model, params, store,
+                tables, groups, init_store, shares) -> FitResult:
     shared = model.resume(params, tables, store)
     reused = 0
     if shared is not None:
         log.info("%s: shared part found, resuming the tiles", store.path)
     else:
-        image_sum, sample, reused = (_image_pass(run, stack, train, blocks, mask, model, params)
-                                     if model.needs_image_pass(params) else (None, None, 0))
-        init = None
-        if init_store is not None:
-            init = _load_init(init_store, height, width, map_height)
-        shared = model.shared(params, tables, image_sum, sample, groups,
-                              lambda message: log.info("%s", message), init=init)
+        shared, reused = _shared_part(run, stack, train, blocks, mask, energy, model, params,
+                                      tables, groups, init_store)
         model.save_shared(store, shared)
     result = _tile_pass(run, stack, train, held, blocks, mask, clipped, model, shared, tables,
                         store, np.asarray(shares))
     return dataclasses.replace(result, reused_gram_frames=reused)
+
+
+def _shared_part(run, stack, train, blocks, mask, energy, model, params, tables, groups,
+                 init_store):
+    """The model's shared part, and how many frames' Gram rows were kept (the image Gram,
+    600 MB at 5,000 frames, is let go before the tiles)."""
+    height, width, map_height, _ = stack.shape
+    image_sum, sample, reused = (_image_pass(run, stack, train, blocks, mask, energy, model, params)
+                                 if model.needs_image_pass(params) else (None, None, 0))
+    init = None if init_store is None else _load_init(init_store, height, width, map_height)
+    shared = model.shared(params, tables, image_sum, sample, groups,
+                          lambda message: log.info("%s", message), init=init)
+    return shared, reused
 
 
 def _with_sun_share(maps: Iterator[np.ndarray], shares: list[float]) -> Iterator[np.ndarray]:
@@ -319,9 +327,12 @@ def _load_init(init_store, height: int, width: int, map_height: int):
 
 # --------------------------------------------------------------------------- passes
 
-def _mask_pass(run, stack, train, blocks, configured, auto) -> tuple[np.ndarray, int]:
+def _mask_pass(run, stack, train, blocks, configured, auto) -> tuple[np.ndarray, int, np.ndarray]:
+    """The fitted pixels, how many were left out as clipped, and (H, W) float64 each fitted
+    pixel's sum of squared training values (0 elsewhere)."""
     height, width = stack.shape[:2]
     mask = np.zeros((height, width), bool)
+    energy = np.zeros((height, width))
     clipped_total = 0
 
     def args(block: Block):
@@ -331,11 +342,11 @@ def _mask_pass(run, stack, train, blocks, configured, auto) -> tuple[np.ndarray,
     def handle(block: Block, result) -> None:
         nonlocal clipped_total
         r0, r1, c0, c1 = block.bounds
-        mask[r0:r1, c0:c1], clipped = result
+        mask[r0:r1, c0:c1], clipped, energy[r0:r1, c0:c1] = result
         clipped_total += clipped
 
     run.map(blocks, _mask_task, (stack.path, train, auto), args, handle, "fit: mask")
-    return mask, clipped_total
+    return mask, clipped_total, energy
 
 
 def _mask_task(common, bounds, configured):
@@ -344,10 +355,14 @@ def _mask_task(common, bounds, configured):
     obs, clipped = _open_stack(stack_path).read_city(train, (r0, r1), (c0, c1))
     base = np.ones((r1 - r0, c1 - c0), bool) if configured is None else configured
     mask = fit_mask(obs, clipped, configured, auto)
-    return mask, int((base & clipped.any(axis=0)).sum())
+    energy = np.zeros(mask.shape)
+    for frame in obs:                       # float64 sums without a float64 copy of the block
+        energy += np.einsum("hwc,hwc->hw", frame, frame, dtype=np.float64)
+    energy = np.where(mask, np.nan_to_num(energy, nan=0.0, posinf=0.0), 0.0)
+    return mask, int((base & clipped.any(axis=0)).sum()), energy
 
 
-def _image_pass(run, stack, train, blocks, mask, model, params):
+def _image_pass(run, stack, train, blocks, mask, energy, model, params):
     """The image Gram (only the rows of frames the kept Gram lacks are computed, see
     :mod:`pipeline.gramcache`) and the pixel sample, from one pass over the blocks."""
     height, width = stack.shape[:2]
@@ -355,14 +370,19 @@ def _image_pass(run, stack, train, blocks, mask, model, params):
     sample = np.empty((len(train), 1, len(index), 3), np.float32)
     frames = frame_ids(stack.keys, stack.digests, train)
     kept = load_gram(stack.path, (height, width))
-    plan = plan_gram(kept, frames)
+    plan = plan_gram(kept, frames, mask, model.image_weights(params, mask, energy, len(train)))
     sums = _OrderedSum(blocks, {}, _add_partials)
-    changed = 0 if plan.previous_mask is None else int((plan.previous_mask != mask).sum())
+    changed = 0 if plan.change is None else int(np.count_nonzero(plan.change))
+    summed = int(np.count_nonzero(plan.weights))
+    if summed < int(mask.sum()):
+        log.info("fit: image Gram over a weighted sample of %d of the %d fitted pixels (%d^2 frames "
+                 "x pixels above the budget)", summed, int(mask.sum()), len(train))
 
     def args(block: Block):
         r0, r1, c0, c1 = block.bounds
-        before = None if plan.previous_mask is None else plan.previous_mask[r0:r1, c0:c1]
-        return (block.bounds, mask[r0:r1, c0:c1], before, _local_index(index, width, block.bounds))
+        change = None if plan.change is None else plan.change[r0:r1, c0:c1]
+        return (block.bounds, plan.weights[r0:r1, c0:c1], change,
+                _local_index(index, width, block.bounds))
 
     def handle(block: Block, result) -> None:
         partials, where, values = result
@@ -370,19 +390,24 @@ def _image_pass(run, stack, train, blocks, mask, model, params):
         sample[:, 0, where] = values
 
     log.info("fit: image pass over %d frames: Gram rows of %d kept from %s, %d computed; "
-             "%d pixels changed mask since", len(train), len(plan.kept),
+             "%d pixels changed weight since", len(train), len(plan.kept),
              stack.path / GRAM_FILE, len(plan.new), changed)
     run.map(blocks, _image_task, (stack.path, train, model, params, plan.kept, plan.new), args,
             handle, "fit: image pass")
     gram = assemble_gram(kept, plan, len(train), sums.total.get("new"), sums.total.get("correction"))
-    save_gram(stack.path, frames, mask, gram)
+    save_gram(stack.path, frames, mask, plan.weights, gram)
     return gram, sample, len(plan.kept)
 
 
-def _add_partials(a: dict, b: dict) -> dict:
-    """Two blocks' image partials by name added (a block without one adds nothing to it)."""
-    return {name: a[name] + b[name] if name in a and name in b else a.get(name, b.get(name))
-            for name in {**a, **b}}
+def _add_partials(total: dict, partial: dict) -> dict:
+    """A block's image partials added by name into the running float64 total, in place (a
+    block without one adds nothing to it)."""
+    for name, value in partial.items():
+        if name in total:
+            total[name] += value
+        else:
+            total[name] = value.astype(np.float64)
+    return total
 
 
 class _OrderedSum:
@@ -420,19 +445,17 @@ def _local_index(index: np.ndarray, width: int, bounds) -> tuple[np.ndarray, np.
     return inside, rows[inside] - r0, cols[inside] - c0
 
 
-def _image_task(common, bounds, mask, before, local):
+def _image_task(common, bounds, weights, change, local):
     """A block's Gram rows of the new frames, the kept frames' Gram of the pixels whose
-    mask changed (joined minus left), and its sampled pixels' values."""
+    weight changed (times the change), and its sampled pixels' values."""
     stack_path, train, model, params, kept, new = common
     r0, r1, c0, c1 = bounds
     obs, _ = _open_stack(stack_path).read_city(train, (r0, r1), (c0, c1), clipped=False)
     partials = {}
     if len(new):
-        partials["new"] = model.image_partial(params, obs, mask, new)
-    if before is not None and (before != mask).any():
-        old = obs[kept]
-        partials["correction"] = (model.image_partial(params, old, mask & ~before)
-                                  - model.image_partial(params, old, before & ~mask))
+        partials["new"] = model.image_partial(params, obs, weights, new)
+    if change is not None and change.any():
+        partials["correction"] = model.image_partial(params, obs[kept], change)
     where, rows, cols = local
     return partials, where, obs[:, rows, cols]
 
@@ -506,6 +529,7 @@ def _tile_task(common, block: Block, mask: np.ndarray, todo: tuple[TileKey, ...]
             if tile_mask.any():
                 np.maximum(sums["held_peak"], actual[:, tile_mask].max(axis=(1, 2)),
                            out=sums["held_peak"])
+    release_resident()  # the block's pages of the sky tables: the next block maps its own
     return fitted, sums, counts
 
 

@@ -128,7 +128,14 @@ class TransportModel(ABC):
         """(k,) int64 flat indices of the pixels whose training values :meth:`shared` needs."""
         return np.zeros(0, np.int64)
 
-    def image_partial(self, params: Any, observations: np.ndarray, mask: np.ndarray,
+    def image_weights(self, params: Any, mask: np.ndarray, energy: np.ndarray,
+                      n_frames: int) -> np.ndarray:
+        """(H, W) float32 each pixel's weight in the image pass's Gram: 1 on the fitted
+        pixels (the default), or a weighted sample of them where the exact Gram would cost
+        too much; ``energy`` (H, W) is each pixel's sum of squared training values."""
+        return np.asarray(mask, bool).astype(np.float32)
+
+    def image_partial(self, params: Any, observations: np.ndarray, weights: np.ndarray,
                       rows: np.ndarray | None = None) -> np.ndarray:
         """One block's rows of the image pass's per-channel frame Gram.
 
@@ -138,12 +145,14 @@ class TransportModel(ABC):
         Parameters
         ----------
         observations : (N, h, w, 3) float32, the block's training values.
-        mask : (h, w) bool, the fitted pixels.
+        weights : (h, w) float32, each pixel's weight (:meth:`image_weights`; a signed
+            difference of two weightings updates a kept Gram).
         rows : (n,) int frame indices, or None for all.
 
         Returns
         -------
-        (3, n, N) float64, ``B_c[rows] B_c'`` over the fitted pixels (summed over blocks).
+        (3, n, N) float32, ``sum_j w_j B_c[rows, j] B_c[:, j]'`` over the block's pixels
+        (the orchestration sums the blocks' partials in float64).
         """
         raise InputError(f"{self.name}: has no image pass")
 

@@ -1,7 +1,8 @@
 """A fit's sky tables on disk (pipeline.disktables) against the same tables in memory
 (stages.tables.MemoryTables): the frames land in the same places for every frame axis and
 slot order, also when the move runs in many steps; whole tables pickle as their path (a
-Dask worker maps the file itself), views as their values; bad frames are refused by name."""
+Dask worker maps the file itself), views as their values; a table's pages leave the
+process's resident set when released and its values stay; bad frames are refused by name."""
 
 import pickle
 
@@ -55,6 +56,29 @@ def test_whole_tables_pickle_as_their_path_and_views_as_values(tmp_path, rng):
     again = pickle.loads(pickle.dumps(view))
     assert type(again) is np.ndarray
     np.testing.assert_array_equal(again, view)
+
+
+def _resident_kib(path) -> int:
+    """This process's resident KiB of the mappings of ``path`` (/proc/self/smaps)."""
+    total, inside = 0, False
+    with open("/proc/self/smaps") as fh:
+        for line in fh:
+            fields = line.split()
+            if "-" in fields[0] and len(fields) >= 5 and ":" in fields[3]:
+                inside = len(fields) > 5 and fields[5] == str(path)
+            elif inside and fields[0] == "Rss:":
+                total += int(fields[1])
+    return total
+
+
+def test_released_tables_leave_the_resident_set_and_keep_their_values(tmp_path, rng):
+    frames = _frames(rng, 40, (128, 64))          # 1.25 MiB
+    table = DiskTables(tmp_path / "tables").frames("t", iter(frames), 40, (128, 64), 2, np.float32)
+    want = np.array(table)                           # touches every page
+    assert _resident_kib(table.filename) >= 1000
+    assert disktables.release_resident() >= 1
+    assert _resident_kib(table.filename) < 100
+    np.testing.assert_array_equal(table, want)       # mapped again from the page cache
 
 
 def test_empty_tables_and_bad_frames(tmp_path, rng):

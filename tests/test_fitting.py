@@ -3,6 +3,8 @@ the in-memory fit of the same frames, for both models; its training and held-out
 summed tile by tile, equal the relit errors of the assembled field; new frames are appended
 to the stack and the refit equals a fresh one; a corrupt chunk stops the fit by name."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -13,7 +15,7 @@ from pipeline.gramcache import GRAM_FILE, load_gram
 from pipeline.trainstack import TrainingStack
 from stages.fit import FitParams, fit_field
 from stages.metrics import relit_errors
-from stages.smooth import SmoothParams, fit_smooth
+from stages.smooth import SmoothParams, fit_smooth, gramsample
 from stages.smooth.model import GRAM_RTOL
 from stages.transport import model_named
 
@@ -176,6 +178,35 @@ def test_appended_frames_compute_only_their_gram_rows(tmp_path):
                        PLAIN, tmp_path / "c.relume", held=HELD, tile=(4, 4), progress=False)
     assert fresh.reused_gram_frames == 0
     np.testing.assert_allclose(grown.held_error, fresh.held_error, rtol=1e-6)
+
+
+def _weighted_gram(images, weights):
+    flat = images.astype(np.float64).reshape(images.shape[0], -1, 3)
+    return np.einsum("npc,p,mpc->cnm", flat, weights.ravel().astype(np.float64), flat)
+
+
+def test_a_sampled_gram_keeps_its_sample_when_frames_are_appended(tmp_path, monkeypatch, caplog):
+    monkeypatch.setattr(gramsample, "MIN_GRAM_PIXELS", 10)
+    lights, images = _scene(11)
+    stack = tmp_path / "site.stack"
+    model = model_named("smooth")
+    params = dataclasses.replace(PLAIN, gram_budget=60e-6 * 16 ** 2)   # about 60 of 143 pixels
+    keys = write_stack(stack, lights[:20], images[:20], chunk=8)
+    with caplog.at_level("INFO"):
+        fit_stack(stack, keys[:16], keys[16:], model, params, tmp_path / "a.relume", tile=(4, 4),
+                  progress=False)
+    assert any("weighted sample" in r.getMessage() for r in caplog.records)
+    first = _kept_gram(stack)
+    assert 50 <= np.count_nonzero(first.weights) <= 70 < first.mask.sum()
+    np.testing.assert_allclose(first.gram, _weighted_gram(images[:16], first.weights), rtol=GRAM_RTOL)
+    keys = write_stack(stack, lights, images, chunk=8)              # 10 more pairs arrive
+    grown = fit_stack(stack, keys[:N - HELD], keys[N - HELD:], model, params, tmp_path / "b.relume",
+                      tile=(4, 4), progress=False)
+    assert grown.reused_gram_frames == 16
+    again = _kept_gram(stack)
+    np.testing.assert_array_equal(again.weights, first.weights)    # the sample stands
+    np.testing.assert_allclose(again.gram, _weighted_gram(images[:N - HELD], first.weights),
+                               rtol=GRAM_RTOL)
 
 
 def test_a_changed_mask_updates_the_kept_gram(tmp_path):

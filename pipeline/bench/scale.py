@@ -256,6 +256,9 @@ def _handler(args: argparse.Namespace) -> int:
     options = dict(models=models, cluster=args.dask, map_height=args.map_height, kernels=args.kernels,
                    kernel_max_pixels=args.kernel_max_pixels, seed=args.seed, work=work,
                    measure=run_case)
+    if args.case:
+        sweep(args.case, **options)
+        return 0
     if not args.only_frames:
         sweep(pixels, **options)
     if not args.only_pixels:
@@ -263,6 +266,18 @@ def _handler(args: argparse.Namespace) -> int:
     if args.append and frames:
         refit_rows(frames[-1], args.append, **options)
     return 0
+
+
+def _parse_case(text: str) -> tuple[str, int, int, int]:
+    """``WIDTHxHEIGHTxFRAMES`` as a sweep's case."""
+    try:
+        width, height, frames = (int(part) for part in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--case {text!r}: expected WIDTHxHEIGHTxFRAMES, "
+                                         "e.g. 1024x768x5000") from None
+    if min(width, height, frames) < 1:
+        raise argparse.ArgumentTypeError(f"--case {text!r}: sizes must be >= 1")
+    return (f"{width * height / 1e6:.1f} MP {frames} fr", height, width, frames)
 
 
 def refit_rows(case, append: int, *, models, cluster: bool, map_height: int, kernels: int,
@@ -313,6 +328,9 @@ def register(subparsers) -> None:
     parser.add_argument("--append", type=int, default=0,
                         help="then append this many frames to the largest frames case and time "
                              "the refit that keeps the image Gram against one from scratch")
+    parser.add_argument("--case", action="append", metavar="WxHxN", type=_parse_case,
+                        help="instead of the sweeps, these cases (repeatable; linear growth from "
+                             "the first), e.g. 1024x768x5000")
     parser.add_argument("--only-pixels", action="store_true", help="only the pixel sweep")
     parser.add_argument("--only-frames", action="store_true", help="only the frame sweep")
     parser.add_argument("--work", help="folder for the stacks and fields (default: a new temporary one)")

@@ -178,7 +178,8 @@ def _check_images(images) -> np.ndarray:
 
 
 def image_gram(images: np.ndarray, mask: np.ndarray | None = None,
-               rows: np.ndarray | None = None) -> np.ndarray:
+               rows: np.ndarray | None = None, weights: np.ndarray | None = None,
+               dtype=np.float64) -> np.ndarray:
     """Per-channel Gram matrices ``B_c B_c'`` of a stack of images over the mask's pixels.
 
     Parameters
@@ -187,26 +188,44 @@ def image_gram(images: np.ndarray, mask: np.ndarray | None = None,
     mask : (H, W) bool, optional, True = pixel fitted (default: every pixel).
     rows : (n,) int, optional, the frames whose rows are wanted (default: all): a refit
         with appended frames computes only theirs.
+    weights : (H, W) float, optional, instead of ``mask``: ``sum_j w_j b_j b_j'`` over the
+        pixels of non-zero weight (a sampled Gram, :mod:`stages.smooth.gramsample`, or the
+        signed difference of two weightings).
+    dtype : the sums' dtype: float64, or float32 for one block's partial of a Gram whose
+        blocks are then summed in float64 (half the memory of a partial at thousands of
+        frames).
 
     Returns
     -------
-    (3, n, N) float64 (n = N without ``rows``), the chunks of pixels (:func:`_chunks`)
-    summed in float64. Each chunk's product is in the images' precision: float32 images
+    (3, n, N) ``dtype`` (n = N without ``rows``), the chunks of pixels (:func:`_chunks`)
+    summed. Each chunk's product is in the images' precision: float32 images
     (the training stack's) take SGEMM, half DGEMM's time, within :data:`GRAM_RTOL` of the
     float64 Gram (issue 22: 2e-7 measured, lambda unchanged); float64 images a float64 product.
     Grams of disjoint tiles add up to the Gram of their union.
     """
     arr = _check_images(images)
     n, h, w, _ = arr.shape
-    index = _pixel_index((h, w), mask)
+    if weights is None:
+        index, scale = _pixel_index((h, w), mask), None
+    else:
+        if mask is not None:
+            raise InputError("image_gram: give mask or weights, not both")
+        scale = check_array("weights", weights, ndim=2, finite=True)
+        if scale.shape != (h, w):
+            raise InputError(f"weights: expected ({h}, {w}) to match the images, got {scale.shape}")
+        index = np.flatnonzero(scale.ravel())
+        scale = scale.ravel()
     picked = None if rows is None else np.asarray(rows, dtype=np.int64)
     if picked is not None and picked.size and (picked.min() < 0 or picked.max() >= n):
         raise InputError(f"rows: frame indices must lie in 0..{n - 1}")
     flat = arr.reshape(n, h * w, 3)
-    gram = np.zeros((3, n if picked is None else len(picked), n))
+    gram = np.zeros((3, n if picked is None else len(picked), n), dtype)
     for sel in _chunks(h * w, index, n):
         for c, block in enumerate(_channel_blocks(flat, sel, "images")):
-            gram[c] += (block if picked is None else block[picked]) @ block.T
+            left = block if picked is None else block[picked]
+            if scale is not None:
+                left = left * scale[sel].astype(block.dtype)
+            gram[c] += left @ block.T
     return gram
 
 

@@ -29,7 +29,7 @@ def _check_positive(name: str, value) -> None:
 #: Upper bounds of the smooth model's settings (cells of a 4096-row map, a usable basis).
 SMOOTH_LIMITS = {"cell_rows": 1024, "cell_cols": 2048, "rank": 4096, "lambdas": 1e6, "lam": 1e6,
                  "ridge": 1.0, "cv_blocks": 100, "sharp_window": 64, "sharp_factor": 1e6,
-                 "neighbours": 1e3}
+                 "neighbours": 1e3, "gram_budget": 1e10}
 
 
 @dataclass(frozen=True)
@@ -78,6 +78,11 @@ class SmoothParams:
         Weight (>= 0) of the prior across pixels (:mod:`stages.smooth.neighbours`): pixels
         of a 5x5 window whose training responses agree share their evidence, edges kept;
         0: every pixel on its own.
+    gram_budget : float
+        Frames^2 x fitted megapixels (> 0) up to which the image Gram is summed over every
+        fitted pixel; above it, over a weighted sample of about ``1e6 gram_budget / N^2``
+        pixels (:mod:`stages.smooth.gramsample`): 1e6 is about a minute of a 2-core
+        machine, 2,000 frames of 0.25 MP or 200 frames of 25 MP.
 
     The fit is deterministic: it draws no random numbers, so it takes no seed.
     """
@@ -95,6 +100,7 @@ class SmoothParams:
     sharp_factor: float = 2.0
     sharp_max_fraction: float = 0.15
     neighbours: float = 1.0
+    gram_budget: float = 1e6
 
     def __post_init__(self) -> None:
         _check_int("cell_rows", self.cell_rows, 1)
@@ -120,5 +126,6 @@ class SmoothParams:
         if isinstance(self.neighbours, bool) or not isinstance(self.neighbours, (int, float, np.floating, np.integer)) \
                 or not np.isfinite(self.neighbours) or self.neighbours < 0:
             raise InputError(f"neighbours: expected a finite number >= 0, got {self.neighbours!r}")
+        _check_positive("gram_budget", self.gram_budget)
         for name, high in SMOOTH_LIMITS.items():
             check_at_most(name, getattr(self, name), high)

@@ -19,6 +19,7 @@ import numpy as np
 from stages.errors import InputError
 from stages.smooth.fit import (SharedFit, SkyTables, assemble_field, fit_pixels, fit_smooth,
                                sample_index, shared_fit, sky_tables)
+from stages.smooth.gramsample import gram_weights
 from stages.smooth.grid import CellGrid, cell_integrals
 from stages.smooth.model import SmoothBasis, SmoothField, image_gram
 from stages.smooth.neighbours import NEIGHBOUR_HALO
@@ -114,9 +115,13 @@ class SmoothTransport(TransportModel):
     def sample_index(self, params: SmoothParams, mask: np.ndarray, n_frames: int) -> np.ndarray:
         return sample_index(mask, mask.shape, n_frames)
 
-    def image_partial(self, params: SmoothParams, observations: np.ndarray, mask: np.ndarray,
+    def image_weights(self, params: SmoothParams, mask: np.ndarray, energy: np.ndarray,
+                      n_frames: int) -> np.ndarray:
+        return gram_weights(mask, energy, n_frames, 1e6 * params.gram_budget)
+
+    def image_partial(self, params: SmoothParams, observations: np.ndarray, weights: np.ndarray,
                       rows: np.ndarray | None = None) -> np.ndarray:
-        return image_gram(observations, mask, rows)
+        return image_gram(observations, rows=rows, weights=weights, dtype=np.float32)
 
     def shared(self, params: SmoothParams, tables: SmoothTables, image_sum: np.ndarray,
                sample: np.ndarray | None, groups: np.ndarray | None,
