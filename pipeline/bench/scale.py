@@ -13,7 +13,8 @@ single worker. Beside each fit time:
 the time linear growth from the case's baseline (the first case of its sweep) would
 give, and the held-out error (image relative RMS, median over the held-out frames of
 the same scene, exact truth: no noise). Floors, measured in the same child: one read
-pass over the stack's city frames (``read s``) and writing the stack (``stack s``).
+pass over the stack's city frames, each chunk once (``read s``), and writing the stack
+(``stack s``).
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ def _case(spec: dict) -> dict:
     """
     import numpy as np
 
-    from pipeline.trainstack import TrainingStack, chunk_edge
+    from pipeline.trainstack import TrainingStack, chunk_edge, frames_per_chunk
     from stages.solar import solar_position
     from stages.synthetic.transport import make_scene
 
@@ -73,11 +74,14 @@ def _case(spec: dict) -> dict:
     stack_s = time.perf_counter() - start
     train, held = _split(stack.keys)
     start = time.perf_counter()
-    positions = stack.positions(train)
-    for r0 in range(0, height, stack.shape[3]):
-        for c0 in range(0, width, stack.shape[3]):
-            stack.read_city(positions, (r0, min(r0 + stack.shape[3], height)),
-                            (c0, min(c0 + stack.shape[3], width)))
+    positions = np.sort(stack.positions(train))
+    group = frames_per_chunk(height, width)
+    edge = stack.shape[3]
+    for r0 in range(0, height, edge):     # each chunk read once, a chunk's frames at a time
+        for c0 in range(0, width, edge):
+            for g in np.unique(positions // group):
+                stack.read_city(positions[positions // group == g], (r0, min(r0 + edge, height)),
+                                (c0, min(c0 + edge, width)))
     read_s = time.perf_counter() - start
     record = {"stack_s": stack_s, "read_s": read_s,
               **_fit_case(spec, stack_path, train, held, times, "")}
@@ -277,7 +281,7 @@ def _parse_case(text: str) -> tuple[str, int, int, int]:
                                          "e.g. 1024x768x5000") from None
     if min(width, height, frames) < 1:
         raise argparse.ArgumentTypeError(f"--case {text!r}: sizes must be >= 1")
-    return (f"{width * height / 1e6:.1f} MP {frames} fr", height, width, frames)
+    return (f"{width * height / 1e6:.2g} MP {frames} fr", height, width, frames)
 
 
 def refit_rows(case, append: int, *, models, cluster: bool, map_height: int, kernels: int,
