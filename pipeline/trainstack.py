@@ -343,7 +343,9 @@ class TrainingStack:
 
     def _read(self, array, name: str, selection) -> np.ndarray:
         try:
-            return array.oindex[selection] if isinstance(selection[0], np.ndarray) else array[selection]
+            if isinstance(selection[0], np.ndarray):
+                return _read_frames(array, selection)
+            return array[selection]
         except Exception as exc:  # zarr raises its codecs' errors as they are (checksum, decode)
             raise StackError(f"{self.path}: a chunk of {name!r} is corrupt or truncated "
                              f"({type(exc).__name__}: {exc}); "
@@ -355,6 +357,23 @@ class TrainingStack:
         where = "" if rows is None else f" at rows {rows[0]}-{rows[1]}, columns {cols[0]}-{cols[1]}"
         return StackError(f"{self.path}: frame {frame} ({key}) of {name!r}{where} has a missing "
                           "chunk; delete the stack to have it written again")
+
+
+def _read_frames(array, selection) -> np.ndarray:
+    """``array`` at a selection whose first axis is an array of frames: one slice per chunk of
+    frames, the wanted frames taken from it (zarr's orthogonal indexing by an index array
+    reads 2-3x slower than slices of the same chunks)."""
+    frames = np.asarray(selection[0], np.int64)
+    rest = tuple(selection[1:])
+    edge = array.chunks[0]
+    first = array[(slice(0, 0),) + rest]
+    out = np.empty((len(frames),) + first.shape[1:], array.dtype)
+    group = frames // edge
+    for g in np.unique(group):
+        where = np.flatnonzero(group == g)
+        lo, hi = int(frames[where].min()), int(frames[where].max()) + 1
+        out[where] = array[(slice(lo, hi),) + rest][frames[where] - lo]
+    return out
 
 
 def _corrupt_chunks(array, name: str, selection) -> str:
