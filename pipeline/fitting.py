@@ -9,21 +9,27 @@ time into what the model keeps of them (:meth:`stages.transport.TransportModel.s
 
 The passes (see :mod:`stages.transport`):
 
-1. **mask**: per block, the pixels to fit: the configured mask, less the pixels never
-   lit or never varying (when asked), less every pixel clipped in a training frame;
+1. **mask**: per chunk column, the pixels to fit: the configured mask, less the pixels
+   never lit or never varying (when asked), less every pixel clipped in a training frame;
 2. **skies**: the model's tables of the training and held-out maps;
-3. **images** (models with a shared part): the image Gram summed over blocks, and the
-   pixel sample; the shared part is fitted and written to the store first, so a
+3. **images** (models with a shared part): the image Gram summed over chunk columns, and
+   the pixel sample; the shared part is fitted and written to the store first, so a
    resumed fit skips passes 3's work. The Gram is kept beside the stack
    (:mod:`pipeline.gramcache`): the next fit computes only the rows of frames it lacks;
 4. **tiles**: every tile fitted (or, when already in the store, read back) and relit
    under the training and held-out skies, so the per-frame errors are sums over tiles.
 
-Blocks are groups of tiles aligned with the stack's chunks, shrunk so that one block's
-frames stay under :data:`BLOCK_BYTES`; each is one task, in this process or on Dask
-(workers open the stack themselves: only the block's bounds travel, and the model's
-shared part once per worker). Finished tiles are written as they arrive, so an
-interrupted fit resumes with the missing ones.
+The mask and image passes need a pixel's frames only as sums (ranges, Gram products of
+the pixels they keep), so they read each chunk column of the stack once, a chunk of
+frames at a time (:func:`column_blocks`); the image pass keeps only the pixels its Gram
+sums (all fitted pixels, or a weighted sample of them), cut into pieces when they would
+pass :data:`BLOCK_BYTES`. The tiles need every frame of a pixel at once: their blocks are
+groups of tiles aligned with the stack's chunks, shrunk so that one block's frames stay
+under :data:`BLOCK_BYTES` (at thousands of frames a block is smaller than a chunk, which
+is then read by several blocks). Each block or piece is one task, in this process or on
+Dask (workers open the stack themselves: only the bounds travel, and the model's shared
+part once per worker). Finished tiles are written as they arrive, so an interrupted fit
+resumes with the missing ones.
 """
 
 from __future__ import annotations
@@ -47,7 +53,7 @@ from pipeline.gramcache import GRAM_FILE, assemble_gram, frame_ids, load_gram, p
 from pipeline.trainstack import StackSource, TrainingStack, chunk_edge
 from stages.errors import InputError, check_array
 from stages.fit.params import TILE_SIZE
-from stages.fit.weighting import auto_mask
+from stages.fit.weighting import range_mask
 from stages.latlong import check_latlong_shape
 from stages.metrics import errors_from_sums, sun_share
 from stages.transport import TransportModel
@@ -93,10 +99,20 @@ def fit_mask(observations: np.ndarray, clipped: np.ndarray, configured: np.ndarr
     configured : (h, w) bool or None.
     auto : bool
     """
-    mask = np.ones(observations.shape[1:3], bool) if configured is None else configured.copy()
     if auto:
-        mask &= auto_mask(observations)
-    return mask & ~clipped.any(axis=0)
+        check_array("images", observations, ndim=4, last=3, finite=True)
+    return _mask_rule(observations.max(axis=0), observations.min(axis=0), clipped.any(axis=0),
+                      configured, auto)
+
+
+def _mask_rule(hi: np.ndarray, lo: np.ndarray, clipped: np.ndarray, configured: np.ndarray | None,
+               auto: bool) -> np.ndarray:
+    """:func:`fit_mask` from each pixel's (h, w, 3) range over the frames and (h, w) whether
+    a frame clipped it."""
+    mask = np.ones(clipped.shape, bool) if configured is None else configured.copy()
+    if auto:
+        mask &= range_mask(hi, lo)
+    return mask & ~clipped
 
 
 # --------------------------------------------------------------------------- blocks
@@ -148,6 +164,16 @@ def plan_blocks(store: FieldStore, chunk: int, n_frames: int, halo: int) -> list
                       max(c0 - halo, 0), min(c1 + halo, meta.width))
             blocks.append(Block((r0, r1, c0, c1), window, tiles))
     return blocks
+
+
+def column_blocks(stack: TrainingStack) -> list[Block]:
+    """The stack's chunk columns (every frame of a chunk-sized square of pixels) as blocks
+    without halo or tiles: the mask and image passes read each chunk once, a chunk of
+    frames at a time (:meth:`pipeline.trainstack.TrainingStack.iter_city_groups`)."""
+    height, width, _, edge = stack.shape
+    return [Block((r0, min(r0 + edge, height), c0, min(c0 + edge, width)),
+                  (r0, min(r0 + edge, height), c0, min(c0 + edge, width)), ())
+            for r0 in range(0, height, edge) for c0 in range(0, width, edge)]
 
 
 # --------------------------------------------------------------------------- the result
@@ -256,7 +282,7 @@ def _fit(run, stack, train, held, model, params, store, configured, auto, groups
     log.info("fit: %s model, %d training and %d held-out frames, city %dx%d, sky maps %dx%d, "
              "%d blocks of tiles", model.name, len(train), len(held), width, height,
              2 * map_height, map_height, len(blocks))
-    mask, clipped, energy = _mask_pass(run, stack, train, blocks, configured, auto)
+    mask, clipped, energy = _mask_pass(run, stack, train, configured, auto)
     if clipped:
         log.warning("fit: %d city pixels are clipped in at least one training frame; they are "
                     "not fitted", clipped)
@@ -280,20 +306,19 @@ def _fit_tables(run, stack, train, held, blocks, mask, clipped, energy, model, p
     if shared is not None:
         log.info("%s: shared part found, resuming the tiles", store.path)
     else:
-        shared, reused = _shared_part(run, stack, train, blocks, mask, energy, model, params,
-                                      tables, groups, init_store)
+        shared, reused = _shared_part(run, stack, train, mask, energy, model, params, tables,
+                                      groups, init_store)
         model.save_shared(store, shared)
     result = _tile_pass(run, stack, train, held, blocks, mask, clipped, model, shared, tables,
                         store, np.asarray(shares))
     return dataclasses.replace(result, reused_gram_frames=reused)
 
 
-def _shared_part(run, stack, train, blocks, mask, energy, model, params, tables, groups,
-                 init_store):
+def _shared_part(run, stack, train, mask, energy, model, params, tables, groups, init_store):
     """The model's shared part, and how many frames' Gram rows were kept (the image Gram,
     600 MB at 5,000 frames, is let go before the tiles)."""
     height, width, map_height, _ = stack.shape
-    image_sum, sample, reused = (_image_pass(run, stack, train, blocks, mask, energy, model, params)
+    image_sum, sample, reused = (_image_pass(run, stack, train, mask, energy, model, params)
                                  if model.needs_image_pass(params) else (None, None, 0))
     init = None if init_store is None else _load_init(init_store, height, width, map_height)
     shared = model.shared(params, tables, image_sum, sample, groups,
@@ -327,7 +352,7 @@ def _load_init(init_store, height: int, width: int, map_height: int):
 
 # --------------------------------------------------------------------------- passes
 
-def _mask_pass(run, stack, train, blocks, configured, auto) -> tuple[np.ndarray, int, np.ndarray]:
+def _mask_pass(run, stack, train, configured, auto) -> tuple[np.ndarray, int, np.ndarray]:
     """The fitted pixels, how many were left out as clipped, and (H, W) float64 each fitted
     pixel's sum of squared training values (0 elsewhere)."""
     height, width = stack.shape[:2]
@@ -345,56 +370,98 @@ def _mask_pass(run, stack, train, blocks, configured, auto) -> tuple[np.ndarray,
         mask[r0:r1, c0:c1], clipped, energy[r0:r1, c0:c1] = result
         clipped_total += clipped
 
-    run.map(blocks, _mask_task, (stack.path, train, auto), args, handle, "fit: mask")
+    run.map(column_blocks(stack), _mask_task, (stack.path, train, auto), args, handle, "fit: mask")
     return mask, clipped_total, energy
 
 
 def _mask_task(common, bounds, configured):
+    """A chunk column's mask (:func:`fit_mask`), clipped count and energies, a chunk of
+    frames at a time."""
     stack_path, train, auto = common
     r0, r1, c0, c1 = bounds
-    obs, clipped = _open_stack(stack_path).read_city(train, (r0, r1), (c0, c1))
-    base = np.ones((r1 - r0, c1 - c0), bool) if configured is None else configured
-    mask = fit_mask(obs, clipped, configured, auto)
-    energy = np.zeros(mask.shape)
-    for frame in obs:                       # float64 sums without a float64 copy of the block
-        energy += np.einsum("hwc,hwc->hw", frame, frame, dtype=np.float64)
+    shape = (r1 - r0, c1 - c0)
+    hi = np.full(shape + (3,), -np.inf, np.float32)
+    lo = np.full(shape + (3,), np.inf, np.float32)
+    clipped = np.zeros(shape, bool)
+    energy = np.zeros(shape)
+    for _, obs, hit in _open_stack(stack_path).iter_city_groups(train, (r0, r1), (c0, c1)):
+        if auto:   # the range of NaN/inf values means nothing
+            check_array("images", obs, ndim=4, last=3, finite=True)
+        np.maximum(hi, obs.max(axis=0), out=hi)
+        np.minimum(lo, obs.min(axis=0), out=lo)
+        clipped |= hit.any(axis=0)
+        for frame in obs:                   # float64 sums without a float64 copy of the frames
+            energy += np.einsum("hwc,hwc->hw", frame, frame, dtype=np.float64)
+    base = np.ones(shape, bool) if configured is None else configured
+    mask = _mask_rule(hi, lo, clipped, configured, auto)
     energy = np.where(mask, np.nan_to_num(energy, nan=0.0, posinf=0.0), 0.0)
-    return mask, int((base & clipped.any(axis=0)).sum()), energy
+    return mask, int((base & clipped).sum()), energy
 
 
-def _image_pass(run, stack, train, blocks, mask, energy, model, params):
+@dataclass(frozen=True)
+class _Piece:
+    """Pixels ``start:stop`` (in raster order) of those a chunk column's image task sums
+    (non-zero weight or change of weight): one task; a column's pixels of every frame that
+    would pass :data:`BLOCK_BYTES` are cut into pieces, each reading the column again."""
+
+    bounds: tuple[int, int, int, int]
+    start: int
+    stop: int
+
+
+def _image_pieces(stack: TrainingStack, summed: np.ndarray, n_frames: int) -> list[_Piece]:
+    """The image pass's tasks: each chunk column's ``summed`` (H, W) pixels, cut into pieces
+    of at most :data:`BLOCK_BYTES` of float32 RGB over ``n_frames`` (a column with none has
+    one empty piece, for its sampled pixels)."""
+    step = max(1, BLOCK_BYTES // (12 * max(n_frames, 1)))
+    pieces = []
+    for column in column_blocks(stack):
+        r0, r1, c0, c1 = column.bounds
+        count = int(np.count_nonzero(summed[r0:r1, c0:c1]))
+        pieces += [_Piece(column.bounds, p0, min(p0 + step, count))
+                   for p0 in range(0, max(count, 1), step)]
+    return pieces
+
+
+def _image_pass(run, stack, train, mask, energy, model, params):
     """The image Gram (only the rows of frames the kept Gram lacks are computed, see
-    :mod:`pipeline.gramcache`) and the pixel sample, from one pass over the blocks."""
+    :mod:`pipeline.gramcache`) and the pixel sample, from one pass over the chunk columns."""
     height, width = stack.shape[:2]
     index = model.sample_index(params, mask, len(train))
     sample = np.empty((len(train), 1, len(index), 3), np.float32)
     frames = frame_ids(stack.keys, stack.digests, train)
     kept = load_gram(stack.path, (height, width))
     plan = plan_gram(kept, frames, mask, model.image_weights(params, mask, energy, len(train)))
-    sums = _OrderedSum(blocks, {}, _add_partials)
+    summed = plan.weights != 0 if plan.change is None else (plan.weights != 0) | (plan.change != 0)
+    pieces = _image_pieces(stack, summed, len(train))
+    sums = _OrderedSum(pieces, {}, _add_partials)
     changed = 0 if plan.change is None else int(np.count_nonzero(plan.change))
-    summed = int(np.count_nonzero(plan.weights))
-    if summed < int(mask.sum()):
+    drawn = int(np.count_nonzero(plan.weights))
+    if drawn < int(mask.sum()):
         log.info("fit: image Gram over a weighted sample of %d of the %d fitted pixels (%d^2 frames "
-                 "x pixels above the budget)", summed, int(mask.sum()), len(train))
+                 "x pixels above the budget)", drawn, int(mask.sum()), len(train))
 
-    def args(block: Block):
-        r0, r1, c0, c1 = block.bounds
-        change = None if plan.change is None else plan.change[r0:r1, c0:c1]
-        return (block.bounds, plan.weights[r0:r1, c0:c1], change,
-                _local_index(index, width, block.bounds))
+    def args(piece: _Piece):
+        r0, r1, c0, c1 = piece.bounds
+        pixels = np.flatnonzero(summed[r0:r1, c0:c1].ravel())[piece.start:piece.stop]
+        change = None if plan.change is None else plan.change[r0:r1, c0:c1].ravel()[pixels]
+        local = _local_index(index, width, piece.bounds) if piece.start == 0 else None
+        return (piece.bounds, pixels, plan.weights[r0:r1, c0:c1].ravel()[pixels], change, local)
 
-    def handle(block: Block, result) -> None:
+    def handle(piece: _Piece, result) -> None:
         partials, where, values = result
-        sums.add(block, partials)
-        sample[:, 0, where] = values
+        sums.add(piece, partials)
+        if where is not None:
+            sample[:, 0, where] = values
 
     log.info("fit: image pass over %d frames: Gram rows of %d kept from %s, %d computed; "
              "%d pixels changed weight since", len(train), len(plan.kept),
              stack.path / GRAM_FILE, len(plan.new), changed)
-    run.map(blocks, _image_task, (stack.path, train, model, params, plan.kept, plan.new), args,
+    run.map(pieces, _image_task, (stack.path, train, model, params, plan.kept, plan.new), args,
             handle, "fit: image pass")
-    gram = assemble_gram(kept, plan, len(train), sums.total.get("new"), sums.total.get("correction"))
+    n = len(train)
+    new_rows = sums.total.get("new", np.zeros((3, len(plan.new), n)) if len(plan.new) else None)
+    gram = assemble_gram(kept, plan, n, new_rows, sums.total.get("correction"))
     save_gram(stack.path, frames, mask, plan.weights, gram)
     return gram, sample, len(plan.kept)
 
@@ -411,7 +478,7 @@ def _add_partials(total: dict, partial: dict) -> dict:
 
 
 class _OrderedSum:
-    """The sum of one partial per block, added in the blocks' order whatever order the
+    """The sum of one partial per block (any hashable task item), added in the blocks' order whatever order the
     workers return them in, so that it has the same bits on every run, resumed or not
     (floating-point addition is not associative). A partial that arrives before an earlier
     block's waits for it: in practice a few, those of the blocks in flight.
@@ -420,16 +487,16 @@ class _OrderedSum:
     ``combine(a, b)`` adds two partials (default ``a + b``).
     """
 
-    def __init__(self, blocks: list[Block], start: Any = None,
+    def __init__(self, blocks: list, start: Any = None,
                  combine: Callable[[Any, Any], Any] = operator.add):
-        self._position = {block.bounds: i for i, block in enumerate(blocks)}
+        self._position = {block: i for i, block in enumerate(blocks)}
         self._combine = combine
         self._waiting: dict[int, Any] = {}
         self._next = 0
         self.total: Any = start
 
-    def add(self, block: Block, partial: Any) -> None:
-        self._waiting[self._position[block.bounds]] = partial
+    def add(self, block, partial: Any) -> None:
+        self._waiting[self._position[block]] = partial
         while self._next in self._waiting:
             value = self._waiting.pop(self._next)
             self.total = value if self.total is None else self._combine(self.total, value)
@@ -445,19 +512,30 @@ def _local_index(index: np.ndarray, width: int, bounds) -> tuple[np.ndarray, np.
     return inside, rows[inside] - r0, cols[inside] - c0
 
 
-def _image_task(common, bounds, weights, change, local):
-    """A block's Gram rows of the new frames, the kept frames' Gram of the pixels whose
-    weight changed (times the change), and its sampled pixels' values."""
+def _image_task(common, bounds, pixels, weights, change, local):
+    """A piece's Gram rows of the new frames and the kept frames' Gram of its pixels whose
+    weight changed (times the change), and (first piece of a column) the column's sampled
+    pixels' values; the column read once, a chunk of frames at a time, keeping only the
+    piece's (n, k, 3) values."""
     stack_path, train, model, params, kept, new = common
     r0, r1, c0, c1 = bounds
-    obs, _ = _open_stack(stack_path).read_city(train, (r0, r1), (c0, c1), clipped=False)
+    values = np.empty((len(train), 1, len(pixels), 3), np.float32)
+    where, rows, cols = local if local is not None else (None, np.zeros(0, int), np.zeros(0, int))
+    sampled = np.empty((len(train), len(rows), 3), np.float32)
+    if not len(pixels) and not len(rows):
+        return {}, where, sampled                                # nothing of this column is used
+    for at, obs, _ in _open_stack(stack_path).iter_city_groups(train, (r0, r1), (c0, c1),
+                                                               clipped=False):
+        values[at, 0] = obs.reshape(len(at), -1, 3)[:, pixels]
+        sampled[at] = obs[:, rows, cols]
     partials = {}
+    if not len(pixels):
+        return partials, where, sampled
     if len(new):
-        partials["new"] = model.image_partial(params, obs, weights, new)
+        partials["new"] = model.image_partial(params, values, weights[None], new)
     if change is not None and change.any():
-        partials["correction"] = model.image_partial(params, obs[kept], change)
-    where, rows, cols = local
-    return partials, where, obs[:, rows, cols]
+        partials["correction"] = model.image_partial(params, values[kept], change[None])
+    return partials, where, sampled
 
 
 def _tile_pass(run, stack, train, held, blocks, mask, clipped, model, shared, tables, store,

@@ -326,6 +326,24 @@ class TrainingStack:
                                       rows, cols)
         return city, mask.astype(bool)
 
+    def iter_city_groups(self, frames: np.ndarray, rows: tuple[int, int], cols: tuple[int, int], *,
+                         clipped: bool = True
+                         ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
+        """A window under the given frames, one chunk of the stack's frames at a time, so a
+        pass can read a whole chunk column once with a few frames in memory.
+
+        Yields
+        ------
+        where : (k,) int64 positions in ``frames`` of the frames read (those of one chunk).
+        city, clipped : as :meth:`read_city` for ``frames[where]``.
+        """
+        frames = np.asarray(frames, np.int64)
+        group = frames // self._city.chunks[0]
+        for g in np.unique(group):
+            where = np.flatnonzero(group == g)
+            city, mask = self.read_city(frames[where], rows, cols, clipped=clipped)
+            yield where, city, mask
+
     def iter_city(self, frames: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         """Each frame's whole city image and clipped mask, one at a time (as :meth:`read_city`)."""
         h, w = self.shape[:2]

@@ -12,7 +12,7 @@ from pipeline.errors import StackError
 from pipeline.fieldstore import FieldStore
 from pipeline.fitting import fit_arrays, fit_stack, plan_blocks, write_stack
 from pipeline.gramcache import GRAM_FILE, load_gram
-from pipeline.trainstack import TrainingStack
+from pipeline.trainstack import TrainingStack, chunk_edge
 from stages.fit import FitParams, fit_field
 from stages.metrics import relit_errors
 from stages.smooth import SmoothParams, fit_smooth, gramsample
@@ -82,8 +82,10 @@ def test_kernel_fit_from_the_stack_equals_the_in_memory_fit(tmp_path):
 def test_appended_frames_refit_as_a_fresh_fit(tmp_path):
     lights, images = _scene(5)
     stack = tmp_path / "site.stack"
-    first = write_stack(stack, lights[:20], images[:20], chunk=8)
-    keys = write_stack(stack, lights, images, chunk=8)           # 10 more pairs arrive
+    # fit_arrays' chunk edge: the image pass sums chunk columns in order, so the same bits
+    # need the same layout
+    first = write_stack(stack, lights[:20], images[:20], chunk=chunk_edge(4))
+    keys = write_stack(stack, lights, images, chunk=chunk_edge(4))   # 10 more pairs arrive
     assert keys[:20] == first and len(TrainingStack.open(stack).keys) == N
     params = SmoothParams(cell_rows=2, cell_cols=8, rank=8, lam=0.1, sharp_window=0)
     model = model_named("smooth")

@@ -79,8 +79,24 @@ def auto_mask(images: np.ndarray, *, black_level: float = 0.0,
     images = check_array("images", images, ndim=4, last=3, finite=True)
     if images.shape[0] < 1:
         raise InputError("images: expected at least one frame")
-    hi = images.max(axis=0)
-    lo = images.min(axis=0)
+    return range_mask(images.max(axis=0), images.min(axis=0), black_level=black_level,
+                      min_variation=min_variation)
+
+
+def range_mask(hi: np.ndarray, lo: np.ndarray, *, black_level: float = 0.0,
+               min_variation: float = 1e-4) -> np.ndarray:
+    """:func:`auto_mask` from each pixel's range over the frames (gathered a few frames at a
+    time from a stack that does not fit in memory).
+
+    Parameters
+    ----------
+    hi, lo : (H, W, 3) float, each pixel's largest and smallest value over the frames.
+    black_level, min_variation : as :func:`auto_mask`.
+
+    Returns
+    -------
+    (H, W) bool, True = fit this pixel.
+    """
     lit = (hi > black_level).any(axis=-1)
     varies = ((hi - lo) > min_variation * np.abs(hi)).any(axis=-1)
     return lit & varies
