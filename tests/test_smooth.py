@@ -20,7 +20,7 @@ from stages.relight import render_batch
 from stages.smooth import (CellGrid, SmoothField, SmoothParams, cell_grid, cell_integrals, fit_basis,
                            fit_smooth, frame_weights, image_gram, pixel_coefficients,
                            project_lights, render_smooth, render_smooth_batch)
-from stages.smooth.model import GRAM_RTOL
+from stages.smooth.model import GRAM_RTOL, fold_labels
 from stages.synthetic.sky import sky_sequence
 from stages.synthetic.transport import make_scene
 
@@ -617,3 +617,16 @@ def test_half_encoding_never_yields_infinities_or_nans(value):
         to_half(np.array([0.5, value], np.float32))
     largest = to_half(np.array([65504.0, -65504.0], np.float32)).view(np.uint16)
     np.testing.assert_array_equal(largest, [0x7BFF, 0xFBFF])   # the largest finite halves
+
+
+def test_more_days_than_folds_are_merged_into_runs_of_days():
+    days = np.repeat(np.arange(12), 3)[np.random.default_rng(2).permutation(36)]
+    labels = fold_labels(36, days, 5)
+    assert sorted(set(labels.tolist())) == [0, 1, 2, 3, 4]
+    for day in range(12):                                   # a day is never split
+        assert len(set(labels[days == day].tolist())) == 1
+    first_day = [days[labels == k].min() for k in range(5)]
+    assert first_day == sorted(first_day)                   # runs of consecutive days
+    assert [len(set(days[labels == k].tolist())) for k in range(5)] == [3, 3, 2, 2, 2]
+    few = fold_labels(36, days % 4, 5)                      # 4 days: one fold each
+    assert all(len(set((days % 4)[few == k].tolist())) == 1 for k in range(4))

@@ -323,7 +323,7 @@ def _reference_keeps(field, basis, lights, obs, smooth, groups, *, leaky):
 def test_each_held_out_day_has_its_window_chosen_without_it():
     lights, images = _noise_scene(18, 150, 0.3)
     groups = np.repeat(np.arange(6), 3)
-    params = dataclasses.replace(PARAMS, sharp_max_fraction=1.0)
+    params = dataclasses.replace(PARAMS, sharp_max_fraction=1.0, cv_blocks=6)  # a fold per day
     field, basis = fit_smooth(lights, images, params, groups=groups)
     plain = dataclasses.replace(field, sharp=None)
     smooth = render_smooth_batch(plain, lights).astype(np.float64)[:, 0]

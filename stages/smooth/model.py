@@ -333,7 +333,9 @@ class _Solver:
 
 
 def _folds(n: int, groups: np.ndarray | None, blocks: int) -> list[np.ndarray]:
-    """Held-out frame sets: one per group (day), or contiguous blocks in frame order."""
+    """Held-out frame sets: one per group (day), runs of consecutive groups when there are
+    more than ``blocks`` of them (a campaign of weeks: every fold costs a solve per channel
+    and lambda, so the folds stay ``blocks``), or ``blocks`` contiguous blocks in frame order."""
     if groups is None:
         if n < 2:
             raise InputError(f"cells: cross-validation needs at least 2 frames, got {n}; fix lam")
@@ -346,7 +348,7 @@ def _folds(n: int, groups: np.ndarray | None, blocks: int) -> list[np.ndarray]:
     if len(labels) < 2:
         raise InputError(f"groups: cross-validation needs at least 2 groups, got {labels.tolist()}; "
                          "give more days, groups=None (contiguous blocks) or a fixed lam")
-    return [np.flatnonzero(g == label) for label in labels]
+    return [np.flatnonzero(np.isin(g, run)) for run in np.array_split(labels, min(blocks, len(labels)))]
 
 
 def fold_labels(n: int, groups: np.ndarray | None, blocks: int) -> np.ndarray:
@@ -362,25 +364,28 @@ def _held_out_errors(aq, evals, f, gram, lambdas, train, held) -> dict:
     """Per lambda, (len(held),) image relative RMS of the held-out frames of the fit on ``train``.
 
     The prediction of the held frames is ``P B_train`` (P: (held, train)), so the residual
-    energy ``||B_h - P B_t||^2`` needs only the Grams: ``G_hh - 2 P G_th + P G_tt P'``.
+    energy ``||B_h - P B_t||^2`` needs only the Grams: ``G_hh - 2 P G_th + P G_tt P'``;
+    ``P G_tt`` is taken from ``P`` padded to every frame times the whole Gram, without a
+    copy of ``G_tt`` (150 MB a channel at 4,000 frames).
     """
     energy = {lam: np.zeros(len(held)) for lam in lambdas}
     norm = np.zeros(len(held))
+    padded = np.zeros((len(held), gram.shape[1]))
     for c in range(3):
         solver = _Solver(aq[c][train], f[train], evals)
         left0 = aq[c][held, 0]
         projected = None if solver.black else solver.project(_scaled(aq[c][held], evals))
         g_hh = gram[c][held, held]
         g_th = gram[c][np.ix_(train, held)]
-        g_tt = gram[c][np.ix_(train, train)]
         norm += g_hh
         for lam in lambdas:
             if solver.black:
                 energy[lam] += g_hh
                 continue
             P = solver.operator(lam, left0, projected)
+            padded[:, train] = P
             energy[lam] += (g_hh - 2.0 * np.einsum("ht,th->h", P, g_th)
-                            + np.einsum("ht,ht->h", P @ g_tt, P))
+                            + np.einsum("ht,ht->h", (padded @ gram[c])[:, train], P))
     lit = norm > 0
     return {lam: np.sqrt(np.maximum(e[lit], 0.0) / norm[lit]) for lam, e in energy.items()}
 

@@ -60,8 +60,9 @@ class SmoothParams:
         Relative ridge (> 0) added to the light metric S: ``ridge * tr(S) / n_cells``
         (S is singular when there are fewer frames than cells).
     cv_blocks : int
-        Contiguous blocks of frames (in frame order) for cross-validation when no
-        groups (days) are given; >= 2.
+        Folds of the cross-validation, >= 2: contiguous blocks of frames (in frame order)
+        when no groups (days) are given; with groups, one per group up to this many, runs
+        of consecutive groups beyond (a campaign of 40 days: 5 folds of 8 days).
     sharp_window : int
         Side in texels of the window in which pixels sharper than a cell (mirror-like) are
         refined at the training maps' resolution (:mod:`stages.smooth.sharp`); 0: no
