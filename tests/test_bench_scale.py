@@ -18,7 +18,8 @@ def test_cases_are_fitted_and_scaled_from_the_first(tmp_path, capsys):
     # held-out, stack GiB
     assert [r[5] for r in rows] == ["32x24x40", "32x24x80"]
     assert rows[0][9] == "-"                                        # the baseline
-    assert float(rows[1][9]) == pytest.approx(2 * float(rows[0][8]), abs=0.1)  # 2x the frames
+    # 2x the frames; both printed to 0.1 s (the linear time from the unrounded fit time)
+    assert float(rows[1][9]) == pytest.approx(2 * float(rows[0][8]), abs=0.16)
     assert all(0 < float(r[13]) < 0.2 for r in rows)                # held-out error
     assert all(float(r[10]) > 50 for r in rows)                     # peak MiB of the child
     assert (tmp_path / "24x32x40.stack").is_dir() and (tmp_path / "24x32x80.stack").is_dir()
