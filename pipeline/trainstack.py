@@ -338,9 +338,7 @@ class TrainingStack:
         city, clipped : as :meth:`read_city` for ``frames[where]``.
         """
         frames = np.asarray(frames, np.int64)
-        group = frames // self._city.chunks[0]
-        for g in np.unique(group):
-            where = np.flatnonzero(group == g)
+        for where in _by_chunk(frames, self._city.chunks[0]):
             city, mask = self.read_city(frames[where], rows, cols, clipped=clipped)
             yield where, city, mask
 
@@ -383,15 +381,19 @@ def _read_frames(array, selection) -> np.ndarray:
     reads 2-3x slower than slices of the same chunks)."""
     frames = np.asarray(selection[0], np.int64)
     rest = tuple(selection[1:])
-    edge = array.chunks[0]
-    first = array[(slice(0, 0),) + rest]
-    out = np.empty((len(frames),) + first.shape[1:], array.dtype)
-    group = frames // edge
-    for g in np.unique(group):
-        where = np.flatnonzero(group == g)
+    out = np.empty((len(frames),) + array[(slice(0, 0),) + rest].shape[1:], array.dtype)
+    for where in _by_chunk(frames, array.chunks[0]):
         lo, hi = int(frames[where].min()), int(frames[where].max()) + 1
         out[where] = array[(slice(lo, hi),) + rest][frames[where] - lo]
     return out
+
+
+def _by_chunk(frames: np.ndarray, edge: int) -> Iterator[np.ndarray]:
+    """Positions in ``frames`` (int slots) of the frames of each chunk of ``edge`` frames,
+    chunk by chunk in slot order."""
+    chunk = frames // edge
+    for c in np.unique(chunk):
+        yield np.flatnonzero(chunk == c)
 
 
 def _corrupt_chunks(array, name: str, selection) -> str:
